@@ -1,0 +1,28 @@
+# Set-up is part of every target: a fresh machine needs only `make test` or `make demo`.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: test demo bench clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+
+$(STAMP): $(PY) pyproject.toml
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test,plot]'
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest
+
+demo: $(STAMP)
+	$(PY) -m bench.montecarlo --trials 4 --workers 2 --json logs/demo_montecarlo.json
+
+bench: $(STAMP)
+	$(PY) -m bench.montecarlo --json bench/results/montecarlo.json --png bench/results/montecarlo.png
+	$(PY) -m bench.update_latency --json bench/results/update_latency.json
+
+clean:
+	rm -rf $(VENV) .pytest_cache
