@@ -1,0 +1,107 @@
+"""Kernels against finite differences of the scalar squared exponential, and their structure."""
+
+import numpy as np
+import pytest
+
+from agent.gp import FunctionalGP
+from agent.kernels import CurlFree, Helmholtz, Incompressible, Standard, as_matrix, make_kernel
+
+L, VAR = 20e3, 0.3
+
+
+def scalar_k(d, length_m=L, var=VAR):
+    """The streamfunction / potential prior k(d) = s^2 exp(-|d|^2/2l^2), with s^2 = var l^2."""
+    return var * length_m**2 * np.exp(-0.5 * (d[0] ** 2 + d[1] ** 2) / length_m**2)
+
+
+def hessian_fd(f, d, h=5.0):
+    """Central-difference Hessian of a scalar function of a 2-vector."""
+    out = np.empty((2, 2))
+    for i in range(2):
+        for j in range(2):
+            ei, ej = np.eye(2)[i] * h, np.eye(2)[j] * h
+            out[i, j] = (f(d + ei + ej) - f(d + ei - ej) - f(d - ei + ej) + f(d - ei - ej)) / (4 * h * h)
+    return out
+
+
+OFFSETS = [np.array(v) for v in ([0.0, 0.0], [5e3, -3e3], [-12e3, 20e3], [30e3, 1e3])]
+
+
+@pytest.mark.parametrize("d", OFFSETS)
+def test_incompressible_is_the_rotated_hessian_of_the_streamfunction_kernel(d):
+    # w = (dphi/dy, -dphi/dx): Cov(w_i(x), w_j(x')) = -R H R^T with H the Hessian of k in d.
+    h = hessian_fd(scalar_k, d)
+    rot = np.array([[0.0, 1.0], [-1.0, 0.0]])
+    expected = -rot @ h @ rot.T
+    got = Incompressible(L, VAR).cov(d[None], np.zeros((1, 2)))[0, 0]
+    np.testing.assert_allclose(got, expected, atol=1e-6 * VAR)
+
+
+@pytest.mark.parametrize("d", OFFSETS)
+def test_curl_free_is_minus_the_hessian_of_the_potential_kernel(d):
+    expected = -hessian_fd(scalar_k, d)
+    got = CurlFree(L, VAR).cov(d[None], np.zeros((1, 2)))[0, 0]
+    np.testing.assert_allclose(got, expected, atol=1e-6 * VAR)
+
+
+def test_standard_is_diagonal_squared_exponential():
+    d = np.array([[7e3, -4e3]])
+    got = Standard(L, VAR).cov(d, np.zeros((1, 2)))[0, 0]
+    np.testing.assert_allclose(got, np.eye(2) * scalar_k(d[0]) / L**2)
+
+
+def test_incompressible_stream_cov_is_the_derivative_of_the_scalar_kernel():
+    # Cov(phi(x), w_e(x')) = d k/d y', Cov(phi(x), w_n(x')) = -d k/d x' (finite differences in x').
+    x, xp, h = np.array([3e3, -2e3]), np.array([-8e3, 5e3]), 1.0
+    k = lambda b: scalar_k(x - b)
+    dk_dy = (k(xp + [0, h]) - k(xp - [0, h])) / (2 * h)
+    dk_dx = (k(xp + [h, 0]) - k(xp - [h, 0])) / (2 * h)
+    got = Incompressible(L, VAR).stream_cov(x[None], xp[None])[0, 0]
+    np.testing.assert_allclose(got, [dk_dy, -dk_dx], rtol=1e-6)
+
+
+@pytest.mark.parametrize("kernel", [Incompressible(L, VAR), Standard(L, VAR), CurlFree(L, VAR), Helmholtz(L, VAR, 8e3, 0.05)])
+def test_gram_matrices_are_symmetric_positive_semidefinite(kernel):
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-40e3, 40e3, size=(60, 2))
+    k = as_matrix(kernel.cov(pts, pts))
+    np.testing.assert_allclose(k, k.T, atol=1e-14)
+    assert np.linalg.eigvalsh(k).min() > -1e-9 * np.abs(k).max()
+    # the cross block is the transpose of its mirror
+    other = rng.uniform(-40e3, 40e3, size=(7, 2))
+    np.testing.assert_allclose(as_matrix(kernel.cov(pts, other)), as_matrix(kernel.cov(other, pts)).T, atol=1e-14)
+
+
+def divergence_fd(f, pts, h=10.0):
+    ex, ey = np.array([h, 0.0]), np.array([0.0, h])
+    return (f(pts + ex)[:, 0] - f(pts - ex)[:, 0] + f(pts + ey)[:, 1] - f(pts - ey)[:, 1]) / (2 * h)
+
+
+def vorticity_fd(f, pts, h=10.0):
+    ex, ey = np.array([h, 0.0]), np.array([0.0, h])
+    return (f(pts + ex)[:, 1] - f(pts - ex)[:, 1] - f(pts + ey)[:, 0] + f(pts - ey)[:, 0]) / (2 * h)
+
+
+def test_incompressible_posterior_mean_is_divergence_free_and_standard_is_not():
+    rng = np.random.default_rng(7)
+    obs_pts = rng.uniform(-20e3, 20e3, size=(12, 2))
+    obs_w = rng.normal(0, 0.3, size=(12, 2))
+    grid = rng.uniform(-15e3, 15e3, size=(40, 2))
+    ratios = {}
+    for name in ("incompressible", "standard"):
+        gp = FunctionalGP(make_kernel(name, 10e3, 0.2))
+        for p, w in zip(obs_pts, obs_w):
+            gp.add(p[None], [1.0], w, kind=1, fixed_var_m2=(1e-4, 1e-4))
+        f = lambda x: gp.predict(x)[0]
+        ratios[name] = np.abs(divergence_fd(f, grid)).mean() / np.abs(vorticity_fd(f, grid)).mean()
+    assert ratios["incompressible"] < 1e-6
+    assert ratios["standard"] > 0.1
+
+
+def test_theta_round_trip_and_bounds():
+    k = Helmholtz(30e3, 0.4, 5e3, 0.02)
+    np.testing.assert_allclose(k.with_theta(k.theta).theta, k.theta)
+    assert len(k.bounds) == len(k.theta) == 4
+    assert k.hyperparameters()["curl_free_length_m"] == pytest.approx(5e3)
+    with pytest.raises(ValueError, match="unknown kernel 'rbf'"):
+        make_kernel("rbf")
