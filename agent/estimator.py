@@ -85,9 +85,11 @@ class CurrentEstimator:
         self.store_nodes = store_nodes
         self.pseudo_std_mps = pseudo_std_mps
         self.max_drift_speed_mps = max_drift_speed_mps
-        self.gp_ = FunctionalGP(make_kernel(kernel, length_m, var_mps2), DriftNoise(noise_rate_mps, noise_rel))
+        self._kernel0 = make_kernel(kernel, length_m, var_mps2)
+        self._noise0 = DriftNoise(noise_rate_mps, noise_rel)
+        self.gp_ = FunctionalGP(self._kernel0, self._noise0)
         self.results_: list[CycleResult] = []
-        self._dives: list[tuple[Segments, Cycle]] = []
+        self._dives: list[tuple[Segments, Cycle, float]] = []  # with the forecast std at solve time
         self._direct: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
     # ----- fitted state -----
@@ -98,13 +100,14 @@ class CurrentEstimator:
     @property
     def hyperparameters_(self) -> dict[str, float]:
         noise = self.gp_.noise
-        return self.gp_.kernel.hyperparameters() | {"noise_rate_mps": noise.rate_mps, "noise_rel": noise.rel}
+        return self.gp_.kernel.hyperparameters() | {"noise_rate_mps": noise.rate_mps, "noise_rel": noise.rel,
+                                                     "noise_unknown": noise.unknown}
 
-    def _drift_noise_var(self, cycle: Cycle, drift_m: float) -> float:
+    def _drift_noise_var(self, cycle: Cycle, drift_m: float, forecast_std_m: float) -> float:
         gps_var = cycle.start_std_m**2 + cycle.fix_std_m**2
         if self.mode == "paper":
             return gps_var
-        return float(self.gp_.noise.var_m2(gps_var, cycle.duration_s, drift_m))
+        return float(self.gp_.noise.var_m2(gps_var, cycle.duration_s, drift_m, forecast_std_m))
 
     # ----- updates -----
     def add_cycle(self, cycle: Cycle, learn: bool | None = None) -> CycleResult:
@@ -117,13 +120,14 @@ class CurrentEstimator:
         seg = segment_cycle(cycle, self.n_segments)
         forecast = em_cycle(self.gp_, seg, None, max_iter=self.max_em_iter, tol_m=self.em_tol_m)
         predicted = forecast.drift_mean_en_m if self.gp_.n_obs else np.zeros(2)
-        pred_var = self._drift_noise_var(cycle, float(np.hypot(*predicted)))
+        forecast_std = float(np.sqrt(0.5 * np.trace(forecast.drift_cov_m2)))
+        pred_var = self._drift_noise_var(cycle, float(np.hypot(*predicted)), forecast_std)
         predicted_cov = forecast.drift_cov_m2 + pred_var * np.eye(2)
         drift = cycle.drift_en_m
-        noise_var = self._drift_noise_var(cycle, float(np.hypot(*drift)))
+        noise_var = self._drift_noise_var(cycle, float(np.hypot(*drift)), forecast_std)
         fit = em_cycle(self.gp_, seg, drift, noise_var, self.max_em_iter, self.em_tol_m,
                        init_current_en_mps=forecast.current_en_mps)
-        self._keep(seg, cycle, fit)
+        self._keep(seg, cycle, fit, forecast_std)
         update_ms = 1e3 * (time.perf_counter() - t0)
         result = CycleResult(
             index=self.n_cycles_, segment_dt_s=seg.dt_s, segment_en_m=fit.mid_en_m,
@@ -131,25 +135,25 @@ class CurrentEstimator:
             predicted_drift_en_m=predicted, predicted_drift_cov_m2=predicted_cov,
             em_iterations=fit.iterations, update_ms=update_ms, hyperparameters=self.hyperparameters_)
         self.results_.append(result)
-        self._dives.append((seg, cycle))
         if learn if learn is not None else (self.learn_every and self.n_cycles_ % self.learn_every == 0):
             self.learn_hyperparameters()
         return result
 
-    def _keep(self, seg: Segments, cycle: Cycle, fit) -> None:
+    def _keep(self, seg: Segments, cycle: Cycle, fit, forecast_std_m: float) -> None:
         """Store the finished dive in the GP (Markov: it stays fixed from now on)."""
         if self.mode == "paper":
             var = self.pseudo_std_mps**2
             for p, w in zip(fit.mid_en_m, fit.current_en_mps):
                 self.gp_.add(p[None], [1.0], w, kind=DIRECT, fixed_var_m2=(var, var))
         else:
-            self._add_dive(self.gp_, seg, cycle, fit.boundary_en_m, fit.mid_en_m)
+            self._add_dive(self.gp_, seg, cycle, fit.boundary_en_m, fit.mid_en_m, forecast_std_m)
+        self._dives.append((seg, cycle, forecast_std_m))
 
-    def _add_dive(self, gp: FunctionalGP, seg: Segments, cycle: Cycle, boundary, mid) -> None:
+    def _add_dive(self, gp: FunctionalGP, seg: Segments, cycle: Cycle, boundary, mid, forecast_std_m) -> None:
         nodes, weights = quadrature_nodes(seg, boundary, self.store_nodes, mid)
         gps_var = cycle.start_std_m**2 + cycle.fix_std_m**2
         gp.add(nodes, weights, cycle.drift_en_m, kind=DRIFT, fixed_var_m2=(gps_var, gps_var),
-               duration_s=cycle.duration_s)
+               duration_s=cycle.duration_s, forecast_std_m=forecast_std_m)
 
     @staticmethod
     def _add_direct(gp: FunctionalGP, points, currents, std) -> None:
@@ -179,12 +183,16 @@ class CurrentEstimator:
         nk = len(kernel0.theta)
         x0 = np.concatenate([kernel0.theta, noise0.theta])
         bounds = kernel0.bounds + noise0.bounds
+        # weak log-normal priors centred on the configured starting values (MAP-II)
+        prior_mean = np.concatenate([self._kernel0.theta, self._noise0.theta])
+        prior_std = np.concatenate([kernel0.prior_log_std, noise0.prior_log_std])
 
         def objective(x):
             try:
-                return -window.log_marginal_likelihood(kernel0.with_theta(x[:nk]), noise0.with_theta(x[nk:]))
+                lml = window.log_marginal_likelihood(kernel0.with_theta(x[:nk]), noise0.with_theta(x[nk:]))
             except np.linalg.LinAlgError:
                 return 1e300
+            return -lml + 0.5 * np.sum(((x - prior_mean) / prior_std) ** 2)
 
         res = minimize(objective, x0, method="L-BFGS-B", bounds=bounds, options={"maxiter": maxiter})
         if np.all(np.isfinite(res.x)) and res.fun < objective(x0):
@@ -200,7 +208,7 @@ class CurrentEstimator:
             gp = self._rebuild(currents)
             moved = 0.0
             new_currents = []
-            for (seg, _), w_old in zip(self._dives, currents):
+            for (seg, _, _), w_old in zip(self._dives, currents):
                 _, mid = trajectory(seg, w_old)
                 w = gp.mean_and_cross(mid)[0].reshape(-1, 2)
                 moved = max(moved, float(np.max(np.hypot(*(trajectory(seg, w)[0] - trajectory(seg, w_old)[0]).T))))
@@ -209,15 +217,15 @@ class CurrentEstimator:
             if moved < tol_m:
                 break
         self.gp_ = self._rebuild(currents)
-        for i, ((seg, _), w) in enumerate(zip(self._dives, currents)):
+        for i, ((seg, _, _), w) in enumerate(zip(self._dives, currents)):
             boundary, mid = trajectory(seg, w)
             self.results_[i] = replace(self.results_[i], current_en_mps=w, trajectory_en_m=boundary, segment_en_m=mid)
         return self
 
     def _rebuild(self, currents) -> FunctionalGP:
         gp = FunctionalGP(self.gp_.kernel, self.gp_.noise)
-        for (seg, cycle), w in zip(self._dives, currents):
-            self._add_dive(gp, seg, cycle, *trajectory(seg, w))
+        for (seg, cycle, forecast_std), w in zip(self._dives, currents):
+            self._add_dive(gp, seg, cycle, *trajectory(seg, w), forecast_std)
         for direct in self._direct:
             self._add_direct(gp, *direct)
         return gp

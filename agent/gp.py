@@ -44,18 +44,21 @@ class DriftNoise:
 
     rate_mps: float = 1e-3
     rel: float = 0.03
-    _log_fields = ("rate_mps", "rel")
-    _log_bounds = ((1e-5, 0.1), (1e-4, 0.5))
+    unknown: float = 0.01
+    _log_fields = ("rate_mps", "rel", "unknown")
+    _log_bounds = ((1e-5, 0.1), (1e-4, 0.5), (1e-5, 1.0))
+    prior_log_std = np.array([1.5, 1.5, 1.5])
 
-    def var_m2(self, gps_var_m2, duration_s, drift_m):
-        return gps_var_m2 + (self.rate_mps * duration_s) ** 2 + (self.rel * drift_m) ** 2
+    def var_m2(self, gps_var_m2, duration_s, drift_m, forecast_std_m=0.0):
+        return (gps_var_m2 + (self.rate_mps * duration_s) ** 2 + (self.rel * drift_m) ** 2
+                + (self.unknown * forecast_std_m) ** 2)
 
     @property
     def theta(self) -> np.ndarray:
-        return np.log([self.rate_mps, self.rel])
+        return np.log([getattr(self, f) for f in self._log_fields])
 
     def with_theta(self, theta) -> "DriftNoise":
-        return replace(self, rate_mps=float(np.exp(theta[0])), rel=float(np.exp(theta[1])))
+        return replace(self, **{f: float(np.exp(t)) for f, t in zip(self._log_fields, theta)})
 
     @property
     def bounds(self):
@@ -75,6 +78,7 @@ class FunctionalGP:
         self._kind = np.empty(0, dtype=int)
         self._fixed_var = np.empty((0, 2))  # GPS variance for drifts, std^2 for direct ones
         self._duration = np.empty(0)
+        self._forecast_std = np.empty(0)
         self._chol = np.empty((0, 0))
         self._alpha = np.empty(0)
 
@@ -87,10 +91,10 @@ class FunctionalGP:
     def n_nodes(self) -> int:
         return len(self._weights)
 
-    def _noise_var(self, kind, fixed_var, duration, values, noise: DriftNoise) -> np.ndarray:
+    def _noise_var(self, kind, fixed_var, duration, values, noise: DriftNoise, forecast_std) -> np.ndarray:
         """(n, 2) per-axis noise variance of observations."""
         drift_m = np.hypot(values[:, 0], values[:, 1])
-        drift_var = noise.var_m2(fixed_var, duration[:, None], drift_m[:, None])
+        drift_var = noise.var_m2(fixed_var, duration[:, None], drift_m[:, None], forecast_std[:, None])
         return np.where((kind == DRIFT)[:, None], drift_var, fixed_var)
 
     def _reduce(self, block: np.ndarray, starts, axis: int) -> np.ndarray:
@@ -116,11 +120,11 @@ class FunctionalGP:
         noise = noise or self.noise
         k = self._functional_gram(self._nodes, self._weights, self._starts,
                                   self._nodes, self._weights, self._starts, kernel)
-        r = self._noise_var(self._kind, self._fixed_var, self._duration, self._values, noise)
+        r = self._noise_var(self._kind, self._fixed_var, self._duration, self._values, noise, self._forecast_std)
         return k + np.diag(r.reshape(-1))
 
     def add(self, nodes_en_m, weights, value, *, kind: int = DRIFT, fixed_var_m2=(0.0, 0.0),
-            duration_s: float = 0.0) -> None:
+            duration_s: float = 0.0, forecast_std_m: float = 0.0) -> None:
         """Append one observation and extend the Cholesky factor by its block row."""
         nodes = np.asarray(nodes_en_m, dtype=np.float64).reshape(-1, 2)
         weights = np.asarray(weights, dtype=np.float64).reshape(-1)
@@ -132,7 +136,8 @@ class FunctionalGP:
             raise ValueError("observation has non-finite nodes, weights or value")
         start = [0]
         k_new = self._functional_gram(nodes, weights, start, nodes, weights, start, self.kernel)
-        r = self._noise_var(np.array([kind]), fixed, np.array([duration_s]), value, self.noise)
+        r = self._noise_var(np.array([kind]), fixed, np.array([duration_s]), value, self.noise,
+                            np.array([forecast_std_m]))
         k_new = k_new + np.diag(r.reshape(-1))
         if self.n_obs:
             k_old = self._functional_gram(self._nodes, self._weights, self._starts,
@@ -153,6 +158,7 @@ class FunctionalGP:
         self._kind = np.append(self._kind, kind)
         self._fixed_var = np.vstack([self._fixed_var, fixed])
         self._duration = np.append(self._duration, duration_s)
+        self._forecast_std = np.append(self._forecast_std, forecast_std_m)
         self._chol = chol
         self._alpha = cho_solve((chol, True), self._values.reshape(-1))
 
@@ -225,4 +231,5 @@ class FunctionalGP:
         out._kind = self._kind[list(idx)]
         out._fixed_var = self._fixed_var[list(idx)]
         out._duration = self._duration[list(idx)]
+        out._forecast_std = self._forecast_std[list(idx)]
         return out

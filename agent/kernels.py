@@ -23,6 +23,9 @@ import numpy as np
 
 LENGTH_BOUNDS_M = (1e3, 3e5)
 VAR_BOUNDS_MPS2 = (1e-5, 4.0)
+# Spread (in log units) of the weak log-normal priors that keep type-II ML sane on a few dives:
+# without them the likelihood of 2-3 drifts is maximised by a length scale at its lower bound.
+PRIOR_LOG_STD = {"length_m": 0.5, "var_mps2": 2.0}
 
 
 def _diffs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -50,6 +53,10 @@ class Kernel:
     @property
     def bounds(self) -> list[tuple[float, float]]:
         return [(np.log(lo), np.log(hi)) for lo, hi in self._log_bounds]
+
+    @property
+    def prior_log_std(self) -> np.ndarray:
+        return np.array([PRIOR_LOG_STD[f] for f in self._log_fields])
 
     def hyperparameters(self) -> dict[str, float]:
         return {f.name: float(getattr(self, f.name)) for f in fields(self)}
@@ -142,6 +149,10 @@ class Sum(Kernel):
     @property
     def bounds(self):
         return self.left.bounds + self.right.bounds
+
+    @property
+    def prior_log_std(self):
+        return np.concatenate([self.left.prior_log_std, self.right.prior_log_std])
 
     def hyperparameters(self):
         left = {f"div_free_{k}": v for k, v in self.left.hyperparameters().items()}
