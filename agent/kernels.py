@@ -25,7 +25,7 @@ LENGTH_BOUNDS_M = (1e3, 3e5)
 VAR_BOUNDS_MPS2 = (1e-5, 4.0)
 # Spread (in log units) of the weak log-normal priors that keep type-II ML sane on a few dives:
 # without them the likelihood of 2-3 drifts is maximised by a length scale at its lower bound.
-PRIOR_LOG_STD = {"length_m": 0.5, "var_mps2": 2.0}
+PRIOR_LOG_STD = {"length_m": 0.35, "var_mps2": 2.0}
 
 
 def _diffs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
