@@ -64,34 +64,48 @@ class EmResult:
     iterations: int
     drift_mean_en_m: np.ndarray  # C mu at the final trajectory (prior forecast of the drift)
     drift_cov_m2: np.ndarray     # C Sigma C^T (GP part, without observation noise)
+    last_eval: tuple             # (W whose track was evaluated, its GP moments): warm start
+
+
+def _moments(gp: FunctionalGP, mid: np.ndarray, c: np.ndarray):
+    """GP posterior of W at a trajectory guess: mu (2M,), Sigma C^T (2M, 2), C Sigma C^T (2, 2)."""
+    mu, kpo = gp.mean_and_cross(mid)
+    kpp_ct = as_matrix(gp.kernel.cov(mid, mid)) @ c.T
+    sigma_ct = kpp_ct - kpo @ gp.solve(kpo.T @ c.T) if gp.n_obs else kpp_ct
+    return mu, sigma_ct, c @ sigma_ct
 
 
 def em_cycle(gp: FunctionalGP, seg: Segments, drift_en_m: np.ndarray | None = None,
              noise_var_m2: float = 0.0, max_iter: int = 30, tol_m: float = 1.0,
-             init_current_en_mps: np.ndarray | None = None) -> EmResult:
-    """Run GP-EM on one dive against the GP's current observations (the Markov assumption)."""
+             warm: tuple | None = None) -> EmResult:
+    """Run GP-EM on one dive against the GP's current observations (the Markov assumption).
+
+    `warm` is another run's `last_eval` on the same GP (the forecast's, for the fit): its
+    moments are reused for the first M-step instead of being recomputed.
+    """
     m = len(seg.dt_s)
     c = np.kron(seg.dt_s[None, :], np.eye(2))  # (2, 2M)
-    w = np.zeros((m, 2)) if init_current_en_mps is None else np.asarray(init_current_en_mps, float)
-    boundary, mid = trajectory(seg, w)
+    w = np.zeros((m, 2))
     iterations = 0
     for iterations in range(1, max_iter + 1):
-        mu, kpo = gp.mean_and_cross(mid)
-        kpp_ct = as_matrix(gp.kernel.cov(mid, mid)) @ c.T  # (2M, 2)
-        sigma_ct = kpp_ct - kpo @ gp.solve(kpo.T @ c.T) if gp.n_obs else kpp_ct
-        c_sigma_ct = c @ sigma_ct
+        if warm is not None and iterations == 1:
+            w, moments = warm
+        else:
+            moments = _moments(gp, trajectory(seg, w)[1], c)
+        last_eval = (w, moments)
+        mu, sigma_ct, c_sigma_ct = moments
         if drift_en_m is None:
             w_flat = mu
         else:
             s = c_sigma_ct + noise_var_m2 * np.eye(2)
             w_flat = mu + sigma_ct @ np.linalg.solve(s, np.asarray(drift_en_m) - c @ mu)
-        w = w_flat.reshape(m, 2)
-        new_boundary, mid = trajectory(seg, w)
-        moved = float(np.max(np.hypot(*(new_boundary - boundary).T)))
-        boundary = new_boundary
+        w_new = w_flat.reshape(m, 2)
+        moved = float(np.max(np.hypot(*(trajectory(seg, w_new)[0] - trajectory(seg, w)[0]).T)))
+        w = w_new
         if moved < tol_m:
             break
-    return EmResult(w, boundary, mid, iterations, c @ mu, 0.5 * (c_sigma_ct + c_sigma_ct.T))
+    boundary, mid = trajectory(seg, w)
+    return EmResult(w, boundary, mid, iterations, c @ mu, 0.5 * (c_sigma_ct + c_sigma_ct.T), last_eval)
 
 
 def quadrature_nodes(seg: Segments, boundary_en_m: np.ndarray, n_nodes: int | None,

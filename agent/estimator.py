@@ -126,7 +126,7 @@ class CurrentEstimator:
         drift = cycle.drift_en_m
         noise_var = self._drift_noise_var(cycle, float(np.hypot(*drift)), forecast_std)
         fit = em_cycle(self.gp_, seg, drift, noise_var, self.max_em_iter, self.em_tol_m,
-                       init_current_en_mps=forecast.current_en_mps)
+                       warm=forecast.last_eval)
         self._keep(seg, cycle, fit, forecast_std)
         update_ms = 1e3 * (time.perf_counter() - t0)
         result = CycleResult(

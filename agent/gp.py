@@ -16,9 +16,10 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.linalg import cho_solve, solve_triangular
+from scipy import sparse
+from scipy.linalg import solve_triangular
 
-from .kernels import Kernel, as_matrix
+from .kernels import Kernel
 
 DRIFT, DIRECT = 0, 1
 
@@ -79,6 +80,7 @@ class FunctionalGP:
         self._fixed_var = np.empty((0, 2))  # GPS variance for drifts, std^2 for direct ones
         self._duration = np.empty(0)
         self._forecast_std = np.empty(0)
+        self._w_cache: sparse.csr_matrix | None = None
         self._chol = np.empty((0, 0))
         self._alpha = np.empty(0)
 
@@ -97,8 +99,23 @@ class FunctionalGP:
         drift_var = noise.var_m2(fixed_var, duration[:, None], drift_m[:, None], forecast_std[:, None])
         return np.where((kind == DRIFT)[:, None], drift_var, fixed_var)
 
-    def _reduce(self, block: np.ndarray, starts, axis: int) -> np.ndarray:
-        return np.add.reduceat(block, np.asarray(starts, dtype=int), axis=axis)
+    @staticmethod
+    def _weight_matrix(weights, starts) -> sparse.csr_matrix:
+        """(nodes, observations) sparse matrix summing each observation's weighted nodes."""
+        owner = np.repeat(np.arange(len(starts)), np.diff(np.append(starts, len(weights))))
+        return sparse.csr_matrix((weights, (np.arange(len(weights)), owner)), shape=(len(weights), len(starts)))
+
+    @property
+    def _w(self) -> sparse.csr_matrix:
+        if self._w_cache is None:
+            self._w_cache = self._weight_matrix(self._weights, self._starts)
+        return self._w_cache
+
+    @staticmethod
+    def _assemble(kee, ken, knn) -> np.ndarray:
+        out = np.empty((2 * kee.shape[0], 2 * kee.shape[1]))
+        out[0::2, 0::2], out[0::2, 1::2], out[1::2, 0::2], out[1::2, 1::2] = kee, ken, ken, knn
+        return out
 
     def cross(self, points: np.ndarray, kernel: Kernel | None = None) -> np.ndarray:
         """(2N, 2n) covariance of w at `points` with every observation (before noise)."""
@@ -106,13 +123,12 @@ class FunctionalGP:
         points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         if self.n_obs == 0:
             return np.zeros((2 * len(points), 0))
-        block = kernel.cov(points, self._nodes) * self._weights[None, :, None, None]
-        return as_matrix(self._reduce(block, self._starts, axis=1))
+        w = self._w
+        return self._assemble(*(np.asarray(part @ w) for part in kernel.parts(points, self._nodes)))
 
     def _functional_gram(self, nodes_a, w_a, starts_a, nodes_b, w_b, starts_b, kernel) -> np.ndarray:
-        block = kernel.cov(nodes_a, nodes_b) * (w_a[:, None] * w_b[None, :])[:, :, None, None]
-        block = self._reduce(self._reduce(block, starts_a, axis=0), starts_b, axis=1)
-        return as_matrix(block)
+        wa, wb = self._weight_matrix(w_a, starts_a), self._weight_matrix(w_b, starts_b)
+        return self._assemble(*(np.asarray((wa.T @ (part @ wb))) for part in kernel.parts(nodes_a, nodes_b)))
 
     def gram(self, kernel: Kernel | None = None, noise: DriftNoise | None = None) -> np.ndarray:
         """(2n, 2n) covariance of all observations including their noise."""
@@ -142,7 +158,7 @@ class FunctionalGP:
         if self.n_obs:
             k_old = self._functional_gram(self._nodes, self._weights, self._starts,
                                           nodes, weights, start, self.kernel)
-            l12 = solve_triangular(self._chol, k_old, lower=True)
+            l12 = self._forward(k_old)
             l22 = cholesky(k_new - l12.T @ l12)
             n = self._chol.shape[0]
             chol = np.zeros((n + 2, n + 2))
@@ -159,20 +175,26 @@ class FunctionalGP:
         self._fixed_var = np.vstack([self._fixed_var, fixed])
         self._duration = np.append(self._duration, duration_s)
         self._forecast_std = np.append(self._forecast_std, forecast_std_m)
+        self._w_cache = None
         self._chol = chol
-        self._alpha = cho_solve((chol, True), self._values.reshape(-1))
+        self._alpha = self.solve(self._values.reshape(-1))
 
     def set_hyperparameters(self, kernel: Kernel, noise: DriftNoise) -> None:
         """Change kernel and noise, refactoring the Gram matrix once."""
         self.kernel, self.noise = kernel, noise
         if self.n_obs:
             self._chol = cholesky(self.gram())
-            self._alpha = cho_solve((self._chol, True), self._values.reshape(-1))
+            self._alpha = self.solve(self._values.reshape(-1))
 
     # ----- inference -----
+    def _forward(self, b: np.ndarray) -> np.ndarray:
+        """L^-1 b. The factor is C-ordered, so its transpose is the Fortran-ordered upper factor
+        LAPACK wants: solving with it avoids copying the whole factor on every call."""
+        return solve_triangular(self._chol.T, b, trans="T", lower=False, check_finite=False)
+
     def solve(self, b: np.ndarray) -> np.ndarray:
-        """Gram^-1 b through the Cholesky factor."""
-        return cho_solve((self._chol, True), b)
+        """Gram^-1 b through the Cholesky factor (two triangular solves)."""
+        return solve_triangular(self._chol.T, self._forward(b), lower=False, check_finite=False)
 
     def mean_and_cross(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean (2N,) of w at points and their prior cross-covariance (2N, 2n)."""
@@ -187,7 +209,7 @@ class FunctionalGP:
         origin = np.zeros((1, 2))  # kernels are stationary: the prior variance is the same everywhere
         prior_diag = np.broadcast_to(self.kernel.cov(origin, origin)[0, 0], (len(points), 2, 2))
         if self.n_obs:
-            v = solve_triangular(self._chol, kxo.T, lower=True).reshape(-1, len(points), 2)
+            v = self._forward(kxo.T).reshape(-1, len(points), 2)
             cov = prior_diag - np.einsum("kia,kib->iab", v, v)
         else:
             cov = prior_diag
@@ -202,9 +224,9 @@ class FunctionalGP:
         points = np.asarray(points_en_m, dtype=np.float64).reshape(-1, 2)
         if self.n_obs == 0:
             return np.zeros(len(points))
-        block = stream_cov(points, self._nodes) * self._weights[None, :, None]
-        block = self._reduce(block, self._starts, axis=1).reshape(len(points), -1)
-        return block @ self._alpha
+        block = stream_cov(points, self._nodes)
+        per_obs = np.stack([np.asarray(block[..., i] @ self._w) for i in range(2)], axis=-1)
+        return per_obs.reshape(len(points), -1) @ self._alpha
 
     def log_marginal_likelihood(self, kernel: Kernel | None = None,
                                 noise: DriftNoise | None = None, subset: slice | None = None) -> float:

@@ -1,8 +1,9 @@
 """Covariance kernels for a 2-D current field w = (east_mps, north_mps).
 
-A kernel is a small frozen object holding its hyperparameters with one method, `cov(a, b)`,
-returning the (Na, Nb, 2, 2) block covariance between w at points `a` and w at points `b`
-(ENU metres). Kernels compose by addition. For learning, each kernel exposes its
+A kernel is a small frozen object holding its hyperparameters with one method, `parts(a, b)`,
+returning the three distinct entries (ee, en, nn), each (Na, Nb), of the symmetric 2x2 block
+covariance between w at points `a` and w at points `b` (ENU metres); `cov(a, b)` assembles
+them into (Na, Nb, 2, 2). Kernels compose by addition. For learning, each kernel exposes its
 hyperparameters as unconstrained logs (`theta`, `with_theta`, `bounds`).
 
 All kernels build on the squared exponential e(d) = var exp(-|d|^2 / 2 l^2), d = a - b:
@@ -40,8 +41,15 @@ class Kernel:
     _log_fields: tuple[str, ...] = ()
     _log_bounds: tuple[tuple[float, float], ...] = ()
 
-    def cov(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    def parts(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise NotImplementedError
+
+    def cov(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        kee, ken, knn = self.parts(a, b)
+        out = np.empty(kee.shape + (2, 2))
+        out[..., 0, 0], out[..., 1, 1] = kee, knn
+        out[..., 0, 1] = out[..., 1, 0] = ken
+        return out
 
     @property
     def theta(self) -> np.ndarray:
@@ -74,15 +82,12 @@ class Incompressible(Kernel):
     _log_fields = ("length_m", "var_mps2")
     _log_bounds = (LENGTH_BOUNDS_M, VAR_BOUNDS_MPS2)
 
-    def cov(self, a, b):
+    def parts(self, a, b):
         de, dn = _diffs(a, b)
         il2 = 1.0 / self.length_m**2
         e = self.var_mps2 * np.exp(-0.5 * (de * de + dn * dn) * il2)
-        out = np.empty(de.shape + (2, 2))
-        out[..., 0, 0] = e * (1.0 - dn * dn * il2)
-        out[..., 1, 1] = e * (1.0 - de * de * il2)
-        out[..., 0, 1] = out[..., 1, 0] = e * de * dn * il2
-        return out
+        ei = e * il2
+        return e - ei * dn * dn, ei * de * dn, e - ei * de * de
 
     def stream_cov(self, a, b) -> np.ndarray:
         """(Na, Nb, 2) covariance of the streamfunction phi(a) with w(b), in m^3/s^2."""
@@ -100,15 +105,12 @@ class CurlFree(Kernel):
     _log_fields = ("length_m", "var_mps2")
     _log_bounds = (LENGTH_BOUNDS_M, VAR_BOUNDS_MPS2)
 
-    def cov(self, a, b):
+    def parts(self, a, b):
         de, dn = _diffs(a, b)
         il2 = 1.0 / self.length_m**2
         e = self.var_mps2 * np.exp(-0.5 * (de * de + dn * dn) * il2)
-        out = np.empty(de.shape + (2, 2))
-        out[..., 0, 0] = e * (1.0 - de * de * il2)
-        out[..., 1, 1] = e * (1.0 - dn * dn * il2)
-        out[..., 0, 1] = out[..., 1, 0] = -e * de * dn * il2
-        return out
+        ei = e * il2
+        return e - ei * de * de, -ei * de * dn, e - ei * dn * dn
 
 
 @dataclass(frozen=True)
@@ -120,12 +122,10 @@ class Standard(Kernel):
     _log_fields = ("length_m", "var_mps2")
     _log_bounds = (LENGTH_BOUNDS_M, VAR_BOUNDS_MPS2)
 
-    def cov(self, a, b):
+    def parts(self, a, b):
         de, dn = _diffs(a, b)
         e = self.var_mps2 * np.exp(-0.5 * (de * de + dn * dn) / self.length_m**2)
-        out = np.zeros(de.shape + (2, 2))
-        out[..., 0, 0] = out[..., 1, 1] = e
-        return out
+        return e, np.zeros_like(e), e
 
 
 @dataclass(frozen=True)
@@ -135,8 +135,8 @@ class Sum(Kernel):
     left: Kernel
     right: Kernel
 
-    def cov(self, a, b):
-        return self.left.cov(a, b) + self.right.cov(a, b)
+    def parts(self, a, b):
+        return tuple(x + y for x, y in zip(self.left.parts(a, b), self.right.parts(a, b)))
 
     @property
     def theta(self):
