@@ -92,10 +92,11 @@ class Recorder:
 
     def __init__(self, log_dir, *, metadata: dict, rotate_bytes: int = 256 * 2**20,
                  prefix: str = "driftnav", time_ns: Callable[[], int] = time.time_ns,
-                 logger: logging.Logger | None = None) -> None:
+                 logger: logging.Logger | None = None, path=None) -> None:
         if rotate_bytes <= 0:
             raise ValueError(f"rotate_bytes must be > 0, got {rotate_bytes}")
         self.log_dir = Path(log_dir)
+        self._fixed_path = Path(path) if path is not None else None  # first file's exact name (replace)
         self.metadata = _metadata_strings(metadata)
         self.rotate_bytes = int(rotate_bytes)
         self.prefix = prefix
@@ -233,11 +234,12 @@ class Recorder:
     def _open(self) -> None:
         try:
             self.log_dir.mkdir(parents=True, exist_ok=True)
-            base = self._file_name()
+            fixed = self._fixed_path is not None and not self.paths
+            base = self._fixed_path if fixed else self._file_name()
             path, n = base, 0
             while True:
                 try:
-                    raw = open(path, "xb")
+                    raw = open(path, "wb" if fixed else "xb")
                     break
                 except FileExistsError:
                     n += 1
