@@ -1,0 +1,163 @@
+"""The simulator's links: pymavlink endpoints with fault injection and optional signing.
+
+`Transport` owns one pymavlink connection per endpoint URL (the `--connect` one first, then
+every `--out`). It sends every message to every endpoint and receives from all of them; the
+autopilot answers on all links, as a router would, and peers filter by target ids.
+
+Faults (all off by default), drawn from their own random stream so they never change the
+simulation's truth: `loss` drops a packet (either direction), `duplicate` sends an outgoing
+packet twice, `corrupt` flips one byte of an outgoing packet (the receiver's CRC then drops it).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import stat
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pymavlink import mavutil
+
+_UDP_MAX = 65535
+
+
+@dataclass(frozen=True)
+class Faults:
+    loss: float = 0.0
+    duplicate: float = 0.0
+    corrupt: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("loss", "duplicate", "corrupt"):
+            p = getattr(self, name)
+            if not 0.0 <= p <= 1.0:
+                raise ValueError(f"fault probability --{name} must be in [0, 1], got {p!r}")
+
+    @property
+    def any(self) -> bool:
+        return self.loss > 0 or self.duplicate > 0 or self.corrupt > 0
+
+
+def load_signing_key(path) -> bytes:
+    """A MAVLink 2 signing key: 32 raw bytes, or 64 hex characters (whitespace ignored).
+
+    A key file that other users can read is refused: anyone who has it can steer the vehicle.
+    """
+    path = Path(path)
+    mode = path.stat().st_mode
+    if mode & (stat.S_IRGRP | stat.S_IROTH | stat.S_IWGRP | stat.S_IWOTH):
+        raise ValueError(f"signing key {path}: readable or writable by group/others "
+                         f"(mode {stat.filemode(mode)}); run: chmod 600 {path}")
+    raw = path.read_bytes()
+    if len(raw) == 32:
+        return raw
+    text = b"".join(raw.split())
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text.decode("ascii"))
+        except (UnicodeDecodeError, ValueError):
+            pass
+    raise ValueError(f"signing key {path}: expected 32 raw bytes or 64 hex characters, "
+                     f"got {len(raw)} bytes")
+
+
+class Transport:
+    """Every endpoint at once: `send(msgs)` to all, `receive()` from all (see module docstring)."""
+
+    def __init__(self, urls, *, source_system: int = 1, source_component: int = 1,
+                 faults: Faults = Faults(), seed: int = 0, signing_key: bytes | None = None):
+        if not urls:
+            raise ValueError("Transport needs at least one endpoint URL")
+        self.faults = faults
+        self.rng = np.random.default_rng([int(seed), 0xFA017])
+        self.conns = []
+        for k, url in enumerate(urls):
+            try:
+                conn = mavutil.mavlink_connection(
+                    url, source_system=source_system, source_component=source_component,
+                    dialect="ardupilotmega", autoreconnect=True)
+            except Exception as exc:  # pymavlink raises bare Exception/OSError for bad URLs
+                raise ValueError(f"endpoint {url!r}: {exc}") from None
+            conn.mav.robust_parsing = True
+            if signing_key is not None:
+                conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=None,
+                                   link_id=k)
+            self.conns.append(conn)
+        self.urls = list(urls)
+        self.sent = 0
+        self.received = 0
+        self.rejected = 0  # bad CRC, bad or missing signature
+
+    def _chance(self, p: float) -> bool:
+        return p > 0.0 and float(self.rng.random()) < p
+
+    def send(self, msgs) -> None:
+        for conn in self.conns:
+            mav = conn.mav
+            for msg in msgs:
+                buf = msg.pack(mav)
+                mav.seq = (mav.seq + 1) % 256
+                if self._chance(self.faults.loss):
+                    continue
+                copies = 2 if self._chance(self.faults.duplicate) else 1
+                if self._chance(self.faults.corrupt):
+                    b = bytearray(buf)
+                    i = int(self.rng.integers(0, len(b)))
+                    b[i] ^= int(self.rng.integers(1, 256))
+                    buf = bytes(b)
+                for _ in range(copies):
+                    try:
+                        conn.write(buf)
+                    except OSError:
+                        pass  # peer not there (yet): UDP semantics, drop
+                self.sent += 1
+
+    def receive(self) -> list:
+        """Every message waiting on every endpoint (non-blocking)."""
+        out = []
+        for conn in self.conns:
+            for _ in range(1000):
+                try:
+                    data = conn.recv(_UDP_MAX)
+                except OSError:
+                    data = b""
+                if not data:
+                    break
+                if isinstance(data, str):
+                    data = data.encode("latin-1")
+                try:
+                    msgs = conn.mav.parse_buffer(data) or []
+                except Exception:  # robust parsing should not raise; never let a peer crash us
+                    self.rejected += 1
+                    continue
+                for msg in msgs:
+                    if msg.get_type() == "BAD_DATA":
+                        self.rejected += 1
+                        continue
+                    if self._chance(self.faults.loss):
+                        continue
+                    self.received += 1
+                    out.append(msg)
+        return out
+
+    def filenos(self) -> list[int]:
+        fds = []
+        for conn in self.conns:
+            try:
+                fd = conn.fd if conn.fd is not None else conn.port.fileno()
+            except (AttributeError, OSError):
+                continue
+            if fd is not None and fd >= 0:
+                fds.append(fd)
+        return fds
+
+    def close(self) -> None:
+        for conn in self.conns:
+            try:
+                conn.close()
+            except Exception:
+                pass
