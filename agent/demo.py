@@ -97,11 +97,7 @@ def score(mcap_path: Path, truth: dict, speed_mps: float = 1.0, accept_radius_m:
     t_cycles = [c for c in truth["cycles"] if c.get("closed") and c.get("first_fix_time_s") is not None]
     rows = []
     ups = [u for u in agent.updates if u.result is not None]
-    targets = {}
-    for rec in agent.summary()["uploads"]:
-        for a in rec["aims"]:
-            targets[a["seq"]] = frame.to_en_m(a["target_lat"], a["target_lon"])[0]
-    route = np.array(truth["route_en_m"])
+    route = np.array(truth["route_en_m"])     # the intended mission, seq 0 = home
     for k, (up, rec) in enumerate(zip(ups, agent.cycles)):
         tc = min(t_cycles, key=lambda c: abs(c["first_fix_time_s"] - up.surfaced.cycle.surface_time_s))
         row = {"cycle": k + 1, "drift_m": math.hypot(rec["drift_east_m"], rec["drift_north_m"]),
@@ -112,8 +108,8 @@ def score(mcap_path: Path, truth: dict, speed_mps: float = 1.0, accept_radius_m:
                "field_error": errors[k] if k < len(errors) else float("nan"),
                "current_east_mps": float(up.current_mean[0]), "current_north_mps": float(up.current_mean[1])}
         seq = tc["seq"]
-        target = targets.get(seq, route[seq - 1] if 0 < seq <= len(route) else None)
-        if target is not None:
+        if 0 < seq < len(route):
+            target = route[seq]
             aim = np.array(tc["aim_en_m"])
             row["compensated"] = bool(np.hypot(*(aim - target)) > 1.0)
             row["miss_m"] = float(np.hypot(*(np.array(tc["arrive_true_en_m"]) - target)))
