@@ -12,13 +12,15 @@ $(PY):
 $(STAMP): $(PY) pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test,plot]'
+	# MAVProxy as a router only: its full dependency set pulls ~1.3 GB of GUI libraries.
+	$(PY) -m pip install --quiet --no-deps mavproxy
 	touch $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest
 
 demo: $(STAMP)
-	$(PY) -m bench.montecarlo --trials 4 --workers 2 --json logs/demo_montecarlo.json
+	$(PY) -m agent demo --log-dir logs
 
 bench: $(STAMP)
 	$(PY) -m bench.montecarlo --json bench/results/montecarlo.json --png bench/results/montecarlo.png

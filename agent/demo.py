@@ -42,8 +42,13 @@ def start_processes(run_dir: Path, *, cycles: int, seed: int, speedup: float, na
     paths = {"truth": run_dir / "truth.json", "summary": run_dir / "summary.json", "agent_log": run_dir / "agent.log",
              "sim_log": run_dir / "sim.log", "log_dir": run_dir}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # The simulated vehicle reports its through-water speed in VFR_HUD.airspeed, as a speed log
+    # does; the agent's own dead reckoning (needed with --nav ardusub) uses it.
+    config = run_dir / "agent.toml"
+    config.write_text('[detector]\nspeed_source = "vfr_hud"\n')
     agent = subprocess.Popen([sys.executable, "-m", "agent", "run", "--connect", f"udpin:127.0.0.1:{port}",
-                              "--log-dir", str(run_dir), "--summary-json", str(paths["summary"]), *extra_agent],
+                              "--log-dir", str(run_dir), "--summary-json", str(paths["summary"]), "--config", str(config),
+                              *extra_agent],
                              stdout=open(paths["agent_log"], "w"), stderr=subprocess.STDOUT, env=env)
     time.sleep(0.5)
     sim = subprocess.Popen([sys.executable, "-m", "sim", "--connect", f"udpout:127.0.0.1:{port}",

@@ -52,7 +52,10 @@ Rules
    if the EKF stops aiding. "own" integrates ATTITUDE yaw (east = sin, north = cos, midpoint
    heading) while submerged (with no fresh depth reading: while DIVING, counted from the
    start fix), restarted at every accepted fix, scaled by the median horizontal speed of
-   this dive's aided submerged autopilot samples, else `speed_mps`.
+   this dive's aided submerged autopilot samples, else `speed_mps`. With `speed_source =
+   "vfr_hud"` the speed is instead VFR_HUD.airspeed, held from its latest report: a vehicle
+   with a speed log or a water-track DVL reports its through-water speed there, and it shows
+   when the vehicle is not propelled (e.g. rising at the end of a leg).
 7. Cycle: DR samples from the start fix to the surfacing fix. The autopilot may reset its
    estimate to GPS at the first 3-D fix, so its samples stamped at or after that fix's time
    are never used; the track is carried on with the last sample's velocity to that fix or to
@@ -90,6 +93,7 @@ EKF_POS_HORIZ_REL = 0x08
 EKF_POS_HORIZ_ABS = 0x10
 EKF_CONST_POS_MODE = 0x80
 STREAM_TIMEOUT_PERIODS = 2.5
+SPEED_SOURCES = ("nominal", "vfr_hud")
 CADENCE_WINDOW = 9
 
 
@@ -131,9 +135,14 @@ class DetectorConfig:
     speed_mps: float = 1.0
     fix_std_m: float = 3.0
     frozen_timeout_s: float = 5.0
+    speed_source: str = "nominal"
 
     def __post_init__(self) -> None:
+        if self.speed_source not in SPEED_SOURCES:
+            raise ValueError(f"DetectorConfig.speed_source must be one of {SPEED_SOURCES}, got {self.speed_source!r}")
         for f in fields(self):
+            if f.name == "speed_source":
+                continue
             v = getattr(self, f.name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"DetectorConfig.{f.name} must be a finite number, got {v!r}")
@@ -323,6 +332,7 @@ class SurfacingDetector:
         self._own_cursor_s: float | None = None
         self._own_yaw: float | None = None
         self._own_moving = False
+        self._water_mps: float | None = None
         self._ap_rx_s: float | None = None
         self._arrival_s: dict[str, float] = {}
         self._periods: dict[str, deque[float]] = {}
@@ -634,7 +644,8 @@ class SurfacingDetector:
         if self._own_yaw is not None and self._own_moving and cursor is not None and t > cursor:
             mid = self._own_yaw + ((yaw - self._own_yaw + math.pi) % (2 * math.pi) - math.pi) / 2
             dt = t - cursor
-            self._own_u = (self._own_u[0] + dt * math.sin(mid), self._own_u[1] + dt * math.cos(mid))
+            k = self._own_speed_factor()
+            self._own_u = (self._own_u[0] + k * dt * math.sin(mid), self._own_u[1] + k * dt * math.cos(mid))
         self._own_cursor_s = t if cursor is None else max(cursor, t)
         self._own_yaw = yaw
         self._own_moving = self._moving_now()
@@ -660,8 +671,10 @@ class SurfacingDetector:
             if k and math.isfinite(yaws[k - 1]) and math.isfinite(yaws[k]):
                 mid = yaws[k - 1] + ((yaws[k] - yaws[k - 1] + math.pi) % (2 * math.pi) - math.pi) / 2
                 dt = r[0] - rows[k - 1][0]
-                u = (u[0] + dt * math.sin(mid), u[1] + dt * math.cos(mid))
-            rate = (math.sin(yaws[k]), math.cos(yaws[k])) if math.isfinite(yaws[k]) else (0.0, 0.0)
+                f = self._own_speed_factor()
+                u = (u[0] + f * dt * math.sin(mid), u[1] + f * dt * math.cos(mid))
+            f = self._own_speed_factor()
+            rate = (f * math.sin(yaws[k]), f * math.cos(yaws[k])) if math.isfinite(yaws[k]) else (0.0, 0.0)
             new.append((r[0], *u, *rate, r[5]))
         self._own_track = new
         self._own_u = u
@@ -670,7 +683,19 @@ class SurfacingDetector:
     def _own_rate(self) -> tuple[float, float]:
         if self._own_yaw is None or not self._own_moving:
             return (0.0, 0.0)
-        return (math.sin(self._own_yaw), math.cos(self._own_yaw))
+        k = self._own_speed_factor()
+        return (k * math.sin(self._own_yaw), k * math.cos(self._own_yaw))
+
+    def _own_speed_factor(self) -> float:
+        """1 (the track is in units of the speed, scaled at the end), or the measured water speed."""
+        if self.config.speed_source != "vfr_hud":
+            return 1.0
+        return self.config.speed_mps if self._water_mps is None else self._water_mps
+
+    def _on_vfr_hud(self, msg, events: list[Event]) -> None:
+        v = _num(msg, "airspeed")
+        if math.isfinite(v) and 0.0 <= v < 20.0:
+            self._water_mps = v
 
     def _on_ekf_status_report(self, msg, events: list[Event]) -> None:
         flags = _num(msg, "flags")
@@ -715,6 +740,7 @@ class SurfacingDetector:
         "SYSTEM_TIME": _on_system_time,
         "ATTITUDE": _on_attitude,
         "EKF_STATUS_REPORT": _on_ekf_status_report,
+        "VFR_HUD": _on_vfr_hud,
         # HEARTBEAT carries no time or position: nothing for the detector to do.
     }
 
@@ -789,7 +815,10 @@ class SurfacingDetector:
         o = o[o[:, 0] <= ts]
         if len(o) == 0 or o[0, 0] != t0:
             return "no own DR since the dive start"
-        speed = float(np.median(self._speeds)) if self._speeds else self.config.speed_mps
+        if self.config.speed_source == "vfr_hud":
+            speed = 1.0
+        else:
+            speed = float(np.median(self._speeds)) if self._speeds else self.config.speed_mps
         t = o[:, 0]
         inside = (t > t0) & (t < ts)
         end = o[-1, 1:3] + o[-1, 3:5] * (ts - o[-1, 0])

@@ -698,3 +698,24 @@ def test_thinned_stream_gives_one_dive_per_surfacing(period_s):
     true_drift = sim.x(ts) - sim.dr(99.8, ts)
     assert np.hypot(*(cyc.drift_en_m - true_drift)) <= sim.speed * period_s + 0.03
     assert np.allclose(cyc.fix_en_m, sim.x(ts), atol=0.02)
+
+
+@pytest.mark.parametrize("source", ["nominal", "vfr_hud"])
+def test_own_dr_speed_from_vfr_hud(source):
+    """Own DR at a speed the configuration does not know: only the measured water speed
+    (VFR_HUD.airspeed, as from a speed log) gives the true drift."""
+    sim = Sim(lpn_on=lambda t: False, speed=0.7)
+    sim.inject = lambda t: [mavlink.MAVLink_vfr_hud_message(0.7 if sim.submerged(t) else 0.0, 0.0, 0, 0, 0.0, 0.0)]
+    _, events = run(sim.messages(), SurfacingDetector(DetectorConfig(speed_source=source, speed_mps=1.0)))
+    (ev,) = of(events, Surfaced)
+    assert ev.dr_source == "own"
+    if source == "vfr_hud":
+        check_cycle(sim, ev, 99.8, 400.0)
+    else:   # 0.3 m/s too fast for 300 s of diving
+        err = np.hypot(*(ev.cycle.drift_en_m - sim.expected_drift(99.8, 400.0)))
+        assert err == pytest.approx(0.3 * 300.0, rel=0.01)
+
+
+def test_speed_source_is_checked():
+    with pytest.raises(ValueError, match="speed_source"):
+        DetectorConfig(speed_source="dvl")
