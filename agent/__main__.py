@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import re
 import sys
 from pathlib import Path
 
@@ -12,6 +13,19 @@ from pathlib import Path
 def _setup_logging(verbose: bool) -> None:
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr,
                         format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", datefmt="%H:%M:%S")
+
+
+def _join_negative_values(argv: list[str]) -> list[str]:
+    """`--grid -33.9,-33.7,...` -> `--grid=-33.9,...`: argparse would take the value for an option."""
+    out, i = [], 0
+    while i < len(argv):
+        if argv[i] == "--grid" and i + 1 < len(argv) and re.match(r"-[\d.]", argv[i + 1]):
+            out.append(f"--grid={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
 
 
 def main(argv=None) -> int:
@@ -41,25 +55,31 @@ def main(argv=None) -> int:
     demo.add_argument("--png", type=Path, help="Fig. 3 map of the run (default: next to the MCAP)")
     demo.add_argument("--timeout-s", type=float, default=170.0)
 
+    log_help = ("an MCAP recording (with the later parts of its session), a directory holding one "
+                "session, or a MAVLink .tlog")
     rp = sub.add_parser("replay", help="re-run the core on a recording (.mcap or .tlog); sends nothing")
-    rp.add_argument("log", type=Path)
+    rp.add_argument("log", type=Path, help=log_help)
     rp.add_argument("--out", type=Path, help="write the replay's own MCAP here")
     rp.add_argument("--summary-json", type=Path)
-    rp.add_argument("--config", type=Path)
+    rp.add_argument("--config", type=Path, help="TOML AgentConfig (default: the one the recording names)")
+    rp.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                    help="progress line on stderr (default: when stderr is a terminal)")
 
     fd = sub.add_parser("field", help="export the final current estimate of a log at points or on a grid")
-    fd.add_argument("log", type=Path)
+    fd.add_argument("log", type=Path, help=log_help)
     where = fd.add_mutually_exclusive_group(required=True)
     where.add_argument("--points", type=Path, help="CSV with a lat,lon header")
     where.add_argument("--grid", help="LAT0,LAT1,LON0,LON1,NLAT,NLON")
     fd.add_argument("--json", type=Path)
     fd.add_argument("--csv", type=Path)
+    fd.add_argument("--config", type=Path, help="TOML AgentConfig (default: the one the recording names)")
 
     pl = sub.add_parser("plot", help="the paper's Fig. 3 for a log")
-    pl.add_argument("log", type=Path)
+    pl.add_argument("log", type=Path, help=log_help)
     pl.add_argument("--png", type=Path, required=True)
+    pl.add_argument("--config", type=Path, help="TOML AgentConfig (default: the one the recording names)")
 
-    args = ap.parse_args(argv)
+    args = ap.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     _setup_logging(args.verbose)
     log = logging.getLogger("driftnav")
     try:
@@ -80,21 +100,25 @@ def main(argv=None) -> int:
             from .runtime import load_config
 
             agent = replay(args.log, out_path=args.out, summary_json=args.summary_json,
-                           config=load_config(args.config) if args.config else None)
+                           config=load_config(args.config) if args.config else None, progress=args.progress)
             print(f"{len(agent.cycles)} cycles replayed from {args.log}" + (f" -> {args.out}" if args.out else ""))
         elif args.cmd == "field":
             from .fieldmap import export_field, parse_grid, parse_points_csv
 
             lat, lon = parse_grid(args.grid) if args.grid else parse_points_csv(args.points.read_text())
-            points = export_field(args.log, lat, lon, args.json, args.csv)
+            from .runtime import load_config
+
+            points = export_field(args.log, lat, lon, args.json, args.csv,
+                                  config=load_config(args.config) if args.config else None)
             if not (args.json or args.csv):
                 import json
 
                 print(json.dumps({"points": points}, indent=1))
         elif args.cmd == "plot":
             from .fieldmap import plot_log
+            from .runtime import load_config
 
-            print(f"wrote {plot_log(args.log, args.png)}")
+            print(f"wrote {plot_log(args.log, args.png, config=load_config(args.config) if args.config else None)}")
     except (ValueError, OSError, PermissionError) as exc:
         log.error("%s", exc)
         return 2

@@ -52,6 +52,10 @@ UPLOAD_SCHEMA = _object("driftnav.Upload", {
         "predicted_drift_east_m": _NUM, "predicted_drift_north_m": _NUM,
         "arrival_std_east_m": _NUM, "arrival_std_north_m": _NUM, "duration_s": _NUM})},
 }, ["time_s", "ok", "count", "next_seq", "reason", "aims"])
+SUMMARY_CYCLE_KEYS = ("index", "dive_time_s", "surface_time_s", "duration_s", "gps_lat", "gps_lon", "dr_lat",
+                      "dr_lon", "drift_east_m", "drift_north_m", "predicted_drift_east_m",
+                      "predicted_drift_north_m", "em_iterations", "update_ms")
+ORIGIN_METADATA_NAME = "driftnav.origin"
 SCHEMAS = {"driftnav.Cycle": CYCLE_SCHEMA, "driftnav.Estimate": ESTIMATE_SCHEMA, "driftnav.Upload": UPLOAD_SCHEMA}
 
 
@@ -70,6 +74,18 @@ def cycle_record(index: int, surfaced, result, hyperparameters: dict) -> dict:
         "em_iterations": int(result.em_iterations), "update_ms": round(float(result.update_ms), 3),
         "dr_source": surfaced.dr_source, "hyperparameters": {k: float(v) for k, v in hyperparameters.items()},
     }
+
+
+def summary(cycles: list[dict], hyperparameters: dict) -> dict:
+    """The summary JSON of `replay`/`run`/`demo --summary-json`: `{"cycles": [...], "hyperparameters"}`,
+    each cycle with exactly SUMMARY_CYCLE_KEYS (taken from its driftnav.Cycle record)."""
+    return {"cycles": [{k: c[k] for k in SUMMARY_CYCLE_KEYS} for c in cycles],
+            "hyperparameters": {k: float(v) for k, v in hyperparameters.items()}}
+
+
+def origin_metadata(frame: LocalFrame) -> dict:
+    """The "driftnav.origin" metadata record: the local ENU frame every east/north is relative to."""
+    return {"lat_deg": float(frame.lat0_deg), "lon_deg": float(frame.lon0_deg)}
 
 
 def field_grid_en_m(points_en_m: np.ndarray, margin_m: float = 5e3, n: int = 12) -> np.ndarray:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .channels import TOPIC_UPLOAD
-from .logs import iter_mcap_json
+from .logs import is_mcap, iter_mcap_json, session_files
 from .replay import replay
 
 
@@ -32,6 +32,7 @@ def parse_grid(spec: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def parse_points_csv(text: str) -> tuple[np.ndarray, np.ndarray]:
+    """A CSV with a `lat,lon` header (other columns ignored) -> (lat, lon) arrays."""
     rows = list(csv.DictReader(io.StringIO(text)))
     if not rows or not {"lat", "lon"} <= set(rows[0]):
         raise ValueError("points CSV needs a header with 'lat' and 'lon' columns")
@@ -42,6 +43,7 @@ def parse_points_csv(text: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def field_at(agent, lat: np.ndarray, lon: np.ndarray) -> list[dict]:
+    """The agent's final current estimate (mean and 1-sigma per axis) at each (lat, lon)."""
     frame = agent.detector.frame
     if frame is None or not agent.cycles:
         raise ValueError("the log holds no completed cycle: there is no current estimate to export")
@@ -51,8 +53,10 @@ def field_at(agent, lat: np.ndarray, lon: np.ndarray) -> list[dict]:
              "std_east_mps": float(s[0]), "std_north_mps": float(s[1])} for a, b, m, s in zip(lat, lon, mean, std)]
 
 
-def export_field(log_path, lat, lon, json_path=None, csv_path=None) -> list[dict]:
-    points = field_at(replay(log_path, progress=False), lat, lon)
+def export_field(log_path, lat, lon, json_path=None, csv_path=None, config=None) -> list[dict]:
+    """field_at() of the final estimate in a log, written as `{"points": [...]}` JSON and/or CSV.
+    `config`: as for `replay` (default: the recording's own)."""
+    points = field_at(replay(log_path, progress=False, config=config), lat, lon)
     if json_path:
         Path(json_path).write_text(json.dumps({"points": points}, indent=1, allow_nan=False))
     if csv_path:
@@ -63,7 +67,7 @@ def export_field(log_path, lat, lon, json_path=None, csv_path=None) -> list[dict
     return points
 
 
-def plot_log(log_path, png_path) -> Path:
+def plot_log(log_path, png_path, config=None) -> Path:
     """Fig. 3 of the paper for a log: tracks, fixes and drifts, current arrows with uncertainty,
     intended vs compensated waypoints, on lat/lon axes."""
     import matplotlib
@@ -71,7 +75,7 @@ def plot_log(log_path, png_path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    agent = replay(log_path, progress=False)
+    agent = replay(log_path, progress=False, config=config)
     frame = agent.detector.frame
     if frame is None or not agent.cycles:
         raise ValueError(f"{log_path}: no completed cycle to plot")
@@ -100,7 +104,7 @@ def plot_log(log_path, png_path) -> Path:
         ax.plot(tlon, tlat, "-", color="tab:green", lw=1.5, label="corrected (EM)" if k == 0 else None)
         ax.plot(flon, flat, "-", color="tab:red", lw=1, label="drift" if k == 0 else None)
         ax.plot(flon[1:], flat[1:], "o", color="tab:red", ms=4, label="GPS fix" if k == 0 else None)
-    uploads = [rec for _, rec in iter_mcap_json(log_path, TOPIC_UPLOAD)] if _is_mcap(log_path) else []
+    uploads = [rec for f in session_files(log_path) if is_mcap(f) for _, rec in iter_mcap_json(f, TOPIC_UPLOAD)]
     for k, rec in enumerate(uploads[-1:]):
         ax.plot([a["target_lon"] for a in rec["aims"]], [a["target_lat"] for a in rec["aims"]], "k*", ms=12,
                 label="intended waypoints")
@@ -116,7 +120,3 @@ def plot_log(log_path, png_path) -> Path:
     plt.close(fig)
     return Path(png_path)
 
-
-def _is_mcap(path) -> bool:
-    with open(path, "rb") as f:
-        return f.read(5) == b"\x89MCAP"

@@ -22,6 +22,10 @@ from scipy.linalg import solve_triangular
 from .kernels import Kernel
 
 DRIFT, DIRECT = 0, 1
+# Kernel entries evaluated at once: 256 kB temporaries stay in cache (and out of the allocator's
+# mmap path, where every temporary page-faults), about twice as fast as one big evaluation.
+BLOCK_ENTRIES = 1 << 15
+MAX_POINTS = 512  # query points per cross-covariance block
 
 
 def cholesky(a: np.ndarray) -> np.ndarray:
@@ -80,7 +84,8 @@ class FunctionalGP:
         self._fixed_var = np.empty((0, 2))  # GPS variance for drifts, std^2 for direct ones
         self._duration = np.empty(0)
         self._forecast_std = np.empty(0)
-        self._w_cache: sparse.csr_matrix | None = None
+        self._starts_arr = np.empty(0, dtype=np.intp)
+        self._blocks_cache: tuple[int, list] = (-1, [])
         self._chol = np.empty((0, 0))
         self._alpha = np.empty(0)
 
@@ -100,16 +105,10 @@ class FunctionalGP:
         return np.where((kind == DRIFT)[:, None], drift_var, fixed_var)
 
     @staticmethod
-    def _weight_matrix(weights, starts) -> sparse.csr_matrix:
-        """(nodes, observations) sparse matrix summing each observation's weighted nodes."""
-        owner = np.repeat(np.arange(len(starts)), np.diff(np.append(starts, len(weights))))
-        return sparse.csr_matrix((weights, (np.arange(len(weights)), owner)), shape=(len(weights), len(starts)))
-
-    @property
-    def _w(self) -> sparse.csr_matrix:
-        if self._w_cache is None:
-            self._w_cache = self._weight_matrix(self._weights, self._starts)
-        return self._w_cache
+    def _summer(weights: np.ndarray, starts: np.ndarray) -> sparse.csc_matrix:
+        """(observations, nodes) sparse matrix whose row i holds observation i's node weights."""
+        owner = np.repeat(np.arange(len(starts)), np.diff(starts, append=len(weights)))
+        return sparse.csc_matrix((weights, owner, np.arange(len(weights) + 1)), shape=(len(starts), len(weights)))
 
     @staticmethod
     def _assemble(kee, ken, knn) -> np.ndarray:
@@ -117,25 +116,70 @@ class FunctionalGP:
         out[0::2, 0::2], out[0::2, 1::2], out[1::2, 0::2], out[1::2, 1::2] = kee, ken, ken, knn
         return out
 
+    @staticmethod
+    def _row_ranges(starts: np.ndarray, n_rows: int, n_cols: int, min_rows: int = 1) -> list[tuple[int, int]]:
+        """Contiguous ranges of whole observations (or points) keeping one kernel block of
+        (rows, n_cols) near BLOCK_ENTRIES, with at least `min_rows` rows."""
+        per_block = max(min_rows, BLOCK_ENTRIES // max(1, n_cols))
+        if n_rows <= per_block:
+            return [(0, len(starts))]
+        first = np.searchsorted(starts, np.arange(0, n_rows, per_block), side="right") - 1
+        bounds = np.append(np.unique(first), len(starts))
+        return list(zip(bounds[:-1].tolist(), bounds[1:].tolist()))
+
+    def _block_summers(self, n_cols: int) -> list[tuple[int, int, sparse.csc_matrix]]:
+        """Observation blocks (lo, hi, their `_summer`) for kernel blocks with `n_cols` columns,
+        kept until the next observation or another block shape."""
+        if self._blocks_cache[0] != n_cols:
+            ends = np.append(self._starts_arr, self.n_nodes)
+            blocks = []
+            for lo, hi in self._row_ranges(self._starts_arr, self.n_nodes, n_cols):
+                qa, qb = int(ends[lo]), int(ends[hi])
+                blocks.append((lo, hi, self._summer(self._weights[qa:qb], self._starts_arr[lo:hi] - qa)))
+            self._blocks_cache = (n_cols, blocks)
+        return self._blocks_cache[1]
+
     def cross(self, points: np.ndarray, kernel: Kernel | None = None) -> np.ndarray:
-        """(2N, 2n) covariance of w at `points` with every observation (before noise)."""
+        """(2N, 2n) covariance of w at `points` with every observation (before noise).
+
+        The kernel is evaluated nodes-major, a block of whole observations at a time, and each
+        block summed over its observations' nodes by a sparse product that reads it in memory
+        order. The blocks of these stationary kernels are even in the offset, so
+        `parts(nodes, points)` is exactly `parts(points, nodes)` transposed, and every entry is
+        summed in node order: the result does not depend on the blocking."""
         kernel = kernel or self.kernel
         points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         if self.n_obs == 0:
             return np.zeros((2 * len(points), 0))
-        w = self._w
-        return self._assemble(*(np.asarray(part @ w) for part in kernel.parts(points, self._nodes)))
+        if len(points) > MAX_POINTS:
+            return np.vstack([self.cross(points[i:i + MAX_POINTS], kernel) for i in range(0, len(points), MAX_POINTS)])
+        ends = np.append(self._starts_arr, self.n_nodes)
+        sums = np.empty((3, self.n_obs, len(points)))
+        for lo, hi, summer in self._block_summers(len(points)):
+            for i, part in enumerate(kernel.parts(self._nodes[ends[lo]:ends[hi]], points)):
+                sums[i, lo:hi] = summer @ part
+        return self._assemble(sums[0].T, sums[1].T, sums[2].T)
 
     def _functional_gram(self, nodes_a, w_a, starts_a, nodes_b, w_b, starts_b, kernel) -> np.ndarray:
-        wa, wb = self._weight_matrix(w_a, starts_a), self._weight_matrix(w_b, starts_b)
-        return self._assemble(*(np.asarray((wa.T @ (part @ wb))) for part in kernel.parts(nodes_a, nodes_b)))
+        """(2 n_a, 2 n_b) kernel covariance of functionals a with functionals b, in blocks of a.
+
+        Each entry is summed over b's nodes, then a's, in node order (as `cross`)."""
+        summer_b = self._summer(w_b, starts_b)
+        ends_a = np.append(starts_a, len(nodes_a))
+        out = np.empty((3, len(starts_a), len(starts_b)))
+        for lo, hi in self._row_ranges(starts_a, len(nodes_a), len(nodes_b), min_rows=32):
+            pa, pb = int(ends_a[lo]), int(ends_a[hi])
+            summer_a = self._summer(w_a[pa:pb], starts_a[lo:hi] - pa)
+            for i, part in enumerate(kernel.parts(nodes_b, nodes_a[pa:pb])):
+                out[i, lo:hi] = summer_a @ (summer_b @ part).T  # W_a^T (K W_b)
+        return self._assemble(*out)
 
     def gram(self, kernel: Kernel | None = None, noise: DriftNoise | None = None) -> np.ndarray:
         """(2n, 2n) covariance of all observations including their noise."""
         kernel = kernel or self.kernel
         noise = noise or self.noise
-        k = self._functional_gram(self._nodes, self._weights, self._starts,
-                                  self._nodes, self._weights, self._starts, kernel)
+        k = self._functional_gram(self._nodes, self._weights, self._starts_arr,
+                                  self._nodes, self._weights, self._starts_arr, kernel)
         r = self._noise_var(self._kind, self._fixed_var, self._duration, self._values, noise, self._forecast_std)
         return k + np.diag(r.reshape(-1))
 
@@ -150,13 +194,13 @@ class FunctionalGP:
             raise ValueError(f"observation needs matching nodes and weights, got {len(nodes)} and {len(weights)}")
         if not (np.all(np.isfinite(nodes)) and np.all(np.isfinite(weights)) and np.all(np.isfinite(value))):
             raise ValueError("observation has non-finite nodes, weights or value")
-        start = [0]
+        start = np.zeros(1, dtype=np.intp)
         k_new = self._functional_gram(nodes, weights, start, nodes, weights, start, self.kernel)
         r = self._noise_var(np.array([kind]), fixed, np.array([duration_s]), value, self.noise,
                             np.array([forecast_std_m]))
         k_new = k_new + np.diag(r.reshape(-1))
         if self.n_obs:
-            k_old = self._functional_gram(self._nodes, self._weights, self._starts,
+            k_old = self._functional_gram(self._nodes, self._weights, self._starts_arr,
                                           nodes, weights, start, self.kernel)
             l12 = self._forward(k_old)
             l22 = cholesky(k_new - l12.T @ l12)
@@ -168,6 +212,8 @@ class FunctionalGP:
         else:
             chol = cholesky(k_new)
         self._starts.append(self.n_nodes)
+        self._starts_arr = np.asarray(self._starts, dtype=np.intp)
+        self._blocks_cache = (-1, [])
         self._nodes = np.vstack([self._nodes, nodes])
         self._weights = np.concatenate([self._weights, weights])
         self._values = np.vstack([self._values, value])
@@ -175,7 +221,6 @@ class FunctionalGP:
         self._fixed_var = np.vstack([self._fixed_var, fixed])
         self._duration = np.append(self._duration, duration_s)
         self._forecast_std = np.append(self._forecast_std, forecast_std_m)
-        self._w_cache = None
         self._chol = chol
         self._alpha = self.solve(self._values.reshape(-1))
 
@@ -225,7 +270,8 @@ class FunctionalGP:
         if self.n_obs == 0:
             return np.zeros(len(points))
         block = stream_cov(points, self._nodes)
-        per_obs = np.stack([np.asarray(block[..., i] @ self._w) for i in range(2)], axis=-1)
+        summer = self._summer(self._weights, self._starts_arr)
+        per_obs = np.stack([(summer @ block[..., i].T).T for i in range(2)], axis=-1)
         return per_obs.reshape(len(points), -1) @ self._alpha
 
     def log_marginal_likelihood(self, kernel: Kernel | None = None,
@@ -248,7 +294,8 @@ class FunctionalGP:
         nodes_idx = np.concatenate(sel) if sel else np.empty(0, dtype=int)
         out._nodes = self._nodes[nodes_idx]
         out._weights = self._weights[nodes_idx]
-        out._starts = list(np.cumsum([0] + [len(s) for s in sel[:-1]])) if sel else []
+        out._starts = [int(x) for x in np.cumsum([0] + [len(s) for s in sel[:-1]])] if sel else []
+        out._starts_arr = np.asarray(out._starts, dtype=np.intp)
         out._values = self._values[list(idx)]
         out._kind = self._kind[list(idx)]
         out._fixed_var = self._fixed_var[list(idx)]

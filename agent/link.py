@@ -4,15 +4,35 @@ The connection's file descriptor is registered with `loop.add_reader`; each wake
 `recv_msg()` and hands every message (with its exact bytes and the host receive time) to the
 callback. The link also speaks for the companion computer: HEARTBEAT at 1 Hz as
 MAV_TYPE_ONBOARD_CONTROLLER / MAV_AUTOPILOT_INVALID from component 191 with the autopilot's
-system id (latched from its first HEARTBEAT), and the stream requests the agent needs. When
-nothing arrives for `quiet_s` it closes and reopens the connection, and says so in the log.
+system id (latched from its first HEARTBEAT, or `target_system`), and the stream requests the
+agent needs. When nothing arrives for `quiet_s` it closes and reopens the connection, and says so
+in the log.
+
+Who gets in (and out)
+- Signing (`signing_key`): everything sent is MAVLink 2 signed; an unsigned or wrongly signed
+  packet is dropped before anyone sees it (it is not even recorded, so replay and resume only
+  ever read authenticated traffic); the drops are counted in `rejected` and logged. The
+  signature is checked before its timestamp is believed: pymavlink stores the timestamp of a
+  packet whose signature then fails, so one forged packet with a far-future timestamp would
+  make every genuine packet after it look like a replay.
+- udpin: pymavlink answers every address that ever sent it a datagram. Here only the address
+  of a datagram holding one accepted message from the autopilot's system (signed, when signing
+  is on) becomes a destination, so a stranger sending to the agent's port hears nothing back.
+- The link never forwards: it only sends the companion's own messages (source component 191).
 """
 
 from __future__ import annotations
 
 import asyncio
+import errno
+import functools
+import hashlib
+import hmac
 import logging
 import os
+import socket
+import stat
+import struct
 import time
 from typing import Callable
 
@@ -38,17 +58,105 @@ def is_autopilot_heartbeat(msg) -> bool:
             and msg.type not in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER))
 
 
-def load_signing_key(path: str) -> bytes:
-    """A MAVLink 2 signing key: 32 raw bytes or 64 hex characters. Refuses world-readable files."""
-    st = os.stat(path)
-    if st.st_mode & 0o004:
-        raise PermissionError(f"signing key {path} is world-readable (mode {st.st_mode & 0o777:o}); chmod 600 it")
-    data = open(path, "rb").read().strip()
-    if len(data) == 64:
-        return bytes.fromhex(data.decode("ascii"))
-    if len(data) == 32:
+def load_signing_key(path) -> bytes:
+    """A MAVLink 2 signing key: 32 raw bytes, or 64 hex characters (whitespace ignored).
+
+    A key file that other users can read or write is refused: whoever has the key can steer.
+    """
+    mode = os.stat(path).st_mode
+    if mode & (stat.S_IRGRP | stat.S_IROTH | stat.S_IWGRP | stat.S_IWOTH):
+        raise PermissionError(f"signing key {path}: readable or writable by group/others "
+                              f"(mode {stat.filemode(mode)}); run: chmod 600 {path}")
+    raw = open(path, "rb").read()
+    if len(raw) == 32:
+        return raw
+    text = b"".join(raw.split())
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text.decode("ascii"))
+        except (UnicodeDecodeError, ValueError):
+            pass
+    raise ValueError(f"signing key {path}: expected 32 raw bytes or 64 hex characters, got {len(raw)} bytes")
+
+
+_SIGN_TIME = struct.Struct("<IH")
+_NEW_STREAM_MAX_AGE = 6_000_000     # 10 µs units: a new stream may start at most a minute behind us
+
+
+def check_signature(mav, msgbuf, src_system: int, src_component: int) -> bool:
+    """MAVLink 2 signature check (pymavlink's rules), but the HMAC before the timestamp.
+
+    Bound to `mav.check_signature`, which pymavlink's decoder calls for every signed packet.
+    """
+    signing = mav.signing
+    digest = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+    if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+        return False
+    low, high = _SIGN_TIME.unpack(bytes(msgbuf[-12:-6]))
+    timestamp = low + (high << 32)
+    stream = (msgbuf[-13], src_system, src_component)
+    last = signing.stream_timestamps.get(stream)
+    if last is not None and timestamp <= last:
+        return False                                   # a replayed (or reordered) packet
+    if last is None and timestamp + _NEW_STREAM_MAX_AGE < signing.timestamp:
+        return False                                   # a new stream from more than a minute ago
+    signing.stream_timestamps[stream] = timestamp
+    signing.timestamp = max(signing.timestamp, timestamp)
+    return True
+
+
+RECEIVE_BUFFER_BYTES = 8 * 2**20
+
+
+def _grow_receive_buffer(sock) -> None:
+    """Ask the kernel for a large receive buffer, so a burst (a fast simulator, a radio catching
+    up, an event loop busy for a moment) waits in the socket instead of being dropped. Best
+    effort: SO_RCVBUFFORCE needs CAP_NET_ADMIN; plain SO_RCVBUF is capped by net.core.rmem_max."""
+    if sock is None or not hasattr(sock, "setsockopt"):
+        return
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, RECEIVE_BUFFER_BYTES)
+            return
+        except OSError:
+            continue
+
+
+def _guard_udp_server(conn) -> None:
+    """udpin: stop pymavlink from adding every sender to its destinations (see module docstring).
+
+    `conn.recv` is replaced by one that notes the sender of each datagram in `conn.rx_addr`
+    (None when this call read nothing); the Link adds it to `conn.clients` once trusted.
+    """
+    port = conn.port
+
+    def recv(n=None):
+        conn.rx_addr = None
+        try:
+            data, addr = port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+        except socket.error as exc:
+            if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
+                return ""
+            raise
+        conn.rx_addr = addr
         return data
-    raise ValueError(f"signing key {path} must be 32 raw bytes or 64 hex characters, got {len(data)} bytes")
+
+    conn.rx_addr = None
+    conn.recv = recv
+
+
+def _describe_packet(buf: bytes) -> str:
+    """"sys/comp MSGNAME" from a raw MAVLink 1 or 2 packet's header, for log lines."""
+    if len(buf) >= 10 and buf[0] == 0xFD:
+        sysid, comp, msgid = buf[5], buf[6], buf[7] | buf[8] << 8 | buf[9] << 16
+    elif len(buf) >= 6 and buf[0] == 0xFE:
+        sysid, comp, msgid = buf[3], buf[4], buf[5]
+    else:
+        return f"{len(buf)} bytes"
+    cls = mavlink.mavlink_map.get(msgid)
+    return f"{sysid}/{comp} {cls.msgname if cls else f'msg {msgid}'}"
 
 
 class Link:
@@ -72,7 +180,10 @@ class Link:
         self.conn = None
         self.last_rx_s = time.monotonic()
         self.received = 0
+        self.rejected = 0               # unsigned or wrongly signed packets dropped
         self.reconnects = 0
+        self.peers: set = set()         # udpin: the addresses we send to
+        self._udp_server = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: list[asyncio.Task] = []
         self._streams_requested = False
@@ -83,9 +194,15 @@ class Link:
                                                source_component=COMPANION_COMPONENT, autoreconnect=True,
                                                dialect="ardupilotmega")
         self.conn.mav.robust_parsing = True
+        _grow_receive_buffer(getattr(self.conn, "port", None))
         if self.signing_key is not None:
             self.conn.setup_signing(self.signing_key, sign_outgoing=True,
                                     allow_unsigned_callback=lambda mav, msg_id: False)
+            self.conn.mav.check_signature = functools.partial(check_signature, self.conn.mav)
+        self._udp_server = isinstance(self.conn, mavutil.mavudp) and self.conn.udp_server
+        if self._udp_server:
+            _guard_udp_server(self.conn)
+            self.peers = set()
         self._loop.add_reader(self.conn.fd, self._readable)
         self.last_rx_s = time.monotonic()
 
@@ -121,21 +238,49 @@ class Link:
             if msg is None:
                 break
             if msg.get_type() == "BAD_DATA":
+                if self.signing_key is not None and "signature" in str(getattr(msg, "reason", "")):
+                    data = bytes(msg.data)
+                    self._reject(msg, "wrongly signed" if data[:1] == b"\xfd" and data[2] & 0x01 else "unsigned")
                 continue
             if self.signing_key is not None and not getattr(msg, "_signed", False):
+                self._reject(msg, "unsigned")
                 continue  # unsigned traffic never reaches the agent when signing is on
             self.last_rx_s = time.monotonic()
             self.received += 1
-            if not self.latched and is_autopilot_heartbeat(msg):
+            first = (is_autopilot_heartbeat(msg) and not self._streams_requested
+                     and msg.get_srcSystem() == (self.target_system or msg.get_srcSystem()))
+            if first:
                 self.target_system = msg.get_srcSystem()
                 self.latched = True
                 conn.mav.srcSystem = self.target_system
                 log.info("autopilot is system %d (%s); companion speaks as %d/%d", self.target_system,
                          mavlink.enums["MAV_TYPE"][msg.type].name, self.target_system, COMPANION_COMPONENT)
-                self._request_streams()
             if msg.get_srcSystem() == conn.mav.srcSystem and msg.get_srcComponent() == COMPANION_COMPONENT:
                 continue  # our own packets echoed back by a router
+            if self._udp_server and self.latched and msg.get_srcSystem() == self.target_system:
+                self._trust_sender(conn)
+            if first:
+                self._request_streams()
             self.on_message(msg, bytes(msg.get_msgbuf()), time.time_ns())
+
+    def _trust_sender(self, conn) -> None:
+        """Send to the sender of this datagram: it held exactly one accepted autopilot message."""
+        addr = getattr(conn, "rx_addr", None)
+        if addr is None or conn.mav.buf_len() != 0:
+            return
+        conn.clients_last_alive[addr] = time.time()
+        if addr not in self.peers:
+            self.peers.add(addr)
+            conn.clients.add(addr)
+            log.info("link: sending to the autopilot at %s:%d", *addr[:2])
+
+    def _reject(self, msg, why: str) -> None:
+        self.rejected += 1
+        n = self.rejected
+        if n & (n - 1) == 0:   # 1st, 2nd, 4th, 8th ...: visible, never a flood
+            who = _describe_packet(bytes(msg.get_msgbuf()) if msg.get_type() != "BAD_DATA" else bytes(msg.data))
+            log.warning("link: dropped %s %s on %s (%d unauthenticated packets dropped so far)",
+                        why, who, self.url, n)
 
     # ----- sending -----
     def send(self, msg) -> None:

@@ -33,7 +33,7 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message, Metadata
 from mcap.stream_reader import breakup_chunk
 
-from agent.recorder import RAW_TOPICS
+from agent.recorder import RAW_TOPICS, SESSION_METADATA_NAME
 
 logger = logging.getLogger(__name__)
 
@@ -327,29 +327,125 @@ class DecodeStats:
     unknown: int = 0
 
 
+def _one_frame(p: bytes) -> bool:
+    """Whether `p` is exactly one MAVLink v1/v2 frame by its header (the recorder's unit)."""
+    n = len(p)
+    if n < 8:
+        return False
+    if p[0] == 0xFE:
+        return p[1] + 8 == n
+    return p[0] == 0xFD and not p[2] & 0xFE and p[1] + 12 + (13 if p[2] & 0x01 else 0) == n
+
+
 def decode(packets: Iterable[RawPacket], dialect: str = "ardupilotmega",
            stats: DecodeStats | None = None) -> Iterator[tuple[RawPacket, Any]]:
     """(packet, pymavlink message) for each packet that decodes; bad ones are counted in `stats`.
 
-    One pymavlink parser (robust parsing) is fed every packet in turn; messages whose id the
-    dialect lacks are yielded as pymavlink's `MAVLink_unknown` and counted in `stats.unknown`.
+    A packet that is exactly one frame (every packet our recorder or a .tlog holds) goes
+    straight to pymavlink's `decode` (CRC and length checked there), skipping its byte-wise
+    framer; anything else is fed to one pymavlink parser (robust parsing). Messages whose id
+    the dialect lacks are yielded as pymavlink's `MAVLink_unknown` and counted in `stats.unknown`.
     """
     stats = stats if stats is not None else DecodeStats()
-    mav = _dialect(dialect).MAVLink(None)
+    mod = _dialect(dialect)
+    mav = mod.MAVLink(None)
     mav.robust_parsing = True
+    mav_decode, error, bad = mav.decode, mod.MAVError, mod.MAVLink_bad_data
     for raw in packets:
         stats.packets += 1
-        for msg in mav.parse_buffer(raw.packet) or ():
-            if msg.get_type() == "BAD_DATA":
+        p = raw.packet
+        if _one_frame(p) and mav.buf_len() == 0:
+            try:
+                msgs = (mav_decode(bytearray(p)),)
+            except error as exc:
+                msgs = (bad(bytearray(p), exc.message),)
+        else:
+            msgs = mav.parse_buffer(p) or ()
+        for msg in msgs:
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
                 if "CRC" in str(getattr(msg, "reason", "")):
                     stats.bad_crc += 1
                 else:
                     stats.bad_data += 1
                 continue
-            if msg.get_type().startswith("UNKNOWN_"):
+            if kind.startswith("UNKNOWN_"):
                 stats.unknown += 1
             stats.messages += 1
             yield raw, msg
     if stats.bad_crc or stats.bad_data:
         logger.warning("decode: %d of %d packets rejected (%d bad CRC, %d malformed)",
                        stats.bad_crc + stats.bad_data, stats.packets, stats.bad_crc, stats.bad_data)
+
+
+# ---------------------------------------------------------------------------------- sessions
+
+
+def is_mcap(path) -> bool:
+    with open(path, "rb") as f:
+        return f.read(8) == MCAP_MAGIC
+
+
+def _session_key(path: Path) -> tuple[str, int]:
+    """(session id, part) from a part's "driftnav.session" record; (path, 1) for files without one."""
+    try:
+        rec = mcap_metadata(path).get(SESSION_METADATA_NAME)
+    except (OSError, ValueError) as exc:
+        logger.warning("%s: unreadable, left out of its session: %s", path, exc)
+        return f"unreadable:{path}", 0
+    if not rec or "session" not in rec:
+        return f"file:{path}", 1
+    try:
+        return rec["session"], int(rec.get("part", 1))
+    except ValueError:
+        return rec["session"], 1
+
+
+def session_files(path) -> list[Path]:
+    """The files of one recording, in order.
+
+    - a .tlog (or any non-MCAP file): itself;
+    - an MCAP part: it and the later parts of its session found next to it (by the
+      "driftnav.session" id and part number), so the first part gives the whole session;
+    - a directory: the parts of the one session its `*.mcap` files hold (ValueError naming
+      the sessions if there are several; pass one of their files instead).
+    """
+    path = Path(path)
+    if path.is_dir():
+        groups: dict[str, list[tuple[int, Path]]] = {}
+        for f in sorted(path.glob("*.mcap")):
+            sid, part = _session_key(f)
+            if part:
+                groups.setdefault(sid, []).append((part, f))
+        if not groups:
+            raise ValueError(f"{path}: no MCAP recordings in this directory")
+        if len(groups) > 1:
+            firsts = ", ".join(min(g)[1].name for g in groups.values())
+            raise ValueError(f"{path}: holds {len(groups)} recording sessions (first files: {firsts}); "
+                             f"pass one file to replay its session")
+        parts = sorted(next(iter(groups.values())))
+    else:
+        if not is_mcap(path):
+            return [path]
+        sid, part = _session_key(path)
+        parts = [(part, path)]
+        if not sid.startswith(("file:", "unreadable:")):
+            parts += [(p, f) for f in sorted(path.parent.glob("*.mcap")) if f != path
+                      for s, p in [_session_key(f)] if s == sid and p > part]
+            parts.sort()
+    numbers = [p for p, _ in parts]
+    if numbers != list(range(numbers[0], numbers[0] + len(numbers))):
+        logger.warning("%s: session parts %s are not consecutive; some part is missing", path, numbers)
+    return [f for _, f in parts]
+
+
+def iter_raw(paths: Iterable, *, directions: Iterable[str] = ("in",)) -> Iterator[RawPacket]:
+    """Raw packets of several recordings (MCAP or .tlog, told apart by content), one after another."""
+    directions = tuple(directions)
+    for path in paths:
+        if is_mcap(path):
+            yield from iter_mcap_raw(path, directions=directions)
+        elif directions == ("in",):
+            yield from iter_tlog(path)
+        else:
+            raise ValueError(f"{path}: a .tlog has no direction; only 'in' can be read from it")

@@ -1,9 +1,14 @@
 """MCAP flight recorder: every MAVLink packet bit-exact, plus decoded JSON channels.
 
 Theory of operation
-- One file per run, `<prefix>-YYYYmmdd-HHMMSS[-N].mcap` (UTC) in `log_dir`; a new file after
-  `rotate_bytes` or on `rotate()`. Every file starts with the same "driftnav" metadata record
-  and re-declares the schemas and channels already in use, so each one stands alone.
+- One session per Recorder, one file per part: `<prefix>-YYYYmmdd-HHMMSS[-N].mcap` (UTC) in
+  `log_dir`. A new part starts after `rotate_bytes` ("size") or on `rotate(reason)`; the agent
+  calls `rotate("mission")` when it adopts a new intended mission, so each mission gets its
+  own file. Every part starts with the same "driftnav" metadata record (the caller's
+  metadata plus `versions`), a "driftnav.session" record `{"session", "part", "reason"}`
+  (part 1, 2, ... in order; replay chains the parts of one session by it), the records given
+  to `add_metadata` so far (e.g. "driftnav.origin"), and re-declares the schemas and channels
+  already in use, so each part stands alone.
 - Raw channels `/mavlink/in` and `/mavlink/out`: schema-less (id 0), message encoding
   "mavlink2", the packet bytes exactly as received or sent.
 - Decoded channels: message encoding "json", schema encoding "jsonschema"; the schema is
@@ -23,10 +28,13 @@ from __future__ import annotations
 
 import datetime as _dt
 import errno
+import importlib.metadata
 import json
 import logging
+import platform
 import threading
 import time
+import uuid
 from pathlib import Path
 from typing import Any, Callable
 
@@ -38,6 +46,7 @@ RAW_TOPICS = {"in": "/mavlink/in", "out": "/mavlink/out"}
 RAW_ENCODING = "mavlink2"
 RAW_METADATA = {"dialect": "ardupilotmega"}
 METADATA_NAME = "driftnav"
+SESSION_METADATA_NAME = "driftnav.session"
 FLUSH_INTERVAL_NS = 1_000_000_000
 
 _MAX_U64 = 2**64 - 1
@@ -79,6 +88,17 @@ def _flush_writer(writer: Writer) -> None:
     writer._Writer__flush()  # type: ignore[attr-defined]
 
 
+def versions() -> dict[str, str]:
+    """Versions of Python and of the packages that decide what a recording holds."""
+    out = {"python": platform.python_version()}
+    for dist in ("driftnav", "numpy", "scipy", "pymavlink", "mcap"):
+        try:
+            out[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            out[dist] = "unknown"
+    return out
+
+
 def _metadata_strings(metadata: dict) -> dict[str, str]:
     """MCAP metadata is str -> str: strings stay as they are, anything else is JSON-encoded."""
     out = {}
@@ -97,7 +117,10 @@ class Recorder:
             raise ValueError(f"rotate_bytes must be > 0, got {rotate_bytes}")
         self.log_dir = Path(log_dir)
         self._fixed_path = Path(path) if path is not None else None  # first file's exact name (replace)
-        self.metadata = _metadata_strings(metadata)
+        self.metadata = _metadata_strings({"versions": versions()} | dict(metadata))
+        self.session_id = uuid.uuid4().hex
+        self._extra_metadata: dict[str, dict[str, str]] = {}
+        self._next_reason = "start"
         self.rotate_bytes = int(rotate_bytes)
         self.prefix = prefix
         self.time_ns = time_ns
@@ -124,6 +147,7 @@ class Recorder:
         self._file_schema_ids: dict[str, int] = {}
         self._file_channel_ids: dict[str, int] = {}
         self._dirty = False
+        self._part_messages = 0
         self._last_flush_ns = self.time_ns()
         with self._lock:
             self._open()
@@ -196,13 +220,32 @@ class Recorder:
             if self._dirty and self.time_ns() - self._last_flush_ns >= FLUSH_INTERVAL_NS:
                 self.flush()
 
-    def rotate(self) -> None:
-        """Finish the current file (summary and footer) and continue in a new one."""
+    def add_metadata(self, name: str, metadata: dict) -> None:
+        """Write a metadata record now and at the start of every later part (e.g. the frame
+        origin once it is known). The same name and content again writes nothing."""
+        if name in (METADATA_NAME, SESSION_METADATA_NAME):
+            raise ValueError(f"metadata name {name!r} is reserved for the recorder")
+        strings = _metadata_strings(metadata)
         with self._lock:
-            if not self.ok or self._closed or self._writer is None:
+            if self._extra_metadata.get(name) == strings:
                 return
+            self._extra_metadata[name] = strings
+            if not self.ok or self._writer is None:
+                return
+            try:
+                self._writer.add_metadata(name, strings)
+            except OSError as exc:
+                self._fail(exc, "writing metadata to")
+
+    def rotate(self, reason: str = "requested") -> None:
+        """Finish the current part (summary and footer) and continue the session in a new one;
+        `reason` ("mission", ...) goes into the new part's "driftnav.session" record."""
+        with self._lock:
+            if not self.ok or self._closed or self._writer is None or not self._part_messages:
+                return  # an empty part stays the current one
             self._finish_file()
             if self.ok:
+                self._next_reason = str(reason)
                 self._open()
 
     def close(self) -> None:
@@ -251,8 +294,13 @@ class Recorder:
                                   compression=CompressionType.ZSTD)
             self._writer.start(profile="", library=f"driftnav; {LIBRARY_IDENTIFIER}")
             self._writer.add_metadata(METADATA_NAME, self.metadata)
+            self._writer.add_metadata(SESSION_METADATA_NAME, {
+                "session": self.session_id, "part": str(len(self.paths)), "reason": self._next_reason})
+            for name, strings in self._extra_metadata.items():
+                self._writer.add_metadata(name, strings)
             self._file_schema_ids = {}
             self._file_channel_ids = {}
+            self._part_messages = 0
             for topic in self._topics:
                 self._channel_id(topic)
             self._file.flush()
@@ -289,10 +337,12 @@ class Recorder:
             cid = self._channel_id(topic)
             self._writer.add_message(cid, log_time, data, publish, seq)
             self.messages += 1
+            self._part_messages += 1
             self._dirty = True
             if self._file.bytes_written >= self.rotate_bytes:
                 self._finish_file()
                 if self.ok:
+                    self._next_reason = "size"
                     self._open()
         except OSError as exc:
             self.dropped += 1

@@ -14,6 +14,7 @@ takes jobs strictly in order (update, then re-learning), so both give identical 
 from __future__ import annotations
 
 import asyncio
+import copy
 import dataclasses
 import json
 import logging
@@ -32,8 +33,9 @@ import numpy as np
 
 from . import channels, foxglove
 from .estimator import CurrentEstimator
-from .link import COMPANION_COMPONENT, Link, is_autopilot_heartbeat, load_signing_key
-from .mission import CurrentSet, DownloadComplete, MissionClient, OperationFailed, UploadComplete
+from .link import COMPANION_COMPONENT, Link, is_autopilot_heartbeat, load_signing_key, mavlink
+from .mission import (ChangeSign, CurrentSet, DownloadComplete, MissionClient, OperationFailed, PlanWatch,
+                      UploadComplete)
 from .plans import load_mission, waypoints
 from .recorder import Recorder, RecorderLogHandler
 from .steering import plan_after_surfacing
@@ -58,6 +60,9 @@ class AgentConfig:
     summary_json: Path | None = None
     rotate_mb: float = 256.0
     learn_every: int = 1
+    link_quiet_s: float = 10.0           # reopen the link after this long without a packet (wall s)
+    upload_retries: int = 3              # further attempts of a failed compensated upload ...
+    upload_retry_s: float = 2.0          # ... the first after this long, each next one twice as late
     estimator: dict = field(default_factory=dict)
     detector: dict = field(default_factory=dict)
 
@@ -97,10 +102,17 @@ class Update:
     grid_mean: np.ndarray | None = None
     grid_cov: np.ndarray | None = None
     plan: object = None              # SteeringPlan or None
+    plan_error: str = ""
+    plan_version: int = 0            # which intended plan it compensates (Agent._intent_version)
 
 
 class EstimatorWorker:
-    """Owns the CurrentEstimator; every method runs on the worker thread (or inline in replay)."""
+    """Owns the CurrentEstimator; every method runs on the worker thread (or inline in replay).
+
+    Never raises and never keeps a bad state: each update or re-learning works on the estimator
+    as it was, and if anything fails or comes out non-finite the estimator is put back as it
+    was before (the last good estimate) and the error is returned for the agent to log.
+    """
 
     def __init__(self, config: AgentConfig):
         kwargs = dict(config.estimator)
@@ -112,26 +124,69 @@ class EstimatorWorker:
 
     def update(self, index: int, surfaced: Surfaced, plan_request) -> Update:
         cycle = surfaced.cycle
+        before = _snapshot(self.estimator)
         try:
             result = self.estimator.add_cycle(cycle, learn=False)
-        except (ValueError, np.linalg.LinAlgError) as exc:
-            return Update(index, surfaced, error=str(exc), hyperparameters=self.estimator.hyperparameters_)
-        self._area += [cycle.dr_en_m[0], cycle.fix_en_m]
-        mean, cov = self.estimator.predict(cycle.fix_en_m)
-        grid = channels.field_grid_en_m(np.array(self._area))
-        gmean, gcov = self.estimator.predict(grid)
-        plan = None
+            area = self._area + [cycle.dr_en_m[0], cycle.fix_en_m]
+            mean, cov = self.estimator.predict(cycle.fix_en_m)
+            grid = channels.field_grid_en_m(np.array(area))
+            gmean, gcov = self.estimator.predict(grid)
+            bad = [name for name, a in (("forecast", result.predicted_drift_en_m),
+                                        ("forecast covariance", result.predicted_drift_cov_m2),
+                                        ("current", mean), ("current covariance", cov), ("field", gmean),
+                                        ("field covariance", gcov)) if not np.all(np.isfinite(a))]
+            if bad:
+                raise FloatingPointError(f"non-finite {', '.join(bad)}")
+        except Exception as exc:  # refused (ValueError) or failed: the estimate stays as it was
+            self.estimator = before
+            error = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
+            return Update(index, surfaced, error=error, hyperparameters=self.estimator.hyperparameters_)
+        self._area = area
+        up = Update(index, surfaced, result, "", self.estimator.hyperparameters_, mean[0], cov[0], grid, gmean, gcov)
         if plan_request is not None:
-            intended, current_seq, frame, speed = plan_request
-            plan = plan_after_surfacing(intended, current_seq, cycle.fix_en_m, frame, self.estimator, speed,
+            up.plan, up.plan_error = self.plan(plan_request, cycle.fix_en_m)
+            up.plan_version = plan_request[4]
+        return up
+
+    def plan(self, plan_request, start_en_m) -> tuple[object, str]:
+        """(SteeringPlan or None, error): the compensated mission from `start_en_m`."""
+        intended, current_seq, frame, speed = plan_request[:4]
+        try:
+            plan = plan_after_surfacing(intended, current_seq, start_en_m, frame, self.estimator, speed,
                                         self.accept_radius_m)
-        return Update(index, surfaced, result, "", self.estimator.hyperparameters_, mean[0], cov[0],
-                      grid, gmean, gcov, plan)
+            if plan is not None and not all(np.all(np.isfinite(a.aim_en_m)) for a in plan.aims):
+                raise FloatingPointError("non-finite aim point")
+        except Exception as exc:
+            return None, f"{type(exc).__name__}: {exc}"
+        return plan, ""
+
+    def replan(self, plan_request, start_en_m) -> tuple[object, str, int]:
+        plan, error = self.plan(plan_request, start_en_m)
+        return plan, error, plan_request[4]
 
     def learn(self, n_cycles: int) -> dict | None:
-        if self.learn_every and n_cycles and n_cycles % self.learn_every == 0:
-            return self.estimator.learn_hyperparameters()
-        return None
+        """New hyperparameters, None when not due, or {"error": ...} (the old ones kept)."""
+        if not (self.learn_every and n_cycles and n_cycles % self.learn_every == 0):
+            return None
+        before = _snapshot(self.estimator)
+        try:
+            hyper = self.estimator.learn_hyperparameters()
+            probe = self.estimator.predict(np.zeros((1, 2)))
+            if not (all(math.isfinite(v) for v in hyper.values()) and all(np.all(np.isfinite(a)) for a in probe)):
+                raise FloatingPointError(f"non-finite hyperparameters or estimate: {hyper}")
+        except Exception as exc:
+            self.estimator = before
+            return {"error": f"{type(exc).__name__}: {exc}"}
+        return hyper
+
+
+def _snapshot(obj):
+    """A copy of `obj` that its next update cannot touch: attributes that are objects are deep
+    copies (the GP and its arrays), lists are new lists of the same (never mutated) records."""
+    snap = copy.copy(obj)
+    snap.__dict__ = {k: list(v) if isinstance(v, list) else copy.deepcopy(v) if hasattr(v, "__dict__") else v
+                     for k, v in obj.__dict__.items()}
+    return snap
 
 
 def inline_submit(fn, args, callback) -> None:
@@ -168,6 +223,54 @@ class ThreadSubmit:
 
 
 # ----------------------------------------------------------------------------- the agent
+class SequenceFilter:
+    """Drops duplicated and late (reordered) packets, by each sender's MAVLink sequence number.
+
+    A packet with the bytes of the sender's newest one is a duplicate; one 1 to `window`
+    behind it arrived late (the newer ones already went into the detector, whose streams must
+    move forward in time). Anything further behind is a sender that restarted its count (a
+    reboot): taken, and the count follows it. A sender that never advances its count (not
+    MAVLink-conformant, but it happens) only loses repeats of identical packets.
+    """
+
+    def __init__(self, window: int = 32):
+        self.window = window
+        self._newest: dict[tuple[int, int], tuple[int, bytes]] = {}
+        self.dropped = 0
+
+    def check(self, msg, packet: bytes) -> str | None:
+        """"duplicate", "late" or None (in order)."""
+        key = (msg.get_srcSystem(), msg.get_srcComponent())
+        seq = msg.get_seq()
+        newest = self._newest.get(key)
+        ahead = 1 if newest is None else (seq - newest[0]) % 256
+        if ahead == 0 and packet == newest[1]:
+            return "duplicate"
+        if ahead > 255 - self.window:
+            return "late"
+        self._newest[key] = (seq, packet)
+        return None
+
+    def drop(self, msg, packet: bytes) -> bool:
+        """Duplicates, and late packets except the mission protocol's (which copes with any order)."""
+        verdict = self.check(msg, packet)
+        if verdict == "late" and msg.get_type().startswith(("MISSION_", "COMMAND_ACK")):
+            verdict = None
+        self.dropped += verdict is not None
+        return verdict is not None
+
+
+@dataclass
+class _PlanJob:
+    """A compensated plan on its way to the vehicle (one at a time; a newer one replaces it)."""
+
+    plan: object                 # SteeringPlan
+    time_s: float                # the surfacing it was planned at (boot s)
+    failures: int = 0
+    due_s: float = 0.0           # agent clock: not before
+    uploaded: bool = False       # the items landed; only the current item is left to set
+
+
 class Agent:
     """Messages in; recordings, estimates and (unless passive) mission uploads out."""
 
@@ -185,8 +288,18 @@ class Agent:
         self.mission: MissionClient | None = None
         self.intended = load_mission(config.mission_file) if config.mission_file else None
         self._upload_intent_first = self.intended is not None
-        self._download_due_s = 0.0
-        self._pending_plan = None
+        self._intent_uploading = False
+        self._intent_version = 0          # +1 whenever the operator's plan is adopted
+        self._download_due_s = 0.0        # agent clock: next try to fetch a plan while none is known
+        self._check_due_s = 0.0           # agent clock: not before (lets another peer's upload finish)
+        self._verified = False            # the vehicle's plan was checked since the last sign of change
+        self._job: _PlanJob | None = None
+        self.watch: PlanWatch | None = None
+        self._last_surfaced: Surfaced | None = None
+        self._seq = SequenceFilter()
+        self._failures = 0
+        self._origin_seen = False         # GPS_GLOBAL_ORIGIN since the autopilot's last boot
+        self._origin_due_s = 0.0
         self.mission_current = 0
         self.cycles: list[dict] = []
         self.updates: list[Update] = []
@@ -194,6 +307,7 @@ class Agent:
         self.surfacings = 0
         self._speeds: deque[float] = deque(maxlen=600)
         self._unix_offset_ns: int | None = None
+        self._last_boot_ms = 0
         self._last_dr_record_s = -math.inf
         if recorder is not None:
             for name, schema in channels.SCHEMAS.items():
@@ -207,6 +321,16 @@ class Agent:
     def on_message(self, msg, packet: bytes, host_time_ns: int) -> None:
         if self.recorder is not None:
             self.recorder.raw("in", packet, self._publish_ns(msg))
+        try:
+            if not self._seq.drop(msg, packet):   # a duplicate, or late behind newer packets of its sender
+                self._handle(msg)
+        except Exception as exc:  # one message the agent cannot digest must never stop it
+            self._failures += 1
+            if self._failures & (self._failures - 1) == 0:   # 1st, 2nd, 4th ...: visible, never a flood
+                log.error("could not handle %s from %d/%d: %r (%d such messages so far); carrying on",
+                          msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent(), exc, self._failures)
+
+    def _handle(self, msg) -> None:
         if self.target_system is None and is_autopilot_heartbeat(msg):
             self.target_system = msg.get_srcSystem()
         if self.target_system is None or msg.get_srcSystem() != self.target_system \
@@ -216,7 +340,12 @@ class Agent:
         if self.mission is None and not self.passive and kind == "HEARTBEAT":
             self.mission = MissionClient(self.target_system, msg.get_srcComponent(), own_system=self.target_system,
                                          own_component=COMPANION_COMPONENT)
+            self.watch = PlanWatch(self.target_system, self.target_system, COMPANION_COMPONENT)
         if self.mission is not None:
+            pending = self.watch.check is not None
+            sign = self.watch.handle(msg)
+            if sign is not None:
+                self._on_change_sign(sign, pending)
             self._send_all(self.mission.handle(msg, self.clock()))
             self._mission_events()
         self._telemetry(kind, msg)
@@ -226,11 +355,12 @@ class Agent:
             log.error("surfacing detector failed on %s: %r", kind, exc)
             return
         for ev in events:
-            level = logging.WARNING if isinstance(ev, (CycleDropped, Rebooted)) else \
-                logging.DEBUG if isinstance(ev, FixRejected) else logging.INFO
+            level = logging.WARNING if isinstance(ev, (CycleDropped, Rebooted)) else logging.INFO
             log.log(level, "%s", ev.describe())
             if isinstance(ev, Surfaced):
                 self._on_surfaced(ev)
+            elif isinstance(ev, Rebooted):
+                self._origin_seen = False
 
     def on_sent(self, msg, packet: bytes, host_time_ns: int) -> None:
         if self.recorder is not None:
@@ -244,9 +374,17 @@ class Agent:
 
     def _telemetry(self, kind: str, msg) -> None:
         if kind == "SYSTEM_TIME" and msg.time_unix_usec > 0:
-            self._unix_offset_ns = int(msg.time_unix_usec * 1000 - msg.time_boot_ms * 1_000_000)
+            offset = int(msg.time_unix_usec * 1000 - msg.time_boot_ms * 1_000_000)
+            last = self._unix_offset_ns
+            if last is not None and abs(offset - last) > 1e9 and msg.time_boot_ms >= self._last_boot_ms:
+                log.warning("SYSTEM_TIME: the autopilot's Unix (GPS) time jumped by %+.0f s; the agent keeps to "
+                            "the boot clock", (offset - last) / 1e9)
+            self._unix_offset_ns = offset
+            self._last_boot_ms = msg.time_boot_ms
         elif kind == "MISSION_CURRENT":
             self.mission_current = int(msg.seq)
+        elif kind == "GPS_GLOBAL_ORIGIN":
+            self._origin_seen = True
         elif kind == "LOCAL_POSITION_NED":
             if msg.z > 0.5 and all(map(math.isfinite, (msg.vx, msg.vy))):
                 speed = math.hypot(msg.vx, msg.vy)
@@ -273,17 +411,25 @@ class Agent:
         return float(self.detector.config.speed_mps)
 
     # ----- estimation -----
+    def _plan_request(self):
+        if self.passive or not self.intended or self.detector.frame is None:
+            return None
+        return (self.intended, self.mission_current, self.detector.frame, self.speed_mps(), self._intent_version)
+
     def _on_surfaced(self, ev: Surfaced) -> None:
         index = self.surfacings
         self.surfacings += 1
-        plan_request = None
-        if not self.passive and self.intended and self.detector.frame is not None:
-            plan_request = (self.intended, self.mission_current, self.detector.frame, self.speed_mps())
-        self.submit(self.worker.update, (index, ev, plan_request), self._on_update)
+        self._last_surfaced = ev
+        if self.watch is not None:
+            self.watch.request("surfacing")   # verify the vehicle's plan before steering it
+            self._verified = False
+        self.submit(self.worker.update, (index, ev, self._plan_request()), self._on_update)
         self.submit(self.worker.learn, (index + 1,), self._on_learned)
 
     def _on_learned(self, hyper: dict | None) -> None:
-        if hyper:
+        if hyper and "error" in hyper:
+            log.error("re-learning the hyperparameters failed: %s; keeping the previous ones", hyper["error"])
+        elif hyper:
             log.info("hyperparameters re-learned: %s", ", ".join(f"{k}={v:.4g}" for k, v in hyper.items()))
 
     def _on_update(self, up: Update) -> None:
@@ -314,54 +460,169 @@ class Agent:
             self.recorder.record(channels.TOPIC_TRACKS, "foxglove.GeoJSON", foxglove.geojson(
                 channels.tracks_geojson(frame, up.surfaced.cycle, up.result)))
         self._write_summary()
-        if up.plan is not None and self.mission is not None:
-            self._start_upload(up.plan, up.surfaced.cycle.surface_time_s)
+        if up.plan_error:
+            log.error("compensation after cycle %d failed: %s; no upload this time", rec["index"], up.plan_error)
+        if up.plan is not None and self.mission is not None and up.plan_version == self._intent_version:
+            self._queue_plan(up.plan, up.surfaced.cycle.surface_time_s)
 
     # ----- mission -----
+    # One operation at a time through `self.mission`; `_advance` picks the next one when it is
+    # idle: the intent upload (a --mission file), a download (no plan yet, a sign that someone
+    # changed the vehicle's plan, or a compensated plan waiting for the vehicle's plan to be
+    # verified), then the compensated plan's upload and its set-current. A failed attempt is
+    # retried `upload_retries` times, `upload_retry_s` x 1, 2, 4 ... later, verified again first.
     def _send_all(self, msgs) -> None:
         if self._send is None:
             return
         for m in msgs:
             self._send(m)
 
-    def _start_upload(self, plan, time_s: float) -> None:
-        self._pending_plan = (plan, time_s)
-        self._send_all(self.mission.start_upload(plan.items, self.clock()))
-        self._mission_events()
+    def _queue_plan(self, plan, time_s: float) -> None:
+        if self._job is not None:
+            log.warning("compensated plan of t=%.0f s replaced by a newer one before it landed", self._job.time_s)
+        self._job = _PlanJob(plan, time_s)
+        self._advance(self.clock())
 
-    def _mission_events(self) -> None:
+    def _on_change_sign(self, sign: ChangeSign, pending: bool) -> None:
+        now = self.clock()
+        if not pending:
+            log.info("mission: %s; checking the vehicle's plan", sign.text)
+        self._verified = False
+        if sign.kind == "foreign_upload":
+            self._check_due_s = max(self._check_due_s, now + 2.0)   # let that transfer finish
+        elif sign.kind == "foreign_ack" and self.watch.uploading is not None and self.mission.busy:
+            log.warning("mission: another peer's upload landed during ours; cancelling ours")
+            self._send_all(self.mission.cancel(now))
+
+    def _mission_events(self, now: float | None = None) -> None:
+        now = self.clock() if now is None else now
         for ev in self.mission.take_events():
             if isinstance(ev, DownloadComplete):
-                items = list(ev.items)
-                if waypoints(items):
-                    self.intended = items
-                    log.info("mission downloaded: %d waypoints are the intended plan", len(waypoints(items)))
-                else:
-                    log.warning("autopilot mission has no waypoints; nothing to compensate yet")
-                    self._download_due_s = self.clock() + 10.0
+                self._on_downloaded(list(ev.items), now)
             elif isinstance(ev, UploadComplete):
-                if self._pending_plan is None:
+                self.watch.own_upload_finished(True)
+                if self._intent_uploading:
+                    self._intent_uploading = False
                     log.info("intended mission uploaded (%d items)", ev.count)
-                    continue
-                self._send_all(self.mission.start_set_current(self._pending_plan[0].next_seq, self.clock()))
+                elif self._job is not None:
+                    self._job.uploaded = True
+                    self._send_all(self.mission.start_set_current(self._job.plan.next_seq, now))
             elif isinstance(ev, CurrentSet):
-                pending, self._pending_plan = self._pending_plan, None
-                if pending is not None:
-                    plan = pending[0]
-                    self._record_upload(*pending, True, "")
+                job = self._job
+                if job is not None and job.uploaded:
+                    self._job = None
+                    plan = job.plan
+                    self._record_upload(plan, job.time_s, True, "", job.failures + 1)
                     moved = ", ".join(f"#{s} {math.hypot(*(a.aim_en_m - a.target_en_m)):.0f} m" for s, a in
                                       zip(plan.moved_seqs, plan.aims))
-                    log.info("waypoints uploaded: %d moved (%s), heading for #%d", len(plan.moved_seqs), moved,
-                             plan.next_seq)
+                    log.info("waypoints uploaded: %d moved (%s), heading for #%d%s", len(plan.moved_seqs), moved,
+                             plan.next_seq, f" (attempt {job.failures + 1})" if job.failures else "")
             elif isinstance(ev, OperationFailed):
-                log.error("mission %s failed: %s; the agent keeps going", ev.op, ev.reason)
-                if self._pending_plan is not None:
-                    self._record_upload(*self._pending_plan, False, ev.reason)
-                    self._pending_plan = None
-                if ev.op == "download":
-                    self._download_due_s = self.clock() + 5.0
+                self._on_failed(ev, now)
+        self._advance(now)
 
-    def _record_upload(self, plan, time_s: float, ok: bool, reason: str) -> None:
+    def _on_downloaded(self, items: list, now: float) -> None:
+        verdict = self.watch.classify(items)
+        n = len(waypoints(items))
+        self._verified = True
+        if verdict == "operator":
+            log.warning("mission: the vehicle's plan was changed by someone else (%d items, %d waypoints, not one "
+                        "of the agent's uploads): adopted as the intended plan", len(items), n)
+            self.intended = items if n else None
+            self._intent_version += 1
+            if self._job is not None:
+                log.warning("dropping the compensated plan of t=%.0f s: it was made for the previous plan",
+                            self._job.time_s)
+                self._job = None
+            self._replan()
+        elif self.intended is None and n:
+            self.intended = items
+            log.info("mission downloaded: %d waypoints are the intended plan", n)
+        if self.intended is None:
+            if verdict != "own":
+                log.warning("autopilot mission has no waypoints; nothing to compensate yet")
+            self._download_due_s = now + 10.0
+
+    def _replan(self) -> None:
+        """After adopting a new plan at the surface: compensate it from the last surfacing fix."""
+        ev = self._last_surfaced
+        request = self._plan_request()
+        if ev is None or request is None or self.detector.state.name == "DIVING" or not self.cycles:
+            return
+        self.submit(self.worker.replan, (request, ev.cycle.fix_en_m), self._on_replanned)
+
+    def _on_replanned(self, result) -> None:
+        plan, error, version = result
+        if error:
+            log.error("compensation of the adopted plan failed: %s", error)
+        elif plan is not None and version == self._intent_version and self._last_surfaced is not None:
+            self._queue_plan(plan, self._last_surfaced.cycle.surface_time_s)
+
+    def _on_failed(self, ev: OperationFailed, now: float) -> None:
+        if ev.op == "download":
+            log.warning("mission download failed: %s; the agent keeps going", ev.reason)
+            self._download_due_s = now + 5.0
+            self._check_due_s = max(self._check_due_s, now + 5.0)
+            if self._job is not None and not self._job.uploaded and not self._verified:
+                self._attempt_failed(f"cannot verify the vehicle's plan before uploading ({ev.reason})", True, now)
+            return
+        if ev.op == "upload":
+            self.watch.own_upload_finished(False)
+            if self._intent_uploading:
+                self._intent_uploading = False
+                self._upload_intent_first = True
+                self._check_due_s = max(self._check_due_s, now + 10.0)
+                log.error("intended mission upload failed: %s; trying again in 10 s", ev.reason)
+                return
+        if self._job is not None and ev.op in ("upload", "set_current"):
+            self._attempt_failed(f"{ev.op}: {ev.reason}", ev.transient, now)
+        else:
+            log.error("mission %s failed: %s; the agent keeps going", ev.op, ev.reason)
+
+    def _attempt_failed(self, reason: str, transient: bool, now: float) -> None:
+        job = self._job
+        job.failures += 1
+        give_up = not transient or job.failures > self.config.upload_retries
+        self._record_upload(job.plan, job.time_s, False, reason, job.failures, give_up)
+        if give_up:
+            self._job = None
+            log.error("compensated plan of t=%.0f s abandoned after %d attempt(s): %s; the vehicle keeps the plan "
+                      "it has", job.time_s, job.failures, reason)
+            return
+        delay = self.config.upload_retry_s * 2 ** (job.failures - 1)
+        job.due_s = now + delay
+        if not job.uploaded:
+            self._verified = False
+            self._check_due_s = max(self._check_due_s, job.due_s)
+        log.warning("compensated plan upload failed (attempt %d of %d): %s; retrying in %.0f s", job.failures,
+                    self.config.upload_retries + 1, reason, delay)
+
+    def _advance(self, now: float) -> None:
+        """Start the next mission operation if the client is idle (see the section comment)."""
+        m = self.mission
+        if m is None or m.busy:
+            return
+        if self._upload_intent_first and now >= self._check_due_s:
+            self._upload_intent_first = False
+            self._intent_uploading = True
+            self.watch.own_upload_started(self.intended)
+            self._send_all(m.start_upload(self.intended, now))
+            return
+        job = self._job
+        verify = job is not None and not job.uploaded and not self._verified
+        if (self.intended is None and now >= self._download_due_s) or \
+                ((self.watch.check is not None or verify) and now >= self._check_due_s):
+            self._send_all(m.start_download(now))
+            return
+        if job is not None and now >= job.due_s and (job.uploaded or self._verified):
+            if job.uploaded:
+                self._send_all(m.start_set_current(job.plan.next_seq, now))
+            else:
+                self.watch.own_upload_started(job.plan.items)
+                self._send_all(m.start_upload(job.plan.items, now))
+
+    def _record_upload(self, plan, time_s: float, ok: bool, reason: str, attempt: int = 1,
+                       gave_up: bool = False) -> None:
         frame = self.detector.frame
         aims = []
         for s, a in zip(plan.moved_seqs, plan.aims):
@@ -374,29 +635,28 @@ class Agent:
                          "arrival_std_east_m": float(np.ravel(a.arrival_std_m)[0]),
                          "arrival_std_north_m": float(np.ravel(a.arrival_std_m)[1]),
                          "duration_s": float(a.duration_s)})
-        rec = {"time_s": float(time_s), "ok": ok,
-               "count": len(plan.items), "next_seq": plan.next_seq, "reason": reason, "aims": aims}
+        rec = {"time_s": float(time_s), "ok": ok, "count": len(plan.items), "next_seq": plan.next_seq,
+               "reason": reason, "attempt": int(attempt), "gave_up": bool(gave_up), "aims": aims}
         self.uploads.append(rec)
         if self.recorder is not None:
             self.recorder.record(channels.TOPIC_UPLOAD, "driftnav.Upload", rec)
-            intended = [(it.lat_deg, it.lon_deg) for it in waypoints(self.intended)]
+            intended = [(it.lat_deg, it.lon_deg) for it in waypoints(self.intended or [])]
             self.recorder.record(channels.TOPIC_WAYPOINTS, "foxglove.GeoJSON", foxglove.geojson(
                 channels.waypoints_geojson(intended, [(a["aim_lat"], a["aim_lon"]) for a in aims])))
 
     def poll(self, now_s: float) -> None:
-        """Timers: mission protocol deadlines, and fetching the intended plan."""
+        """Timers: mission protocol deadlines, retries, and fetching or checking the plan."""
         if self.mission is None:
             return
+        if not self._origin_seen and now_s >= self._origin_due_s:
+            # sent once by the autopilot when set (and on request): ask until it is here, since
+            # the detector uses LOCAL_POSITION_NED only relative to a known EKF origin
+            self._origin_due_s = now_s + 5.0
+            self._send_all([mavlink.MAVLink_command_long_message(
+                self.target_system, self.mission.target_component, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0)])
         self._send_all(self.mission.poll(now_s))
-        self._mission_events()
-        if not self.mission.busy and now_s >= self._download_due_s:
-            if self._upload_intent_first:
-                self._upload_intent_first = False
-                self._send_all(self.mission.start_upload(self.intended, now_s))
-            elif self.intended is None:
-                self._download_due_s = now_s + 5.0
-                self._send_all(self.mission.start_download(now_s))
-            self._mission_events()
+        self._mission_events(now_s)
 
     # ----- output -----
     def summary(self) -> dict:
@@ -447,9 +707,13 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Ag
             link.send(msg)
 
     agent = Agent(config, recorder=recorder, send=None if config.passive else send, submit=submit)
-    link = Link(config.connect, agent.on_message, agent.on_sent, target_system=config.target_system,
-                signing_key=key)
+    from .resume import Resumer  # previous recordings in log_dir rebuild the estimate first (agent.resume)
+
+    resumer = Resumer(agent, recorder, stop)
+    link = Link(config.connect, resumer.on_message, agent.on_sent, target_system=config.target_system,
+                signing_key=key, quiet_s=config.link_quiet_s)
     await link.start()
+    resumer.start()
     log.info("agent running on %s (%s), recording to %s", config.connect, "passive" if config.passive else "steering",
              recorder.path if recorder else "nowhere")
     try:

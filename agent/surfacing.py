@@ -70,6 +70,9 @@ Rules
    step (the first interval of a stream is not known when it is due), and the confirm
    window is long enough for `confirm_fixes` GPS messages. `frozen_timeout_s` and
    `confirm_timeout_s` are the floors.
+   A hole in the boot clock itself (no message at all for more than `max_gap_s`) is a link
+   outage, not a stream stopping: timers restart after it, and an autopilot-DR track is
+   bridged across it (the autopilot went on dead reckoning; its next sample is as good).
 """
 
 from __future__ import annotations
@@ -246,6 +249,13 @@ class _Fix:
     satellites: int
 
 
+def _median(values) -> float:
+    """Median of a short window (plain Python: numpy's call overhead dominates at this size)."""
+    v = sorted(values)
+    n = len(v)
+    return v[n // 2] if n % 2 else 0.5 * (v[n // 2 - 1] + v[n // 2])
+
+
 def _num(msg, name: str) -> float:
     """Field `name` as a float; NaN if missing or not a number."""
     try:
@@ -336,6 +346,7 @@ class SurfacingDetector:
         self._ap_rx_s: float | None = None
         self._arrival_s: dict[str, float] = {}
         self._periods: dict[str, deque[float]] = {}
+        self._outages: list[tuple[float, float]] = []
         self._reset_segment()
 
     def _reset_segment(self) -> None:
@@ -368,11 +379,31 @@ class SurfacingDetector:
         t = ms / 1000.0
         if self._clock_s is not None and t < self._clock_s - REBOOT_BACKSTEP_S:
             self._reboot(t, events)
+        if self._clock_s is not None and t - self._clock_s > self.config.max_gap_s:
+            self._outage(self._clock_s, t)
         if self._clock_s is None or t > self._clock_s:
             self._clock_s = t
             self._note_arrival("clock")
         self._tick(events)
         return t
+
+    def _outage(self, t0: float, t1: float) -> None:
+        """No clock message at all from t0 to t1 (> max_gap_s): the link or the agent was down,
+        not one stream stopping. Timers restart at t1, depth is unknown until read again, and
+        an autopilot-DR dive is bridged across the hole (the autopilot kept dead reckoning)."""
+        self._outages.append((t0, t1))
+        for name in ("_ap_rx_s", "_last_valid_rx_s", "_confirm_rx_s", "_cut_rx_s"):
+            if getattr(self, name) is not None:
+                setattr(self, name, t1)
+        self._depth = {}
+        self._arrival_s = {}
+
+    def _outage_s(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Seconds of link outage inside each interval [a_i, b_i]."""
+        out = np.zeros(len(a))
+        for t0, t1 in self._outages:
+            out += np.clip(np.minimum(b, t1) - np.maximum(a, t0), 0.0, None)
+        return out
 
     def _note_arrival(self, stream: str) -> None:
         now = self._clock_s
@@ -385,12 +416,12 @@ class SurfacingDetector:
 
     def _timeout(self, stream: str) -> float:
         """How long `stream` may be silent before it counts as stopped (rule 8)."""
-        periods = [float(np.median(d)) for d in (self._periods.get(stream), self._periods.get("clock")) if d]
+        periods = [_median(d) for d in (self._periods.get(stream), self._periods.get("clock")) if d]
         return max([self.config.frozen_timeout_s] + [STREAM_TIMEOUT_PERIODS * p for p in periods])
 
     def _confirm_timeout(self) -> float:
         d = self._periods.get("GPS_RAW_INT")
-        period = float(np.median(d)) if d else 0.0
+        period = _median(d) if d else 0.0
         return max(self.config.confirm_timeout_s, (self.config.confirm_fixes + 0.5) * period)
 
     def _reboot(self, t: float, events: list[Event]) -> None:
@@ -781,7 +812,10 @@ class SurfacingDetector:
         if isinstance(track, str):
             return track
         times, dr, sample_times = track
-        gap = float(np.max(np.diff(sample_times)))
+        holes = np.diff(sample_times)
+        if source == "autopilot":
+            holes = holes - self._outage_s(sample_times[:-1], sample_times[1:])
+        gap = float(np.max(holes))
         if gap > c.max_gap_s:
             return f"gap of {gap:.1f} s in the {source} DR track (> max_gap_s {c.max_gap_s:g} s)"
         if not np.all(np.isfinite(dr)):

@@ -11,19 +11,27 @@ RMS true speed there.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import sys
-import time
-from concurrent.futures import ProcessPoolExecutor
-from pathlib import Path
 
-import numpy as np
+# One BLAS thread per worker process: the matrices are small, threads would only oversubscribe
+# the cores, and threaded BLAS rounds differently from run to run, which the optimizer behind
+# the learned hyperparameters amplifies (~1e-5 in the errors). Set before numpy loads.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from agent.estimator import CurrentEstimator, DacEstimator
-from sim.flows import random_double_gyre
-from sim.vehicle import VehicleConfig, run_route, square_route
+import argparse  # noqa: E402
+import datetime  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from concurrent.futures import ProcessPoolExecutor  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from agent.estimator import CurrentEstimator, DacEstimator  # noqa: E402
+from sim.flows import random_double_gyre  # noqa: E402
+from sim.vehicle import VehicleConfig, run_route, square_route  # noqa: E402
 
 N_CYCLES = 8
 GRID_N = 15
@@ -131,14 +139,21 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--png", type=Path)
     args = ap.parse_args(argv)
+    load_start = os.getloadavg()
     t0 = time.perf_counter()
     seeds = [args.seed + i for i in range(args.trials)]
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         trials = list(pool.map(run_trial, seeds, [args.methods] * len(seeds)))
     summary = summarize(trials)
-    summary |= {"trials": args.trials, "seed": args.seed, "seconds": round(time.perf_counter() - t0, 1)}
+    load_end = os.getloadavg()
+    summary |= {"trials": args.trials, "seed": args.seed, "workers": args.workers,
+                "seconds": round(time.perf_counter() - t0, 1),
+                "loadavg_start": [round(x, 2) for x in load_start], "loadavg_end": [round(x, 2) for x in load_end],
+                "cpu_count": os.cpu_count(),
+                "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
     print_table(summary)
-    print(f"{args.trials} trials in {summary['seconds']} s")
+    print(f"{args.trials} trials in {summary['seconds']} s on {args.workers} workers, "
+          f"load average {load_start[0]:.2f} -> {load_end[0]:.2f} on {os.cpu_count()} CPUs")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(summary, indent=1))

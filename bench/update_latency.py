@@ -2,25 +2,36 @@
 
 Times `add_cycle` (40 segments, hyperparameters held fixed: the work done at every surfacing)
 after 1..N accumulated cycles, and, apart, one hyperparameter re-learning at the same points
-(the agent runs it in the background so it never delays a surfacing).
+(the agent runs it in the background so it never delays a surfacing). The machine may be
+shared, so each point is the median of `--repeats` runs of the same update on copies of the
+same state, and the load average is recorded with the results.
 
     python -m bench.update_latency --cycles 500 --json bench/results/update_latency.json
 """
 
 from __future__ import annotations
 
-import argparse
-import copy
-import json
-import sys
-import time
-from pathlib import Path
+import os
 
-import numpy as np
+# One BLAS thread: the factor is ~1000 x 1000, too small to gain from threads on a shared machine,
+# and a threaded triangular solve can round differently from run to run. Set before numpy loads.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from agent.estimator import CurrentEstimator
-from sim.flows import DoubleGyre
-from sim.vehicle import VehicleConfig, run_route, square_route
+import argparse  # noqa: E402
+import copy  # noqa: E402
+import datetime  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from agent.estimator import CurrentEstimator  # noqa: E402
+from sim.flows import DoubleGyre  # noqa: E402
+from sim.vehicle import VehicleConfig, run_route, square_route  # noqa: E402
 
 
 def checkpoints(n: int) -> list[int]:
@@ -28,13 +39,31 @@ def checkpoints(n: int) -> list[int]:
     return [m for m in marks if m < n] + [n]
 
 
+def median_ms(state: CurrentEstimator, action, repeats: int) -> tuple[float, float, float, float]:
+    """Wall-clock (median, min, max) and median CPU time in ms of `action(copy)` over fresh
+    copies of `state` (the copying is not timed). CPU time shows the cost without the waiting
+    a busy machine adds."""
+    wall, cpu = [], []
+    for _ in range(repeats):
+        trial = copy.deepcopy(state)
+        t0, c0 = time.perf_counter(), time.process_time()
+        action(trial)
+        wall.append(1e3 * (time.perf_counter() - t0))
+        cpu.append(1e3 * (time.process_time() - c0))
+    return float(np.median(wall)), float(np.min(wall)), float(np.max(wall)), float(np.median(cpu))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cycles", type=int, default=500)
     ap.add_argument("--segments", type=int, default=40)
+    ap.add_argument("--repeats", type=int, default=7, help="update timings per point (median kept)")
+    ap.add_argument("--relearn-repeats", type=int, default=3)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
 
+    load_start = os.getloadavg()
+    t_start = time.perf_counter()
     flow = DoubleGyre(0.25, 100e3, 0.4, (15e3, -10e3))
     route = square_route(25e3)
     cycles = run_route(flow, np.roll(route, -1, axis=0), route[0], args.cycles, VehicleConfig(), seed=1)
@@ -42,22 +71,44 @@ def main(argv=None) -> int:
     marks = set(checkpoints(args.cycles))
     rows = []
     for k, sc in enumerate(cycles, start=1):
-        t0 = time.perf_counter()
-        est.add_cycle(sc.cycle, learn=False)
-        update_ms = 1e3 * (time.perf_counter() - t0)
         if k in marks:
-            trial = copy.deepcopy(est)
-            t0 = time.perf_counter()
-            trial.learn_hyperparameters()
-            relearn_ms = 1e3 * (time.perf_counter() - t0)
-            rows.append((k, update_ms, relearn_ms))
-            print(f"{k:>6} cycles  update {update_ms:8.2f} ms  relearn {relearn_ms:9.1f} ms", file=sys.stderr)
-    result = {"cycles": [r[0] for r in rows], "update_ms": [round(r[1], 3) for r in rows],
-              "relearn_ms": [round(r[2], 1) for r in rows], "segments": args.segments,
-              "learn_window": est.learn_window, "store_nodes": est.store_nodes}
-    print(f"{'cycles':>8} {'update_ms':>10} {'relearn_ms':>11}")
-    for k, u, r in rows:
-        print(f"{k:>8} {u:>10.2f} {r:>11.1f}")
+            # the k-th update, repeated on copies of the state holding k - 1 cycles
+            update = median_ms(est, lambda e: e.add_cycle(sc.cycle, learn=False), args.repeats)
+        est.add_cycle(sc.cycle, learn=False)
+        if k in marks:
+            relearn = median_ms(est, lambda e: e.learn_hyperparameters(), args.relearn_repeats)
+            rows.append({"cycles": k, "update_ms": update, "relearn_ms": relearn, "load1": os.getloadavg()[0]})
+            print(f"{k:>6} cycles  update {update[0]:8.2f} ms  relearn {relearn[0]:9.1f} ms", file=sys.stderr)
+    load_end = os.getloadavg()
+
+    by_k = {r["cycles"]: r["update_ms"][0] for r in rows}
+    ratio = by_k[args.cycles] / by_k[10] if 10 in by_k and args.cycles != 10 else None
+    result = {
+        "cycles": [r["cycles"] for r in rows],
+        "update_ms": [round(r["update_ms"][0], 3) for r in rows],
+        "relearn_ms": [round(r["relearn_ms"][0], 1) for r in rows],
+        "update_ms_min": [round(r["update_ms"][1], 3) for r in rows],
+        "update_ms_max": [round(r["update_ms"][2], 3) for r in rows],
+        "update_cpu_ms": [round(r["update_ms"][3], 3) for r in rows],
+        "load1_at_point": [round(r["load1"], 2) for r in rows],
+        f"update_ratio_{args.cycles}_over_10": None if ratio is None else round(ratio, 2),
+        "repeats": args.repeats, "relearn_repeats": args.relearn_repeats,
+        "segments": args.segments, "learn_window": est.learn_window, "store_nodes": est.store_nodes,
+        "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
+        "loadavg_start": [round(x, 2) for x in load_start], "loadavg_end": [round(x, 2) for x in load_end],
+        "cpu_count": os.cpu_count(), "machine": platform.machine(), "python": platform.python_version(),
+        "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "seconds": round(time.perf_counter() - t_start, 1),
+    }
+    print(f"per-surfacing update (median of {args.repeats}, hyperparameters fixed) and re-learning "
+          f"(median of {args.relearn_repeats}), {args.segments} segments")
+    print(f"{'cycles':>8} {'update_ms':>10} {'min':>8} {'max':>8} {'cpu_ms':>8} {'relearn_ms':>11} {'load1':>6}")
+    for r in rows:
+        (u, lo, hi, cpu), rl = r["update_ms"], r["relearn_ms"][0]
+        print(f"{r['cycles']:>8} {u:>10.2f} {lo:>8.2f} {hi:>8.2f} {cpu:>8.2f} {rl:>11.1f} {r['load1']:>6.2f}")
+    if ratio is not None:
+        print(f"update_ms({args.cycles}) / update_ms(10) = {ratio:.2f}")
+    print(f"load average {load_start[0]:.2f} -> {load_end[0]:.2f} on {os.cpu_count()} CPUs, {result['seconds']} s")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=1))

@@ -117,10 +117,24 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--loss", type=_prob, default=0.0, help="drop packets, both directions")
     g.add_argument("--duplicate", type=_prob, default=0.0, help="send packets twice")
     g.add_argument("--corrupt", type=_prob, default=0.0, help="flip a byte of outgoing packets")
+    g.add_argument("--reorder", type=_prob, default=0.0,
+                   help="hold an outgoing packet back until 1-3 later ones have gone out")
     g.add_argument("--gps-glitch", type=_prob, default=0.0,
                    help="probability of a 50-500 m jump in a later surface fix")
     g.add_argument("--reboot-at", type=float, action="append", default=[], metavar="S",
                    help="reboot the autopilot at this sim time (repeatable): time_boot restarts")
+    g.add_argument("--silence-at", type=float, action="append", default=[], metavar="S",
+                   help="the link goes down at this sim time (repeatable), both directions")
+    g.add_argument("--silence-s", type=float, default=d.silence_s,
+                   help="how long each --silence-at lasts, sim seconds (default %(default)s)")
+    g.add_argument("--mission-nack", type=_prob, default=0.0,
+                   help="probability that an upload is refused (MISSION_ACK MAV_MISSION_ERROR at a "
+                        "random item)")
+    g.add_argument("--mission-wrong-seq", type=_prob, default=0.0,
+                   help="probability that a MISSION_REQUEST asks for (or a download answer carries) "
+                        "the wrong item")
+    g.add_argument("--mission-ignore", type=_prob, default=0.0,
+                   help="probability that a mission-protocol message goes unanswered (1: never answers)")
     p.add_argument("-v", "--verbose", action="store_true", help="log every event (default: warnings "
                    "and a summary)")
     return p
@@ -152,7 +166,9 @@ def config_from_args(args) -> SimConfig:
         gps_glitch_prob=args.gps_glitch, origin_delay_s=args.origin_delay_s, nav=args.nav,
         loop=args.loop, square_m=args.square_km * 1e3, autostart=args.autostart,
         cycles=args.cycles, duration_s=args.duration_s, reboot_at_s=tuple(args.reboot_at),
-        max_wall_hz=args.max_wall_hz)
+        silence_at_s=tuple(args.silence_at), silence_s=args.silence_s,
+        mission_nack_prob=args.mission_nack, mission_wrong_seq_prob=args.mission_wrong_seq,
+        mission_ignore_prob=args.mission_ignore, max_wall_hz=args.max_wall_hz)
     if args.mission:
         cfg = load_config_mission(args.mission, cfg, origin_given=args.origin is not None)
     return cfg
@@ -166,7 +182,7 @@ def main(argv=None) -> int:
     try:
         cfg = config_from_args(args)
         key = load_signing_key(args.signing_key) if args.signing_key else None
-        faults = Faults(args.loss, args.duplicate, args.corrupt)
+        faults = Faults(args.loss, args.duplicate, args.corrupt, args.reorder)
         autopilot = Autopilot(cfg)
         transport = Transport([args.connect, *args.out], faults=faults, seed=cfg.seed,
                               signing_key=key)

@@ -58,7 +58,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from agent.geo import LocalFrame
 from agent.plans import MissionItem, home_item, load_mission, waypoint_item
 from sim.flows import flow_from_name
-from sim.mission_server import MissionServer
+from sim.mission_server import MissionFaults, MissionServer
 from sim.vehicle import Vehicle, VehicleConfig, square_route
 
 log = logging.getLogger("sim")
@@ -122,6 +122,11 @@ class SimConfig:
     cycles: int | None = None
     duration_s: float | None = None
     reboot_at_s: tuple = ()
+    silence_at_s: tuple = ()             # the link goes down at these sim times ...
+    silence_s: float = 600.0             # ... for this long (both directions)
+    mission_nack_prob: float = 0.0       # mission-protocol faults (sim.mission_server.MissionFaults)
+    mission_wrong_seq_prob: float = 0.0
+    mission_ignore_prob: float = 0.0
     epoch_unix_s: float = DEFAULT_EPOCH_UNIX_S
     max_wall_hz: float = 200.0
     truth_grid_n: int = 29               # 29 = 2*14+1: method.md's 15x15 grid is every other point
@@ -137,11 +142,12 @@ class SimConfig:
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v!r}")
         for name in ("accept_radius_m", "gps_std_m", "surface_s", "depth_m", "first_fix_delay_s",
-                     "origin_delay_s"):
+                     "origin_delay_s", "silence_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be >= 0, got {v!r}")
-        for name in ("bad_fix_prob", "gps_glitch_prob"):
+        for name in ("bad_fix_prob", "gps_glitch_prob", "mission_nack_prob", "mission_wrong_seq_prob",
+                     "mission_ignore_prob"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {v!r}")
@@ -786,7 +792,9 @@ class Autopilot:
             home = home_item(config.origin_lat_deg, config.origin_lon_deg, 0.0)
         start_en_m = self.frame.to_en_m(home.lat_deg, home.lon_deg)[0]
         self.flow = make_flow(config)
-        self.server = MissionServer(self.SYSTEM_ID, self.COMPONENT_ID, home)
+        faults = MissionFaults(config.mission_nack_prob, config.mission_wrong_seq_prob, config.mission_ignore_prob)
+        self.server = MissionServer(self.SYSTEM_ID, self.COMPONENT_ID, home, faults=faults,
+                                    rng=np.random.default_rng([int(config.seed), 0x4D15]))
         self.server.items = [self.server.items[0]] + [replace(it, seq=k)
                                                       for k, it in enumerate(items[1:], 1)]
         self.server.current_seq = 1 if len(self.server.items) > 1 else 0
@@ -1316,6 +1324,7 @@ class Autopilot:
             cycles.append({k: v for k, v in c.items() if not k.startswith("_")})
         conf = {k: v for k, v in asdict(cfg).items() if k != "mission_items"}
         conf["reboot_at_s"] = list(cfg.reboot_at_s)
+        conf["silence_at_s"] = list(cfg.silence_at_s)
         return {
             "format": "driftnav-sim-truth",
             "version": 1,
@@ -1331,6 +1340,7 @@ class Autopilot:
             "epoch_unix_s": cfg.epoch_unix_s,
             "route_en_m": [_pt(p) for p in self.route_en_m],
             "reboots_s": [_r(t) for t in self.reboots_done],
+            "silences_s": [[_r(t), _r(t + cfg.silence_s)] for t in sorted(cfg.silence_at_s)],
             "grid": {
                 "east_m": [_r(x) for x in ge],
                 "north_m": [_r(y) for y in gn],
@@ -1356,6 +1366,11 @@ class Autopilot:
 
     # ------------------------------------------------------------------ the socket loop
 
+    def in_silence(self) -> bool:
+        """Whether the link is down now (a `silence_at_s` window)."""
+        t = self.time_s
+        return any(t0 <= t < t0 + self.config.silence_s for t0 in self.config.silence_at_s)
+
     def run(self, transport, truth_path=None, should_stop=lambda: False) -> str:
         """Serve `transport` until a stop condition; paces sim time at `speedup` x wall time."""
         speed = float(self.config.speedup)
@@ -1368,7 +1383,11 @@ class Autopilot:
         while not self.finished and not should_stop():
             now = time.monotonic()
             target = sim0 + (now - wall0) * speed
-            out = self.advance_to(target, wall_s=now, max_steps=2000)
+            out = self.advance_to(target, wall_s=now, max_steps=50)  # bounded bursts when catching up
+            silent = self.in_silence()
+            if silent != getattr(transport, "silent", False):
+                transport.silent = silent
+                log.warning("t=%9.1f s  link %s", self.time_s, "down (silence)" if silent else "back up")
             if out:
                 transport.send(out)
             for msg in transport.receive():

@@ -26,6 +26,11 @@ the spec leaves a choice):
 - MISSION_SET_CURRENT, COMMAND_LONG/COMMAND_INT MAV_CMD_DO_SET_MISSION_CURRENT and
   `set_current(seq)` -> MISSION_CURRENT (broadcast), or STATUSTEXT on a bad seq (spec).
   Seq 0 means "restart at the first item" (AP_Mission::set_current_cmd).
+
+Faults (`MissionFaults`, all off by default; drawn from the `rng` given, never the simulation's):
+`nack` refuses an upload with MAV_MISSION_ERROR at a random item (as ArduPilot does when it
+cannot store one), `wrong_seq` makes a MISSION_REQUEST ask for, or a download answer carry, the
+wrong item, `ignore` drops a received mission-protocol message unanswered (1 = never answers).
 """
 
 from __future__ import annotations
@@ -53,6 +58,19 @@ _SUPPORTED_FRAMES = frozenset({
 })
 
 
+@dataclass(frozen=True)
+class MissionFaults:
+    nack: float = 0.0
+    wrong_seq: float = 0.0
+    ignore: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("nack", "wrong_seq", "ignore"):
+            p = getattr(self, name)
+            if not 0.0 <= p <= 1.0:
+                raise ValueError(f"mission fault probability {name} must be in [0, 1], got {p!r}")
+
+
 @dataclass
 class _Upload:
     sysid: int
@@ -61,6 +79,7 @@ class _Upload:
     received: list[MissionItem] = field(default_factory=list)
     deadline_s: float = 0.0
     retries: int = 0
+    fail_at: int | None = None      # fault injection: NACK when this item arrives
 
     @property
     def expected(self) -> int:
@@ -87,7 +106,11 @@ class MissionServer:
     def __init__(self, own_system: int = 1, own_component: int = 1,
                  home: MissionItem | None = None, *, use_request_int: bool = False,
                  item_timeout_s: float = ITEM_TIMEOUT_S, max_retries: int = MAX_RETRIES,
-                 max_items: int = 700):
+                 max_items: int = 700, faults: MissionFaults = MissionFaults(), rng=None):
+        self.faults = faults
+        self.rng = rng
+        if rng is None and (faults.nack or faults.wrong_seq or faults.ignore):
+            raise ValueError("MissionServer faults need an rng (numpy Generator)")
         self.own_system = own_system
         self.own_component = own_component
         self.use_request_int = use_request_int
@@ -111,7 +134,12 @@ class MissionServer:
         if getattr(msg, "target_component", 0) not in (0, self.own_component):
             return []
         handler = self._HANDLERS.get(msg.get_type())
-        return [] if handler is None else getattr(self, handler)(msg, now_s)
+        if handler is None or self._chance(self.faults.ignore):
+            return []
+        return getattr(self, handler)(msg, now_s)
+
+    def _chance(self, p: float) -> bool:
+        return p > 0.0 and float(self.rng.random()) < p
 
     def poll(self, now_s: float) -> list:
         """Re-request the expected item on timeout; abandon the upload after `max_retries`."""
@@ -177,6 +205,8 @@ class MissionServer:
             self._replace([])
             return [self._ack(src, comp, mavlink.MAV_MISSION_ACCEPTED)]
         self._rx = _Upload(src, comp, int(msg.count), deadline_s=now_s + self.item_timeout_s)
+        if self._chance(self.faults.nack):
+            self._rx.fail_at = int(self.rng.integers(0, self._rx.count))
         return [self._request(self._rx)]
 
     def _on_item(self, msg, now_s: float) -> list:
@@ -195,6 +225,8 @@ class MissionServer:
             return [self._request(rx)]
         item = item_from_msg(msg)
         error = _check_item(item)
+        if rx.fail_at == msg.seq:
+            error = mavlink.MAV_MISSION_ERROR
         if error is not None:
             self._rx = None
             return [self._ack(src, comp, error)]
@@ -236,7 +268,10 @@ class MissionServer:
             return [self._ack(src, comp, mavlink.MAV_MISSION_DENIED)]
         if not 0 <= msg.seq < len(self.items):
             return [self._ack(src, comp, mavlink.MAV_MISSION_INVALID_SEQUENCE)]
-        item = replace(self.items[msg.seq], current=int(msg.seq == self.current_seq))
+        seq = int(msg.seq)
+        if len(self.items) > 1 and self._chance(self.faults.wrong_seq):
+            seq = seq + 1 if seq + 1 < len(self.items) else seq - 1
+        item = replace(self.items[seq], current=int(seq == self.current_seq))
         return [item_to_msg(item, src, comp)]
 
     # ------------------------------------------------------------------ clear / current
@@ -283,7 +318,10 @@ class MissionServer:
     def _request(self, rx: _Upload):
         cls = (mavlink.MAVLink_mission_request_int_message if self.use_request_int
                else mavlink.MAVLink_mission_request_message)
-        return cls(rx.sysid, rx.compid, rx.expected, _MISSION)
+        seq = rx.expected
+        if rx.count > 1 and self._chance(self.faults.wrong_seq):
+            seq = seq + 1 if seq + 1 < rx.count else seq - 1
+        return cls(rx.sysid, rx.compid, seq, _MISSION)
 
     def _ack(self, sysid: int, compid: int, result: int, mission_type: int = _MISSION):
         return mavlink.MAVLink_mission_ack_message(sysid, compid, result, mission_type)

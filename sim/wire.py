@@ -6,7 +6,10 @@ autopilot answers on all links, as a router would, and peers filter by target id
 
 Faults (all off by default), drawn from their own random stream so they never change the
 simulation's truth: `loss` drops a packet (either direction), `duplicate` sends an outgoing
-packet twice, `corrupt` flips one byte of an outgoing packet (the receiver's CRC then drops it).
+packet twice, `corrupt` flips one byte of an outgoing packet (the receiver's CRC then drops it),
+`reorder` holds an outgoing packet back until 1-3 later packets to the same endpoint have gone
+out. `silent` (set by the autopilot's run loop during a `--silence-at` window) drops
+everything, both directions: the link is down.
 """
 
 from __future__ import annotations
@@ -30,16 +33,17 @@ class Faults:
     loss: float = 0.0
     duplicate: float = 0.0
     corrupt: float = 0.0
+    reorder: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("loss", "duplicate", "corrupt"):
+        for name in ("loss", "duplicate", "corrupt", "reorder"):
             p = getattr(self, name)
             if not 0.0 <= p <= 1.0:
                 raise ValueError(f"fault probability --{name} must be in [0, 1], got {p!r}")
 
     @property
     def any(self) -> bool:
-        return self.loss > 0 or self.duplicate > 0 or self.corrupt > 0
+        return self.loss > 0 or self.duplicate > 0 or self.corrupt > 0 or self.reorder > 0
 
 
 def load_signing_key(path) -> bytes:
@@ -91,17 +95,19 @@ class Transport:
         self.sent = 0
         self.received = 0
         self.rejected = 0  # bad CRC, bad or missing signature
+        self.silent = False
+        self._held: list[list[list]] = [[] for _ in self.conns]  # per endpoint: [packets to wait, buf]
 
     def _chance(self, p: float) -> bool:
         return p > 0.0 and float(self.rng.random()) < p
 
     def send(self, msgs) -> None:
-        for conn in self.conns:
+        for conn, held in zip(self.conns, self._held):
             mav = conn.mav
             for msg in msgs:
                 buf = msg.pack(mav)
                 mav.seq = (mav.seq + 1) % 256
-                if self._chance(self.faults.loss):
+                if self.silent or self._chance(self.faults.loss):
                     continue
                 copies = 2 if self._chance(self.faults.duplicate) else 1
                 if self._chance(self.faults.corrupt):
@@ -109,12 +115,24 @@ class Transport:
                     i = int(self.rng.integers(0, len(b)))
                     b[i] ^= int(self.rng.integers(1, 256))
                     buf = bytes(b)
-                for _ in range(copies):
-                    try:
-                        conn.write(buf)
-                    except OSError:
-                        pass  # peer not there (yet): UDP semantics, drop
                 self.sent += 1
+                if self._chance(self.faults.reorder):
+                    held.append([int(self.rng.integers(1, 4)), buf, copies])
+                    continue
+                self._write(conn, buf, copies)
+                for h in held:
+                    h[0] -= 1
+                for h in [h for h in held if h[0] <= 0]:
+                    held.remove(h)
+                    self._write(conn, h[1], h[2])
+
+    @staticmethod
+    def _write(conn, buf: bytes, copies: int) -> None:
+        for _ in range(copies):
+            try:
+                conn.write(buf)
+            except OSError:
+                pass  # peer not there (yet): UDP semantics, drop
 
     def receive(self) -> list:
         """Every message waiting on every endpoint (non-blocking)."""
@@ -138,7 +156,7 @@ class Transport:
                     if msg.get_type() == "BAD_DATA":
                         self.rejected += 1
                         continue
-                    if self._chance(self.faults.loss):
+                    if self.silent or self._chance(self.faults.loss):
                         continue
                     self.received += 1
                     out.append(msg)

@@ -12,6 +12,7 @@ import itertools
 import json
 import logging
 import os
+import platform
 import random
 import re
 import signal
@@ -141,9 +142,15 @@ def test_metadata_record_and_file_name(tmp_path):
     assert rec.path.name == "driftnav-" + time.strftime("%Y%m%d-%H%M%S", time.gmtime(T0_NS // 10**9)) + ".mcap"
     with open(rec.path, "rb") as f:
         records = list(make_reader(f).iter_metadata())
-    assert [r.name for r in records] == ["driftnav"]
+    assert [r.name for r in records] == ["driftnav", "driftnav.session"]
     md = records[0].metadata
     assert md["vehicle"] == "auv1"
+    versions = json.loads(md["versions"])
+    assert versions["python"] == platform.python_version() and versions["numpy"] == np.__version__
+    assert set(versions) >= {"driftnav", "scipy", "pymavlink", "mcap"}
+    session = records[1].metadata
+    assert re.fullmatch(r"[0-9a-f]{32}", session["session"]) and session["part"] == "1"
+    assert session["reason"] == "start"
     assert json.loads(md["ell_m"]) == 35000.0
     assert json.loads(md["route"]) == [[0, 0], [25000, 0]]
     assert json.loads(md["ok"]) is True
@@ -289,7 +296,7 @@ def test_rotation_writes_several_complete_self_describing_files(tmp_path):
     rec.close()
     assert rec.ok and len(rec.paths) >= 3
     assert sorted(tmp_path.iterdir()) == sorted(rec.paths)
-    got = []
+    got, sessions = [], []
     for path in rec.paths:
         assert re.fullmatch(r"driftnav-\d{8}-\d{6}(-\d+)?\.mcap", path.name)
         with open(path, "rb") as f:
@@ -297,9 +304,14 @@ def test_rotation_writes_several_complete_self_describing_files(tmp_path):
             summary = reader.get_summary()  # complete file: footer and summary present
             assert summary is not None
             assert {c.topic for c in summary.channels.values()} == {"/mavlink/in", "/log"}
-            assert [m.metadata for m in reader.iter_metadata()] == [{"run": "r1"}]
+            records = {m.name: m.metadata for m in reader.iter_metadata()}
+            assert records["driftnav"]["run"] == "r1" and set(records) == {"driftnav", "driftnav.session"}
+            sessions.append(records["driftnav.session"])
             got += [m.data for _, c, m in reader.iter_messages(topics=["/mavlink/in"], log_time_order=False)]
     assert got == packets
+    assert {s["session"] for s in sessions} == {rec.session_id}
+    assert [s["part"] for s in sessions] == [str(k) for k in range(1, len(rec.paths) + 1)]
+    assert [s["reason"] for s in sessions] == ["start"] + ["size"] * (len(rec.paths) - 1)
     sizes = [p.stat().st_size for p in rec.paths]
     assert all(s >= 20_000 for s in sizes[:-1])
     assert all(s < 20_000 + 2 * rec.chunk_bytes + 4096 for s in sizes)
@@ -311,11 +323,21 @@ def test_rotate_on_demand_starts_a_new_file(tmp_path):
     for p in packets[:10]:
         rec.raw("in", p)
     first = rec.path
-    rec.rotate()
+    rec.add_metadata("driftnav.origin", {"lat_deg": -33.8, "lon_deg": 151.4})
+    rec.add_metadata("driftnav.origin", {"lat_deg": -33.8, "lon_deg": 151.4})  # same again: nothing new
+    rec.rotate("mission")
+    rec.rotate("mission")  # nothing recorded in the new part yet: it stays
     for p in packets[10:]:
         rec.raw("in", p)
     rec.close()
     assert rec.paths == [first, rec.path] and first != rec.path
+    for part, path in enumerate(rec.paths, 1):
+        with open(path, "rb") as f:
+            records = [(m.name, m.metadata) for m in make_reader(f).iter_metadata()]
+        assert [n for n, _ in records] == ["driftnav", "driftnav.session", "driftnav.origin"]
+        assert records[1][1] == {"session": rec.session_id, "part": str(part),
+                                 "reason": "start" if part == 1 else "mission"}
+        assert json.loads(records[2][1]["lat_deg"]) == -33.8
     assert [r.packet for r in logs.iter_mcap_raw(first)] == packets[:10]
     assert [r.packet for r in logs.iter_mcap_raw(rec.path)] == packets[10:]
 
@@ -364,7 +386,8 @@ def test_flush_survives_sigkill(tmp_path, caplog):
     assert got == expected
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1 and str(path) in warnings[0]
-    assert logs.mcap_metadata(path) == {"driftnav": {"child": "1"}}
+    md = logs.mcap_metadata(path)
+    assert md["driftnav"]["child"] == "1" and md["driftnav.session"]["part"] == "1"
 
 
 def test_maybe_flush_flushes_once_a_second(tmp_path):
@@ -423,6 +446,42 @@ def test_unwritable_directory_is_reported_once_and_tolerated(tmp_path, caplog):
     assert rec.dropped == 2
     errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
     assert len(errors) == 1 and str(blocker / "logs") in errors[0]
+
+
+def test_a_really_full_device_is_reported_once_and_tolerated(tmp_path, caplog):
+    """/dev/full: every write hands ENOSPC back when the buffer is flushed, as a full disk does."""
+    if not os.access("/dev/full", os.W_OK):
+        pytest.skip("/dev/full is not writable here")
+    with caplog.at_level(logging.ERROR, logger="agent.recorder"):
+        rec = Recorder(tmp_path, metadata={}, path="/dev/full", time_ns=fake_clock())
+        for p in make_packets(30):
+            rec.raw("in", p)
+        rec.record("/log", foxglove.LOG, foxglove.log(0, 2, "x", "n", "f", 1))
+        rec.flush(), rec.rotate("mission"), rec.maybe_flush(), rec.close()
+    assert rec.ok is False and rec.error.errno == errno.ENOSPC and rec.dropped == 31
+    errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(errors) == 1 and "ENOSPC" in errors[0] and "/dev/full" in errors[0]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_read_only_directory_is_reported_once_and_tolerated(tmp_path, caplog):
+    """A directory the process may not write in (mode 0555; root ignores modes, so for root a
+    directory under /sys, which no one may create files in)."""
+    if os.geteuid() == 0:
+        log_dir = Path("/sys/driftnav-recorder-test")
+    else:
+        log_dir = tmp_path / "ro"
+        log_dir.mkdir()
+        log_dir.chmod(0o555)
+    with caplog.at_level(logging.ERROR, logger="agent.recorder"):
+        rec = Recorder(log_dir, metadata={}, time_ns=fake_clock())
+        rec.raw("in", make_packets(1)[0])
+        rec.close()
+    assert rec.ok is False and rec.error.errno in (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOENT)
+    assert rec.dropped == 1 and rec.paths == []
+    errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(errors) == 1 and str(log_dir) in errors[0] and "recording stopped" in errors[0]
+    assert not log_dir.exists() or list(log_dir.iterdir()) == []
 
 
 # ------------------------------------------------------------------------------ log handler

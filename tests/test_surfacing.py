@@ -719,3 +719,20 @@ def test_own_dr_speed_from_vfr_hud(source):
 def test_speed_source_is_checked():
     with pytest.raises(ValueError, match="speed_source"):
         DetectorConfig(speed_source="dvl")
+
+
+@pytest.mark.parametrize("lpn", [True, False])
+def test_link_outage_mid_dive(lpn):
+    """Nothing at all arrives for 100 s mid-dive (the link or the agent was down). The
+    autopilot kept dead reckoning, so its track is bridged and the drift exact; the own DR has
+    no heading for the hole, so that dive is dropped with the reason."""
+    sim = Sim(lpn_on=lambda t: lpn, drop=lambda t, kind: 200.0 <= t < 300.0)
+    _, events = run(sim.messages())
+    if lpn:
+        (ev,) = of(events, Surfaced)
+        assert ev.dr_source == "autopilot" and not of(events, DrSourceChanged)
+        check_cycle(sim, ev, 99.8, 400.0)
+    else:
+        assert not of(events, Surfaced)
+        (drop,) = of(events, CycleDropped)
+        assert "gap" in drop.reason

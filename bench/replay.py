@@ -1,0 +1,181 @@
+"""Replay throughput against pure decode of the same long simulated log, in one run.
+
+The log: the bundled simulator (sim.autopilot, in process, the demo's settings: a 10 km
+square in a double gyre, 2000x stream thinning) run for `--cycles` surfacings, every packet it
+would send recorded bit-exact on /mavlink/in by our Recorder, log time = the simulator's Unix
+time. Then, on this machine, one after another:
+
+- pure decode: mcap's reader (`make_reader(...).iter_messages`) + one pymavlink parser
+  (`parse_buffer`) over every /mavlink/in packet, nothing else;
+- replay: `agent.replay.replay(LOG)`, the full core (detector, estimator, summary), no output
+  file; and again with `out_path` (the replay's own MCAP, every channel), as
+  `python -m agent replay LOG --out OUT` does.
+
+Throughput is messages per second (decoded MAVLink messages). Goal (issue 5): replay
+>= 0.8x pure decode. `--profile` adds a cProfile breakdown of one replay by module.
+
+    python -m bench.replay --cycles 20 --json bench/results/replay.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import os
+import platform
+import pstats
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from mcap.reader import make_reader
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from agent.logs import DecodeStats, decode, iter_mcap_raw
+from agent.recorder import Recorder, versions
+from agent.replay import replay
+from sim.autopilot import Autopilot, SimConfig
+
+GOAL = 0.8
+
+
+def generate(path: Path, cycles: int, seed: int = 0) -> dict:
+    """Record the simulator's packets for `cycles` surfacings into the MCAP `path`."""
+    cfg = SimConfig(speedup=2000.0, cycles=cycles, seed=seed, square_m=10e3, surface_s=600.0, autostart="boot")
+    ap = Autopilot(cfg)
+    mav = mavlink.MAVLink(None, srcSystem=Autopilot.SYSTEM_ID, srcComponent=Autopilot.COMPONENT_ID)
+    now = [0]
+    rec = Recorder(path.parent, metadata={"bench": "replay", "sim_config": repr(cfg)}, path=path,
+                   time_ns=lambda: now[0])
+    n = 0
+    t0 = time.perf_counter()
+    while not ap.finished:
+        msgs = ap.step(ap.runner.dt_s)
+        now[0] = int(round((cfg.epoch_unix_s + ap.time_s) * 1e9))
+        for m in msgs:
+            buf = m.pack(mav)
+            mav.seq = (mav.seq + 1) % 256
+            rec.raw("in", buf)
+            n += 1
+        rec.maybe_flush()
+    rec.close()
+    return {"packets": n, "sim_time_s": ap.time_s, "cycles": ap.runner.cycles_done,
+            "bytes": path.stat().st_size, "generate_s": time.perf_counter() - t0}
+
+
+def pure_decode(path: Path) -> int:
+    """mcap read + pymavlink parse of every /mavlink/in packet; the number of messages."""
+    mav = mavlink.MAVLink(None)
+    mav.robust_parsing = True
+    n = 0
+    with open(path, "rb") as f:
+        for _, _, msg in make_reader(f).iter_messages(topics=["/mavlink/in"]):
+            for _ in mav.parse_buffer(msg.data) or ():
+                n += 1
+    return n
+
+
+def our_decode(path: Path) -> int:
+    """Our reader and decoder alone (what replay feeds the agent)."""
+    return sum(1 for _ in decode(iter_mcap_raw(path)))
+
+
+def timed(fn, *args, **kwargs):
+    t0 = time.perf_counter()
+    out = fn(*args, **kwargs)
+    return out, time.perf_counter() - t0
+
+
+ENTRY_POINTS = [  # (label, file suffix, function): cumulative times of the replay's stages
+    ("agent.on_message (all per-message work)", "agent/runtime.py", "on_message"),
+    ("  detector: SurfacingDetector.handle", "agent/surfacing.py", "handle"),
+    ("  detector: _timeout (np.median of cadences)", "agent/surfacing.py", "_timeout"),
+    ("  recorder: Recorder.raw + record", "agent/recorder.py", ("raw", "record")),
+    ("  estimation: EstimatorWorker.update + learn", "agent/runtime.py", ("update", "learn")),
+    ("read + decode: agent.logs.decode", "agent/logs.py", "decode"),
+]
+
+
+def profile(path: Path, out: Path | None) -> dict:
+    """Cumulative time of the replay's stages under cProfile (seconds; profiling inflates them)."""
+    prof = cProfile.Profile()
+    prof.enable()
+    replay(path, out_path=out, progress=False)
+    prof.disable()
+    stats = pstats.Stats(prof).stats
+    total = sum(v[2] for v in stats.values())
+    stages = {}
+    for label, suffix, names in ENTRY_POINTS:
+        names = (names,) if isinstance(names, str) else names
+        stages[label] = round(sum(v[3] for (f, _, fn), v in stats.items() if f.endswith(suffix) and fn in names), 3)
+    return {"total_s": round(total, 3), "cumulative_s": stages}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cycles", type=int, default=20)
+    ap.add_argument("--log", type=Path, help="use this MCAP instead of generating one")
+    ap.add_argument("--profile", action="store_true", help="also profile one replay by module")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+
+    with tempfile.TemporaryDirectory(prefix="driftnav-bench-") as tmp:
+        tmp = Path(tmp)
+        log = args.log
+        gen = None
+        if log is None:
+            log = tmp / "long.mcap"
+            gen = generate(log, args.cycles)
+            print(f"log: {gen['packets']} packets, {gen['cycles']} cycles, {gen['sim_time_s'] / 3600:.1f} h simulated, "
+                  f"{gen['bytes'] / 2**20:.1f} MiB (generated in {gen['generate_s']:.1f} s)", flush=True)
+        load_before = os.getloadavg()
+        n_pure, t_pure = timed(pure_decode, log)
+        n_ours, t_ours = timed(our_decode, log)
+        stats = DecodeStats()
+        agent, t_replay = timed(replay, log, progress=False, stats=stats)
+        agent_out, t_out = timed(replay, log, out_path=tmp / "out.mcap", progress=False)
+        n_pure2, t_pure2 = timed(pure_decode, log)  # again, to bracket the load
+        load_after = os.getloadavg()
+        if not (n_pure == n_ours == stats.messages == n_pure2):
+            print(f"message counts differ: pure {n_pure}, ours {n_ours}, replay {stats.messages}", file=sys.stderr)
+            return 1
+        t_pure_best = min(t_pure, t_pure2)
+        rows = [("pure decode (mcap reader + pymavlink parse_buffer)", t_pure_best),
+                ("our read + decode (agent.logs)", t_ours),
+                ("replay, no output", t_replay), ("replay --out OUT.mcap", t_out)]
+        print(f"\n{'':52} {'time s':>8} {'msg/s':>9} {'x pure':>7}")
+        for name, t in rows:
+            print(f"{name:52} {t:8.2f} {n_pure / t:9.0f} {t_pure_best / t:7.2f}")
+        ratio = t_pure_best / t_replay
+        print(f"\nreplay / pure decode = {ratio:.2f} (goal >= {GOAL}); {len(agent.cycles)} cycles; "
+              f"load {load_before[0]:.1f} -> {load_after[0]:.1f} on {os.cpu_count()} CPUs")
+        result = {
+            "bench": "replay", "log": gen or {"path": str(log)}, "messages": n_pure,
+            "pure_decode_s": [round(t_pure, 3), round(t_pure2, 3)],
+            "pure_decode_mps": round(n_pure / t_pure_best),
+            "our_decode_s": round(t_ours, 3), "our_decode_mps": round(n_pure / t_ours),
+            "replay_s": round(t_replay, 3), "replay_mps": round(n_pure / t_replay),
+            "replay_out_s": round(t_out, 3), "replay_out_mps": round(n_pure / t_out),
+            "replay_vs_pure": round(ratio, 3), "replay_out_vs_pure": round(t_pure_best / t_out, 3),
+            "goal": GOAL, "goal_met": ratio >= GOAL, "cycles": len(agent.cycles),
+            "loadavg_before": [round(x, 2) for x in load_before], "loadavg_after": [round(x, 2) for x in load_after],
+            "cpus": os.cpu_count(), "platform": platform.platform(), "versions": versions(),
+            "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+        if args.profile:
+            result["profile"] = profile(log, None)
+            prof = result["profile"]
+            print(f"\nprofile of one replay without output ({prof['total_s']:.1f} s under cProfile), cumulative:")
+            for k, v in prof["cumulative_s"].items():
+                print(f"  {k:50} {v:7.2f} s {100 * v / prof['total_s']:5.0f}%")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=1) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

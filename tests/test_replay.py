@@ -1,0 +1,279 @@
+"""Replay of the shared demo run: determinism, the Foxglove channels, .tlog, cut files, rotation.
+
+Truth: the live agent's own summary and recording (the run replay must reproduce), mcap's
+reader, `jsonschema`, a .tlog written here byte by byte from the recording's raw packets, and
+the simulator's ground truth.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from agent.logs import DecodeStats, mcap_metadata, session_files
+from agent.recorder import Recorder
+from agent.replay import replay
+
+ROOT = Path(__file__).parents[1]
+ISSUE_CYCLE_KEYS = {"index", "dive_time_s", "surface_time_s", "duration_s", "gps_lat", "gps_lon", "dr_lat",
+                    "dr_lon", "drift_east_m", "drift_north_m", "predicted_drift_east_m",
+                    "predicted_drift_north_m", "em_iterations", "update_ms"}
+FOXGLOVE_TOPICS = {"/gps/fix": "foxglove.LocationFix", "/dr/position": "foxglove.LocationFix",
+                   "/current/field": "foxglove.GeoJSON", "/cycle/tracks": "foxglove.GeoJSON",
+                   "/mission/waypoints": "foxglove.GeoJSON", "/log": "foxglove.Log",
+                   "/driftnav/cycle": "driftnav.Cycle", "/driftnav/estimate": "driftnav.Estimate",
+                   "/driftnav/upload": "driftnav.Upload"}
+
+
+def cli(*args, timeout=240):
+    return subprocess.Popen([sys.executable, "-m", "agent", *map(str, args)], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def finish(proc, timeout=240):
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, err[-3000:]
+    return out, err
+
+
+def strict_json(data: bytes):
+    def refuse(name):
+        raise AssertionError(f"non-JSON constant {name} in a recorded message")
+    return json.loads(data, parse_constant=refuse)
+
+
+def without_update_ms(cycles, keys=None):
+    return [{k: v for k, v in c.items() if k != "update_ms" and (keys is None or k in keys)} for c in cycles]
+
+
+def read_topics(path, topics):
+    out = {t: [] for t in topics}
+    with open(path, "rb") as f:
+        for _, c, m in make_reader(f).iter_messages(topics=list(topics)):
+            out[c.topic].append(strict_json(m.data))
+    return out
+
+
+def write_tlog(mcap_path, tlog_path) -> int:
+    """A .tlog as MAVProxy writes it: [8-byte big-endian Unix µs][packet], from the raw inbound channel."""
+    n = 0
+    with open(mcap_path, "rb") as f, open(tlog_path, "wb") as out:
+        for _, _, m in make_reader(f).iter_messages(topics=["/mavlink/in"], log_time_order=True):
+            out.write(struct.pack(">Q", m.log_time // 1000) + m.data)
+            n += 1
+    return n
+
+
+@pytest.fixture(scope="module")
+def replays(demo_run, tmp_path_factory):
+    """CLI replays of the demo MCAP and of a .tlog written from it, run side by side."""
+    assert demo_run["mcap"] is not None, demo_run["agent_log_text"][-2000:]
+    tmp = tmp_path_factory.mktemp("replay")
+    tlog = tmp / "demo.tlog"
+    n_tlog = write_tlog(demo_run["mcap"], tlog)
+    # a .tlog names no configuration: give it the one the live agent ran with (the MCAP names it)
+    toml = Path(demo_run["log_dir"]) / "agent.toml"
+    config = ["--config", toml] if toml.exists() else []
+    procs = {"mcap": cli("replay", demo_run["mcap"], "--out", tmp / "out.mcap", "--summary-json", tmp / "s.json"),
+             "tlog": cli("replay", tlog, "--summary-json", tmp / "t.json", *config)}
+    logs = {k: finish(p) for k, p in procs.items()}
+    return {"out": tmp / "out.mcap", "summary": json.loads((tmp / "s.json").read_text()),
+            "tlog_summary": json.loads((tmp / "t.json").read_text()), "n_tlog": n_tlog, "logs": logs}
+
+
+def test_replay_of_the_live_mcap_reproduces_its_cycles_and_estimates(demo_run, replays):
+    live = demo_run["summary_data"]
+    got = replays["summary"]
+    assert len(live["cycles"]) >= 3
+    assert without_update_ms(got["cycles"]) == without_update_ms(live["cycles"], ISSUE_CYCLE_KEYS)
+    assert got["hyperparameters"] == live["hyperparameters"]
+    # every decoded channel the estimate drives is identical in the live and the replayed MCAP
+    topics = ["/driftnav/cycle", "/driftnav/estimate", "/current/field", "/cycle/tracks", "/gps/fix"]
+    a, b = read_topics(demo_run["mcap"], topics), read_topics(replays["out"], topics)
+    assert without_update_ms(b["/driftnav/cycle"]) == without_update_ms(a["/driftnav/cycle"])
+    for t in topics[1:]:
+        assert len(b[t]) == len(a[t]) > 0
+    assert b["/driftnav/estimate"] == a["/driftnav/estimate"]
+    assert b["/current/field"] == a["/current/field"] and b["/cycle/tracks"] == a["/cycle/tracks"]
+    assert [(m["latitude"], m["longitude"]) for m in b["/gps/fix"]] == \
+           [(m["latitude"], m["longitude"]) for m in a["/gps/fix"]]
+    # replay sends nothing: no outbound channel in its recording
+    with open(replays["out"], "rb") as f:
+        assert "/mavlink/out" not in {c.topic for c in make_reader(f).get_summary().channels.values()}
+
+
+def test_demo_mcap_has_every_channel_with_valid_schemas_and_metadata(demo_run, replays):
+    with open(demo_run["mcap"], "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        channels = {c.topic: c for c in summary.channels.values()}
+        counts = summary.statistics.channel_message_counts
+        for topic in ("/mavlink/in", "/mavlink/out"):
+            c = channels[topic]
+            assert c.message_encoding == "mavlink2" and c.schema_id == 0
+            assert c.metadata == {"dialect": "ardupilotmega"} and counts[c.id] > 0
+        validators = {}
+        for topic, name in FOXGLOVE_TOPICS.items():
+            c = channels[topic]
+            schema = summary.schemas[c.schema_id]
+            assert (schema.name, schema.encoding, c.message_encoding) == (name, "jsonschema", "json"), topic
+            assert counts[c.id] > 0, topic
+            doc = json.loads(schema.data)
+            jsonschema.validators.validator_for(doc).check_schema(doc)
+            validators[topic] = jsonschema.validators.validator_for(doc)(doc)
+        n = 0
+        for _, channel, msg in reader.iter_messages(topics=list(FOXGLOVE_TOPICS)):
+            obj = strict_json(msg.data)
+            validators[channel.topic].validate(obj)
+            if channel.topic in ("/current/field", "/cycle/tracks", "/mission/waypoints"):
+                geo = strict_json(obj["geojson"].encode())
+                assert geo["type"] == "FeatureCollection" and geo["features"]
+            n += 1
+        assert n == sum(counts[channels[t].id] for t in FOXGLOVE_TOPICS)
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    config = json.loads(meta["driftnav"]["config"])
+    assert config["passive"] is False and config["log_dir"] == str(demo_run["log_dir"])
+    versions = json.loads(meta["driftnav"]["versions"])
+    assert {"python", "driftnav", "numpy", "pymavlink", "mcap"} <= set(versions)
+    assert meta["driftnav.session"]["part"] == "1"
+    # the frame origin, once known (the replay's recording; live needs runtime's OriginSet hook)
+    origins = [mcap_metadata(replays["out"])["driftnav.origin"]] + \
+        ([meta["driftnav.origin"]] if "driftnav.origin" in meta else [])
+    for origin in origins:
+        truth = demo_run["truth_data"]["origin"]
+        d_north = (float(origin["lat_deg"]) - truth["lat_deg"]) * 111e3
+        d_east = (float(origin["lon_deg"]) - truth["lon_deg"]) * 111e3 * math.cos(math.radians(truth["lat_deg"]))
+        assert math.hypot(d_east, d_north) < 50.0
+
+
+def test_tlog_replay_gives_the_same_cycles(demo_run, replays):
+    assert replays["n_tlog"] > 10_000
+    assert without_update_ms(replays["tlog_summary"]["cycles"]) == without_update_ms(replays["summary"]["cycles"])
+    assert replays["tlog_summary"]["hyperparameters"] == replays["summary"]["hyperparameters"]
+
+
+def test_summary_json_keys_and_first_forecast(replays):
+    s = replays["summary"]
+    assert set(s) == {"cycles", "hyperparameters"}
+    assert all(set(c) == ISSUE_CYCLE_KEYS for c in s["cycles"])
+    assert [c["index"] for c in s["cycles"]] == list(range(len(s["cycles"])))
+    first = s["cycles"][0]
+    assert first["predicted_drift_east_m"] == 0.0 and first["predicted_drift_north_m"] == 0.0
+    assert all(math.hypot(c["predicted_drift_east_m"], c["predicted_drift_north_m"]) > 10 for c in s["cycles"][1:])
+    assert set(s["hyperparameters"]) and all(math.isfinite(v) for v in s["hyperparameters"].values())
+
+
+def test_replayed_drifts_match_the_simulators_truth(demo_run, replays):
+    truth = [c for c in demo_run["truth_data"]["cycles"] if c.get("closed") and c.get("first_fix_time_s")]
+    for c in replays["summary"]["cycles"]:
+        tc = min(truth, key=lambda t: abs(t["first_fix_time_s"] - c["surface_time_s"]))
+        assert abs(tc["first_fix_time_s"] - c["surface_time_s"]) < 30.0
+        err = math.hypot(c["drift_east_m"] - tc["true_drift_en_m"][0], c["drift_north_m"] - tc["true_drift_en_m"][1])
+        assert err < 20.0, (c["index"], err)
+
+
+@pytest.fixture(scope="module")
+def cut_mcap(demo_run, tmp_path_factory):
+    """The demo MCAP cut in the middle of the chunk that ends past 40% of the file, as a killed
+    recorder leaves it; with the number of raw inbound packets in its complete chunks (mcap's index)."""
+    src = demo_run["mcap"]
+    with open(src, "rb") as f:
+        summary = make_reader(f).get_summary()
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    # cut in the middle of the chunk that ends past 40% of the file
+    cut_chunk = next(c for c in chunks if c.chunk_start_offset + c.chunk_length > 0.4 * src.stat().st_size)
+    cut = cut_chunk.chunk_start_offset + cut_chunk.chunk_length // 2
+    complete = [c for c in chunks if c.chunk_start_offset + c.chunk_length <= cut]
+    end_ns = max(c.message_end_time for c in complete)
+    with open(src, "rb") as f:
+        expected = sum(1 for _, _, m in make_reader(f).iter_messages(topics=["/mavlink/in"]) if m.log_time <= end_ns)
+    cut_path = tmp_path_factory.mktemp("cut") / "cut.mcap"
+    cut_path.write_bytes(src.read_bytes()[:cut])
+    return cut_path, expected
+
+
+def test_cut_mcap_replays_its_complete_chunks_with_a_warning(cut_mcap, replays, caplog):
+    cut_path, expected = cut_mcap
+    stats = DecodeStats()
+    with caplog.at_level(logging.WARNING):
+        agent = replay(cut_path, progress=False, stats=stats)
+    assert stats.packets == expected > 0
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING and "no footer" in r.getMessage()]
+    assert len(warnings) == 1 and str(cut_path) in warnings[0]
+    full = replays["summary"]["cycles"]
+    assert 0 < len(agent.cycles) < len(full)
+    assert without_update_ms(agent.cycles, ISSUE_CYCLE_KEYS) == without_update_ms(full[:len(agent.cycles)])
+
+
+def test_rotated_session_replays_as_one_from_its_first_part_or_directory(demo_run, replays, tmp_path):
+    """Record the demo's inbound packets with a tiny rotation size and a mission rotation, then replay."""
+    parts_dir = tmp_path / "parts"
+    now = [0]
+    live_config = mcap_metadata(demo_run["mcap"])["driftnav"]["config"]  # every live part names it
+    rec = Recorder(parts_dir, metadata={"config": live_config}, rotate_bytes=100_000, time_ns=lambda: now[0])
+    with open(demo_run["mcap"], "rb") as f:
+        for i, (_, _, m) in enumerate(make_reader(f).iter_messages(topics=["/mavlink/in"])):
+            now[0] = m.log_time
+            rec.raw("in", m.data, m.publish_time)
+            if i == 1000:
+                rec.rotate("mission")
+    rec.close()
+    assert len(rec.paths) >= 4
+    assert session_files(rec.paths[0]) == rec.paths
+    assert session_files(parts_dir) == rec.paths
+    assert session_files(rec.paths[2]) == rec.paths[2:]
+    reasons = [mcap_metadata(p)["driftnav.session"]["reason"] for p in rec.paths]
+    assert reasons[:2] == ["start", "mission"] and set(reasons[2:]) == {"size"}
+    finish(cli("replay", parts_dir, "--summary-json", tmp_path / "r.json"))
+    got = json.loads((tmp_path / "r.json").read_text())["cycles"]
+    assert without_update_ms(got) == without_update_ms(replays["summary"]["cycles"])
+    other = Recorder(parts_dir, metadata={}, time_ns=lambda: now[0] + 10**9)
+    other.raw("in", rec_first_packet(rec.paths[0]))
+    other.close()
+    with pytest.raises(ValueError, match="2 recording sessions"):
+        session_files(parts_dir)
+    assert session_files(rec.paths[0]) == rec.paths
+
+
+def rec_first_packet(path) -> bytes:
+    with open(path, "rb") as f:
+        return next(iter(make_reader(f).iter_messages(topics=["/mavlink/in"])))[2].data
+
+
+def test_full_disk_under_the_replays_recorder_keeps_it_going(cut_mcap, replays, caplog):
+    """A full disk (/dev/full) under the replay's recorder: one error, the cycles all the same."""
+    if not os.access("/dev/full", os.W_OK):
+        pytest.skip("/dev/full is not writable here")
+    with caplog.at_level(logging.ERROR):
+        agent = replay(cut_mcap[0], out_path="/dev/full", progress=False)
+    errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR and "recorder" in r.getMessage()]
+    assert len(errors) == 1 and "ENOSPC" in errors[0] and "recording stopped" in errors[0]
+    assert agent.recorder.ok is False and agent.recorder.dropped > 10_000
+    full = replays["summary"]["cycles"]
+    assert 0 < len(agent.cycles) < len(full)
+    assert without_update_ms(agent.cycles, ISSUE_CYCLE_KEYS) == without_update_ms(full[:len(agent.cycles)])
+
+
+def test_progress_line_on_request(demo_run, tmp_path, capsys, monkeypatch):
+    import agent.replay as rp
+
+    monkeypatch.setattr(rp, "PROGRESS_INTERVAL_S", 0.0)
+    cut = tmp_path / "short.mcap"
+    cut.write_bytes(demo_run["mcap"].read_bytes()[:300_000])
+    replay(cut, progress=True)
+    err = capsys.readouterr().err
+    lines = [x for x in err.split("\r") if x.startswith("replay short.mcap:")]
+    assert lines and "messages" in lines[-1] and "msg/s" in lines[-1] and err.endswith("\n")
+    counts = [int(x.split(": ")[1].split()[0]) for x in lines]
+    assert counts == sorted(counts) and counts[0] >= 1024
