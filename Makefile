@@ -25,6 +25,8 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m bench.montecarlo --json bench/results/montecarlo.json --png bench/results/montecarlo.png
 	$(PY) -m bench.update_latency --json bench/results/update_latency.json
+	$(PY) -m bench.replay --json bench/results/replay.json
+	$(PY) -m bench.compensation --json bench/results/compensation.json
 
 clean:
 	rm -rf $(VENV) .pytest_cache

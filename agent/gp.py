@@ -153,26 +153,28 @@ class FunctionalGP:
             return np.zeros((2 * len(points), 0))
         if len(points) > MAX_POINTS:
             return np.vstack([self.cross(points[i:i + MAX_POINTS], kernel) for i in range(0, len(points), MAX_POINTS)])
+        n = len(points)
         ends = np.append(self._starts_arr, self.n_nodes)
-        sums = np.empty((3, self.n_obs, len(points)))
-        for lo, hi, summer in self._block_summers(len(points)):
-            for i, part in enumerate(kernel.parts(self._nodes[ends[lo]:ends[hi]], points)):
-                sums[i, lo:hi] = summer @ part
-        return self._assemble(sums[0].T, sums[1].T, sums[2].T)
+        sums = np.empty((self.n_obs, 3 * n))  # [ee | en | nn] side by side: one sparse product per block
+        for lo, hi, summer in self._block_summers(n):
+            sums[lo:hi] = summer @ np.concatenate(kernel.parts(self._nodes[ends[lo]:ends[hi]], points), axis=1)
+        return self._assemble(sums[:, :n].T, sums[:, n:2 * n].T, sums[:, 2 * n:].T)
 
     def _functional_gram(self, nodes_a, w_a, starts_a, nodes_b, w_b, starts_b, kernel) -> np.ndarray:
         """(2 n_a, 2 n_b) kernel covariance of functionals a with functionals b, in blocks of a.
 
         Each entry is summed over b's nodes, then a's, in node order (as `cross`)."""
         summer_b = self._summer(w_b, starts_b)
+        nb = len(starts_b)
         ends_a = np.append(starts_a, len(nodes_a))
-        out = np.empty((3, len(starts_a), len(starts_b)))
+        out = np.empty((len(starts_a), 3, nb))
         for lo, hi in self._row_ranges(starts_a, len(nodes_a), len(nodes_b), min_rows=32):
             pa, pb = int(ends_a[lo]), int(ends_a[hi])
             summer_a = self._summer(w_a[pa:pb], starts_a[lo:hi] - pa)
-            for i, part in enumerate(kernel.parts(nodes_b, nodes_a[pa:pb])):
-                out[i, lo:hi] = summer_a @ (summer_b @ part).T  # W_a^T (K W_b)
-        return self._assemble(*out)
+            kwb = summer_b @ np.concatenate(kernel.parts(nodes_b, nodes_a[pa:pb]), axis=1)  # (K W_b)^T, 3 parts
+            kwb = kwb.reshape(nb, 3, pb - pa).transpose(2, 1, 0).reshape(pb - pa, 3 * nb)
+            out[lo:hi] = (summer_a @ kwb).reshape(hi - lo, 3, nb)  # W_a^T (K W_b)
+        return self._assemble(out[:, 0], out[:, 1], out[:, 2])
 
     def gram(self, kernel: Kernel | None = None, noise: DriftNoise | None = None) -> np.ndarray:
         """(2n, 2n) covariance of all observations including their noise."""

@@ -21,25 +21,32 @@ import io
 import json
 import logging
 import mmap
+import operator
 import os
 import re
 import struct
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
+from mcap import stream_reader as _mcap_stream
 from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError, UnsupportedCompressionError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message, Metadata
-from mcap.stream_reader import breakup_chunk
 
 from agent.recorder import RAW_TOPICS, SESSION_METADATA_NAME
 
 logger = logging.getLogger(__name__)
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+RESUME_METADATA_NAME = "driftnav.resume"  # written by agent.resume: the sessions a run rebuilt from
 _RECORD_HEAD = struct.Struct("<BQ")
 _CHUNK_TIMES = struct.Struct("<QQ")
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_MESSAGE, _CHANNEL = int(Opcode.MESSAGE), int(Opcode.CHANNEL)
+_log_time = operator.itemgetter(0)
 
 _TLOG_MAX_GAP_US = 3 * 24 * 3600 * 10**6  # pymavlink's own resync window: 3 days
 _MAX_RESYNC_WARNINGS = 5
@@ -62,7 +69,7 @@ class RawPacket:
 @dataclass
 class _McapScan:
     size: int
-    chunks: list[tuple[int, int, int]]  # (start_time, offset, length)
+    chunks: list[tuple[int, int, int, int]]  # (start_time, end_time, offset, length)
     messages: list[tuple[int, Message]]  # (offset, message) outside chunks
     channels: dict[int, Channel]
     metadata: list[Metadata]
@@ -86,8 +93,8 @@ def _scan_mcap(f, path) -> _McapScan:
         if opcode == 0 or body_at + length > size:
             break  # cut mid-record, or zeros a crash left behind
         if opcode == Opcode.CHUNK:
-            start_time, _ = _CHUNK_TIMES.unpack(f.read(_CHUNK_TIMES.size))
-            scan.chunks.append((start_time, pos, length))
+            start_time, end_time = _CHUNK_TIMES.unpack(f.read(_CHUNK_TIMES.size))
+            scan.chunks.append((start_time, end_time, pos, length))
             f.seek(body_at + length)
         elif opcode in (Opcode.DATA_END, Opcode.FOOTER):
             scan.complete = True
@@ -113,14 +120,58 @@ def _scan_mcap(f, path) -> _McapScan:
     return scan
 
 
-def _read_chunk(f, offset: int, length: int) -> list:
+def _chunk_data(f, offset: int, length: int) -> bytes:
+    """The decompressed, CRC-checked records of the chunk record at `offset`."""
     f.seek(offset + _RECORD_HEAD.size)
     chunk = Chunk.read(ReadDataStream(io.BytesIO(f.read(length))))
-    return breakup_chunk(chunk, validate_crc=True)
+    if chunk.compression == "zstd":
+        if _mcap_stream.zstandard is None:
+            raise UnsupportedCompressionError("zstandard")
+        data = _mcap_stream.zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        if _mcap_stream.lz4 is None:
+            raise UnsupportedCompressionError("lz4")
+        data = _mcap_stream.lz4.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise UnsupportedCompressionError(chunk.compression)
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise McapError(f"chunk CRC mismatch: {zlib.crc32(data):#010x} != {chunk.uncompressed_crc:#010x}")
+    return data
 
 
-def _iter_mcap(path, topics: set[str] | None) -> Iterator[tuple[Channel, Message]]:
-    """(channel, message) of `topics` (None: all) in log-time order, tolerating a cut file."""
+def _read_chunk(f, offset: int, length: int) -> tuple[list[Channel], list[tuple[int, int, int, bytes]]]:
+    """Channels and messages `(log_time, channel_id, publish_time, data)` of a chunk, in file order.
+
+    Message records are unpacked with one struct call each rather than mcap's field-by-field
+    stream reader: replay reads every packet of a log through here.
+    """
+    data = _chunk_data(f, offset, length)
+    channels, messages = [], []
+    head, msg_head = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
+    pos, end = 0, len(data)
+    while pos < end:
+        if pos + _RECORD_HEAD.size > end:
+            raise McapError(f"chunk records end mid-header at {pos} of {end}")
+        opcode, n = head(data, pos)
+        body = pos + _RECORD_HEAD.size
+        if body + n > end:
+            raise McapError(f"chunk record at {pos} (opcode 0x{opcode:02x}, {n} bytes) overruns the chunk")
+        if opcode == _MESSAGE:
+            if n < _MESSAGE_HEAD.size:
+                raise McapError(f"message record at {pos} is {n} bytes, shorter than its header")
+            channel_id, _, log_time, publish_time = msg_head(data, body)
+            messages.append((log_time, channel_id, publish_time, data[body + _MESSAGE_HEAD.size:body + n]))
+        elif opcode == _CHANNEL:
+            channels.append(Channel.read(ReadDataStream(io.BytesIO(data[body:body + n]))))
+        pos = body + n
+    return channels, messages
+
+
+def _iter_mcap(path, topics: set[str] | None) -> Iterator[tuple[Channel, int, int, bytes]]:
+    """(channel, log_time, publish_time, data) of `topics` (None: all) in log-time order,
+    tolerating a cut file. Ties in log time keep file order (as mcap's SeekingReader merges)."""
     with open(path, "rb") as f:
         scan = _scan_mcap(f, path)
         if not scan.complete:
@@ -130,6 +181,8 @@ def _iter_mcap(path, topics: set[str] | None) -> Iterator[tuple[Channel, Message
                            path, lost, scan.size, scan.good_end, len(scan.chunks))
         channels = scan.channels
         all_channels = False
+        wanted: dict[int, Channel | None] = {}  # channel id -> channel if its topic is wanted
+        unknown_channel = 0
 
         def channel_of(channel_id: int) -> Channel | None:
             # A chunk that starts earlier in time than one before it in the file may use a
@@ -137,36 +190,58 @@ def _iter_mcap(path, topics: set[str] | None) -> Iterator[tuple[Channel, Message
             nonlocal all_channels
             if channel_id not in channels and not all_channels:
                 all_channels = True
-                for _, off, length in scan.chunks:
+                for _, _, off, length in scan.chunks:
                     try:
-                        records = _read_chunk(f, off, length)
+                        found, _ = _read_chunk(f, off, length)
                     except Exception:
                         continue  # reported when its turn comes
-                    channels.update((r.id, r) for r in records if isinstance(r, Channel))
+                    channels.update((c.id, c) for c in found)
             return channels.get(channel_id)
 
-        heap: list[tuple[int, int, int, Any]] = [(t, off, -1, length) for t, off, length in scan.chunks]
-        heap += [(msg.log_time, off, 0, msg) for off, msg in scan.messages]
-        heapq.heapify(heap)
-        unknown_channel = 0
-        while heap:
-            _, off, index, item = heapq.heappop(heap)
-            if index >= 0:
-                channel = channel_of(item.channel_id)
-                if channel is None:
-                    unknown_channel += 1
-                elif topics is None or channel.topic in topics:
-                    yield channel, item
-                continue
+        def emit(log_time, channel_id, publish_time, data):
+            nonlocal unknown_channel
+            if channel_id in wanted:
+                return wanted[channel_id]
+            channel = channel_of(channel_id)
+            if channel is None:
+                unknown_channel += 1
+                return None
+            wanted[channel_id] = channel if topics is None or channel.topic in topics else None
+            return wanted[channel_id]
+
+        def chunk_messages(off, length):
             try:
-                records = _read_chunk(f, off, item)
+                found, msgs = _read_chunk(f, off, length)
             except Exception as exc:  # McapError, CRC mismatch, zstd/lz4 errors, short reads
-                logger.warning("%s: chunk at offset %d (%d bytes) unreadable, skipped: %s", path, off, item, exc)
-                continue
-            channels.update((r.id, r) for r in records if isinstance(r, Channel))
-            for i, rec in enumerate(records):
-                if isinstance(rec, Message):
-                    heapq.heappush(heap, (rec.log_time, off, i, rec))
+                logger.warning("%s: chunk at offset %d (%d bytes) unreadable, skipped: %s", path, off, length, exc)
+                return []
+            channels.update((c.id, c) for c in found)
+            return msgs
+
+        in_file_order = sorted(scan.chunks, key=lambda c: c[2])
+        sequential = not scan.messages and all(a[1] <= b[0] for a, b in zip(in_file_order, in_file_order[1:]))
+        if sequential:  # the recorder's files: chunks one after another in time
+            for _, _, off, length in in_file_order:
+                msgs = chunk_messages(off, length)
+                msgs.sort(key=_log_time)  # stable: ties keep file order
+                for m in msgs:
+                    channel = wanted[m[1]] if m[1] in wanted else emit(*m)
+                    if channel is not None:
+                        yield channel, m[0], m[2], m[3]
+        else:
+            heap: list[tuple] = [(t0, off, -1, length) for t0, _, off, length in scan.chunks]
+            heap += [(msg.log_time, off, 0, (msg.log_time, msg.channel_id, msg.publish_time, msg.data))
+                     for off, msg in scan.messages]
+            heapq.heapify(heap)
+            while heap:
+                _, off, index, item = heapq.heappop(heap)
+                if index >= 0:
+                    channel = emit(*item)
+                    if channel is not None:
+                        yield channel, item[0], item[2], item[3]
+                    continue
+                for i, m in enumerate(chunk_messages(off, item)):
+                    heapq.heappush(heap, (m[0], off, i, m))
         if unknown_channel:
             logger.warning("%s: %d messages on channels never declared, skipped", path, unknown_channel)
 
@@ -178,16 +253,16 @@ def iter_mcap_raw(path, *, directions: Iterable[str] = ("in",)) -> Iterator[RawP
         if d not in RAW_TOPICS:
             raise ValueError(f"direction must be one of {sorted(RAW_TOPICS)}, got {d!r}")
         wanted[RAW_TOPICS[d]] = d
-    for channel, msg in _iter_mcap(path, set(wanted)):
-        yield RawPacket(wanted[channel.topic], msg.data, msg.log_time, msg.publish_time)
+    for channel, log_time, publish_time, data in _iter_mcap(path, set(wanted)):
+        yield RawPacket(wanted[channel.topic], data, log_time, publish_time)
 
 
 def iter_mcap_json(path, topic: str) -> Iterator[tuple[int, dict]]:
     """(log_time_ns, decoded object) of a JSON channel, in log-time order."""
-    for channel, msg in _iter_mcap(path, {topic}):
+    for channel, log_time, _, data in _iter_mcap(path, {topic}):
         if channel.message_encoding != "json":
             raise ValueError(f"{path}: topic {topic!r} is {channel.message_encoding!r}, not json")
-        yield msg.log_time, json.loads(msg.data)
+        yield log_time, json.loads(data)
 
 
 def mcap_metadata(path) -> dict[str, dict[str, str]]:
@@ -386,19 +461,23 @@ def is_mcap(path) -> bool:
         return f.read(8) == MCAP_MAGIC
 
 
-def _session_key(path: Path) -> tuple[str, int]:
-    """(session id, part) from a part's "driftnav.session" record; (path, 1) for files without one."""
+def _part_info(path: Path) -> tuple[str, int, tuple[str, ...]]:
+    """(session id, part, sessions it resumed) from a part's metadata; (f"file:{path}", 1, ())
+    for an MCAP without a "driftnav.session" record, part 0 for an unreadable one."""
     try:
-        rec = mcap_metadata(path).get(SESSION_METADATA_NAME)
+        meta = mcap_metadata(path)
     except (OSError, ValueError) as exc:
         logger.warning("%s: unreadable, left out of its session: %s", path, exc)
-        return f"unreadable:{path}", 0
+        return f"unreadable:{path}", 0, ()
+    rec = meta.get(SESSION_METADATA_NAME)
     if not rec or "session" not in rec:
-        return f"file:{path}", 1
+        return f"file:{path}", 1, ()
     try:
-        return rec["session"], int(rec.get("part", 1))
+        part = int(rec.get("part", 1))
     except ValueError:
-        return rec["session"], 1
+        part = 1
+    chain = meta.get(RESUME_METADATA_NAME, {}).get("sessions", "")
+    return rec["session"], part, tuple(x for x in chain.split(",") if x)
 
 
 def session_files(path) -> list[Path]:
@@ -407,36 +486,53 @@ def session_files(path) -> list[Path]:
     - a .tlog (or any non-MCAP file): itself;
     - an MCAP part: it and the later parts of its session found next to it (by the
       "driftnav.session" id and part number), so the first part gives the whole session;
-    - a directory: the parts of the one session its `*.mcap` files hold (ValueError naming
-      the sessions if there are several; pass one of their files instead).
+    - a directory: the one session its `*.mcap` files hold (ValueError naming the sessions if
+      there are several; pass one of their files instead).
+    A session the agent resumed after a crash (agent.resume) names the sessions it rebuilt
+    from in its "driftnav.resume" record; given its first part (or the directory), their
+    parts come first, as the agent read them, so replay reproduces the resumed run.
     """
     path = Path(path)
+    if not path.is_dir() and not is_mcap(path):
+        return [path]
+    folder = path if path.is_dir() else path.parent
+    sessions: dict[str, list[tuple[int, Path]]] = {}
+    resumed: dict[str, tuple[str, ...]] = {}
+    for f in sorted(folder.glob("*.mcap")):
+        sid, part, chain = _part_info(f)
+        if part:
+            sessions.setdefault(sid, []).append((part, f))
+            if chain:
+                resumed[sid] = chain
     if path.is_dir():
-        groups: dict[str, list[tuple[int, Path]]] = {}
-        for f in sorted(path.glob("*.mcap")):
-            sid, part = _session_key(f)
-            if part:
-                groups.setdefault(sid, []).append((part, f))
-        if not groups:
+        if not sessions:
             raise ValueError(f"{path}: no MCAP recordings in this directory")
-        if len(groups) > 1:
-            firsts = ", ".join(min(g)[1].name for g in groups.values())
-            raise ValueError(f"{path}: holds {len(groups)} recording sessions (first files: {firsts}); "
+        inside = {s for chain in resumed.values() for s in chain}
+        heads = [sid for sid in sessions if sid not in inside]
+        if len(heads) != 1:
+            firsts = ", ".join(min(sessions[sid])[1].name for sid in heads)
+            raise ValueError(f"{path}: holds {len(heads)} recording sessions (first files: {firsts}); "
                              f"pass one file to replay its session")
-        parts = sorted(next(iter(groups.values())))
+        sid, first = heads[0], None
     else:
-        if not is_mcap(path):
-            return [path]
-        sid, part = _session_key(path)
-        parts = [(part, path)]
-        if not sid.startswith(("file:", "unreadable:")):
-            parts += [(p, f) for f in sorted(path.parent.glob("*.mcap")) if f != path
-                      for s, p in [_session_key(f)] if s == sid and p > part]
-            parts.sort()
+        found = [(s, p) for s, parts in sessions.items() for p, f in parts if f == path]
+        if not found:
+            return [path]  # unreadable: the reader says why
+        sid, first = found[0]
+    parts = sorted(pt for pt in sessions[sid] if first is None or pt[0] >= first)
     numbers = [p for p, _ in parts]
     if numbers != list(range(numbers[0], numbers[0] + len(numbers))):
         logger.warning("%s: session parts %s are not consecutive; some part is missing", path, numbers)
-    return [f for _, f in parts]
+    files = [f for _, f in parts]
+    if numbers[0] == min(p for p, _ in sessions[sid]) and resumed.get(sid):
+        before = []
+        for other in resumed[sid]:
+            if other in sessions:
+                before += [f for _, f in sorted(sessions[other])]
+            else:
+                logger.warning("%s: resumed session %s is not in %s; replaying without it", path, other, folder)
+        files = before + files
+    return files
 
 
 def iter_raw(paths: Iterable, *, directions: Iterable[str] = ("in",)) -> Iterator[RawPacket]:

@@ -77,8 +77,8 @@ def _detach_log_handlers(recorder: Recorder) -> None:
 class _Progress:
     """A one-line progress report on stderr, redrawn at most twice a second."""
 
-    def __init__(self, name: str, total_bytes: int) -> None:
-        self.name, self.total_bytes = name, max(total_bytes, 1)
+    def __init__(self, name: str) -> None:
+        self.name = name
         self.t0 = self.last = time.monotonic()
         self.shown = False
 
@@ -128,7 +128,7 @@ def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | 
 
         agent._on_update = hooked
     show = sys.stderr.isatty() if progress is None else progress
-    bar = _Progress(log_path.name, sum(f.stat().st_size for f in files)) if show else None
+    bar = _Progress(log_path.name) if show else None
     stats = stats if stats is not None else DecodeStats()
     if len(files) > 1:
         log.info("replaying %d parts of one session: %s", len(files), ", ".join(f.name for f in files))

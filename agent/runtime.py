@@ -39,7 +39,7 @@ from .mission import (ChangeSign, CurrentSet, DownloadComplete, MissionClient, O
 from .plans import load_mission, waypoints
 from .recorder import Recorder, RecorderLogHandler
 from .steering import plan_after_surfacing
-from .surfacing import CycleDropped, DetectorConfig, FixRejected, Rebooted, Surfaced, SurfacingDetector
+from .surfacing import CycleDropped, DetectorConfig, Rebooted, Surfaced, SurfacingDetector
 
 log = logging.getLogger("driftnav.agent")
 

@@ -346,6 +346,7 @@ class SurfacingDetector:
         self._ap_rx_s: float | None = None
         self._arrival_s: dict[str, float] = {}
         self._periods: dict[str, deque[float]] = {}
+        self._period_s: dict[str, float] = {}        # median of each window, kept current
         self._outages: list[tuple[float, float]] = []
         self._reset_segment()
 
@@ -411,17 +412,18 @@ class SurfacingDetector:
             return
         last = self._arrival_s.get(stream)
         if last is not None and now > last:
-            self._periods.setdefault(stream, deque(maxlen=CADENCE_WINDOW)).append(now - last)
+            window = self._periods.setdefault(stream, deque(maxlen=CADENCE_WINDOW))
+            window.append(now - last)
+            self._period_s[stream] = _median(window)
         self._arrival_s[stream] = now
 
     def _timeout(self, stream: str) -> float:
         """How long `stream` may be silent before it counts as stopped (rule 8)."""
-        periods = [_median(d) for d in (self._periods.get(stream), self._periods.get("clock")) if d]
-        return max([self.config.frozen_timeout_s] + [STREAM_TIMEOUT_PERIODS * p for p in periods])
+        period = max(self._period_s.get(stream, 0.0), self._period_s.get("clock", 0.0))
+        return max(self.config.frozen_timeout_s, STREAM_TIMEOUT_PERIODS * period)
 
     def _confirm_timeout(self) -> float:
-        d = self._periods.get("GPS_RAW_INT")
-        period = _median(d) if d else 0.0
+        period = self._period_s.get("GPS_RAW_INT", 0.0)
         return max(self.config.confirm_timeout_s, (self.config.confirm_fixes + 0.5) * period)
 
     def _reboot(self, t: float, events: list[Event]) -> None:

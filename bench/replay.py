@@ -1,9 +1,12 @@
 """Replay throughput against pure decode of the same long simulated log, in one run.
 
 The log: the bundled simulator (sim.autopilot, in process, the demo's settings: a 10 km
-square in a double gyre, 2000x stream thinning) run for `--cycles` surfacings, every packet it
-would send recorded bit-exact on /mavlink/in by our Recorder, log time = the simulator's Unix
-time. Then, on this machine, one after another:
+square in a double gyre) run for `--cycles` surfacings, its streams thinned as at `--speedup`
+(default 200: position, GPS and attitude at 1 Hz of sim time, the density of a real telemetry
+log; the demo's 2000x recording is 10x sparser, so there the estimator's per-cycle work
+dominates), every packet it would send recorded bit-exact on /mavlink/in by our Recorder, log
+time = the simulator's Unix time, a chunk ended every `--speedup` simulated seconds (once a
+wall second at that speedup, as the live recorder does). Then, on this machine, one after another:
 
 - pure decode: mcap's reader (`make_reader(...).iter_messages`) + one pymavlink parser
   (`parse_buffer`) over every /mavlink/in packet, nothing else;
@@ -11,10 +14,11 @@ time. Then, on this machine, one after another:
   file; and again with `out_path` (the replay's own MCAP, every channel), as
   `python -m agent replay LOG --out OUT` does.
 
-Throughput is messages per second (decoded MAVLink messages). Goal (issue 5): replay
->= 0.8x pure decode. `--profile` adds a cProfile breakdown of one replay by module.
+Throughput is messages per second (decoded MAVLink messages) of process CPU time (wall time
+is reported too; on a shared machine it mostly measures the other jobs). Goal (issue 5):
+replay >= 0.8x pure decode. `--profile` adds a cProfile breakdown of one replay by module.
 
-    python -m bench.replay --cycles 20 --json bench/results/replay.json
+    python -m bench.replay --cycles 8 --json bench/results/replay.json
 """
 
 from __future__ import annotations
@@ -41,9 +45,10 @@ from sim.autopilot import Autopilot, SimConfig
 GOAL = 0.8
 
 
-def generate(path: Path, cycles: int, seed: int = 0) -> dict:
-    """Record the simulator's packets for `cycles` surfacings into the MCAP `path`."""
-    cfg = SimConfig(speedup=2000.0, cycles=cycles, seed=seed, square_m=10e3, surface_s=600.0, autostart="boot")
+def generate(path: Path, cycles: int, seed: int = 0, speedup: float = 2000.0) -> dict:
+    """Record the simulator's packets for `cycles` surfacings into the MCAP `path`; `speedup`
+    sets the stream thinning (a DR sample every speedup/200 s of sim time, at least 0.2 s)."""
+    cfg = SimConfig(speedup=speedup, cycles=cycles, seed=seed, square_m=10e3, surface_s=600.0, autostart="boot")
     ap = Autopilot(cfg)
     mav = mavlink.MAVLink(None, srcSystem=Autopilot.SYSTEM_ID, srcComponent=Autopilot.COMPONENT_ID)
     now = [0]
@@ -51,6 +56,7 @@ def generate(path: Path, cycles: int, seed: int = 0) -> dict:
                    time_ns=lambda: now[0])
     n = 0
     t0 = time.perf_counter()
+    next_flush_s = cfg.speedup
     while not ap.finished:
         msgs = ap.step(ap.runner.dt_s)
         now[0] = int(round((cfg.epoch_unix_s + ap.time_s) * 1e9))
@@ -59,7 +65,9 @@ def generate(path: Path, cycles: int, seed: int = 0) -> dict:
             mav.seq = (mav.seq + 1) % 256
             rec.raw("in", buf)
             n += 1
-        rec.maybe_flush()
+        if ap.time_s >= next_flush_s:  # once a wall second at that speedup, as the live recorder
+            rec.flush()
+            next_flush_s += cfg.speedup
     rec.close()
     return {"packets": n, "sim_time_s": ap.time_s, "cycles": ap.runner.cycles_done,
             "bytes": path.stat().st_size, "generate_s": time.perf_counter() - t0}
@@ -83,15 +91,17 @@ def our_decode(path: Path) -> int:
 
 
 def timed(fn, *args, **kwargs):
-    t0 = time.perf_counter()
+    """(result, wall s, CPU s of this process): CPU time is what other jobs on a shared machine
+    disturb least, so the ratios use it."""
+    t0, c0 = time.perf_counter(), time.process_time()
     out = fn(*args, **kwargs)
-    return out, time.perf_counter() - t0
+    return out, time.perf_counter() - t0, time.process_time() - c0
 
 
 ENTRY_POINTS = [  # (label, file suffix, function): cumulative times of the replay's stages
     ("agent.on_message (all per-message work)", "agent/runtime.py", "on_message"),
     ("  detector: SurfacingDetector.handle", "agent/surfacing.py", "handle"),
-    ("  detector: _timeout (np.median of cadences)", "agent/surfacing.py", "_timeout"),
+    ("  detector: _timeout (median of stream cadences)", "agent/surfacing.py", "_timeout"),
     ("  recorder: Recorder.raw + record", "agent/recorder.py", ("raw", "record")),
     ("  estimation: EstimatorWorker.update + learn", "agent/runtime.py", ("update", "learn")),
     ("read + decode: agent.logs.decode", "agent/logs.py", "decode"),
@@ -115,7 +125,10 @@ def profile(path: Path, out: Path | None) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cycles", type=int, default=20)
+    ap.add_argument("--cycles", type=int, default=8)
+    ap.add_argument("--speedup", type=float, default=200.0,
+                    help="the simulated log's stream thinning: 200 gives 1 Hz DR/GPS/attitude as an "
+                         "autopilot's telemetry link; 2000 is the demo's sparse recording")
     ap.add_argument("--log", type=Path, help="use this MCAP instead of generating one")
     ap.add_argument("--profile", action="store_true", help="also profile one replay by module")
     ap.add_argument("--json", type=Path)
@@ -127,38 +140,42 @@ def main(argv=None) -> int:
         gen = None
         if log is None:
             log = tmp / "long.mcap"
-            gen = generate(log, args.cycles)
+            gen = generate(log, args.cycles, speedup=args.speedup)
             print(f"log: {gen['packets']} packets, {gen['cycles']} cycles, {gen['sim_time_s'] / 3600:.1f} h simulated, "
                   f"{gen['bytes'] / 2**20:.1f} MiB (generated in {gen['generate_s']:.1f} s)", flush=True)
         load_before = os.getloadavg()
-        n_pure, t_pure = timed(pure_decode, log)
-        n_ours, t_ours = timed(our_decode, log)
+        n_pure, *t_pure = timed(pure_decode, log)
+        n_ours, *t_ours = timed(our_decode, log)
         stats = DecodeStats()
-        agent, t_replay = timed(replay, log, progress=False, stats=stats)
-        agent_out, t_out = timed(replay, log, out_path=tmp / "out.mcap", progress=False)
-        n_pure2, t_pure2 = timed(pure_decode, log)  # again, to bracket the load
+        agent, *t_replay = timed(replay, log, progress=False, stats=stats)
+        _, *t_out = timed(replay, log, out_path=tmp / "out.mcap", progress=False)
+        n_pure2, *t_pure2 = timed(pure_decode, log)  # again, to bracket the load
         load_after = os.getloadavg()
         if not (n_pure == n_ours == stats.messages == n_pure2):
             print(f"message counts differ: pure {n_pure}, ours {n_ours}, replay {stats.messages}", file=sys.stderr)
             return 1
-        t_pure_best = min(t_pure, t_pure2)
-        rows = [("pure decode (mcap reader + pymavlink parse_buffer)", t_pure_best),
+        pure = [min(a, b) for a, b in zip(t_pure, t_pure2)]  # (wall, cpu)
+        rows = [("pure decode (mcap reader + pymavlink parse_buffer)", pure),
                 ("our read + decode (agent.logs)", t_ours),
                 ("replay, no output", t_replay), ("replay --out OUT.mcap", t_out)]
-        print(f"\n{'':52} {'time s':>8} {'msg/s':>9} {'x pure':>7}")
-        for name, t in rows:
-            print(f"{name:52} {t:8.2f} {n_pure / t:9.0f} {t_pure_best / t:7.2f}")
-        ratio = t_pure_best / t_replay
-        print(f"\nreplay / pure decode = {ratio:.2f} (goal >= {GOAL}); {len(agent.cycles)} cycles; "
-              f"load {load_before[0]:.1f} -> {load_after[0]:.1f} on {os.cpu_count()} CPUs")
+        print(f"\n{'':52} {'CPU s':>7} {'msg/s':>8} {'x pure':>7} {'wall s':>8}")
+        for name, (wall, cpu) in rows:
+            print(f"{name:52} {cpu:7.2f} {n_pure / cpu:8.0f} {pure[1] / cpu:7.2f} {wall:8.2f}")
+        ratio = pure[1] / t_replay[1]
+        print(f"\nreplay / pure decode = {ratio:.2f} by CPU time, {pure[0] / t_replay[0]:.2f} by wall time "
+              f"(goal >= {GOAL}); {len(agent.cycles)} cycles; load {load_before[0]:.1f} -> {load_after[0]:.1f} "
+              f"on {os.cpu_count()} CPUs")
+        r = lambda x: round(x, 3)  # noqa: E731
         result = {
-            "bench": "replay", "log": gen or {"path": str(log)}, "messages": n_pure,
-            "pure_decode_s": [round(t_pure, 3), round(t_pure2, 3)],
-            "pure_decode_mps": round(n_pure / t_pure_best),
-            "our_decode_s": round(t_ours, 3), "our_decode_mps": round(n_pure / t_ours),
-            "replay_s": round(t_replay, 3), "replay_mps": round(n_pure / t_replay),
-            "replay_out_s": round(t_out, 3), "replay_out_mps": round(n_pure / t_out),
-            "replay_vs_pure": round(ratio, 3), "replay_out_vs_pure": round(t_pure_best / t_out, 3),
+            "bench": "replay", "log": gen or {"path": str(log)}, "messages": n_pure, "clock": "process CPU time",
+            "pure_decode_cpu_s": [r(t_pure[1]), r(t_pure2[1])], "pure_decode_wall_s": [r(t_pure[0]), r(t_pure2[0])],
+            "pure_decode_mps": round(n_pure / pure[1]),
+            "our_decode_cpu_s": r(t_ours[1]), "our_decode_mps": round(n_pure / t_ours[1]),
+            "replay_cpu_s": r(t_replay[1]), "replay_wall_s": r(t_replay[0]), "replay_mps": round(n_pure / t_replay[1]),
+            "replay_out_cpu_s": r(t_out[1]), "replay_out_wall_s": r(t_out[0]),
+            "replay_out_mps": round(n_pure / t_out[1]),
+            "replay_vs_pure": r(ratio), "replay_vs_pure_wall": r(pure[0] / t_replay[0]),
+            "replay_out_vs_pure": r(pure[1] / t_out[1]),
             "goal": GOAL, "goal_met": ratio >= GOAL, "cycles": len(agent.cycles),
             "loadavg_before": [round(x, 2) for x in load_before], "loadavg_after": [round(x, 2) for x in load_after],
             "cpus": os.cpu_count(), "platform": platform.platform(), "versions": versions(),

@@ -13,6 +13,7 @@ import os
 os.environ.setdefault("MAVLINK20", "1")
 
 import json
+from dataclasses import replace
 import socket
 import subprocess
 import sys
@@ -688,3 +689,66 @@ def test_link_faults_loss_duplicate_corrupt(sims):
     bad = sum(1 for _, m in c.msgs if m.get_type() == "BAD_DATA")
     assert good > 500 and 0.05 < bad / (good + bad) < 0.35
     assert c.proc.poll() is None and s.proc.poll() is None
+
+
+# ============================================================================ link and mission faults
+
+
+def _listener():
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.5)
+    return sock, sock.getsockname()[1]
+
+
+def _drain(sock) -> list[bytes]:
+    out = []
+    sock.settimeout(0.2)
+    try:
+        while True:
+            out.append(sock.recv(65535))
+    except socket.timeout:
+        return out
+
+
+def test_wire_reorder_holds_packets_back_by_one_to_three_and_silence_drops_everything():
+    from sim.wire import Faults, Transport
+
+    sock, port = _listener()
+    tr = Transport([f"udpout:127.0.0.1:{port}"], faults=Faults(reorder=0.3), seed=2)
+    try:
+        msgs = [A.MAVLink_system_time_message(0, k) for k in range(300)]
+        got = []
+        for k in range(0, 300, 50):      # in batches: the receiver's socket buffer is small
+            tr.send(msgs[k:k + 50])
+            got += [A.MAVLink(None).parse_buffer(d)[0].time_boot_ms for d in _drain(sock)]
+        assert len(got) == len(set(got)) and len(got) >= 297         # the last held ones may still wait
+        late = [(k, v) for k, v in enumerate(got) if v < max(got[:k] or [-1])]
+        assert 0.15 * len(got) < len(late) < 0.45 * len(got)
+        assert max(k - v for k, v in enumerate(got)) <= 10            # held back briefly, never lost
+        tr.silent = True
+        tr.send(msgs[:10])
+        assert _drain(sock) == [] and tr.receive() == []
+    finally:
+        tr.close()
+        sock.close()
+
+
+def test_silence_windows_mission_faults_and_their_cli():
+    from sim.__main__ import build_parser, config_from_args
+
+    cfg = config_from_args(build_parser().parse_args(
+        ["--silence-at", "1000", "--silence-at", "5000", "--silence-s", "300", "--mission-nack", "0.4",
+         "--mission-wrong-seq", "0.2", "--mission-ignore", "1", "--reorder", "0.1"]))
+    assert cfg.silence_at_s == (1000.0, 5000.0) and cfg.silence_s == 300.0
+    ap = Autopilot(replace(cfg, speedup=1000.0, dt_s=2.0))
+    assert (ap.server.faults.nack, ap.server.faults.wrong_seq, ap.server.faults.ignore) == (0.4, 0.2, 1.0)
+    silent = []
+    while ap.time_s < 5500:
+        ap.step(2.0)
+        silent.append((ap.time_s, ap.in_silence()))
+    down = [t for t, s in silent if s]
+    assert min(down) >= 1000 and max(down) < 5300 and 1296 <= max(t for t in down if t < 2000) < 1300
+    assert ap.truth_document()["silences_s"] == [[1000.0, 1300.0], [5000.0, 5300.0]]
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--mission-nack", "2"])

@@ -22,12 +22,8 @@ os.environ.setdefault("MAVLINK20", "1")
 import json
 import logging
 import math
-import socket
-import subprocess
-import sys
 import threading
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -552,14 +548,14 @@ def _run(tmp_path, cycles: int, extra_sim=(), agent_top=None, **kw) -> dict:
 
 
 @pytest.mark.slow
-def test_process_loss_duplicates_reordering_corruption_and_gps_glitches(tmp_path):
+def test_process_loss_duplicates_reordering_corruption_and_bad_fixes(tmp_path):
     """The simulator's wire drops 30 % both ways, duplicates 20 %, reorders 10 %, corrupts 10 %;
-    10 % of first fixes are bad and 30 % of later surface fixes glitch 50-500 m. Every
+    30 % of first fixes are bad (30-300 m off, high HDOP). Every
     surfacing is still detected and every drift matches the truth. (A transfer at 30 % loss takes
     seconds of wall time, about one surfacing interval at 2000x, so most plans are superseded by
     the next one before they land: at least one must.)"""
     out = _run(tmp_path, 5, ["--loss", "0.3", "--duplicate", "0.2", "--reorder", "0.1", "--corrupt", "0.1",
-                             "--gps-glitch", "0.3", "--bad-fix-prob", "0.1"])
+                             "--bad-fix-prob", "0.3"])
     doc, summary = out["truth_data"], out["summary_data"]
     pairs = match(summary["cycles"], doc)
     assert len(pairs) >= len(truth_cycles(doc)) - 1, (len(pairs), len(truth_cycles(doc)))
@@ -628,8 +624,9 @@ def test_process_operator_uploads_a_new_plan_while_the_autopilot_nacks_and_confu
     run_dir = tmp_path / "run"
     stop, events = threading.Event(), []
     frame = LocalFrame(-33.80, 151.40)
-    ang = np.pi / 8 + 2 * np.pi * np.arange(4) / 4
-    pts = 7000.0 * np.column_stack([np.cos(ang), np.sin(ang)])
+    ang = 2 * np.pi * np.arange(4) / 4      # a diamond, >= 7 km from the default square's corners
+    pts = 9900.0 * np.column_stack([np.cos(ang), np.sin(ang)])
+    old = np.array([[-5000.0, -5000.0], [5000.0, -5000.0], [5000.0, 5000.0], [-5000.0, 5000.0]])
     lat, lon = frame.to_latlon(pts)
     items = [home_item(-33.80, 151.40, 0.0)] + [waypoint_item(k + 1, float(lat[k]), float(lon[k]), -25.0)
                                                 for k in range(4)]
@@ -658,10 +655,12 @@ def test_process_operator_uploads_a_new_plan_while_the_autopilot_nacks_and_confu
     assert text.count("adopted as the intended plan") == 1, text[-3000:]
     assert "MAV_MISSION_ERROR" in text and "retrying in" in text
     adopted_at = next(u["time_s"] for u in summary["uploads"]
-                      if u["ok"] and any(min(np.hypot(*(pts - frame.to_en_m(a["target_lat"], a["target_lon"])[0]).T))
-                                         < 1.0 for a in u["aims"]))
-    legs = [t for t in truth_cycles(doc) if t["dive_time_s"] > adopted_at]
+                      if any(min(np.hypot(*(pts - frame.to_en_m(a["target_lat"], a["target_lon"])[0]).T))
+                             < 1.0 for a in u["aims"]))                 # the first plan made for the new intent
+    legs = [t for t in doc["cycles"] if t["dive_time_s"] > adopted_at]
     assert legs
-    for t in legs:
-        assert np.min(np.hypot(*(pts - np.array(t["arrive_true_en_m"])).T)) < 500.0, t["index"]
+    for t in legs:      # heading for the new plan's targets (moved by at most the ~2 km of drift)
+        aim = np.array(t["aim_en_m"])
+        assert np.min(np.hypot(*(pts - aim).T)) < min(2500.0, np.min(np.hypot(*(old - aim).T))), t["index"]
     assert len(match(summary["cycles"], doc)) >= len(truth_cycles(doc)) - 1
+

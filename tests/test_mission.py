@@ -8,6 +8,7 @@ import heapq
 import itertools
 import math
 import random
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -15,10 +16,11 @@ from pymavlink import mavwp
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agent.mission import (
-    Cleared, CurrentSet, DownloadComplete, MissionClient, OperationFailed, State, UploadComplete,
+    Cleared, CurrentSet, DownloadComplete, MissionClient, OperationFailed, PlanWatch, State, UploadComplete,
+    same_plan,
 )
 from agent.plans import MissionItem, build_mission, home_item
-from sim.mission_server import MissionServer
+from sim.mission_server import MissionFaults, MissionServer
 
 AP = (1, 1)          # autopilot system/component
 COMPANION = (1, 191)
@@ -568,3 +570,121 @@ def test_server_item_reached_advances_and_set_current_zero_restarts():
     assert server.mission_current_msg().total == 3
     assert [(m.get_type(), m.seq) for m in server.set_current(0)] == [("MISSION_CURRENT", 1)]
     assert [m.get_type() for m in server.set_current(4)] == ["STATUSTEXT"] and server.current_seq == 1
+
+
+# --------------------------------------------------------------------------- server faults, retry hints
+
+
+def test_nacks_are_transient_or_permanent():
+    client, server = make_pair(max_items=3)
+    [ev] = upload(client, server, dive_mission(5))[1]
+    assert ev.result == mavlink.MAV_MISSION_NO_SPACE and not ev.transient      # the plan will never fit
+    client, server = make_pair(faults=MissionFaults(nack=1.0), rng=np.random.default_rng(0))
+    [ev] = upload(client, server, dive_mission(3))[1]
+    assert ev.result == mavlink.MAV_MISSION_ERROR and ev.transient and "MAV_MISSION_ERROR" in ev.reason
+    assert server.version == 0                                                  # nothing replaced
+    client, server = make_pair()
+    [ev] = Net(client, None).run() or [None]    # silent vehicle: a timeout is transient
+    client.start_download(0.0)
+    [ev] = Net(client, None).run()
+    assert ev.result is None and ev.transient and "timeout" in ev.reason
+
+
+def test_server_fault_nack_lands_at_a_random_item_and_keeps_the_old_mission():
+    rng = np.random.default_rng(4)
+    at = []
+    for _ in range(40):
+        client, server = make_pair(faults=MissionFaults(nack=1.0), rng=rng)
+        net, [ev] = upload(client, server, dive_mission(4))
+        items_sent = [q for _, _, k, q in net.log("client") if k == "MISSION_ITEM_INT"]
+        at.append(items_sent[-1])
+        assert ev.result == mavlink.MAV_MISSION_ERROR and server.version == 0
+    assert set(at) == {0, 1, 2, 3, 4}           # anywhere in the transfer
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_wrong_sequence_numbers_from_the_vehicle_are_recovered(seed):
+    """The server asks for the wrong item (upload) or answers with the wrong one (download) 40 %
+    of the time; both transfers still complete exactly."""
+    client, server = make_pair(faults=MissionFaults(wrong_seq=0.4), rng=np.random.default_rng(seed))
+    items = dive_mission(6)
+    net, events = upload(client, server, items)
+    assert events == [UploadComplete(len(items))]
+    wrong = [q for _, _, k, q in net.log("server") if k == "MISSION_REQUEST"]
+    assert wrong != sorted(wrong)                # the fault really happened
+    net = Net(client, server)
+    net.emit("client", client.start_download(net.now))
+    [ev] = net.run()
+    assert isinstance(ev, DownloadComplete)
+    assert_same_mission(list(ev.items)[1:], items[1:])
+
+
+def test_server_that_never_answers():
+    client, server = make_pair(faults=MissionFaults(ignore=1.0), rng=np.random.default_rng(0))
+    net, [ev] = upload(client, server, dive_mission(2))
+    assert ev.op == "upload" and "timeout" in ev.reason and ev.transient
+    assert not [m for _, s, m in net.sent if s == "server"]
+
+
+def test_mission_fault_probabilities_are_checked():
+    with pytest.raises(ValueError, match="nack"):
+        MissionFaults(nack=1.5)
+    with pytest.raises(ValueError, match="rng"):
+        MissionServer(*AP, faults=MissionFaults(ignore=0.5))
+
+
+# --------------------------------------------------------------------------- whose plan is it?
+
+
+def _ap_msg(msg):
+    return _from(msg, AP)
+
+
+def test_same_plan_ignores_home_and_current_and_wire_rounding():
+    items = dive_mission(3)
+    got = [home_item(1.0, 2.0, 3.0)] + [replace(it, current=1, lat_deg=round(it.lat_deg * 1e7) / 1e7,
+                                                param1=float(np.float32(it.param1)))
+                                        for it in items[1:]]
+    assert same_plan(items, got)
+    moved = list(items)
+    moved[2] = replace(moved[2], lat_deg=moved[2].lat_deg + 2e-5)          # ~2 m
+    assert not same_plan(items, moved)
+    assert not same_plan(items, items[:-1]) and not same_plan(None, items)
+    assert math.isnan(items[1].param4)                  # the yaw of a dive waypoint: NaN = unchanged
+    assert same_plan(items, [replace(it) for it in items])
+    assert not same_plan(items, [items[0]] + [replace(it, param4=90.0) for it in items[1:]])
+
+
+def test_plan_watch_tells_own_uploads_from_the_operators():
+    w = PlanWatch(1, 1, 191)
+    intent, ours, theirs = dive_mission(3), dive_mission(3, home=home_item(9, 9, 9)), dive_mission(3)
+    ours = [ours[0]] + [replace(it, lat_deg=it.lat_deg + 0.001) for it in ours[1:]]
+    theirs = [theirs[0]] + [replace(it, lon_deg=it.lon_deg + 0.002) for it in theirs[1:]]
+    assert w.classify(intent) == "first" and w.known == intent
+    w.own_upload_started(ours)
+    # the final ACK was lost: the agent thinks its upload failed, yet the vehicle holds it
+    w.own_upload_finished(False)
+    assert w.classify(ours) == "own"
+    assert w.classify(theirs) == "operator" and w.check is None
+    assert w.classify(theirs) == "own"                 # known now: not adopted twice
+
+
+def test_plan_watch_signs_of_someone_elses_transfer():
+    w = PlanWatch(1, 1, 191)
+    w.classify(dive_mission(3))                        # 3 waypoints + home: total 3
+    mc = lambda total: _ap_msg(mavlink.MAVLink_mission_current_message(1, total, 0, 0))  # noqa: E731
+    assert w.handle(mc(3)) is None
+    w.own_upload_started(dive_mission(5))              # our own bigger plan in flight
+    assert w.handle(mc(5)) is None                     # ... is not a sign
+    w.own_upload_finished(True)
+    assert w.handle(mc(5)) is None and w.check is None
+    sign = w.handle(mc(7))
+    assert sign.kind == "total" and "7 items" in sign.text and w.check == sign.text
+    assert w.handle(mc(7)) is None                     # reported once
+    # traffic the autopilot addresses to a ground station (when a router shares it)
+    assert w.handle(_ap_msg(mavlink.MAVLink_mission_request_message(255, 190, 2, 0))).kind == "foreign_upload"
+    assert w.handle(_ap_msg(mavlink.MAVLink_mission_ack_message(255, 190, 0, 0))).kind == "foreign_ack"
+    assert w.handle(_ap_msg(mavlink.MAVLink_mission_ack_message(255, 190, 1, 0))) is None   # it failed
+    assert w.handle(_ap_msg(mavlink.MAVLink_mission_ack_message(1, 191, 0, 0))) is None     # ours
+    assert w.handle(_ap_msg(mavlink.MAVLink_mission_ack_message(255, 190, 0, 1))) is None   # a fence
+    assert w.handle(_from(mavlink.MAVLink_mission_ack_message(255, 190, 0, 0), (7, 1))) is None  # not our autopilot

@@ -17,7 +17,6 @@ import sys
 from pathlib import Path
 
 import jsonschema
-import numpy as np
 import pytest
 from mcap.reader import make_reader
 
@@ -209,46 +208,56 @@ def test_cut_mcap_replays_its_complete_chunks_with_a_warning(cut_mcap, replays, 
     with caplog.at_level(logging.WARNING):
         agent = replay(cut_path, progress=False, stats=stats)
     assert stats.packets == expected > 0
-    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING and "no footer" in r.getMessage()]
+    warnings = [r.getMessage() for r in caplog.records
+                if r.levelno == logging.WARNING and "no footer" in r.getMessage()]
     assert len(warnings) == 1 and str(cut_path) in warnings[0]
     full = replays["summary"]["cycles"]
     assert 0 < len(agent.cycles) < len(full)
     assert without_update_ms(agent.cycles, ISSUE_CYCLE_KEYS) == without_update_ms(full[:len(agent.cycles)])
 
 
-def test_rotated_session_replays_as_one_from_its_first_part_or_directory(demo_run, replays, tmp_path):
-    """Record the demo's inbound packets with a tiny rotation size and a mission rotation, then replay."""
+def test_rotated_and_resumed_sessions_replay_as_one(demo_run, replays, tmp_path):
+    """The demo's inbound packets recorded as a killed session A (tiny rotation size, a mission
+    rotation) and a session B that resumed A (its "driftnav.resume" record names A, as
+    agent.resume writes it); replaying B's first part or the directory gives the live cycles."""
     parts_dir = tmp_path / "parts"
     now = [0]
     live_config = mcap_metadata(demo_run["mcap"])["driftnav"]["config"]  # every live part names it
-    rec = Recorder(parts_dir, metadata={"config": live_config}, rotate_bytes=100_000, time_ns=lambda: now[0])
     with open(demo_run["mcap"], "rb") as f:
-        for i, (_, _, m) in enumerate(make_reader(f).iter_messages(topics=["/mavlink/in"])):
-            now[0] = m.log_time
-            rec.raw("in", m.data, m.publish_time)
-            if i == 1000:
-                rec.rotate("mission")
-    rec.close()
-    assert len(rec.paths) >= 4
-    assert session_files(rec.paths[0]) == rec.paths
-    assert session_files(parts_dir) == rec.paths
-    assert session_files(rec.paths[2]) == rec.paths[2:]
-    reasons = [mcap_metadata(p)["driftnav.session"]["reason"] for p in rec.paths]
+        packets = [(m.log_time, m.data, m.publish_time)
+                   for _, _, m in make_reader(f).iter_messages(topics=["/mavlink/in"])]
+    a = Recorder(parts_dir, metadata={"config": live_config}, rotate_bytes=100_000, time_ns=lambda: now[0])
+    half = len(packets) // 2
+    for i, (t, data, pub) in enumerate(packets[:half]):
+        now[0] = t
+        a.raw("in", data, pub)
+        if i == 1000:
+            a.rotate("mission")
+    a.flush()  # then "killed": no footer
+    b = Recorder(parts_dir, metadata={"config": live_config}, rotate_bytes=100_000, time_ns=lambda: now[0])
+    b.add_metadata("driftnav.resume", {"sessions": a.session_id})
+    for t, data, pub in packets[half:]:
+        now[0] = t
+        b.raw("in", data, pub)
+    b.close()
+    assert len(a.paths) >= 3 and len(b.paths) >= 2
+    assert session_files(a.paths[0]) == a.paths
+    assert session_files(a.paths[1]) == a.paths[1:]
+    assert session_files(b.paths[0]) == a.paths + b.paths
+    assert session_files(b.paths[1]) == b.paths[1:]
+    assert session_files(parts_dir) == a.paths + b.paths
+    reasons = [mcap_metadata(p)["driftnav.session"]["reason"] for p in a.paths]
     assert reasons[:2] == ["start", "mission"] and set(reasons[2:]) == {"size"}
+    assert [mcap_metadata(p)["driftnav.session"]["part"] for p in b.paths] == [str(k + 1) for k in range(len(b.paths))]
     finish(cli("replay", parts_dir, "--summary-json", tmp_path / "r.json"))
     got = json.loads((tmp_path / "r.json").read_text())["cycles"]
     assert without_update_ms(got) == without_update_ms(replays["summary"]["cycles"])
     other = Recorder(parts_dir, metadata={}, time_ns=lambda: now[0] + 10**9)
-    other.raw("in", rec_first_packet(rec.paths[0]))
+    other.raw("in", packets[0][1])
     other.close()
     with pytest.raises(ValueError, match="2 recording sessions"):
         session_files(parts_dir)
-    assert session_files(rec.paths[0]) == rec.paths
-
-
-def rec_first_packet(path) -> bytes:
-    with open(path, "rb") as f:
-        return next(iter(make_reader(f).iter_messages(topics=["/mavlink/in"])))[2].data
+    assert session_files(b.paths[0]) == a.paths + b.paths
 
 
 def test_full_disk_under_the_replays_recorder_keeps_it_going(cut_mcap, replays, caplog):
