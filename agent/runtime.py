@@ -262,13 +262,15 @@ class SequenceFilter:
 
 @dataclass
 class _PlanJob:
-    """A compensated plan on its way to the vehicle (one at a time; a newer one replaces it)."""
+    """A compensated plan on its way to the vehicle. One at a time: a newer plan replaces it,
+    except while its transfer is in flight, when the newer one waits for that to end."""
 
     plan: object                 # SteeringPlan
     time_s: float                # the surfacing it was planned at (boot s)
     failures: int = 0
     due_s: float = 0.0           # agent clock: not before
     uploaded: bool = False       # the items landed; only the current item is left to set
+    in_flight: bool = False      # its upload or set-current is under way
 
 
 class Agent:
@@ -294,6 +296,7 @@ class Agent:
         self._check_due_s = 0.0           # agent clock: not before (lets another peer's upload finish)
         self._verified = False            # the vehicle's plan was checked since the last sign of change
         self._job: _PlanJob | None = None
+        self._next_job: _PlanJob | None = None    # newer plan waiting for the transfer in flight
         self.watch: PlanWatch | None = None
         self._last_surfaced: Surfaced | None = None
         self._seq = SequenceFilter()
@@ -478,10 +481,21 @@ class Agent:
             self._send(m)
 
     def _queue_plan(self, plan, time_s: float) -> None:
+        job = _PlanJob(plan, time_s)
+        if self._job is not None and self._job.in_flight:
+            if self._next_job is not None:
+                log.warning("compensated plan of t=%.0f s replaced by a newer one before it started",
+                            self._next_job.time_s)
+            self._next_job = job        # the transfer in flight ends first (a landed older plan beats none)
+            return
         if self._job is not None:
             log.warning("compensated plan of t=%.0f s replaced by a newer one before it landed", self._job.time_s)
-        self._job = _PlanJob(plan, time_s)
+        self._job = job
         self._advance(self.clock())
+
+    def _finish_job(self) -> None:
+        """The current plan is done with (landed or given up): the waiting newer one is next."""
+        self._job, self._next_job = self._next_job, None
 
     def _on_change_sign(self, sign: ChangeSign, pending: bool) -> None:
         now = self.clock()
@@ -510,7 +524,7 @@ class Agent:
             elif isinstance(ev, CurrentSet):
                 job = self._job
                 if job is not None and job.uploaded:
-                    self._job = None
+                    self._finish_job()
                     plan = job.plan
                     self._record_upload(plan, job.time_s, True, "", job.failures + 1)
                     moved = ", ".join(f"#{s} {math.hypot(*(a.aim_en_m - a.target_en_m)):.0f} m" for s, a in
@@ -533,7 +547,7 @@ class Agent:
             if self._job is not None:
                 log.warning("dropping the compensated plan of t=%.0f s: it was made for the previous plan",
                             self._job.time_s)
-                self._job = None
+            self._job = self._next_job = None
             self._replan()
         elif self.intended is None and n:
             self.intended = items
@@ -582,12 +596,13 @@ class Agent:
     def _attempt_failed(self, reason: str, transient: bool, now: float) -> None:
         job = self._job
         job.failures += 1
+        job.in_flight = False
         give_up = not transient or job.failures > self.config.upload_retries
         self._record_upload(job.plan, job.time_s, False, reason, job.failures, give_up)
-        if give_up:
-            self._job = None
-            log.error("compensated plan of t=%.0f s abandoned after %d attempt(s): %s; the vehicle keeps the plan "
-                      "it has", job.time_s, job.failures, reason)
+        if give_up or self._next_job is not None:
+            self._finish_job()
+            log.error("compensated plan of t=%.0f s %s after %d attempt(s): %s", job.time_s,
+                      "abandoned" if give_up else "superseded by a newer one", job.failures, reason)
             return
         delay = self.config.upload_retry_s * 2 ** (job.failures - 1)
         job.due_s = now + delay
@@ -615,6 +630,7 @@ class Agent:
             self._send_all(m.start_download(now))
             return
         if job is not None and now >= job.due_s and (job.uploaded or self._verified):
+            job.in_flight = True
             if job.uploaded:
                 self._send_all(m.start_set_current(job.plan.next_seq, now))
             else:
@@ -651,7 +667,7 @@ class Agent:
         if not self._origin_seen and now_s >= self._origin_due_s:
             # sent once by the autopilot when set (and on request): ask until it is here, since
             # the detector uses LOCAL_POSITION_NED only relative to a known EKF origin
-            self._origin_due_s = now_s + 5.0
+            self._origin_due_s = now_s + 1.0
             self._send_all([mavlink.MAVLink_command_long_message(
                 self.target_system, self.mission.target_component, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
                 mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0)])

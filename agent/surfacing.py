@@ -34,7 +34,9 @@ Rules
    only with satellites >= min_satellites (255 = unknown), HDOP = eph/100 <= max_hdop
    (65535 = unknown), finite lat/lon in range and not (0, 0), a time after the previous fix,
    within 500 km of the origin, and depth not submerged; otherwise `FixRejected` (repeats of
-   one reason are reported once). A fix with the time of the previous one is a repeat and
+   one reason are reported once). At the surface a fix more than `fix_consistency_m` (plus
+   `SURFACE_SPEED_MPS` x the time between them) from the DR restart point is held back until
+   a second fix agrees with it, so a GPS glitch never starts a dive. A fix with the time of the previous one is a repeat and
    is ignored.
 4. Depth: LOCAL_POSITION_NED.z and -GLOBAL_POSITION_INT.relative_alt; a reading counts for
    `frozen_timeout_s`. Submerged = any fresh reading deeper than `surface_depth_m`.
@@ -97,6 +99,7 @@ EKF_POS_HORIZ_ABS = 0x10
 EKF_CONST_POS_MODE = 0x80
 STREAM_TIMEOUT_PERIODS = 2.5
 SPEED_SOURCES = ("nominal", "vfr_hud")
+SURFACE_SPEED_MPS = 3.0        # the most a vehicle moves at the surface between two fixes
 CADENCE_WINDOW = 9
 
 
@@ -365,6 +368,7 @@ class SurfacingDetector:
         self._speeds: list[float] = []
         self._still: tuple[float, float, float] | None = None
         self._candidates: list[_Fix] = []
+        self._suspect: _Fix | None = None
         self._confirm_rx_s: float | None = None
         self._last_valid_rx_s: float | None = None
         self._reject_key: str | None = None
@@ -507,6 +511,7 @@ class SurfacingDetector:
         self._last_sub_s = self._surfaced_s = None
         self._speeds = []
         self._candidates = []
+        self._suspect = None
         self._confirm_rx_s = None
 
     def _autopilot_ready(self, t0: float) -> bool:
@@ -608,6 +613,8 @@ class SurfacingDetector:
             return
         fix = _Fix(t, en, lat, lon, hdop, sats)
         self._last_fix_time_s = t
+        if self.state is State.SURFACE and self._jumped(fix, events):
+            return
         self._last_valid_rx_s = self._clock_s
         self._reject_key = None
         if self.state in (State.WAITING, State.SURFACE):
@@ -624,6 +631,23 @@ class SurfacingDetector:
             self._candidates.append(fix)
         if len(self._candidates) >= self.config.confirm_fixes:
             self._decide(events)
+
+    def _jumped(self, fix: _Fix, events: list[Event]) -> bool:
+        """A fix at the surface far from the DR restart point is held back until a second one
+        agrees with it: a single glitch must not become the start of the next dive."""
+        c = self.config
+
+        def apart(a: _Fix) -> float:
+            return math.hypot(*(fix.en_m - a.en_m)) - SURFACE_SPEED_MPS * abs(fix.time_s - a.time_s)
+
+        d = apart(self._anchor)
+        if d <= c.fix_consistency_m or (self._suspect is not None and apart(self._suspect) <= c.fix_consistency_m):
+            self._suspect = None
+            return False
+        self._suspect = fix
+        self._reject(fix.time_s, "jump", f"fix {d + c.fix_consistency_m:.0f} m from the previous one at the "
+                                         f"surface; held until another agrees", events)
+        return True
 
     def _on_local_position_ned(self, msg, events: list[Event]) -> None:
         t = self._advance_clock(msg, events)
@@ -843,7 +867,7 @@ class SurfacingDetector:
         # carried on to the first 3-D fix, then held: from there on the vehicle is at the surface
         rel = np.vstack([np.zeros(2), q[inside] - q0, _value_at(t, q, v, cut) - q0])
         times = np.concatenate([[t0], t[inside], [ts]])
-        sample_times = np.concatenate([t[t <= t0][-1:], t[t > t0], [ts]])
+        sample_times = np.concatenate([t[t <= t0][-1:], t[t > t0], [cut]])
         return times, p0 + rel, sample_times
 
     def _own_dr_track(self, t0: float, p0: np.ndarray, ts: float):

@@ -736,3 +736,37 @@ def test_link_outage_mid_dive(lpn):
         assert not of(events, Surfaced)
         (drop,) = of(events, CycleDropped)
         assert "gap" in drop.reason
+
+
+@pytest.mark.parametrize("glitch_at", [[99.8], [99.6, 99.8]])
+def test_gps_glitch_just_before_the_dive(glitch_at):
+    """The last fix(es) before the dive jump 200 m: a glitch, held back and never the DR
+    restart point; the dive starts at the last good fix and its drift is exact."""
+    sim = Sim()
+    bad = lambda t: any(near(t, g) for g in glitch_at)
+    sim.gps_patch = lambda t, f: ({**f, **dict(zip(("lat", "lon"), sim.latlon_e7(sim.x(t) + [160.0, 120.0])))}
+                                  if bad(t) else f)
+    _, events = run(sim.messages())
+    if len(glitch_at) == 1:
+        assert any("held until another agrees" in e.reason for e in of(events, FixRejected))
+        t0 = 99.6
+    else:   # two glitched fixes agree: the detector cannot tell them from a real move
+        t0 = 99.8
+    (dive,) = of(events, DiveStarted)
+    assert near(dive.time_s, t0)
+    (ev,) = of(events, Surfaced)
+    if len(glitch_at) == 1:
+        check_cycle(sim, ev, t0, 400.0)
+
+
+def test_waiting_long_at_the_surface_for_a_fix_keeps_the_cycle():
+    """No valid fix for 60 s after surfacing (> max_gap_s): the DR track ended at the surface,
+    so the wait is no hole in it."""
+    sim = Sim()
+    sim.gps_patch = lambda t, f: {**f, "fix_type": 1} if 400.0 <= t < 460.0 else f
+    sim.end_s = 520.0
+    _, events = run(sim.messages())
+    (ev,) = of(events, Surfaced)
+    assert not of(events, CycleDropped)
+    assert near(ev.cycle.time_s[-1], 460.0)
+    assert np.allclose(ev.cycle.drift_en_m, sim.expected_drift(99.8, 460.0), atol=0.05)
