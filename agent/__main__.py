@@ -44,6 +44,8 @@ def main(argv=None) -> int:
     run.add_argument("--target-system", type=int, help="autopilot system id (default: latched from its heartbeat)")
     run.add_argument("--signing-key", dest="signing_key_file", help="MAVLink 2 signing key file (32 bytes or 64 hex)")
     run.add_argument("--summary-json", type=Path)
+    run.add_argument("--no-resume", dest="resume", action="store_false", default=None,
+                     help="start fresh: do not rebuild the estimate from earlier recordings in --log-dir")
 
     demo = sub.add_parser("demo", help="the simulator and the agent over UDP loopback, scored against truth")
     demo.add_argument("--cycles", type=int, default=8)
@@ -89,7 +91,8 @@ def main(argv=None) -> int:
             config = load_config(args.config, connect=args.connect, log_dir=args.log_dir, passive=args.passive,
                                  mission_file=args.mission_file, speed_mps=args.speed_mps,
                                  accept_radius_m=args.accept_radius_m, target_system=args.target_system,
-                                 signing_key_file=args.signing_key_file, summary_json=args.summary_json)
+                                 signing_key_file=args.signing_key_file, summary_json=args.summary_json,
+                                 resume=args.resume)
             asyncio.run(run_live(config))
         elif args.cmd == "demo":
             from .demo import run_demo

@@ -38,8 +38,9 @@ from .mission import (ChangeSign, CurrentSet, DownloadComplete, MissionClient, O
                       UploadComplete)
 from .plans import load_mission, waypoints
 from .recorder import Recorder, RecorderLogHandler
+from .resume import Resumer
 from .steering import plan_after_surfacing
-from .surfacing import CycleDropped, DetectorConfig, Rebooted, Surfaced, SurfacingDetector
+from .surfacing import CycleDropped, DetectorConfig, OriginSet, Rebooted, Surfaced, SurfacingDetector
 
 log = logging.getLogger("driftnav.agent")
 
@@ -63,6 +64,7 @@ class AgentConfig:
     link_quiet_s: float = 10.0           # reopen the link after this long without a packet (wall s)
     upload_retries: int = 3              # further attempts of a failed compensated upload ...
     upload_retry_s: float = 2.0          # ... the first after this long, each next one twice as late
+    resume: bool = True                  # rebuild from earlier recordings in log_dir first (agent.resume)
     estimator: dict = field(default_factory=dict)
     detector: dict = field(default_factory=dict)
 
@@ -362,6 +364,8 @@ class Agent:
             log.log(level, "%s", ev.describe())
             if isinstance(ev, Surfaced):
                 self._on_surfaced(ev)
+            elif isinstance(ev, OriginSet) and self.recorder is not None:
+                self.recorder.add_metadata(channels.ORIGIN_METADATA_NAME, channels.origin_metadata(self.detector.frame))
             elif isinstance(ev, Rebooted):
                 self._origin_seen = False
 
@@ -544,6 +548,8 @@ class Agent:
                         "of the agent's uploads): adopted as the intended plan", len(items), n)
             self.intended = items if n else None
             self._intent_version += 1
+            if self.recorder is not None:
+                self.recorder.rotate("mission")      # one recording file per mission
             if self._job is not None:
                 log.warning("dropping the compensated plan of t=%.0f s: it was made for the previous plan",
                             self._job.time_s)
@@ -723,15 +729,13 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Ag
             link.send(msg)
 
     agent = Agent(config, recorder=recorder, send=None if config.passive else send, submit=submit)
-    from .resume import Resumer  # previous recordings in log_dir rebuild the estimate first (agent.resume)
-
     resumer = Resumer(agent, recorder, stop)
     link = Link(config.connect, resumer.on_message, agent.on_sent, target_system=config.target_system,
                 signing_key=key, quiet_s=config.link_quiet_s)
     await link.start()
     resumer.start()
     log.info("agent running on %s (%s), recording to %s", config.connect, "passive" if config.passive else "steering",
-             recorder.path if recorder else "nowhere")
+             recorder.path if recorder is not None and recorder.ok else "nowhere (see the recorder's error above)")
     try:
         while not stop.is_set():
             agent.poll(time.monotonic())
@@ -747,5 +751,6 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Ag
         await link.close()
         if recorder is not None:
             recorder.close()
-            log.info("recording closed: %s", ", ".join(map(str, recorder.paths)))
+            if recorder.paths:
+                log.info("recording closed: %s", ", ".join(map(str, recorder.paths)))
     return agent

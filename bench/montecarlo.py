@@ -13,11 +13,7 @@ from __future__ import annotations
 
 import os
 
-# One BLAS thread per worker process: the matrices are small, threads would only oversubscribe
-# the cores, and threaded BLAS rounds differently from run to run, which the optimizer behind
-# the learned hyperparameters amplifies (~1e-5 in the errors). Set before numpy loads.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import agent  # noqa: E402,F401  -- first: one BLAS thread (see agent/__init__.py), before numpy loads
 
 import argparse  # noqa: E402
 import datetime  # noqa: E402

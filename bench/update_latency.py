@@ -13,10 +13,7 @@ from __future__ import annotations
 
 import os
 
-# One BLAS thread: the factor is ~1000 x 1000, too small to gain from threads on a shared machine,
-# and a threaded triangular solve can round differently from run to run. Set before numpy loads.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import agent  # noqa: E402,F401  -- first: one BLAS thread (see agent/__init__.py), before numpy loads
 
 import argparse  # noqa: E402
 import copy  # noqa: E402

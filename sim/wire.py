@@ -18,12 +18,12 @@ import os
 
 os.environ.setdefault("MAVLINK20", "1")
 
-import stat
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from pymavlink import mavutil
+
+from agent.link import load_signing_key  # noqa: F401  -- one key loader for agent and simulator
 
 _UDP_MAX = 65535
 
@@ -44,29 +44,6 @@ class Faults:
     @property
     def any(self) -> bool:
         return self.loss > 0 or self.duplicate > 0 or self.corrupt > 0 or self.reorder > 0
-
-
-def load_signing_key(path) -> bytes:
-    """A MAVLink 2 signing key: 32 raw bytes, or 64 hex characters (whitespace ignored).
-
-    A key file that other users can read is refused: anyone who has it can steer the vehicle.
-    """
-    path = Path(path)
-    mode = path.stat().st_mode
-    if mode & (stat.S_IRGRP | stat.S_IROTH | stat.S_IWGRP | stat.S_IWOTH):
-        raise ValueError(f"signing key {path}: readable or writable by group/others "
-                         f"(mode {stat.filemode(mode)}); run: chmod 600 {path}")
-    raw = path.read_bytes()
-    if len(raw) == 32:
-        return raw
-    text = b"".join(raw.split())
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text.decode("ascii"))
-        except (UnicodeDecodeError, ValueError):
-            pass
-    raise ValueError(f"signing key {path}: expected 32 raw bytes or 64 hex characters, "
-                     f"got {len(raw)} bytes")
 
 
 class Transport:

@@ -384,6 +384,8 @@ class Sim:
         self.port = free_udp_port()
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{self.port}", source_system=255,
                                                source_component=190, dialect="ardupilotmega")
+        # the statistics below count what the simulator sent: the test's reader must lose nothing
+        self.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 * 2**20)
         if key is not None:
             self.conn.setup_signing(key, sign_outgoing=True)
         self.proc = subprocess.Popen(
