@@ -50,7 +50,7 @@ def main(argv=None) -> int:
     demo = sub.add_parser("demo", help="the simulator and the agent over UDP loopback, scored against truth")
     demo.add_argument("--cycles", type=int, default=8)
     demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--speedup", type=float, default=2000.0)
+    demo.add_argument("--speedup", type=float, default=1000.0)
     demo.add_argument("--log-dir", type=Path, default=Path("logs"))
     demo.add_argument("--summary-json", type=Path)
     demo.add_argument("--nav", choices=["dr", "ardusub"], default="dr")

@@ -105,11 +105,14 @@ def plot_log(log_path, png_path, config=None) -> Path:
         ax.plot(flon, flat, "-", color="tab:red", lw=1, label="drift" if k == 0 else None)
         ax.plot(flon[1:], flat[1:], "o", color="tab:red", ms=4, label="GPS fix" if k == 0 else None)
     uploads = [rec for f in session_files(log_path) if is_mcap(f) for _, rec in iter_mcap_json(f, TOPIC_UPLOAD)]
-    for k, rec in enumerate(uploads[-1:]):
-        ax.plot([a["target_lon"] for a in rec["aims"]], [a["target_lat"] for a in rec["aims"]], "k*", ms=12,
-                label="intended waypoints")
-        ax.plot([a["aim_lon"] for a in rec["aims"]], [a["aim_lat"] for a in rec["aims"]], "m^", ms=8,
-                label="compensated (last upload)")
+    targets = {(a["target_lat"], a["target_lon"]) for rec in uploads for a in rec["aims"]}
+    if targets:
+        tlat, tlon = zip(*sorted(targets))
+        ax.plot(tlon, tlat, "k*", ms=12, label="intended waypoints")
+    flown = [rec["aims"][0] for rec in uploads if rec.get("ok") and rec["aims"]]  # the leg each upload steered
+    for k, a in enumerate(flown):
+        ax.plot([a["target_lon"], a["aim_lon"]], [a["target_lat"], a["aim_lat"]], ":", color="m", lw=1)
+        ax.plot(a["aim_lon"], a["aim_lat"], "m^", ms=7, label="compensated aim (flown)" if k == 0 else None)
     ax.set_xlabel("longitude (deg)")
     ax.set_ylabel("latitude (deg)")
     ax.set_title(f"{Path(log_path).name}: {len(ups)} cycles")
