@@ -359,8 +359,8 @@ class MissionClient:
         return []
 
     def _accepts(self, msg, kind: str) -> bool:
-        if msg.get_srcSystem() != self.target_system:
-            return False
+        if msg.get_srcSystem() != self.target_system or msg.get_srcComponent() != self.target_component:
+            return False    # only the autopilot itself (e.g. not a gimbal or camera of its system)
         ts = getattr(msg, "target_system", 0)
         tc = getattr(msg, "target_component", 0)
         if ts not in (0, self.own_system) or tc not in (0, self.own_component):

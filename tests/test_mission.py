@@ -449,6 +449,7 @@ def test_messages_from_other_systems_or_for_other_components_are_ignored():
     net = Net(client, server, latency_s=0.05)
     net.emit("client", client.start_download(net.now))
     net.inject("client", mavlink.MAVLink_mission_count_message(1, 191, 9), (7, 1))      # stranger
+    net.inject("client", mavlink.MAVLink_mission_count_message(1, 191, 9), (AP[0], 154))  # its camera
     net.inject("client", mavlink.MAVLink_mission_count_message(1, 42, 9), AP)           # not for us
     net.inject("client", mavlink.MAVLink_mission_ack_message(2, 191, 3, 0), AP)         # other system
     [ev] = net.run()
