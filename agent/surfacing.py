@@ -39,7 +39,7 @@ Rules
    a second fix agrees with it, so a GPS glitch never starts a dive. A fix with the time of the previous one is a repeat and
    is ignored.
 4. Depth: LOCAL_POSITION_NED.z and -GLOBAL_POSITION_INT.relative_alt; a reading counts for
-   `frozen_timeout_s`. Submerged = any fresh reading deeper than `surface_depth_m`.
+   `frozen_timeout_s`. Submerged = the newest fresh reading is deeper than `surface_depth_m`.
 5. Dive: SURFACE -> DIVING when depth says submerged or no valid fix came for
    `frozen_timeout_s`. The dive starts at the last accepted fix (the DR restart point).
    The first valid fix after it -> CONFIRMING, which collects `confirm_fixes` fixes (or what
@@ -466,10 +466,10 @@ class SurfacingDetector:
     # ---------------------------------------------------------------- depth
     def _submerged(self) -> bool | None:
         now, c = self._clock_s, self.config
-        fresh = [d for (s, (t, d)) in self._depth.items() if now is None or now - t <= self._timeout(s)]
+        fresh = [(t, d) for (s, (t, d)) in self._depth.items() if now is None or now - t <= self._timeout(s)]
         if not fresh:
             return None
-        return any(d > c.surface_depth_m for d in fresh)
+        return max(fresh)[1] > c.surface_depth_m    # the newest reading (a tie: the deeper one)
 
     def _note_depth(self, stream: str, t: float, depth_m: float) -> None:
         """Keep the reading; during a dive, bracket the moment the vehicle broke the surface."""
@@ -582,7 +582,7 @@ class SurfacingDetector:
             self._reject(t, key, reason, events)
             return
         if self._submerged() is True:
-            depth = max(d for (_, d) in self._depth.values())
+            depth = max(self._depth.values())[1]
             self._reject(t, "submerged", f"fix while submerged (depth {depth:.1f} m)", events)
             return
         if not math.isfinite(sats) or sats == 255 or sats < c.min_satellites:

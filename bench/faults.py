@@ -29,8 +29,8 @@ from agent.demo import start_processes, stop_agent
 
 AGENT_TOML = """link_quiet_s = 2.0
 [detector]
-frozen_timeout_s = 120.0
-max_gap_s = 180.0
+frozen_timeout_s = 240.0
+max_gap_s = 300.0
 speed_source = "vfr_hud"
 """
 

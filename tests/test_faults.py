@@ -44,9 +44,10 @@ A = mavlink
 GCS = (255, 190)
 TOL_M = 20.0          # drift vs truth: GPS noise at both ends plus the surface drift before the fix
 # Telemetry every 5-10 s (a simulator at 1000-2000x, or a slow radio) with 30 % loss (and late
-# packets dropped) has holes of a minute or two: the detector must wait that long before it
-# calls a stream stopped or a track broken (at 2 Hz the defaults, 5 s and 30 s, are ample).
-LOSSY_LINK = {"frozen_timeout_s": 120.0, "max_gap_s": 180.0}
+# packets dropped) has holes of a minute or two (12 samples lost in a row: p ~ 6e-6 per sample,
+# a few % of runs): the detector must wait longer than that before it calls a stream stopped or
+# a track broken (at 2 Hz the defaults, 5 s and 30 s, are ample).
+LOSSY_LINK = {"frozen_timeout_s": 240.0, "max_gap_s": 300.0}
 # The simulated vehicle reports its through-water speed in VFR_HUD (as the demo configures it):
 # the agent's own dead reckoning then knows when the vehicle is not propelled.
 SPEED_LOG = {"speed_source": "vfr_hud"}
