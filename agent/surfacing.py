@@ -55,7 +55,7 @@ Rules
    heading) while submerged (with no fresh depth reading: while DIVING, counted from the
    start fix), restarted at every accepted fix, scaled by the median horizontal speed of
    this dive's aided submerged autopilot samples, else `speed_mps`. With `speed_source =
-   "vfr_hud"` the speed is instead VFR_HUD.airspeed, held from its latest report: a vehicle
+   "vfr_hud"` the speed is instead VFR_HUD.airspeed, interpolated between its reports: a vehicle
    with a speed log or a water-track DVL reports its through-water speed there, and it shows
    when the vehicle is not propelled (e.g. rising at the end of a leg).
 7. Cycle: DR samples from the start fix to the surfacing fix. The autopilot may reset its
@@ -345,7 +345,7 @@ class SurfacingDetector:
         self._own_cursor_s: float | None = None
         self._own_yaw: float | None = None
         self._own_moving = False
-        self._water_mps: float | None = None
+        self._water: list[tuple[float, float]] = []     # (clock s, VFR_HUD.airspeed m/s)
         self._ap_rx_s: float | None = None
         self._arrival_s: dict[str, float] = {}
         self._periods: dict[str, deque[float]] = {}
@@ -503,6 +503,11 @@ class SurfacingDetector:
             k -= 1
         if k > 0:
             del self._ap[:k]
+        k = len(self._water) - 1
+        while k >= 0 and self._water[k][0] > fix.time_s:
+            k -= 1
+        if k > 0:
+            del self._water[:k]
         self._own_u = (0.0, 0.0)
         self._own_cursor_s = fix.time_s if self._own_cursor_s is None else max(self._own_cursor_s, fix.time_s)
         self._own_track = [(fix.time_s, 0.0, 0.0, *self._own_rate(), self._yaw_or_nan())]
@@ -701,8 +706,7 @@ class SurfacingDetector:
         if self._own_yaw is not None and self._own_moving and cursor is not None and t > cursor:
             mid = self._own_yaw + ((yaw - self._own_yaw + math.pi) % (2 * math.pi) - math.pi) / 2
             dt = t - cursor
-            k = self._own_speed_factor()
-            self._own_u = (self._own_u[0] + k * dt * math.sin(mid), self._own_u[1] + k * dt * math.cos(mid))
+            self._own_u = (self._own_u[0] + dt * math.sin(mid), self._own_u[1] + dt * math.cos(mid))
         self._own_cursor_s = t if cursor is None else max(cursor, t)
         self._own_yaw = yaw
         self._own_moving = self._moving_now()
@@ -728,10 +732,8 @@ class SurfacingDetector:
             if k and math.isfinite(yaws[k - 1]) and math.isfinite(yaws[k]):
                 mid = yaws[k - 1] + ((yaws[k] - yaws[k - 1] + math.pi) % (2 * math.pi) - math.pi) / 2
                 dt = r[0] - rows[k - 1][0]
-                f = self._own_speed_factor()
-                u = (u[0] + f * dt * math.sin(mid), u[1] + f * dt * math.cos(mid))
-            f = self._own_speed_factor()
-            rate = (f * math.sin(yaws[k]), f * math.cos(yaws[k])) if math.isfinite(yaws[k]) else (0.0, 0.0)
+                u = (u[0] + dt * math.sin(mid), u[1] + dt * math.cos(mid))
+            rate = (math.sin(yaws[k]), math.cos(yaws[k])) if math.isfinite(yaws[k]) else (0.0, 0.0)
             new.append((r[0], *u, *rate, r[5]))
         self._own_track = new
         self._own_u = u
@@ -740,19 +742,13 @@ class SurfacingDetector:
     def _own_rate(self) -> tuple[float, float]:
         if self._own_yaw is None or not self._own_moving:
             return (0.0, 0.0)
-        k = self._own_speed_factor()
-        return (k * math.sin(self._own_yaw), k * math.cos(self._own_yaw))
-
-    def _own_speed_factor(self) -> float:
-        """1 (the track is in units of the speed, scaled at the end), or the measured water speed."""
-        if self.config.speed_source != "vfr_hud":
-            return 1.0
-        return self.config.speed_mps if self._water_mps is None else self._water_mps
+        return (math.sin(self._own_yaw), math.cos(self._own_yaw))
 
     def _on_vfr_hud(self, msg, events: list[Event]) -> None:
         v = _num(msg, "airspeed")
-        if math.isfinite(v) and 0.0 <= v < 20.0:
-            self._water_mps = v
+        if self._clock_s is not None and math.isfinite(v) and 0.0 <= v < 20.0 and \
+                (not self._water or self._clock_s > self._water[-1][0]):
+            self._water.append((self._clock_s, v))
 
     def _on_ekf_status_report(self, msg, events: list[Event]) -> None:
         flags = _num(msg, "flags")
@@ -875,13 +871,17 @@ class SurfacingDetector:
         o = o[o[:, 0] <= ts]
         if len(o) == 0 or o[0, 0] != t0:
             return "no own DR since the dive start"
-        if self.config.speed_source == "vfr_hud":
-            speed = 1.0
-        else:
-            speed = float(np.median(self._speeds)) if self._speeds else self.config.speed_mps
         t = o[:, 0]
         inside = (t > t0) & (t < ts)
         end = o[-1, 1:3] + o[-1, 3:5] * (ts - o[-1, 0])
-        unit = np.vstack([np.zeros(2), o[inside, 1:3], end])
+        unit = np.vstack([np.zeros(2), o[inside, 1:3], end])     # time spent moving along each heading
         times = np.concatenate([[t0], t[inside], [ts]])
-        return times, p0 + speed * unit, np.concatenate([t, [ts]])
+        water = np.asarray(self._water, dtype=np.float64).reshape(-1, 2)
+        if self.config.speed_source == "vfr_hud" and len(water):
+            # the measured water speed, interpolated to the middle of each step between ATTITUDEs
+            speed = np.interp(0.5 * (times[1:] + times[:-1]), water[:, 0], water[:, 1])
+            rel = np.vstack([np.zeros(2), np.cumsum(np.diff(unit, axis=0) * speed[:, None], axis=0)])
+        else:
+            speed = float(np.median(self._speeds)) if self._speeds else self.config.speed_mps
+            rel = speed * unit
+        return times, p0 + rel, np.concatenate([t, [ts]])

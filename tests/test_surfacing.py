@@ -709,8 +709,8 @@ def test_own_dr_speed_from_vfr_hud(source):
     _, events = run(sim.messages(), SurfacingDetector(DetectorConfig(speed_source=source, speed_mps=1.0)))
     (ev,) = of(events, Surfaced)
     assert ev.dr_source == "own"
-    if source == "vfr_hud":
-        check_cycle(sim, ev, 99.8, 400.0)
+    if source == "vfr_hud":   # the speed is known at its samples only: a 0.2 s step is interpolated
+        check_cycle(sim, ev, 99.8, 400.0, tol_m=0.7 * 0.2)
     else:   # 0.3 m/s too fast for 300 s of diving
         err = np.hypot(*(ev.cycle.drift_en_m - sim.expected_drift(99.8, 400.0)))
         assert err == pytest.approx(0.3 * 300.0, rel=0.01)
