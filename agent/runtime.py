@@ -262,6 +262,12 @@ class SequenceFilter:
         return verdict is not None
 
 
+# Ask for GPS_GLOBAL_ORIGIN this often until it comes: one command, a few times a second, only
+# until the first dive can use the autopilot's dead reckoning (its broadcast may be lost).
+ORIGIN_REQUEST_S = 0.25
+DOWNLOAD_RETRY_S = 1.0      # after a failed mission download (5 retries inside already spent)
+
+
 @dataclass
 class _PlanJob:
     """A compensated plan on its way to the vehicle. One at a time: a newer plan replaces it,
@@ -581,8 +587,8 @@ class Agent:
     def _on_failed(self, ev: OperationFailed, now: float) -> None:
         if ev.op == "download":
             log.warning("mission download failed: %s; the agent keeps going", ev.reason)
-            self._download_due_s = now + 5.0
-            self._check_due_s = max(self._check_due_s, now + 5.0)
+            self._download_due_s = now + DOWNLOAD_RETRY_S
+            self._check_due_s = max(self._check_due_s, now + DOWNLOAD_RETRY_S)
             if self._job is not None and not self._job.uploaded and not self._verified:
                 self._attempt_failed(f"cannot verify the vehicle's plan before uploading ({ev.reason})", True, now)
             return
@@ -673,7 +679,7 @@ class Agent:
         if not self._origin_seen and now_s >= self._origin_due_s:
             # sent once by the autopilot when set (and on request): ask until it is here, since
             # the detector uses LOCAL_POSITION_NED only relative to a known EKF origin
-            self._origin_due_s = now_s + 1.0
+            self._origin_due_s = now_s + ORIGIN_REQUEST_S
             self._send_all([mavlink.MAVLink_command_long_message(
                 self.target_system, self.mission.target_component, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
                 mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0)])
