@@ -405,7 +405,8 @@ def test_autopilot_that_stops_answering_and_wrong_sequence_numbers(caplog):
     h.run()
     ups = h.agent.uploads
     fails = [u for u in ups if not u["ok"]]
-    assert fails and fails[-1]["gave_up"] and fails[-1]["attempt"] == 4
+    gave_up = [u for u in fails if u["gave_up"]]     # a later surfacing's plan may be failing too
+    assert gave_up and gave_up[0]["attempt"] == 4
     assert all("timeout" in u["reason"] for u in fails)
     assert "abandoned after 4 attempt(s)" in log_text(caplog)
     assert_estimating(h.agent, h.ap.truth_document(), at_least=3)
