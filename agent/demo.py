@@ -21,7 +21,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .geo import LocalFrame
 from .replay import replay
 
 SQUARE_KM = 10.0
@@ -77,11 +76,35 @@ def flow_from_truth(truth: dict):
     return kinds[truth["flow"]["type"]](**params)
 
 
+def truth_cycles(truth: dict) -> list[dict]:
+    """The simulator's finished cycles (dive to first fix) from its --truth JSON."""
+    return [c for c in truth["cycles"] if c.get("closed") and c.get("first_fix_time_s") is not None]
+
+
+def fix_boot_s(tc: dict, truth: dict) -> float:
+    """A truth cycle's first-fix time on the autopilot's boot clock (the agent's), across reboots."""
+    f = tc["first_fix_time_s"]
+    return f - max([0.0] + [r for r in truth.get("reboots_s", []) if r <= f])
+
+
+def nearest_truth_cycle(surface_time_s: float, truth: dict) -> tuple[dict | None, float]:
+    """The truth cycle whose first fix is nearest an agent cycle's surfacing fix, and how far off (s)."""
+    cycles = truth_cycles(truth)
+    if not cycles:
+        return None, math.inf
+    tc = min(cycles, key=lambda c: abs(fix_boot_s(c, truth) - surface_time_s))
+    return tc, abs(fix_boot_s(tc, truth) - surface_time_s)
+
+
+def drift_error_m(cycle: dict, tc: dict) -> float:
+    """|agent drift - true drift| of one summary/driftnav.Cycle record against its truth cycle."""
+    return math.hypot(cycle["drift_east_m"] - tc["true_drift_en_m"][0], cycle["drift_north_m"] - tc["true_drift_en_m"][1])
+
+
 def score(mcap_path: Path, truth: dict, speed_mps: float = 1.0, accept_radius_m: float = 100.0) -> dict:
     """Per-cycle rows scored against the simulator's truth, from a replay of the agent's MCAP."""
     from sim.vehicle import Vehicle, VehicleConfig
 
-    frame = LocalFrame(truth["origin"]["lat_deg"], truth["origin"]["lon_deg"])
     g = truth["grid"]
     idx = np.arange(0, len(g["east_m"]), 2)  # method.md's 15x15 grid: every other truth point
     lat = np.array(g["lat_deg"])[np.ix_(idx, idx)].ravel()
@@ -99,14 +122,13 @@ def score(mcap_path: Path, truth: dict, speed_mps: float = 1.0, accept_radius_m:
 
     agent = replay(mcap_path, on_update=on_update, progress=False)
     flow = flow_from_truth(truth)
-    t_cycles = [c for c in truth["cycles"] if c.get("closed") and c.get("first_fix_time_s") is not None]
     rows = []
     ups = [u for u in agent.updates if u.result is not None]
     route = np.array(truth["route_en_m"])     # the intended mission, seq 0 = home
     for k, (up, rec) in enumerate(zip(ups, agent.cycles)):
-        tc = min(t_cycles, key=lambda c: abs(c["first_fix_time_s"] - up.surfaced.cycle.surface_time_s))
+        tc, _ = nearest_truth_cycle(rec["surface_time_s"], truth)
         row = {"cycle": k + 1, "drift_m": math.hypot(rec["drift_east_m"], rec["drift_north_m"]),
-               "drift_error_m": float(np.hypot(*(up.surfaced.cycle.drift_en_m - np.array(tc["true_drift_en_m"])))),
+               "drift_error_m": drift_error_m(rec, tc),
                "predicted_drift_m": math.hypot(rec["predicted_drift_east_m"], rec["predicted_drift_north_m"]),
                "forecast_error_m": math.hypot(rec["drift_east_m"] - rec["predicted_drift_east_m"],
                                               rec["drift_north_m"] - rec["predicted_drift_north_m"]),

@@ -437,7 +437,7 @@ class SurfacingDetector:
         self._reset_session()
 
     def _tick(self, events: list[Event]) -> None:
-        c, now = self.config, self._clock_s
+        now = self._clock_s
         if (self.state is State.SURFACE and self._last_valid_rx_s is not None
                 and now - self._last_valid_rx_s > self._timeout("GPS_RAW_INT")):
             self._start_dive("fixes_stopped", events)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import subprocess
 import sys
 import time
@@ -25,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.demo import start_processes, stop_agent
+from agent.demo import drift_error_m, nearest_truth_cycle, start_processes, stop_agent, truth_cycles
 
 AGENT_TOML = """link_quiet_s = 2.0
 [detector]
@@ -51,26 +50,17 @@ FAULTS = [
 ]
 
 
-def truth_cycles(doc: dict) -> list[dict]:
-    return [c for c in doc["cycles"] if c.get("closed") and c.get("first_fix_time_s") is not None]
-
-
-def fix_boot_s(c: dict, doc: dict) -> float:
-    f = c["first_fix_time_s"]
-    return f - max([0.0] + [r for r in doc.get("reboots_s", []) if r <= f])
-
-
 def score(doc: dict, summary: dict, tol_s: float = 200.0) -> dict:
     truth = truth_cycles(doc)
     errors, used = [], set()
     for c in summary.get("cycles", []):
         if not truth:
             break
-        t = min(truth, key=lambda t: abs(fix_boot_s(t, doc) - c["surface_time_s"]))
-        if abs(fix_boot_s(t, doc) - c["surface_time_s"]) > tol_s or t["index"] in used:
+        t, off_s = nearest_truth_cycle(c["surface_time_s"], doc)
+        if off_s > tol_s or t["index"] in used:
             continue
         used.add(t["index"])
-        errors.append(math.hypot(c["drift_east_m"] - t["true_drift_en_m"][0], c["drift_north_m"] - t["true_drift_en_m"][1]))
+        errors.append(drift_error_m(c, t))
     ups = summary.get("uploads", [])
     return {"truth_cycles": len(truth), "detected": len(errors),
             "median_drift_error_m": float(np.median(errors)) if errors else None,

@@ -19,7 +19,8 @@ import sys
 import time
 
 from sim.autopilot import DEFAULT_ORIGIN, Autopilot, SimConfig, load_config_mission
-from sim.wire import Faults, Transport, load_signing_key
+from agent.link import load_signing_key  # one key loader for agent and simulator
+from sim.wire import Faults, Transport
 
 
 

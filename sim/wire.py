@@ -23,8 +23,6 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink import mavutil
 
-from agent.link import load_signing_key  # noqa: F401  -- one key loader for agent and simulator
-
 _UDP_MAX = 65535
 
 

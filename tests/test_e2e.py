@@ -11,40 +11,34 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.demo import score
+from agent.demo import drift_error_m, nearest_truth_cycle, score, truth_cycles
 from tests.conftest import run_demo_processes
 
 pytestmark = pytest.mark.slow
 
 
-def closed_truth_cycles(truth: dict) -> list[dict]:
-    return [c for c in truth["cycles"] if c.get("closed") and c.get("first_fix_time_s") is not None]
-
-
 def matched(summary: dict, truth: dict) -> list[tuple[dict, dict]]:
     """(agent cycle, truth cycle) pairs, matched by the surfacing fix time (the same boot clock)."""
-    t_cycles = closed_truth_cycles(truth)
     pairs = []
     for c in summary["cycles"]:
-        tc = min(t_cycles, key=lambda t: abs(t["first_fix_time_s"] - c["surface_time_s"]))
-        assert abs(tc["first_fix_time_s"] - c["surface_time_s"]) < 30.0, (c, tc["first_fix_time_s"])
+        tc, off_s = nearest_truth_cycle(c["surface_time_s"], truth)
+        assert off_s < 30.0, (c, tc)
         pairs.append((c, tc))
     return pairs
 
 
 def drift_errors_m(pairs) -> np.ndarray:
-    return np.array([np.hypot(c["drift_east_m"] - tc["true_drift_en_m"][0], c["drift_north_m"] - tc["true_drift_en_m"][1])
-                     for c, tc in pairs])
+    return np.array([drift_error_m(c, tc) for c, tc in pairs])
 
 
 def test_demo_run_detects_every_cycle_and_steers_better(demo_run):
     assert demo_run["sim_rc"] == 0, demo_run["sim_log"].read_text()[-2000:]
     assert demo_run["agent_rc"] == 0, demo_run["agent_log_text"][-2000:]
     truth, summary = demo_run["truth_data"], demo_run["summary_data"]
-    assert truth["finished"] and len(closed_truth_cycles(truth)) >= 6
+    assert truth["finished"] and len(truth_cycles(truth)) >= 6
     # every surfacing detected, once
     pairs = matched(summary, truth)
-    assert len(summary["cycles"]) == len(closed_truth_cycles(truth))
+    assert len(summary["cycles"]) == len(truth_cycles(truth))
     assert len({tc["index"] for _, tc in pairs}) == len(pairs)
     assert all(c["dr_source"] == "autopilot" for c, _ in pairs)
     errors = drift_errors_m(pairs)
@@ -78,7 +72,7 @@ def test_ardusub_nav_own_dead_reckoning(tmp_path):
     assert run["sim_rc"] == 0 and run["agent_rc"] == 0, run["agent_log_text"][-2000:]
     truth, summary = run["truth_data"], run["summary_data"]
     pairs = matched(summary, truth)
-    assert len(pairs) == len(closed_truth_cycles(truth)) >= 6
+    assert len(pairs) == len(truth_cycles(truth)) >= 6
     assert all(c["dr_source"] == "own" for c, _ in pairs)
     errors = drift_errors_m(pairs)
     assert np.all(errors < 50.0), errors

@@ -3,12 +3,11 @@
 import numpy as np
 import pytest
 
-from agent.em import em_cycle, quadrature_nodes, segment_cycle, trajectory
+from agent.em import quadrature_nodes, segment_cycle, trajectory
 from agent.estimator import CurrentEstimator, DacEstimator
-from agent.gp import FunctionalGP
 from agent.kernels import Incompressible
 from agent.types import Cycle
-from sim.flows import DoubleGyre, UniformFlow
+from sim.flows import DoubleGyre
 from sim.vehicle import VehicleConfig, run_route, square_route
 
 TIGHT = dict(noise_rate_mps=1e-5, noise_rel=1e-4, learn_every=0)

@@ -31,6 +31,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from agent.demo import drift_error_m, nearest_truth_cycle, truth_cycles
 from agent.geo import LocalFrame
 from agent.mission import MissionClient, UploadComplete
 from agent.plans import home_item, waypoint_item, waypoints
@@ -145,30 +146,17 @@ def sim_config(**kw) -> SimConfig:
     return SimConfig(**base)
 
 
-def truth_cycles(doc: dict) -> list[dict]:
-    return [c for c in doc["cycles"] if c.get("closed")]
-
-
-def fix_boot_s(c: dict, doc: dict) -> float:
-    f = c["first_fix_time_s"]
-    return f - max([0.0] + [r for r in doc.get("reboots_s", []) if r <= f])
-
-
 def match(cycles: list[dict], doc: dict, tol_s: float = 200.0) -> list[tuple[dict, dict]]:
     """(agent cycle, truth cycle) by the boot time of the surfacing fix (the agent's may be a later
     fix than the first, lost or rejected ones before it); each truth cycle once."""
     pairs, used = [], set()
     for c in cycles:
-        t = min(truth_cycles(doc), key=lambda t: abs(fix_boot_s(t, doc) - c["surface_time_s"]))
-        assert abs(fix_boot_s(t, doc) - c["surface_time_s"]) < tol_s, (c["surface_time_s"], fix_boot_s(t, doc))
+        t, off_s = nearest_truth_cycle(c["surface_time_s"], doc)
+        assert off_s < tol_s, (c["surface_time_s"], off_s)
         assert t["index"] not in used, f"truth cycle {t['index']} detected twice"
         used.add(t["index"])
         pairs.append((c, t))
     return pairs
-
-
-def drift_error_m(c: dict, t: dict) -> float:
-    return float(math.hypot(c["drift_east_m"] - t["true_drift_en_m"][0], c["drift_north_m"] - t["true_drift_en_m"][1]))
 
 
 def assert_estimating(agent: Agent, doc: dict, *, at_least: int, tol_m: float = TOL_M) -> list:

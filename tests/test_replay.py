@@ -20,6 +20,7 @@ import jsonschema
 import pytest
 from mcap.reader import make_reader
 
+from agent.demo import drift_error_m, nearest_truth_cycle
 from agent.logs import DecodeStats, mcap_metadata, session_files
 from agent.recorder import Recorder
 from agent.replay import replay
@@ -174,11 +175,10 @@ def test_summary_json_keys_and_first_forecast(replays):
 
 
 def test_replayed_drifts_match_the_simulators_truth(demo_run, replays):
-    truth = [c for c in demo_run["truth_data"]["cycles"] if c.get("closed") and c.get("first_fix_time_s")]
     for c in replays["summary"]["cycles"]:
-        tc = min(truth, key=lambda t: abs(t["first_fix_time_s"] - c["surface_time_s"]))
-        assert abs(tc["first_fix_time_s"] - c["surface_time_s"]) < 30.0
-        err = math.hypot(c["drift_east_m"] - tc["true_drift_en_m"][0], c["drift_north_m"] - tc["true_drift_en_m"][1])
+        tc, off_s = nearest_truth_cycle(c["surface_time_s"], demo_run["truth_data"])
+        assert off_s < 30.0
+        err = drift_error_m(c, tc)
         assert err < 20.0, (c["index"], err)
 
 

@@ -9,7 +9,6 @@ Plus the resume rule itself (agent.resume.plan_resume) on hand-made directories.
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import signal
@@ -22,7 +21,7 @@ import numpy as np
 import pytest
 
 from agent import channels
-from agent.demo import free_udp_port
+from agent.demo import drift_error_m, free_udp_port, nearest_truth_cycle, stop_agent, truth_cycles
 from agent.logs import iter_mcap_json, iter_mcap_raw
 from agent.recorder import Recorder
 from agent.resume import RESUME_METADATA_NAME, plan_resume
@@ -54,20 +53,10 @@ def wait_for(predicate, timeout_s: float, what: str, poll_s: float = 0.05):
     raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
 
 
-def stop(proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            return proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-    return proc.wait()
-
-
-def matched(cycle: dict, truth_cycles: list[dict]) -> dict | None:
+def matched(cycle: dict, truth: dict) -> dict | None:
     """The truth cycle whose first fix is this cycle's surfacing fix (same time within 30 s)."""
-    best = min(truth_cycles, key=lambda c: abs(c["first_fix_time_s"] - cycle["surface_time_s"]))
-    return best if abs(best["first_fix_time_s"] - cycle["surface_time_s"]) <= 30.0 else None
+    best, off_s = nearest_truth_cycle(cycle["surface_time_s"], truth)
+    return best if off_s <= 30.0 else None
 
 
 def _strip(c: dict) -> dict:
@@ -100,13 +89,13 @@ def killed_run(tmp_path_factory) -> dict:
         agent = start_agent(port, tmp_path, log2, "--summary-json", str(s2))
         sim_rc = sim.wait(120)
     finally:
-        rc2 = stop(agent)
+        rc2 = stop_agent(agent)
         if sim.poll() is None:
             sim.kill()
     truth = json.loads(truth_path.read_text())
     return {"kill_ns": kill_ns, "before": before, "mcap1": mcap1, "sim_rc": sim_rc, "rc2": rc2,
             "log2": log2.read_text(), "after": json.loads(s2.read_text())["cycles"],
-            "truth": [c for c in truth["cycles"] if c.get("closed") and c.get("first_fix_time_s") is not None],
+            "truth_doc": truth, "truth": truth_cycles(truth),
             "sim_log": sim_log.read_text()}
 
 
@@ -138,9 +127,9 @@ def test_kill9_restart_resumes_every_cycle(killed_run):
     assert len(after) > len(before)
     # every cycle is a real one: its drift is the simulator's true drift
     for c in after:
-        t = matched(c, r["truth"])
+        t = matched(c, r["truth_doc"])
         assert t is not None, f"cycle at t={c['surface_time_s']} s matches no truth cycle"
-        err = math.hypot(c["drift_east_m"] - t["true_drift_en_m"][0], c["drift_north_m"] - t["true_drift_en_m"][1])
+        err = drift_error_m(c, t)
         assert err < 100.0, (c, t)
     times = [c["surface_time_s"] for c in after]
     assert times == sorted(times) and len(set(times)) == len(times)
@@ -148,7 +137,7 @@ def test_kill9_restart_resumes_every_cycle(killed_run):
     # (before the kill: exactly what the killed agent had, checked above; a cycle its detector
     # dropped live is dropped again, identically)
     dive_s = float(m.group(3))
-    found = {id(matched(c, r["truth"])) for c in after}
+    found = {id(matched(c, r["truth_doc"])) for c in after}
     cut = min((t for t in r["truth"] if t["first_fix_time_s"] > dive_s), key=lambda t: t["first_fix_time_s"])
     missing = [t["first_fix_time_s"] for t in r["truth"]
                if id(t) not in found and t is not cut and t["first_fix_time_s"] > dive_s]
@@ -164,7 +153,7 @@ def test_kill9_dive_in_progress_is_detected_after_restart(killed_run):
     r = killed_run
     dive_s = float(re.search(r"since the fix at t=([0-9.]+) s", r["log2"]).group(1))
     cut = min((t for t in r["truth"] if t["first_fix_time_s"] > dive_s), key=lambda t: t["first_fix_time_s"])
-    assert any(matched(c, r["truth"]) is cut for c in r["after"])
+    assert any(matched(c, r["truth_doc"]) is cut for c in r["after"])
 
 
 def _session_file(log_dir: Path, *, resumed: list[str] = (), autopilot: int = 1) -> Recorder:

@@ -18,7 +18,6 @@ os.environ.setdefault("MAVLINK20", "1")
 
 import hashlib
 import json
-import math
 import resource
 import socket
 import subprocess
@@ -31,7 +30,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.demo import free_udp_port
+from agent.demo import drift_error_m, free_udp_port, nearest_truth_cycle, truth_cycles
 from agent.logs import decode, iter_mcap_raw
 from agent.link import COMPANION_COMPONENT
 
@@ -76,17 +75,12 @@ def signed_by(buf: bytes, key: bytes) -> bool:
         hashlib.sha256(key + buf[:-6]).digest()[:6] == buf[-6:]
 
 
-def truth_cycles(path: Path) -> list[dict]:
-    truth = json.loads(path.read_text())
-    return [c for c in truth["cycles"] if c.get("closed") and c.get("first_fix_time_s") is not None]
-
-
-def assert_cycles_true(cycles: list[dict], truth: list[dict]) -> None:
+def assert_cycles_true(cycles: list[dict], truth: dict) -> None:
     """Every cycle is one of the simulator's, with its true drift (so no spoofed fix got in)."""
     for c in cycles:
-        t = min(truth, key=lambda t: abs(t["first_fix_time_s"] - c["surface_time_s"]))
-        assert abs(t["first_fix_time_s"] - c["surface_time_s"]) <= 30.0, c
-        err = math.hypot(c["drift_east_m"] - t["true_drift_en_m"][0], c["drift_north_m"] - t["true_drift_en_m"][1])
+        t, off_s = nearest_truth_cycle(c["surface_time_s"], truth)
+        assert off_s <= 30.0, c
+        err = drift_error_m(c, t)
         assert err < 100.0, (c, t)
 
 
@@ -176,8 +170,8 @@ def run_mission(tmp_path: Path, *, cycles: int, agent_extra=(), sim_extra=(), in
     mcaps = sorted(logs.glob("driftnav-*.mcap"))
     return {"sim_rc": sim_rc, "agent_rc": agent_rc, "spies": spies, "mcap": mcaps[0] if mcaps else None,
             "log": paths["agent_log"].read_text(), "summary": json.loads(paths["summary"].read_text()),
-            "truth": truth_cycles(paths["truth"]), "route": np.array(json.loads(paths["truth"].read_text())
-                                                                      ["route_en_m"])}
+            "truth_doc": (doc := json.loads(paths["truth"].read_text())), "truth": truth_cycles(doc),
+            "route": np.array(doc["route_en_m"])}
 
 
 def test_signed_link_works_and_spoofers_change_nothing(tmp_path):
@@ -189,7 +183,7 @@ def test_signed_link_works_and_spoofers_change_nothing(tmp_path):
     # signed agent <-> sim works end to end: cycles and an accepted upload of compensated waypoints
     cycles = r["summary"]["cycles"]
     assert len(cycles) >= 1
-    assert_cycles_true(cycles, r["truth"])
+    assert_cycles_true(cycles, r["truth_doc"])
     assert "waypoints uploaded" in r["log"], r["log"][-3000:]
     # the spoofers were heard and dropped, never answered, never recorded
     assert "dropped unsigned 1/1" in r["log"] and "dropped wrongly signed 1/1" in r["log"]
@@ -229,7 +223,7 @@ def test_target_system_foreign_traffic_ignored_never_forwarded(tmp_path):
                                                 "MISSION_SET_CURRENT"}
     cycles = r["summary"]["cycles"]
     assert len(cycles) >= 1
-    assert_cycles_true(cycles, r["truth"])
+    assert_cycles_true(cycles, r["truth_doc"])
     assert "waypoints uploaded" in r["log"]
     _assert_own_route(r)
 
@@ -256,7 +250,8 @@ def test_unwritable_log_dir_and_full_disk_do_not_stop_the_agent(tmp_path):
             sim.kill()
     logs = {k: out[k].read_text() for k in ("a", "b")}
     assert sim_rc == 0 and rc == [0, 0], logs
-    truth = truth_cycles(tmp_path / "truth.json")
+    doc = json.loads((tmp_path / "truth.json").read_text())
+    truth = truth_cycles(doc)
     # the unwritable directory: one clear error naming it and why, then estimation as usual
     assert "recorder: opening" in logs["a"] and "ENOTDIR" in logs["a"] and str(blocker) in logs["a"]
     assert "recording stopped, the agent carries on" in logs["a"]
@@ -270,7 +265,7 @@ def test_unwritable_log_dir_and_full_disk_do_not_stop_the_agent(tmp_path):
     for name in ("a", "b"):
         cycles = json.loads((tmp_path / f"{name}.json").read_text())["cycles"]
         assert len(cycles) == len(truth) >= 2, (name, logs[name][-2000:])
-        assert_cycles_true(cycles, truth)
+        assert_cycles_true(cycles, doc)
         assert logs[name].count("ERROR") == 1, logs[name]
 
 
