@@ -9,7 +9,7 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-from .estimator import CurrentEstimator, DacEstimator
-from .types import Cycle, CycleResult
+from agent.estimation.estimator import CurrentEstimator, DacEstimator
+from agent.core.records import Cycle, CycleResult
 
 __all__ = ["CurrentEstimator", "DacEstimator", "Cycle", "CycleResult"]

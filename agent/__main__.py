@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     log = logging.getLogger("driftnav")
     try:
         if args.cmd == "run":
-            from .runtime import load_config, run_live
+            from agent.shell.runtime import load_config, run_live
 
             config = load_config(args.config, connect=args.connect, log_dir=args.log_dir, passive=args.passive,
                                  mission_file=args.mission_file, speed_mps=args.speed_mps,
@@ -95,21 +95,21 @@ def main(argv=None) -> int:
                                  resume=args.resume)
             asyncio.run(run_live(config))
         elif args.cmd == "demo":
-            from .demo import run_demo
+            from agent.tools.demo import run_demo
 
             return run_demo(args)
         elif args.cmd == "replay":
-            from .replay import replay
-            from .runtime import load_config
+            from agent.shell.replay import replay
+            from agent.shell.runtime import load_config
 
             agent = replay(args.log, out_path=args.out, summary_json=args.summary_json,
                            config=load_config(args.config) if args.config else None, progress=args.progress)
             print(f"{len(agent.cycles)} cycles replayed from {args.log}" + (f" -> {args.out}" if args.out else ""))
         elif args.cmd == "field":
-            from .fieldmap import export_field, parse_grid, parse_points_csv
+            from agent.tools.fieldmap import export_field, parse_grid, parse_points_csv
 
             lat, lon = parse_grid(args.grid) if args.grid else parse_points_csv(args.points.read_text())
-            from .runtime import load_config
+            from agent.shell.runtime import load_config
 
             points = export_field(args.log, lat, lon, args.json, args.csv,
                                   config=load_config(args.config) if args.config else None)
@@ -118,8 +118,8 @@ def main(argv=None) -> int:
 
                 print(json.dumps({"points": points}, indent=1))
         elif args.cmd == "plot":
-            from .fieldmap import plot_log
-            from .runtime import load_config
+            from agent.tools.fieldmap import plot_log
+            from agent.shell.runtime import load_config
 
             print(f"wrote {plot_log(args.log, args.png, config=load_config(args.config) if args.config else None)}")
     except (ValueError, OSError, PermissionError) as exc:

@@ -31,9 +31,9 @@ from typing import Callable
 
 import numpy as np
 
-from agent.compensate import compensate, dac_aim
-from agent.estimator import CurrentEstimator, DacEstimator
-from agent.types import Cycle
+from agent.estimation.compensate import compensate, dac_aim
+from agent.estimation.estimator import CurrentEstimator, DacEstimator
+from agent.core.records import Cycle
 from bench.montecarlo import make_case
 from sim.vehicle import SimCycle, Vehicle, VehicleConfig
 

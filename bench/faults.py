@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.demo import drift_error_m, nearest_truth_cycle, start_processes, stop_agent, truth_cycles
+from agent.tools.demo import drift_error_m, nearest_truth_cycle, start_processes, stop_agent, truth_cycles
 
 AGENT_TOML = """link_quiet_s = 2.0
 [detector]

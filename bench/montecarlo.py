@@ -25,7 +25,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from agent.estimator import CurrentEstimator, DacEstimator  # noqa: E402
+from agent.estimation.estimator import CurrentEstimator, DacEstimator  # noqa: E402
 from sim.flows import random_double_gyre  # noqa: E402
 from sim.vehicle import VehicleConfig, run_route, square_route  # noqa: E402
 

@@ -37,9 +37,9 @@ from pathlib import Path
 from mcap.reader import make_reader
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.logs import DecodeStats, decode, iter_mcap_raw
-from agent.recorder import Recorder, versions
-from agent.replay import replay
+from agent.recording.readers import DecodeStats, decode, iter_mcap_raw
+from agent.recording.recorder import Recorder, versions
+from agent.shell.replay import replay
 from sim.autopilot import Autopilot, SimConfig
 
 GOAL = 0.8
@@ -104,7 +104,7 @@ ENTRY_POINTS = [  # (label, file suffix, function): cumulative times of the repl
     ("  detector: _timeout (median of stream cadences)", "agent/surfacing.py", "_timeout"),
     ("  recorder: Recorder.raw + record", "agent/recorder.py", ("raw", "record")),
     ("  estimation: EstimatorWorker.update + learn", "agent/runtime.py", ("update", "learn")),
-    ("read + decode: agent.logs.decode", "agent/logs.py", "decode"),
+    ("read + decode: agent.recording.readers.decode", "agent/recording/readers.py", "decode"),
 ]
 
 
@@ -156,7 +156,7 @@ def main(argv=None) -> int:
             return 1
         pure = [min(a, b) for a, b in zip(t_pure, t_pure2)]  # (wall, cpu)
         rows = [("pure decode (mcap reader + pymavlink parse_buffer)", pure),
-                ("our read + decode (agent.logs)", t_ours),
+                ("our read + decode (agent.recording.readers)", t_ours),
                 ("replay, no output", t_replay), ("replay --out OUT.mcap", t_out)]
         print(f"\n{'':52} {'CPU s':>7} {'msg/s':>8} {'x pure':>7} {'wall s':>8}")
         for name, (wall, cpu) in rows:

@@ -26,7 +26,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from agent.estimator import CurrentEstimator  # noqa: E402
+from agent.estimation.estimator import CurrentEstimator  # noqa: E402
 from sim.flows import DoubleGyre  # noqa: E402
 from sim.vehicle import VehicleConfig, run_route, square_route  # noqa: E402
 

@@ -19,7 +19,7 @@ import sys
 import time
 
 from sim.autopilot import DEFAULT_ORIGIN, Autopilot, SimConfig, load_config_mission
-from agent.link import load_signing_key  # one key loader for agent and simulator
+from agent.shell.link import load_signing_key  # one key loader for agent and simulator
 from sim.wire import Faults, Transport
 
 

@@ -55,8 +55,8 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.geo import LocalFrame
-from agent.plans import MissionItem, home_item, load_mission, waypoint_item
+from agent.core.geo import LocalFrame
+from agent.core.plans import MissionItem, home_item, load_mission, waypoint_item
 from sim.flows import flow_from_name
 from sim.mission_server import MissionFaults, MissionServer
 from sim.vehicle import Vehicle, VehicleConfig, square_route

@@ -1,6 +1,6 @@
 """Synthetic ocean currents from streamfunctions, so every field is exactly divergence-free.
 
-Convention (docs: /work/shared/method.md): points are local ENU metres, (east, north); the
+Convention (docs/method.md): points are local ENU metres, (east, north); the
 current is w = (east_mps, north_mps) = (∂ψ/∂north, −∂ψ/∂east) for a streamfunction ψ in m²/s.
 
 Every flow is a small frozen dataclass with

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field, replace
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.plans import NON_LOCATION_COMMANDS, MissionItem, home_item, item_from_msg, item_to_msg
+from agent.core.plans import NON_LOCATION_COMMANDS, MissionItem, home_item, item_from_msg, item_to_msg
 
 # Spec "Timeouts and Retries": 250 ms while waiting for mission items, 5 retries.
 # (PX4 re-requests every 250 ms but gives up only after 5 s without progress; ArduPilot

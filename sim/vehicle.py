@@ -18,7 +18,7 @@ from typing import Callable
 
 import numpy as np
 
-from agent.types import Cycle
+from agent.core.records import Cycle
 
 _ARRIVE_TOL_M = 1e-6  # rounding slack on the surfacing test: DR lands on the circle by construction
 

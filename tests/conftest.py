@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from agent.demo import start_processes, stop_agent
+from agent.tools.demo import start_processes, stop_agent
 
 
 def run_demo_processes(run_dir: Path, *, cycles: int, nav: str = "dr", speedup: float = 2000.0, seed: int = 0,

@@ -25,8 +25,8 @@ import pytest
 from pymavlink import mavutil, mavwp
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.geo import LocalFrame
-from agent.plans import format_wpl, home_item, waypoint_item
+from agent.core.geo import LocalFrame
+from agent.core.plans import format_wpl, home_item, waypoint_item
 from sim.autopilot import (DEFAULT_ORIGIN, EKF_AIDED, EKF_CONST_POS, EKF_GPS_GLITCH,
                            EKF_STOPPED_AIDING, MODE_AUTO, MODE_GUIDED, Autopilot, SimConfig)
 
@@ -277,7 +277,7 @@ def test_mission_uploaded_mid_dive_counts_from_the_next_dive():
     lat, lon = FRAME.to_latlon(new_en)
     items = [home_item(0, 0, 0), waypoint_item(1, float(lat[0]), float(lon[0]), -20.0)]
     out = ap.handle(peer(A.MAVLink_mission_count_message(1, 1, 2, 0)), wall_s=1.0)
-    from agent.plans import item_to_msg
+    from agent.core.plans import item_to_msg
     for k in range(2):
         assert [m.get_type() for m in out] == ["MISSION_REQUEST"] and out[0].seq == k  # legacy, as ArduSub
         out = ap.handle(peer(item_to_msg(items[k], 1, 1)), wall_s=1.0 + 0.01 * k)

@@ -8,9 +8,9 @@ import pytest
 from scipy.integrate import quad
 from scipy.optimize import brentq
 
-from agent.compensate import AimPoint, compensate, compensate_plan, dac_aim
-from agent.estimator import CurrentEstimator
-from agent.gp import DIRECT
+from agent.estimation.compensate import AimPoint, compensate, compensate_plan, dac_aim
+from agent.estimation.estimator import CurrentEstimator
+from agent.estimation.gp import DIRECT
 from sim.flows import DoubleGyre, UniformFlow
 from sim.vehicle import Vehicle, VehicleConfig, run_route, square_route
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.demo import drift_error_m, nearest_truth_cycle, score, truth_cycles
+from agent.tools.demo import drift_error_m, nearest_truth_cycle, score, truth_cycles
 from tests.conftest import run_demo_processes
 
 pytestmark = pytest.mark.slow

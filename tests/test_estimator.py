@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from agent.em import quadrature_nodes, segment_cycle, trajectory
-from agent.estimator import CurrentEstimator, DacEstimator
-from agent.kernels import Incompressible
-from agent.types import Cycle
+from agent.estimation.em import quadrature_nodes, segment_cycle, trajectory
+from agent.estimation.estimator import CurrentEstimator, DacEstimator
+from agent.estimation.kernels import Incompressible
+from agent.core.records import Cycle
 from sim.flows import DoubleGyre
 from sim.vehicle import VehicleConfig, run_route, square_route
 

@@ -31,13 +31,13 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.demo import drift_error_m, nearest_truth_cycle, truth_cycles
-from agent.geo import LocalFrame
-from agent.mission import MissionClient, UploadComplete
-from agent.plans import home_item, waypoint_item, waypoints
-from agent.runtime import Agent, AgentConfig, SequenceFilter
-from agent.surfacing import Surfaced
-from agent.types import Cycle
+from agent.tools.demo import drift_error_m, nearest_truth_cycle, truth_cycles
+from agent.core.geo import LocalFrame
+from agent.navigation.mission import MissionClient, UploadComplete
+from agent.core.plans import home_item, waypoint_item, waypoints
+from agent.shell.runtime import Agent, AgentConfig, SequenceFilter
+from agent.detection.surfacing import Surfaced
+from agent.core.records import Cycle
 from sim.autopilot import Autopilot, SimConfig
 from sim.mission_server import MissionFaults
 
@@ -608,7 +608,7 @@ def test_process_operator_uploads_a_new_plan_while_the_autopilot_nacks_and_confu
     station on the simulator's second endpoint uploads a new plan. The agent notices (the
     autopilot's MISSION_ACK to the ground station, or its check), adopts it exactly once, and
     steers the vehicle to the new plan's targets."""
-    from agent.demo import free_udp_port
+    from agent.tools.demo import free_udp_port
 
     port = free_udp_port()
     run_dir = tmp_path / "run"

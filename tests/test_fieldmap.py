@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from agent.geo import LocalFrame
+from agent.core.geo import LocalFrame
 from sim.flows import DoubleGyre
 
 ROOT = Path(__file__).parents[1]

@@ -24,7 +24,7 @@ import time
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.runtime import Agent, AgentConfig
+from agent.shell.runtime import Agent, AgentConfig
 from tests.test_faults import Harness, sim_config
 
 FUZZ_BYTES = int(os.environ.get("DRIFTNAV_FUZZ_BYTES", 10**6))

@@ -1,11 +1,11 @@
-"""agent.geo against independent geodesy: Vincenty's inverse formula and textbook radii."""
+"""agent.core.geo against independent geodesy: Vincenty's inverse formula and textbook radii."""
 
 import math
 
 import numpy as np
 import pytest
 
-from agent.geo import LocalFrame, en_to_ned, from_degE7, ned_to_en, to_degE7, wrap_lon_deg
+from agent.core.geo import LocalFrame, en_to_ned, from_degE7, ned_to_en, to_degE7, wrap_lon_deg
 
 WGS84_A = 6378137.0
 WGS84_F = 1 / 298.257223563

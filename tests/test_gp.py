@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
-from agent.gp import DIRECT, DRIFT, DriftNoise, FunctionalGP, cholesky
-from agent.kernels import Incompressible, Standard
+from agent.estimation.gp import DIRECT, DRIFT, DriftNoise, FunctionalGP, cholesky
+from agent.estimation.kernels import Incompressible, Standard
 
 KERNEL = Incompressible(15e3, 0.1)
 NOISE = DriftNoise(2e-3, 0.02, 0.01)

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from agent.gp import FunctionalGP
-from agent.kernels import CurlFree, Helmholtz, Incompressible, Standard, as_matrix, make_kernel
+from agent.estimation.gp import FunctionalGP
+from agent.estimation.kernels import CurlFree, Helmholtz, Incompressible, Standard, as_matrix, make_kernel
 
 L, VAR = 20e3, 0.3
 

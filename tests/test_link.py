@@ -1,4 +1,4 @@
-"""agent.link: signature checking, key files, and who the link talks to (real sockets, one process)."""
+"""agent.shell.link: signature checking, key files, and who the link talks to (real sockets, one process)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import time
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.link import COMPANION_COMPONENT, Link, check_signature, load_signing_key
+from agent.shell.link import COMPANION_COMPONENT, Link, check_signature, load_signing_key
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))

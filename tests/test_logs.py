@@ -17,9 +17,9 @@ from mcap.reader import make_reader
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent import foxglove
-from agent.logs import DecodeStats, RawPacket, decode, iter_mcap_json, iter_mcap_raw, iter_tlog
-from agent.recorder import Recorder
+from agent.recording import foxglove
+from agent.recording.readers import DecodeStats, RawPacket, decode, iter_mcap_json, iter_mcap_raw, iter_tlog
+from agent.recording.recorder import Recorder
 
 T0_NS = 1_700_000_000_000_000_000
 T0_US = T0_NS // 1000
@@ -107,7 +107,7 @@ def test_tlog_resyncs_over_garbage_with_warnings(tmp_path, caplog):
         blob += struct.pack(">Q", usec) + packet
     path = tmp_path / "noisy.tlog"
     path.write_bytes(bytes(blob))
-    with caplog.at_level(logging.WARNING, logger="agent.logs"):
+    with caplog.at_level(logging.WARNING, logger="agent.recording.readers"):
         got = list(iter_tlog(path))
     assert [(r.log_time_ns // 1000, r.packet) for r in got] == records
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
@@ -120,7 +120,7 @@ def test_tlog_with_a_cut_last_record_and_a_corrupt_length(tmp_path, caplog):
     write_tlog(path, records)
     data = path.read_bytes()
     path.write_bytes(data[:-5])
-    with caplog.at_level(logging.WARNING, logger="agent.logs"):
+    with caplog.at_level(logging.WARNING, logger="agent.recording.readers"):
         got = list(iter_tlog(path))
     assert [(r.log_time_ns // 1000, r.packet) for r in got] == records[:-1]
     assert any("to the end of the file" in r.getMessage() for r in caplog.records)
@@ -132,7 +132,7 @@ def test_tlog_with_a_cut_last_record_and_a_corrupt_length(tmp_path, caplog):
     corrupt[offset + 9] += 20
     path.write_bytes(bytes(corrupt))
     caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="agent.logs"):
+    with caplog.at_level(logging.WARNING, logger="agent.recording.readers"):
         got = list(iter_tlog(path))
     assert [r.packet for r in got] == [p for _, p in records[:10] + records[11:]]
     assert [r.getMessage() for r in caplog.records] == [
@@ -209,7 +209,7 @@ def test_cut_mcap_yields_complete_chunks_and_says_how_much_was_lost(tmp_path, ca
                             (sizes[0], 0), (sizes[0] - 4, 0)):
         cut.write_bytes(data[:end])
         caplog.clear()
-        with caplog.at_level(logging.WARNING, logger="agent.logs"):
+        with caplog.at_level(logging.WARNING, logger="agent.recording.readers"):
             got = list(iter_mcap_raw(cut))
         assert [r.packet for r in got] == packets[:n_expected]
         warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
@@ -222,7 +222,7 @@ def test_cut_mcap_yields_complete_chunks_and_says_how_much_was_lost(tmp_path, ca
     assert [r.packet for r in iter_mcap_raw(cut)] == packets[:60]
     # the complete file: everything, and no warning
     caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="agent.logs"):
+    with caplog.at_level(logging.WARNING, logger="agent.recording.readers"):
         assert [r.packet for r in iter_mcap_raw(rec.path)] == packets
     assert not caplog.records
 
@@ -239,7 +239,7 @@ def test_corrupt_chunk_is_skipped_and_the_rest_read(tmp_path, caplog):
     data[at + 9 + length - 10] ^= 0xFF  # inside the compressed records
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
-    with caplog.at_level(logging.WARNING, logger="agent.logs"):
+    with caplog.at_level(logging.WARNING, logger="agent.recording.readers"):
         got = [r.packet for r in iter_mcap_raw(bad)]
     assert got == packets[:20] + packets[40:]
     assert any(f"offset {at}" in r.getMessage() for r in caplog.records)

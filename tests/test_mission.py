@@ -15,11 +15,11 @@ import pytest
 from pymavlink import mavwp
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.mission import (
+from agent.navigation.mission import (
     Cleared, CurrentSet, DownloadComplete, MissionClient, OperationFailed, PlanWatch, State, UploadComplete,
     same_plan,
 )
-from agent.plans import MissionItem, build_mission, home_item
+from agent.core.plans import MissionItem, build_mission, home_item
 from sim.mission_server import MissionFaults, MissionServer
 
 AP = (1, 1)          # autopilot system/component

@@ -10,7 +10,7 @@ import pytest
 from pymavlink import mavwp
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.plans import (
+from agent.core.plans import (
     MissionItem, build_mission, format_plan, format_wpl, home_item, item_from_msg, item_to_msg,
     load_mission, parse_mission, parse_plan, parse_wpl, save_mission, waypoints,
 )

@@ -31,8 +31,10 @@ from mcap.stream_reader import StreamReader
 from mcap.records import DataEnd, Schema
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent import foxglove, logs
-from agent.recorder import Recorder, RecorderLogHandler
+from agent.recording import foxglove
+
+from agent.recording import readers
+from agent.recording.recorder import Recorder, RecorderLogHandler
 
 T0_NS = 1_700_000_000_000_000_000  # 2023-11-14 22:13:20 UTC
 
@@ -128,9 +130,9 @@ def test_raw_round_trip_is_bit_exact_with_times_and_channel_facts(tmp_path):
     seq_in = [m.sequence for t, _, _, m in got if t == "/mavlink/in"]
     assert seq_in == list(range(len(seq_in)))
 
-    both = list(logs.iter_mcap_raw(rec.path, directions=("in", "out")))
+    both = list(readers.iter_mcap_raw(rec.path, directions=("in", "out")))
     assert [(r.direction, r.packet, r.log_time_ns, r.publish_time_ns) for r in both] == expected
-    only_in = list(logs.iter_mcap_raw(rec.path))
+    only_in = list(readers.iter_mcap_raw(rec.path))
     assert [r.packet for r in only_in] == [p for d, p, _, _ in expected if d == "in"]
 
 
@@ -247,7 +249,7 @@ def test_nonfinite_values_become_null_with_one_warning_per_topic(tmp_path, caplo
     rec.register_schema("test.Any", {"type": "object"})
     obj = {"a": float("nan"), "b": [1.0, float("inf")], "c": np.float32("nan"), "d": np.arange(3),
            "e": {"f": -np.inf}}
-    with caplog.at_level(logging.WARNING, logger="agent.recorder"):
+    with caplog.at_level(logging.WARNING, logger="agent.recording.recorder"):
         rec.record("/any", "test.Any", obj)
         rec.record("/any", "test.Any", {"a": float("nan")})
     rec.close()
@@ -338,8 +340,8 @@ def test_rotate_on_demand_starts_a_new_file(tmp_path):
         assert records[1][1] == {"session": rec.session_id, "part": str(part),
                                  "reason": "start" if part == 1 else "mission"}
         assert json.loads(records[2][1]["lat_deg"]) == -33.8
-    assert [r.packet for r in logs.iter_mcap_raw(first)] == packets[:10]
-    assert [r.packet for r in logs.iter_mcap_raw(rec.path)] == packets[10:]
+    assert [r.packet for r in readers.iter_mcap_raw(first)] == packets[:10]
+    assert [r.packet for r in readers.iter_mcap_raw(rec.path)] == packets[10:]
 
 
 # ------------------------------------------------------------------------------ crash safety
@@ -347,7 +349,7 @@ def test_rotate_on_demand_starts_a_new_file(tmp_path):
 
 CHILD = textwrap.dedent("""
     import sys, time
-    from agent.recorder import Recorder
+    from agent.recording.recorder import Recorder
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     rec = Recorder(sys.argv[1], metadata={"child": "1"})
@@ -381,12 +383,12 @@ def test_flush_survives_sigkill(tmp_path, caplog):
             seen.append(m.data)
     assert seen == expected
 
-    with caplog.at_level(logging.WARNING, logger="agent.logs"):
-        got = [r.packet for r in logs.iter_mcap_raw(path)]
+    with caplog.at_level(logging.WARNING, logger="agent.recording.readers"):
+        got = [r.packet for r in readers.iter_mcap_raw(path)]
     assert got == expected
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1 and str(path) in warnings[0]
-    md = logs.mcap_metadata(path)
+    md = readers.mcap_metadata(path)
     assert md["driftnav"]["child"] == "1" and md["driftnav.session"]["part"] == "1"
 
 
@@ -398,10 +400,10 @@ def test_maybe_flush_flushes_once_a_second(tmp_path):
         rec.raw("in", p)
     now[0] += 999_000_000
     rec.maybe_flush()
-    assert list(logs.iter_mcap_raw(rec.path)) == []  # still in the open chunk
+    assert list(readers.iter_mcap_raw(rec.path)) == []  # still in the open chunk
     now[0] += 1_000_000
     rec.maybe_flush()
-    assert [r.packet for r in logs.iter_mcap_raw(rec.path)] == packets
+    assert [r.packet for r in readers.iter_mcap_raw(rec.path)] == packets
     rec.close()
 
 
@@ -419,7 +421,7 @@ def test_enospc_stops_recording_but_never_raises(tmp_path, caplog):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
     rec._file.write = disk_full
-    with caplog.at_level(logging.ERROR, logger="agent.recorder"):
+    with caplog.at_level(logging.ERROR, logger="agent.recording.recorder"):
         for p in packets[20:40]:
             rec.raw("in", p)
         rec.flush()  # the open chunk cannot be written
@@ -431,13 +433,13 @@ def test_enospc_stops_recording_but_never_raises(tmp_path, caplog):
     assert rec.dropped == 21
     errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
     assert len(errors) == 1 and "ENOSPC" in errors[0]
-    assert [r.packet for r in logs.iter_mcap_raw(rec.path)] == packets[:20]
+    assert [r.packet for r in readers.iter_mcap_raw(rec.path)] == packets[:20]
 
 
 def test_unwritable_directory_is_reported_once_and_tolerated(tmp_path, caplog):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
-    with caplog.at_level(logging.ERROR, logger="agent.recorder"):
+    with caplog.at_level(logging.ERROR, logger="agent.recording.recorder"):
         rec = Recorder(blocker / "logs", metadata={}, time_ns=fake_clock())
         rec.raw("in", make_packets(1)[0])
         rec.record("/log", foxglove.LOG, foxglove.log(0, 2, "x", "n", "f", 1))
@@ -452,7 +454,7 @@ def test_a_really_full_device_is_reported_once_and_tolerated(tmp_path, caplog):
     """/dev/full: every write hands ENOSPC back when the buffer is flushed, as a full disk does."""
     if not os.access("/dev/full", os.W_OK):
         pytest.skip("/dev/full is not writable here")
-    with caplog.at_level(logging.ERROR, logger="agent.recorder"):
+    with caplog.at_level(logging.ERROR, logger="agent.recording.recorder"):
         rec = Recorder(tmp_path, metadata={}, path="/dev/full", time_ns=fake_clock())
         for p in make_packets(30):
             rec.raw("in", p)
@@ -473,7 +475,7 @@ def test_a_read_only_directory_is_reported_once_and_tolerated(tmp_path, caplog):
         log_dir = tmp_path / "ro"
         log_dir.mkdir()
         log_dir.chmod(0o555)
-    with caplog.at_level(logging.ERROR, logger="agent.recorder"):
+    with caplog.at_level(logging.ERROR, logger="agent.recording.recorder"):
         rec = Recorder(log_dir, metadata={}, time_ns=fake_clock())
         rec.raw("in", make_packets(1)[0])
         rec.close()
@@ -508,7 +510,7 @@ def test_log_handler_records_foxglove_log_messages(tmp_path):
     finally:
         log.removeHandler(handler)
     rec.close()
-    got = [m for _, m in logs.iter_mcap_json(rec.path, "/log")]
+    got = [m for _, m in readers.iter_mcap_json(rec.path, "/log")]
     assert [m["level"] for m in got] == [1, 2, 3, 4, 5, 0, 4]
     info = got[1]
     assert info["message"] == "surfaced at wp3" and info["name"] == "driftnav.test.handler"

@@ -20,10 +20,10 @@ import jsonschema
 import pytest
 from mcap.reader import make_reader
 
-from agent.demo import drift_error_m, nearest_truth_cycle
-from agent.logs import DecodeStats, mcap_metadata, session_files
-from agent.recorder import Recorder
-from agent.replay import replay
+from agent.tools.demo import drift_error_m, nearest_truth_cycle
+from agent.recording.readers import DecodeStats, mcap_metadata, session_files
+from agent.recording.recorder import Recorder
+from agent.shell.replay import replay
 
 ROOT = Path(__file__).parents[1]
 ISSUE_CYCLE_KEYS = {"index", "dive_time_s", "surface_time_s", "duration_s", "gps_lat", "gps_lon", "dr_lat",
@@ -219,7 +219,7 @@ def test_cut_mcap_replays_its_complete_chunks_with_a_warning(cut_mcap, replays, 
 def test_rotated_and_resumed_sessions_replay_as_one(demo_run, replays, tmp_path):
     """The demo's inbound packets recorded as a killed session A (tiny rotation size, a mission
     rotation) and a session B that resumed A (its "driftnav.resume" record names A, as
-    agent.resume writes it); replaying B's first part or the directory gives the live cycles."""
+    agent.shell.resume writes it); replaying B's first part or the directory gives the live cycles."""
     parts_dir = tmp_path / "parts"
     now = [0]
     live_config = mcap_metadata(demo_run["mcap"])["driftnav"]["config"]  # every live part names it
@@ -275,7 +275,7 @@ def test_full_disk_under_the_replays_recorder_keeps_it_going(cut_mcap, replays, 
 
 
 def test_progress_line_on_request(demo_run, tmp_path, capsys, monkeypatch):
-    import agent.replay as rp
+    import agent.shell.replay as rp
 
     monkeypatch.setattr(rp, "PROGRESS_INTERVAL_S", 0.0)
     cut = tmp_path / "short.mcap"

@@ -2,7 +2,7 @@
 
 The simulator keeps flying through the kill. The killed agent's MCAP must read back up to its
 last flush (<= 1 s before the kill); the restarted agent must rebuild every cycle from it
-(agent.resume) and end with every cycle of the mission, checked against the simulator's truth.
+(agent.shell.resume) and end with every cycle of the mission, checked against the simulator's truth.
 Plus the resume rule itself (agent.resume.plan_resume) on hand-made directories.
 """
 
@@ -20,11 +20,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent import channels
-from agent.demo import drift_error_m, free_udp_port, nearest_truth_cycle, stop_agent, truth_cycles
-from agent.logs import iter_mcap_json, iter_mcap_raw
-from agent.recorder import Recorder
-from agent.resume import RESUME_METADATA_NAME, plan_resume
+from agent.recording import channels
+from agent.tools.demo import drift_error_m, free_udp_port, nearest_truth_cycle, stop_agent, truth_cycles
+from agent.recording.readers import iter_mcap_json, iter_mcap_raw
+from agent.recording.recorder import Recorder
+from agent.shell.resume import RESUME_METADATA_NAME, plan_resume
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")

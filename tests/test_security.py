@@ -30,9 +30,9 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.demo import drift_error_m, free_udp_port, nearest_truth_cycle, truth_cycles
-from agent.logs import decode, iter_mcap_raw
-from agent.link import COMPANION_COMPONENT
+from agent.tools.demo import drift_error_m, free_udp_port, nearest_truth_cycle, truth_cycles
+from agent.recording.readers import decode, iter_mcap_raw
+from agent.shell.link import COMPANION_COMPONENT
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")

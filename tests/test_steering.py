@@ -1,4 +1,4 @@
-"""agent.steering: the compensated mission, checked by flying it with the simulator's physics."""
+"""agent.navigation.steering: the compensated mission, checked by flying it with the simulator's physics."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from agent.geo import LocalFrame
-from agent.plans import MissionItem, build_mission, home_item
-from agent.steering import next_target_seq, plan_after_surfacing
+from agent.core.geo import LocalFrame
+from agent.core.plans import MissionItem, build_mission, home_item
+from agent.navigation.steering import next_target_seq, plan_after_surfacing
 from sim.flows import UniformFlow
 from sim.vehicle import Vehicle, VehicleConfig
 

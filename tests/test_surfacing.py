@@ -1,4 +1,4 @@
-"""agent.surfacing against constructed truth: a vehicle with a known current, heading and speed.
+"""agent.detection.surfacing against constructed truth: a vehicle with a known current, heading and speed.
 
 `Sim` writes the MAVLink stream an autopilot would send (5 Hz; 1 Hz for SYSTEM_TIME, EKF
 status and heartbeat). The true position is `x(t) = start + w t + U TW(t)`, TW the integral of
@@ -18,12 +18,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.geo import LocalFrame
-from agent.surfacing import (
+from agent.core.geo import LocalFrame
+from agent.detection.surfacing import (
     CycleDropped, DetectorConfig, DetectorError, DiveStarted, DrSourceChanged, Event, FixRejected,
     OriginSet, Rebooted, State, Surfaced, SurfacingDetector,
 )
-from agent.types import Cycle
+from agent.core.records import Cycle
 
 UNIX0_US = 1_700_000_000_000_000
 AIDED = 0x3F          # attitude, velocities, horizontal rel/abs, vertical abs

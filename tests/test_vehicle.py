@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from agent.types import Cycle
+from agent.core.records import Cycle
 from sim.flows import DoubleGyre, GaussianEddy, UniformFlow
 from sim.vehicle import SimCycle, Vehicle, VehicleConfig, run_route, square_route
 

@@ -31,16 +31,18 @@ from typing import Callable
 
 import numpy as np
 
-from . import channels, foxglove
-from .estimator import CurrentEstimator
-from .link import COMPANION_COMPONENT, Link, is_autopilot_heartbeat, load_signing_key, mavlink
-from .mission import (ChangeSign, CurrentSet, DownloadComplete, MissionClient, OperationFailed, PlanWatch,
+from agent.recording import channels
+
+from agent.recording import foxglove
+from agent.estimation.estimator import CurrentEstimator
+from agent.shell.link import COMPANION_COMPONENT, Link, is_autopilot_heartbeat, load_signing_key, mavlink
+from agent.navigation.mission import (ChangeSign, CurrentSet, DownloadComplete, MissionClient, OperationFailed, PlanWatch,
                       UploadComplete)
-from .plans import load_mission, waypoints
-from .recorder import Recorder, RecorderLogHandler
-from .resume import Resumer
-from .steering import plan_after_surfacing
-from .surfacing import CycleDropped, DetectorConfig, OriginSet, Rebooted, Surfaced, SurfacingDetector
+from agent.core.plans import load_mission, waypoints
+from agent.recording.recorder import Recorder, RecorderLogHandler
+from agent.shell.resume import Resumer
+from agent.navigation.steering import plan_after_surfacing
+from agent.detection.surfacing import CycleDropped, DetectorConfig, OriginSet, Rebooted, Surfaced, SurfacingDetector
 
 log = logging.getLogger("driftnav.agent")
 
@@ -64,7 +66,7 @@ class AgentConfig:
     link_quiet_s: float = 10.0           # reopen the link after this long without a packet (wall s)
     upload_retries: int = 3              # further attempts of a failed compensated upload ...
     upload_retry_s: float = 2.0          # ... the first after this long, each next one twice as late
-    resume: bool = True                  # rebuild from earlier recordings in log_dir first (agent.resume)
+    resume: bool = True                  # rebuild from earlier recordings in log_dir first (agent.shell.resume)
     estimator: dict = field(default_factory=dict)
     detector: dict = field(default_factory=dict)
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .replay import replay
+from agent.shell.replay import replay
 
 SQUARE_KM = 10.0
 SURFACE_S = 600.0
@@ -201,7 +201,7 @@ def run_demo(args) -> int:
     print(f"replay of the MCAP reproduces the live cycles exactly: {'yes' if same else 'NO'}")
     png = args.png or run_dir / "map.png"
     try:
-        from .fieldmap import plot_log
+        from agent.tools.fieldmap import plot_log
 
         plot_log(mcaps[0], png)
         print(f"map (paper Fig. 3): {png}")

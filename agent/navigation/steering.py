@@ -13,9 +13,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .compensate import AimPoint, compensate_plan
-from .geo import LocalFrame
-from .plans import MissionItem
+from agent.estimation.compensate import AimPoint, compensate_plan
+from agent.core.geo import LocalFrame
+from agent.core.plans import MissionItem
 
 NAV_WAYPOINT = 16
 

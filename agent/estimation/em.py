@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .gp import FunctionalGP
-from .kernels import as_matrix
-from .types import Cycle
+from agent.estimation.gp import FunctionalGP
+from agent.estimation.kernels import as_matrix
+from agent.core.records import Cycle
 
 
 @dataclass(frozen=True)

@@ -20,10 +20,10 @@ from dataclasses import replace
 import numpy as np
 from scipy.optimize import minimize
 
-from .em import Segments, em_cycle, quadrature_nodes, segment_cycle, trajectory
-from .gp import DIRECT, DRIFT, DriftNoise, FunctionalGP
-from .kernels import make_kernel
-from .types import Cycle, CycleResult
+from agent.estimation.em import Segments, em_cycle, quadrature_nodes, segment_cycle, trajectory
+from agent.estimation.gp import DIRECT, DRIFT, DriftNoise, FunctionalGP
+from agent.estimation.kernels import make_kernel
+from agent.core.records import Cycle, CycleResult
 
 MAX_DRIFT_SPEED_MPS = 5.0
 

@@ -12,13 +12,13 @@ Theory of operation
 - Raw channels `/mavlink/in` and `/mavlink/out`: schema-less (id 0), message encoding
   "mavlink2", the packet bytes exactly as received or sent.
 - Decoded channels: message encoding "json", schema encoding "jsonschema"; the schema is
-  Foxglove's well-known one (agent.foxglove) or one given to `register_schema`. NaN and
+  Foxglove's well-known one (agent.recording.foxglove) or one given to `register_schema`. NaN and
   Infinity become null with a warning: the file never holds invalid JSON.
 - Times: log_time is the host clock (`time_ns()`, Unix ns); publish_time is the caller's
   autopilot time mapped to Unix ns, else log_time.
 - Durability: zstd chunks. `flush()` ends the open chunk and hands it to the OS, so what was
   recorded before it survives a SIGKILL (the file then lacks its summary and footer;
-  agent.logs reads such files). `maybe_flush()` does that at most once a second.
+  agent.recording.readers reads such files). `maybe_flush()` does that at most once a second.
 - Failure: an OSError (disk full, unwritable directory) logs one ERROR line, sets `ok` False
   and from then on drops records (counted in `dropped`); nothing is raised to the caller.
   Misuse (unknown schema, a topic reused with another schema) raises ValueError.
@@ -40,7 +40,7 @@ from typing import Any, Callable
 
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
-from agent import foxglove
+from agent.recording import foxglove
 
 RAW_TOPICS = {"in": "/mavlink/in", "out": "/mavlink/out"}
 RAW_ENCODING = "mavlink2"

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .channels import TOPIC_UPLOAD
-from .logs import is_mcap, iter_mcap_json, session_files
-from .replay import replay
+from agent.recording.channels import TOPIC_UPLOAD
+from agent.recording.readers import is_mcap, iter_mcap_json, session_files
+from agent.shell.replay import replay
 
 
 def parse_grid(spec: str) -> tuple[np.ndarray, np.ndarray]:

@@ -36,12 +36,12 @@ from mcap.exceptions import McapError, UnsupportedCompressionError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message, Metadata
 
-from agent.recorder import RAW_TOPICS, SESSION_METADATA_NAME
+from agent.recording.recorder import RAW_TOPICS, SESSION_METADATA_NAME
 
 logger = logging.getLogger(__name__)
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-RESUME_METADATA_NAME = "driftnav.resume"  # written by agent.resume: the sessions a run rebuilt from
+RESUME_METADATA_NAME = "driftnav.resume"  # written by agent.shell.resume: the sessions a run rebuilt from
 _RECORD_HEAD = struct.Struct("<BQ")
 _CHUNK_TIMES = struct.Struct("<QQ")
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
@@ -488,7 +488,7 @@ def session_files(path) -> list[Path]:
       "driftnav.session" id and part number), so the first part gives the whole session;
     - a directory: the one session its `*.mcap` files hold (ValueError naming the sessions if
       there are several; pass one of their files instead).
-    A session the agent resumed after a crash (agent.resume) names the sessions it rebuilt
+    A session the agent resumed after a crash (agent.shell.resume) names the sessions it rebuilt
     from in its "driftnav.resume" record; given its first part (or the directory), their
     parts come first, as the agent read them, so replay reproduces the resumed run.
     """

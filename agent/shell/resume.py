@@ -3,7 +3,7 @@
 Theory of operation
 -------------------
 A `kill -9` loses nothing that was flushed (the recorder flushes every second and
-agent.logs reads a file cut anywhere). On restart with the same `--log-dir` the agent reads
+agent.recording.readers reads a file cut anywhere). On restart with the same `--log-dir` the agent reads
 its previous recordings before it acts on the live link, so no surfacing is forgotten.
 
 Which recordings belong (`plan_resume`, the rule):
@@ -45,19 +45,19 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import channels
-from .link import COMPANION_COMPONENT, is_autopilot_heartbeat
-from .logs import DecodeStats, decode, iter_mcap_json, iter_mcap_raw, iter_raw, mcap_metadata
-from .mission import PlanWatch
-from .plans import item_from_msg, waypoints
-from .recorder import SESSION_METADATA_NAME
+from agent.recording import channels
+from agent.shell.link import COMPANION_COMPONENT, is_autopilot_heartbeat
+from agent.recording.readers import DecodeStats, decode, iter_mcap_json, iter_mcap_raw, iter_raw, mcap_metadata
+from agent.navigation.mission import PlanWatch
+from agent.core.plans import item_from_msg, waypoints
+from agent.recording.recorder import SESSION_METADATA_NAME
 
 log = logging.getLogger("driftnav.agent")
 
 RESUME_METADATA_NAME = "driftnav.resume"
 MAX_PAUSE_S = 6 * 3600.0
 _IDENTITY_SCAN_PACKETS = 20_000
-_PREFIXED_LOGGERS = ("driftnav.agent", "driftnav.replay", "agent.logs")
+_PREFIXED_LOGGERS = ("driftnav.agent", "driftnav.replay", "agent.recording.readers")
 
 
 @dataclass(frozen=True)
@@ -376,7 +376,7 @@ class Resumer:
             rec.flush()  # a kill during the rebuild must not lose the chain
         log.info("resuming from %d earlier session(s) in %s (%s): %s", len(self.plan.sessions),
                  agent.config.log_dir, self.plan.reason, ", ".join(f.name for f in self.plan.files))
-        from .runtime import inline_submit
+        from agent.shell.runtime import inline_submit
 
         self._saved = (agent._send, agent.submit, agent.recorder)
         agent._send, agent.submit = None, inline_submit

@@ -46,7 +46,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.plans import NON_LOCATION_COMMANDS, MissionItem, item_from_msg, item_to_msg
+from agent.core.plans import NON_LOCATION_COMMANDS, MissionItem, item_from_msg, item_to_msg
 
 DEFAULT_TIMEOUT_S = 1.5     # spec: "Timeout (default): 1500 ms"
 ITEM_TIMEOUT_S = 0.25       # spec: "Timeout (mission items): 250 ms"

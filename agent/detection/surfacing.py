@@ -86,8 +86,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from agent.geo import LocalFrame
-from agent.types import Cycle
+from agent.core.geo import LocalFrame
+from agent.core.records import Cycle
 
 UNIX_MIN_US = 1e15
 REBOOT_BACKSTEP_S = 1.0

@@ -19,10 +19,10 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from . import channels
-from .logs import DecodeStats, decode, is_mcap, iter_raw, mcap_metadata, session_files
-from .recorder import Recorder
-from .runtime import Agent, AgentConfig, open_recorder
+from agent.recording import channels
+from agent.recording.readers import DecodeStats, decode, is_mcap, iter_raw, mcap_metadata, session_files
+from agent.recording.recorder import Recorder
+from agent.shell.runtime import Agent, AgentConfig, open_recorder
 
 log = logging.getLogger("driftnav.replay")
 

@@ -1,7 +1,7 @@
 """What the agent records besides raw MAVLink: topics, their JSON schemas, and pure builders.
 
 Foxglove well-known schemas (foxglove.LocationFix, foxglove.GeoJSON, foxglove.Log) come from
-`agent.foxglove`; the plain channels below are for Foxglove's Plot panel and for tools.
+`agent.recording.foxglove`; the plain channels below are for Foxglove's Plot panel and for tools.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from .geo import LocalFrame
+from agent.core.geo import LocalFrame
 
 TOPIC_GPS = "/gps/fix"                 # foxglove.LocationFix, every 3-D GPS fix
 TOPIC_DR = "/dr/position"              # foxglove.LocationFix, the autopilot's dead-reckoned position

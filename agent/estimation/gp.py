@@ -19,7 +19,7 @@ import numpy as np
 from scipy import sparse
 from scipy.linalg import solve_triangular
 
-from .kernels import Kernel
+from agent.estimation.kernels import Kernel
 
 DRIFT, DIRECT = 0, 1
 # Kernel entries evaluated at once: 256 kB temporaries stay in cache (and out of the allocator's
