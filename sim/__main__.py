@@ -17,9 +17,10 @@ import math
 import signal
 import sys
 import time
+from pathlib import Path
 
 from sim.autopilot import DEFAULT_ORIGIN, Autopilot, SimConfig, load_config_mission
-from agent.shell.link import load_signing_key  # one key loader for agent and simulator
+from agent.core.mavlink import signing_key
 from sim.wire import Faults, Transport
 
 
@@ -182,7 +183,8 @@ def main(argv=None) -> int:
                         format="sim: %(message)s", stream=sys.stderr)
     try:
         cfg = config_from_args(args)
-        key = load_signing_key(args.signing_key) if args.signing_key else None
+        key = (signing_key(Path(args.signing_key).read_bytes(), os.stat(args.signing_key).st_mode, args.signing_key)
+               if args.signing_key else None)
         faults = Faults(args.loss, args.duplicate, args.corrupt, args.reorder)
         autopilot = Autopilot(cfg)
         transport = Transport([args.connect, *args.out], faults=faults, seed=cfg.seed,

@@ -10,6 +10,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+# No ocean current a vehicle meets is faster: a drift implying more is a bad fix or a bad track.
+MAX_DRIFT_SPEED_MPS = 5.0
+
 
 @dataclass(frozen=True)
 class Cycle:

@@ -87,7 +87,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from agent.core.geo import LocalFrame
-from agent.core.records import Cycle
+from agent.core.records import MAX_DRIFT_SPEED_MPS, Cycle
 
 UNIX_MIN_US = 1e15
 REBOOT_BACKSTEP_S = 1.0
@@ -136,7 +136,7 @@ class DetectorConfig:
     confirm_timeout_s: float = 10.0
     min_dive_s: float = 60.0
     max_gap_s: float = 30.0
-    max_drift_speed_mps: float = 5.0
+    max_drift_speed_mps: float = MAX_DRIFT_SPEED_MPS
     surface_depth_m: float = 0.5
     speed_mps: float = 1.0
     fix_std_m: float = 3.0

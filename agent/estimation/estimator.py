@@ -23,9 +23,7 @@ from scipy.optimize import minimize
 from agent.estimation.em import Segments, em_cycle, quadrature_nodes, segment_cycle, trajectory
 from agent.estimation.gp import DIRECT, DRIFT, DriftNoise, FunctionalGP
 from agent.estimation.kernels import make_kernel
-from agent.core.records import Cycle, CycleResult
-
-MAX_DRIFT_SPEED_MPS = 5.0
+from agent.core.records import MAX_DRIFT_SPEED_MPS, Cycle, CycleResult
 
 
 def validate_cycle(cycle: Cycle, max_drift_speed_mps: float = MAX_DRIFT_SPEED_MPS) -> None:

@@ -36,6 +36,7 @@ from mcap.exceptions import McapError, UnsupportedCompressionError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message, Metadata
 
+from agent.core.mavlink import frame_length
 from agent.recording.recorder import RAW_TOPICS, SESSION_METADATA_NAME
 
 logger = logging.getLogger(__name__)
@@ -278,17 +279,6 @@ def _dialect(dialect: str):
     return importlib.import_module(f"pymavlink.dialects.v20.{dialect}")
 
 
-def _packet_len(buf, at: int, end: int) -> int | None:
-    """Length of the MAVLink packet starting at `at`, None if no magic / header beyond `end`."""
-    if at + 3 > end:
-        return None
-    magic = buf[at]
-    if magic == 0xFE:
-        return buf[at + 1] + 8
-    if magic == 0xFD:
-        return buf[at + 1] + 12 + (13 if buf[at + 2] & 0x01 else 0)
-    return None
-
 
 def _crc_ok(mod, packet: bytes) -> bool | None:
     """True/False if the packet's CRC checks against the dialect, None for an unknown msgid."""
@@ -332,7 +322,7 @@ def iter_tlog(path, *, dialect: str = "ardupilotmega") -> Iterator[RawPacket]:
                 return None
             if not _ts_plausible(struct.unpack_from(">Q", buf, at)[0], last_ts):
                 return None
-            n = _packet_len(buf, at + 8, size)
+            n = frame_length(buf, at + 8, size)
             if n is None or at + 8 + n > size:
                 return None
             return n

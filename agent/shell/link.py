@@ -31,18 +31,17 @@ import hmac
 import logging
 import os
 import socket
-import stat
+from pathlib import Path
 import struct
 import time
 from typing import Callable
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+from pymavlink import mavutil
+
+from agent.core.mavlink import COMPANION_COMPONENT, is_autopilot_heartbeat, mavlink, signing_key
 
 log = logging.getLogger("driftnav.link")
 
-COMPANION_COMPONENT = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 # message id -> interval (µs) the agent asks the autopilot for
 STREAMS_US = {
     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 500_000,
@@ -53,30 +52,9 @@ STREAMS_US = {
 }
 
 
-def is_autopilot_heartbeat(msg) -> bool:
-    return (msg.get_type() == "HEARTBEAT" and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID
-            and msg.type not in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER))
-
-
 def load_signing_key(path) -> bytes:
-    """A MAVLink 2 signing key: 32 raw bytes, or 64 hex characters (whitespace ignored).
-
-    A key file that other users can read or write is refused: whoever has the key can steer.
-    """
-    mode = os.stat(path).st_mode
-    if mode & (stat.S_IRGRP | stat.S_IROTH | stat.S_IWGRP | stat.S_IWOTH):
-        raise PermissionError(f"signing key {path}: readable or writable by group/others "
-                              f"(mode {stat.filemode(mode)}); run: chmod 600 {path}")
-    raw = open(path, "rb").read()
-    if len(raw) == 32:
-        return raw
-    text = b"".join(raw.split())
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text.decode("ascii"))
-        except (UnicodeDecodeError, ValueError):
-            pass
-    raise ValueError(f"signing key {path}: expected 32 raw bytes or 64 hex characters, got {len(raw)} bytes")
+    """The MAVLink 2 signing key in file `path` (see `agent.core.mavlink.signing_key`)."""
+    return signing_key(Path(path).read_bytes(), os.stat(path).st_mode, str(path))
 
 
 _SIGN_TIME = struct.Struct("<IH")
