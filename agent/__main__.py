@@ -86,7 +86,8 @@ def main(argv=None) -> int:
     log = logging.getLogger("driftnav")
     try:
         if args.cmd == "run":
-            from agent.shell.runtime import load_config, run_live
+            from agent.shell.config import load_config
+            from agent.shell.runtime import run_live
 
             config = load_config(args.config, connect=args.connect, log_dir=args.log_dir, passive=args.passive,
                                  mission_file=args.mission_file, speed_mps=args.speed_mps,
@@ -100,7 +101,7 @@ def main(argv=None) -> int:
             return run_demo(args)
         elif args.cmd == "replay":
             from agent.shell.replay import replay
-            from agent.shell.runtime import load_config
+            from agent.shell.config import load_config
 
             agent = replay(args.log, out_path=args.out, summary_json=args.summary_json,
                            config=load_config(args.config) if args.config else None, progress=args.progress)
@@ -109,7 +110,7 @@ def main(argv=None) -> int:
             from agent.tools.fieldmap import export_field, parse_grid, parse_points_csv
 
             lat, lon = parse_grid(args.grid) if args.grid else parse_points_csv(args.points.read_text())
-            from agent.shell.runtime import load_config
+            from agent.shell.config import load_config
 
             points = export_field(args.log, lat, lon, args.json, args.csv,
                                   config=load_config(args.config) if args.config else None)
@@ -119,7 +120,7 @@ def main(argv=None) -> int:
                 print(json.dumps({"points": points}, indent=1))
         elif args.cmd == "plot":
             from agent.tools.fieldmap import plot_log
-            from agent.shell.runtime import load_config
+            from agent.shell.config import load_config
 
             print(f"wrote {plot_log(args.log, args.png, config=load_config(args.config) if args.config else None)}")
     except (ValueError, OSError, PermissionError) as exc:

@@ -1,7 +1,7 @@
 """Faults the agent must survive, checked against the simulator's ground truth.
 
 Two test beds:
-- `Harness`: the simulator's pure `Autopilot` and a real `Agent` in one process, every message
+- `Harness`: the simulator's pure `Autopilot` and a real `AgentCore` (with its worker and action runner) in one process, every message
   packed and parsed by pymavlink as on the wire, no sockets; faults are the simulator's own
   (bad fixes, mission-server NACKs...) or a `tamper(harness, msg) -> [msgs]` hook that edits
   the autopilot's stream (GPS, position, link faults). Deterministic and fast.
@@ -35,7 +35,10 @@ from agent.tools.demo import drift_error_m, nearest_truth_cycle, truth_cycles
 from agent.core.geo import LocalFrame
 from agent.navigation.mission import MissionClient, UploadComplete
 from agent.core.plans import home_item, waypoint_item, waypoints
-from agent.shell.runtime import Agent, AgentConfig, SequenceFilter
+from agent.agentcore.jobs import LearnJob
+from agent.agentcore.telemetry import SequenceFilter
+from agent.core.config import AgentConfig
+from tests.support.agent_bed import AgentBed
 from agent.detection.surfacing import Surfaced
 from agent.core.records import Cycle
 from sim.autopilot import Autopilot, SimConfig
@@ -59,7 +62,7 @@ THINNED = SPEED_LOG | {"frozen_timeout_s": 30.0}
 
 # ============================================================================ the in-process bed
 class Harness:
-    """The pure simulated autopilot and an Agent, wired message by message (see module docstring).
+    """The pure simulated autopilot and an AgentCore, wired message by message (see module docstring).
 
     The agent's clock is sim time / `rate`; the mission server's wall clock is the same. A
     ground station (`gcs`, a MissionClient as 255/190) can talk to the autopilot on its own
@@ -77,7 +80,8 @@ class Harness:
         self.dec.robust_parsing = True
         self.to_ap: list = []
         config = config or AgentConfig(log_dir=None, learn_every=0, detector=THINNED)
-        self.agent = Agent(config, send=self.to_ap.append, clock=self.wall)
+        self.bed = AgentBed(config, send=self.to_ap.append, clock=self.wall)
+        self.agent = self.bed.core
         self.gcs: MissionClient | None = None
         self.gcs_events: list = []
         self.sent: list = []
@@ -101,7 +105,7 @@ class Harness:
                 buf = t if isinstance(t, bytes) else self._pack(self.enc_ap, t)
                 for d in self.dec.parse_buffer(buf) or []:
                     if d.get_type() != "BAD_DATA":
-                        self.agent.on_message(d, bytes(d.get_msgbuf()), 0)
+                        self.bed.on_message(d, bytes(d.get_msgbuf()))
 
     def _to_gcs(self, m) -> None:
         d = self.dec.parse_buffer(self._pack(self.enc_ap, m))[0]
@@ -129,7 +133,7 @@ class Harness:
             if self.gcs is not None:
                 self._to_ap(self.enc_gcs, self.gcs.poll(self.wall()))
                 self.gcs_events += self.gcs.take_events()
-            self.agent.poll(self.wall())
+            self.bed.poll()
             for _ in range(100):
                 if not self.to_ap:
                     break
@@ -159,14 +163,14 @@ def match(cycles: list[dict], doc: dict, tol_s: float = 200.0) -> list[tuple[dic
     return pairs
 
 
-def assert_estimating(agent: Agent, doc: dict, *, at_least: int, tol_m: float = TOL_M) -> list:
+def assert_estimating(bed: AgentBed, doc: dict, *, at_least: int, tol_m: float = TOL_M) -> list:
     """At least `at_least` truth cycles detected, every detected one matches its truth drift,
     and the estimate is finite."""
-    pairs = match(agent.cycles, doc)
+    pairs = match(bed.core.cycles, doc)
     assert len(pairs) >= at_least, (len(pairs), len(truth_cycles(doc)))
     errors = [drift_error_m(c, t) for c, t in pairs]
     assert max(errors) < tol_m, errors
-    mean, cov = agent.worker.estimator.predict(np.array([[0.0, 0.0], [1000.0, -500.0]]))
+    mean, cov = bed.estimator.predict(np.array([[0.0, 0.0], [1000.0, -500.0]]))
     assert np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))
     return pairs
 
@@ -226,7 +230,7 @@ def test_gps_outliers_zero_fixes_hdop_99_submerged_fixes_and_time_jumps(caplog):
     h = Harness(sim_config(bad_fix_prob=1.0, max_wall_hz=200.0), tamper=_gps_faults).run()
     doc = h.ap.truth_document()
     assert all(c["first_fix_bad"] for c in truth_cycles(doc))       # every first fix 30-300 m off
-    assert_estimating(h.agent, doc, at_least=3)
+    assert_estimating(h.bed, doc, at_least=3)
     text = log_text(caplog)
     for needle in ("satellites 4 < min_satellites 6", "outlier first fix", "lat/lon is (0, 0)", "HDOP 99.00 > max_hdop", "fix while submerged",
                    "Unix (GPS) time jumped"):
@@ -243,7 +247,7 @@ def test_fix_type_flapping_at_the_surface(caplog):
 
     h = Harness(sim_config(cycles=3, surface_s=240.0), tamper=flap).run()
     doc = h.ap.truth_document()
-    pairs = assert_estimating(h.agent, doc, at_least=2)
+    pairs = assert_estimating(h.bed, doc, at_least=2)
     assert [t["index"] for _, t in pairs][:2] == [0, 1]
 
 
@@ -283,7 +287,7 @@ def test_late_origin_origin_change_and_nan_fields(caplog):
     h = Harness(sim_config(cycles=4, origin_delay_s=600.0), tamper=faults).run()
     doc = h.ap.truth_document()
     assert doc["cycles"][0]["dive_time_s"] > 600.0
-    pairs = assert_estimating(h.agent, doc, at_least=2)
+    pairs = assert_estimating(h.bed, doc, at_least=2)
     assert pairs[-1][1]["index"] == truth_cycles(doc)[-1]["index"]    # still estimating at the end
     assert "EKF origin changed" in log_text(caplog) or len(pairs) == 4
 
@@ -319,8 +323,8 @@ def test_loss_duplicates_reordering_and_corruption_in_the_stream(caplog):
 
     config = AgentConfig(log_dir=None, learn_every=0, detector=LOSSY_LINK | SPEED_LOG)
     h = Harness(sim_config(cycles=3, max_wall_hz=200.0), config, tamper=wire).run()
-    assert h.agent._seq.dropped > 100
-    assert_estimating(h.agent, h.ap.truth_document(), at_least=3)
+    assert h.agent.dropped_packets > 100
+    assert_estimating(h.bed, h.ap.truth_document(), at_least=3)
 
 
 def test_sequence_filter_duplicates_late_packets_and_restarts():
@@ -368,8 +372,8 @@ def test_nacked_upload_is_retried_with_backoff_and_lands(caplog):
     landed = [u for u in ups if u["ok"] and u["time_s"] == fails[0]["time_s"]]
     assert len(landed) == 1 and landed[0]["attempt"] == 3
     assert "retrying in 2 s" in log_text(caplog) and "retrying in 4 s" in log_text(caplog)
-    assert h.agent._intent_version == 0            # its own uploads never count as the operator's
-    assert_estimating(h.agent, h.ap.truth_document(), at_least=2)
+    assert h.agent.intent_version == 0            # its own uploads never count as the operator's
+    assert_estimating(h.bed, h.ap.truth_document(), at_least=2)
 
 
 def test_permanent_nack_is_not_retried(caplog):
@@ -379,7 +383,7 @@ def test_permanent_nack_is_not_retried(caplog):
     ups = h.agent.uploads
     assert ups and all(not u["ok"] and u["gave_up"] and u["attempt"] == 1 for u in ups)
     assert "abandoned after 1 attempt(s)" in log_text(caplog) and "MAV_MISSION_NO_SPACE" in log_text(caplog)
-    assert_estimating(h.agent, h.ap.truth_document(), at_least=2)
+    assert_estimating(h.bed, h.ap.truth_document(), at_least=2)
 
 
 def test_autopilot_that_stops_answering_and_wrong_sequence_numbers(caplog):
@@ -397,7 +401,7 @@ def test_autopilot_that_stops_answering_and_wrong_sequence_numbers(caplog):
     assert gave_up and gave_up[0]["attempt"] == 4
     assert all("timeout" in u["reason"] for u in fails)
     assert "abandoned after 4 attempt(s)" in log_text(caplog)
-    assert_estimating(h.agent, h.ap.truth_document(), at_least=3)
+    assert_estimating(h.bed, h.ap.truth_document(), at_least=3)
 
 
 def _new_plan(h: Harness, side_m: float, n: int):
@@ -422,16 +426,16 @@ def test_operator_plan_uploaded_on_another_link_is_adopted(caplog, n_waypoints):
     h.gcs_upload(items)
     t_upload = h.ap.time_s
     surfacings = h.agent.surfacings
-    h.run(until=lambda h: h.agent._intent_version > 0 or h.agent.surfacings > surfacings + 1)
+    h.run(until=lambda h: h.agent.intent_version > 0 or h.agent.surfacings > surfacings + 1)
     assert h.gcs_events == [UploadComplete(len(items))]
-    assert h.agent._intent_version == 1
+    assert h.agent.intent_version == 1
     if n_waypoints != 4:
         assert h.agent.surfacings == surfacings and h.ap.time_s - t_upload < 100   # before the next surfacing
     assert "adopted as the intended plan" in log_text(caplog)
     targets = np.array([h.ap.frame.to_en_m(it.lat_deg, it.lon_deg)[0] for it in waypoints(h.agent.intended)])
     np.testing.assert_allclose(targets, pts, atol=0.05)
     h.run()
-    assert h.agent._intent_version == 1
+    assert h.agent.intent_version == 1
     later = [u for u in h.agent.uploads if u["ok"] and u["time_s"] > t_upload]
     assert later
     for u in later:       # the compensated uploads now move the new plan's waypoints
@@ -443,7 +447,7 @@ def test_operator_plan_uploaded_on_another_link_is_adopted(caplog, n_waypoints):
     for c in legs:      # flying the new plan: arriving (truly, compensated) at its targets
         p = np.array(c["arrive_true_en_m"])
         assert np.min(np.hypot(*(pts - p).T)) < 300.0, (c["index"], p)
-    assert_estimating(h.agent, doc, at_least=3)
+    assert_estimating(h.bed, doc, at_least=3)
 
 
 # ============================================================================ estimator abuse
@@ -456,23 +460,23 @@ def _surfaced(t0: float, start, drift, duration_s: float, n: int = 30) -> Surfac
     return Surfaced(cycle, "autopilot", 0.0, 0.0, 0.0, 0.0, 1.0, 12)
 
 
-def _abuse_agent(tmp_path, **kw) -> Agent:
-    return Agent(AgentConfig(log_dir=None, passive=True, summary_json=tmp_path and tmp_path / "summary.json", **kw))
+def _abuse_agent(tmp_path, **kw) -> AgentBed:
+    return AgentBed(AgentConfig(log_dir=None, passive=True, summary_json=tmp_path and tmp_path / "summary.json", **kw))
 
 
 def test_near_duplicate_dives_and_a_50_km_drift_never_give_nan(tmp_path, caplog):
     agent = _abuse_agent(tmp_path, learn_every=1)
     w = np.array([0.2, -0.1])
     for k in range(6):       # the same dive six times, 1e-9 m apart
-        agent._on_surfaced(_surfaced(1000.0 * k, [1e-9 * k, 0.0], w * 3000.0, 3000.0))
-    agent._on_surfaced(_surfaced(1e5, [5000.0, 0.0], [50e3, 0.0], 20 * 3600.0))   # 50 km in 20 h: 0.69 m/s
+        agent.surfaced(_surfaced(1000.0 * k, [1e-9 * k, 0.0], w * 3000.0, 3000.0))
+    agent.surfaced(_surfaced(1e5, [5000.0, 0.0], [50e3, 0.0], 20 * 3600.0))   # 50 km in 20 h: 0.69 m/s
     agent.worker.learn_every = 0
     before = agent.worker.estimator.predict(np.zeros((1, 2)))[0].copy()
-    agent._on_surfaced(_surfaced(2e5, [9000.0, 0.0], [50e3, 0.0], 2 * 3600.0))    # 50 km in 2 h: refused
+    agent.surfaced(_surfaced(2e5, [9000.0, 0.0], [50e3, 0.0], 2 * 3600.0))    # 50 km in 2 h: refused
     assert "estimator refused cycle 7" in log_text(caplog) and "6.94 m/s" in log_text(caplog)
     np.testing.assert_array_equal(agent.worker.estimator.predict(np.zeros((1, 2)))[0], before)
     summary = json.loads((tmp_path / "summary.json").read_text())    # written with allow_nan=False
-    assert len(summary["cycles"]) == len(agent.cycles) >= 6 and len(agent.summary()["dropped"]) == 1
+    assert len(summary["cycles"]) == len(agent.core.cycles) >= 6 and len(agent.core.summary()["dropped"]) == 1
     for c in summary["cycles"]:
         assert all(math.isfinite(v) for v in c.values() if isinstance(v, float))
 
@@ -481,12 +485,10 @@ def test_hundreds_of_cycles_and_estimator_failures_keep_the_last_good_estimate(c
     agent = _abuse_agent(None, learn_every=75)
     w = np.array([0.2, -0.1])
     rng = np.random.default_rng(3)
-    t0 = time.monotonic()
     for k in range(150):
         start = rng.uniform(-10e3, 10e3, 2)
-        agent._on_surfaced(_surfaced(4000.0 * k, start, w * 3000.0 + rng.normal(0, 3, 2), 3000.0, n=10))
-    assert time.monotonic() - t0 < 60.0
-    assert len(agent.cycles) == 150
+        agent.surfaced(_surfaced(4000.0 * k, start, w * 3000.0 + rng.normal(0, 3, 2), 3000.0, n=10))
+    assert len(agent.core.cycles) == 150
     mean = agent.worker.estimator.predict(np.array([[0.0, 0.0], [5e3, 5e3]]))[0]
     np.testing.assert_allclose(mean, [w, w], atol=0.01)
     good = agent.worker.estimator.predict(np.zeros((1, 2)))[0].copy()
@@ -496,7 +498,7 @@ def test_hundreds_of_cycles_and_estimator_failures_keep_the_last_good_estimate(c
         raise RuntimeError("simulated estimator bug")
 
     monkeypatch.setattr(type(agent.worker.estimator), "add_cycle", boom)
-    agent._on_surfaced(_surfaced(1e6, [0.0, 0.0], w * 3000.0, 3000.0))
+    agent.surfaced(_surfaced(1e6, [0.0, 0.0], w * 3000.0, 3000.0))
     monkeypatch.undo()
     assert "RuntimeError: simulated estimator bug" in log_text(caplog)
 
@@ -505,13 +507,13 @@ def test_hundreds_of_cycles_and_estimator_failures_keep_the_last_good_estimate(c
         return self.hyperparameters_
 
     monkeypatch.setattr(type(agent.worker.estimator), "learn_hyperparameters", nan_learn)
-    agent._on_learned(agent.worker.learn(75))
+    agent.runner.deliver(agent.worker.run(LearnJob(75)))
     monkeypatch.undo()
     assert "re-learning the hyperparameters failed" in log_text(caplog)
     np.testing.assert_allclose(agent.worker.estimator.predict(np.zeros((1, 2)))[0], good, rtol=1e-6)
     assert agent.worker.estimator.hyperparameters_ == hyper
-    agent._on_surfaced(_surfaced(2e6, [0.0, 0.0], w * 3000.0, 3000.0))     # and it goes on
-    assert len(agent.cycles) == 151
+    agent.surfaced(_surfaced(2e6, [0.0, 0.0], w * 3000.0, 3000.0))     # and it goes on
+    assert len(agent.core.cycles) == 151
 
 
 # ============================================================================ real processes

@@ -16,9 +16,9 @@ from pymavlink import mavwp
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agent.navigation.mission import (
-    Cleared, CurrentSet, DownloadComplete, MissionClient, OperationFailed, PlanWatch, State, UploadComplete,
-    same_plan,
+    Cleared, CurrentSet, DownloadComplete, MissionClient, OperationFailed, State, UploadComplete,
 )
+from agent.navigation.plan_watch import PlanWatch, same_plan
 from agent.core.plans import MissionItem, build_mission, home_item
 from sim.mission_server import MissionFaults, MissionServer
 

@@ -21,7 +21,8 @@ import pytest
 from mcap.reader import make_reader
 
 from agent.tools.demo import drift_error_m, nearest_truth_cycle
-from agent.recording.readers import DecodeStats, mcap_metadata, session_files
+from agent.recording.readers import DecodeStats, mcap_metadata
+from agent.recording.sessions import session_files
 from agent.recording.recorder import Recorder
 from agent.shell.replay import replay
 
@@ -165,7 +166,7 @@ def test_tlog_replay_gives_the_same_cycles(demo_run, replays):
 
 def test_summary_json_keys_and_first_forecast(replays):
     s = replays["summary"]
-    assert set(s) == {"cycles", "hyperparameters"}
+    assert set(s) == {"cycles", "hyperparameters", "uploads", "dropped", "partial"} and s["partial"] is False
     assert all(set(c) == ISSUE_CYCLE_KEYS for c in s["cycles"])
     assert [c["index"] for c in s["cycles"]] == list(range(len(s["cycles"])))
     first = s["cycles"][0]

@@ -10,7 +10,8 @@ import pytest
 
 from agent.core.geo import LocalFrame
 from agent.core.plans import MissionItem, build_mission, home_item
-from agent.navigation.steering import next_target_seq, plan_after_surfacing
+from agent.agentcore.jobs import PlanRequest, plan_after_surfacing
+from agent.navigation.steering import next_target_seq
 from sim.flows import UniformFlow
 from sim.vehicle import Vehicle, VehicleConfig
 
@@ -51,7 +52,7 @@ def test_next_target_seq_skips_non_waypoints_and_wraps():
 
 def test_plan_keeps_the_intent_and_moves_only_what_is_ahead():
     intended = mission([[0, 5000], [5000, 5000], [5000, 0]], with_speed_item=True)
-    plan = plan_after_surfacing(intended, 3, np.array([100.0, 4900.0]), FRAME, KnownField(), 1.0, 100.0)
+    plan = plan_after_surfacing(PlanRequest(intended, 3, FRAME, 1.0, 100.0, 0), np.array([100.0, 4900.0]), KnownField())
     assert plan.next_seq == 3 and plan.moved_seqs == [3, 4]
     assert [it.seq for it in plan.items] == [it.seq for it in intended]
     for before, after in zip(intended, plan.items):
@@ -70,7 +71,7 @@ def test_flying_the_plan_in_the_true_current_reaches_every_target(speed_mps):
     within the acceptance radius of its intended target (uncompensated: kilometres off)."""
     targets = np.array([[-4000.0, -4000.0], [4000.0, -4000.0], [4000.0, 4000.0]])
     start = np.array([0.0, 0.0])
-    plan = plan_after_surfacing(mission(targets), 1, start, FRAME, KnownField(), speed_mps, 100.0)
+    plan = plan_after_surfacing(PlanRequest(mission(targets), 1, FRAME, speed_mps, 100.0, 0), start, KnownField())
     aims = np.array([en_of(it) for it in plan.items[1:]])
     cfg = VehicleConfig(speed_mps=speed_mps, accept_radius_m=100.0, dt_s=10.0)
     for fly, label in ((aims, "compensated"), (targets, "uncompensated")):

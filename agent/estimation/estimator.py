@@ -15,6 +15,7 @@ last dive duration) with the same API.
 from __future__ import annotations
 
 import time
+import copy as _copy
 from dataclasses import replace
 
 import numpy as np
@@ -229,6 +230,10 @@ class CurrentEstimator:
         return gp
 
     # ----- queries -----
+    def copy(self) -> "CurrentEstimator":
+        """An independent estimator in the same state: updating one never changes the other."""
+        return _copy.deepcopy(self)
+
     def predict(self, points_en_m) -> tuple[np.ndarray, np.ndarray]:
         """Current mean (N, 2) m/s and per-point 2x2 covariance (N, 2, 2) at ENU points."""
         return self.gp_.predict(points_en_m)

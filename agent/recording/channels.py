@@ -37,7 +37,7 @@ CYCLE_SCHEMA = _object("driftnav.Cycle", {
     "gps_lat": _NUM, "gps_lon": _NUM, "dr_lat": _NUM, "dr_lon": _NUM,
     "drift_east_m": _NUM, "drift_north_m": _NUM,
     "predicted_drift_east_m": _NUM, "predicted_drift_north_m": _NUM,
-    "predicted_drift_std_m": _NUM, "em_iterations": _INT, "update_ms": _NUM, "dr_source": _STR,
+    "predicted_drift_std_m": _NUM, "em_iterations": _INT, "dr_source": _STR,
     "hyperparameters": {"type": "object", "additionalProperties": _NUM},
 })
 ESTIMATE_SCHEMA = _object("driftnav.Estimate", {
@@ -52,11 +52,18 @@ UPLOAD_SCHEMA = _object("driftnav.Upload", {
         "predicted_drift_east_m": _NUM, "predicted_drift_north_m": _NUM,
         "arrival_std_east_m": _NUM, "arrival_std_north_m": _NUM, "duration_s": _NUM})},
 }, ["time_s", "ok", "count", "next_seq", "reason", "aims"])
+# What the host measured (durations of estimation jobs): the one channel whose content differs
+# between two replays of one log, so it has a topic of its own ending in /timing.
+TIMING_SCHEMA_NAME = "driftnav.Timing"
+TIMING_SCHEMA = _object("driftnav.Timing", {
+    "job": _STR, "index": _INT, "elapsed_ms": {"type": ["number", "null"]}, "update_ms": _NUM,
+}, ["job", "index", "elapsed_ms"])
 SUMMARY_CYCLE_KEYS = ("index", "dive_time_s", "surface_time_s", "duration_s", "gps_lat", "gps_lon", "dr_lat",
                       "dr_lon", "drift_east_m", "drift_north_m", "predicted_drift_east_m",
                       "predicted_drift_north_m", "em_iterations", "update_ms")
 ORIGIN_METADATA_NAME = "driftnav.origin"
-SCHEMAS = {"driftnav.Cycle": CYCLE_SCHEMA, "driftnav.Estimate": ESTIMATE_SCHEMA, "driftnav.Upload": UPLOAD_SCHEMA}
+SCHEMAS = {"driftnav.Cycle": CYCLE_SCHEMA, "driftnav.Estimate": ESTIMATE_SCHEMA, "driftnav.Upload": UPLOAD_SCHEMA,
+           TIMING_SCHEMA_NAME: TIMING_SCHEMA}
 
 
 def cycle_record(index: int, surfaced, result, hyperparameters: dict) -> dict:
@@ -71,16 +78,22 @@ def cycle_record(index: int, surfaced, result, hyperparameters: dict) -> dict:
         "predicted_drift_east_m": float(result.predicted_drift_en_m[0]),
         "predicted_drift_north_m": float(result.predicted_drift_en_m[1]),
         "predicted_drift_std_m": float(math.sqrt(max(0.5 * np.trace(cov), 0.0))),
-        "em_iterations": int(result.em_iterations), "update_ms": round(float(result.update_ms), 3),
+        "em_iterations": int(result.em_iterations),
         "dr_source": surfaced.dr_source, "hyperparameters": {k: float(v) for k, v in hyperparameters.items()},
     }
 
 
-def summary(cycles: list[dict], hyperparameters: dict) -> dict:
-    """The summary JSON of `replay`/`run`/`demo --summary-json`: `{"cycles": [...], "hyperparameters"}`,
-    each cycle with exactly SUMMARY_CYCLE_KEYS (taken from its driftnav.Cycle record)."""
-    return {"cycles": [{k: c[k] for k in SUMMARY_CYCLE_KEYS} for c in cycles],
-            "hyperparameters": {k: float(v) for k, v in hyperparameters.items()}}
+def summary(cycles: list[dict], hyperparameters: dict, *, uploads: list[dict] = (), dropped: list[str] = (),
+            partial: bool = False, forecast: dict | None = None) -> dict:
+    """The summary JSON of `run`, `replay` and `demo --summary-json`, one format for all:
+    `{"cycles", "hyperparameters", "uploads", "dropped", "partial"}` (+ `forecast` when known),
+    each cycle with exactly SUMMARY_CYCLE_KEYS. `partial`: the run was interrupted."""
+    out = {"cycles": [{k: c[k] for k in SUMMARY_CYCLE_KEYS} for c in cycles],
+           "hyperparameters": {k: float(v) for k, v in hyperparameters.items()},
+           "uploads": list(uploads), "dropped": list(dropped), "partial": bool(partial)}
+    if forecast is not None:
+        out["forecast"] = forecast
+    return out
 
 
 def origin_metadata(frame: LocalFrame) -> dict:

@@ -37,12 +37,11 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message, Metadata
 
 from agent.core.mavlink import frame_length
-from agent.recording.recorder import RAW_TOPICS, SESSION_METADATA_NAME
+from agent.recording.recorder import RAW_TOPICS
 
 logger = logging.getLogger(__name__)
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-RESUME_METADATA_NAME = "driftnav.resume"  # written by agent.shell.resume: the sessions a run rebuilt from
 _RECORD_HEAD = struct.Struct("<BQ")
 _CHUNK_TIMES = struct.Struct("<QQ")
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
@@ -443,86 +442,9 @@ def decode(packets: Iterable[RawPacket], dialect: str = "ardupilotmega",
                        stats.bad_crc + stats.bad_data, stats.packets, stats.bad_crc, stats.bad_data)
 
 
-# ---------------------------------------------------------------------------------- sessions
-
-
 def is_mcap(path) -> bool:
     with open(path, "rb") as f:
         return f.read(8) == MCAP_MAGIC
-
-
-def _part_info(path: Path) -> tuple[str, int, tuple[str, ...]]:
-    """(session id, part, sessions it resumed) from a part's metadata; (f"file:{path}", 1, ())
-    for an MCAP without a "driftnav.session" record, part 0 for an unreadable one."""
-    try:
-        meta = mcap_metadata(path)
-    except (OSError, ValueError) as exc:
-        logger.warning("%s: unreadable, left out of its session: %s", path, exc)
-        return f"unreadable:{path}", 0, ()
-    rec = meta.get(SESSION_METADATA_NAME)
-    if not rec or "session" not in rec:
-        return f"file:{path}", 1, ()
-    try:
-        part = int(rec.get("part", 1))
-    except ValueError:
-        part = 1
-    chain = meta.get(RESUME_METADATA_NAME, {}).get("sessions", "")
-    return rec["session"], part, tuple(x for x in chain.split(",") if x)
-
-
-def session_files(path) -> list[Path]:
-    """The files of one recording, in order.
-
-    - a .tlog (or any non-MCAP file): itself;
-    - an MCAP part: it and the later parts of its session found next to it (by the
-      "driftnav.session" id and part number), so the first part gives the whole session;
-    - a directory: the one session its `*.mcap` files hold (ValueError naming the sessions if
-      there are several; pass one of their files instead).
-    A session the agent resumed after a crash (agent.shell.resume) names the sessions it rebuilt
-    from in its "driftnav.resume" record; given its first part (or the directory), their
-    parts come first, as the agent read them, so replay reproduces the resumed run.
-    """
-    path = Path(path)
-    if not path.is_dir() and not is_mcap(path):
-        return [path]
-    folder = path if path.is_dir() else path.parent
-    sessions: dict[str, list[tuple[int, Path]]] = {}
-    resumed: dict[str, tuple[str, ...]] = {}
-    for f in sorted(folder.glob("*.mcap")):
-        sid, part, chain = _part_info(f)
-        if part:
-            sessions.setdefault(sid, []).append((part, f))
-            if chain:
-                resumed[sid] = chain
-    if path.is_dir():
-        if not sessions:
-            raise ValueError(f"{path}: no MCAP recordings in this directory")
-        inside = {s for chain in resumed.values() for s in chain}
-        heads = [sid for sid in sessions if sid not in inside]
-        if len(heads) != 1:
-            firsts = ", ".join(min(sessions[sid])[1].name for sid in heads)
-            raise ValueError(f"{path}: holds {len(heads)} recording sessions (first files: {firsts}); "
-                             f"pass one file to replay its session")
-        sid, first = heads[0], None
-    else:
-        found = [(s, p) for s, parts in sessions.items() for p, f in parts if f == path]
-        if not found:
-            return [path]  # unreadable: the reader says why
-        sid, first = found[0]
-    parts = sorted(pt for pt in sessions[sid] if first is None or pt[0] >= first)
-    numbers = [p for p, _ in parts]
-    if numbers != list(range(numbers[0], numbers[0] + len(numbers))):
-        logger.warning("%s: session parts %s are not consecutive; some part is missing", path, numbers)
-    files = [f for _, f in parts]
-    if numbers[0] == min(p for p, _ in sessions[sid]) and resumed.get(sid):
-        before = []
-        for other in resumed[sid]:
-            if other in sessions:
-                before += [f for _, f in sorted(sessions[other])]
-            else:
-                logger.warning("%s: resumed session %s is not in %s; replaying without it", path, other, folder)
-        files = before + files
-    return files
 
 
 def iter_raw(paths: Iterable, *, directions: Iterable[str] = ("in",)) -> Iterator[RawPacket]:

@@ -45,29 +45,20 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from agent.recording import channels
-from agent.shell.link import COMPANION_COMPONENT, is_autopilot_heartbeat
-from agent.recording.readers import DecodeStats, decode, iter_mcap_json, iter_mcap_raw, iter_raw, mcap_metadata
-from agent.navigation.mission import PlanWatch
+from agent.agentcore import AgentCore
+from agent.core.mavlink import COMPANION_COMPONENT, is_autopilot_heartbeat
 from agent.core.plans import item_from_msg, waypoints
-from agent.recording.recorder import SESSION_METADATA_NAME
+from agent.navigation.plan_watch import PlanWatch
+from agent.recording import channels
+from agent.recording.readers import DecodeStats, decode, iter_mcap_json, iter_mcap_raw, iter_raw
+from agent.recording.sessions import RESUME_METADATA_NAME, Session, find_sessions
+from agent.shell.driver import ActionRunner
 
 log = logging.getLogger("driftnav.agent")
 
-RESUME_METADATA_NAME = "driftnav.resume"
 MAX_PAUSE_S = 6 * 3600.0
 _IDENTITY_SCAN_PACKETS = 20_000
-_PREFIXED_LOGGERS = ("driftnav.agent", "driftnav.replay", "agent.recording.readers")
-
-
-@dataclass(frozen=True)
-class Session:
-    """One earlier agent run in the log directory."""
-
-    session_id: str
-    files: tuple[Path, ...]           # parts in order
-    modified_s: float                 # last part's mtime (Unix s)
-    resumed: tuple[str, ...] = ()     # sessions it had resumed, oldest first
+_PREFIXED_LOGGERS = ("driftnav.core", "driftnav.agent", "driftnav.replay", "agent.recording.readers")
 
 
 @dataclass(frozen=True)
@@ -114,34 +105,6 @@ class ResumeReport:
 
 
 # ----------------------------------------------------------------------------- which recordings
-def find_sessions(log_dir, exclude_session: str | None = None) -> list[Session]:
-    """The agent's sessions in `log_dir` (rule 1), oldest first by last modification."""
-    groups: dict[str, list[tuple[int, Path]]] = {}
-    resumed: dict[str, tuple[str, ...]] = {}
-    for path in sorted(Path(log_dir).glob("*.mcap")):
-        try:
-            meta = mcap_metadata(path)
-        except (OSError, ValueError) as exc:
-            log.warning("resume: %s unreadable, left out: %s", path, exc)
-            continue
-        rec = meta.get(SESSION_METADATA_NAME)
-        if not rec or "session" not in rec or rec["session"] == exclude_session:
-            continue
-        try:
-            part = int(rec.get("part", 1))
-        except ValueError:
-            part = 1
-        groups.setdefault(rec["session"], []).append((part, path))
-        chain = meta.get(RESUME_METADATA_NAME, {}).get("sessions", "")
-        if chain:
-            resumed[rec["session"]] = tuple(s for s in chain.split(",") if s)
-    out = []
-    for sid, parts in groups.items():
-        files = tuple(p for _, p in sorted(parts))
-        out.append(Session(sid, files, max(p.stat().st_mtime for p in files), resumed.get(sid, ())))
-    return sorted(out, key=lambda s: s.modified_s)
-
-
 def session_autopilot(session: Session) -> int | None:
     """System id of the first autopilot HEARTBEAT the session received."""
     for k, (_, msg) in enumerate(decode(iter_mcap_raw(session.files[0]))):
@@ -240,34 +203,6 @@ class MissionObserver:
             self.plan = items
 
 
-class _OutOnly:
-    """The live recorder as the rebuild sees it: sent packets pass, everything else is dropped."""
-
-    def __init__(self, recorder) -> None:
-        self._recorder = recorder
-
-    def raw(self, direction: str, packet: bytes, publish_time_ns=None) -> None:
-        if direction == "out":
-            self._recorder.raw(direction, packet, publish_time_ns)
-
-    def record(self, *args, **kwargs) -> None:
-        pass
-
-    def __getattr__(self, name):
-        return getattr(self._recorder, name)
-
-
-class _NoRawIn(_OutOnly):
-    """The live recorder while queued packets are handed over: they were recorded on arrival."""
-
-    def raw(self, direction: str, packet: bytes, publish_time_ns=None) -> None:
-        if direction != "in":
-            self._recorder.raw(direction, packet, publish_time_ns)
-
-    def record(self, *args, **kwargs) -> None:
-        self._recorder.record(*args, **kwargs)
-
-
 class _Prefix(logging.Filter):
     """Prefix "resume: " to log lines of one thread (the rebuild's)."""
 
@@ -281,12 +216,13 @@ class _Prefix(logging.Filter):
         return True
 
 
-def rebuild(agent, files, should_stop=lambda: False) -> ResumeReport:
-    """Feed `files`' received packets through `agent` (already passive, inline, not recording).
 
-    Sets the agent's intended plan / intent-upload flag and uploads from the recordings (see
-    the module docstring). Stops early, keeping what it rebuilt, if `should_stop()` turns true.
-    """
+
+def rebuild(core: AgentCore, runner: ActionRunner, files, should_stop=lambda: False) -> ResumeReport:
+    """Feed `files`' received packets through `core` (not steering) with `runner` (inline
+    estimation, no sending, nothing re-recorded but the origin metadata), then hand the core
+    what the recordings say of the plan. Stops early, keeping what it rebuilt, when
+    `should_stop()` turns true."""
     report = ResumeReport(files=[Path(f) for f in files])
     t0 = time.monotonic()
     observer = MissionObserver()
@@ -295,59 +231,56 @@ def rebuild(agent, files, should_stop=lambda: False) -> ResumeReport:
     loggers = [logging.getLogger(n) for n in _PREFIXED_LOGGERS]
     for lg in loggers:
         lg.addFilter(prefix)
+    uploads: list[dict] = []
     try:
         for raw, msg in decode(iter_raw(report.files, directions=("in", "out")), stats=stats):
             if raw.direction == "in":
-                agent.on_message(msg, raw.packet, raw.log_time_ns)
+                runner.run(core.handle(msg, raw.packet, raw.log_time_ns))
                 report.packets += 1
-            observer.handle(msg, agent.target_system, raw.direction)
+            observer.handle(msg, core.target_system, raw.direction)
             if not report.packets & 1023 and should_stop():
                 report.error = "the agent is stopping"
                 break
         for path in report.files:
-            agent.uploads.extend(rec for _, rec in iter_mcap_json(path, channels.TOPIC_UPLOAD))
+            uploads += [rec for _, rec in iter_mcap_json(path, channels.TOPIC_UPLOAD)]
     except Exception as exc:  # a damaged recording must not stop the agent from going live
         report.error = f"{type(exc).__name__}: {exc}"
         log.error("reading the previous recordings failed: %s; keeping what was rebuilt", report.error)
     finally:
         for lg in loggers:
             lg.removeFilter(prefix)
-    if observer.plan is not None and not agent.config.mission_file:
-        agent.intended = observer.plan
-    if observer.upload_accepted:
-        agent._upload_intent_first = False
-    det = agent.detector
-    anchor = getattr(det, "_anchor", None)
-    report.cycles, report.surfacings = len(agent.cycles), agent.surfacings
-    report.hyperparameters = dict(agent.worker.estimator.hyperparameters_ or {})
-    report.detector_state = det.state.name
-    report.dive_start_s = anchor.time_s if det.state.name in ("DIVING", "CONFIRMING") and anchor else None
-    report.target_system = agent.target_system
-    report.intended_waypoints = len(waypoints(agent.intended)) if agent.intended else 0
-    report.uploads = len(agent.uploads)
+    core.adopt_recorded(intended=observer.plan, intent_uploaded=observer.upload_accepted, uploads=uploads)
+    report.cycles, report.surfacings = len(core.cycles), core.surfacings
+    report.hyperparameters = dict(core.hyperparameters)
+    report.detector_state = core.detector.state.name
+    report.dive_start_s = core.dive_start_s
+    report.target_system = core.target_system
+    report.intended_waypoints = len(waypoints(core.intended)) if core.intended else 0
+    report.uploads = len(core.uploads)
     report.elapsed_s = time.monotonic() - t0
     return report
 
 
 # ----------------------------------------------------------------------------- live glue
 class Resumer:
-    """Stands between the link and a live Agent until the rebuild is done (module docstring).
+    """Stands between the link and the live core until the rebuild is done (module docstring).
 
-    `run_live` passes `on_message` to the Link instead of `agent.on_message`, then calls
-    `start()` once the link is up. With no earlier recording it is a pass-through.
+    `run_live` builds the core with steering off, passes `on_message` to the Link, then calls
+    `start()` once the link is up. With no earlier recording the core goes live at once.
     """
 
-    def __init__(self, agent, recorder, stop: asyncio.Event | None = None, *, now_s: float | None = None):
-        self.agent = agent
-        self.recorder = recorder
+    def __init__(self, core: AgentCore, runner: ActionRunner, stop: asyncio.Event | None = None, *,
+                 now_s: float | None = None):
+        self.core = core
+        self.runner = runner
         self.stop = stop
-        self.live = True
+        self.live = False
         self.report: ResumeReport | None = None
         self._queue: deque = deque()
-        self._saved = None
         self.plan: ResumePlan | None = None
-        config = agent.config
-        if config.log_dir is None or not getattr(config, "resume", True) or not Path(config.log_dir).is_dir():
+        config = core.config
+        recorder = runner.recorder
+        if config.log_dir is None or not config.resume or not Path(config.log_dir).is_dir():
             return
         try:
             self.plan = plan_resume(config.log_dir, now_s=time.time() if now_s is None else now_s,
@@ -355,54 +288,71 @@ class Resumer:
                                     target_system=config.target_system)
         except Exception as exc:  # never let a bad directory stop the agent
             log.error("resume: cannot read %s: %s; starting fresh", config.log_dir, exc)
-        if self.plan is not None:
-            self.live = False
 
     def on_message(self, msg, packet: bytes, host_time_ns: int) -> None:
         if self.live:
-            self.agent.on_message(msg, packet, host_time_ns)
+            self.runner.run(self.core.handle(msg, packet, time.monotonic_ns()))
             return
-        if self.recorder is not None:
-            self.recorder.raw("in", packet, self.agent._publish_ns(msg))
-        self._queue.append((msg, packet, host_time_ns))
+        if self.runner.recorder is not None:
+            self.runner.recorder.raw("in", packet, None)   # recorded on arrival, handled after the rebuild
+        self._queue.append((msg, packet))
 
     def start(self) -> None:
-        """Begin the rebuild in a thread (no-op without a plan); the agent goes live when it ends."""
+        """Begin the rebuild in a thread; without a plan the core goes live at once."""
         if self.plan is None:
+            self._go_live()
             return
-        agent, rec = self.agent, self.recorder
+        core, rec = self.core, self.runner.recorder
         if rec is not None:
             rec.add_metadata(RESUME_METADATA_NAME, {"sessions": ",".join(self.plan.session_ids)})
             rec.flush()  # a kill during the rebuild must not lose the chain
         log.info("resuming from %d earlier session(s) in %s (%s): %s", len(self.plan.sessions),
-                 agent.config.log_dir, self.plan.reason, ", ".join(f.name for f in self.plan.files))
-        from agent.shell.runtime import inline_submit
-
-        self._saved = (agent._send, agent.submit, agent.recorder)
-        agent._send, agent.submit = None, inline_submit
-        agent.recorder = _OutOnly(rec) if rec is not None else None
+                 core.config.log_dir, self.plan.reason, ", ".join(f.name for f in self.plan.files))
+        rebuilder = ActionRunner(core, self.runner.worker, clock_ns=time.monotonic_ns,
+                                 recorder=_MetadataOnly(rec) if rec is not None else None,
+                                 min_log_level=logging.WARNING)
         loop = asyncio.get_running_loop()
         should_stop = (lambda: self.stop.is_set()) if self.stop is not None else (lambda: False)
-        fut = loop.run_in_executor(None, rebuild, agent, self.plan.files, should_stop)
+        fut = loop.run_in_executor(None, rebuild, core, rebuilder, self.plan.files, should_stop)
         fut.add_done_callback(self._done)
 
     def _done(self, fut) -> None:
-        agent = self.agent
-        agent._send, agent.submit, recorder = self._saved
         exc = fut.exception()
         self.report = ResumeReport(error=repr(exc)) if exc is not None else fut.result()
         self.report.sessions = self.plan.session_ids
         self.report.queued = len(self._queue)
-        agent.recorder = _NoRawIn(recorder) if recorder is not None else None
-        seq = getattr(agent, "_seq", None)
-        if seq is not None:
-            agent._seq = type(seq)()  # sequence numbers jump across the kill: not "late" packets
-        try:
-            while self._queue:
-                agent.on_message(*self._queue.popleft())
-        finally:
-            agent.recorder = recorder
-            self.live = True
         if exc is not None:
             log.error("resume failed: %r; carrying on live with what was rebuilt", exc)
         log.info("%s", self.report.describe())
+        self._go_live()
+
+    def _go_live(self) -> None:
+        self.core.go_live()
+        self.runner.record_raw_in = False      # the queued packets were recorded on arrival
+        try:
+            while self._queue:
+                msg, packet = self._queue.popleft()
+                self.runner.run(self.core.handle(msg, packet, time.monotonic_ns()))
+        finally:
+            self.runner.record_raw_in = True
+            self.live = True
+
+
+class _MetadataOnly:
+    """The live recorder as a rebuild sees it: metadata (the frame origin) passes, the rest was
+    recorded by the earlier run."""
+
+    def __init__(self, recorder) -> None:
+        self._recorder = recorder
+
+    def add_metadata(self, name: str, data: dict) -> None:
+        self._recorder.add_metadata(name, data)
+
+    def raw(self, *args) -> None:
+        pass
+
+    def record(self, *args) -> None:
+        pass
+
+    def rotate(self, reason: str) -> None:
+        pass

@@ -113,19 +113,19 @@ def score(mcap_path: Path, truth: dict, speed_mps: float = 1.0, accept_radius_m:
                               np.array(g["north_mps"])[np.ix_(idx, idx)].ravel()])
     errors = []
 
-    def on_update(agent, up):
+    def on_update(rep, up):
         if up.result is None:
             return
-        pts = agent.detector.frame.to_en_m(lat, lon)
-        mean = agent.worker.estimator.predict(pts)[0]
+        pts = rep.frame.to_en_m(lat, lon)
+        mean = rep.estimator.predict(pts)[0]
         errors.append(float(np.sqrt(np.mean(np.sum((mean - w_true) ** 2, 1)) / np.mean(np.sum(w_true**2, 1)))))
 
-    agent = replay(mcap_path, on_update=on_update, progress=False)
+    rep = replay(mcap_path, on_update=on_update, progress=False)
     flow = flow_from_truth(truth)
     rows = []
-    ups = [u for u in agent.updates if u.result is not None]
+    ups = [u for u in rep.updates if u.result is not None]
     route = np.array(truth["route_en_m"])     # the intended mission, seq 0 = home
-    for k, (up, rec) in enumerate(zip(ups, agent.cycles)):
+    for k, (up, rec) in enumerate(zip(ups, rep.cycles)):
         tc, _ = nearest_truth_cycle(rec["surface_time_s"], truth)
         row = {"cycle": k + 1, "drift_m": math.hypot(rec["drift_east_m"], rec["drift_north_m"]),
                "drift_error_m": drift_error_m(rec, tc),
@@ -146,7 +146,7 @@ def score(mcap_path: Path, truth: dict, speed_mps: float = 1.0, accept_radius_m:
             veh.run_leg(target)
             row["uncompensated_miss_m"] = float(np.hypot(*(veh.true_en_m - target)))
         rows.append(row)
-    return {"rows": rows, "hyperparameters": agent.worker.estimator.hyperparameters_, "replay_cycles": agent.cycles}
+    return {"rows": rows, "hyperparameters": rep.estimator.hyperparameters_, "replay_cycles": rep.cycles}
 
 
 def print_rows(rows, file=sys.stdout) -> None:

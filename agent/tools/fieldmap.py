@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from agent.recording.channels import TOPIC_UPLOAD
-from agent.recording.readers import is_mcap, iter_mcap_json, session_files
+from agent.recording.readers import is_mcap, iter_mcap_json
+from agent.recording.sessions import session_files
 from agent.shell.replay import replay
 
 
@@ -42,12 +43,12 @@ def parse_points_csv(text: str) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"points CSV has a non-numeric lat/lon: {exc}") from None
 
 
-def field_at(agent, lat: np.ndarray, lon: np.ndarray) -> list[dict]:
+def field_at(replayed, lat: np.ndarray, lon: np.ndarray) -> list[dict]:
     """The agent's final current estimate (mean and 1-sigma per axis) at each (lat, lon)."""
-    frame = agent.detector.frame
-    if frame is None or not agent.cycles:
+    frame = replayed.frame
+    if frame is None or not replayed.cycles:
         raise ValueError("the log holds no completed cycle: there is no current estimate to export")
-    mean, cov = agent.worker.estimator.predict(frame.to_en_m(lat, lon))
+    mean, cov = replayed.estimator.predict(frame.to_en_m(lat, lon))
     std = np.sqrt(np.maximum(np.stack([cov[:, 0, 0], cov[:, 1, 1]], 1), 0.0))
     return [{"lat": float(a), "lon": float(b), "east_mps": float(m[0]), "north_mps": float(m[1]),
              "std_east_mps": float(s[0]), "std_north_mps": float(s[1])} for a, b, m, s in zip(lat, lon, mean, std)]
@@ -75,16 +76,16 @@ def plot_log(log_path, png_path, config=None) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    agent = replay(log_path, progress=False, config=config)
-    frame = agent.detector.frame
-    if frame is None or not agent.cycles:
+    rep = replay(log_path, progress=False, config=config)
+    frame = rep.frame
+    if frame is None or not rep.cycles:
         raise ValueError(f"{log_path}: no completed cycle to plot")
-    ups = [u for u in agent.updates if u.result is not None]
+    ups = [u for u in rep.updates if u.result is not None]
     pts = np.vstack([np.vstack([u.surfaced.cycle.dr_en_m, u.result.trajectory_en_m]) for u in ups])
     lo, hi = pts.min(0) - 3e3, pts.max(0) + 3e3
     ge, gn = np.meshgrid(np.linspace(lo[0], hi[0], 60), np.linspace(lo[1], hi[1], 60))
     grid = np.column_stack([ge.ravel(), gn.ravel()])
-    mean, cov = agent.worker.estimator.predict(grid)
+    mean, cov = rep.estimator.predict(grid)
     glat, glon = frame.to_latlon(grid)
     std = np.sqrt(0.5 * (cov[:, 0, 0] + cov[:, 1, 1]))
 

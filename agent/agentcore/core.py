@@ -1,0 +1,371 @@
+"""AgentCore: the whole agent as a pure function of what it hears (sans-IO, like h11).
+
+Theory of operation
+-------------------
+Every decision a test must pin down lives here or in the parts it composes; the drivers
+(`agent.shell.runtime` live, `agent.shell.resume`, `agent.shell.replay`) only move bytes and
+run the actions this returns (`agent.agentcore.actions`). Three entry points, each taking
+the driver's time `t_ns` as an argument (the core reads no clock):
+
+    handle(msg, raw, t_ns)   a received, decoded MAVLink message and its packet
+    poll(t_ns)               timers (mission deadlines and retries, asking for the EKF origin)
+    on_result(result, t_ns)  the outcome of a `Submit`ted estimation job
+
+The road of one message: it is recorded raw; dropped if it is a duplicate or arrived late
+(`SequenceFilter`); the first autopilot HEARTBEAT latches the target (unless one was given);
+anything not from it is ignored. From the target it feeds the mission scheduler (signs of a
+foreign plan change), the mission client (transfer replies), telemetry records, and the
+surfacing detector. A `Surfaced` event submits an `UpdateJob` (GP-EM update, field and the
+compensated plan) and a `LearnJob`; their results become cycle, estimate, field and track
+records, and the compensated plan goes to the `MissionScheduler`, whose commands the core
+carries out on the `MissionClient` (whose replies are `Send` actions).
+
+The core steers (creates a mission client at the autopilot's HEARTBEAT) only when built with
+`steering=True` (the default unless the config is passive). Resume rebuilds a core with
+steering off from recordings, then calls `go_live()`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from agent.agentcore.actions import AddMetadata, Log, Record, RecordRaw, Rotate, Send, Submit, SummaryChanged
+from agent.agentcore.jobs import (LearnJob, LearnResult, PlanRequest, ReplanJob, ReplanResult, UpdateJob,
+                                  UpdateResult)
+from agent.agentcore.telemetry import BootClock, SequenceFilter, TelemetryRecords
+from agent.core.config import AgentConfig
+from agent.core.mavlink import COMPANION_COMPONENT, is_autopilot_heartbeat, mavlink
+from agent.core.plans import waypoints
+from agent.detection.surfacing import (CycleDropped, DetectorConfig, DiveStarted, DrSourceChanged, OriginSet,
+                                       Rebooted, Surfaced, SurfacingDetector)
+from agent.navigation import scheduler as sched
+from agent.navigation.mission import MissionClient
+from agent.navigation.plan_watch import PlanWatch
+from agent.recording import channels, foxglove
+
+# Ask for GPS_GLOBAL_ORIGIN this often until it comes: one command, a few times a second, only
+# until the first dive can use the autopilot's dead reckoning (its broadcast may be lost).
+ORIGIN_REQUEST_S = 0.25
+TOPIC_TIMING = "/driftnav/timing"
+
+
+def _first(a) -> float:
+    return float(np.ravel(a)[0])
+
+
+class AgentCore:
+    """Messages and results in, actions out (see the module docstring)."""
+
+    def __init__(self, config: AgentConfig, *, intended: list | None = None, steering: bool | None = None):
+        self.config = config
+        self.detector = SurfacingDetector(DetectorConfig(**config.detector))
+        self.target_system = config.target_system
+        self.steering = (not config.passive) if steering is None else bool(steering)
+        self.mission: MissionClient | None = None
+        self.scheduler: sched.MissionScheduler | None = None
+        self._intended = intended
+        self._upload_intent = intended is not None
+        self._seq = SequenceFilter()
+        self._clock = BootClock()
+        self._telemetry = TelemetryRecords()
+        self._origin_seen = False          # GPS_GLOBAL_ORIGIN since the autopilot's last boot
+        self._origin_due_s = 0.0
+        self._last_surfaced: Surfaced | None = None
+        self.mission_current = 0
+        self.cycles: list[dict] = []
+        self.uploads: list[dict] = []
+        self.dropped: list[str] = []
+        self.surfacings = 0
+        self.hyperparameters: dict = {}
+        self.failures = 0                  # messages the core could not digest
+        self.dive_start_s: float | None = None
+
+    # ----------------------------------------------------------------- public state
+    @property
+    def frame(self):
+        return self.detector.frame
+
+    @property
+    def intended(self) -> list | None:
+        return self.scheduler.intended if self.scheduler is not None else self._intended
+
+    @property
+    def intent_version(self) -> int:
+        return self.scheduler.intent_version if self.scheduler is not None else 0
+
+    @property
+    def dropped_packets(self) -> int:
+        return self._seq.dropped
+
+    def speed_mps(self) -> float:
+        """Through-water speed for steering: the user's, else the nominal one times the learned scale."""
+        if self.config.speed_mps:
+            return float(self.config.speed_mps)
+        return float(self.detector.config.speed_mps) * float(self.hyperparameters.get("speed_scale", 1.0))
+
+    def summary(self, *, partial: bool = False) -> dict:
+        return channels.summary(self.cycles, self.hyperparameters, uploads=self.uploads, dropped=self.dropped,
+                                partial=partial)
+
+    # ----------------------------------------------------------------- resume
+    def adopt_recorded(self, *, intended: list | None, intent_uploaded: bool, uploads: list[dict]) -> None:
+        """What recordings of an earlier run say about the plan: its intent (unless a mission file
+        gave one), whether that intent already went up, and the uploads made."""
+        if intended is not None and self._intended is None:
+            self._intended = intended
+        if intent_uploaded:
+            self._upload_intent = False
+        self.uploads.extend(uploads)
+
+    def go_live(self) -> None:
+        """After a rebuild: steer unless passive, and forget sequence counts (they moved on meanwhile)."""
+        self.steering = not self.config.passive
+        self._seq.reset()
+
+    # ----------------------------------------------------------------- entry points
+    def handle(self, msg, raw: bytes, t_ns: int) -> list:
+        out: list = [RecordRaw("in", bytes(raw), self._clock.unix_ns(msg))]
+        try:
+            if not self._seq.drop(msg, raw):
+                out += self._handle(msg, t_ns / 1e9)
+        except Exception as exc:  # one message the core cannot digest must never stop it
+            self.failures += 1
+            if self.failures & (self.failures - 1) == 0:   # 1st, 2nd, 4th ...: visible, never a flood
+                out.append(Log(logging.ERROR, f"could not handle {msg.get_type()} from {msg.get_srcSystem()}/"
+                                              f"{msg.get_srcComponent()}: {exc!r} ({self.failures} such messages "
+                                              f"so far); carrying on"))
+        return out
+
+    def handle_surfacing(self, ev: Surfaced, t_ns: int) -> list:
+        """A surfacing that did not come through the detector (a glider log's dive, a test):
+        the same estimation and steering as a detected one."""
+        return self._on_surfaced(ev, t_ns / 1e9)
+
+    def poll(self, t_ns: int) -> list:
+        if self.mission is None:
+            return []
+        now = t_ns / 1e9
+        out: list = []
+        if not self._origin_seen and now >= self._origin_due_s:
+            # sent once by the autopilot when set (and on request): ask until it is here, since
+            # the detector uses LOCAL_POSITION_NED only relative to a known EKF origin
+            self._origin_due_s = now + ORIGIN_REQUEST_S
+            out.append(Send(mavlink.MAVLink_command_long_message(
+                self.target_system, self.mission.target_component, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0)))
+        out += [Send(m) for m in self.mission.poll(now)]
+        out += self._mission_events(now)
+        out += self._schedule(sched.Tick(), now)
+        return out
+
+    def on_result(self, result, t_ns: int, elapsed_ms: float | None = None) -> list:
+        now = t_ns / 1e9
+        if isinstance(result, UpdateResult):
+            return self._on_update(result, now, elapsed_ms)
+        if isinstance(result, LearnResult):
+            return self._on_learned(result, elapsed_ms)
+        if isinstance(result, ReplanResult):
+            if result.error:
+                return [Log(logging.ERROR, f"compensation of the adopted plan failed: {result.error}")]
+            if result.plan is not None:
+                return self._schedule(sched.PlanReady(result.plan, result.time_s, result.version), now)
+            return []
+        raise TypeError(f"AgentCore.on_result: unknown result {type(result).__name__}")
+
+    # ----------------------------------------------------------------- input
+    def _handle(self, msg, now: float) -> list:
+        if self.target_system is None and is_autopilot_heartbeat(msg):
+            self.target_system = msg.get_srcSystem()
+        if self.target_system is None or msg.get_srcSystem() != self.target_system \
+                or msg.get_srcComponent() == COMPANION_COMPONENT:
+            return []  # only our autopilot steers the agent; never our own echoes
+        kind = msg.get_type()
+        out: list = []
+        if self.mission is None and self.steering and kind == "HEARTBEAT":
+            self._start_mission(msg.get_srcComponent())
+        if self.mission is not None:
+            out += self._schedule(sched.Heard(msg), now)
+            out += [Send(m) for m in self.mission.handle(msg, now)]
+            out += self._mission_events(now)
+        out += self._telemetry_in(kind, msg)
+        try:
+            events = self.detector.handle(msg)
+        except Exception as exc:  # a detector bug must not stop the agent
+            return out + [Log(logging.ERROR, f"surfacing detector failed on {kind}: {exc!r}")]
+        for ev in events:
+            out += self._detector_event(ev, now)
+        return out
+
+    def _start_mission(self, component: int) -> None:
+        self.mission = MissionClient(self.target_system, component, own_system=self.target_system,
+                                     own_component=COMPANION_COMPONENT)
+        watch = PlanWatch(self.target_system, self.target_system, COMPANION_COMPONENT)
+        self.scheduler = sched.MissionScheduler(watch, intended=self._intended, upload_intent=self._upload_intent,
+                                                upload_retries=self.config.upload_retries,
+                                                upload_retry_s=self.config.upload_retry_s)
+
+    def _telemetry_in(self, kind: str, msg) -> list:
+        if kind == "SYSTEM_TIME":
+            return self._clock.update(msg)
+        if kind == "MISSION_CURRENT":
+            self.mission_current = int(msg.seq)
+        elif kind == "GPS_GLOBAL_ORIGIN":
+            self._origin_seen = True
+        return self._telemetry.records(kind, msg, self._clock.unix_ns(msg))
+
+    def _detector_event(self, ev, now: float) -> list:
+        if isinstance(ev, (CycleDropped, Rebooted)):
+            level = logging.WARNING
+        else:
+            level = logging.INFO
+        out: list = [Log(level, ev.describe())]
+        if isinstance(ev, DiveStarted):
+            self.dive_start_s = ev.time_s
+        elif isinstance(ev, Surfaced):
+            self.dive_start_s = None
+            out += self._on_surfaced(ev, now)
+        elif isinstance(ev, CycleDropped):
+            self.dive_start_s = None
+        elif isinstance(ev, OriginSet):
+            out.append(AddMetadata(channels.ORIGIN_METADATA_NAME, channels.origin_metadata(self.detector.frame)))
+        elif isinstance(ev, Rebooted):
+            self._origin_seen = False
+            self.dive_start_s = None
+        elif isinstance(ev, DrSourceChanged):
+            pass
+        return out
+
+    # ----------------------------------------------------------------- estimation
+    def _plan_request(self) -> PlanRequest | None:
+        intended = self.intended
+        if not self.steering or not intended or self.detector.frame is None:
+            return None
+        return PlanRequest(intended, self.mission_current, self.detector.frame, self.speed_mps(),
+                           self.config.accept_radius_m, self.intent_version)
+
+    def _on_surfaced(self, ev: Surfaced, now: float) -> list:
+        index = self.surfacings
+        self.surfacings += 1
+        self._last_surfaced = ev
+        out = self._schedule(sched.Surfaced(), now)   # verify the vehicle's plan before steering it
+        out.append(Submit(UpdateJob(index, ev, self._plan_request())))
+        out.append(Submit(LearnJob(index + 1)))
+        return out
+
+    def _timing(self, job: str, index: int, elapsed_ms: float | None, **extra) -> Record:
+        obj = {"job": job, "index": index, "elapsed_ms": float(elapsed_ms) if elapsed_ms is not None else None}
+        return Record(TOPIC_TIMING, channels.TIMING_SCHEMA_NAME, obj | extra)
+
+    def _on_learned(self, res: LearnResult, elapsed_ms: float | None) -> list:
+        if res.error:
+            return [Log(logging.ERROR, f"re-learning the hyperparameters failed: {res.error}; keeping the "
+                                       f"previous ones")]
+        if not res.hyperparameters:
+            return []
+        self.hyperparameters = dict(res.hyperparameters)
+        text = ", ".join(f"{k}={v:.4g}" for k, v in res.hyperparameters.items())
+        return [Log(logging.INFO, f"hyperparameters re-learned: {text}"),
+                self._timing("learn", len(self.cycles), elapsed_ms)]
+
+    def _on_update(self, up: UpdateResult, now: float, elapsed_ms: float | None) -> list:
+        if up.result is None:
+            self.dropped.append(up.error)
+            return [Log(logging.WARNING, f"estimator refused cycle {up.index}: {up.error}; keeping the last good "
+                                         f"estimate"), SummaryChanged()]
+        self.hyperparameters = dict(up.hyperparameters)
+        frame = self.detector.frame
+        cycle = up.surfaced.cycle
+        rec = channels.cycle_record(len(self.cycles), up.surfaced, up.result, up.hyperparameters)
+        self.cycles.append(rec | {"update_ms": round(float(up.result.update_ms), 3)})
+        std = np.sqrt(np.maximum(np.diag(up.current_cov), 0.0))
+        pred_err = math.hypot(*(up.result.predicted_drift_en_m - cycle.drift_en_m))
+        out: list = [Log(logging.INFO, f"estimate updated (cycle {rec['index']}): current at vehicle E "
+                                       f"{up.current_mean[0]:+.3f} N {up.current_mean[1]:+.3f} m/s (± {std[0]:.3f}, "
+                                       f"{std[1]:.3f}); drift {math.hypot(*cycle.drift_en_m):.0f} m, forecast off by "
+                                       f"{pred_err:.0f} m; EM {up.result.em_iterations} it")]
+        out.append(self._timing("update", rec["index"], elapsed_ms, update_ms=float(up.result.update_ms)))
+        if frame is not None:
+            lat, lon = frame.to_latlon(cycle.fix_en_m)
+            out += [
+                Record(channels.TOPIC_CYCLE, "driftnav.Cycle", rec),
+                Record(channels.TOPIC_ESTIMATE, "driftnav.Estimate", {
+                    "cycles": rec["index"] + 1, "time_s": cycle.surface_time_s, "lat": _first(lat), "lon": _first(lon),
+                    "east_mps": float(up.current_mean[0]), "north_mps": float(up.current_mean[1]),
+                    "std_east_mps": float(std[0]), "std_north_mps": float(std[1]),
+                    "speed_mps": float(math.hypot(*up.current_mean))}),
+                Record(channels.TOPIC_FIELD, foxglove.GEOJSON, foxglove.geojson(
+                    channels.field_geojson(frame, up.grid_en_m, up.grid_mean, up.grid_cov))),
+                Record(channels.TOPIC_TRACKS, foxglove.GEOJSON, foxglove.geojson(
+                    channels.tracks_geojson(frame, cycle, up.result))),
+            ]
+        out.append(SummaryChanged())
+        if up.plan_error:
+            out.append(Log(logging.ERROR, f"compensation after cycle {rec['index']} failed: {up.plan_error}; no "
+                                          f"upload this time"))
+        if up.plan is not None and self.scheduler is not None:
+            out += self._schedule(sched.PlanReady(up.plan, cycle.surface_time_s, up.plan_version), now)
+        return out
+
+    # ----------------------------------------------------------------- mission
+    def _mission_events(self, now: float) -> list:
+        out: list = []
+        for ev in self.mission.take_events():
+            out += self._schedule(ev, now)
+        return out
+
+    def _schedule(self, event, now: float) -> list:
+        """Feed the scheduler and carry out its commands (transfers through the mission client)."""
+        if self.scheduler is None:
+            return []
+        out: list = []
+        m = self.mission
+        for cmd in self.scheduler.handle(event, now):
+            if isinstance(cmd, sched.StartUpload):
+                out += [Send(x) for x in m.start_upload(cmd.items, now)]
+            elif isinstance(cmd, sched.StartDownload):
+                out += [Send(x) for x in m.start_download(now)]
+            elif isinstance(cmd, sched.StartSetCurrent):
+                out += [Send(x) for x in m.start_set_current(cmd.seq, now)]
+            elif isinstance(cmd, sched.CancelTransfer):
+                out += [Send(x) for x in m.cancel(now)]
+            elif isinstance(cmd, sched.Note):
+                out.append(Log(cmd.level, cmd.text))
+            elif isinstance(cmd, sched.UploadOutcome):
+                out += self._upload_record(cmd)
+            elif isinstance(cmd, sched.IntentChanged):
+                out += [Rotate("mission")] + self._replan()
+        out += self._mission_events(now)
+        return out
+
+    def _replan(self) -> list:
+        """After adopting a new plan at the surface: compensate it from the last surfacing fix."""
+        ev = self._last_surfaced
+        request = self._plan_request()
+        if ev is None or request is None or self.detector.state.name == "DIVING" or not self.cycles:
+            return []
+        return [Submit(ReplanJob(request, ev.cycle.fix_en_m, ev.cycle.surface_time_s))]
+
+    def _upload_record(self, o: sched.UploadOutcome) -> list:
+        frame = self.detector.frame
+        aims = []
+        for s, a in zip(o.plan.moved_seqs, o.plan.aims):
+            tlat, tlon = frame.to_latlon(a.target_en_m)
+            alat, alon = frame.to_latlon(a.aim_en_m)
+            aims.append({"seq": s, "target_lat": _first(tlat), "target_lon": _first(tlon),
+                         "aim_lat": _first(alat), "aim_lon": _first(alon),
+                         "predicted_drift_east_m": float(a.predicted_drift_en_m[0]),
+                         "predicted_drift_north_m": float(a.predicted_drift_en_m[1]),
+                         "arrival_std_east_m": _first(np.ravel(a.arrival_std_m)[0]),
+                         "arrival_std_north_m": _first(np.ravel(a.arrival_std_m)[1]),
+                         "duration_s": float(a.duration_s)})
+        rec = {"time_s": float(o.time_s), "ok": o.ok, "count": len(o.plan.items), "next_seq": o.plan.next_seq,
+               "reason": o.reason, "attempt": int(o.attempt), "gave_up": bool(o.gave_up), "aims": aims}
+        self.uploads.append(rec)
+        intended = [(it.lat_deg, it.lon_deg) for it in waypoints(self.intended or [])]
+        return [Record(channels.TOPIC_UPLOAD, "driftnav.Upload", rec),
+                Record(channels.TOPIC_WAYPOINTS, foxglove.GEOJSON, foxglove.geojson(
+                    channels.waypoints_geojson(intended, [(a["aim_lat"], a["aim_lon"]) for a in aims]))),
+                SummaryChanged()]

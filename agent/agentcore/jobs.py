@@ -1,0 +1,171 @@
+"""Estimation work the core hands out, and the worker that does it (pure, no threads).
+
+The core submits jobs (`UpdateJob` at a surfacing, `LearnJob` after it, `ReplanJob` when the
+operator's plan was adopted); a driver runs `EstimationWorker.run(job)` -- live on one worker
+thread, in replay inline -- strictly in order, and gives the result back to
+`AgentCore.on_result`. The worker owns the estimator: nothing else touches it.
+
+Never raises, never keeps a bad state: each job works on a copy of the estimate and commits it
+only when everything came out finite; otherwise the last good estimate stays and the result
+carries the error.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.core.geo import LocalFrame
+from agent.estimation.compensate import compensate_plan
+from agent.estimation.estimator import CurrentEstimator
+from agent.navigation.steering import SteeringPlan, remaining_targets, steering_plan
+from agent.recording.channels import field_grid_en_m
+
+
+@dataclass(frozen=True)
+class PlanRequest:
+    """What compensating the intended plan needs, frozen at the time of the request."""
+
+    intended: list
+    current_seq: int
+    frame: LocalFrame
+    speed_mps: float
+    accept_radius_m: float
+    version: int               # the intent version it compensates (the scheduler drops stale plans)
+
+
+@dataclass(frozen=True)
+class UpdateJob:
+    index: int
+    surfaced: object           # the detector's Surfaced event
+    plan: PlanRequest | None
+
+
+@dataclass(frozen=True)
+class LearnJob:
+    n_cycles: int
+
+
+@dataclass(frozen=True)
+class ReplanJob:
+    plan: PlanRequest
+    start_en_m: np.ndarray
+    time_s: float
+
+
+@dataclass
+class UpdateResult:
+    index: int
+    surfaced: object
+    result: object = None            # CycleResult, None when the estimator refused the cycle
+    error: str = ""
+    hyperparameters: dict = field(default_factory=dict)
+    current_mean: np.ndarray | None = None   # (2,) at the surfacing fix
+    current_cov: np.ndarray | None = None
+    grid_en_m: np.ndarray | None = None
+    grid_mean: np.ndarray | None = None
+    grid_cov: np.ndarray | None = None
+    plan: SteeringPlan | None = None
+    plan_error: str = ""
+    plan_version: int = 0
+
+
+@dataclass
+class LearnResult:
+    hyperparameters: dict | None = None    # None: not due
+    error: str = ""
+
+
+@dataclass
+class ReplanResult:
+    plan: SteeringPlan | None
+    error: str
+    version: int
+    time_s: float
+
+
+def _nonfinite(named) -> list[str]:
+    return [name for name, a in named if not np.all(np.isfinite(a))]
+
+
+def plan_after_surfacing(request: PlanRequest, start_en_m, field_model) -> SteeringPlan | None:
+    """The compensated mission from `start_en_m` (None if no waypoint is left to fly)."""
+    targets = remaining_targets(request.intended, request.current_seq, request.frame)
+    if targets is None:
+        return None
+    aims = compensate_plan(field_model, np.asarray(start_en_m, float), targets.targets_en_m, request.speed_mps,
+                           request.accept_radius_m)
+    return steering_plan(request.intended, targets, aims, request.frame)
+
+
+class EstimationWorker:
+    """Owns the CurrentEstimator and runs jobs on it (see the module docstring)."""
+
+    def __init__(self, estimator_kwargs: dict | None = None, learn_every: int = 1):
+        kwargs = dict(estimator_kwargs or {})
+        kwargs.setdefault("learn_every", 0)  # re-learning is its own job, scheduled by the core
+        self.estimator = CurrentEstimator(**kwargs)
+        self.learn_every = learn_every
+        self._area: list[np.ndarray] = []
+
+    def run(self, job):
+        if isinstance(job, UpdateJob):
+            return self._update(job)
+        if isinstance(job, LearnJob):
+            return self._learn(job)
+        if isinstance(job, ReplanJob):
+            plan, error = self._plan(job.plan, job.start_en_m)
+            return ReplanResult(plan, error, job.plan.version, job.time_s)
+        raise TypeError(f"estimation worker: unknown job {type(job).__name__}")
+
+    def _update(self, job: UpdateJob) -> UpdateResult:
+        cycle = job.surfaced.cycle
+        candidate = self.estimator.copy()
+        try:
+            result = candidate.add_cycle(cycle, learn=False)
+            area = self._area + [cycle.dr_en_m[0], cycle.fix_en_m]
+            mean, cov = candidate.predict(cycle.fix_en_m)
+            grid = field_grid_en_m(np.array(area))
+            gmean, gcov = candidate.predict(grid)
+            bad = _nonfinite((("forecast", result.predicted_drift_en_m),
+                              ("forecast covariance", result.predicted_drift_cov_m2), ("current", mean),
+                              ("current covariance", cov), ("field", gmean), ("field covariance", gcov)))
+            if bad:
+                raise FloatingPointError(f"non-finite {', '.join(bad)}")
+        except Exception as exc:  # refused (ValueError) or failed: the estimate stays as it was
+            error = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
+            return UpdateResult(job.index, job.surfaced, error=error,
+                                hyperparameters=dict(self.estimator.hyperparameters_))
+        self.estimator, self._area = candidate, area
+        up = UpdateResult(job.index, job.surfaced, result, "", dict(candidate.hyperparameters_), mean[0], cov[0],
+                          grid, gmean, gcov)
+        if job.plan is not None:
+            up.plan, up.plan_error = self._plan(job.plan, cycle.fix_en_m)
+            up.plan_version = job.plan.version
+        return up
+
+    def _plan(self, request: PlanRequest, start_en_m) -> tuple[SteeringPlan | None, str]:
+        try:
+            plan = plan_after_surfacing(request, start_en_m, self.estimator)
+            if plan is not None and not all(np.all(np.isfinite(a.aim_en_m)) for a in plan.aims):
+                raise FloatingPointError("non-finite aim point")
+        except Exception as exc:
+            return None, f"{type(exc).__name__}: {exc}"
+        return plan, ""
+
+    def _learn(self, job: LearnJob) -> LearnResult:
+        n = job.n_cycles
+        if not (self.learn_every and n and n % self.learn_every == 0):
+            return LearnResult()
+        candidate = self.estimator.copy()
+        try:
+            hyper = candidate.learn_hyperparameters()
+            probe = candidate.predict(np.zeros((1, 2)))
+            if not (all(math.isfinite(v) for v in hyper.values()) and all(np.all(np.isfinite(a)) for a in probe)):
+                raise FloatingPointError(f"non-finite hyperparameters or estimate: {hyper}")
+        except Exception as exc:
+            return LearnResult(error=f"{type(exc).__name__}: {exc}")
+        self.estimator = candidate
+        return LearnResult(dict(hyper))

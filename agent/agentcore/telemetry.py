@@ -1,0 +1,112 @@
+"""Small pure pieces of the core's input side: packet order, the autopilot's clock, telemetry records."""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+from agent.agentcore.actions import Log, Record
+from agent.recording import channels, foxglove
+
+UNIX_MIN_US = 1e15                  # SYSTEM_TIME below this (2001) is no Unix time (GPS not locked yet)
+UNIX_TIME_JUMP_NS = 1_000_000_000   # a SYSTEM_TIME offset that moves more than this is a jump
+DR_RECORD_INTERVAL_S = 1.0          # /dr/position at most this often (GLOBAL_POSITION_INT streams faster)
+GPS_STD_PER_HDOP_M = 3.0            # horizontal std of a fix per unit of HDOP (a common rule of thumb)
+
+
+class SequenceFilter:
+    """Drops duplicated and late (reordered) packets, by each sender's MAVLink sequence number.
+
+    A packet with the bytes of the sender's newest one is a duplicate; one 1 to `window`
+    behind it arrived late (the newer ones already went into the detector, whose streams must
+    move forward in time). Anything further behind is a sender that restarted its count (a
+    reboot): taken, and the count follows it. A sender that never advances its count (not
+    MAVLink-conformant, but it happens) only loses repeats of identical packets.
+    """
+
+    def __init__(self, window: int = 32):
+        self.window = window
+        self._newest: dict[tuple[int, int], tuple[int, bytes]] = {}
+        self.dropped = 0
+
+    def check(self, msg, packet: bytes) -> str | None:
+        """"duplicate", "late" or None (in order)."""
+        key = (msg.get_srcSystem(), msg.get_srcComponent())
+        seq = msg.get_seq()
+        newest = self._newest.get(key)
+        ahead = 1 if newest is None else (seq - newest[0]) % 256
+        if ahead == 0 and packet == newest[1]:
+            return "duplicate"
+        if ahead > 255 - self.window:
+            return "late"
+        self._newest[key] = (seq, packet)
+        return None
+
+    def drop(self, msg, packet: bytes) -> bool:
+        """Duplicates, and late packets except the mission protocol's (which copes with any order)."""
+        verdict = self.check(msg, packet)
+        if verdict == "late" and msg.get_type().startswith(("MISSION_", "COMMAND_ACK")):
+            verdict = None
+        self.dropped += verdict is not None
+        return verdict is not None
+
+    def reset(self) -> None:
+        """Forget every sender's count (after a gap in which counts moved on unseen)."""
+        self._newest.clear()
+
+
+class BootClock:
+    """The autopilot's Unix time as boot time plus an offset, from SYSTEM_TIME (ns)."""
+
+    def __init__(self) -> None:
+        self.offset_ns: int | None = None
+        self._last_boot_ms = 0
+
+    def update(self, msg) -> list:
+        """Take a SYSTEM_TIME; a log line if the autopilot's Unix (GPS) time jumped."""
+        if not msg.time_unix_usec > UNIX_MIN_US:
+            return []
+        offset = int(msg.time_unix_usec * 1000 - msg.time_boot_ms * 1_000_000)
+        last = self.offset_ns
+        out = []
+        if last is not None and abs(offset - last) > UNIX_TIME_JUMP_NS and msg.time_boot_ms >= self._last_boot_ms:
+            out.append(Log(logging.WARNING, f"SYSTEM_TIME: the autopilot's Unix (GPS) time jumped by "
+                                            f"{(offset - last) / 1e9:+.0f} s; the agent keeps to the boot clock"))
+        self.offset_ns = offset
+        self._last_boot_ms = msg.time_boot_ms
+        return out
+
+    def unix_ns(self, msg) -> int | None:
+        """The message's time_boot_ms as Unix ns, None without a mapping or a boot time."""
+        boot_ms = getattr(msg, "time_boot_ms", None)
+        if self.offset_ns is None or boot_ms is None:
+            return None
+        t = int(self.offset_ns + boot_ms * 1_000_000)
+        return t if t >= 0 else None
+
+
+@dataclass
+class TelemetryRecords:
+    """GPS fixes and the autopilot's dead-reckoned position as Foxglove LocationFix records.
+
+    Timestamps are the autopilot's (Unix when SYSTEM_TIME gave the mapping, else boot time),
+    never the host's, so a replay records exactly what live recorded."""
+
+    last_dr_s: float = -math.inf
+
+    def records(self, kind: str, msg, publish_ns: int | None) -> list:
+        stamp = publish_ns if publish_ns is not None else int(getattr(msg, "time_boot_ms", 0)) * 1_000_000
+        if kind == "GPS_RAW_INT" and msg.fix_type >= 3 and (msg.lat, msg.lon) != (0, 0):
+            hdop = msg.eph / 100.0 if msg.eph != 65535 else float("nan")
+            std = GPS_STD_PER_HDOP_M * hdop if math.isfinite(hdop) else None
+            return [Record(channels.TOPIC_GPS, foxglove.LOCATION_FIX, foxglove.location_fix(
+                stamp, msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1e3, "gps", std, std), publish_ns)]
+        if kind == "GLOBAL_POSITION_INT" and (msg.lat, msg.lon) != (0, 0):
+            t = msg.time_boot_ms / 1e3
+            if abs(t - self.last_dr_s) >= DR_RECORD_INTERVAL_S:
+                self.last_dr_s = t
+                return [Record(channels.TOPIC_DR, foxglove.LOCATION_FIX, foxglove.location_fix(
+                    stamp, msg.lat / 1e7, msg.lon / 1e7, msg.relative_alt / 1e3, "dead_reckoning", None, None),
+                    publish_ns)]
+        return []

@@ -1,0 +1,348 @@
+"""Which mission transfer to run next: the agent's plan-scheduling policy as a pure state machine.
+
+Theory of operation
+-------------------
+The agent shares the vehicle's one mission with the operator. Everything that decides what
+the agent does with it lives here: the intended plan, verifying the vehicle's plan before
+steering it, the compensated plan waiting to land, retries with back-off, and adopting an
+operator's new plan. It does no I/O and reads no clock: feed it events with `handle(event,
+now_s)` and carry out the commands it returns (start or cancel a transfer through the
+`MissionClient`, log a line, record an upload, compensate the adopted plan again).
+
+State: the one transfer under way (`Op`). Every event goes through the one table
+`TRANSITIONS`, keyed by (op, event type); an event the table does not name for the current op
+is a bug of the caller and raises `SchedulerError` naming both. After every event, when no
+transfer runs, `_start_next` picks one in this order:
+
+1. the intended plan's upload (a `--mission` file), once;
+2. a download: while no plan is known (every `NO_PLAN_RETRY_S`), when `PlanWatch` saw a
+   sign that someone changed the vehicle's plan, or when a compensated plan waits for the
+   vehicle's plan to be verified (at every surfacing it is unverified again);
+3. the compensated plan's upload, then its set-current.
+
+One compensated plan at a time: a newer one replaces a waiting one, but never one whose
+transfer is in flight; it then waits for that to end (a landed older plan beats none). A
+failed attempt is retried `upload_retries` times, `upload_retry_s` x 1, 2, 4 ... later, the
+vehicle's plan verified again first; a non-transient failure gives up at once.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from dataclasses import dataclass
+
+from agent.core.plans import MissionItem, waypoints
+from agent.navigation.mission import CurrentSet, DownloadComplete, OperationFailed, UploadComplete
+from agent.navigation.plan_watch import ChangeSign, PlanWatch
+
+DOWNLOAD_RETRY_S = 1.0        # after a failed download (the client's own 5 retries already spent)
+NO_PLAN_RETRY_S = 10.0        # ask again for a plan while the vehicle holds none with waypoints
+FOREIGN_UPLOAD_WAIT_S = 2.0   # let another peer's upload finish before checking the plan
+INTENT_RETRY_S = 10.0         # after a failed upload of the intended plan
+
+
+class SchedulerError(RuntimeError):
+    pass
+
+
+class Op(enum.Enum):
+    IDLE = "idle"
+    INTENT_UPLOAD = "intent upload"
+    DOWNLOAD = "download"
+    PLAN_UPLOAD = "plan upload"
+    SET_CURRENT = "set current"
+
+
+# ----------------------------------------------------------------------------- events in
+@dataclass(frozen=True)
+class Tick:
+    """Time passed (timers: retries, checks, fetching a plan)."""
+
+
+@dataclass(frozen=True)
+class Heard:
+    """A message from the latched autopilot (for `PlanWatch`'s signs of a foreign change)."""
+
+    msg: object
+
+
+@dataclass(frozen=True)
+class Surfaced:
+    """The vehicle surfaced: verify its plan before steering it again."""
+
+
+@dataclass(frozen=True)
+class PlanReady:
+    """A compensated plan (`SteeringPlan`) made at the surfacing at `time_s` for intent `version`."""
+
+    plan: object
+    time_s: float
+    version: int
+
+
+# ----------------------------------------------------------------------------- commands out
+@dataclass(frozen=True)
+class StartUpload:
+    items: list
+
+
+@dataclass(frozen=True)
+class StartDownload:
+    pass
+
+
+@dataclass(frozen=True)
+class StartSetCurrent:
+    seq: int
+
+
+@dataclass(frozen=True)
+class CancelTransfer:
+    pass
+
+
+@dataclass(frozen=True)
+class Note:
+    level: int
+    text: str
+
+
+@dataclass(frozen=True)
+class UploadOutcome:
+    """One attempt at landing a compensated plan, for the upload record."""
+
+    plan: object
+    time_s: float
+    ok: bool
+    reason: str
+    attempt: int
+    gave_up: bool = False
+
+
+@dataclass(frozen=True)
+class IntentChanged:
+    """The operator's plan was adopted as the intent: start a new recording part, compensate again."""
+
+    version: int
+
+
+@dataclass
+class _PlanJob:
+    plan: object
+    time_s: float
+    failures: int = 0
+    due_s: float = 0.0
+    uploaded: bool = False       # the items landed; only the current item is left to set
+
+
+class MissionScheduler:
+    """The plan policy for one autopilot (see the module docstring)."""
+
+    def __init__(self, watch: PlanWatch, *, intended: list[MissionItem] | None = None,
+                 upload_intent: bool = False, upload_retries: int = 3, upload_retry_s: float = 2.0):
+        self.watch = watch
+        self.intended = intended
+        self.intent_version = 0
+        self.op = Op.IDLE
+        self.upload_retries = upload_retries
+        self.upload_retry_s = upload_retry_s
+        self._upload_intent = upload_intent and intended is not None
+        self._download_due_s = 0.0
+        self._check_due_s = 0.0
+        self._verified = False
+        self._job: _PlanJob | None = None
+        self._next_job: _PlanJob | None = None
+        self._out: list = []
+
+    @property
+    def busy(self) -> bool:
+        return self.op is not Op.IDLE
+
+    def handle(self, event, now_s: float) -> list:
+        """The one entry point: apply `event`, then start the next transfer if none runs."""
+        handler = TRANSITIONS.get((self.op, type(event))) or TRANSITIONS.get((None, type(event)))
+        if handler is None:
+            raise SchedulerError(f"mission scheduler: cannot handle {type(event).__name__} while in "
+                                 f"state {self.op.name}")
+        self._out = []
+        handler(self, event, now_s)
+        if self.op is Op.IDLE:
+            self._start_next(now_s)
+        out, self._out = self._out, []
+        return out
+
+    # ----------------------------------------------------------------- handlers
+    def _note(self, level: int, text: str) -> None:
+        self._out.append(Note(level, text))
+
+    def _nothing(self, event, now_s: float) -> None:
+        pass
+
+    def _heard(self, event: Heard, now_s: float) -> None:
+        pending = self.watch.check is not None
+        sign = self.watch.handle(event.msg)
+        if sign is not None:
+            self._change_sign(sign, pending, now_s)
+
+    def _change_sign(self, sign: ChangeSign, pending: bool, now_s: float) -> None:
+        if not pending:
+            self._note(logging.INFO, f"mission: {sign.text}; checking the vehicle's plan")
+        self._verified = False
+        if sign.kind == "foreign_upload":
+            self._check_due_s = max(self._check_due_s, now_s + FOREIGN_UPLOAD_WAIT_S)
+        elif sign.kind == "foreign_ack" and self.watch.uploading is not None and self.busy:
+            self._note(logging.WARNING, "mission: another peer's upload landed during ours; cancelling ours")
+            self._out.append(CancelTransfer())
+
+    def _surfaced(self, event: Surfaced, now_s: float) -> None:
+        self.watch.request("surfacing")
+        self._verified = False
+
+    def _plan_ready(self, event: PlanReady, now_s: float) -> None:
+        if event.version != self.intent_version:
+            return  # made for a plan the operator has since replaced
+        job = _PlanJob(event.plan, event.time_s)
+        if self.op in (Op.PLAN_UPLOAD, Op.SET_CURRENT):
+            if self._next_job is not None:
+                self._note(logging.WARNING, f"compensated plan of t={self._next_job.time_s:.0f} s replaced by a "
+                                            f"newer one before it started")
+            self._next_job = job
+            return
+        if self._job is not None:
+            self._note(logging.WARNING, f"compensated plan of t={self._job.time_s:.0f} s replaced by a newer one "
+                                        f"before it landed")
+        self._job = job
+
+    def _intent_uploaded(self, event: UploadComplete, now_s: float) -> None:
+        self.watch.own_upload_finished(True)
+        self.op = Op.IDLE
+        self._note(logging.INFO, f"intended mission uploaded ({event.count} items)")
+
+    def _intent_failed(self, event: OperationFailed, now_s: float) -> None:
+        self.watch.own_upload_finished(False)
+        self.op = Op.IDLE
+        self._upload_intent = True
+        self._check_due_s = max(self._check_due_s, now_s + INTENT_RETRY_S)
+        self._note(logging.ERROR, f"intended mission upload failed: {event.reason}; trying again in "
+                                  f"{INTENT_RETRY_S:.0f} s")
+
+    def _downloaded(self, event: DownloadComplete, now_s: float) -> None:
+        self.op = Op.IDLE
+        items = list(event.items)
+        verdict = self.watch.classify(items)
+        n = len(waypoints(items))
+        self._verified = True
+        if verdict == "operator":
+            self._note(logging.WARNING, f"mission: the vehicle's plan was changed by someone else ({len(items)} "
+                                        f"items, {n} waypoints, not one of the agent's uploads): adopted as the "
+                                        f"intended plan")
+            self.intended = items if n else None
+            self.intent_version += 1
+            if self._job is not None:
+                self._note(logging.WARNING, f"dropping the compensated plan of t={self._job.time_s:.0f} s: it was "
+                                            f"made for the previous plan")
+            self._job = self._next_job = None
+            self._out.append(IntentChanged(self.intent_version))
+        elif self.intended is None and n:
+            self.intended = items
+            self._note(logging.INFO, f"mission downloaded: {n} waypoints are the intended plan")
+        if self.intended is None:
+            if verdict != "own":
+                self._note(logging.WARNING, "autopilot mission has no waypoints; nothing to compensate yet")
+            self._download_due_s = now_s + NO_PLAN_RETRY_S
+
+    def _download_failed(self, event: OperationFailed, now_s: float) -> None:
+        self.op = Op.IDLE
+        self._note(logging.WARNING, f"mission download failed: {event.reason}; the agent keeps going")
+        self._download_due_s = now_s + DOWNLOAD_RETRY_S
+        self._check_due_s = max(self._check_due_s, now_s + DOWNLOAD_RETRY_S)
+        if self._job is not None and not self._job.uploaded and not self._verified:
+            self._attempt_failed(f"cannot verify the vehicle's plan before uploading ({event.reason})", True, now_s)
+
+    def _plan_uploaded(self, event: UploadComplete, now_s: float) -> None:
+        self.watch.own_upload_finished(True)
+        self._job.uploaded = True
+        self.op = Op.SET_CURRENT
+        self._out.append(StartSetCurrent(self._job.plan.next_seq))
+
+    def _plan_upload_failed(self, event: OperationFailed, now_s: float) -> None:
+        self.watch.own_upload_finished(False)
+        self.op = Op.IDLE
+        self._attempt_failed(f"upload: {event.reason}", event.transient, now_s)
+
+    def _current_set(self, event: CurrentSet, now_s: float) -> None:
+        self.op = Op.IDLE
+        job = self._job
+        self._job, self._next_job = self._next_job, None
+        plan = job.plan
+        self._out.append(UploadOutcome(plan, job.time_s, True, "", job.failures + 1))
+        moved = ", ".join(f"#{s} {math.hypot(*(a.aim_en_m - a.target_en_m)):.0f} m"
+                          for s, a in zip(plan.moved_seqs, plan.aims))
+        self._note(logging.INFO, f"waypoints uploaded: {len(plan.moved_seqs)} moved ({moved}), heading for "
+                                 f"#{plan.next_seq}" + (f" (attempt {job.failures + 1})" if job.failures else ""))
+
+    def _set_current_failed(self, event: OperationFailed, now_s: float) -> None:
+        self.op = Op.IDLE
+        self._attempt_failed(f"set_current: {event.reason}", event.transient, now_s)
+
+    def _attempt_failed(self, reason: str, transient: bool, now_s: float) -> None:
+        job = self._job
+        job.failures += 1
+        give_up = not transient or job.failures > self.upload_retries
+        self._out.append(UploadOutcome(job.plan, job.time_s, False, reason, job.failures, give_up))
+        if give_up or self._next_job is not None:
+            self._job, self._next_job = self._next_job, None
+            self._note(logging.ERROR, f"compensated plan of t={job.time_s:.0f} s "
+                                      f"{'abandoned' if give_up else 'superseded by a newer one'} after "
+                                      f"{job.failures} attempt(s): {reason}")
+            return
+        delay = self.upload_retry_s * 2 ** (job.failures - 1)
+        job.due_s = now_s + delay
+        if not job.uploaded:
+            self._verified = False
+            self._check_due_s = max(self._check_due_s, job.due_s)
+        self._note(logging.WARNING, f"compensated plan upload failed (attempt {job.failures} of "
+                                    f"{self.upload_retries + 1}): {reason}; retrying in {delay:.0f} s")
+
+    # ----------------------------------------------------------------- what next
+    def _start_next(self, now_s: float) -> None:
+        if self._upload_intent and now_s >= self._check_due_s:
+            self._upload_intent = False
+            self.op = Op.INTENT_UPLOAD
+            self.watch.own_upload_started(self.intended)
+            self._out.append(StartUpload(list(self.intended)))
+            return
+        job = self._job
+        verify = job is not None and not job.uploaded and not self._verified
+        if (self.intended is None and now_s >= self._download_due_s) or \
+                ((self.watch.check is not None or verify) and now_s >= self._check_due_s):
+            self.op = Op.DOWNLOAD
+            self._out.append(StartDownload())
+            return
+        if job is not None and now_s >= job.due_s and (job.uploaded or self._verified):
+            if job.uploaded:
+                self.op = Op.SET_CURRENT
+                self._out.append(StartSetCurrent(job.plan.next_seq))
+            else:
+                self.op = Op.PLAN_UPLOAD
+                self.watch.own_upload_started(job.plan.items)
+                self._out.append(StartUpload(list(job.plan.items)))
+
+
+# (op, event type) -> handler; op None = in any state. The whole policy is in this table.
+TRANSITIONS = {
+    (None, Tick): MissionScheduler._nothing,
+    (None, Heard): MissionScheduler._heard,
+    (None, Surfaced): MissionScheduler._surfaced,
+    (None, PlanReady): MissionScheduler._plan_ready,
+    (Op.INTENT_UPLOAD, UploadComplete): MissionScheduler._intent_uploaded,
+    (Op.INTENT_UPLOAD, OperationFailed): MissionScheduler._intent_failed,
+    (Op.DOWNLOAD, DownloadComplete): MissionScheduler._downloaded,
+    (Op.DOWNLOAD, OperationFailed): MissionScheduler._download_failed,
+    (Op.PLAN_UPLOAD, UploadComplete): MissionScheduler._plan_uploaded,
+    (Op.PLAN_UPLOAD, OperationFailed): MissionScheduler._plan_upload_failed,
+    (Op.SET_CURRENT, CurrentSet): MissionScheduler._current_set,
+    (Op.SET_CURRENT, OperationFailed): MissionScheduler._set_current_failed,
+}
