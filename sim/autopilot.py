@@ -56,7 +56,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agent.core.geo import LocalFrame
-from agent.core.plans import MissionItem, home_item, load_mission, waypoint_item
+from agent.core.plans import MissionItem, home_item, parse_mission, waypoint_item
 from sim.flows import flow_from_name
 from sim.mission_server import MissionFaults, MissionServer
 from sim.vehicle import Vehicle, VehicleConfig, square_route
@@ -1460,7 +1460,7 @@ def _jsonable(obj):
 
 def load_config_mission(path, config: SimConfig, origin_given: bool) -> SimConfig:
     """Config with the mission file's items; its home becomes the origin unless one was given."""
-    items = load_mission(path)
+    items = parse_mission(Path(path).read_text(encoding="utf-8"))
     if not items:
         raise ValueError(f"{path}: no mission items")
     home = items[0]

@@ -10,9 +10,10 @@ import pytest
 from pymavlink import mavwp
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from agent.shell.files import load_mission, save_mission
 from agent.core.plans import (
     MissionItem, build_mission, format_plan, format_wpl, home_item, item_from_msg, item_to_msg,
-    load_mission, parse_mission, parse_plan, parse_wpl, save_mission, waypoints,
+    parse_mission, parse_plan, parse_wpl, waypoints,
 )
 
 # The example of https://mavlink.io/en/file_formats/ (tab separated).

@@ -30,6 +30,7 @@ ROOT = Path(__file__).parents[1]
 ISSUE_CYCLE_KEYS = {"index", "dive_time_s", "surface_time_s", "duration_s", "gps_lat", "gps_lon", "dr_lat",
                     "dr_lon", "drift_east_m", "drift_north_m", "predicted_drift_east_m",
                     "predicted_drift_north_m", "em_iterations", "update_ms"}
+SUMMARY_CYCLE_KEYS = ISSUE_CYCLE_KEYS | {"predicted_drift_std_m", "dr_source"}
 FOXGLOVE_TOPICS = {"/gps/fix": "foxglove.LocationFix", "/dr/position": "foxglove.LocationFix",
                    "/current/field": "foxglove.GeoJSON", "/cycle/tracks": "foxglove.GeoJSON",
                    "/mission/waypoints": "foxglove.GeoJSON", "/log": "foxglove.Log",
@@ -97,7 +98,7 @@ def test_replay_of_the_live_mcap_reproduces_its_cycles_and_estimates(demo_run, r
     live = demo_run["summary_data"]
     got = replays["summary"]
     assert len(live["cycles"]) >= 3
-    assert without_update_ms(got["cycles"]) == without_update_ms(live["cycles"], ISSUE_CYCLE_KEYS)
+    assert without_update_ms(got["cycles"]) == without_update_ms(live["cycles"])
     assert got["hyperparameters"] == live["hyperparameters"]
     # every decoded channel the estimate drives is identical in the live and the replayed MCAP
     topics = ["/driftnav/cycle", "/driftnav/estimate", "/current/field", "/cycle/tracks", "/gps/fix"]
@@ -167,7 +168,7 @@ def test_tlog_replay_gives_the_same_cycles(demo_run, replays):
 def test_summary_json_keys_and_first_forecast(replays):
     s = replays["summary"]
     assert set(s) == {"cycles", "hyperparameters", "uploads", "dropped", "partial"} and s["partial"] is False
-    assert all(set(c) == ISSUE_CYCLE_KEYS for c in s["cycles"])
+    assert all(set(c) == SUMMARY_CYCLE_KEYS for c in s["cycles"])
     assert [c["index"] for c in s["cycles"]] == list(range(len(s["cycles"])))
     first = s["cycles"][0]
     assert first["predicted_drift_east_m"] == 0.0 and first["predicted_drift_north_m"] == 0.0
@@ -214,7 +215,7 @@ def test_cut_mcap_replays_its_complete_chunks_with_a_warning(cut_mcap, replays, 
     assert len(warnings) == 1 and str(cut_path) in warnings[0]
     full = replays["summary"]["cycles"]
     assert 0 < len(agent.cycles) < len(full)
-    assert without_update_ms(agent.cycles, ISSUE_CYCLE_KEYS) == without_update_ms(full[:len(agent.cycles)])
+    assert without_update_ms(agent.cycles, SUMMARY_CYCLE_KEYS) == without_update_ms(full[:len(agent.cycles)])
 
 
 def test_rotated_and_resumed_sessions_replay_as_one(demo_run, replays, tmp_path):
@@ -272,7 +273,7 @@ def test_full_disk_under_the_replays_recorder_keeps_it_going(cut_mcap, replays, 
     assert agent.recorder.ok is False and agent.recorder.dropped > 10_000
     full = replays["summary"]["cycles"]
     assert 0 < len(agent.cycles) < len(full)
-    assert without_update_ms(agent.cycles, ISSUE_CYCLE_KEYS) == without_update_ms(full[:len(agent.cycles)])
+    assert without_update_ms(agent.cycles, SUMMARY_CYCLE_KEYS) == without_update_ms(full[:len(agent.cycles)])
 
 
 def test_progress_line_on_request(demo_run, tmp_path, capsys, monkeypatch):
@@ -287,3 +288,22 @@ def test_progress_line_on_request(demo_run, tmp_path, capsys, monkeypatch):
     assert lines and "messages" in lines[-1] and "msg/s" in lines[-1] and err.endswith("\n")
     counts = [int(x.split(": ")[1].split()[0]) for x in lines]
     assert counts == sorted(counts) and counts[0] >= 1024
+
+
+def test_two_replays_of_one_log_write_identical_channels_but_timing(demo_run, tmp_path):
+    """Determinism: every message of every channel, payload and log time, is the same in two
+    replays; only /driftnav/timing (the host's measured durations) may differ."""
+    outs = []
+    for k in range(2):
+        out = tmp_path / f"r{k}.mcap"
+        replay(demo_run["mcap"], out_path=out, progress=False)
+        with open(out, "rb") as f:
+            msgs = [(c.topic, m.log_time, m.publish_time, m.data) for _, c, m in
+                    make_reader(f).iter_messages(log_time_order=True)]
+        outs.append(msgs)
+    a, b = ([m for m in o if not m[0].endswith("/timing")] for o in outs)
+    topics = {m[0] for m in a}
+    assert {"/mavlink/in", "/gps/fix", "/dr/position", "/driftnav/cycle", "/log", "/current/field"} <= topics
+    assert len(a) == len(b) and a == b
+    timing = [m for m in outs[0] if m[0].endswith("/timing")]
+    assert timing and all(strict_json(m[3])["elapsed_ms"] >= 0 for m in timing)

@@ -17,7 +17,7 @@ not a position (`NON_LOCATION_COMMANDS`, the same list as ArduPilot's AP_Mission
 for those the fields hold the raw param5/param6 values. `alt_m` is in the item's frame
 (relative-to-home frames: negative is below home, i.e. depth for a submarine).
 
-Pure: only `load_mission` / `save_mission` touch the file system.
+Pure: reading and writing files is `agent.shell.files` (`load_mission`, `save_mission`).
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -298,7 +297,7 @@ def format_plan(items: list[MissionItem], home: MissionItem | None = None) -> st
     return json.dumps(doc, indent=4, allow_nan=False) + "\n"
 
 
-# --------------------------------------------------------------------------- files
+# --------------------------------------------------------------------------- either format
 
 
 def parse_mission(text: str) -> list[MissionItem]:
@@ -309,19 +308,3 @@ def parse_mission(text: str) -> list[MissionItem]:
     if head.startswith("QGC WPL"):
         return parse_wpl(text)
     raise ValueError(f"mission text: neither a QGC WPL file nor a .plan (starts {head[:20]!r})")
-
-
-def load_mission(path) -> list[MissionItem]:
-    """Items of the WPL or .plan file at `path` (format picked by content, not name)."""
-    text = Path(path).read_text(encoding="utf-8")
-    try:
-        return parse_mission(text)
-    except ValueError as e:
-        raise ValueError(f"{path}: {e}") from None
-
-
-def save_mission(path, items: list[MissionItem]) -> None:
-    """Write `items` as .plan if `path` ends in .plan, else as QGC WPL 110."""
-    path = Path(path)
-    text = format_plan(items) if path.suffix == ".plan" else format_wpl(items)
-    path.write_text(text, encoding="utf-8")

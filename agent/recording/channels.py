@@ -60,7 +60,7 @@ TIMING_SCHEMA = _object("driftnav.Timing", {
 }, ["job", "index", "elapsed_ms"])
 SUMMARY_CYCLE_KEYS = ("index", "dive_time_s", "surface_time_s", "duration_s", "gps_lat", "gps_lon", "dr_lat",
                       "dr_lon", "drift_east_m", "drift_north_m", "predicted_drift_east_m",
-                      "predicted_drift_north_m", "em_iterations", "update_ms")
+                      "predicted_drift_north_m", "predicted_drift_std_m", "em_iterations", "update_ms", "dr_source")
 ORIGIN_METADATA_NAME = "driftnav.origin"
 SCHEMAS = {"driftnav.Cycle": CYCLE_SCHEMA, "driftnav.Estimate": ESTIMATE_SCHEMA, "driftnav.Upload": UPLOAD_SCHEMA,
            TIMING_SCHEMA_NAME: TIMING_SCHEMA}

@@ -400,7 +400,8 @@ class RecorderLogHandler(logging.Handler):
             return  # a log line raised while recording a log line: do not recurse
         self._local.busy = True
         try:
-            msg = foxglove.log(round(record.created * 1e9), foxglove.LogLevel.from_logging(record.levelno),
+            # the recorder's clock, not the host's: a replay stamps its lines with the log's time
+            msg = foxglove.log(self.recorder.time_ns(), foxglove.LogLevel.from_logging(record.levelno),
                                self.format(record), record.name, record.pathname or "",
                                max(0, record.lineno or 0))
             self.recorder.record(self.topic, foxglove.LOG, msg)

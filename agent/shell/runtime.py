@@ -22,10 +22,10 @@ from pathlib import Path
 
 from agent.agentcore import AgentCore, EstimationWorker
 from agent.core.config import AgentConfig
-from agent.core.plans import load_mission
 from agent.recording import channels
 from agent.recording.recorder import Recorder, RecorderLogHandler
 from agent.shell.driver import ActionRunner, timed_run
+from agent.shell.files import load_mission
 from agent.shell.link import Link, load_signing_key
 from agent.shell.resume import Resumer
 
@@ -48,7 +48,10 @@ def open_recorder(config: AgentConfig, path=None, clock_ns=None) -> Recorder | N
         rec.register_schema(name, schema)
     handler = RecorderLogHandler(rec)
     handler.setLevel(logging.INFO)
-    logging.getLogger("driftnav").addHandler(handler)
+    logger = logging.getLogger("driftnav")
+    if logger.getEffectiveLevel() > logging.INFO:
+        logger.setLevel(logging.INFO)     # the recording keeps the operator's lines whatever the console shows
+    logger.addHandler(handler)
     return rec
 
 
