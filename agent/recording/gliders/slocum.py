@@ -1,0 +1,315 @@
+"""Slocum `.dbd/.sbd/.tbd/.ebd/.mbd/.nbd` logs (read through dbdreader) to driftnav dives.
+
+Variables used (Teledyne Webb masterdata names):
+- `m_present_time` (Unix s) is every sample's time; dbdreader returns each parameter on the
+  cycles it was updated.
+- `m_gps_lat/lon`: fixes, `m_lat/lon`: the onboard dead-reckoned position, both NMEA
+  DDMM.MMMM (converted here; values beyond +-9000/+-18000, e.g. the 69696969 "no fix"
+  sentinel, are dropped).
+- `m_depth` (m) or `x_dr_state` (0 mission_start, 1 underwater, 2 awaiting_fix,
+  3 awaiting_postfix, 4 awaiting_dive) tells underwater from surface.
+- `m_water_vx/vy` (m/s): the glider's own depth-averaged current estimate, in its local
+  mission coordinates, whose axes are the UTM grid's: rotated to true east/north here by the
+  grid convergence at the fix.
+- `u_use_current_correction`: when non-zero the onboard dead reckoning adds `m_water_v` to the
+  through-water velocity, so `m_lat/lon` already contains the current in force. It is removed
+  here (the track must be through-water). Real-time `.sbd` files often lack the flag:
+  `current_correction="auto"` then infers it from how `m_water_v` evolves (with correction on
+  each new estimate is the old one plus drift/T, off it is drift/T alone).
+
+A dive runs from the last valid fix before the vehicle goes under to the first valid fix after
+it comes back; a Slocum "segment" with several yos between surfacings is one dive.
+Needs the optional extra `slocum` (dbdreader).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from agent.core.geo import LocalFrame
+from agent.core.records import Cycle
+from agent.recording.gliders.mission import GliderDive, GliderMission
+
+EXTRA_HINT = "reading Slocum .dbd/.sbd files needs the optional extra: pip install 'driftnav[slocum]' (dbdreader)"
+DBD_LABEL = b"dbd_label:"
+SLOCUM_SUFFIXES = (".dbd", ".sbd", ".tbd", ".ebd", ".mbd", ".nbd", ".dcd", ".scd", ".tcd", ".ecd", ".mcd", ".ncd")
+PARAMETERS = ("m_gps_lat", "m_gps_lon", "m_lat", "m_lon", "m_depth", "x_dr_state",
+              "m_water_vx", "m_water_vy", "u_use_current_correction")
+DR_STATE_UNDERWATER = 1
+UNDERWATER_DEPTH_M = 2.0  # below this the glider is flying (at the surface m_depth reads < 1 m)
+NMEA_LAT_LIMIT, NMEA_LON_LIMIT = 9000.0, 18000.0
+FIX_STD_M = 10.0  # Slocum logs no per-fix error estimate: a typical GPS fix
+UTM_ZONE_WIDTH_DEG = 6.0
+CORRECTION_MODES = ("on", "off", "auto")
+
+
+def nmea_to_deg(value) -> np.ndarray:
+    """Decimal degrees from NMEA DDMM.MMMM (DDDMM.MMMM for longitude); sign kept."""
+    v = np.asarray(value, dtype=np.float64)
+    a = np.abs(v)
+    whole = np.floor(a / 100.0)
+    return np.sign(v) * (whole + (a - 100.0 * whole) / 60.0)
+
+
+def _nmea_ok(lat, lon) -> np.ndarray:
+    lat, lon = np.asarray(lat, dtype=np.float64), np.asarray(lon, dtype=np.float64)
+    minutes_ok = (np.abs(lat) % 100.0 < 60.0) & (np.abs(lon) % 100.0 < 60.0)
+    return np.isfinite(lat) & np.isfinite(lon) & (np.abs(lat) <= NMEA_LAT_LIMIT) & (np.abs(lon) <= NMEA_LON_LIMIT) & minutes_ok
+
+
+def utm_central_meridian_deg(lon_deg) -> np.ndarray:
+    """Central meridian of the standard 6-degree UTM zone holding `lon_deg` (no Norway/Svalbard exceptions)."""
+    zone = np.floor((np.asarray(lon_deg, dtype=np.float64) + 180.0) / UTM_ZONE_WIDTH_DEG) % 60 + 1
+    return zone * UTM_ZONE_WIDTH_DEG - 183.0
+
+
+def grid_convergence_deg(lat_deg, lon_deg) -> np.ndarray:
+    """Angle from true north to UTM grid north, positive when grid north lies east of true north.
+
+    Transverse Mercator on the sphere: tan(gamma) = tan(lon - lon0) sin(lat) (Snyder, Map
+    Projections: A Working Manual, USGS PP 1395, 1987, ch. 8); the ellipsoid's correction is
+    below 0.01 deg inside a zone.
+    """
+    dlon = np.radians(np.asarray(lon_deg, dtype=np.float64) - utm_central_meridian_deg(lon_deg))
+    return np.degrees(np.arctan(np.tan(dlon) * np.sin(np.radians(lat_deg))))
+
+
+def grid_to_true_en(v_grid_en, convergence_deg) -> np.ndarray:
+    """East/north vectors from UTM grid axes to true axes: rotate clockwise by the convergence."""
+    v = np.asarray(v_grid_en, dtype=np.float64).reshape(-1, 2)
+    g = np.radians(np.asarray(convergence_deg, dtype=np.float64)).reshape(-1)
+    c, s = np.cos(g), np.sin(g)
+    return np.column_stack([v[:, 0] * c + v[:, 1] * s, -v[:, 0] * s + v[:, 1] * c])
+
+
+@dataclass(frozen=True)
+class SlocumSeries:
+    """Each parameter's samples as (time_s, values) on its own update times; absent ones omitted."""
+
+    series: dict
+    vehicle: str = "slocum"
+
+    def get(self, name: str) -> tuple[np.ndarray, np.ndarray] | None:
+        pair = self.series.get(name)
+        if pair is None or len(pair[0]) == 0:
+            return None
+        t, v = (np.asarray(x, dtype=np.float64).reshape(-1) for x in pair)
+        t, first = np.unique(t, return_index=True)  # a .dbd and its .sbd repeat the same cycles
+        return t, v[first]
+
+
+def _last_before(pair, t: float):
+    """The last value of `pair` at or before `t` (None when there is none)."""
+    if pair is None:
+        return None
+    i = np.searchsorted(pair[0], t, side="right") - 1
+    return pair[1][i] if i >= 0 else None
+
+
+def _first_after(pair, t0: float, t1: float):
+    if pair is None:
+        return None
+    i = np.searchsorted(pair[0], t0, side="right")
+    return pair[1][i] if i < pair[0].size and pair[0][i] < t1 else None
+
+
+def _underwater_runs(s: SlocumSeries) -> tuple[list[tuple[float, float]], str]:
+    """(start, end) times of each underwater stretch, and what decided it."""
+    state = s.get("x_dr_state")
+    if state is not None:
+        t, under, what = state[0], state[1] == DR_STATE_UNDERWATER, "x_dr_state == underwater"
+    else:
+        depth = s.get("m_depth")
+        if depth is None:
+            raise ValueError(f"{s.vehicle}: neither x_dr_state nor m_depth in the log: cannot tell dives apart")
+        t, under, what = depth[0], depth[1] > UNDERWATER_DEPTH_M, f"m_depth > {UNDERWATER_DEPTH_M} m"
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], under.astype(np.int8), [0]])))
+    return [(float(t[a]), float(t[b - 1])) for a, b in zip(edges[::2], edges[1::2])], what
+
+
+def _correction_in_force(mode: str, s: SlocumSeries, t_down: float) -> bool | None:
+    if mode == "on":
+        return True
+    if mode == "off":
+        return False
+    flag = _last_before(s.get("u_use_current_correction"), t_down)
+    return None if flag is None else bool(flag)
+
+
+def slocum_mission(s: SlocumSeries, *, current_correction: str = "auto") -> GliderMission:
+    """Dives of a Slocum log given as parameter series (what `read_slocum` gets from dbdreader)."""
+    if current_correction not in CORRECTION_MODES:
+        raise ValueError(f"current_correction {current_correction!r}: expected one of {CORRECTION_MODES}")
+    lat, lon = s.get("m_gps_lat"), s.get("m_gps_lon")
+    if lat is None or lon is None:
+        raise ValueError(f"{s.vehicle}: no m_gps_lat/m_gps_lon in the log")
+    ok = (lat[0] == lon[0]) if lat[0].size == lon[0].size else np.zeros(lat[0].size, bool)
+    if not ok.all():
+        lon_v = np.interp(lat[0], lon[0], lon[1])
+        fixes = np.column_stack([lat[0], lat[1], lon_v])
+    else:
+        fixes = np.column_stack([lat[0], lat[1], lon[1]])
+    fixes = fixes[_nmea_ok(fixes[:, 1], fixes[:, 2])]
+    if not fixes.size:
+        raise ValueError(f"{s.vehicle}: no valid GPS fix in the log")
+    fixes[:, 1], fixes[:, 2] = nmea_to_deg(fixes[:, 1]), nmea_to_deg(fixes[:, 2])
+    frame = LocalFrame(fixes[0, 1], fixes[0, 2])
+    fix_en = frame.to_en_m(fixes[:, 1], fixes[:, 2])
+    dlat, dlon = s.get("m_lat"), s.get("m_lon")
+    if dlat is None or dlon is None:
+        raise ValueError(f"{s.vehicle}: no m_lat/m_lon (onboard dead reckoning) in the log")
+    good = _nmea_ok(dlat[1], dlon[1]) & (dlat[0] == dlon[0]) if dlat[0].size == dlon[0].size else None
+    if good is None:
+        raise ValueError(f"{s.vehicle}: m_lat and m_lon have different update times")
+    dr_t = dlat[0][good]
+    dr_en = frame.to_en_m(nmea_to_deg(dlat[1][good]), nmea_to_deg(dlon[1][good]))
+    vx, vy = s.get("m_water_vx"), s.get("m_water_vy")
+    runs, how = _underwater_runs(s)
+    notes = [f"underwater: {how}; a dive runs from the last fix before it to the first fix after it",
+             "m_water_vx/vy rotated from UTM grid axes to true east/north by the grid convergence at the fix"]
+    raw: list[dict] = []
+    for t_down, t_up in runs:
+        i0 = np.searchsorted(fixes[:, 0], t_down, side="left") - 1
+        i1 = np.searchsorted(fixes[:, 0], t_up, side="right")
+        if i0 < 0 or i1 >= fixes.shape[0]:
+            notes.append(f"underwater stretch {t_down:.0f}-{t_up:.0f} s skipped: no fix before or after it")
+            continue
+        t0, t1 = fixes[i0, 0], fixes[i1, 0]
+        inside = (dr_t > t0) & (dr_t < t1)
+        if not inside.any():
+            notes.append(f"dive at {t_down:.0f} s skipped: no m_lat/m_lon inside it")
+            continue
+        k0 = np.searchsorted(dr_t, t0, side="right") - 1
+        offset = fix_en[i0] - (dr_en[k0] if k0 >= 0 else dr_en[np.flatnonzero(inside)[0]])
+        conv = float(grid_convergence_deg(fixes[i0, 1], fixes[i0, 2]))
+        used = None
+        if vx is not None and vy is not None:
+            w = (_last_before(vx, t_down), _last_before(vy, t_down))
+            used = None if w[0] is None or w[1] is None else grid_to_true_en([w], conv)[0]
+        new = None
+        if vx is not None and vy is not None:
+            nxt = runs[runs.index((t_down, t_up)) + 1][0] if (t_down, t_up) != runs[-1] else np.inf
+            w = (_first_after(vx, t_up, nxt), _first_after(vy, t_up, nxt))
+            new = None if w[0] is None or w[1] is None else grid_to_true_en([w], conv)[0]
+        raw.append(dict(t0=t0, t1=t1, t_down=t_down, t_up=t_up, i0=i0, i1=i1,
+                        t=dr_t[inside], dr=dr_en[inside] + offset, used=used, new=new))
+    mode_used = current_correction
+    if current_correction == "auto" and s.get("u_use_current_correction") is None:
+        inferred = infer_current_correction([fix_en[r["i1"]] - r["dr"][-1] for r in raw],
+                                            [r["t1"] - r["t0"] for r in raw], [r["used"] for r in raw],
+                                            [r["new"] for r in raw])
+        mode_used = "on" if inferred else "off"
+        notes.append(f"u_use_current_correction absent: inferred {mode_used} from how m_water_vx/vy evolve"
+                     if inferred is not None else
+                     "u_use_current_correction absent and not inferable (no dive with a prior current estimate): taken as off")
+    elif current_correction == "auto":
+        notes.append("current correction read per dive from u_use_current_correction")
+    else:
+        notes.append(f"current correction forced {current_correction}")
+    dives = []
+    removed = 0
+    for n, r in enumerate(raw):
+        on = _correction_in_force(mode_used, s, r["t_down"])
+        t = np.concatenate([[r["t0"]], r["t"], [r["t1"]]])
+        dr = np.vstack([fix_en[r["i0"]], r["dr"], r["dr"][-1]])
+        if on and r["used"] is not None:
+            elapsed = np.clip(t, r["t_down"], r["t_up"]) - r["t_down"]
+            dr = dr - elapsed[:, None] * r["used"][None, :]
+            removed += 1
+        cycle = Cycle(time_s=t, dr_en_m=dr, fix_en_m=fix_en[r["i1"]], start_std_m=FIX_STD_M, fix_std_m=FIX_STD_M)
+        tlat, tlon = frame.to_latlon(dr)
+        dives.append(GliderDive(
+            dive=n + 1, cycle=cycle, start_latlon_deg=(float(fixes[r["i0"], 1]), float(fixes[r["i0"], 2])),
+            fix_latlon_deg=(float(fixes[r["i1"], 1]), float(fixes[r["i1"], 2])),
+            track_latlon_deg=np.column_stack([tlat, tlon]), onboard_forecast_en_mps=r["used"],
+            onboard_dac_en_mps=r["new"]))
+    if removed:
+        notes.append(f"onboard current correction removed from the dead reckoning of {removed} dives")
+    return GliderMission(format="slocum", vehicle=s.vehicle, frame=frame, dives=tuple(dives), assumptions=tuple(notes))
+
+
+def infer_current_correction(drifts_en_m, durations_s, used_en_mps, new_en_mps) -> bool | None:
+    """Was the onboard current correction on? From dives whose prior and next estimates are known.
+
+    `drifts_en_m` are measured against the *recorded* dead reckoning. With correction on the
+    glider's next estimate is `used + drift / T`; off it is `drift / T`. The hypothesis with the
+    smaller total squared misfit wins; None when no dive had a non-zero prior estimate (then
+    the two agree and the answer does not matter).
+    """
+    on_cost = off_cost = 0.0
+    informative = 0
+    for d, T, u, w in zip(drifts_en_m, durations_s, used_en_mps, new_en_mps):
+        if u is None or w is None or T <= 0 or not np.any(np.asarray(u) != 0.0):
+            continue
+        informative += 1
+        rate = np.asarray(d, dtype=np.float64) / T
+        on_cost += float(np.sum((np.asarray(w) - np.asarray(u) - rate) ** 2))
+        off_cost += float(np.sum((np.asarray(w) - rate) ** 2))
+    if not informative:
+        return None
+    return on_cost < off_cost
+
+
+def is_slocum(path) -> bool:
+    """True for an uncompressed Slocum binary file (its ASCII header starts `dbd_label:`)."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(len(DBD_LABEL)) == DBD_LABEL
+    except OSError:
+        return False
+
+
+def slocum_files(path) -> list[Path]:
+    if isinstance(path, (list, tuple)):
+        return [f for p in path for f in slocum_files(p)]
+    p = Path(path)
+    if p.is_dir():
+        return [f for f in sorted(p.iterdir()) if f.is_file() and is_slocum(f)]
+    return [p]
+
+
+def _dbdreader():
+    try:
+        import dbdreader
+    except ImportError as exc:
+        raise ImportError(EXTRA_HINT) from exc
+    return dbdreader
+
+
+def read_slocum(path, *, current_correction: str = "auto", cache_dir=None) -> GliderMission:
+    """Dives of the Slocum files under `path` (files, a folder, or a list), via dbdreader.
+
+    `cache_dir` is where the sensor-list cache files (`.cac`) live; default: beside the
+    first file if it holds any, else dbdreader's own default.
+    """
+    dbdreader = _dbdreader()
+    files = slocum_files(path)
+    if not files:
+        raise ValueError(f"{path}: no Slocum files (header 'dbd_label:') found")
+    if cache_dir is None:
+        here = files[0].parent
+        cache_dir = here if any(here.glob("*.cac")) or any(here.glob("*.CAC")) else None
+    series, vehicle = {}, "slocum"
+    for f in files:
+        try:
+            dbd = dbdreader.DBD(str(f), cacheDir=None if cache_dir is None else str(cache_dir))
+        except dbdreader.DbdError as exc:
+            raise ValueError(f"{f}: dbdreader cannot open it ({exc}); if its .cac cache file lives "
+                             "elsewhere, pass --cache-dir") from exc
+        try:
+            if vehicle == "slocum":
+                vehicle = str(dbd.headerInfo.get("full_filename", "slocum")).split("-")[0] or "slocum"
+            names = [p for p in PARAMETERS if p in dbd.parameterNames]
+            if not names:
+                continue
+            got = dbd.get(*names, decimalLatLon=False, discardBadLatLon=True)
+            got = [got] if len(names) == 1 else got
+            for name, (t, v) in zip(names, got):
+                old = series.get(name, (np.empty(0), np.empty(0)))
+                series[name] = (np.concatenate([old[0], t]), np.concatenate([old[1], v]))
+        finally:
+            dbd.close()
+    return slocum_mission(SlocumSeries(series=series, vehicle=vehicle), current_correction=current_correction)

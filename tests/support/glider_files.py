@@ -1,0 +1,198 @@
+"""Simulated glider missions with known truth, and writers of real glider file formats from them.
+
+`simulate_mission` flies a glider through a known, smooth current: per dive a surface drift
+from GPS1 to GPS2, a dive at constant through-water speed and heading, and a surface drift to
+the surfacing fix. GPS fixes carry Gaussian noise of `fix_std_m`. The truth kept per dive is
+the current's displacement between the GPS2 and GPS times (what a reader's drift must match
+to the fix noise). Writers lay the mission out as the vehicles' own files.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from agent.core.geo import LocalFrame
+
+
+def default_current_en_mps(en_m: np.ndarray, time_s: float) -> np.ndarray:
+    """A uniform flow with a gentle shear: (0.12 + 2e-6 n, -0.06 + 1e-6 e) m/s."""
+    en = np.atleast_2d(en_m)
+    return np.column_stack([0.12 + 2e-6 * en[:, 1], -0.06 + 1e-6 * en[:, 0]])
+
+
+@dataclass
+class SimDive:
+    number: int
+    gps_time_s: np.ndarray          # GPS1, GPS2, GPS
+    gps_true_en_m: np.ndarray       # (3, 2)
+    gps_meas_en_m: np.ndarray       # (3, 2) with noise
+    sample_time_s: np.ndarray       # dive samples
+    true_en_m: np.ndarray           # true position at the samples
+    heading_true_deg: np.ndarray
+    speed_mps: np.ndarray           # through-water horizontal speed at the samples
+    step_en_m: np.ndarray           # per-sample through-water displacement
+    depth_m: np.ndarray
+    drift_truth_en_m: np.ndarray    # current displacement from GPS2 time to GPS time
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.gps_time_s[2] - self.gps_time_s[1])
+
+
+@dataclass
+class SimMission:
+    frame: LocalFrame
+    dives: list[SimDive] = field(default_factory=list)
+    magvar_deg: float = 15.0
+    fix_std_m: float = 5.0
+
+
+def simulate_mission(*, n_dives: int = 8, seed: int = 0, lat0: float = 47.6, lon0: float = -125.2,
+                     speed_mps: float = 0.25, dive_s: float = 3 * 3600.0, sample_s: float = 20.0,
+                     fix_std_m: float = 5.0, current=default_current_en_mps, magvar_deg: float = 15.0,
+                     first_dive: int = 1) -> SimMission:
+    rng = np.random.default_rng(seed)
+    frame = LocalFrame(lat0, lon0)
+    mission = SimMission(frame=frame, magvar_deg=magvar_deg, fix_std_m=fix_std_m)
+    pos = np.zeros(2)
+    t = 1.7e9
+    surface_before_s, surface_after_s, inner_s = 600.0, 300.0, 5.0
+
+    def drift(p, t0, t1):
+        n = max(1, int(np.ceil((t1 - t0) / inner_s)))
+        dt = (t1 - t0) / n
+        acc = np.zeros(2)
+        for k in range(n):
+            w = current(p + acc, t0 + k * dt)[0] * dt
+            acc = acc + w
+        return acc
+
+    for k in range(n_dives):
+        heading = (37.0 + 90.0 * k + rng.uniform(-20, 20)) % 360.0
+        t_gps1 = t
+        p_gps1 = pos.copy()
+        pos = pos + drift(pos, t, t + surface_before_s)
+        t += surface_before_s
+        t_gps2, p_gps2 = t, pos.copy()
+        times = t_gps2 + sample_s * np.arange(1, int(dive_s / sample_s) + 1)
+        frac = (times - t_gps2) / dive_s
+        depth = 500.0 * np.sin(np.pi * frac)
+        spd = speed_mps * (1.0 + 0.1 * np.sin(2 * np.pi * frac))
+        hdg = heading + 3.0 * np.sin(6 * np.pi * frac)
+        true = np.empty((times.size, 2))
+        steps = np.empty((times.size, 2))
+        prev_t, cur_drift = t_gps2, np.zeros(2)
+        p = p_gps2.copy()
+        for i, ti in enumerate(times):
+            steps[i] = spd[i] * (ti - prev_t) * np.array([np.sin(np.radians(hdg[i])), np.cos(np.radians(hdg[i]))])
+            w = drift(p, prev_t, ti)
+            cur_drift += w
+            p = p + steps[i] + w
+            true[i] = p
+            prev_t = ti
+        t_gps = times[-1] + surface_after_s
+        w = drift(p, times[-1], t_gps)
+        cur_drift += w
+        p = p + w
+        gps_true = np.vstack([p_gps1, p_gps2, p])
+        mission.dives.append(SimDive(
+            number=first_dive + k, gps_time_s=np.array([t_gps1, t_gps2, t_gps]), gps_true_en_m=gps_true,
+            gps_meas_en_m=gps_true + rng.normal(0.0, fix_std_m, (3, 2)), sample_time_s=times, true_en_m=true,
+            heading_true_deg=hdg, speed_mps=spd, step_en_m=steps, depth_m=depth, drift_truth_en_m=cur_drift))
+        pos = p
+        t = t_gps + 60.0
+    return mission
+
+
+def write_seaglider_dive(path: Path, mission: SimMission, dive: SimDive, *, displacement: bool = True,
+                         horz_speed_units: str = "cm/s", surface_units: str = "cm/s",
+                         vehicle: int = 543) -> Path:
+    """One basestation-style `pSSSDDDD.nc` (NetCDF 3), variables and units as the basestation writes them."""
+    from scipy.io import netcdf_file
+
+    frame = mission.frame
+    lat, lon = frame.to_latlon(dive.gps_meas_en_m)
+    n = dive.sample_time_s.size
+    speed_scale = {"cm/s": 100.0, "m/s": 1.0}[horz_speed_units]
+    surface_scale = {"cm/s": 100.0, "m/s": 1.0}[surface_units]
+    t_gps = dive.gps_time_s
+    disp_total = dive.step_en_m.sum(axis=0)
+    dac = (dive.gps_meas_en_m[2] - dive.gps_meas_en_m[1] - disp_total) / (t_gps[2] - t_gps[1])
+    surf = (dive.gps_meas_en_m[1] - dive.gps_meas_en_m[0]) / (t_gps[1] - t_gps[0])
+    with netcdf_file(path, "w", version=2) as nc:
+        nc.dive_number = dive.number
+        nc.glider = vehicle
+        nc.platform_id = f"SG{vehicle:03d}"
+        nc.createDimension("gps_info", 3)
+        nc.createDimension("sg_data_point", n)
+        nc.createDimension("ctd_data_point", n)
+
+        def var(name, dims, values, units=None, kind="d"):
+            v = nc.createVariable(name, kind, dims)
+            v[...] = values
+            if units is not None:
+                v.units = units
+            return v
+
+        var("log_gps_time", ("gps_info",), t_gps, "seconds since 1970-1-1 00:00:00")
+        var("log_gps_lat", ("gps_info",), lat, "degrees_north")
+        var("log_gps_lon", ("gps_info",), lon, "degrees_east")
+        var("log_gps_hpe", ("gps_info",), np.full(3, mission.fix_std_m), "meters")
+        var("log_gps_magvar", ("gps_info",), np.full(3, mission.magvar_deg), "degrees")
+        var("time", ("sg_data_point",), dive.sample_time_s, "seconds since 1970-1-1 00:00:00")
+        var("depth", ("sg_data_point",), dive.depth_m, "meters")
+        var("eng_head", ("sg_data_point",), (dive.heading_true_deg - mission.magvar_deg) % 360.0, "degrees")
+        var("ctd_time", ("ctd_data_point",), dive.sample_time_s, "seconds since 1970-1-1 00:00:00")
+        var("horz_speed", ("ctd_data_point",), dive.speed_mps * speed_scale, horz_speed_units)
+        if displacement:
+            var("east_displacement", ("ctd_data_point",), dive.step_en_m[:, 0], "meters")
+            var("north_displacement", ("ctd_data_point",), dive.step_en_m[:, 1], "meters")
+        var("depth_avg_curr_east", (), dac[0], "m/s")
+        var("depth_avg_curr_north", (), dac[1], "m/s")
+        var("depth_avg_curr_error", (), 2 * mission.fix_std_m / (t_gps[2] - t_gps[1]), "m/s")
+        var("surface_curr_east", (), surf[0] * surface_scale, surface_units)
+        var("surface_curr_north", (), surf[1] * surface_scale, surface_units)
+    return path
+
+
+def write_seaglider_mission(folder: Path, mission: SimMission, **kw) -> list[Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    # Written in reverse so a reader that trusts directory order, not content, gets it wrong.
+    return [write_seaglider_dive(folder / f"p543{d.number:04d}.nc", mission, d, **kw)
+            for d in reversed(mission.dives)]
+
+
+def write_ioos_profiles(folder: Path, mission: SimMission, *, profiles_per_dive: int = 2,
+                        units: str = "m s-1") -> list[Path]:
+    """IOOS Glider DAC profile files (NetCDF 4): each dive's DAC repeated on its down and up profile."""
+    import h5netcdf
+
+    folder.mkdir(parents=True, exist_ok=True)
+    frame = mission.frame
+    scale = {"m s-1": 1.0, "cm s-1": 100.0}[units]
+    paths = []
+    for d in mission.dives:
+        dac = d.drift_truth_en_m / d.duration_s
+        mid = 0.5 * (d.gps_true_en_m[1] + d.gps_true_en_m[2])
+        lat_uv, lon_uv = frame.to_latlon(mid)
+        for j in range(profiles_per_dive):
+            path = folder / f"sg543-{int(d.gps_time_s[1])}-{j}.nc"
+            with h5netcdf.File(path, "w") as nc:
+                nc.attrs["platform_type"] = "Slocum Glider"
+                nc.dimensions["time"] = 3
+                t = nc.create_variable("time", ("time",), "f8")
+                t[:] = d.gps_time_s
+                t.attrs["units"] = "seconds since 1970-01-01T00:00:00Z"
+                for name, value, unit in (("time_uv", 0.5 * (d.gps_time_s[1] + d.gps_time_s[2]), "seconds since 1970-01-01T00:00:00Z"),
+                                          ("lat_uv", lat_uv[0], "degrees_north"), ("lon_uv", lon_uv[0], "degrees_east"),
+                                          ("u", dac[0] * scale, units), ("v", dac[1] * scale, units)):
+                    v = nc.create_variable(name, (), "f8", fillvalue=-999.0)
+                    v[...] = value
+                    v.attrs["units"] = unit
+                pid = nc.create_variable("profile_id", (), "i4")
+                pid[...] = d.number * 10 + j
+            paths.append(path)
+    return paths
