@@ -1,0 +1,108 @@
+"""Seaglider basestation NetCDF: every dive a cycle, drifts equal to the simulated truth to the fix noise."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agent.recording.gliders import detect_format, open_glider
+from tests.support.glider_files import simulate_mission, write_seaglider_dive, write_seaglider_mission
+
+FIX_STD_M = 5.0
+# Drift error = fix noise at both ends: per component sigma*sqrt(2); 5 sigma bound on the norm.
+DRIFT_TOL_M = 5.0 * FIX_STD_M * np.sqrt(2.0) * np.sqrt(2.0)
+
+
+@pytest.fixture(scope="module")
+def mission():
+    return simulate_mission(n_dives=6, seed=3, fix_std_m=FIX_STD_M)
+
+
+def test_every_dive_is_a_cycle_with_the_true_drift(tmp_path, mission):
+    write_seaglider_mission(tmp_path, mission)
+    assert detect_format(tmp_path) == "seaglider"
+    m = open_glider(tmp_path)
+    assert m.format == "seaglider" and m.vehicle == "SG543"
+    assert [d.dive for d in m.dives] == [d.number for d in mission.dives]
+    for got, sim in zip(m.dives, mission.dives):
+        assert got.cycle.time_s[0] == sim.gps_time_s[1] and got.cycle.time_s[-1] == sim.gps_time_s[2]
+        assert np.all(np.diff(got.cycle.time_s) > 0)
+        assert np.linalg.norm(got.drift_en_m - sim.drift_truth_en_m) < DRIFT_TOL_M
+        # DR restarts at GPS2: the first fix of the mission (GPS1 of dive 1) is the origin.
+        gps2 = m.frame.to_en_m(*mission.frame.to_latlon(sim.gps_meas_en_m[1]))[0]
+        assert np.linalg.norm(got.cycle.dr_en_m[0] - gps2) < 1e-6
+        assert got.cycle.fix_std_m == FIX_STD_M
+
+
+def test_origin_is_the_first_fix_and_latlon_round_trips(tmp_path, mission):
+    write_seaglider_mission(tmp_path, mission)
+    m = open_glider(tmp_path)
+    lat0, lon0 = mission.frame.to_latlon(mission.dives[0].gps_meas_en_m[0])
+    assert m.origin_latlon_deg == pytest.approx((lat0[0], lon0[0]), abs=1e-9)
+    d = m.dives[2]
+    back = m.frame.to_en_m(*d.fix_latlon_deg)
+    assert np.allclose(back[0], d.cycle.fix_en_m, atol=1e-6)
+    assert d.track_latlon_deg.shape == (d.cycle.dr_en_m.shape[0], 2)
+
+
+def test_onboard_estimates_units_and_order(tmp_path, mission):
+    write_seaglider_mission(tmp_path, mission)
+    m = open_glider(tmp_path)
+    for k, (got, sim) in enumerate(zip(m.dives, mission.dives)):
+        truth = sim.drift_truth_en_m / sim.duration_s
+        assert np.linalg.norm(got.onboard_dac_en_mps - truth) < DRIFT_TOL_M / sim.duration_s
+        # surface_curr_* are cm/s in the file: read as m/s they would be 100x too large.
+        surf_truth = (sim.gps_meas_en_m[1] - sim.gps_meas_en_m[0]) / (sim.gps_time_s[1] - sim.gps_time_s[0])
+        assert np.allclose(got.surface_current_en_mps, surf_truth, atol=1e-9)
+        assert np.linalg.norm(got.surface_current_en_mps) < 1.0
+        if k == 0:
+            assert got.onboard_forecast_en_mps is None
+        else:
+            assert np.array_equal(got.onboard_forecast_en_mps, m.dives[k - 1].onboard_dac_en_mps)
+
+
+@pytest.mark.parametrize("units", ["cm/s", "m/s"])
+def test_speed_heading_track_honours_the_units_attribute(tmp_path, mission, units):
+    """Without displacement variables the track is horz_speed x true heading (eng_head + magvar).
+
+    The file states horz_speed in cm/s (the basestation's unit) or m/s; both must give the
+    true drift, so a reader that ignored the attribute fails one of the two cases by 100x.
+    """
+    for d in mission.dives:
+        write_seaglider_dive(tmp_path / f"d{d.number}.nc", mission, d, displacement=False, horz_speed_units=units)
+    m = open_glider(tmp_path, format="seaglider")
+    assert len(m.dives) == len(mission.dives)
+    assert any("horz_speed" in a for a in m.assumptions)
+    for got, sim in zip(m.dives, mission.dives):
+        # Per-sample speed x interval reproduces the simulated steps exactly: only fix noise remains.
+        assert np.linalg.norm(got.drift_en_m - sim.drift_truth_en_m) < DRIFT_TOL_M
+
+
+def test_unknown_units_are_refused(tmp_path, mission):
+    from scipy.io import netcdf_file
+
+    path = write_seaglider_dive(tmp_path / "p5430001.nc", mission, mission.dives[0], displacement=False)
+    with netcdf_file(path, "a", mmap=False) as nc:
+        nc.variables["horz_speed"].units = "furlongs/fortnight"
+    with pytest.raises(ValueError, match="horz_speed.*furlongs"):
+        open_glider(path)
+
+
+def test_missing_fix_skips_the_dive_and_says_so(tmp_path, mission):
+    from scipy.io import netcdf_file
+
+    paths = write_seaglider_mission(tmp_path, mission)
+    with netcdf_file(paths[0], "a", mmap=False) as nc:  # the last dive (written first)
+        lat = nc.variables["log_gps_lat"]
+        lat[2] = np.nan
+    m = open_glider(tmp_path)
+    assert len(m.dives) == len(mission.dives) - 1
+    assert any("skipped" in a for a in m.assumptions)
+
+
+def test_not_a_seaglider_file(tmp_path):
+    p = tmp_path / "x.nc"
+    p.write_bytes(b"CDF\x01" + b"\0" * 60)
+    assert detect_format(p) is None
+    with pytest.raises(ValueError, match="not a recognised glider log"):
+        open_glider(p)
