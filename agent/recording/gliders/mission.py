@@ -25,6 +25,7 @@ class GliderDive:
     Slocum: the `m_water_vx/vy` in force during the dive), so it is a fair forecast baseline.
     `onboard_dac_en_mps` is the vehicle's own hindcast for this dive (computed from this
     dive's fix), kept for comparison and plots, never for forecasting this dive.
+    `notes` says what was assumed for this dive (track source, correction removed, ...).
     """
 
     dive: int
@@ -36,6 +37,7 @@ class GliderDive:
     onboard_dac_en_mps: np.ndarray | None = None
     onboard_dac_error_mps: float | None = None
     surface_current_en_mps: np.ndarray | None = None
+    notes: tuple[str, ...] = ()
 
     @property
     def drift_en_m(self) -> np.ndarray:

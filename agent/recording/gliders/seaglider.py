@@ -221,7 +221,8 @@ def read_seaglider(path) -> GliderMission:
             track_latlon_deg=np.column_stack([track_lat, track_lon]),
             onboard_forecast_en_mps=previous_dac, onboard_dac_en_mps=dac,
             onboard_dac_error_mps=None if err is None or not np.isfinite(err) else float(err),
-            surface_current_en_mps=_pair(d, "surface_curr_east", "surface_curr_north")))
+            surface_current_en_mps=_pair(d, "surface_curr_east", "surface_curr_north"),
+            notes=(f"track: {source}",)))
         previous_dac = dac
     vehicle = dives[0].attr("platform_id") or (f"SG{int(dives[0].attr('glider')):03d}" if dives[0].attr("glider") is not None else "seaglider")
     notes.insert(0, "through-water track: " + "; ".join(sorted(sources)) + ", from GPS2; drift = GPS - its end")

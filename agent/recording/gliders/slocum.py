@@ -215,17 +215,20 @@ def slocum_mission(s: SlocumSeries, *, current_correction: str = "auto") -> Glid
         on = _correction_in_force(mode_used, s, r["t_down"])
         t = np.concatenate([[r["t0"]], r["t"], [r["t1"]]])
         dr = np.vstack([fix_en[r["i0"]], r["dr"], r["dr"][-1]])
+        note = "current correction off: onboard dead reckoning used as recorded"
         if on and r["used"] is not None:
             elapsed = np.clip(t, r["t_down"], r["t_up"]) - r["t_down"]
             dr = dr - elapsed[:, None] * r["used"][None, :]
             removed += 1
+            note = (f"current correction on: removed ({r['used'][0]:.3f}, {r['used'][1]:.3f}) m/s "
+                    f"x {r['t_up'] - r['t_down']:.0f} s underwater from the dead reckoning")
         cycle = Cycle(time_s=t, dr_en_m=dr, fix_en_m=fix_en[r["i1"]], start_std_m=FIX_STD_M, fix_std_m=FIX_STD_M)
         tlat, tlon = frame.to_latlon(dr)
         dives.append(GliderDive(
             dive=n + 1, cycle=cycle, start_latlon_deg=(float(fixes[r["i0"], 1]), float(fixes[r["i0"], 2])),
             fix_latlon_deg=(float(fixes[r["i1"], 1]), float(fixes[r["i1"], 2])),
             track_latlon_deg=np.column_stack([tlat, tlon]), onboard_forecast_en_mps=r["used"],
-            onboard_dac_en_mps=r["new"]))
+            onboard_dac_en_mps=r["new"], notes=(note,)))
     if removed:
         notes.append(f"onboard current correction removed from the dead reckoning of {removed} dives")
     return GliderMission(format="slocum", vehicle=s.vehicle, frame=frame, dives=tuple(dives), assumptions=tuple(notes))
