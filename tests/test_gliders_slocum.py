@@ -128,3 +128,14 @@ def test_unopenable_file_points_at_the_cache_dir(tmp_path):
     factored = os.path.join(os.path.dirname(dbdreader.__file__), "data", "amadeus-2014-204-05-000.sbd")
     with pytest.raises(ValueError, match="--cache-dir"):
         open_glider(factored, cache_dir=tmp_path)
+
+
+def test_a_yo_near_the_surface_without_a_fix_stays_one_dive(mission):
+    series, _ = slocum_series(mission, correction_on=False, with_flag=True)
+    t, depth = series["m_depth"]
+    d = mission.dives[2]
+    mid = d.sample_time_s[d.sample_time_s.size // 2]
+    series["m_depth"] = (np.append(t, mid + 0.5), np.append(depth, 1.0))  # a shallow inflection, no fix
+    m = slocum_mission(SlocumSeries(series=series))
+    assert len(m.dives) == len(mission.dives)
+    assert np.linalg.norm(m.dives[2].drift_en_m - d.drift_truth_en_m) < DRIFT_TOL_M

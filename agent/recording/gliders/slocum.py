@@ -24,7 +24,7 @@ Needs the optional extra `slocum` (dbdreader).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -146,12 +146,8 @@ def slocum_mission(s: SlocumSeries, *, current_correction: str = "auto") -> Glid
     lat, lon = s.get("m_gps_lat"), s.get("m_gps_lon")
     if lat is None or lon is None:
         raise ValueError(f"{s.vehicle}: no m_gps_lat/m_gps_lon in the log")
-    ok = (lat[0] == lon[0]) if lat[0].size == lon[0].size else np.zeros(lat[0].size, bool)
-    if not ok.all():
-        lon_v = np.interp(lat[0], lon[0], lon[1])
-        fixes = np.column_stack([lat[0], lat[1], lon_v])
-    else:
-        fixes = np.column_stack([lat[0], lat[1], lon[1]])
+    same_times = lat[0].size == lon[0].size and np.array_equal(lat[0], lon[0])
+    fixes = np.column_stack([lat[0], lat[1], lon[1] if same_times else np.interp(lat[0], lon[0], lon[1])])
     fixes = fixes[_nmea_ok(fixes[:, 1], fixes[:, 2])]
     if not fixes.size:
         raise ValueError(f"{s.vehicle}: no valid GPS fix in the log")
@@ -161,22 +157,29 @@ def slocum_mission(s: SlocumSeries, *, current_correction: str = "auto") -> Glid
     dlat, dlon = s.get("m_lat"), s.get("m_lon")
     if dlat is None or dlon is None:
         raise ValueError(f"{s.vehicle}: no m_lat/m_lon (onboard dead reckoning) in the log")
-    good = _nmea_ok(dlat[1], dlon[1]) & (dlat[0] == dlon[0]) if dlat[0].size == dlon[0].size else None
-    if good is None:
+    if not (dlat[0].size == dlon[0].size and np.array_equal(dlat[0], dlon[0])):
         raise ValueError(f"{s.vehicle}: m_lat and m_lon have different update times")
+    good = _nmea_ok(dlat[1], dlon[1])
     dr_t = dlat[0][good]
     dr_en = frame.to_en_m(nmea_to_deg(dlat[1][good]), nmea_to_deg(dlon[1][good]))
     vx, vy = s.get("m_water_vx"), s.get("m_water_vy")
     runs, how = _underwater_runs(s)
     notes = [f"underwater: {how}; a dive runs from the last fix before it to the first fix after it",
              "m_water_vx/vy rotated from UTM grid axes to true east/north by the grid convergence at the fix"]
-    raw: list[dict] = []
+    # Underwater stretches with no fix between them (a yo that came near the surface) are one dive.
+    dives_by_fixes: dict[tuple[int, int], list[float]] = {}
     for t_down, t_up in runs:
-        i0 = np.searchsorted(fixes[:, 0], t_down, side="left") - 1
-        i1 = np.searchsorted(fixes[:, 0], t_up, side="right")
+        i0 = int(np.searchsorted(fixes[:, 0], t_down, side="left")) - 1
+        i1 = int(np.searchsorted(fixes[:, 0], t_up, side="right"))
         if i0 < 0 or i1 >= fixes.shape[0]:
             notes.append(f"underwater stretch {t_down:.0f}-{t_up:.0f} s skipped: no fix before or after it")
             continue
+        span = dives_by_fixes.setdefault((i0, i1), [t_down, t_up])
+        span[0], span[1] = min(span[0], t_down), max(span[1], t_up)
+    keys = sorted(dives_by_fixes)
+    raw: list[dict] = []
+    for n, (i0, i1) in enumerate(keys):
+        t_down, t_up = dives_by_fixes[(i0, i1)]
         t0, t1 = fixes[i0, 0], fixes[i1, 0]
         inside = (dr_t > t0) & (dr_t < t1)
         if not inside.any():
@@ -185,15 +188,13 @@ def slocum_mission(s: SlocumSeries, *, current_correction: str = "auto") -> Glid
         k0 = np.searchsorted(dr_t, t0, side="right") - 1
         offset = fix_en[i0] - (dr_en[k0] if k0 >= 0 else dr_en[np.flatnonzero(inside)[0]])
         conv = float(grid_convergence_deg(fixes[i0, 1], fixes[i0, 2]))
-        used = None
+        next_down = dives_by_fixes[keys[n + 1]][0] if n + 1 < len(keys) else np.inf
+        used = new = None
         if vx is not None and vy is not None:
             w = (_last_before(vx, t_down), _last_before(vy, t_down))
-            used = None if w[0] is None or w[1] is None else grid_to_true_en([w], conv)[0]
-        new = None
-        if vx is not None and vy is not None:
-            nxt = runs[runs.index((t_down, t_up)) + 1][0] if (t_down, t_up) != runs[-1] else np.inf
-            w = (_first_after(vx, t_up, nxt), _first_after(vy, t_up, nxt))
-            new = None if w[0] is None or w[1] is None else grid_to_true_en([w], conv)[0]
+            used = None if None in w else grid_to_true_en([w], conv)[0]
+            w = (_first_after(vx, t_up, next_down), _first_after(vy, t_up, next_down))
+            new = None if None in w else grid_to_true_en([w], conv)[0]
         raw.append(dict(t0=t0, t1=t1, t_down=t_down, t_up=t_up, i0=i0, i1=i1,
                         t=dr_t[inside], dr=dr_en[inside] + offset, used=used, new=new))
     mode_used = current_correction
@@ -295,13 +296,16 @@ def read_slocum(path, *, current_correction: str = "auto", cache_dir=None) -> Gl
     if cache_dir is None:
         here = files[0].parent
         cache_dir = here if any(here.glob("*.cac")) or any(here.glob("*.CAC")) else None
-    series, vehicle = {}, "slocum"
+    series, vehicle, skipped = {}, "slocum", []
     for f in files:
         try:
             dbd = dbdreader.DBD(str(f), cacheDir=None if cache_dir is None else str(cache_dir))
         except dbdreader.DbdError as exc:
-            raise ValueError(f"{f}: dbdreader cannot open it ({exc}); if its .cac cache file lives "
-                             "elsewhere, pass --cache-dir") from exc
+            if dbdreader.MultiDBD.isScienceDataFile(str(f)):  # science files hold no navigation
+                skipped.append(f.name)
+                continue
+            raise ValueError(f"{f}: dbdreader cannot open it ({str(exc).strip()}); if its .cac cache "
+                             "file lives elsewhere, pass --cache-dir") from exc
         try:
             if vehicle == "slocum":
                 vehicle = str(dbd.headerInfo.get("full_filename", "slocum")).split("-")[0] or "slocum"
@@ -315,4 +319,8 @@ def read_slocum(path, *, current_correction: str = "auto", cache_dir=None) -> Gl
                 series[name] = (np.concatenate([old[0], t]), np.concatenate([old[1], v]))
         finally:
             dbd.close()
-    return slocum_mission(SlocumSeries(series=series, vehicle=vehicle), current_correction=current_correction)
+    mission = slocum_mission(SlocumSeries(series=series, vehicle=vehicle), current_correction=current_correction)
+    if skipped:
+        mission = replace(mission, assumptions=mission.assumptions + (
+            f"{len(skipped)} science files dbdreader could not open were skipped: {', '.join(skipped)}",))
+    return mission
