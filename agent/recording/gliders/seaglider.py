@@ -42,6 +42,8 @@ DOCUMENTED_UNITS = {"horz_speed": "cm/s", "surface_curr_east": "cm/s", "surface_
 DISPLACEMENT_SOURCES = (("east_displacement", "north_displacement", "hydrodynamic model"),
                         ("east_displacement_gsm", "north_displacement_gsm", "glide-slope model"))
 TIME_VARIABLES = ("ctd_time", "time")
+VARIABLE_ATTRIBUTES = ("units", "_FillValue")
+GLOBAL_ATTRIBUTES = ("dive_number", "platform_id", "glider")
 
 
 class _Dive:
@@ -52,9 +54,10 @@ class _Dive:
         self.notes = notes
         with netcdf_file(path, "r", mmap=False) as nc:
             self.vars = {name: (np.array(v.data, dtype=np.float64) if v.data.dtype.kind in "fiu" else None,
-                                tuple(v.dimensions), dict(v._attributes))
+                                tuple(v.dimensions),
+                                {a: getattr(v, a) for a in VARIABLE_ATTRIBUTES if hasattr(v, a)})
                          for name, v in nc.variables.items()}
-            self.globals = dict(nc._attributes)
+            self.globals = {a: getattr(nc, a) for a in GLOBAL_ATTRIBUTES if hasattr(nc, a)}
 
     def has(self, name: str) -> bool:
         return name in self.vars and self.vars[name][0] is not None
