@@ -10,7 +10,8 @@ import pytest
 pytest.importorskip("h5netcdf", reason="the 'ioos' extra (h5netcdf) is not installed")
 
 from agent.recording.gliders import detect_format, open_glider  # noqa: E402
-from agent.recording.gliders.ioos import EXTRA_HINT, read_ioos  # noqa: E402
+from agent.recording.gliders.ioos import read_ioos  # noqa: E402
+from agent.recording.gliders.netcdf import EXTRA_HINT  # noqa: E402
 from tests.support.glider_files import simulate_mission, write_ioos_profiles  # noqa: E402
 
 

@@ -19,29 +19,12 @@ import numpy as np
 
 from agent.core.geo import LocalFrame
 from agent.recording.gliders.mission import CurrentMeasurements, GliderMission
+from agent.recording.gliders.netcdf import h5netcdf as _h5netcdf, magic, variable_names
 from agent.recording.gliders.units import si_factor, unit_text
 
-HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
 UV_VARIABLES = ("time_uv", "lat_uv", "lon_uv", "u", "v")
-EXTRA_HINT = "reading IOOS glider NetCDF 4 needs the optional extra: pip install 'driftnav[ioos]' (h5netcdf)"
 UNIX_EPOCH_UNITS = ("seconds since 1970-01-01", "seconds since 1970-1-1")
 DUPLICATE_DECIMALS = 6  # u, v equal to 1 µm/s (and time_uv to 1 µs) are the same segment's value
-
-
-def _h5netcdf():
-    try:
-        import h5netcdf
-    except ImportError as exc:
-        raise ImportError(EXTRA_HINT) from exc
-    return h5netcdf
-
-
-def is_hdf5(path) -> bool:
-    try:
-        with open(path, "rb") as f:
-            return f.read(8) == HDF5_MAGIC
-    except OSError:
-        return False
 
 
 def is_ioos(path) -> bool:
@@ -50,17 +33,13 @@ def is_ioos(path) -> bool:
     Without the `ioos` extra the variables cannot be checked: any HDF5 file then counts, and
     opening it says which extra is missing.
     """
-    if not is_hdf5(path):
+    if magic(path) != "hdf5":
         return False
     try:
-        h5netcdf = _h5netcdf()
+        names = variable_names(path)
     except ImportError:
         return True
-    try:
-        with h5netcdf.File(path, "r") as nc:
-            return all(v in nc.variables for v in UV_VARIABLES)
-    except (OSError, ValueError):
-        return False
+    return names is not None and set(UV_VARIABLES) <= names
 
 
 def ioos_files(path) -> list[Path]:

@@ -1,4 +1,6 @@
-"""Seaglider basestation per-dive NetCDF (`pSSSDDDD.nc`, NetCDF 3) to driftnav dives.
+"""Seaglider basestation per-dive NetCDF (`pSSSDDDD.nc`) to driftnav dives.
+
+NetCDF 3 (older basestations; read with scipy) or NetCDF 4 (basestation 3; needs h5netcdf).
 
 What the basestation writes (MakeDiveProfiles.py and BaseNetCDF.py of the UW basestation3):
 - `log_gps_time/lat/lon` (dimension `gps_info`, 3 rows, decimal degrees, Unix seconds): row 0
@@ -24,11 +26,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.io import netcdf_file
-
 from agent.core.geo import LocalFrame
 from agent.core.records import Cycle
 from agent.recording.gliders.mission import GliderDive, GliderMission
+from agent.recording.gliders.netcdf import read_all, variable_names
 from agent.recording.gliders.units import si_factor, unit_text
 
 GPS1_ROW, GPS2_ROW, GPS_ROW = 0, 1, 2
@@ -52,12 +53,7 @@ class _Dive:
     def __init__(self, path: Path, notes: list[str]):
         self.path = path
         self.notes = notes
-        with netcdf_file(path, "r", mmap=False) as nc:
-            self.vars = {name: (np.array(v.data, dtype=np.float64) if v.data.dtype.kind in "fiu" else None,
-                                tuple(v.dimensions),
-                                {a: getattr(v, a) for a in VARIABLE_ATTRIBUTES if hasattr(v, a)})
-                         for name, v in nc.variables.items()}
-            self.globals = {a: getattr(nc, a) for a in GLOBAL_ATTRIBUTES if hasattr(nc, a)}
+        self.vars, self.globals = read_all(path, VARIABLE_ATTRIBUTES, GLOBAL_ATTRIBUTES)
 
     def has(self, name: str) -> bool:
         return name in self.vars and self.vars[name][0] is not None
@@ -106,15 +102,12 @@ class _Dive:
 
 
 def is_seaglider(path) -> bool:
-    """True when `path` is a NetCDF 3 file holding a Seaglider dive's GPS log."""
+    """True when `path` is a NetCDF (3 or 4) file holding a Seaglider dive's GPS log."""
     try:
-        with open(path, "rb") as f:
-            if f.read(4) not in (b"CDF\x01", b"CDF\x02"):
-                return False
-        with netcdf_file(path, "r", mmap=False) as nc:
-            return all(v in nc.variables for v in ("log_gps_time", "log_gps_lat", "log_gps_lon"))
-    except (OSError, ValueError, TypeError):
+        names = variable_names(path)
+    except ImportError:  # NetCDF 4 without h5netcdf: cannot look inside
         return False
+    return names is not None and {"log_gps_time", "log_gps_lat", "log_gps_lon"} <= names
 
 
 def _through_water_en_m(d: _Dive, t_start: float, t_end: float) -> tuple[np.ndarray, np.ndarray, str, np.ndarray]:
