@@ -34,6 +34,19 @@ def test_every_dive_is_a_cycle_with_the_true_drift(tmp_path, mission):
         assert got.cycle.fix_std_m == FIX_STD_M
 
 
+def test_basestation3_netcdf4_files_read_the_same(tmp_path, mission):
+    pytest.importorskip("h5netcdf", reason="NetCDF 4 needs the 'ioos' extra (h5netcdf)")
+    write_seaglider_mission(tmp_path / "nc3", mission)
+    write_seaglider_mission(tmp_path / "nc4", mission, netcdf4=True)
+    assert (tmp_path / "nc4" / "p5430001.nc").read_bytes()[:4] == b"\x89HDF"
+    assert detect_format(tmp_path / "nc4") == "seaglider"
+    a, b = open_glider(tmp_path / "nc3"), open_glider(tmp_path / "nc4")
+    assert b.vehicle == "SG543" and len(b.dives) == len(a.dives)
+    for x, y in zip(a.dives, b.dives):
+        assert np.array_equal(x.cycle.dr_en_m, y.cycle.dr_en_m) and np.array_equal(x.cycle.fix_en_m, y.cycle.fix_en_m)
+        assert np.array_equal(x.onboard_dac_en_mps, y.onboard_dac_en_mps)
+
+
 def test_origin_is_the_first_fix_and_latlon_round_trips(tmp_path, mission):
     write_seaglider_mission(tmp_path, mission)
     m = open_glider(tmp_path)

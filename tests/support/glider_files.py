@@ -109,52 +109,61 @@ def simulate_mission(*, n_dives: int = 8, seed: int = 0, lat0: float = 47.6, lon
 
 def write_seaglider_dive(path: Path, mission: SimMission, dive: SimDive, *, displacement: bool = True,
                          horz_speed_units: str = "cm/s", surface_units: str = "cm/s",
-                         vehicle: int = 543) -> Path:
-    """One basestation-style `pSSSDDDD.nc` (NetCDF 3), variables and units as the basestation writes them."""
-    from scipy.io import netcdf_file
+                         vehicle: int = 543, netcdf4: bool = False) -> Path:
+    """One basestation-style `pSSSDDDD.nc`, variables and units as the basestation writes them.
 
+    NetCDF 3 (scipy) as older basestations wrote, or NetCDF 4 (h5netcdf) as basestation 3 does.
+    """
     frame = mission.frame
     lat, lon = frame.to_latlon(dive.gps_meas_en_m)
-    n = dive.sample_time_s.size
     speed_scale = {"cm/s": 100.0, "m/s": 1.0}[horz_speed_units]
     surface_scale = {"cm/s": 100.0, "m/s": 1.0}[surface_units]
     t_gps = dive.gps_time_s
     disp_total = dive.step_en_m.sum(axis=0)
     dac = (dive.gps_meas_en_m[2] - dive.gps_meas_en_m[1] - disp_total) / (t_gps[2] - t_gps[1])
     surf = (dive.gps_meas_en_m[1] - dive.gps_meas_en_m[0]) / (t_gps[1] - t_gps[0])
+    epoch = "seconds since 1970-1-1 00:00:00"
+    gps, sg, ctd = ("gps_info",), ("sg_data_point",), ("ctd_data_point",)
+    variables = {
+        "log_gps_time": (gps, t_gps, epoch), "log_gps_lat": (gps, lat, "degrees_north"),
+        "log_gps_lon": (gps, lon, "degrees_east"), "log_gps_hpe": (gps, np.full(3, mission.fix_std_m), "meters"),
+        "log_gps_magvar": (gps, np.full(3, mission.magvar_deg), "degrees"),
+        "time": (sg, dive.sample_time_s, epoch), "depth": (sg, dive.depth_m, "meters"),
+        "eng_head": (sg, (dive.heading_true_deg - mission.magvar_deg) % 360.0, "degrees"),
+        "ctd_time": (ctd, dive.sample_time_s, epoch),
+        "horz_speed": (ctd, dive.speed_mps * speed_scale, horz_speed_units),
+        "depth_avg_curr_east": ((), dac[0], "m/s"), "depth_avg_curr_north": ((), dac[1], "m/s"),
+        "depth_avg_curr_error": ((), 2 * mission.fix_std_m / (t_gps[2] - t_gps[1]), "m/s"),
+        "surface_curr_east": ((), surf[0] * surface_scale, surface_units),
+        "surface_curr_north": ((), surf[1] * surface_scale, surface_units),
+    }
+    if displacement:
+        variables["east_displacement"] = (ctd, dive.step_en_m[:, 0], "meters")
+        variables["north_displacement"] = (ctd, dive.step_en_m[:, 1], "meters")
+    dims = {"gps_info": 3, "sg_data_point": dive.sample_time_s.size, "ctd_data_point": dive.sample_time_s.size}
+    attrs = {"dive_number": dive.number, "glider": vehicle, "platform_id": f"SG{vehicle:03d}"}
+    if netcdf4:
+        import h5netcdf
+
+        with h5netcdf.File(path, "w") as nc:
+            nc.attrs.update(attrs)
+            nc.dimensions.update(dims)
+            for name, (d, values, units) in variables.items():
+                v = nc.create_variable(name, d, "f8")
+                v[...] = values
+                v.attrs["units"] = units
+        return path
+    from scipy.io import netcdf_file
+
     with netcdf_file(path, "w", version=2) as nc:
-        nc.dive_number = dive.number
-        nc.glider = vehicle
-        nc.platform_id = f"SG{vehicle:03d}"
-        nc.createDimension("gps_info", 3)
-        nc.createDimension("sg_data_point", n)
-        nc.createDimension("ctd_data_point", n)
-
-        def var(name, dims, values, units=None, kind="d"):
-            v = nc.createVariable(name, kind, dims)
+        for key, value in attrs.items():
+            setattr(nc, key, value)
+        for name, size in dims.items():
+            nc.createDimension(name, size)
+        for name, (d, values, units) in variables.items():
+            v = nc.createVariable(name, "d", d)
             v[...] = values
-            if units is not None:
-                v.units = units
-            return v
-
-        var("log_gps_time", ("gps_info",), t_gps, "seconds since 1970-1-1 00:00:00")
-        var("log_gps_lat", ("gps_info",), lat, "degrees_north")
-        var("log_gps_lon", ("gps_info",), lon, "degrees_east")
-        var("log_gps_hpe", ("gps_info",), np.full(3, mission.fix_std_m), "meters")
-        var("log_gps_magvar", ("gps_info",), np.full(3, mission.magvar_deg), "degrees")
-        var("time", ("sg_data_point",), dive.sample_time_s, "seconds since 1970-1-1 00:00:00")
-        var("depth", ("sg_data_point",), dive.depth_m, "meters")
-        var("eng_head", ("sg_data_point",), (dive.heading_true_deg - mission.magvar_deg) % 360.0, "degrees")
-        var("ctd_time", ("ctd_data_point",), dive.sample_time_s, "seconds since 1970-1-1 00:00:00")
-        var("horz_speed", ("ctd_data_point",), dive.speed_mps * speed_scale, horz_speed_units)
-        if displacement:
-            var("east_displacement", ("ctd_data_point",), dive.step_en_m[:, 0], "meters")
-            var("north_displacement", ("ctd_data_point",), dive.step_en_m[:, 1], "meters")
-        var("depth_avg_curr_east", (), dac[0], "m/s")
-        var("depth_avg_curr_north", (), dac[1], "m/s")
-        var("depth_avg_curr_error", (), 2 * mission.fix_std_m / (t_gps[2] - t_gps[1]), "m/s")
-        var("surface_curr_east", (), surf[0] * surface_scale, surface_units)
-        var("surface_curr_north", (), surf[1] * surface_scale, surface_units)
+            v.units = units
     return path
 
 
