@@ -139,3 +139,14 @@ def test_a_yo_near_the_surface_without_a_fix_stays_one_dive(mission):
     m = slocum_mission(SlocumSeries(series=series))
     assert len(m.dives) == len(mission.dives)
     assert np.linalg.norm(m.dives[2].drift_en_m - d.drift_truth_en_m) < DRIFT_TOL_M
+
+
+def test_detection_from_content_on_the_wheels_samples(tmp_path):
+    data = os.path.join(os.path.dirname(dbdreader.__file__), "data")
+    # Plain and lz4-compressed binary logs, whatever their names say.
+    for name in ("ammonite-2008-028-01-000.mbd", "amadeus-2014-203-00-000.SBD", "01600000.dcd", "02450133.tcd"):
+        target = tmp_path / f"renamed-{name}.bin"
+        target.write_bytes(open(os.path.join(data, name), "rb").read())
+        assert detect_format(target) == "slocum", name
+    for name in ("01600000.mlg", "dbd2asc_output.txt", "empty-2014-204-05-000.dbd"):
+        assert detect_format(os.path.join(data, name)) is None, name

@@ -27,6 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import lz4.block
 import numpy as np
 
 from agent.core.geo import LocalFrame
@@ -35,6 +36,7 @@ from agent.recording.gliders.mission import GliderDive, GliderMission
 
 EXTRA_HINT = "reading Slocum .dbd/.sbd files needs the optional extra: pip install 'driftnav[slocum]' (dbdreader)"
 DBD_LABEL = b"dbd_label:"
+COMPRESSED_BLOCK_BYTES = 32 * 1024  # dbdreader's Decompressor.CHUNKSIZE
 SLOCUM_SUFFIXES = (".dbd", ".sbd", ".tbd", ".ebd", ".mbd", ".nbd", ".dcd", ".scd", ".tcd", ".ecd", ".mcd", ".ncd")
 PARAMETERS = ("m_gps_lat", "m_gps_lon", "m_lat", "m_lon", "m_depth", "x_dr_state",
               "m_water_vx", "m_water_vy", "u_use_current_correction")
@@ -258,12 +260,26 @@ def infer_current_correction(drifts_en_m, durations_s, used_en_mps, new_en_mps) 
 
 
 def is_slocum(path) -> bool:
-    """True for an uncompressed Slocum binary file (its ASCII header starts `dbd_label:`)."""
+    """True for a Slocum binary file: its ASCII header starts `dbd_label:`, either as is or
+    inside the first lz4 block of a compressed file (`.dcd`, `.scd`, ...: a 2-byte big-endian
+    block length, then an lz4 block of at most 32 KiB, as dbdreader's decompressor reads them)."""
     try:
         with open(path, "rb") as f:
-            return f.read(len(DBD_LABEL)) == DBD_LABEL
+            head = f.read(COMPRESSED_BLOCK_BYTES + 2)
     except OSError:
         return False
+    if head.startswith(DBD_LABEL):
+        return True
+    if len(head) < 2:
+        return False
+    size = int.from_bytes(head[:2], "big")
+    if not 0 < size <= len(head) - 2:
+        return False
+    try:
+        block = lz4.block.decompress(head[2:2 + size], uncompressed_size=COMPRESSED_BLOCK_BYTES)
+    except Exception:  # lz4 raises its own LZ4BlockError for anything that is not a block
+        return False
+    return block.startswith(DBD_LABEL)
 
 
 def slocum_files(path) -> list[Path]:
