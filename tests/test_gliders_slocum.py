@@ -150,3 +150,22 @@ def test_detection_from_content_on_the_wheels_samples(tmp_path):
         assert detect_format(target) == "slocum", name
     for name in ("01600000.mlg", "dbd2asc_output.txt", "empty-2014-204-05-000.dbd"):
         assert detect_format(os.path.join(data, name)) is None, name
+
+
+def test_one_utm_zone_for_the_whole_mission(mission):
+    """The fixture's route crosses 6 deg E, a UTM zone edge, where per-position convergence flips sign."""
+    lons = [mission.frame.to_latlon(d.gps_meas_en_m)[1] for d in mission.dives]
+    assert min(map(min, lons)) < 6.0 < max(map(max, lons))
+    series, _ = slocum_series(mission, correction_on=False, with_flag=True)
+    default = slocum_mission(SlocumSeries(series=series))
+    t0 = series["m_depth"][0][0]
+    same = slocum_mission(SlocumSeries(series=dict(series, x_lmc_utm_zone_digit=(np.array([t0]), np.array([31.0])))))
+    other = slocum_mission(SlocumSeries(series=dict(series, x_lmc_utm_zone_digit=(np.array([t0]), np.array([32.0])))))
+    for a, b, c, sim in zip(default.dives, same.dives, other.dives, mission.dives):
+        assert np.array_equal(a.onboard_dac_en_mps, b.onboard_dac_en_mps)
+        truth = sim.drift_truth_en_m / sim.duration_s
+        assert np.linalg.norm(a.onboard_dac_en_mps - truth) < DRIFT_TOL_M / sim.duration_s
+        # Zone 32's central meridian (9 deg E) is 6 deg further: about 4 deg more rotation at 43 N.
+        (ce, cn), (ae, an) = c.onboard_dac_en_mps, a.onboard_dac_en_mps
+        turn = np.degrees(np.arctan2(ce * an - cn * ae, ce * ae + cn * an))
+        assert abs(turn) == pytest.approx(4.1, abs=0.2)

@@ -218,12 +218,14 @@ def to_nmea(deg) -> np.ndarray:
 def slocum_series(mission: SimMission, *, correction_on: bool, with_flag: bool, first_estimate_en_mps=(0.0, 0.0)):
     """A Slocum log of `mission` as dbdreader would return it (NMEA positions, grid-frame currents).
 
-    The onboard dead reckoning adds the current estimate in force (rotated to the UTM grid)
+    Currents are in the grid of the UTM zone of the first fix for the whole mission. The
+    onboard dead reckoning adds the current estimate in force (rotated to the UTM grid)
     while underwater when `correction_on`; each new estimate after a dive is `old + drift/T`
     (on) or `drift/T` (off), with T the fix-to-fix time. Returns (series dict, estimates used
     per dive in true east/north).
     """
-    from agent.recording.gliders.slocum import UNDERWATER_DEPTH_M, grid_convergence_deg, grid_to_true_en
+    from agent.recording.gliders.slocum import (UNDERWATER_DEPTH_M, grid_convergence_deg, grid_to_true_en,
+                                                utm_central_meridian_deg)
 
     frame = mission.frame
     cols = {k: ([], []) for k in ("m_gps_lat", "m_gps_lon", "m_lat", "m_lon", "m_depth", "m_water_vx", "m_water_vy",
@@ -234,10 +236,12 @@ def slocum_series(mission: SimMission, *, correction_on: bool, with_flag: bool, 
         cols[name][1].extend(np.atleast_1d(v).tolist())
 
     est_true = np.asarray(first_estimate_en_mps, dtype=np.float64)
+    lat0, lon0 = frame.to_latlon(mission.dives[0].gps_meas_en_m[0])
+    zone_meridian = float(utm_central_meridian_deg(lon0[0]))  # the glider keeps its first zone
     used_per_dive = []
     for d in mission.dives:
         lat, lon = frame.to_latlon(d.gps_meas_en_m)
-        conv = float(grid_convergence_deg(lat[1], lon[1]))
+        conv = float(grid_convergence_deg(lat[1], lon[1], zone_meridian))
         to_grid = lambda v: grid_to_true_en(v, -conv)[0]  # inverse rotation
         g = to_grid(est_true)
         put("m_water_vx", d.gps_time_s[0] - 1.0, g[0])

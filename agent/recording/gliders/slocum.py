@@ -39,7 +39,7 @@ DBD_LABEL = b"dbd_label:"
 COMPRESSED_BLOCK_BYTES = 32 * 1024  # dbdreader's Decompressor.CHUNKSIZE
 SLOCUM_SUFFIXES = (".dbd", ".sbd", ".tbd", ".ebd", ".mbd", ".nbd", ".dcd", ".scd", ".tcd", ".ecd", ".mcd", ".ncd")
 PARAMETERS = ("m_gps_lat", "m_gps_lon", "m_lat", "m_lon", "m_depth", "x_dr_state",
-              "m_water_vx", "m_water_vy", "u_use_current_correction")
+              "m_water_vx", "m_water_vy", "u_use_current_correction", "x_lmc_utm_zone_digit")
 DR_STATE_UNDERWATER = 1
 UNDERWATER_DEPTH_M = 2.0  # below this the glider is flying (at the surface m_depth reads < 1 m)
 NMEA_LAT_LIMIT, NMEA_LON_LIMIT = 9000.0, 18000.0
@@ -68,14 +68,16 @@ def utm_central_meridian_deg(lon_deg) -> np.ndarray:
     return zone * UTM_ZONE_WIDTH_DEG - 183.0
 
 
-def grid_convergence_deg(lat_deg, lon_deg) -> np.ndarray:
+def grid_convergence_deg(lat_deg, lon_deg, central_meridian_deg=None) -> np.ndarray:
     """Angle from true north to UTM grid north, positive when grid north lies east of true north.
 
     Transverse Mercator on the sphere: tan(gamma) = tan(lon - lon0) sin(lat) (Snyder, Map
     Projections: A Working Manual, USGS PP 1395, 1987, ch. 8); the ellipsoid's correction is
-    below 0.01 deg inside a zone.
+    below 0.01 deg inside a zone. `central_meridian_deg` (lon0) defaults to that of the zone
+    holding each point; a glider keeps one zone for a whole mission, so pass the mission's.
     """
-    dlon = np.radians(np.asarray(lon_deg, dtype=np.float64) - utm_central_meridian_deg(lon_deg))
+    lon0 = utm_central_meridian_deg(lon_deg) if central_meridian_deg is None else central_meridian_deg
+    dlon = np.radians(np.asarray(lon_deg, dtype=np.float64) - lon0)
     return np.degrees(np.arctan(np.tan(dlon) * np.sin(np.radians(lat_deg))))
 
 
@@ -111,11 +113,12 @@ def _last_before(pair, t: float):
     return pair[1][i] if i >= 0 else None
 
 
-def _first_after(pair, t0: float, t1: float):
+def _last_within(pair, t0: float, t1: float):
+    """The last value of `pair` in (t0, t1), None when there is none."""
     if pair is None:
         return None
-    i = np.searchsorted(pair[0], t0, side="right")
-    return pair[1][i] if i < pair[0].size and pair[0][i] < t1 else None
+    i = np.searchsorted(pair[0], t1, side="left") - 1
+    return pair[1][i] if i >= 0 and pair[0][i] > t0 else None
 
 
 def _underwater_runs(s: SlocumSeries) -> tuple[list[tuple[float, float]], str]:
@@ -166,8 +169,15 @@ def slocum_mission(s: SlocumSeries, *, current_correction: str = "auto") -> Glid
     dr_en = frame.to_en_m(nmea_to_deg(dlat[1][good]), nmea_to_deg(dlon[1][good]))
     vx, vy = s.get("m_water_vx"), s.get("m_water_vy")
     runs, how = _underwater_runs(s)
+    # The mission's local coordinates keep the UTM zone they started in, even across a zone edge.
+    zone = s.get("x_lmc_utm_zone_digit")
+    if zone is not None and 1 <= zone[1][-1] <= 60:
+        lon0, zone_from = float(zone[1][-1]) * UTM_ZONE_WIDTH_DEG - 183.0, "x_lmc_utm_zone_digit"
+    else:
+        lon0, zone_from = float(utm_central_meridian_deg(fixes[0, 2])), "the first fix"
     notes = [f"underwater: {how}; a dive runs from the last fix before it to the first fix after it",
-             "m_water_vx/vy rotated from UTM grid axes to true east/north by the grid convergence at the fix"]
+             "m_water_vx/vy rotated from UTM grid axes to true east/north by the grid convergence at the fix "
+             f"(zone central meridian {lon0:g} deg, from {zone_from})"]
     # Underwater stretches with no fix between them (a yo that came near the surface) are one dive.
     dives_by_fixes: dict[tuple[int, int], list[float]] = {}
     for t_down, t_up in runs:
@@ -180,6 +190,7 @@ def slocum_mission(s: SlocumSeries, *, current_correction: str = "auto") -> Glid
         span[0], span[1] = min(span[0], t_down), max(span[1], t_up)
     keys = sorted(dives_by_fixes)
     raw: list[dict] = []
+    extended: list[float] = []
     for n, (i0, i1) in enumerate(keys):
         t_down, t_up = dives_by_fixes[(i0, i1)]
         t0, t1 = fixes[i0, 0], fixes[i1, 0]
@@ -187,18 +198,31 @@ def slocum_mission(s: SlocumSeries, *, current_correction: str = "auto") -> Glid
         if not inside.any():
             notes.append(f"dive at {t_down:.0f} s skipped: no m_lat/m_lon inside it")
             continue
-        k0 = np.searchsorted(dr_t, t0, side="right") - 1
-        offset = fix_en[i0] - (dr_en[k0] if k0 >= 0 else dr_en[np.flatnonzero(inside)[0]])
-        conv = float(grid_convergence_deg(fixes[i0, 1], fixes[i0, 2]))
+        # The onboard track restarts on the start fix; where a dead-reckoned sample of this
+        # surface interval (after the previous dive) shows it elsewhere, shift the track onto the fix.
+        k0 = int(np.searchsorted(dr_t, t0, side="right")) - 1
+        prev_up = dives_by_fixes[keys[n - 1]][1] if n > 0 else -np.inf
+        offset = fix_en[i0] - dr_en[k0] if k0 >= 0 and dr_t[k0] > prev_up else np.zeros(2)
+        t_dr, dr = dr_t[inside], dr_en[inside] + offset
+        if t_down < t_dr[-1] < t_up:
+            # Sparse logs (.sbd) may stop dead reckoning samples before surfacing: carry the
+            # track on to the surfacing at the dive's mean dead-reckoned velocity so far.
+            v = (dr[-1] - fix_en[i0]) / (t_dr[-1] - t_down)
+            extended.append(t_up - t_dr[-1])
+            t_dr, dr = np.append(t_dr, t_up), np.vstack([dr, dr[-1] + v * (t_up - t_dr[-1])])
+        conv = float(grid_convergence_deg(fixes[i0, 1], fixes[i0, 2], lon0))
         next_down = dives_by_fixes[keys[n + 1]][0] if n + 1 < len(keys) else np.inf
         used = new = None
         if vx is not None and vy is not None:
             w = (_last_before(vx, t_down), _last_before(vy, t_down))
             used = None if None in w else grid_to_true_en([w], conv)[0]
-            w = (_first_after(vx, t_up, next_down), _first_after(vy, t_up, next_down))
+            # The glider revises its estimate with later fixes (initial, then final): keep the last.
+            w = (_last_within(vx, t_up, next_down), _last_within(vy, t_up, next_down))
             new = None if None in w else grid_to_true_en([w], conv)[0]
-        raw.append(dict(t0=t0, t1=t1, t_down=t_down, t_up=t_up, i0=i0, i1=i1,
-                        t=dr_t[inside], dr=dr_en[inside] + offset, used=used, new=new))
+        raw.append(dict(t0=t0, t1=t1, t_down=t_down, t_up=t_up, i0=i0, i1=i1, t=t_dr, dr=dr, used=used, new=new))
+    if extended:
+        notes.append(f"{len(extended)} dives' dead reckoning ended before surfacing (sparse log): extended to "
+                     f"the surfacing at the dive's mean dead-reckoned velocity (up to {max(extended):.0f} s)")
     mode_used = current_correction
     if current_correction == "auto" and s.get("u_use_current_correction") is None:
         inferred = infer_current_correction([fix_en[r["i1"]] - r["dr"][-1] for r in raw],
