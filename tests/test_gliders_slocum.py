@@ -169,3 +169,24 @@ def test_one_utm_zone_for_the_whole_mission(mission):
         (ce, cn), (ae, an) = c.onboard_dac_en_mps, a.onboard_dac_en_mps
         turn = np.degrees(np.arctan2(ce * an - cn * ae, ce * ae + cn * an))
         assert abs(turn) == pytest.approx(4.1, abs=0.2)
+
+
+def test_sparse_realtime_track_is_carried_to_the_surfacing(mission):
+    """.sbd-like logs: a dead-reckoned sample every 30 min, none in the dive's last 20 minutes."""
+    series, _ = slocum_series(mission, correction_on=False, with_flag=False)
+    t, lat = series["m_lat"]
+    _, lon = series["m_lon"]
+    keep = np.zeros(t.size, bool)
+    for d in mission.dives:
+        surface = np.isin(t, d.gps_time_s)
+        under = np.flatnonzero(np.isin(t, d.sample_time_s))
+        sparse = under[::90]
+        sparse = sparse[t[sparse] < d.sample_time_s[-1] - 1200.0]
+        keep |= surface
+        keep[sparse] = True
+    series = dict(series, m_lat=(t[keep], lat[keep]), m_lon=(t[keep], lon[keep]))
+    m = slocum_mission(SlocumSeries(series=series))
+    assert any("extended to the surfacing" in a for a in m.assumptions)
+    for got, sim in zip(m.dives, mission.dives):
+        # 20 minutes at a mean velocity whose speed varies +-10 % and heading +-3 deg over the dive.
+        assert np.linalg.norm(got.drift_en_m - sim.drift_truth_en_m) < DRIFT_TOL_M + 0.1 * 0.25 * 1200.0
