@@ -144,10 +144,24 @@ def _correction_in_force(mode: str, s: SlocumSeries, t_down: float) -> bool | No
     return None if flag is None else bool(flag)
 
 
-def slocum_mission(s: SlocumSeries, *, current_correction: str = "auto") -> GliderMission:
-    """Dives of a Slocum log given as parameter series (what `read_slocum` gets from dbdreader)."""
-    if current_correction not in CORRECTION_MODES:
-        raise ValueError(f"current_correction {current_correction!r}: expected one of {CORRECTION_MODES}")
+@dataclass(frozen=True)
+class _Stretch:
+    """One dive before the correction is decided: fix indices, times and the recorded track."""
+
+    i0: int
+    i1: int
+    t0: float
+    t1: float
+    t_down: float
+    t_up: float
+    time_s: np.ndarray
+    dr_en_m: np.ndarray
+    used_en_mps: np.ndarray | None
+    new_en_mps: np.ndarray | None
+
+
+def _fixes(s: SlocumSeries) -> np.ndarray:
+    """(N, 3) valid fixes: time, lat, lon in degrees."""
     lat, lon = s.get("m_gps_lat"), s.get("m_gps_lon")
     if lat is None or lon is None:
         raise ValueError(f"{s.vehicle}: no m_gps_lat/m_gps_lon in the log")
@@ -157,42 +171,50 @@ def slocum_mission(s: SlocumSeries, *, current_correction: str = "auto") -> Glid
     if not fixes.size:
         raise ValueError(f"{s.vehicle}: no valid GPS fix in the log")
     fixes[:, 1], fixes[:, 2] = nmea_to_deg(fixes[:, 1]), nmea_to_deg(fixes[:, 2])
-    frame = LocalFrame(fixes[0, 1], fixes[0, 2])
-    fix_en = frame.to_en_m(fixes[:, 1], fixes[:, 2])
+    return fixes
+
+
+def _dead_reckoning(s: SlocumSeries, frame: LocalFrame) -> tuple[np.ndarray, np.ndarray]:
     dlat, dlon = s.get("m_lat"), s.get("m_lon")
     if dlat is None or dlon is None:
         raise ValueError(f"{s.vehicle}: no m_lat/m_lon (onboard dead reckoning) in the log")
     if not (dlat[0].size == dlon[0].size and np.array_equal(dlat[0], dlon[0])):
         raise ValueError(f"{s.vehicle}: m_lat and m_lon have different update times")
     good = _nmea_ok(dlat[1], dlon[1])
-    dr_t = dlat[0][good]
-    dr_en = frame.to_en_m(nmea_to_deg(dlat[1][good]), nmea_to_deg(dlon[1][good]))
-    vx, vy = s.get("m_water_vx"), s.get("m_water_vy")
-    runs, how = _underwater_runs(s)
-    # The mission's local coordinates keep the UTM zone they started in, even across a zone edge.
+    return dlat[0][good], frame.to_en_m(nmea_to_deg(dlat[1][good]), nmea_to_deg(dlon[1][good]))
+
+
+def _zone_meridian(s: SlocumSeries, fixes: np.ndarray) -> tuple[float, str]:
+    """The mission's UTM central meridian: its local coordinates keep the zone they started in."""
     zone = s.get("x_lmc_utm_zone_digit")
     if zone is not None and 1 <= zone[1][-1] <= 60:
-        lon0, zone_from = float(zone[1][-1]) * UTM_ZONE_WIDTH_DEG - 183.0, "x_lmc_utm_zone_digit"
-    else:
-        lon0, zone_from = float(utm_central_meridian_deg(fixes[0, 2])), "the first fix"
-    notes = [f"underwater: {how}; a dive runs from the last fix before it to the first fix after it",
-             "m_water_vx/vy rotated from UTM grid axes to true east/north by the grid convergence at the fix "
-             f"(zone central meridian {lon0:g} deg, from {zone_from})"]
-    # Underwater stretches with no fix between them (a yo that came near the surface) are one dive.
-    dives_by_fixes: dict[tuple[int, int], list[float]] = {}
+        return float(zone[1][-1]) * UTM_ZONE_WIDTH_DEG - 183.0, "x_lmc_utm_zone_digit"
+    return float(utm_central_meridian_deg(fixes[0, 2])), "the first fix"
+
+
+def _group_by_fixes(runs, fix_times: np.ndarray, notes: list[str]) -> dict[tuple[int, int], list[float]]:
+    """Underwater stretches keyed by the fixes around them; stretches with no fix between them
+    (a yo that came near the surface) merge into one dive."""
+    groups: dict[tuple[int, int], list[float]] = {}
     for t_down, t_up in runs:
-        i0 = int(np.searchsorted(fixes[:, 0], t_down, side="left")) - 1
-        i1 = int(np.searchsorted(fixes[:, 0], t_up, side="right"))
-        if i0 < 0 or i1 >= fixes.shape[0]:
+        i0 = int(np.searchsorted(fix_times, t_down, side="left")) - 1
+        i1 = int(np.searchsorted(fix_times, t_up, side="right"))
+        if i0 < 0 or i1 >= fix_times.size:
             notes.append(f"underwater stretch {t_down:.0f}-{t_up:.0f} s skipped: no fix before or after it")
             continue
-        span = dives_by_fixes.setdefault((i0, i1), [t_down, t_up])
+        span = groups.setdefault((i0, i1), [t_down, t_up])
         span[0], span[1] = min(span[0], t_down), max(span[1], t_up)
-    keys = sorted(dives_by_fixes)
-    raw: list[dict] = []
-    extended: list[float] = []
+    return dict(sorted(groups.items()))
+
+
+def _stretches(s: SlocumSeries, fixes, fix_en, dr_t, dr_en, lon0, notes) -> list[_Stretch]:
+    runs, _ = _underwater_runs(s)
+    groups = _group_by_fixes(runs, fixes[:, 0], notes)
+    keys = list(groups)
+    vx, vy = s.get("m_water_vx"), s.get("m_water_vy")
+    out, extended = [], []
     for n, (i0, i1) in enumerate(keys):
-        t_down, t_up = dives_by_fixes[(i0, i1)]
+        t_down, t_up = groups[(i0, i1)]
         t0, t1 = fixes[i0, 0], fixes[i1, 0]
         inside = (dr_t > t0) & (dr_t < t1)
         if not inside.any():
@@ -201,7 +223,7 @@ def slocum_mission(s: SlocumSeries, *, current_correction: str = "auto") -> Glid
         # The onboard track restarts on the start fix; where a dead-reckoned sample of this
         # surface interval (after the previous dive) shows it elsewhere, shift the track onto the fix.
         k0 = int(np.searchsorted(dr_t, t0, side="right")) - 1
-        prev_up = dives_by_fixes[keys[n - 1]][1] if n > 0 else -np.inf
+        prev_up = groups[keys[n - 1]][1] if n > 0 else -np.inf
         offset = fix_en[i0] - dr_en[k0] if k0 >= 0 and dr_t[k0] > prev_up else np.zeros(2)
         t_dr, dr = dr_t[inside], dr_en[inside] + offset
         if t_down < t_dr[-1] < t_up:
@@ -211,7 +233,7 @@ def slocum_mission(s: SlocumSeries, *, current_correction: str = "auto") -> Glid
             extended.append(t_up - t_dr[-1])
             t_dr, dr = np.append(t_dr, t_up), np.vstack([dr, dr[-1] + v * (t_up - t_dr[-1])])
         conv = float(grid_convergence_deg(fixes[i0, 1], fixes[i0, 2], lon0))
-        next_down = dives_by_fixes[keys[n + 1]][0] if n + 1 < len(keys) else np.inf
+        next_down = groups[keys[n + 1]][0] if n + 1 < len(keys) else np.inf
         used = new = None
         if vx is not None and vy is not None:
             w = (_last_before(vx, t_down), _last_before(vy, t_down))
@@ -219,43 +241,62 @@ def slocum_mission(s: SlocumSeries, *, current_correction: str = "auto") -> Glid
             # The glider revises its estimate with later fixes (initial, then final): keep the last.
             w = (_last_within(vx, t_up, next_down), _last_within(vy, t_up, next_down))
             new = None if None in w else grid_to_true_en([w], conv)[0]
-        raw.append(dict(t0=t0, t1=t1, t_down=t_down, t_up=t_up, i0=i0, i1=i1, t=t_dr, dr=dr, used=used, new=new))
+        out.append(_Stretch(i0, i1, t0, t1, t_down, t_up, t_dr, dr, used, new))
     if extended:
         notes.append(f"{len(extended)} dives' dead reckoning ended before surfacing (sparse log): extended to "
                      f"the surfacing at the dive's mean dead-reckoned velocity (up to {max(extended):.0f} s)")
-    mode_used = current_correction
-    if current_correction == "auto" and s.get("u_use_current_correction") is None:
-        inferred = infer_current_correction([fix_en[r["i1"]] - r["dr"][-1] for r in raw],
-                                            [r["t1"] - r["t0"] for r in raw], [r["used"] for r in raw],
-                                            [r["new"] for r in raw])
-        mode_used = "on" if inferred else "off"
-        notes.append(f"u_use_current_correction absent: inferred {mode_used} from how m_water_vx/vy evolve"
-                     if inferred is not None else
-                     "u_use_current_correction absent and not inferable (no dive with a prior current estimate): taken as off")
-    elif current_correction == "auto":
+    return out
+
+
+def _correction_mode(requested: str, s: SlocumSeries, stretches, fix_en, notes) -> str:
+    if requested != "auto":
+        notes.append(f"current correction forced {requested}")
+        return requested
+    if s.get("u_use_current_correction") is not None:
         notes.append("current correction read per dive from u_use_current_correction")
-    else:
-        notes.append(f"current correction forced {current_correction}")
-    dives = []
-    removed = 0
-    for n, r in enumerate(raw):
-        on = _correction_in_force(mode_used, s, r["t_down"])
-        t = np.concatenate([[r["t0"]], r["t"], [r["t1"]]])
-        dr = np.vstack([fix_en[r["i0"]], r["dr"], r["dr"][-1]])
+        return "auto"
+    inferred = infer_current_correction([fix_en[r.i1] - r.dr_en_m[-1] for r in stretches],
+                                        [r.t1 - r.t0 for r in stretches], [r.used_en_mps for r in stretches],
+                                        [r.new_en_mps for r in stretches])
+    mode = "on" if inferred else "off"
+    notes.append(f"u_use_current_correction absent: inferred {mode} from how m_water_vx/vy evolve"
+                 if inferred is not None else
+                 "u_use_current_correction absent and not inferable (no dive with a prior current estimate): taken as off")
+    return mode
+
+
+def slocum_mission(s: SlocumSeries, *, current_correction: str = "auto") -> GliderMission:
+    """Dives of a Slocum log given as parameter series (what `read_slocum` gets from dbdreader)."""
+    if current_correction not in CORRECTION_MODES:
+        raise ValueError(f"current_correction {current_correction!r}: expected one of {CORRECTION_MODES}")
+    fixes = _fixes(s)
+    frame = LocalFrame(fixes[0, 1], fixes[0, 2])
+    fix_en = frame.to_en_m(fixes[:, 1], fixes[:, 2])
+    dr_t, dr_en = _dead_reckoning(s, frame)
+    lon0, zone_from = _zone_meridian(s, fixes)
+    notes = [f"underwater: {_underwater_runs(s)[1]}; a dive runs from the last fix before it to the first fix after it",
+             "m_water_vx/vy rotated from UTM grid axes to true east/north by the grid convergence at the fix "
+             f"(zone central meridian {lon0:g} deg, from {zone_from})"]
+    stretches = _stretches(s, fixes, fix_en, dr_t, dr_en, lon0, notes)
+    mode = _correction_mode(current_correction, s, stretches, fix_en, notes)
+    dives, removed = [], 0
+    for n, r in enumerate(stretches):
+        t = np.concatenate([[r.t0], r.time_s, [r.t1]])
+        dr = np.vstack([fix_en[r.i0], r.dr_en_m, r.dr_en_m[-1]])
         note = "current correction off: onboard dead reckoning used as recorded"
-        if on and r["used"] is not None:
-            elapsed = np.clip(t, r["t_down"], r["t_up"]) - r["t_down"]
-            dr = dr - elapsed[:, None] * r["used"][None, :]
+        if _correction_in_force(mode, s, r.t_down) and r.used_en_mps is not None:
+            elapsed = np.clip(t, r.t_down, r.t_up) - r.t_down
+            dr = dr - elapsed[:, None] * r.used_en_mps[None, :]
             removed += 1
-            note = (f"current correction on: removed ({r['used'][0]:.3f}, {r['used'][1]:.3f}) m/s "
-                    f"x {r['t_up'] - r['t_down']:.0f} s underwater from the dead reckoning")
-        cycle = Cycle(time_s=t, dr_en_m=dr, fix_en_m=fix_en[r["i1"]], start_std_m=FIX_STD_M, fix_std_m=FIX_STD_M)
+            note = (f"current correction on: removed ({r.used_en_mps[0]:.3f}, {r.used_en_mps[1]:.3f}) m/s "
+                    f"x {r.t_up - r.t_down:.0f} s underwater from the dead reckoning")
+        cycle = Cycle(time_s=t, dr_en_m=dr, fix_en_m=fix_en[r.i1], start_std_m=FIX_STD_M, fix_std_m=FIX_STD_M)
         tlat, tlon = frame.to_latlon(dr)
         dives.append(GliderDive(
-            dive=n + 1, cycle=cycle, start_latlon_deg=(float(fixes[r["i0"], 1]), float(fixes[r["i0"], 2])),
-            fix_latlon_deg=(float(fixes[r["i1"], 1]), float(fixes[r["i1"], 2])),
-            track_latlon_deg=np.column_stack([tlat, tlon]), onboard_forecast_en_mps=r["used"],
-            onboard_dac_en_mps=r["new"], notes=(note,)))
+            dive=n + 1, cycle=cycle, start_latlon_deg=(float(fixes[r.i0, 1]), float(fixes[r.i0, 2])),
+            fix_latlon_deg=(float(fixes[r.i1, 1]), float(fixes[r.i1, 2])),
+            track_latlon_deg=np.column_stack([tlat, tlon]), onboard_forecast_en_mps=r.used_en_mps,
+            onboard_dac_en_mps=r.new_en_mps, notes=(note,)))
     if removed:
         notes.append(f"onboard current correction removed from the dead reckoning of {removed} dives")
     return GliderMission(format="slocum", vehicle=s.vehicle, frame=frame, dives=tuple(dives), assumptions=tuple(notes))
