@@ -113,6 +113,24 @@ def test_missing_fix_skips_the_dive_and_says_so(tmp_path, mission):
     assert any("skipped" in a for a in m.assumptions)
 
 
+@pytest.mark.parametrize("netcdf4", [False, True])
+def test_basestation_qc_flags(tmp_path, mission, netcdf4):
+    if netcdf4:
+        pytest.importorskip("h5netcdf", reason="NetCDF 4 needs the 'ioos' extra (h5netcdf)")
+    a, b, c = mission.dives[:3]
+    write_seaglider_dive(tmp_path / "a.nc", mission, a, netcdf4=netcdf4, qc={"GPS2_qc": "1", "GPSE_qc": "1"})
+    write_seaglider_dive(tmp_path / "b.nc", mission, b, netcdf4=netcdf4, qc={"GPSE_qc": "4"})
+    # The flight model failed on dive c: its glide-slope steps (here 5 % long) are used instead.
+    write_seaglider_dive(tmp_path / "c.nc", mission, c, netcdf4=netcdf4, qc={"hdm_qc": "4"}, gsm_scale=1.05)
+    m = open_glider(tmp_path)
+    assert [d.dive for d in m.dives] == [a.number, c.number]
+    assert any("GPSE_qc bad" in n for n in m.assumptions)
+    assert "glide-slope" in m.dives[1].notes[0]
+    expected = c.drift_truth_en_m - 0.05 * c.step_en_m.sum(axis=0)
+    assert np.linalg.norm(m.dives[1].drift_en_m - expected) < DRIFT_TOL_M
+    assert np.linalg.norm(m.dives[0].drift_en_m - a.drift_truth_en_m) < DRIFT_TOL_M
+
+
 def test_not_a_seaglider_file(tmp_path):
     p = tmp_path / "x.nc"
     p.write_bytes(b"CDF\x01" + b"\0" * 60)

@@ -109,10 +109,13 @@ def simulate_mission(*, n_dives: int = 8, seed: int = 0, lat0: float = 47.6, lon
 
 def write_seaglider_dive(path: Path, mission: SimMission, dive: SimDive, *, displacement: bool = True,
                          horz_speed_units: str = "cm/s", surface_units: str = "cm/s",
-                         vehicle: int = 543, netcdf4: bool = False) -> Path:
+                         vehicle: int = 543, netcdf4: bool = False, qc: dict | None = None,
+                         gsm_scale: float | None = None) -> Path:
     """One basestation-style `pSSSDDDD.nc`, variables and units as the basestation writes them.
 
     NetCDF 3 (scipy) as older basestations wrote, or NetCDF 4 (h5netcdf) as basestation 3 does.
+    `qc` adds one-character QC flags (e.g. {"GPSE_qc": "4"}); `gsm_scale` adds glide-slope
+    displacements equal to the true steps times that factor.
     """
     frame = mission.frame
     lat, lon = frame.to_latlon(dive.gps_meas_en_m)
@@ -140,7 +143,12 @@ def write_seaglider_dive(path: Path, mission: SimMission, dive: SimDive, *, disp
     if displacement:
         variables["east_displacement"] = (ctd, dive.step_en_m[:, 0], "meters")
         variables["north_displacement"] = (ctd, dive.step_en_m[:, 1], "meters")
-    dims = {"gps_info": 3, "sg_data_point": dive.sample_time_s.size, "ctd_data_point": dive.sample_time_s.size}
+    if gsm_scale is not None:
+        variables["east_displacement_gsm"] = (ctd, dive.step_en_m[:, 0] * gsm_scale, "meters")
+        variables["north_displacement_gsm"] = (ctd, dive.step_en_m[:, 1] * gsm_scale, "meters")
+    dims = {"gps_info": 3, "sg_data_point": dive.sample_time_s.size, "ctd_data_point": dive.sample_time_s.size,
+            "string_1": 1}
+    flags = dict(qc or {})
     attrs = {"dive_number": dive.number, "glider": vehicle, "platform_id": f"SG{vehicle:03d}"}
     if netcdf4:
         import h5netcdf
@@ -152,6 +160,8 @@ def write_seaglider_dive(path: Path, mission: SimMission, dive: SimDive, *, disp
                 v = nc.create_variable(name, d, "f8")
                 v[...] = values
                 v.attrs["units"] = units
+            for name, flag in flags.items():
+                nc.create_variable(name, ("string_1",), "S1")[...] = np.array([flag.encode()])
         return path
     from scipy.io import netcdf_file
 
@@ -164,6 +174,8 @@ def write_seaglider_dive(path: Path, mission: SimMission, dive: SimDive, *, disp
             v = nc.createVariable(name, "d", d)
             v[...] = values
             v.units = units
+        for name, flag in flags.items():
+            nc.createVariable(name, "c", ("string_1",))[:] = np.array([flag.encode()], dtype="S1")
     return path
 
 

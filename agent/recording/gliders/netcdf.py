@@ -55,22 +55,31 @@ def variable_names(path) -> set[str] | None:
     return None
 
 
+def _value(data: np.ndarray):
+    """Numbers as a float64 array, characters (NetCDF `char`, e.g. QC flags) as one string."""
+    if data.dtype.kind in "fiu":
+        return np.array(data, dtype=np.float64)
+    if data.dtype.kind in "SU":
+        return b"".join(x if isinstance(x, bytes) else str(x).encode() for x in data.reshape(-1)).decode(
+            "utf-8", "replace").strip("\x00 ")
+    return None
+
+
 def read_all(path, variable_attrs: tuple[str, ...], global_attrs: tuple[str, ...]):
-    """Every numeric variable as float64 with its dimensions and the named attributes, and the
-    named global attributes: ({name: (data or None, dims, attrs)}, globals)."""
+    """Every variable (numbers as float64, characters as a string, else None) with its
+    dimensions and the named attributes, and the named global attributes:
+    ({name: (data, dims, attrs)}, globals)."""
     out: dict = {}
     if magic(path) == "netcdf3":
         from scipy.io import netcdf_file
 
         with netcdf_file(path, "r", mmap=False) as nc:
             for name, v in nc.variables.items():
-                numeric = v.data.dtype.kind in "fiu"
-                out[name] = (np.array(v.data, dtype=np.float64) if numeric else None, tuple(v.dimensions),
+                out[name] = (_value(v.data), tuple(v.dimensions),
                              {a: getattr(v, a) for a in variable_attrs if hasattr(v, a)})
             return out, {a: getattr(nc, a) for a in global_attrs if hasattr(nc, a)}
     with h5netcdf().File(path, "r") as nc:
         for name, v in nc.variables.items():
-            numeric = np.dtype(v.dtype).kind in "fiu"
-            out[name] = (np.array(v[...], dtype=np.float64) if numeric else None, tuple(v.dimensions),
+            out[name] = (_value(np.asarray(v[...])), tuple(v.dimensions),
                          {a: v.attrs[a] for a in variable_attrs if a in v.attrs})
         return out, {a: nc.attrs[a] for a in global_attrs if a in nc.attrs}

@@ -17,6 +17,8 @@ What the basestation writes (MakeDiveProfiles.py and BaseNetCDF.py of the UW bas
   grid), `log_gps_magvar` the magnetic variation (degrees, positive east).
 - `depth_avg_curr_east/north` (m/s) with `depth_avg_curr_error` (m/s); `surface_curr_east/
   north` in **cm/s** (drift between GPS1 and GPS2).
+- QC flags are one character each (`1` good ... `4` bad): a dive whose `GPS2_qc` or `GPSE_qc`
+  is bad is skipped; with `hdm_qc` bad the glide-slope displacements are preferred.
 Units are taken from each variable's `units` attribute; the spellings above are only the
 fallback when a file lacks the attribute (and that is recorded as an assumption).
 """
@@ -33,6 +35,7 @@ from agent.recording.gliders.netcdf import read_all, variable_names
 from agent.recording.gliders.units import si_factor, unit_text
 
 GPS1_ROW, GPS2_ROW, GPS_ROW = 0, 1, 2
+QC_BAD = 4  # basestation QC.py: "untrustworthy and irreparable"
 DEFAULT_FIX_STD_M = 10.0  # when log_gps_hpe is 0/absent: a typical modern GPS fix (the Cycle default)
 # The basestation's documented units, used only when a variable has no `units` attribute.
 DOCUMENTED_UNITS = {"horz_speed": "cm/s", "surface_curr_east": "cm/s", "surface_curr_north": "cm/s",
@@ -56,7 +59,12 @@ class _Dive:
         self.vars, self.globals = read_all(path, VARIABLE_ATTRIBUTES, GLOBAL_ATTRIBUTES)
 
     def has(self, name: str) -> bool:
-        return name in self.vars and self.vars[name][0] is not None
+        return name in self.vars and isinstance(self.vars[name][0], np.ndarray)
+
+    def qc(self, name: str) -> int | None:
+        """A basestation QC flag (stored as one character, e.g. '1' good, '4' bad); None if absent."""
+        text = self.vars.get(name, (None,))[0]
+        return int(text) if isinstance(text, str) and text.isdigit() else None
 
     def raw(self, name: str) -> np.ndarray:
         if not self.has(name):
@@ -88,7 +96,7 @@ class _Dive:
             if self.has(cand) and self.dims(cand) == dims:
                 return self.raw(cand)
         for cand, (data, cdims, attrs) in self.vars.items():
-            if cdims == dims and data is not None and str(unit_text(attrs.get("units"))).startswith("seconds since 1970"):
+            if cdims == dims and isinstance(data, np.ndarray) and str(unit_text(attrs.get("units"))).startswith("seconds since 1970"):
                 return self.raw(cand)
         raise ValueError(f"{self.path}: no time variable on the dimension {dims} of {name!r}")
 
@@ -113,7 +121,10 @@ def is_seaglider(path) -> bool:
 def _through_water_en_m(d: _Dive, t_start: float, t_end: float) -> tuple[np.ndarray, np.ndarray, str, np.ndarray]:
     """Sample times in (t_start, t_end), the cumulative through-water east/north there, the source
     used, and the dive's total through-water displacement."""
-    for east, north, what in DISPLACEMENT_SOURCES:
+    sources = DISPLACEMENT_SOURCES
+    if d.qc("hdm_qc") == QC_BAD:  # the hydrodynamic model did not converge: prefer glide-slope
+        sources = sources[::-1]
+    for east, north, what in sources:
         if d.has(east) and d.has(north):
             t = d.time_for(east)
             step = np.column_stack([d.si(east, "length"), d.si(north, "length")])
@@ -198,6 +209,11 @@ def read_seaglider(path) -> GliderMission:
         rows = [GPS2_ROW, GPS_ROW]
         if not np.all(np.isfinite(np.concatenate([t_gps[rows], lat[rows], lon[rows]]))) or t_gps[GPS_ROW] <= t_gps[GPS2_ROW]:
             notes.append(f"dive {number} ({d.path.name}) skipped: GPS2/GPS fix missing or out of order")
+            previous_dac = None
+            continue
+        bad = [name for name in ("GPS2_qc", "GPSE_qc") if d.qc(name) == QC_BAD]
+        if bad:
+            notes.append(f"dive {number} ({d.path.name}) skipped: the basestation marks {', '.join(bad)} bad")
             previous_dac = None
             continue
         fixes_en = frame.to_en_m(lat[rows], lon[rows])
