@@ -62,6 +62,11 @@ def main(argv=None) -> int:
     rp = sub.add_parser("replay", help="re-run the core on a recording (.mcap or .tlog); sends nothing")
     rp.add_argument("log", type=Path, help=log_help)
     rp.add_argument("--out", type=Path, help="write the replay's own MCAP here")
+    rp.add_argument("--format", choices=["mavlink", "seaglider", "slocum", "ioos"],
+                    help="the log's format (default: recognised from its content)")
+    rp.add_argument("--current-correction", choices=["on", "off", "auto"], default="auto",
+                    help="Slocum: did the glider's dead reckoning include its current estimate (auto: infer)")
+    rp.add_argument("--cache-dir", type=Path, help="Slocum: folder of the .cac sensor-list caches")
     rp.add_argument("--summary-json", type=Path)
     rp.add_argument("--config", type=Path, help="TOML AgentConfig (default: the one the recording names)")
     rp.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
@@ -103,9 +108,12 @@ def main(argv=None) -> int:
             from agent.shell.replay import replay
             from agent.shell.config import load_config
 
-            agent = replay(args.log, out_path=args.out, summary_json=args.summary_json,
-                           config=load_config(args.config) if args.config else None, progress=args.progress)
-            print(f"{len(agent.cycles)} cycles replayed from {args.log}" + (f" -> {args.out}" if args.out else ""))
+            rep = replay(args.log, out_path=args.out, summary_json=args.summary_json,
+                         config=load_config(args.config) if args.config else None, progress=args.progress,
+                         format=args.format, current_correction=args.current_correction, cache_dir=args.cache_dir)
+            print(f"{len(rep.cycles)} cycles replayed from {args.log}" + (f" -> {args.out}" if args.out else ""))
+            if rep.cycles:
+                print(rep.core.forecast_skill().line())
         elif args.cmd == "field":
             from agent.tools.fieldmap import export_field, parse_grid, parse_points_csv
 

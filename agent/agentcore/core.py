@@ -33,8 +33,8 @@ import math
 import numpy as np
 
 from agent.agentcore.actions import AddMetadata, Log, Record, RecordRaw, Rotate, Send, Submit, SummaryChanged
-from agent.agentcore.jobs import (LearnJob, LearnResult, PlanRequest, ReplanJob, ReplanResult, UpdateJob,
-                                  UpdateResult)
+from agent.agentcore.jobs import (LearnJob, LearnResult, MeasureJob, MeasureResult, PlanRequest, ReplanJob,
+                                  ReplanResult, UpdateJob, UpdateResult)
 from agent.agentcore.telemetry import BootClock, SequenceFilter, TelemetryRecords
 from agent.core.config import AgentConfig
 from agent.core.mavlink import COMPANION_COMPONENT, is_autopilot_heartbeat, mavlink
@@ -45,6 +45,7 @@ from agent.navigation import scheduler as sched
 from agent.navigation.mission import MissionClient
 from agent.navigation.plan_watch import PlanWatch
 from agent.recording import channels, foxglove
+from agent.recording.skill import SkillReport, dive_forecasts, forecast_skill
 
 # Ask for GPS_GLOBAL_ORIGIN this often until it comes: one command, a few times a second, only
 # until the first dive can use the autopilot's dead reckoning (its broadcast may be lost).
@@ -82,11 +83,14 @@ class AgentCore:
         self.hyperparameters: dict = {}
         self.failures = 0                  # messages the core could not digest
         self.dive_start_s: float | None = None
+        self._frame = None
+        self._onboard: dict[int, np.ndarray] = {}     # cycle index -> the vehicle's own current forecast
 
     # ----------------------------------------------------------------- public state
     @property
     def frame(self):
-        return self.detector.frame
+        """The local ENU frame every east/north is relative to (the detector's, or one given)."""
+        return self.detector.frame if self.detector.frame is not None else self._frame
 
     @property
     def intended(self) -> list | None:
@@ -106,9 +110,20 @@ class AgentCore:
             return float(self.config.speed_mps)
         return float(self.detector.config.speed_mps) * float(self.hyperparameters.get("speed_scale", 1.0))
 
+    def forecast_skill(self) -> SkillReport:
+        """How well each cycle's drift was forecast before its fix: driftnav, persistence and the
+        vehicle's own estimate where known (`agent.recording.skill`)."""
+        c = self.cycles
+        forecasts = dive_forecasts(
+            [r["index"] for r in c], [r["duration_s"] for r in c],
+            [(r["drift_east_m"], r["drift_north_m"]) for r in c],
+            [None if k == 0 else (r["predicted_drift_east_m"], r["predicted_drift_north_m"]) for k, r in enumerate(c)],
+            [self._onboard.get(r["index"]) for r in c])
+        return forecast_skill(forecasts)
+
     def summary(self, *, partial: bool = False) -> dict:
         return channels.summary(self.cycles, self.hyperparameters, uploads=self.uploads, dropped=self.dropped,
-                                partial=partial)
+                                partial=partial, forecast=self.forecast_skill().to_dict() if self.cycles else None)
 
     # ----------------------------------------------------------------- resume
     def adopt_recorded(self, *, intended: list | None, intent_uploaded: bool, uploads: list[dict]) -> None:
@@ -139,10 +154,26 @@ class AgentCore:
                                               f"so far); carrying on"))
         return out
 
-    def handle_surfacing(self, ev: Surfaced, t_ns: int) -> list:
+    def set_frame(self, frame) -> list:
+        """The local frame for input that does not come through the detector (a glider log)."""
+        if self.frame is not None:
+            raise ValueError(f"AgentCore.set_frame: the frame is already {self.frame}")
+        self._frame = frame
+        return [AddMetadata(channels.ORIGIN_METADATA_NAME, channels.origin_metadata(frame))]
+
+    def handle_surfacing(self, ev: Surfaced, t_ns: int, onboard_current_en_mps=None) -> list:
         """A surfacing that did not come through the detector (a glider log's dive, a test):
-        the same estimation and steering as a detected one."""
+        the same estimation and steering as a detected one. `onboard_current_en_mps`: the
+        vehicle's own current estimate in force during the dive, for the forecast skill."""
+        if onboard_current_en_mps is not None:
+            self._onboard[len(self.cycles)] = np.asarray(onboard_current_en_mps, float)
         return self._on_surfaced(ev, t_ns / 1e9)
+
+    def handle_measurements(self, time_s, points_en_m, currents_en_mps, std_mps: float, t_ns: int) -> list:
+        """Direct, time-stamped current measurements (e.g. a glider archive's depth-averaged
+        currents): into the estimate, no drift integral."""
+        return [Submit(MeasureJob(np.asarray(time_s, float), np.asarray(points_en_m, float),
+                                  np.asarray(currents_en_mps, float), float(std_mps)))]
 
     def poll(self, t_ns: int) -> list:
         if self.mission is None:
@@ -167,6 +198,8 @@ class AgentCore:
             return self._on_update(result, now, elapsed_ms)
         if isinstance(result, LearnResult):
             return self._on_learned(result, elapsed_ms)
+        if isinstance(result, MeasureResult):
+            return self._on_measured(result)
         if isinstance(result, ReplanResult):
             if result.error:
                 return [Log(logging.ERROR, f"compensation of the adopted plan failed: {result.error}")]
@@ -230,7 +263,7 @@ class AgentCore:
         elif isinstance(ev, CycleDropped):
             self.dive_start_s = None
         elif isinstance(ev, OriginSet):
-            out.append(AddMetadata(channels.ORIGIN_METADATA_NAME, channels.origin_metadata(self.detector.frame)))
+            out.append(AddMetadata(channels.ORIGIN_METADATA_NAME, channels.origin_metadata(self.frame)))
         elif isinstance(ev, Rebooted):
             self._origin_seen = False
             self.dive_start_s = None
@@ -241,9 +274,9 @@ class AgentCore:
     # ----------------------------------------------------------------- estimation
     def _plan_request(self) -> PlanRequest | None:
         intended = self.intended
-        if not self.steering or not intended or self.detector.frame is None:
+        if not self.steering or not intended or self.frame is None:
             return None
-        return PlanRequest(intended, self.mission_current, self.detector.frame, self.speed_mps(),
+        return PlanRequest(intended, self.mission_current, self.frame, self.speed_mps(),
                            self.config.accept_radius_m, self.intent_version)
 
     def _on_surfaced(self, ev: Surfaced, now: float) -> list:
@@ -276,7 +309,7 @@ class AgentCore:
             return [Log(logging.WARNING, f"estimator refused cycle {up.index}: {up.error}; keeping the last good "
                                          f"estimate"), SummaryChanged()]
         self.hyperparameters = dict(up.hyperparameters)
-        frame = self.detector.frame
+        frame = self.frame
         cycle = up.surfaced.cycle
         rec = channels.cycle_record(len(self.cycles), up.surfaced, up.result, up.hyperparameters)
         self.cycles.append(rec | {"update_ms": round(float(up.result.update_ms), 3)})
@@ -308,6 +341,16 @@ class AgentCore:
         if up.plan is not None and self.scheduler is not None:
             out += self._schedule(sched.PlanReady(up.plan, cycle.surface_time_s, up.plan_version), now)
         return out
+
+    def _on_measured(self, res: MeasureResult) -> list:
+        if res.error:
+            return [Log(logging.WARNING, f"current measurements refused: {res.error}")]
+        self.hyperparameters = dict(res.hyperparameters)
+        out: list = [Log(logging.INFO, f"{res.count} current measurements added to the estimate")]
+        if self.frame is not None:
+            out.append(Record(channels.TOPIC_FIELD, foxglove.GEOJSON, foxglove.geojson(
+                channels.field_geojson(self.frame, res.grid_en_m, res.grid_mean, res.grid_cov))))
+        return out + [SummaryChanged()]
 
     # ----------------------------------------------------------------- mission
     def _mission_events(self, now: float) -> list:
@@ -349,7 +392,7 @@ class AgentCore:
         return [Submit(ReplanJob(request, ev.cycle.fix_en_m, ev.cycle.surface_time_s))]
 
     def _upload_record(self, o: sched.UploadOutcome) -> list:
-        frame = self.detector.frame
+        frame = self.frame
         aims = []
         for s, a in zip(o.plan.moved_seqs, o.plan.aims):
             tlat, tlon = frame.to_latlon(a.target_en_m)

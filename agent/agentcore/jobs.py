@@ -55,6 +55,24 @@ class ReplanJob:
     time_s: float
 
 
+@dataclass(frozen=True)
+class MeasureJob:
+    time_s: np.ndarray         # (N,)
+    points_en_m: np.ndarray    # (N, 2)
+    currents_en_mps: np.ndarray
+    std_mps: float
+
+
+@dataclass
+class MeasureResult:
+    count: int
+    error: str = ""
+    hyperparameters: dict = field(default_factory=dict)
+    grid_en_m: np.ndarray | None = None
+    grid_mean: np.ndarray | None = None
+    grid_cov: np.ndarray | None = None
+
+
 @dataclass
 class UpdateResult:
     index: int
@@ -115,6 +133,8 @@ class EstimationWorker:
             return self._update(job)
         if isinstance(job, LearnJob):
             return self._learn(job)
+        if isinstance(job, MeasureJob):
+            return self._measure(job)
         if isinstance(job, ReplanJob):
             plan, error = self._plan(job.plan, job.start_en_m)
             return ReplanResult(plan, error, job.plan.version, job.time_s)
@@ -169,3 +189,18 @@ class EstimationWorker:
             return LearnResult(error=f"{type(exc).__name__}: {exc}")
         self.estimator = candidate
         return LearnResult(dict(hyper))
+
+    def _measure(self, job: MeasureJob) -> MeasureResult:
+        candidate = self.estimator.copy()
+        try:
+            candidate.add_current_measurements(job.points_en_m, job.currents_en_mps, job.std_mps, time_s=job.time_s)
+            area = self._area + list(job.points_en_m)
+            grid = field_grid_en_m(np.array(area))
+            gmean, gcov = candidate.predict(grid)
+            bad = _nonfinite((("field", gmean), ("field covariance", gcov)))
+            if bad:
+                raise FloatingPointError(f"non-finite {', '.join(bad)}")
+        except Exception as exc:
+            return MeasureResult(len(job.time_s), error=f"{type(exc).__name__}: {exc}")
+        self.estimator, self._area = candidate, area
+        return MeasureResult(len(job.time_s), "", dict(candidate.hyperparameters_), grid, gmean, gcov)

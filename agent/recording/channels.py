@@ -11,6 +11,7 @@ import math
 import numpy as np
 
 from agent.core.geo import LocalFrame
+from agent.core.records import Cycle
 
 TOPIC_GPS = "/gps/fix"                 # foxglove.LocationFix, every 3-D GPS fix
 TOPIC_DR = "/dr/position"              # foxglove.LocationFix, the autopilot's dead-reckoned position
@@ -39,6 +40,10 @@ CYCLE_SCHEMA = _object("driftnav.Cycle", {
     "predicted_drift_east_m": _NUM, "predicted_drift_north_m": _NUM,
     "predicted_drift_std_m": _NUM, "em_iterations": _INT, "dr_source": _STR,
     "hyperparameters": {"type": "object", "additionalProperties": _NUM},
+    "track": _object("driftnav.CycleTrack", {
+        "time_s": {"type": "array", "items": _NUM}, "east_m": {"type": "array", "items": _NUM},
+        "north_m": {"type": "array", "items": _NUM}, "fix_east_m": _NUM, "fix_north_m": _NUM,
+        "start_std_m": _NUM, "fix_std_m": _NUM}),
 })
 ESTIMATE_SCHEMA = _object("driftnav.Estimate", {
     "cycles": _INT, "time_s": _NUM, "lat": _NUM, "lon": _NUM,
@@ -80,7 +85,24 @@ def cycle_record(index: int, surfaced, result, hyperparameters: dict) -> dict:
         "predicted_drift_std_m": float(math.sqrt(max(0.5 * np.trace(cov), 0.0))),
         "em_iterations": int(result.em_iterations),
         "dr_source": surfaced.dr_source, "hyperparameters": {k: float(v) for k, v in hyperparameters.items()},
+        "track": track_record(c),
     }
+
+
+def track_record(cycle) -> dict:
+    """The cycle itself (local frame, see the "driftnav.origin" metadata): enough to rebuild the
+    estimate from a recording without decoding its MAVLink again (`cycle_from_record`)."""
+    return {"time_s": cycle.time_s.tolist(), "east_m": cycle.dr_en_m[:, 0].tolist(),
+            "north_m": cycle.dr_en_m[:, 1].tolist(), "fix_east_m": float(cycle.fix_en_m[0]),
+            "fix_north_m": float(cycle.fix_en_m[1]), "start_std_m": float(cycle.start_std_m),
+            "fix_std_m": float(cycle.fix_std_m)}
+
+
+def cycle_from_record(track: dict) -> Cycle:
+    """The Cycle a `track_record` was made from."""
+    return Cycle(np.asarray(track["time_s"], float), np.column_stack([track["east_m"], track["north_m"]]),
+                 np.array([track["fix_east_m"], track["fix_north_m"]]), float(track["start_std_m"]),
+                 float(track["fix_std_m"]))
 
 
 def summary(cycles: list[dict], hyperparameters: dict, *, uploads: list[dict] = (), dropped: list[str] = (),

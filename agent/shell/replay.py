@@ -20,9 +20,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from agent.agentcore import AgentCore, EstimationWorker, UpdateResult
 from agent.core.config import AgentConfig
-from agent.recording.readers import DecodeStats, decode, is_mcap, iter_raw, mcap_metadata
+from agent.detection.surfacing import Surfaced
+from agent.recording.gliders import FORMATS, GliderMission, detect_format, open_glider
+from agent.core.geo import LocalFrame
+from agent.recording import channels
+from agent.recording.readers import DecodeStats, decode, is_mcap, iter_mcap_json, iter_raw, mcap_metadata
 from agent.recording.sessions import session_files
 from agent.shell.driver import ActionRunner
 from agent.shell.runtime import close_recorder, open_recorder
@@ -106,7 +112,8 @@ class _Progress:
 
 def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | None = None,
            on_update: Callable | None = None, progress: bool | None = None,
-           stats: DecodeStats | None = None) -> Replayed:
+           stats: DecodeStats | None = None, format: str | None = None, current_correction: str = "auto",
+           cache_dir=None) -> Replayed:
     """Run a log through a core that does not steer, as fast as possible.
 
     `config`: default, the recording's own (recorded_config), else AgentConfig(); either way
@@ -115,11 +122,14 @@ def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | 
     `summary_json`: the summary (channels.summary) at the end; `"partial": true` when the replay
     was interrupted. `on_update(replayed, update_result)` after each estimate update.
     `progress`: the progress line (default: when stderr is a terminal). `stats`: decode counts.
+    `format`: "mavlink" or a glider format (`agent.recording.gliders.FORMATS`); default: from
+    the content. `current_correction`, `cache_dir`: for Slocum logs.
     """
     log_path = Path(log_path)
-    files = session_files(log_path)
+    glider = format if format in FORMATS else None if format == "mavlink" else detect_format(log_path)
+    files = [log_path] if glider else session_files(log_path)
     if config is None:
-        config = recorded_config(files[0]) or AgentConfig()
+        config = (None if glider else recorded_config(files[0])) or AgentConfig()
     config = dataclasses.replace(config, passive=True, log_dir=None, summary_json=None, mission_file=None,
                                  connect=None)
     clock = [0]
@@ -136,6 +146,18 @@ def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | 
 
     runner = ActionRunner(core, worker, clock_ns=lambda: clock[0], recorder=recorder, summary_json=summary_json,
                           on_result=collect)
+    if glider:
+        try:
+            mission = open_glider(log_path, format=glider, current_correction=current_correction,
+                                  cache_dir=cache_dir)
+            _feed_glider(mission, core, runner, clock)
+        except KeyboardInterrupt:
+            rep.interrupted = True
+        finally:
+            runner.write_summary(partial=rep.interrupted)
+            close_recorder(recorder)
+        log.info("replayed %s mission %s: %d dives, %d cycles", glider, log_path, len(mission.dives), len(rep.cycles))
+        return rep
     show = sys.stderr.isatty() if progress is None else progress
     bar = _Progress(log_path.name) if show else None
     stats = stats if stats is not None else DecodeStats()
@@ -159,7 +181,68 @@ def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | 
             bar.done()
         runner.write_summary(partial=rep.interrupted)
         close_recorder(recorder)
+    if rep.cycles:
+        log.info("%s", core.forecast_skill().line())
     log.info("replayed %s: %d messages (%d bad CRC), %d surfacings, %d cycles in %.1f s%s", log_path, rep.messages,
              stats.bad_crc, rep.surfacings, len(rep.cycles), time.monotonic() - t0,
              " (interrupted: partial)" if rep.interrupted else "")
+    return rep
+
+
+# The IOOS archive gives no error for its depth-averaged currents; a glider's DAC comes from its
+# flight model and two fixes, good to a few cm/s (Seaglider basestations report 1-3 cm/s).
+IOOS_DAC_STD_MPS = 0.03
+
+
+def _feed_glider(mission: GliderMission, core: AgentCore, runner: ActionRunner, clock: list) -> None:
+    """A glider mission through the core's detector-free path: its frame, each dive as a
+    surfacing at its fix time (Unix s), then any direct current measurements."""
+    for line in mission.assumptions:
+        log.info("%s: %s", mission.vehicle or mission.format, line)
+    runner.run(core.set_frame(mission.frame))
+    for dive in mission.dives:
+        cycle = dive.cycle
+        clock[0] = int(cycle.surface_time_s * 1e9)
+        dr_lat, dr_lon = mission.frame.to_latlon(cycle.dr_en_m[-1])
+        ev = Surfaced(cycle, f"{mission.format} dive {dive.dive}", float(dive.fix_latlon_deg[0]),
+                      float(dive.fix_latlon_deg[1]), float(np.ravel(dr_lat)[0]), float(np.ravel(dr_lon)[0]),
+                      float("nan"), -1)
+        runner.run(core.handle_surfacing(ev, clock[0], dive.onboard_forecast_en_mps))
+    meas = mission.measurements
+    if meas is not None and len(meas.time_s):
+        clock[0] = int(float(np.max(meas.time_s)) * 1e9)
+        runner.run(core.handle_measurements(meas.time_s, meas.en_m, meas.current_en_mps, IOOS_DAC_STD_MPS, clock[0]))
+
+
+def recorded_estimate(log_path, config: AgentConfig | None = None) -> Replayed:
+    """The estimate a recording ended with, rebuilt from the cycles it holds (`/driftnav/cycle`
+    with their tracks, in the frame of its "driftnav.origin") without decoding its MAVLink again;
+    a recording without such cycles (a .tlog, an older MCAP) is replayed instead."""
+    log_path = Path(log_path)
+    files = [] if detect_format(log_path) else session_files(log_path)
+    mcaps = [f for f in files if is_mcap(f)]
+    records = [rec for f in mcaps for _, rec in iter_mcap_json(f, channels.TOPIC_CYCLE)] if mcaps else []
+    origin = mcap_metadata(mcaps[0]).get(channels.ORIGIN_METADATA_NAME) if mcaps else None
+    if not records or origin is None or not all("track" in r for r in records):
+        return replay(log_path, progress=False, config=config)
+    if config is None:
+        config = recorded_config(mcaps[0]) or AgentConfig()
+    config = dataclasses.replace(config, passive=True, log_dir=None, summary_json=None, mission_file=None,
+                                 connect=None)
+    core = AgentCore(config, steering=False)
+    worker = EstimationWorker(config.estimator, config.learn_every)
+    rep = Replayed(core, worker)
+    clock = [0]
+
+    def collect(result) -> None:
+        if isinstance(result, UpdateResult):
+            rep.updates.append(result)
+
+    runner = ActionRunner(core, worker, clock_ns=lambda: clock[0], on_result=collect, min_log_level=logging.WARNING)
+    runner.run(core.set_frame(LocalFrame(float(origin["lat_deg"]), float(origin["lon_deg"]))))
+    for r in sorted(records, key=lambda r: r["index"]):
+        cycle = channels.cycle_from_record(r["track"])
+        clock[0] = int(cycle.surface_time_s * 1e9)
+        ev = Surfaced(cycle, r["dr_source"], r["gps_lat"], r["gps_lon"], r["dr_lat"], r["dr_lon"], float("nan"), -1)
+        runner.run(core.handle_surfacing(ev, clock[0]))
     return rep

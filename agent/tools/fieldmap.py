@@ -16,7 +16,7 @@ import numpy as np
 from agent.recording.channels import TOPIC_UPLOAD
 from agent.recording.readers import is_mcap, iter_mcap_json
 from agent.recording.sessions import session_files
-from agent.shell.replay import replay
+from agent.shell.replay import recorded_estimate
 
 
 def parse_grid(spec: str) -> tuple[np.ndarray, np.ndarray]:
@@ -57,7 +57,7 @@ def field_at(replayed, lat: np.ndarray, lon: np.ndarray) -> list[dict]:
 def export_field(log_path, lat, lon, json_path=None, csv_path=None, config=None) -> list[dict]:
     """field_at() of the final estimate in a log, written as `{"points": [...]}` JSON and/or CSV.
     `config`: as for `replay` (default: the recording's own)."""
-    points = field_at(replay(log_path, progress=False, config=config), lat, lon)
+    points = field_at(recorded_estimate(log_path, config=config), lat, lon)
     if json_path:
         Path(json_path).write_text(json.dumps({"points": points}, indent=1, allow_nan=False))
     if csv_path:
@@ -76,7 +76,7 @@ def plot_log(log_path, png_path, config=None) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rep = replay(log_path, progress=False, config=config)
+    rep = recorded_estimate(log_path, config=config)
     frame = rep.frame
     if frame is None or not rep.cycles:
         raise ValueError(f"{log_path}: no completed cycle to plot")

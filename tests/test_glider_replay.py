@@ -1,0 +1,52 @@
+"""Glider logs through `agent replay`: the same cycles, channels, summary and field export as a
+MAVLink log, checked against the simulated mission's truth and a hand-computed persistence."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+
+from agent.shell.replay import recorded_estimate, replay
+from tests.support.glider_files import simulate_mission, write_seaglider_mission
+
+ROOT = Path(__file__).parents[1]
+
+
+def test_a_seaglider_folder_replays_into_cycles_mcap_summary_and_field(tmp_path):
+    mission = simulate_mission(n_dives=6, seed=4)
+    folder = tmp_path / "sg"
+    write_seaglider_mission(folder, mission)
+    out, summary = tmp_path / "out.mcap", tmp_path / "s.json"
+    proc = subprocess.run([sys.executable, "-m", "agent", "replay", folder, "--out", out, "--summary-json", summary],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "next-dive drift forecast RMS: driftnav" in proc.stdout and "(5 dives)" in proc.stdout
+    s = json.loads(summary.read_text())
+    assert len(s["cycles"]) == 6
+    for c, dive in zip(s["cycles"], mission.dives):       # drifts to the fix noise (2 fixes, 5 m each)
+        err = math.hypot(c["drift_east_m"] - dive.drift_truth_en_m[0], c["drift_north_m"] - dive.drift_truth_en_m[1])
+        assert err < 5 * 5.0 * math.sqrt(2), err
+    # persistence by hand: the previous dive's drift rate times this dive's duration
+    cyc = s["cycles"]
+    pers = [math.hypot(cyc[k]["drift_east_m"] - cyc[k - 1]["drift_east_m"] / cyc[k - 1]["duration_s"] * cyc[k]["duration_s"],
+                       cyc[k]["drift_north_m"] - cyc[k - 1]["drift_north_m"] / cyc[k - 1]["duration_s"] * cyc[k]["duration_s"])
+            for k in range(1, len(cyc))]
+    assert math.isclose(s["forecast"]["rms_m"]["persistence"], float(np.sqrt(np.mean(np.square(pers)))), rel_tol=1e-9)
+    assert s["forecast"]["rms_m"]["onboard"] is not None         # the basestation's own currents
+    with open(out, "rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    assert {"/driftnav/cycle", "/current/field", "/cycle/tracks", "/driftnav/estimate"} <= topics
+    # the estimate rebuilt from the output's recorded cycles is the replay's own
+    rebuilt, direct = recorded_estimate(out), replay(folder, progress=False)
+    pts = np.array([[0.0, 0.0], [3e3, -2e3]])
+    np.testing.assert_array_equal(rebuilt.estimator.predict(pts)[0], direct.estimator.predict(pts)[0])
+    field = subprocess.run([sys.executable, "-m", "agent", "field", out, "--grid", "47.55,47.65,-125.3,-125.1,3,3"],
+                           cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert field.returncode == 0, field.stderr[-2000:]
+    assert len(json.loads(field.stdout)["points"]) == 9
