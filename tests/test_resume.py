@@ -60,7 +60,8 @@ def matched(cycle: dict, truth: dict) -> dict | None:
 
 
 def _strip(c: dict) -> dict:
-    return {k: v for k, v in c.items() if k != "update_ms"}
+    """A cycle's summary fields but the host-measured update time (recorded cycles carry more)."""
+    return {k: c[k] for k in channels.SUMMARY_CYCLE_KEYS if k != "update_ms"}
 
 
 @pytest.fixture(scope="module")

@@ -30,7 +30,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
-from mcap import stream_reader as _mcap_stream
+import lz4.frame
+import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError, UnsupportedCompressionError
 from mcap.opcode import Opcode
@@ -125,13 +126,9 @@ def _chunk_data(f, offset: int, length: int) -> bytes:
     f.seek(offset + _RECORD_HEAD.size)
     chunk = Chunk.read(ReadDataStream(io.BytesIO(f.read(length))))
     if chunk.compression == "zstd":
-        if _mcap_stream.zstandard is None:
-            raise UnsupportedCompressionError("zstandard")
-        data = _mcap_stream.zstandard.decompress(chunk.data, chunk.uncompressed_size)
+        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
     elif chunk.compression == "lz4":
-        if _mcap_stream.lz4 is None:
-            raise UnsupportedCompressionError("lz4")
-        data = _mcap_stream.lz4.decompress(chunk.data)
+        data = lz4.frame.decompress(chunk.data)
     elif chunk.compression == "":
         data = chunk.data
     else:
@@ -171,7 +168,12 @@ def _read_chunk(f, offset: int, length: int) -> tuple[list[Channel], list[tuple[
 
 def _iter_mcap(path, topics: set[str] | None) -> Iterator[tuple[Channel, int, int, bytes]]:
     """(channel, log_time, publish_time, data) of `topics` (None: all) in log-time order,
-    tolerating a cut file. Ties in log time keep file order (as mcap's SeekingReader merges)."""
+    tolerating a cut file. Ties in log time keep file order (as mcap's SeekingReader merges).
+
+    Why not mcap's own `StreamReader(f).records`, which also reads a cut file up to the cut:
+    it parses every message field by field (4.2x slower on a demo recording, 60 726 messages,
+    measured beside this reader), stops at the first damaged chunk instead of skipping it, and
+    yields file order, not log-time order."""
     with open(path, "rb") as f:
         scan = _scan_mcap(f, path)
         if not scan.complete:

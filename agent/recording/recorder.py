@@ -74,20 +74,6 @@ class _File:
         self.raw.close()
 
 
-def _flush_writer(writer: Writer) -> None:
-    """End the open chunk and write everything buffered to the stream.
-
-    mcap >= 1.6 has `Writer.flush()`; older versions have the same two steps only as
-    name-mangled private methods.
-    """
-    flush = getattr(writer, "flush", None)
-    if flush is not None:
-        flush()
-        return
-    writer._Writer__finalize_chunk()  # type: ignore[attr-defined]
-    writer._Writer__flush()  # type: ignore[attr-defined]
-
-
 def versions() -> dict[str, str]:
     """Versions of Python and of the packages that decide what a recording holds."""
     out = {"python": platform.python_version()}
@@ -208,7 +194,7 @@ class Recorder:
             if not self.ok or self._writer is None:
                 return
             try:
-                _flush_writer(self._writer)
+                self._writer.flush()
                 self._file.flush()
                 self._dirty = False
             except OSError as exc:
