@@ -510,11 +510,13 @@ def test_log_handler_records_foxglove_log_messages(tmp_path):
     finally:
         log.removeHandler(handler)
     rec.close()
-    got = [m for _, m in readers.iter_mcap_json(rec.path, "/log")]
+    stamped = list(readers.iter_mcap_json(rec.path, "/log"))
+    got = [m for _, m in stamped]
     assert [m["level"] for m in got] == [1, 2, 3, 4, 5, 0, 4]
     info = got[1]
     assert info["message"] == "surfaced at wp3" and info["name"] == "driftnav.test.handler"
     assert info["file"] == __file__ and info["line"] == line
     stamp = info["timestamp"]["sec"] * 10**9 + info["timestamp"]["nsec"]
-    assert before - 1000 <= stamp <= after + 1000
+    # stamped by the recorder's clock (in replay the log's), one tick before the message's log time
+    assert stamped[1][0] - 1_000_000 <= stamp <= stamped[1][0] and not before - 1000 <= stamp <= after + 1000
     assert "RuntimeError: boom" in got[-1]["message"]
