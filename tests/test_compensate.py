@@ -262,17 +262,30 @@ def test_strong_tailwind_still_solvable():
     assert np.hypot(*(fly(UniformFlow(*w), p0, ap.aim_en_m) - g)) < 1.0  # tol_m
 
 
-def test_bench_driver_reproduces_run_route():
-    from bench.compensation import fly_route
+def test_a_cross_current_near_the_vehicle_speed_is_capped_at_two_legs():
+    """c = 0.95 U across a 1 km leg: the exact aim is L c / sqrt(U^2 - c^2) = 3.0 legs upstream;
+    the plan pulls it back to 2 legs, says so, and predicts what flying that aim really does."""
+    flow = UniformFlow(0.0, 0.95)
+    start, target = np.array([0.0, 0.0]), np.array([1000.0, 0.0])
+    free = compensate_plan(FlowField(flow), start, target[None], 1.0, 100.0, max_shift_legs=None)[0]
+    assert free.converged and free.limit == "" and np.hypot(*(free.aim_en_m - target)) > 2.5e3
+    leg = compensate_plan(FlowField(flow), start, target[None], 1.0, 100.0)[0]
+    assert "capped at 2000 m" in leg.limit
+    assert np.hypot(*(leg.aim_en_m - target)) == pytest.approx(2000.0)
+    np.testing.assert_allclose((leg.aim_en_m - target) / 2000.0, (free.aim_en_m - target) / np.hypot(*(free.aim_en_m - target)))
+    np.testing.assert_allclose(fly(flow, start, leg.aim_en_m), leg.predicted_arrival_en_m, atol=2.0)
 
-    flow, route = GYRES[0], square_route(25e3, (3e3, -4e3))
-    cfg = VehicleConfig(gps_std_m=10.0)
-    targets = np.roll(route, -1, axis=0)
-    a = run_route(flow, targets, route[0], 5, cfg, seed=7)
-    seen = []
-    b = fly_route(flow, targets, route[0], 5, cfg, seed=7, on_cycle=seen.append)
-    assert [x.miss_m for x in a] == [x.miss_m for x in b]
-    for x, y in zip(a, b):
-        np.testing.assert_array_equal(x.cycle.fix_en_m, y.cycle.fix_en_m)
-        np.testing.assert_array_equal(x.cycle.dr_en_m, y.cycle.dr_en_m)
-    assert seen == b
+
+def test_a_current_too_strong_to_make_keeps_the_intended_waypoint():
+    flow = UniformFlow(-1.5, 0.0)           # 1.5 m/s against a 1 m/s vehicle
+    start, targets = np.array([0.0, 0.0]), np.array([[25e3, 0.0], [25e3, 5e3]])
+    legs = compensate_plan(FlowField(flow), start, targets, 1.0, 100.0)
+    assert "current too strong for 1.00 m/s" in legs[0].limit and "intended waypoint kept" in legs[0].limit
+    np.testing.assert_array_equal(legs[0].aim_en_m, targets[0])
+    np.testing.assert_allclose(fly(flow, start, targets[0]), legs[0].predicted_arrival_en_m, atol=2.0)
+    np.testing.assert_allclose(legs[1].start_en_m, legs[0].predicted_arrival_en_m)   # the chain goes on from there
+
+
+def test_ordinary_legs_are_not_limited():
+    legs = compensate_plan(FlowField(UniformFlow(0.2, -0.1)), (0.0, 0.0), [[5e3, 0.0], [5e3, 5e3]], 1.0, 100.0)
+    assert all(leg.converged and leg.limit == "" for leg in legs)

@@ -277,7 +277,7 @@ class AgentCore:
         if not self.steering or not intended or self.frame is None:
             return None
         return PlanRequest(intended, self.mission_current, self.frame, self.speed_mps(),
-                           self.config.accept_radius_m, self.intent_version)
+                           self.config.accept_radius_m, self.intent_version, self.config.max_shift_legs)
 
     def _on_surfaced(self, ev: Surfaced, now: float) -> list:
         index = self.surfacings
@@ -338,6 +338,9 @@ class AgentCore:
         if up.plan_error:
             out.append(Log(logging.ERROR, f"compensation after cycle {rec['index']} failed: {up.plan_error}; no "
                                           f"upload this time"))
+        if up.plan is not None:
+            out += [Log(logging.WARNING, f"waypoint #{seq}: {a.limit}") for seq, a in zip(up.plan.moved_seqs,
+                                                                                         up.plan.aims) if a.limit]
         if up.plan is not None and self.scheduler is not None:
             out += self._schedule(sched.PlanReady(up.plan, cycle.surface_time_s, up.plan_version), now)
         return out
@@ -403,7 +406,7 @@ class AgentCore:
                          "predicted_drift_north_m": float(a.predicted_drift_en_m[1]),
                          "arrival_std_east_m": _first(np.ravel(a.arrival_std_m)[0]),
                          "arrival_std_north_m": _first(np.ravel(a.arrival_std_m)[1]),
-                         "duration_s": float(a.duration_s)})
+                         "duration_s": float(a.duration_s), "limit": a.limit})
         rec = {"time_s": float(o.time_s), "ok": o.ok, "count": len(o.plan.items), "next_seq": o.plan.next_seq,
                "reason": o.reason, "attempt": int(o.attempt), "gave_up": bool(o.gave_up), "aims": aims}
         self.uploads.append(rec)

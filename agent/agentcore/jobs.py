@@ -34,6 +34,7 @@ class PlanRequest:
     speed_mps: float
     accept_radius_m: float
     version: int               # the intent version it compensates (the scheduler drops stale plans)
+    max_shift_legs: float | None = None
 
 
 @dataclass(frozen=True)
@@ -114,7 +115,7 @@ def plan_after_surfacing(request: PlanRequest, start_en_m, field_model) -> Steer
     if targets is None:
         return None
     aims = compensate_plan(field_model, np.asarray(start_en_m, float), targets.targets_en_m, request.speed_mps,
-                           request.accept_radius_m)
+                           request.accept_radius_m, max_shift_legs=request.max_shift_legs)
     return steering_plan(request.intended, targets, aims, request.frame)
 
 

@@ -19,6 +19,7 @@ class AgentConfig:
     mission_file: Path | None = None
     speed_mps: float | None = None        # through-water speed for steering; else the detector's/learned one
     accept_radius_m: float = 100.0
+    max_shift_legs: float = 2.0          # a compensated waypoint moves at most this many leg lengths
     target_system: int | None = None
     signing_key_file: str | None = None
     summary_json: Path | None = None

@@ -60,6 +60,7 @@ class AimPoint:
     arrival_cov_m2: np.ndarray | None = None  # (2, 2), diagonal = arrival_std_m**2
     cov_mode: str = "correlated"  # how the uncertainty was computed ("correlated" | "joint")
     start_en_m: np.ndarray | None = None  # where DR starts (the leg's start fix)
+    limit: str = ""  # why the aim is not the compensated one (capped, current too strong); "" if it is
 
     @property
     def predicted_miss_m(self) -> float:
@@ -298,15 +299,65 @@ def dac_aim(current_en_mps, start_en_m, target_en_m, speed_mps, accept_radius_m=
                       start_std_m=start_std_m, **kwargs)
 
 
-def compensate_plan(field, start_en_m, targets_en_m, speed_mps, accept_radius_m=100.0, **kwargs) -> list[AimPoint]:
-    """Compensate a sequence of legs, each starting from the previous leg's predicted arrival."""
+# A compensated aim moves at most this many leg lengths from its target. In a uniform cross
+# current c the aim moves L c / sqrt(U^2 - c^2): one leg at c = 0.71 U, two legs at c = 0.89 U,
+# so 2 still lets the vehicle fight any current it can make headway against, while a wrong or
+# wildly uncertain estimate cannot send it kilometres off a short leg.
+MAX_SHIFT_LEGS = 2.0
+FLY_SWEEPS = 20
+
+
+def fly(field, start_en_m, aim_en_m, speed_mps, accept_radius_m=100.0, dt_s=60.0, tol_m=1.0):
+    """(arrival, drift, duration) of a leg steered at a fixed aim: Picard sweeps to a self-consistent path."""
+    p0, a = _point(start_en_m, "start_en_m"), _point(aim_en_m, "aim_en_m")
+    d = float(np.hypot(*(a - p0)))
+    duration = max(d - accept_radius_m, 0.0) / speed_mps
+    if duration <= 0.0:
+        return p0.copy(), np.zeros(2), 0.0
+    v = speed_mps * (a - p0) / d
+    path = None
+    for _ in range(FLY_SWEEPS):
+        path = _sweep(field, p0, v, duration, path, dt_s)
+        if path.moved_m < tol_m:
+            break
+    drift = path.drift_en_m[-1].copy()
+    return p0 + v * duration + drift, drift, duration
+
+
+def _limited(field, leg: AimPoint, aim, speed_mps, accept_radius_m, reason: str) -> AimPoint:
+    arrival, drift, duration = fly(field, leg.start_en_m, aim, speed_mps, accept_radius_m)
+    return AimPoint(np.asarray(aim, float), leg.target_en_m, arrival, drift, leg.arrival_std_m, duration,
+                    leg.iterations, leg.converged, leg.arrival_cov_m2, leg.cov_mode, leg.start_en_m, reason)
+
+
+def compensate_plan(field, start_en_m, targets_en_m, speed_mps, accept_radius_m=100.0, *,
+                    max_shift_legs: float | None = MAX_SHIFT_LEGS, **kwargs) -> list[AimPoint]:
+    """Compensate a sequence of legs, each starting from the previous leg's predicted arrival.
+
+    A leg no aim can make (the current too strong for the vehicle) keeps its intended waypoint;
+    an aim more than `max_shift_legs` leg lengths from its target is pulled back to that
+    distance (None: no cap). Either way the AimPoint's `limit` says why."""
     targets = np.asarray(targets_en_m, dtype=np.float64)
     if targets.ndim != 2 or targets.shape[1] != 2 or not np.all(np.isfinite(targets)):
         raise ValueError(f"targets_en_m must be a finite (K, 2) array, got shape {targets.shape}")
+    if max_shift_legs is not None and not max_shift_legs > 0:
+        raise ValueError(f"max_shift_legs must be > 0 or None, got {max_shift_legs!r}")
     start = _point(start_en_m, "start_en_m")
     legs: list[AimPoint] = []
     for target in targets:
         leg = compensate(field, start, target, speed_mps, accept_radius_m, **kwargs)
+        length = float(np.hypot(*(target - start)))
+        shift = float(np.hypot(*(leg.aim_en_m - target)))
+        if not leg.converged:
+            leg = _limited(field, leg, target, speed_mps, accept_radius_m,
+                           f"current too strong for {speed_mps:.2f} m/s: no aim reaches the target (the best "
+                           f"misses by {leg.predicted_miss_m:.0f} m); intended waypoint kept")
+        elif max_shift_legs is not None and shift > max_shift_legs * max(length, accept_radius_m):
+            cap = max_shift_legs * max(length, accept_radius_m)
+            aim = target + (leg.aim_en_m - target) * (cap / shift)
+            leg = _limited(field, leg, aim, speed_mps, accept_radius_m,
+                           f"aim {shift:.0f} m from the target, capped at {cap:.0f} m ({max_shift_legs:g}x the "
+                           f"{length:.0f} m leg)")
         legs.append(leg)
         start = leg.predicted_arrival_en_m
     return legs

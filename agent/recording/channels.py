@@ -55,7 +55,9 @@ UPLOAD_SCHEMA = _object("driftnav.Upload", {
     "aims": {"type": "array", "items": _object("driftnav.Aim", {
         "seq": _INT, "target_lat": _NUM, "target_lon": _NUM, "aim_lat": _NUM, "aim_lon": _NUM,
         "predicted_drift_east_m": _NUM, "predicted_drift_north_m": _NUM,
-        "arrival_std_east_m": _NUM, "arrival_std_north_m": _NUM, "duration_s": _NUM})},
+        "arrival_std_east_m": _NUM, "arrival_std_north_m": _NUM, "duration_s": _NUM, "limit": _STR},
+        ["seq", "target_lat", "target_lon", "aim_lat", "aim_lon", "predicted_drift_east_m",
+         "predicted_drift_north_m", "arrival_std_east_m", "arrival_std_north_m", "duration_s"])},
 }, ["time_s", "ok", "count", "next_seq", "reason", "aims"])
 # What the host measured (durations of estimation jobs): the one channel whose content differs
 # between two replays of one log, so it has a topic of its own ending in /timing.
