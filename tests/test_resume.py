@@ -3,12 +3,13 @@
 The simulator keeps flying through the kill. The killed agent's MCAP must read back up to its
 last flush (<= 1 s before the kill); the restarted agent must rebuild every cycle from it
 (agent.shell.resume) and end with every cycle of the mission, checked against the simulator's truth.
-Plus the resume rule itself (agent.resume.plan_resume) on hand-made directories.
+Plus the resume rule itself (agent.shell.resume.plan_resume) on hand-made directories.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import signal
@@ -24,6 +25,7 @@ from agent.recording import channels
 from agent.tools.demo import drift_error_m, free_udp_port, nearest_truth_cycle, stop_agent, truth_cycles
 from agent.recording.readers import iter_mcap_json, iter_mcap_raw
 from agent.recording.recorder import Recorder
+from agent.core.identity import AutopilotIdentity
 from agent.shell.resume import RESUME_METADATA_NAME, plan_resume
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -157,39 +159,72 @@ def test_kill9_dive_in_progress_is_detected_after_restart(killed_run):
     assert any(matched(c, r["truth_doc"]) is cut for c in r["after"])
 
 
-def _session_file(log_dir: Path, *, resumed: list[str] = (), autopilot: int = 1) -> Recorder:
-    """A closed recording with a session record and one autopilot HEARTBEAT from `autopilot`."""
+def _messages(autopilot: int = 1, uid: int | None = None, simulator: bool = False) -> list:
+    """What an autopilot says first: HEARTBEAT, then (optionally) AUTOPILOT_VERSION and SIMSTATE."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    out = [mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
+                                             4, 3)]
+    if uid is not None:
+        out.append(mavlink.MAVLink_autopilot_version_message(0, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x2DAE,
+                                                             0x1016, uid, [0] * 18))
+    if simulator:
+        out.append(mavlink.MAVLink_simstate_message(*[0.0] * 9, 0, 0))
+    return out
+
+
+def _session_file(log_dir: Path, *, resumed: list[str] = (), **who) -> Recorder:
+    """A closed recording with a session record and its autopilot's first messages (`_messages`)."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
     rec = Recorder(log_dir, metadata={"config": "{}"})
     if resumed:
         rec.add_metadata(RESUME_METADATA_NAME, {"sessions": ",".join(resumed)})
-    mav = mavlink.MAVLink(None, srcSystem=autopilot, srcComponent=1)
-    hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3)
-    rec.raw("in", hb.pack(mav))
+    mav = mavlink.MAVLink(None, srcSystem=who.get("autopilot", 1), srcComponent=1)
+    for m in _messages(**who):
+        rec.raw("in", m.pack(mav))
     rec.close()
     time.sleep(1.05)  # distinct file names (one-second stamps) and modification times
     return rec
 
 
-def test_resume_rule_newest_session_and_its_chain(tmp_path):
-    a = _session_file(tmp_path)                                   # an old mission
-    b = _session_file(tmp_path)                                   # today's, first run
-    c = _session_file(tmp_path, resumed=[b.session_id])           # today's, resumed once
+def _identity(**who) -> AutopilotIdentity:
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    ident, mav = AutopilotIdentity(), mavlink.MAVLink(None, srcSystem=who.get("autopilot", 1), srcComponent=1)
+    for m in _messages(**who):
+        ident.observe(mav.decode(bytearray(m.pack(mav))))
+    return ident
+
+
+def test_resume_rule_newest_session_of_the_same_autopilot_and_its_chain(tmp_path, caplog):
+    a = _session_file(tmp_path, uid=7)                              # an old mission
+    b = _session_file(tmp_path, uid=7)                              # today's, first run
+    c = _session_file(tmp_path, uid=7, resumed=[b.session_id])      # today's, resumed once
     now = time.time()
-    plan = plan_resume(tmp_path, now_s=now)
+    me = _identity(uid=7)
+    plan = plan_resume(tmp_path, now_s=now, identity=me)
     assert plan.session_ids == [b.session_id, c.session_id]       # a is not in c's chain
-    assert plan.files == [b.paths[0], c.paths[0]]
+    assert plan.files == [b.paths[0], c.paths[0]] and "uid 0000000000000007" in plan.reason
     # the session being written now is never its own predecessor
-    assert plan_resume(tmp_path, now_s=now, exclude_session=c.session_id).session_ids == [b.session_id]
+    assert plan_resume(tmp_path, now_s=now, exclude_session=c.session_id, identity=me).session_ids == [b.session_id]
     # too old: a fresh start
-    assert plan_resume(tmp_path, now_s=now + 7 * 3600) is None
-    # another autopilot than --target-system: a fresh start
-    assert plan_resume(tmp_path, now_s=now, target_system=2) is None
-    assert plan_resume(tmp_path, now_s=now, target_system=1) is not None
+    assert plan_resume(tmp_path, now_s=now + 7 * 3600, identity=me) is None
+    # another board, another system id, or nothing heard yet: a fresh start
+    assert plan_resume(tmp_path, now_s=now, identity=_identity(uid=8)) is None
+    assert plan_resume(tmp_path, now_s=now, identity=_identity(autopilot=2, uid=7)) is None
+    assert plan_resume(tmp_path, now_s=now, identity=AutopilotIdentity()) is None
     assert a.session_id not in plan.session_ids
+    # a newer simulator recording of system 1 is left out, with the reason on one line
+    sim = _session_file(tmp_path, uid=7, simulator=True)
+    with caplog.at_level(logging.INFO, logger="driftnav"):
+        assert plan_resume(tmp_path, now_s=time.time(), identity=me).session_ids == [b.session_id, c.session_id]
+    skipped = [r.getMessage() for r in caplog.records if "left out" in r.getMessage()]
+    assert len(skipped) == 1 and sim.paths[0].name in skipped[0] and "simulator" in skipped[0]
+    # ... and a simulator run resumes only the simulator's recording
+    assert plan_resume(tmp_path, now_s=time.time(), identity=_identity(uid=7, simulator=True)).session_ids[-1] == \
+        sim.session_id
     # an empty directory, or files that are not the agent's: nothing to resume
     (tmp_path / "sub").mkdir()
     (tmp_path / "sub" / "other.mcap").write_bytes(b"\x89MCAP0\r\n" + bytes(20))
-    assert plan_resume(tmp_path / "sub", now_s=now) is None
-    assert np.isfinite(now)
+    assert plan_resume(tmp_path / "sub", now_s=now, identity=me) is None

@@ -37,6 +37,7 @@ from agent.agentcore.jobs import (LearnJob, LearnResult, MeasureJob, MeasureResu
                                   ReplanResult, UpdateJob, UpdateResult)
 from agent.agentcore.telemetry import BootClock, SequenceFilter, TelemetryRecords
 from agent.core.config import AgentConfig
+from agent.core.identity import AutopilotIdentity
 from agent.core.mavlink import COMPANION_COMPONENT, is_autopilot_heartbeat, mavlink
 from agent.core.plans import waypoints
 from agent.detection.surfacing import (CycleDropped, DetectorConfig, DiveStarted, DrSourceChanged, OriginSet,
@@ -50,7 +51,11 @@ from agent.recording.skill import SkillReport, dive_forecasts, forecast_skill
 # Ask for GPS_GLOBAL_ORIGIN this often until it comes: one command, a few times a second, only
 # until the first dive can use the autopilot's dead reckoning (its broadcast may be lost).
 ORIGIN_REQUEST_S = 0.25
+# Ask for AUTOPILOT_VERSION (the board's unique id: which vehicle this is) this often, a few times.
+IDENTITY_REQUEST_S = 1.0
+IDENTITY_REQUESTS = 10
 TOPIC_TIMING = "/driftnav/timing"
+AUTOPILOT_METADATA_NAME = "driftnav.autopilot"
 
 
 def _first(a) -> float:
@@ -84,6 +89,9 @@ class AgentCore:
         self.failures = 0                  # messages the core could not digest
         self.dive_start_s: float | None = None
         self._frame = None
+        self.identity = AutopilotIdentity()
+        self._identity_asked = 0
+        self._identity_due_s = 0.0
         self._onboard: dict[int, np.ndarray] = {}     # cycle index -> the vehicle's own current forecast
 
     # ----------------------------------------------------------------- public state
@@ -187,6 +195,12 @@ class AgentCore:
             out.append(Send(mavlink.MAVLink_command_long_message(
                 self.target_system, self.mission.target_component, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
                 mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0)))
+        if self.identity.uid is None and self._identity_asked < IDENTITY_REQUESTS and now >= self._identity_due_s:
+            self._identity_asked += 1
+            self._identity_due_s = now + IDENTITY_REQUEST_S
+            out.append(Send(mavlink.MAVLink_command_long_message(
+                self.target_system, self.mission.target_component, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)))
         out += [Send(m) for m in self.mission.poll(now)]
         out += self._mission_events(now)
         out += self._schedule(sched.Tick(), now)
@@ -217,6 +231,8 @@ class AgentCore:
             return []  # only our autopilot steers the agent; never our own echoes
         kind = msg.get_type()
         out: list = []
+        if self.identity.observe(msg):
+            out.append(AddMetadata(AUTOPILOT_METADATA_NAME, self.identity.to_metadata()))
         if self.mission is None and self.steering and kind == "HEARTBEAT":
             self._start_mission(msg.get_srcComponent())
         if self.mission is not None:

@@ -10,10 +10,13 @@ Which recordings belong (`plan_resume`, the rule):
 1. The MCAP files of the log directory, grouped into sessions by their "driftnav.session"
    record (one session per agent run, its parts in order); the session being written now
    is left out, and so are files without that record (not the agent's).
-2. The newest session (by its last part's modification time) is resumed when it was
-   written within `max_pause_s` (default 6 h) and, if `--target-system` is given, its
-   autopilot (first autopilot HEARTBEAT it received) is that system. Otherwise the agent
-   starts fresh: yesterday's mission or another vehicle is not today's.
+2. Nothing is resumed before the live autopilot has been heard: its HEARTBEAT (system id,
+   autopilot, vehicle type) and, asked for at once, its AUTOPILOT_VERSION (the board's unique
+   id). The newest session written within `max_pause_s` (default 6 h) whose autopilot is the
+   same (`AutopilotIdentity.same_vehicle`: system id, autopilot and vehicle type, board uid
+   when both have one, and never a simulator's recording into a real run or the reverse) is
+   resumed; one log line names the newer ones left out and why. Otherwise the agent starts
+   fresh: yesterday's mission or another vehicle is not today's.
 3. A resumed session names the sessions it resumed in its "driftnav.resume" record (written
    and flushed before it reads them), so the chain is those still present, then it: a
    mission killed several times is rebuilt whole.
@@ -46,7 +49,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agent.agentcore import AgentCore
-from agent.core.mavlink import COMPANION_COMPONENT, is_autopilot_heartbeat
+from agent.core.identity import AutopilotIdentity
+from agent.core.mavlink import COMPANION_COMPONENT, mavlink
 from agent.core.plans import item_from_msg, waypoints
 from agent.navigation.plan_watch import PlanWatch
 from agent.recording import channels
@@ -58,6 +62,9 @@ log = logging.getLogger("driftnav.agent")
 
 MAX_PAUSE_S = 6 * 3600.0
 _IDENTITY_SCAN_PACKETS = 20_000
+_SIM_SCAN_PACKETS = 2_000      # once the uid is known, look this far for a simulator's messages
+IDENTITY_WAIT_S = 3.0          # after the autopilot's HEARTBEAT, wait this long for its AUTOPILOT_VERSION
+QUEUE_LIMIT = 200_000          # packets held while deciding (all are recorded on arrival anyway)
 _PREFIXED_LOGGERS = ("driftnav.core", "driftnav.agent", "driftnav.replay", "agent.recording.readers")
 
 
@@ -105,34 +112,41 @@ class ResumeReport:
 
 
 # ----------------------------------------------------------------------------- which recordings
-def session_autopilot(session: Session) -> int | None:
-    """System id of the first autopilot HEARTBEAT the session received."""
+def session_identity(session: Session) -> AutopilotIdentity:
+    """The autopilot a session heard: its first autopilot HEARTBEAT, that autopilot's
+    AUTOPILOT_VERSION and any sign of a simulator, from the first `_IDENTITY_SCAN_PACKETS`."""
+    ident = AutopilotIdentity()
     for k, (_, msg) in enumerate(decode(iter_mcap_raw(session.files[0]))):
-        if is_autopilot_heartbeat(msg):
-            return msg.get_srcSystem()
-        if k >= _IDENTITY_SCAN_PACKETS:
+        ident.observe(msg)
+        if k >= _IDENTITY_SCAN_PACKETS or (ident.uid is not None and k >= _SIM_SCAN_PACKETS):
             break
-    return None
+    return ident
 
 
-def plan_resume(log_dir, *, now_s: float, exclude_session: str | None = None, target_system: int | None = None,
+def plan_resume(log_dir, *, now_s: float, identity: AutopilotIdentity, exclude_session: str | None = None,
                 max_pause_s: float = MAX_PAUSE_S) -> ResumePlan | None:
-    """The recordings to rebuild from (the module's rule), or None for a fresh start."""
+    """The recordings to rebuild from (the module's rule), or None for a fresh start: the newest
+    session written within `max_pause_s` whose autopilot is `identity`'s. One log line names
+    every newer session left out and why."""
     sessions = find_sessions(log_dir, exclude_session)
-    if not sessions:
+    skipped: list[str] = []
+    chosen = None
+    for session in reversed(sessions):
+        pause = now_s - session.modified_s
+        if pause > max_pause_s:
+            skipped.append(f"{session.files[-1].name} (last written {pause / 3600:.1f} h ago, > "
+                           f"{max_pause_s / 3600:.1f} h)")
+            break   # older ones are older still
+        same, why = identity.same_vehicle(session_identity(session))
+        if same:
+            chosen = (session, pause, why)
+            break
+        skipped.append(f"{session.files[-1].name} ({why})")
+    if skipped:
+        log.info("resume: left out %s", "; ".join(skipped))
+    if chosen is None:
         return None
-    newest = sessions[-1]
-    pause = now_s - newest.modified_s
-    if pause > max_pause_s:
-        log.info("resume: newest recording %s was last written %.1f h ago (> %.1f h): starting fresh",
-                 newest.files[-1].name, pause / 3600, max_pause_s / 3600)
-        return None
-    if target_system is not None:
-        seen = session_autopilot(newest)
-        if seen is not None and seen != target_system:
-            log.info("resume: newest recording %s is of autopilot %d, not --target-system %d: starting fresh",
-                     newest.files[-1].name, seen, target_system)
-            return None
+    newest, pause, why = chosen
     by_id = {s.session_id: s for s in sessions}
     chain = [by_id[sid] for sid in newest.resumed if sid in by_id and sid != newest.session_id]
     missing = [sid for sid in newest.resumed if sid not in by_id]
@@ -140,7 +154,7 @@ def plan_resume(log_dir, *, now_s: float, exclude_session: str | None = None, ta
         log.warning("resume: %d earlier session(s) of this mission are gone from %s: %s", len(missing),
                     log_dir, ", ".join(missing))
     chain.append(newest)
-    return ResumePlan(tuple(chain), f"newest session {newest.session_id}, last written {pause:.0f} s ago")
+    return ResumePlan(tuple(chain), f"session {newest.session_id}, last written {pause:.0f} s ago, of {why}")
 
 
 # ----------------------------------------------------------------------------- rebuilding
@@ -263,57 +277,92 @@ def rebuild(core: AgentCore, runner: ActionRunner, files, should_stop=lambda: Fa
 
 # ----------------------------------------------------------------------------- live glue
 class Resumer:
-    """Stands between the link and the live core until the rebuild is done (module docstring).
+    """Stands between the link and the live core until it knows what to resume (module docstring).
 
-    `run_live` builds the core with steering off, passes `on_message` to the Link, then calls
-    `start()` once the link is up. With no earlier recording the core goes live at once.
+    `run_live` builds the core with steering off, passes `on_message` to the Link, calls
+    `start()` once the link is up and `poll()` regularly. Without a log directory to resume
+    from, the core goes live at once; otherwise packets are recorded and held until the
+    autopilot is known (its HEARTBEAT and, for up to IDENTITY_WAIT_S, its AUTOPILOT_VERSION),
+    then the matching recording (if any) is rebuilt in a thread and the held packets follow.
     """
 
     def __init__(self, core: AgentCore, runner: ActionRunner, stop: asyncio.Event | None = None, *,
-                 now_s: float | None = None):
+                 send=None, now_s: float | None = None, identity_wait_s: float = IDENTITY_WAIT_S):
         self.core = core
         self.runner = runner
         self.stop = stop
+        self.send = send
         self.live = False
         self.report: ResumeReport | None = None
-        self._queue: deque = deque()
         self.plan: ResumePlan | None = None
+        self.identity = AutopilotIdentity()
+        self._now_s = now_s
+        self._wait_s = identity_wait_s
+        self._decide_at: float | None = None
+        self._deciding = False
+        self._queue: deque = deque()
         config = core.config
-        recorder = runner.recorder
-        if config.log_dir is None or not config.resume or not Path(config.log_dir).is_dir():
-            return
-        try:
-            self.plan = plan_resume(config.log_dir, now_s=time.time() if now_s is None else now_s,
-                                    exclude_session=getattr(recorder, "session_id", None),
-                                    target_system=config.target_system)
-        except Exception as exc:  # never let a bad directory stop the agent
-            log.error("resume: cannot read %s: %s; starting fresh", config.log_dir, exc)
+        self.enabled = bool(config.log_dir is not None and config.resume and Path(config.log_dir).is_dir())
 
     def on_message(self, msg, packet: bytes, host_time_ns: int) -> None:
         if self.live:
             self.runner.run(self.core.handle(msg, packet, time.monotonic_ns()))
             return
         if self.runner.recorder is not None:
-            self.runner.recorder.raw("in", packet, None)   # recorded on arrival, handled after the rebuild
+            self.runner.recorder.raw("in", packet, None)   # recorded on arrival, handled after the decision
+        if len(self._queue) >= QUEUE_LIMIT:
+            self._queue.popleft()
         self._queue.append((msg, packet))
+        target = self.core.config.target_system
+        if self._deciding or (target is not None and msg.get_srcSystem() != target and not self.identity.known):
+            return
+        if self.identity.observe(msg):
+            if self._decide_at is None:     # the autopilot's first HEARTBEAT: ask who it is
+                self._decide_at = time.monotonic() + self._wait_s
+                if self.send is not None:
+                    self.send(mavlink.MAVLink_command_long_message(
+                        self.identity.system_id, msg.get_srcComponent(), mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                        mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0))
+            elif self.identity.uid is not None:
+                self._decide()
 
     def start(self) -> None:
-        """Begin the rebuild in a thread; without a plan the core goes live at once."""
+        """Go live at once when there is nothing to resume from; else wait for the autopilot."""
+        if not self.enabled:
+            self._go_live()
+        elif self.runner.recorder is not None:
+            log.info("resume: waiting for the autopilot to tell which recording in %s is its own",
+                     self.core.config.log_dir)
+
+    def poll(self) -> None:
+        if not self.live and not self._deciding and self._decide_at is not None and time.monotonic() >= self._decide_at:
+            self._decide()
+
+    def _decide(self) -> None:
+        self._deciding = True
+        config, rec = self.core.config, self.runner.recorder
+        try:
+            self.plan = plan_resume(config.log_dir, now_s=time.time() if self._now_s is None else self._now_s,
+                                    identity=self.identity, exclude_session=getattr(rec, "session_id", None))
+        except Exception as exc:  # never let a bad directory stop the agent
+            log.error("resume: cannot read %s: %s; starting fresh", config.log_dir, exc)
+            self.plan = None
         if self.plan is None:
+            log.info("resume: no recording of this autopilot (%s) to resume; starting fresh",
+                     ", ".join(f"{k} {v}" for k, v in self.identity.to_metadata().items()))
             self._go_live()
             return
-        core, rec = self.core, self.runner.recorder
         if rec is not None:
             rec.add_metadata(RESUME_METADATA_NAME, {"sessions": ",".join(self.plan.session_ids)})
             rec.flush()  # a kill during the rebuild must not lose the chain
         log.info("resuming from %d earlier session(s) in %s (%s): %s", len(self.plan.sessions),
-                 core.config.log_dir, self.plan.reason, ", ".join(f.name for f in self.plan.files))
-        rebuilder = ActionRunner(core, self.runner.worker, clock_ns=time.monotonic_ns,
+                 config.log_dir, self.plan.reason, ", ".join(f.name for f in self.plan.files))
+        rebuilder = ActionRunner(self.core, self.runner.worker, clock_ns=time.monotonic_ns,
                                  recorder=_MetadataOnly(rec) if rec is not None else None,
                                  min_log_level=logging.WARNING)
         loop = asyncio.get_running_loop()
         should_stop = (lambda: self.stop.is_set()) if self.stop is not None else (lambda: False)
-        fut = loop.run_in_executor(None, rebuild, core, rebuilder, self.plan.files, should_stop)
+        fut = loop.run_in_executor(None, rebuild, self.core, rebuilder, self.plan.files, should_stop)
         fut.add_done_callback(self._done)
 
     def _done(self, fut) -> None:
@@ -328,7 +377,7 @@ class Resumer:
 
     def _go_live(self) -> None:
         self.core.go_live()
-        self.runner.record_raw_in = False      # the queued packets were recorded on arrival
+        self.runner.record_raw_in = False      # the held packets were recorded on arrival
         try:
             while self._queue:
                 msg, packet = self._queue.popleft()

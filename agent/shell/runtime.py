@@ -126,7 +126,7 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
 
     runner = ActionRunner(core, worker, clock_ns=time.monotonic_ns, send=send, recorder=recorder,
                           summary_json=config.summary_json, submit=ThreadSubmit(loop, worker))
-    resumer = Resumer(core, runner, stop)
+    resumer = Resumer(core, runner, stop, send=None if config.passive else send)
 
     def on_sent(msg, packet: bytes, host_time_ns: int) -> None:
         if recorder is not None:
@@ -142,6 +142,8 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
         while not stop.is_set():
             if resumer.live:
                 runner.run(core.poll(time.monotonic_ns()))
+            else:
+                resumer.poll()
             if recorder is not None:
                 recorder.maybe_flush()
             try:

@@ -1,0 +1,77 @@
+"""Which autopilot a stream of MAVLink messages comes from: enough to never mix two vehicles.
+
+The system id alone says little (ArduSub's default is 1 on every vehicle). An autopilot's
+AUTOPILOT_VERSION carries the board's unique id (`uid`, and `uid2` on newer firmware), its
+firmware and vendor/product ids. A simulator shows itself by SIMSTATE / SIM_STATE (ArduPilot
+SITL's ground truth, never sent by a real vehicle) or by a simulator's vendor id.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from agent.core.mavlink import is_autopilot_heartbeat
+
+SIMULATOR_MESSAGES = frozenset({"SIMSTATE", "SIM_STATE", "HIL_STATE", "HIL_STATE_QUATERNION"})
+# USB vendor:product ids of simulators (pid.codes' open-source vendor 0x1209 with the product
+# our bundled simulator reports)
+SIMULATOR_BOARDS = frozenset({(0x1209, 0x5741)})
+
+
+@dataclass
+class AutopilotIdentity:
+    """What is known of one autopilot; `observe` every message of a stream to fill it in."""
+
+    system_id: int | None = None
+    autopilot: int | None = None          # MAV_AUTOPILOT
+    vehicle_type: int | None = None       # MAV_TYPE
+    uid: str | None = None                # AUTOPILOT_VERSION uid (+ uid2), hex
+    board: tuple[int, int] | None = None  # (vendor_id, product_id)
+    simulated: bool = False
+    _sim_seen: set = field(default_factory=set, repr=False)
+
+    def observe(self, msg) -> bool:
+        """Take one message; True when it told something new."""
+        kind = msg.get_type()
+        if self.system_id is None:
+            if not is_autopilot_heartbeat(msg):
+                return False
+            self.system_id, self.autopilot, self.vehicle_type = msg.get_srcSystem(), msg.autopilot, msg.type
+            return True
+        if msg.get_srcSystem() != self.system_id:
+            return False
+        if kind in SIMULATOR_MESSAGES and not self.simulated:
+            self.simulated = True
+            return True
+        if kind == "AUTOPILOT_VERSION" and self.uid is None:
+            uid2 = bytes(getattr(msg, "uid2", b"") or b"")
+            self.uid = f"{int(msg.uid):016x}" + (uid2.hex() if any(uid2) else "")
+            self.board = (int(msg.vendor_id), int(msg.product_id))
+            self.simulated |= self.board in SIMULATOR_BOARDS
+            return True
+        return False
+
+    @property
+    def known(self) -> bool:
+        return self.system_id is not None
+
+    def same_vehicle(self, other: "AutopilotIdentity") -> tuple[bool, str]:
+        """(same?, why) -- the recording `other` may be resumed into a run of `self` only when same."""
+        if not (self.known and other.known):
+            return False, "no autopilot heard" if not self.known else "the recording heard no autopilot"
+        if self.system_id != other.system_id:
+            return False, f"system id {other.system_id}, not {self.system_id}"
+        if (self.autopilot, self.vehicle_type) != (other.autopilot, other.vehicle_type):
+            return False, (f"autopilot/vehicle type {other.autopilot}/{other.vehicle_type}, not "
+                           f"{self.autopilot}/{self.vehicle_type}")
+        if self.simulated != other.simulated:
+            return False, "a simulator's recording" if other.simulated else "a real vehicle's recording"
+        if self.uid and other.uid:
+            if self.uid != other.uid:
+                return False, f"board uid {other.uid}, not {self.uid}"
+            return True, f"the same autopilot (system {self.system_id}, uid {self.uid})"
+        return True, f"system {self.system_id} with the same autopilot and vehicle type (no board uid to compare)"
+
+    def to_metadata(self) -> dict:
+        return {"system_id": self.system_id, "autopilot": self.autopilot, "vehicle_type": self.vehicle_type,
+                "uid": self.uid or "", "simulated": self.simulated}
