@@ -1,14 +1,17 @@
 """Synthetic ocean currents from streamfunctions, so every field is exactly divergence-free.
 
-Convention (docs/method.md): points are local ENU metres, (east, north); the
-current is w = (east_mps, north_mps) = (∂ψ/∂north, −∂ψ/∂east) for a streamfunction ψ in m²/s.
+Convention: points are local ENU metres, (east, north); the current is
+w = (east_mps, north_mps) = (∂ψ/∂north, −∂ψ/∂east) for a streamfunction ψ in m²/s, so every
+field is divergence-free at every instant.
 
 Every flow is a small frozen dataclass with
-  - `velocity(points_en_m) -> (N, 2)` for (2,) or (N, 2) points (analytic, float64),
-  - `streamfunction(points_en_m) -> (N,)`,
+  - `velocity(points_en_m, time_s=0.0) -> (N, 2)` for (2,) or (N, 2) points (analytic, float64),
+  - `streamfunction(points_en_m, time_s=0.0) -> (N,)`,
   - `__call__ = velocity`,
-  - `velocity_at(east_m, north_m) -> (east_mps, north_mps)`: the same field on two Python
-    floats, for integrators that step one point at a time (no numpy overhead per call).
+  - `velocity_at(east_m, north_m, time_s=0.0) -> (east_mps, north_mps)`: the same field on two
+    Python floats, for integrators that step one point at a time (no numpy overhead per call),
+  - `steady`: True when time is ignored (uniform, double gyre, eddy); time is simulated
+    seconds since the start. Time-varying flows live in `sim.unsteady`.
 """
 
 from __future__ import annotations
@@ -40,10 +43,12 @@ def _pair(value, name: str) -> tuple[float, float]:
 class UniformFlow:
     """The same current everywhere: ψ = u_e·n − u_n·e."""
 
+    steady = True
+
     east_mps: float
     north_mps: float
 
-    def velocity(self, points_en_m) -> np.ndarray:
+    def velocity(self, points_en_m, time_s: float = 0.0) -> np.ndarray:
         p = _points(points_en_m)
         out = np.empty_like(p)
         out[:, 0] = self.east_mps
@@ -52,10 +57,10 @@ class UniformFlow:
 
     __call__ = velocity
 
-    def velocity_at(self, east_m: float, north_m: float) -> tuple[float, float]:
+    def velocity_at(self, east_m: float, north_m: float, time_s: float = 0.0) -> tuple[float, float]:
         return self.east_mps, self.north_mps
 
-    def streamfunction(self, points_en_m) -> np.ndarray:
+    def streamfunction(self, points_en_m, time_s: float = 0.0) -> np.ndarray:
         p = _points(points_en_m)
         return self.east_mps * p[:, 1] - self.north_mps * p[:, 0]
 
@@ -68,6 +73,7 @@ class DoubleGyre:
     Each L×L cell holds one gyre, neighbouring cells turn opposite ways.
     """
 
+    steady = True
     peak_speed_mps: float
     length_m: float = 100e3
     rotation_rad: float = 0.0
@@ -95,7 +101,7 @@ class DoubleGyre:
         dn = p[:, 1] - self.offset_en_m[1]
         return self._cos * de + self._sin * dn, -self._sin * de + self._cos * dn
 
-    def velocity(self, points_en_m) -> np.ndarray:
+    def velocity(self, points_en_m, time_s: float = 0.0) -> np.ndarray:
         p = _points(points_en_m)
         u, v = self._local(p)
         a, b = self._k * u, self._k * v
@@ -109,7 +115,7 @@ class DoubleGyre:
 
     __call__ = velocity
 
-    def velocity_at(self, east_m: float, north_m: float) -> tuple[float, float]:
+    def velocity_at(self, east_m: float, north_m: float, time_s: float = 0.0) -> tuple[float, float]:
         de = east_m - self.offset_en_m[0]
         dn = north_m - self.offset_en_m[1]
         c, s, k, U = self._cos, self._sin, self._k, self.peak_speed_mps
@@ -119,7 +125,7 @@ class DoubleGyre:
         wv = -U * math.cos(a) * math.sin(b)
         return c * wu - s * wv, s * wu + c * wv
 
-    def streamfunction(self, points_en_m) -> np.ndarray:
+    def streamfunction(self, points_en_m, time_s: float = 0.0) -> np.ndarray:
         u, v = self._local(_points(points_en_m))
         return self.amplitude_m2ps * np.sin(self._k * u) * np.sin(self._k * v)
 
@@ -131,6 +137,7 @@ class GaussianEddy:
     Positive peak speed turns counter-clockwise (seen from above, east right, north up).
     """
 
+    steady = True
     center_en_m: tuple[float, float]
     radius_m: float
     peak_speed_mps: float
@@ -147,7 +154,7 @@ class GaussianEddy:
         # |w| = |A| r/R² exp(−r²/2R²), maximal at r = R: |A| e^{−1/2}/R.
         return self.peak_speed_mps * self.radius_m * math.exp(0.5)
 
-    def velocity(self, points_en_m) -> np.ndarray:
+    def velocity(self, points_en_m, time_s: float = 0.0) -> np.ndarray:
         p = _points(points_en_m)
         de = p[:, 0] - self.center_en_m[0]
         dn = p[:, 1] - self.center_en_m[1]
@@ -160,14 +167,14 @@ class GaussianEddy:
 
     __call__ = velocity
 
-    def velocity_at(self, east_m: float, north_m: float) -> tuple[float, float]:
+    def velocity_at(self, east_m: float, north_m: float, time_s: float = 0.0) -> tuple[float, float]:
         de = east_m - self.center_en_m[0]
         dn = north_m - self.center_en_m[1]
         r2 = 1.0 / (self.radius_m * self.radius_m)
         g = -self.amplitude_m2ps * r2 * math.exp(-0.5 * (de * de + dn * dn) * r2)
         return g * dn, -g * de
 
-    def streamfunction(self, points_en_m) -> np.ndarray:
+    def streamfunction(self, points_en_m, time_s: float = 0.0) -> np.ndarray:
         p = _points(points_en_m)
         de = p[:, 0] - self.center_en_m[0]
         dn = p[:, 1] - self.center_en_m[1]
@@ -191,7 +198,8 @@ def _random(seed: int = 0, length_m: float = 100e3) -> DoubleGyre:
     return random_double_gyre(np.random.default_rng(seed), length_m=length_m)
 
 
-_FLOWS = {
+
+STEADY_FLOWS = {
     "uniform": UniformFlow,
     "double-gyre": DoubleGyre,
     "eddy": GaussianEddy,
@@ -199,12 +207,22 @@ _FLOWS = {
 }
 
 
+def flow_names() -> list[str]:
+    """Every name `flow_from_name` knows, steady ones first."""
+    from sim.unsteady import UNSTEADY_FLOWS
+    return [*STEADY_FLOWS, *UNSTEADY_FLOWS]
+
+
 def flow_from_name(name: str, **params):
-    """Build a flow for a CLI: "uniform", "double-gyre", "eddy", or "random" (takes `seed`)."""
+    """Build a flow for a CLI: a steady one ("uniform", "double-gyre", "eddy", "random", which
+    takes `seed`) or a time-varying one from `sim.unsteady` ("unsteady-double-gyre",
+    "inertial", "drifting-eddy")."""
+    from sim.unsteady import UNSTEADY_FLOWS
+    flows = {**STEADY_FLOWS, **UNSTEADY_FLOWS}
     key = str(name).strip().lower().replace("_", "-")
-    if key not in _FLOWS:
-        raise ValueError(f"unknown flow {name!r}; choose one of {sorted(_FLOWS)}")
+    if key not in flows:
+        raise ValueError(f"unknown flow {name!r}; choose one of {sorted(flows)}")
     try:
-        return _FLOWS[key](**params)
+        return flows[key](**params)
     except TypeError as exc:
         raise TypeError(f"flow {key!r}: bad parameters {sorted(params)}: {exc}") from None

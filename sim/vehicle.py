@@ -1,6 +1,6 @@
 """The paper's vehicle (method.md eqs. 1–3): true motion in a current, dead reckoning without it.
 
-Truth x' = v + w(x), integrated by RK4 with the water-relative velocity v constant over a
+Truth x' = v + w(x, t), integrated by RK4 with the water-relative velocity v constant over a
 step; dead reckoning xhat' = v, restarted from each surfacing GPS fix. A leg steers from the
 DR position straight at an aim point, so DR moves on a straight line and v is constant for
 the whole leg; the vehicle surfaces the moment DR comes within `accept_radius_m` of the aim
@@ -12,6 +12,7 @@ and returns what an estimator sees (`Cycle`) plus the ground truth (`SimCycle`).
 
 from __future__ import annotations
 
+import inspect
 import math
 from dataclasses import dataclass
 from typing import Callable
@@ -42,35 +43,48 @@ class VehicleConfig:
                 raise ValueError(f"VehicleConfig.{name} must be finite and > 0, got {value!r}")
 
 
-def _scalar_velocity(flow) -> Callable[[float, float], tuple[float, float]]:
-    """The flow as f(east, north) -> (we, wn) on floats; falls back to flow((2,)) for plain callables."""
+def _takes_time(fn) -> bool:
+    try:
+        return "time_s" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def _scalar_velocity(flow) -> Callable[[float, float, float], tuple[float, float]]:
+    """The flow as f(east, north, time_s) -> (we, wn) on floats; plain callables get flow((2,))
+    (with `time_s` when they take it)."""
     fast = getattr(flow, "velocity_at", None)
     if fast is not None:
-        return fast
+        if _takes_time(fast):
+            return fast
+        return lambda e, n, t: fast(e, n)
+    timed = _takes_time(flow)
 
-    def slow(e: float, n: float) -> tuple[float, float]:
-        w = np.asarray(flow(np.array([e, n])), dtype=np.float64).reshape(-1)
+    def slow(e: float, n: float, t: float) -> tuple[float, float]:
+        p = np.array([e, n])
+        w = np.asarray(flow(p, time_s=t) if timed else flow(p), dtype=np.float64).reshape(-1)
         return float(w[0]), float(w[1])
 
     return slow
 
 
-def _rk4(vel, e: float, n: float, ve: float, vn: float, h: float) -> tuple[float, float]:
-    """One RK4 step of x' = v + w(x) with v held constant."""
-    we, wn = vel(e, n)
+def _rk4(vel, e: float, n: float, ve: float, vn: float, h: float, t: float = 0.0) -> tuple[float, float]:
+    """One RK4 step of x' = v + w(x, t) from time t with v held constant."""
+    we, wn = vel(e, n, t)
     k1e, k1n = ve + we, vn + wn
-    we, wn = vel(e + 0.5 * h * k1e, n + 0.5 * h * k1n)
+    th = t + 0.5 * h
+    we, wn = vel(e + 0.5 * h * k1e, n + 0.5 * h * k1n, th)
     k2e, k2n = ve + we, vn + wn
-    we, wn = vel(e + 0.5 * h * k2e, n + 0.5 * h * k2n)
+    we, wn = vel(e + 0.5 * h * k2e, n + 0.5 * h * k2n, th)
     k3e, k3n = ve + we, vn + wn
-    we, wn = vel(e + h * k3e, n + h * k3n)
+    we, wn = vel(e + h * k3e, n + h * k3n, t + h)
     k4e, k4n = ve + we, vn + wn
     s = h / 6.0
     return e + s * (k1e + 2.0 * (k2e + k3e) + k4e), n + s * (k1n + 2.0 * (k2n + k3n) + k4n)
 
 
 class Vehicle:
-    """Stepwise kinematics: truth x' = v + w(x) (RK4, v constant over a step); DR xhat' = v.
+    """Stepwise kinematics: truth x' = v + w(x, t) (RK4, v constant over a step); DR xhat' = v.
 
     `rng` is a numpy Generator or a seed (None: fresh OS entropy, as numpy does). DR starts
     at the true position; call `reset_dr(gps_fix())` to start it from a fix as a real dive does.
@@ -128,7 +142,7 @@ class Vehicle:
         if v.shape != (2,) or not np.all(np.isfinite(v)):
             raise ValueError(f"water_velocity_en_mps must be two finite numbers, got {water_velocity_en_mps!r}")
         ve, vn = float(v[0]), float(v[1])
-        self._true = _rk4(self._vel, self._true[0], self._true[1], ve, vn, dt_s)
+        self._true = _rk4(self._vel, self._true[0], self._true[1], ve, vn, dt_s, self.time_s)
         self._dr = (self._dr[0] + ve * dt_s, self._dr[1] + vn * dt_s)
         self.time_s += dt_s
 
@@ -174,8 +188,10 @@ class Vehicle:
 
         vel, e, n = self._vel, self._true[0], self._true[1]
         truth = [(e, n)]
+        t = self.time_s
         for h in steps:
-            e, n = _rk4(vel, e, n, ve, vn, h)
+            e, n = _rk4(vel, e, n, ve, vn, h, t)
+            t += h
             truth.append((e, n))
         elapsed = np.concatenate(([0.0], np.cumsum(steps)))
         elapsed[-1] = duration
