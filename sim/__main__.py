@@ -19,8 +19,12 @@ import sys
 import time
 from pathlib import Path
 
-from sim.autopilot import DEFAULT_ORIGIN, Autopilot, SimConfig, load_config_mission
+from sim.autopilot import Autopilot
+from sim.config import DEFAULT_ORIGIN, SimConfig, load_config_mission
 from agent.core.mavlink import signing_key
+from sim.flows import flow_names
+from sim.navframe import AUTOPILOTS
+from sim.unsteady import TIDAL_PERIODS_S
 from sim.wire import Faults, Transport
 
 
@@ -33,6 +37,15 @@ def _pair(text: str) -> tuple[float, float]:
     if not (math.isfinite(a) and math.isfinite(b)):
         raise argparse.ArgumentTypeError(f"expected finite numbers, got {text!r}")
     return a, b
+
+
+def _names(text: str) -> tuple[str, ...]:
+    names = tuple(x.strip().upper() for x in text.split(",") if x.strip())
+    unknown = [n for n in names if n not in TIDAL_PERIODS_S]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"expected constituents from {','.join(TIDAL_PERIODS_S)}, "
+                                         f"got {text!r}")
+    return names
 
 
 def _prob(text: str) -> float:
@@ -58,11 +71,29 @@ def build_parser() -> argparse.ArgumentParser:
                    help="MAVLink 2 signing key (32 raw bytes or 64 hex chars, mode 600): sign "
                         "everything, accept only correctly signed messages")
     g = p.add_argument_group("ocean")
-    g.add_argument("--flow", choices=["double-gyre", "uniform", "eddy", "random"],
-                   default=d.flow, help="current field (default %(default)s)")
+    g.add_argument("--flow", choices=flow_names(), default=d.flow,
+                   help="current field (default %(default)s); time-varying: unsteady-double-gyre "
+                        "(Shadden et al. 2005), inertial (turns at 2 Omega sin(lat)), "
+                        "drifting-eddy, tide (a tidal ellipse alone)")
     g.add_argument("--flow-speed-mps", type=float,
-                   help="peak speed of the gyre or eddy (double-gyre default 0.3; negative "
+                   help="peak speed of the gyre or eddy, speed of the inertial current, tidal "
+                        "semi-major axis of --flow tide (double-gyre default 0.3; negative "
                         "reverses the rotation)")
+    g.add_argument("--flow-epsilon", type=float, help="unsteady-double-gyre sway (default 0.25)")
+    g.add_argument("--flow-period-h", type=float,
+                   help="unsteady-double-gyre period in hours (default 48)")
+    g.add_argument("--eddy-drift-mps", type=_pair, metavar="E,N",
+                   help="drifting-eddy centre velocity (default -0.05,0)")
+    g.add_argument("--tide-mps", type=float, default=d.tide_mps,
+                   help="add a uniform tidal ellipse of this M2 semi-major axis to the flow "
+                        "(default 0: none)")
+    g.add_argument("--tide-constituents", type=_names, default=d.tide_constituents,
+                   metavar="M2,S2,...", help="tidal constituents, each at its equilibrium "
+                   f"amplitude relative to M2 (of {','.join(TIDAL_PERIODS_S)}; default M2)")
+    g.add_argument("--tide-minor-ratio", type=float, default=d.tide_minor_ratio,
+                   help="tidal ellipse minor/major axis ratio (default %(default)s)")
+    g.add_argument("--tide-direction-deg", type=float, default=d.tide_direction_deg,
+                   help="tidal major axis, degrees clockwise from north (default %(default)s)")
     g.add_argument("--flow-length-m", type=float, help="gyre cell size L (default 100000)")
     g.add_argument("--flow-rotation-deg", type=float, help="gyre frame rotation (default 0)")
     g.add_argument("--flow-offset-m", type=_pair, metavar="E,N",
@@ -102,8 +133,17 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--origin-delay-s", type=float, default=d.origin_delay_s,
                    help="boot to EKF origin; no LOCAL_POSITION_NED before it (default %(default)s)")
     g.add_argument("--nav", choices=["dr", "ardusub"], default=d.nav,
-                   help="dr: dead-reckons with water-relative velocity; ardusub: stops aiding "
-                        "~15 s after losing GPS, as a real ArduSub without velocity aiding")
+                   help="dr: dead-reckons with water-relative velocity, VFR_HUD.airspeed is the "
+                        "speed through the water; ardusub: as a real ArduSub without velocity "
+                        "aiding - flags degrade ~5 s and aiding stops ~15 s after losing GPS, "
+                        "VFR_HUD.airspeed is the last GPS-aided ground speed")
+    g.add_argument("--autopilot", choices=list(AUTOPILOTS), default=d.autopilot,
+                   help="whose local-frame convention LOCAL_POSITION_NED and GLOBAL_POSITION_INT "
+                        "follow (ArduPilot's Location offsets or PX4's projection) and "
+                        "HEARTBEAT.autopilot (default %(default)s)")
+    g.add_argument("--dvl", action="store_true",
+                   help="a DVL water track on the link: VISION_POSITION_DELTA at 5 Hz underwater "
+                        "from the vehicle's peripheral component")
     g.add_argument("--autostart", choices=["boot", "heartbeat", "off"], default=d.autostart,
                    help="arm and enter AUTO when the origin is set (boot), also wait for a peer's "
                         "HEARTBEAT (heartbeat), or wait for commands (off)")
@@ -154,6 +194,17 @@ def config_from_args(args) -> SimConfig:
     elif args.flow == "eddy":
         keys = {"center_en_m": args.eddy_center_m, "radius_m": args.eddy_radius_m,
                 "peak_speed_mps": args.flow_speed_mps}
+    elif args.flow == "unsteady-double-gyre":
+        keys = {"peak_speed_mps": args.flow_speed_mps, "length_m": args.flow_length_m,
+                "epsilon": args.flow_epsilon, "offset_en_m": args.flow_offset_m,
+                "period_s": None if args.flow_period_h is None else args.flow_period_h * 3600.0}
+    elif args.flow == "inertial":
+        keys = {"speed_mps": args.flow_speed_mps}
+    elif args.flow == "drifting-eddy":
+        keys = {"center_en_m": args.eddy_center_m, "radius_m": args.eddy_radius_m,
+                "peak_speed_mps": args.flow_speed_mps, "drift_en_mps": args.eddy_drift_mps}
+    elif args.flow == "tide":
+        keys = {"major_mps": args.flow_speed_mps}
     else:
         keys = {"seed": args.flow_seed, "length_m": args.flow_length_m}
     flow_params = {k: v for k, v in keys.items() if v is not None}
@@ -165,6 +216,9 @@ def config_from_args(args) -> SimConfig:
         gps_std_m=args.gps_std_m, surface_s=args.surface_s, depth_m=args.depth_m,
         descent_mps=args.descent_mps, ascent_mps=args.ascent_mps,
         first_fix_delay_s=args.first_fix_delay_s, bad_fix_prob=args.bad_fix_prob,
+        autopilot=args.autopilot, dvl=args.dvl, tide_mps=args.tide_mps,
+        tide_constituents=tuple(args.tide_constituents), tide_minor_ratio=args.tide_minor_ratio,
+        tide_direction_deg=args.tide_direction_deg,
         gps_glitch_prob=args.gps_glitch, origin_delay_s=args.origin_delay_s, nav=args.nav,
         loop=args.loop, square_m=args.square_km * 1e3, autostart=args.autostart,
         cycles=args.cycles, duration_s=args.duration_s, reboot_at_s=tuple(args.reboot_at),
@@ -201,7 +255,8 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     wall0 = time.monotonic()
     print(f"sim: serving {', '.join(transport.urls)} at {cfg.speedup:g}x "
-          f"(dt {autopilot.runner.dt_s:g} s, nav {cfg.nav}, flow {cfg.flow})",
+          f"(dt {autopilot.runner.dt_s:g} s, nav {cfg.nav}, autopilot {cfg.autopilot}, "
+          f"flow {cfg.flow}{f' + tide {cfg.tide_mps:g} m/s' if cfg.tide_mps else ''})",
           file=sys.stderr, flush=True)
     try:
         reason = autopilot.run(transport, truth_path=args.truth, should_stop=lambda: stop["flag"])

@@ -35,11 +35,15 @@ AUTOPILOTS = ("ardupilot", "px4")
 
 
 def _e7(x) -> np.ndarray:
-    return np.atleast_1d(np.asarray(x, dtype=np.int64))
+    """degE7 as int64 when integral (what MAVLink carries), else float64 (an EKF's own state)."""
+    a = np.atleast_1d(np.asarray(x))
+    return a.astype(np.int64) if np.issubdtype(a.dtype, np.integer) else a.astype(np.float64)
 
 
 def _c_div2(x: np.ndarray) -> np.ndarray:
-    """x / 2 as C integer division (truncates toward zero)."""
+    """x / 2 as C integer division (truncates toward zero); plain halving for floats."""
+    if not np.issubdtype(x.dtype, np.integer):
+        return 0.5 * x
     return np.where(x >= 0, x // 2, -((-x) // 2))
 
 
@@ -61,7 +65,8 @@ class ArduPilotFrame:
     name: str = "ardupilot"
 
     def to_ne_m(self, lat_e7, lon_e7) -> np.ndarray:
-        """(N, 2) north, east metres from the origin: `origin.get_distance_NE(loc)`."""
+        """(N, 2) north, east metres from the origin: `origin.get_distance_NE(loc)`; integer
+        degE7 exactly as ArduPilot, fractional degE7 (a filter's unquantised state) smoothly."""
         lat, lon = _e7(lat_e7), _e7(lon_e7)
         dlat = lat - self.origin_lat_e7
         dlon = _wrap_lon_e7(lon - self.origin_lon_e7)

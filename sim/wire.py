@@ -80,7 +80,7 @@ class Transport:
         for conn, held in zip(self.conns, self._held):
             mav = conn.mav
             for msg in msgs:
-                buf = msg.pack(mav)
+                buf = self._pack(mav, msg)
                 mav.seq = (mav.seq + 1) % 256
                 if self.silent or self._chance(self.faults.loss):
                     continue
@@ -100,6 +100,20 @@ class Transport:
                 for h in [h for h in held if h[0] <= 0]:
                     held.remove(h)
                     self._write(conn, h[1], h[2])
+
+    @staticmethod
+    def _pack(mav, msg) -> bytes:
+        """Pack as the link's own ids, or as `msg.source_ids` (system, component) when another
+        component of the vehicle (e.g. a DVL driver) is the sender."""
+        ids = getattr(msg, "source_ids", None)
+        if ids is None:
+            return msg.pack(mav)
+        own = mav.srcSystem, mav.srcComponent
+        mav.srcSystem, mav.srcComponent = ids
+        try:
+            return msg.pack(mav)
+        finally:
+            mav.srcSystem, mav.srcComponent = own
 
     @staticmethod
     def _write(conn, buf: bytes, copies: int) -> None:

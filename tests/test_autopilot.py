@@ -25,14 +25,20 @@ import pytest
 from pymavlink import mavutil, mavwp
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.core.geo import LocalFrame
+import math
+
 from agent.core.plans import format_wpl, home_item, waypoint_item
-from sim.autopilot import (DEFAULT_ORIGIN, EKF_AIDED, EKF_CONST_POS, EKF_GPS_GLITCH,
+from sim.autopilot import (DEFAULT_ORIGIN, EKF_AIDED, EKF_DEGRADED, EKF_GPS_GLITCH,
                            EKF_STOPPED_AIDING, MODE_AUTO, MODE_GUIDED, Autopilot, SimConfig)
+from sim.geodesy import TruthFrame
 
 ROOT = Path(__file__).resolve().parents[1]
-FRAME = LocalFrame(*DEFAULT_ORIGIN)
+FRAME = TruthFrame(*DEFAULT_ORIGIN)
 A = mavlink
+# ArduPilot's Location convention, inverted by hand (1e-7 deg of latitude = this many metres on
+# its 6378100 m sphere; east scaled by the cosine of the mean latitude)
+LSF_M = 0.011131884502145034
+LAT0_E7, LON0_E7 = round(DEFAULT_ORIGIN[0] * 1e7), round(DEFAULT_ORIGIN[1] * 1e7)
 
 # ============================================================================ pure helpers
 
@@ -66,7 +72,11 @@ def en_of(msg) -> np.ndarray:
 
 
 def local_en(msg) -> np.ndarray:
-    return np.array([msg.y, msg.x])
+    """LOCAL_POSITION_NED (ArduPilot's frame) as truth-frame east/north metres."""
+    lat_e7 = LAT0_E7 + msg.x / LSF_M
+    mid_rad = math.radians(0.5 * (lat_e7 + LAT0_E7) * 1e-7)
+    lon_e7 = LON0_E7 + msg.y / (LSF_M * math.cos(mid_rad))
+    return FRAME.to_en_m(lat_e7 * 1e-7, lon_e7 * 1e-7)[0]
 
 
 def small(**kw) -> SimConfig:
@@ -196,7 +206,25 @@ def test_ardusub_nav_stops_aiding_15_s_after_gps_loss():
     assert np.linalg.norm(local_en(m_res) - en_of(frozen)) > 50          # ... in one step
     flags = [m.flags for t, m, _, _ in of(log, "EKF_STATUS_REPORT") if t > 25.5]
     seq = [f for k, f in enumerate(flags) if k == 0 or f != flags[k - 1]]
-    assert seq == [EKF_AIDED, EKF_STOPPED_AIDING, EKF_CONST_POS, EKF_AIDED]
+    assert seq == [EKF_AIDED, EKF_DEGRADED, EKF_STOPPED_AIDING, EKF_AIDED]
+    reports = [(t, m.flags) for t, m, _, _ in of(log, "EKF_STATUS_REPORT")]
+    t_degraded = min(t for t, f in reports if f == EKF_DEGRADED)
+    assert t_lost < t_degraded <= t_lost + 7.0                       # flags degrade within ~7 s
+    # VFR_HUD.airspeed: the last GPS-aided ground speed, frozen for the whole dive
+    w = np.array([0.1, 0.1])
+    hud = [(t, m, d) for t, m, d, _ in of(log, "VFR_HUD")]
+    last_aided = [m for t, m, d in hud if t <= t_lost][-1]
+    under = [m for t, m, d in hud if d > 0.2]
+    assert under and {round(m.airspeed, 6) for m in under} == {round(last_aided.airspeed, 6)}
+    assert all(m.airspeed == m.groundspeed for m in under)
+    assert last_aided.airspeed == pytest.approx(np.linalg.norm(w), abs=1e-6)  # at rest in the current
+    transit = [m for t, m, d in hud if d > 5 and t < c["arrive_time_s"]]
+    assert transit and all(m.throttle == 25 for m in transit)       # 1 m/s: 100 (1/2)^2 %
+    rising = [m for t, m, d in hud if t > c["arrive_time_s"] + 1 and d > 0.2]
+    assert rising and all(m.throttle == 0 for m in rising)          # unpropelled on the way up
+    # LOCAL_POSITION_NED velocity is over the ground while aided at the surface
+    surf = [m for t, m, d, _ in of(log, "LOCAL_POSITION_NED") if d == 0.0 and t > t_res]
+    assert surf and all(np.allclose([m.vy, m.vx], w, atol=1e-6) for m in surf)
     gpi = [(m, d) for t, m, d, _ in of(log, "GLOBAL_POSITION_INT") if t_lost + 16 < t < t_back]
     assert len({(m.lat, m.lon) for m, _ in gpi}) == 1               # frozen lat/lon ...
     assert all(abs(m.relative_alt + d * 1000) <= 1 for m, d in gpi)  # ... depth still right
