@@ -626,7 +626,7 @@ def test_ardusub_nav_on_the_wire(sims):
     gpi = [(m.time_boot_ms / 1000.0, m) for m in s.of("GLOBAL_POSITION_INT")]
     flags = [m.flags for m in s.of("EKF_STATUS_REPORT")]
     dedup = [f for k, f in enumerate(flags) if k == 0 or f != flags[k - 1]]
-    assert dedup[-4:] == [EKF_AIDED, EKF_STOPPED_AIDING, EKF_CONST_POS, EKF_AIDED]
+    assert dedup[-4:] == [EKF_AIDED, EKF_DEGRADED, EKF_STOPPED_AIDING, EKF_AIDED]
     # lost/back times from GPS fix_type on the wire (time_usec is Unix: map with SYSTEM_TIME)
     st = s.of("SYSTEM_TIME")[-1]
     to_boot = lambda us: (us - st.time_unix_usec) / 1e6 + st.time_boot_ms / 1000.0  # noqa: E731
@@ -641,6 +641,56 @@ def test_ardusub_nav_on_the_wire(sims):
     frozen = [m for t, m in gpi if t_lost + 17 < t < t_back - 1]
     assert len({(m.lat, m.lon) for m in frozen}) == 1 and len({m.relative_alt for m in frozen}) > 10
     assert max(boot) > t_back
+
+
+def _aeqd_ne(lat0, lon0, lat, lon, radius_m=6371000.0):
+    """Azimuthal equidistant (north, east) by hand: great-circle distance along the initial bearing."""
+    p0, l0, p1, l1 = map(math.radians, (lat0, lon0, lat, lon))
+    hav = math.sin((p1 - p0) / 2) ** 2 + math.cos(p0) * math.cos(p1) * math.sin((l1 - l0) / 2) ** 2
+    d = 2 * radius_m * math.asin(math.sqrt(hav))
+    b = math.atan2(math.sin(l1 - l0) * math.cos(p1),
+                   math.cos(p0) * math.sin(p1) - math.sin(p0) * math.cos(p1) * math.cos(l1 - l0))
+    return np.array([d * math.cos(b), d * math.sin(b)])
+
+
+@pytest.mark.slow
+def test_px4_geometry_and_dvl_water_track_on_the_wire(sims):
+    s = sims("--speedup", "200", "--max-wall-hz", "400", "--autopilot", "px4", "--dvl",
+             "--square-km", "1", "--surface-s", "20", "--cycles", "1", "--bad-fix-prob", "0",
+             "--speed-mps", "2", "--flow", "uniform")
+    assert s.until_exit(30) == 0
+    assert {m.autopilot for m in s.of("HEARTBEAT")} == {A.MAV_AUTOPILOT_PX4}
+    # LOCAL_POSITION_NED is PX4's projection of the position GLOBAL_POSITION_INT reports
+    gpi = {m.time_boot_ms: m for m in s.of("GLOBAL_POSITION_INT")}
+    pairs = [(m, gpi[m.time_boot_ms]) for m in s.of("LOCAL_POSITION_NED") if m.time_boot_ms in gpi]
+    assert len(pairs) > 20
+    far = max(pairs, key=lambda p: math.hypot(p[0].x, p[0].y))
+    assert math.hypot(far[0].x, far[0].y) > 400
+    for loc, glob in pairs:
+        ne = _aeqd_ne(DEFAULT_ORIGIN[0], DEFAULT_ORIGIN[1], glob.lat * 1e-7, glob.lon * 1e-7)
+        assert np.allclose([loc.x, loc.y], ne, atol=0.02), (loc, glob)
+    # the DVL: body-frame water track from the peripheral component, forward = speed x dt
+    dvl = s.of("VISION_POSITION_DELTA")
+    assert len(dvl) > 50
+    assert {(m.get_srcSystem(), m.get_srcComponent()) for m in dvl} == {(1, A.MAV_COMP_ID_PERIPHERAL)}
+    moving = [m for m in dvl if m.position_delta[0] > 0]
+    speeds = [m.position_delta[0] / (m.time_delta_usec * 1e-6) for m in moving]
+    assert moving and np.allclose(speeds, 2.0, rtol=1e-4)
+    assert all(m.position_delta[1] == 0 and m.confidence == 100 for m in dvl)
+
+
+def test_30_km_leg_far_from_the_origin_reports_ardupilots_frame():
+    """At the end of a 30 km leg LOCAL_POSITION_NED is the DR position in ArduPilot's Location
+    frame (decoded by hand); read as a tangent plane it would be off by tens of metres."""
+    ap = Autopilot(small(square_m=60e3, cycles=1, speedup=5000.0, flow_params=dict(east_mps=0.0, north_mps=0.0)))
+    last = dr = None
+    while ap.runner.phase != "ascend":
+        for m in ap.step(ap.runner.dt_s):
+            if m.get_type() == "LOCAL_POSITION_NED":
+                last, dr = m, ap.runner.vehicle.dr_en_m
+    assert np.linalg.norm(dr) > 40e3
+    np.testing.assert_allclose(local_en(last), dr, atol=0.05)
+    assert np.linalg.norm(np.array([last.y, last.x]) - dr) > 40.0
 
 
 @pytest.mark.slow
