@@ -7,21 +7,18 @@ udpin:0.0.0.0:14550` listens). See README "Simulator" for the wire behaviour.
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MAVLINK20", "1")
-
 import argparse
 import logging
 import math
+import os
 import signal
 import sys
 import time
 from pathlib import Path
 
+from agent.core.mavlink import signing_key
 from sim.autopilot import Autopilot
 from sim.config import DEFAULT_ORIGIN, SimConfig, load_config_mission
-from agent.core.mavlink import signing_key
 from sim.flows import flow_names
 from sim.navframe import AUTOPILOTS
 from sim.unsteady import TIDAL_PERIODS_S

@@ -38,7 +38,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from agent.core.mavlink import mavlink
 
 from agent.core.plans import NON_LOCATION_COMMANDS, MissionItem, home_item, item_from_msg, item_to_msg
 

@@ -14,13 +14,11 @@ everything, both directions: the link is down.
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MAVLINK20", "1")
-
 from dataclasses import dataclass
 
 import numpy as np
+
+from agent.core.mavlink import mavlink  # noqa: F401  (selects MAVLink 2 before mavutil loads)
 from pymavlink import mavutil
 
 _UDP_MAX = 65535
