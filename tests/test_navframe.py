@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from agent.core.geo import LocalFrame
+from sim.config import SimConfig
 from sim.geodesy import WGS84_A_M, TruthFrame, ecef_m
 from sim.navframe import (LOCATION_SCALING_FACTOR, ArduPilotFrame, Px4Frame, deg_to_e7,
                           nav_frame)
@@ -131,3 +132,5 @@ def test_nav_frame_names():
     assert isinstance(nav_frame("px4", 0, 0), Px4Frame)
     with pytest.raises(ValueError, match="autopilot"):
         nav_frame("inav", 0, 0)
+    with pytest.raises(ValueError, match="autopilot"):
+        SimConfig(autopilot="inav")
