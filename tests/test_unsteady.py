@@ -153,3 +153,22 @@ def test_cli_builds_time_varying_flows_and_tides():
         build_parser().parse_args(["--tide-constituents", "X9"])
     with pytest.raises(ValueError, match="tide_constituents"):
         SimConfig(tide_constituents=("Z0",))
+
+
+@pytest.mark.parametrize("flow", [UniformFlow(0.2, 0.1), DoubleGyre(0.3), GaussianEddy((0, 0), 1e4, 0.2)],
+                         ids=lambda f: type(f).__name__)
+def test_steady_flows_take_and_ignore_time(flow):
+    p = _points(20)
+    assert flow.steady
+    np.testing.assert_array_equal(flow(p), flow(p, 5 * HOUR))
+    np.testing.assert_array_equal(flow.streamfunction(p), flow.streamfunction(p, 5 * HOUR))
+    assert flow.velocity_at(1.0, 2.0) == flow.velocity_at(1.0, 2.0, 5 * HOUR)
+
+
+def test_vehicle_integrates_a_plain_callable_with_or_without_time():
+    tide = TidalEllipse(0.4)
+    T = 3 * HOUR
+    timed = _drift(lambda p, time_s=0.0: tide.velocity(p, time_s), T)
+    np.testing.assert_allclose(timed, _drift(tide, T), atol=1e-9)
+    untimed = _drift(lambda p: np.array([[0.1, 0.0]]), T)
+    np.testing.assert_allclose(untimed, (0.1 * T, 0.0), atol=1e-9)
