@@ -55,6 +55,7 @@ class TruthFrame:
     lon0_deg: float
     _origin: np.ndarray = field(init=False, repr=False, compare=False)
     _axes: np.ndarray = field(init=False, repr=False, compare=False)   # rows: east, north, up
+    _origin_xyz: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         lat0, lon0 = float(self.lat0_deg), float(self.lon0_deg)
@@ -70,11 +71,29 @@ class TruthFrame:
                          [cp * cl, cp * sl, sp]])
         object.__setattr__(self, "_origin", ecef_m(lat0, lon0))
         object.__setattr__(self, "_axes", axes)
+        object.__setattr__(self, "_origin_xyz", tuple(float(v) for v in self._origin))
 
     def to_en_m(self, lat_deg, lon_deg) -> np.ndarray:
         """(N, 2) east/north metres of surface points given in degrees (scalars or arrays)."""
         d = ecef_m(np.atleast_1d(lat_deg), np.atleast_1d(lon_deg)) - self._origin
         return d @ self._axes[:2].T
+
+    def latlon_at(self, east_m: float, north_m: float) -> tuple[float, float]:
+        """`to_latlon` of one point on Python floats (for per-message use: no numpy overhead)."""
+        ax = self._axes
+        ox, oy, oz = self._origin_xyz
+        bx = ox + east_m * ax[0][0] + north_m * ax[1][0]
+        by = oy + east_m * ax[0][1] + north_m * ax[1][1]
+        bz = oz + east_m * ax[0][2] + north_m * ax[1][2]
+        ux, uy, uz = ax[2]
+        wa, wb = 1.0 / WGS84_A_M**2, 1.0 / WGS84_B_M**2
+        qa = wa * (ux * ux + uy * uy) + wb * uz * uz
+        qb = wa * (bx * ux + by * uy) + wb * bz * uz
+        qc = wa * (bx * bx + by * by) + wb * bz * bz - 1.0
+        u = -qc / (qb + math.sqrt(qb * qb - qa * qc))
+        x, y, z = bx + u * ux, by + u * uy, bz + u * uz
+        lat = math.atan2(z, (1.0 - WGS84_E2) * math.hypot(x, y))
+        return math.degrees(lat), math.degrees(math.atan2(y, x))
 
     def to_latlon(self, en_m) -> tuple[np.ndarray, np.ndarray]:
         """(lat_deg, lon_deg) arrays of the surface points whose tangent-plane projection is en_m."""

@@ -75,6 +75,17 @@ class ArduPilotFrame:
         east = dlon * LOCATION_SCALING_FACTOR * _longitude_scale(mid)
         return np.column_stack([north, east])
 
+    def ne_at(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+        """(north, east) of an unquantised position (an EKF's own state) on Python floats."""
+        lat, lon = lat_deg * DEG_E7, lon_deg * DEG_E7
+        dlon = lon - self.origin_lon_e7
+        if dlon > 1800000000:
+            dlon -= 3600000000
+        elif dlon < -1800000000:
+            dlon += 3600000000
+        scale = max(math.cos(math.radians(0.5 * (lat + self.origin_lat_e7) * 1e-7)), LONGITUDE_SCALE_MIN)
+        return (lat - self.origin_lat_e7) * LOCATION_SCALING_FACTOR, dlon * LOCATION_SCALING_FACTOR * scale
+
     def to_e7(self, ne_m) -> tuple[np.ndarray, np.ndarray]:
         """(lat_e7, lon_e7) int64 arrays of `origin.offset(north, east)`."""
         p = np.asarray(ne_m, dtype=np.float64).reshape(-1, 2)
@@ -106,6 +117,11 @@ class Px4Frame:
         north = k * (c0 * s - s0 * c * cd) * PX4_RADIUS_M
         east = k * c * np.sin(dlon) * PX4_RADIUS_M
         return np.column_stack([north, east])
+
+    def ne_at(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+        """(north, east) of one position on Python floats."""
+        ne = self.to_ne_m(np.array([lat_deg * DEG_E7]), np.array([lon_deg * DEG_E7]))[0]
+        return float(ne[0]), float(ne[1])
 
     def to_e7(self, ne_m) -> tuple[np.ndarray, np.ndarray]:
         """(lat_e7, lon_e7) int64 arrays: `MapProjection::reproject`, rounded to degE7."""

@@ -106,16 +106,15 @@ class TelemetryEncoders:
     # ------------------------------------------------------------------ geometry
 
     def _truth_e7(self, en) -> tuple[int, int]:
-        lat, lon = self.frame.to_latlon(np.asarray(en, dtype=np.float64))
-        return int(deg_to_e7(lat[0])), int(deg_to_e7(lon[0]))
+        lat, lon = self.frame.latlon_at(float(en[0]), float(en[1]))
+        return round(lat * 1e7), round(lon * 1e7)
 
-    def nav_ne_m(self, en) -> np.ndarray:
+    def nav_ne_m(self, en) -> tuple[float, float]:
         """A truth-frame position as the autopilot's local (north, east) offset from its origin."""
-        lat, lon = self.frame.to_latlon(np.asarray(en, dtype=np.float64))
-        return self.nav.to_ne_m(lat * 1e7, lon * 1e7)[0]
+        return self.nav.ne_at(*self.frame.latlon_at(float(en[0]), float(en[1])))
 
     def _estimate_e7(self, en) -> tuple[int, int]:
-        lat, lon = self.nav.to_e7(self.nav_ne_m(en))
+        lat, lon = self.nav.to_e7([self.nav_ne_m(en)])
         return int(lat[0]), int(lon[0])
 
     def _unix_us(self, t_s: float) -> int:

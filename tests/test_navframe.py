@@ -134,3 +134,13 @@ def test_nav_frame_names():
         nav_frame("inav", 0, 0)
     with pytest.raises(ValueError, match="autopilot"):
         SimConfig(autopilot="inav")
+
+
+def test_scalar_paths_match_the_vectorised_ones():
+    truth = TruthFrame(*ORIGIN)
+    for frame in (nav_frame("ardupilot", *ORIGIN), nav_frame("px4", *ORIGIN)):
+        for en in ([30e3, -4e3], [-1.5, 2.5], [-70e3, 55e3]):
+            lat, lon = truth.to_latlon(np.array(en))
+            assert truth.latlon_at(*en) == pytest.approx((lat[0], lon[0]), abs=1e-12)
+            ne = frame.to_ne_m(lat * 1e7, lon * 1e7)[0]
+            np.testing.assert_allclose(frame.ne_at(lat[0], lon[0]), ne, atol=1e-7)
