@@ -25,14 +25,20 @@ import pytest
 from pymavlink import mavutil, mavwp
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.core.geo import LocalFrame
+import math
+
 from agent.core.plans import format_wpl, home_item, waypoint_item
-from sim.autopilot import (DEFAULT_ORIGIN, EKF_AIDED, EKF_CONST_POS, EKF_GPS_GLITCH,
+from sim.autopilot import (DEFAULT_ORIGIN, EKF_AIDED, EKF_DEGRADED, EKF_GPS_GLITCH,
                            EKF_STOPPED_AIDING, MODE_AUTO, MODE_GUIDED, Autopilot, SimConfig)
+from sim.geodesy import TruthFrame
 
 ROOT = Path(__file__).resolve().parents[1]
-FRAME = LocalFrame(*DEFAULT_ORIGIN)
+FRAME = TruthFrame(*DEFAULT_ORIGIN)
 A = mavlink
+# ArduPilot's Location convention, inverted by hand (1e-7 deg of latitude = this many metres on
+# its 6378100 m sphere; east scaled by the cosine of the mean latitude)
+LSF_M = 0.011131884502145034
+LAT0_E7, LON0_E7 = round(DEFAULT_ORIGIN[0] * 1e7), round(DEFAULT_ORIGIN[1] * 1e7)
 
 # ============================================================================ pure helpers
 
@@ -66,7 +72,11 @@ def en_of(msg) -> np.ndarray:
 
 
 def local_en(msg) -> np.ndarray:
-    return np.array([msg.y, msg.x])
+    """LOCAL_POSITION_NED (ArduPilot's frame) as truth-frame east/north metres."""
+    lat_e7 = LAT0_E7 + msg.x / LSF_M
+    mid_rad = math.radians(0.5 * (lat_e7 + LAT0_E7) * 1e-7)
+    lon_e7 = LON0_E7 + msg.y / (LSF_M * math.cos(mid_rad))
+    return FRAME.to_en_m(lat_e7 * 1e-7, lon_e7 * 1e-7)[0]
 
 
 def small(**kw) -> SimConfig:
@@ -196,7 +206,25 @@ def test_ardusub_nav_stops_aiding_15_s_after_gps_loss():
     assert np.linalg.norm(local_en(m_res) - en_of(frozen)) > 50          # ... in one step
     flags = [m.flags for t, m, _, _ in of(log, "EKF_STATUS_REPORT") if t > 25.5]
     seq = [f for k, f in enumerate(flags) if k == 0 or f != flags[k - 1]]
-    assert seq == [EKF_AIDED, EKF_STOPPED_AIDING, EKF_CONST_POS, EKF_AIDED]
+    assert seq == [EKF_AIDED, EKF_DEGRADED, EKF_STOPPED_AIDING, EKF_AIDED]
+    reports = [(t, m.flags) for t, m, _, _ in of(log, "EKF_STATUS_REPORT")]
+    t_degraded = min(t for t, f in reports if f == EKF_DEGRADED)
+    assert t_lost < t_degraded <= t_lost + 7.0                       # flags degrade within ~7 s
+    # VFR_HUD.airspeed: the last GPS-aided ground speed, frozen for the whole dive
+    w = np.array([0.1, 0.1])
+    hud = [(t, m, d) for t, m, d, _ in of(log, "VFR_HUD")]
+    last_aided = [m for t, m, d in hud if t <= t_lost][-1]
+    under = [m for t, m, d in hud if d > 0.2]
+    assert under and {round(m.airspeed, 6) for m in under} == {round(last_aided.airspeed, 6)}
+    assert all(m.airspeed == m.groundspeed for m in under)
+    assert last_aided.airspeed == pytest.approx(np.linalg.norm(w), abs=1e-6)  # at rest in the current
+    transit = [m for t, m, d in hud if d > 5 and t < c["arrive_time_s"]]
+    assert transit and all(m.throttle == 25 for m in transit)       # 1 m/s: 100 (1/2)^2 %
+    rising = [m for t, m, d in hud if t > c["arrive_time_s"] + 1 and d > 0.2]
+    assert rising and all(m.throttle == 0 for m in rising)          # unpropelled on the way up
+    # LOCAL_POSITION_NED velocity is over the ground while aided at the surface
+    surf = [m for t, m, d, _ in of(log, "LOCAL_POSITION_NED") if d == 0.0 and t > t_res]
+    assert surf and all(np.allclose([m.vy, m.vx], w, atol=1e-6) for m in surf)
     gpi = [(m, d) for t, m, d, _ in of(log, "GLOBAL_POSITION_INT") if t_lost + 16 < t < t_back]
     assert len({(m.lat, m.lon) for m, _ in gpi}) == 1               # frozen lat/lon ...
     assert all(abs(m.relative_alt + d * 1000) <= 1 for m, d in gpi)  # ... depth still right
@@ -598,7 +626,7 @@ def test_ardusub_nav_on_the_wire(sims):
     gpi = [(m.time_boot_ms / 1000.0, m) for m in s.of("GLOBAL_POSITION_INT")]
     flags = [m.flags for m in s.of("EKF_STATUS_REPORT")]
     dedup = [f for k, f in enumerate(flags) if k == 0 or f != flags[k - 1]]
-    assert dedup[-4:] == [EKF_AIDED, EKF_STOPPED_AIDING, EKF_CONST_POS, EKF_AIDED]
+    assert dedup[-4:] == [EKF_AIDED, EKF_DEGRADED, EKF_STOPPED_AIDING, EKF_AIDED]
     # lost/back times from GPS fix_type on the wire (time_usec is Unix: map with SYSTEM_TIME)
     st = s.of("SYSTEM_TIME")[-1]
     to_boot = lambda us: (us - st.time_unix_usec) / 1e6 + st.time_boot_ms / 1000.0  # noqa: E731
@@ -613,6 +641,56 @@ def test_ardusub_nav_on_the_wire(sims):
     frozen = [m for t, m in gpi if t_lost + 17 < t < t_back - 1]
     assert len({(m.lat, m.lon) for m in frozen}) == 1 and len({m.relative_alt for m in frozen}) > 10
     assert max(boot) > t_back
+
+
+def _aeqd_ne(lat0, lon0, lat, lon, radius_m=6371000.0):
+    """Azimuthal equidistant (north, east) by hand: great-circle distance along the initial bearing."""
+    p0, l0, p1, l1 = map(math.radians, (lat0, lon0, lat, lon))
+    hav = math.sin((p1 - p0) / 2) ** 2 + math.cos(p0) * math.cos(p1) * math.sin((l1 - l0) / 2) ** 2
+    d = 2 * radius_m * math.asin(math.sqrt(hav))
+    b = math.atan2(math.sin(l1 - l0) * math.cos(p1),
+                   math.cos(p0) * math.sin(p1) - math.sin(p0) * math.cos(p1) * math.cos(l1 - l0))
+    return np.array([d * math.cos(b), d * math.sin(b)])
+
+
+@pytest.mark.slow
+def test_px4_geometry_and_dvl_water_track_on_the_wire(sims):
+    s = sims("--speedup", "200", "--max-wall-hz", "400", "--autopilot", "px4", "--dvl",
+             "--square-km", "1", "--surface-s", "20", "--cycles", "1", "--bad-fix-prob", "0",
+             "--speed-mps", "2", "--flow", "uniform")
+    assert s.until_exit(30) == 0
+    assert {m.autopilot for m in s.of("HEARTBEAT")} == {A.MAV_AUTOPILOT_PX4}
+    # LOCAL_POSITION_NED is PX4's projection of the position GLOBAL_POSITION_INT reports
+    gpi = {m.time_boot_ms: m for m in s.of("GLOBAL_POSITION_INT")}
+    pairs = [(m, gpi[m.time_boot_ms]) for m in s.of("LOCAL_POSITION_NED") if m.time_boot_ms in gpi]
+    assert len(pairs) > 20
+    far = max(pairs, key=lambda p: math.hypot(p[0].x, p[0].y))
+    assert math.hypot(far[0].x, far[0].y) > 400
+    for loc, glob in pairs:
+        ne = _aeqd_ne(DEFAULT_ORIGIN[0], DEFAULT_ORIGIN[1], glob.lat * 1e-7, glob.lon * 1e-7)
+        assert np.allclose([loc.x, loc.y], ne, atol=0.02), (loc, glob)
+    # the DVL: body-frame water track from the peripheral component, forward = speed x dt
+    dvl = s.of("VISION_POSITION_DELTA")
+    assert len(dvl) > 50
+    assert {(m.get_srcSystem(), m.get_srcComponent()) for m in dvl} == {(1, A.MAV_COMP_ID_PERIPHERAL)}
+    moving = [m for m in dvl if m.position_delta[0] > 0]
+    speeds = [m.position_delta[0] / (m.time_delta_usec * 1e-6) for m in moving]
+    assert moving and np.allclose(speeds, 2.0, rtol=1e-4)
+    assert all(m.position_delta[1] == 0 and m.confidence == 100 for m in dvl)
+
+
+def test_30_km_leg_far_from_the_origin_reports_ardupilots_frame():
+    """At the end of a 30 km leg LOCAL_POSITION_NED is the DR position in ArduPilot's Location
+    frame (decoded by hand); read as a tangent plane it would be off by tens of metres."""
+    ap = Autopilot(small(square_m=60e3, cycles=1, speedup=5000.0, flow_params=dict(east_mps=0.0, north_mps=0.0)))
+    last = dr = None
+    while ap.runner.phase != "ascend":
+        for m in ap.step(ap.runner.dt_s):
+            if m.get_type() == "LOCAL_POSITION_NED":
+                last, dr = m, ap.runner.vehicle.dr_en_m
+    assert np.linalg.norm(dr) > 40e3
+    np.testing.assert_allclose(local_en(last), dr, atol=0.05)
+    assert np.linalg.norm(np.array([last.y, last.x]) - dr) > 40.0
 
 
 @pytest.mark.slow
