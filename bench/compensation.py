@@ -27,44 +27,18 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from agent.estimation.compensate import compensate, dac_aim
 from agent.estimation.estimator import CurrentEstimator, DacEstimator
-from agent.core.records import Cycle
 from bench.montecarlo import make_case
-from sim.vehicle import SimCycle, Vehicle, VehicleConfig
+from sim.vehicle import VehicleConfig, run_route
 
 N_LEGS = 8
 FROM_LEG = 4
 CONFIG = VehicleConfig(speed_mps=1.0, accept_radius_m=100.0, gps_std_m=10.0)
 METHODS = ("none", "dac", "driftnav")
-
-
-def fly_route(flow, route_en_m, start_en_m, n_cycles: int, config: VehicleConfig, seed: int,
-              aim: Callable[[int, np.ndarray, np.ndarray], np.ndarray] | None = None,
-              on_cycle: Callable[[SimCycle], None] | None = None) -> list[SimCycle]:
-    """sim.vehicle.run_route, leg by leg, calling `on_cycle` after each surfacing (before the next aim)."""
-    route = np.asarray(route_en_m, dtype=np.float64)
-    vehicle = Vehicle(flow, start_en_m, config, rng=np.random.default_rng(seed))
-    fix = vehicle.gps_fix()
-    vehicle.reset_dr(fix)
-    out: list[SimCycle] = []
-    for k in range(n_cycles):
-        target = route[k % len(route)].copy()
-        aim_en_m = target.copy() if aim is None else np.asarray(aim(k, fix.copy(), target.copy()), float).reshape(2)
-        time_s, dr, truth = vehicle.run_leg(aim_en_m)
-        fix = vehicle.gps_fix()
-        vehicle.reset_dr(fix)
-        cycle = Cycle(time_s=time_s, dr_en_m=dr, fix_en_m=fix, start_std_m=config.gps_std_m, fix_std_m=config.gps_std_m)
-        sc = SimCycle(cycle=cycle, true_en_m=truth, true_drift_en_m=(truth[-1] - truth[0]) - (dr[-1] - dr[0]),
-                      target_en_m=target, aim_en_m=aim_en_m, miss_m=float(np.linalg.norm(truth[-1] - target)))
-        out.append(sc)
-        if on_cycle is not None:
-            on_cycle(sc)
-    return out
 
 
 def _navigator(method: str):
@@ -93,7 +67,7 @@ def run_trial(seed: int) -> dict:
     out: dict = {}
     for method in METHODS:
         aim, on_cycle, preds = _navigator(method)
-        cycles = fly_route(flow, targets, start, N_LEGS, CONFIG, seed, aim, on_cycle)
+        cycles = run_route(flow, targets, start, N_LEGS, CONFIG, seed, aim, on_cycle)
         out[method] = [sc.miss_m for sc in cycles]
         if method == "driftnav":
             truth_end = np.array([sc.true_en_m[-1] for sc in cycles])

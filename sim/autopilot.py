@@ -131,6 +131,7 @@ class Autopilot(TelemetryEncoders, CommandHandlers):
         self.server.current_seq = 1 if len(self.server.items) > 1 else 0
         self.runner = MissionRunner(config, self.flow, self.frame, self.server, start_en_m)
         self.route_en_m = self._route_en_m()
+        self.runner.intended_en_m = self.route_en_m
         self.params = self._default_params()
         self._param_names = list(self.params)
         self._reboots = sorted(float(s) for s in config.reboot_at_s)

@@ -15,6 +15,7 @@ simulation order.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import replace
 
@@ -62,6 +63,7 @@ class MissionRunner:
                                rng=np.random.default_rng(int(config.seed)), time_s=0.0)
         self.rng = self.vehicle.rng
         self.time_s = 0.0
+        self.intended_en_m: np.ndarray | None = None   # the operator's route (seq 0 = home), for the baseline
         self.boot_s = 0.0                 # sim time of the last boot
         self.depth_m = 0.0
         self.vz_mps = 0.0                 # down positive
@@ -254,6 +256,17 @@ class MissionRunner:
         ev.append(Event("reached", t, f"Reached command #{seq}", seq=seq,
                         next_seq=-1 if nxt is None else nxt))
 
+    def _uncompensated_arrival(self, seq: int) -> np.ndarray | None:
+        """Where the vehicle would have surfaced steering straight at the intended waypoint `seq`
+        from here and now (a copy of the vehicle flown through the same ocean): the baseline
+        that shows what compensation bought. None without an intended route or that waypoint."""
+        route = self.intended_en_m
+        if route is None or not 0 < seq < len(route):
+            return None
+        shadow = copy.deepcopy(self.vehicle)
+        shadow.run_leg(np.asarray(route[seq], dtype=np.float64))
+        return shadow.true_en_m
+
     def _following_seq(self, seq: int) -> int | None:
         n = len(self.mission.items)
         if seq + 1 < n:
@@ -391,6 +404,9 @@ class MissionRunner:
             "dr_track": [[_r(t), *_pt(veh.dr_en_m)]],
             "closed": False,
         }
+        baseline = self._uncompensated_arrival(seq)
+        if baseline is not None:
+            self._open["uncompensated_arrive_true_en_m"] = _pt(baseline)
         self.cycles.append(self._open)
         self._surface_rec = None
         self._track_next_s = t + self._track_dt()

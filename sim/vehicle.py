@@ -227,12 +227,14 @@ AimFn = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
 
 
 def run_route(flow, route_en_m, start_en_m, n_cycles: int, config: VehicleConfig = VehicleConfig(),
-              seed: int = 0, aim: AimFn | None = None) -> list[SimCycle]:
+              seed: int = 0, aim: AimFn | None = None,
+              on_cycle: Callable[[SimCycle], None] | None = None) -> list[SimCycle]:
     """Fly n_cycles dives over the route's waypoints in order (looped), diving straight after each fix.
 
     The vehicle starts (truth) at start_en_m; a first noisy fix starts DR. Cycle k steers
     from its start fix toward route[k % len(route)], at `aim(k, start_fix_en_m, target_en_m)`
-    if given (waypoint compensation), else at the target. Deterministic for a seed.
+    if given (waypoint compensation), else at the target; `on_cycle(sim_cycle)` after each
+    surfacing, before the next aim (an estimator learning as it goes). Deterministic for a seed.
     """
     route = np.asarray(route_en_m, dtype=np.float64)
     if route.ndim != 2 or route.shape[1] != 2 or len(route) == 0:
@@ -263,4 +265,6 @@ def run_route(flow, route_en_m, start_en_m, n_cycles: int, config: VehicleConfig
             aim_en_m=aim_en_m,
             miss_m=float(np.linalg.norm(truth[-1] - target)),
         ))
+        if on_cycle is not None:
+            on_cycle(cycles[-1])
     return cycles

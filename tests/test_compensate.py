@@ -12,7 +12,7 @@ from agent.estimation.compensate import AimPoint, compensate, compensate_plan, d
 from agent.estimation.estimator import CurrentEstimator
 from agent.estimation.gp import DIRECT
 from sim.flows import DoubleGyre, UniformFlow
-from sim.vehicle import Vehicle, VehicleConfig, run_route, square_route
+from sim.vehicle import Vehicle, VehicleConfig, square_route
 
 
 class FlowField:

@@ -167,7 +167,7 @@ def test_tlog_replay_gives_the_same_cycles(demo_run, replays):
 
 def test_summary_json_keys_and_first_forecast(replays):
     s = replays["summary"]
-    assert set(s) == {"cycles", "hyperparameters", "uploads", "dropped", "partial"} and s["partial"] is False
+    assert set(s) == {"cycles", "hyperparameters", "uploads", "dropped", "partial", "forecast"} and s["partial"] is False
     assert all(set(c) == SUMMARY_CYCLE_KEYS for c in s["cycles"])
     assert [c["index"] for c in s["cycles"]] == list(range(len(s["cycles"])))
     first = s["cycles"][0]

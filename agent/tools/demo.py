@@ -3,8 +3,8 @@
 The simulator flies a looped square in a double gyre and writes its ground truth; the agent
 detects every surfacing, learns the current and uploads compensated waypoints. Afterwards the
 demo replays the agent's own MCAP (the same core, deterministic) to score the estimate after
-every cycle against the truth, and flies each leg again in the true current without
-compensation (the simulator's physics) to show what compensation bought.
+every cycle against the truth, and compares each leg with the simulator's own flight of it
+straight at the target, without compensation, to show what compensation bought.
 """
 
 from __future__ import annotations
@@ -41,10 +41,8 @@ def start_processes(run_dir: Path, *, cycles: int, seed: int, speedup: float, na
     paths = {"truth": run_dir / "truth.json", "summary": run_dir / "summary.json", "agent_log": run_dir / "agent.log",
              "sim_log": run_dir / "sim.log", "log_dir": run_dir}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    # The simulated vehicle reports its through-water speed in VFR_HUD.airspeed, as a speed log
-    # does; the agent's own dead reckoning (needed with --nav ardusub) uses it.
     config = run_dir / "agent.toml"
-    config.write_text('[detector]\nspeed_source = "vfr_hud"\n')
+    config.write_text("")   # the defaults: the agent must find its speed source without a config
     agent = subprocess.Popen([sys.executable, "-m", "agent", "run", "--connect", f"udpin:127.0.0.1:{port}",
                               "--log-dir", str(run_dir), "--summary-json", str(paths["summary"]), "--config", str(config),
                               *extra_agent],
@@ -66,14 +64,6 @@ def stop_agent(agent: subprocess.Popen, timeout_s: float = 30.0) -> int:
         except subprocess.TimeoutExpired:
             agent.kill()
     return agent.wait()
-
-
-def flow_from_truth(truth: dict):
-    from sim.flows import DoubleGyre, GaussianEddy, UniformFlow
-
-    kinds = {"DoubleGyre": DoubleGyre, "UniformFlow": UniformFlow, "GaussianEddy": GaussianEddy}
-    params = {k: (tuple(v) if isinstance(v, list) else v) for k, v in truth["flow"]["params"].items()}
-    return kinds[truth["flow"]["type"]](**params)
 
 
 def truth_cycles(truth: dict) -> list[dict]:
@@ -101,10 +91,9 @@ def drift_error_m(cycle: dict, tc: dict) -> float:
     return math.hypot(cycle["drift_east_m"] - tc["true_drift_en_m"][0], cycle["drift_north_m"] - tc["true_drift_en_m"][1])
 
 
-def score(mcap_path: Path, truth: dict, speed_mps: float = 1.0, accept_radius_m: float = 100.0) -> dict:
-    """Per-cycle rows scored against the simulator's truth, from a replay of the agent's MCAP."""
-    from sim.vehicle import Vehicle, VehicleConfig
-
+def score(mcap_path: Path, truth: dict) -> dict:
+    """Per-cycle rows scored against the simulator's truth, from a replay of the agent's MCAP.
+    The uncompensated miss is the simulator's own: the same leg flown straight at the target."""
     g = truth["grid"]
     idx = np.arange(0, len(g["east_m"]), 2)  # method.md's 15x15 grid: every other truth point
     lat = np.array(g["lat_deg"])[np.ix_(idx, idx)].ravel()
@@ -121,7 +110,6 @@ def score(mcap_path: Path, truth: dict, speed_mps: float = 1.0, accept_radius_m:
         errors.append(float(np.sqrt(np.mean(np.sum((mean - w_true) ** 2, 1)) / np.mean(np.sum(w_true**2, 1)))))
 
     rep = replay(mcap_path, on_update=on_update, progress=False)
-    flow = flow_from_truth(truth)
     rows = []
     ups = [u for u in rep.updates if u.result is not None]
     route = np.array(truth["route_en_m"])     # the intended mission, seq 0 = home
@@ -140,11 +128,8 @@ def score(mcap_path: Path, truth: dict, speed_mps: float = 1.0, accept_radius_m:
             aim = np.array(tc["aim_en_m"])
             row["compensated"] = bool(np.hypot(*(aim - target)) > 1.0)
             row["miss_m"] = float(np.hypot(*(np.array(tc["arrive_true_en_m"]) - target)))
-            veh = Vehicle(flow, np.array(tc["start_true_en_m"]), VehicleConfig(speed_mps=speed_mps,
-                                                                               accept_radius_m=accept_radius_m))
-            veh.reset_dr(np.array(tc["start_dr_en_m"]))
-            veh.run_leg(target)
-            row["uncompensated_miss_m"] = float(np.hypot(*(veh.true_en_m - target)))
+            if "uncompensated_arrive_true_en_m" in tc:
+                row["uncompensated_miss_m"] = float(np.hypot(*(np.array(tc["uncompensated_arrive_true_en_m"]) - target)))
         rows.append(row)
     return {"rows": rows, "hyperparameters": rep.estimator.hyperparameters_, "replay_cycles": rep.cycles}
 
