@@ -15,8 +15,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from agent.core.geo import LocalFrame
-from agent.core.mavlink import mavlink
-from agent.core.plans import MissionItem
+from agent.core.plans import MissionItem, waypoints
 
 
 @dataclass(frozen=True)
@@ -37,7 +36,7 @@ class SteeringPlan:
 
 
 def waypoint_seqs(items: list[MissionItem]) -> list[int]:
-    return [it.seq for it in items if it.seq > 0 and it.command == mavlink.MAV_CMD_NAV_WAYPOINT]
+    return [it.seq for it in waypoints(items)]
 
 
 def next_target_seq(items: list[MissionItem], current_seq: int) -> int | None:
