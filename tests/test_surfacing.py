@@ -21,8 +21,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from agent.core.geo import LocalFrame
 from agent.detection.surfacing import (
     CycleDropped, DetectorConfig, DetectorError, DiveStarted, DrSourceChanged, Event, FixRejected,
-    OriginSet, Rebooted, State, Surfaced, SurfacingDetector,
+    OriginSet, Rebooted, State, Surfaced, SurfacingDetector, Trigger,
 )
+from agent.detection.machine import step
 from agent.core.records import Cycle
 
 UNIX0_US = 1_700_000_000_000_000
@@ -33,6 +34,17 @@ TICK_MS = 200
 
 def near(a: float, b: float) -> bool:
     return abs(a - b) < 1e-9
+
+
+def ardupilot_ne(origin_deg, lat_deg, lon_deg):
+    """North/east of a point from the EKF origin as ArduPilot's Location::get_distance_NE has
+    it: 1e-7 deg of latitude is 0.011131884502145034 m (a 6378100 m sphere), longitude scaled
+    by the cosine of the int32 mean latitude (lat + lat0) / 2, truncated."""
+    scale_m = 0.011131884502145034
+    lat0, lon0 = round(origin_deg[0] * 1e7), round(origin_deg[1] * 1e7)
+    lat, lon = float(np.ravel(lat_deg)[0]) * 1e7, float(np.ravel(lon_deg)[0]) * 1e7
+    mean = math.trunc((round(lat) + lat0) / 2)
+    return (lat - lat0) * scale_m, (lon - lon0) * scale_m * max(math.cos(math.radians(mean * 1e-7)), 0.01)
 
 
 class Sim:
@@ -127,10 +139,8 @@ class Sim:
                     est = self.x(t) if t_fused is None else self.dr(t_fused, t)
                     vel = (self.speed * np.array([math.sin(self.yaw(t)), math.cos(self.yaw(t))])
                            if sub else np.zeros(2))
-                if sent_origin != tuple(self.frame_origin()):
-                    ekf = LocalFrame(*sent_origin)
-                    est = ekf.to_en_m(*self.frame.to_latlon(est))[0]
-                vals = (est[1], est[0], depth, vel[1], vel[0])
+                north, east = ardupilot_ne(sent_origin, *self.frame.to_latlon(est))
+                vals = (north, east, depth, vel[1], vel[0])
                 if self.lpn_patch is not None:
                     vals = self.lpn_patch(t, vals)
                 if vals is not None:
@@ -380,10 +390,8 @@ def test_changed_ekf_origin_drops_the_dive_and_restarts():
 # ------------------------------------------------------------------ DR source
 @pytest.mark.parametrize("fault", ["const_pos", "stops", "frozen"])
 def test_autopilot_dr_fails_mid_dive_own_dr_takes_over(fault):
-    """Truth: 1.3 m/s (config says 1.0) on a turning heading; the autopilot's DR fails at 300 s.
-
-    The own DR must learn 1.3 m/s from the aided samples and reproduce the analytic track.
-    """
+    """Truth: 1.3 m/s (the user's speed_mps) on a turning heading; the autopilot's DR fails at
+    300 s. The own DR reproduces the analytic track from the start fix, at the user's speed."""
     frozen = {}
 
     def lpn_patch(t, vals):
@@ -396,16 +404,30 @@ def test_autopilot_dr_fails_mid_dive_own_dr_takes_over(fault):
             return (*frozen["xy"], *vals[2:]) if t < 500.0 else vals     # velocity still reported
         return vals
     flags = (lambda t: CONST_POS if 300.0 <= t < 500.0 else AIDED) if fault == "const_pos" else None
+    # "stops": nothing says the EKF still aids (a pause while aided is bridged instead)
     sim = Sim(speed=1.3, yaw_rate=0.004, dives=((100.0, 500.0),), end_s=560.0, lpn_patch=lpn_patch,
-              ekf_flags=flags, lpn_on=(lambda t: t < 300.0 or t >= 500.0) if fault == "stops" else None)
-    _, events = run(sim.messages())
+              ekf_flags=flags, lpn_on=(lambda t: t < 300.0 or t >= 500.0) if fault == "stops" else None,
+              drop=lambda t, kind: fault == "stops" and 300.0 <= t < 500.0 and kind == "EKF_STATUS_REPORT")
+    _, events = run(sim.messages(), SurfacingDetector(DetectorConfig(speed_mps=1.3)))
     (dive,) = of(events, DiveStarted)
     assert dive.dr_source == "autopilot"
     (change,) = of(events, DrSourceChanged)
     assert change.source == "own" and 300.0 <= change.time_s <= 306.0
     (ev,) = of(events, Surfaced)
-    assert ev.dr_source == "own"
+    assert ev.dr_source == "own" and ev.speed_source == "speed_mps" and ev.speed_mps == pytest.approx(1.3)
     check_cycle(sim, ev, 99.8, 500.0, tol_m=0.05)
+
+
+def test_own_dr_never_takes_a_ground_speed():
+    """The autopilot's aided samples report 1.3 m/s over the ground; nothing measures the speed
+    through the water, so the own DR runs at the nominal speed and says so."""
+    sim = Sim(speed=1.3, dives=((100.0, 500.0),), end_s=560.0, lpn_on=lambda t: t < 300.0 or t >= 500.0)
+    _, events = run(sim.messages())
+    (ev,) = of(events, Surfaced)
+    assert ev.dr_source == "own" and ev.speed_source == "nominal" and ev.speed_mps == pytest.approx(1.0)
+    err = np.hypot(*(ev.cycle.drift_en_m - sim.expected_drift(99.8, 500.0)))
+    assert err == pytest.approx(0.3 * 400.0, rel=0.01)
+    assert "(nominal)" in ev.describe()
 
 
 def test_dive_without_any_depth_reading():
@@ -462,7 +484,10 @@ def test_too_short_dive_is_dropped():
 
 @pytest.mark.parametrize("hole_s,kept", [(40.0, False), (20.0, True)])
 def test_gap_in_the_dr_track(hole_s, kept):
-    sim = Sim(drop=lambda t, kind: 200.0 <= t < 200.0 + hole_s and kind in ("ATTITUDE", "LOCAL_POSITION_NED"))
+    """ATTITUDE and LOCAL_POSITION_NED stop, and nothing says the EKF still aids: own DR, whose
+    hole drops the dive when longer than max_gap_s."""
+    drop = ("ATTITUDE", "LOCAL_POSITION_NED", "EKF_STATUS_REPORT")
+    sim = Sim(drop=lambda t, kind: 200.0 <= t < 200.0 + hole_s and kind in drop)
     _, events = run(sim.messages())
     assert of(events, DrSourceChanged)[0].reason == "LOCAL_POSITION_NED stopped"
     if kept:
@@ -472,6 +497,28 @@ def test_gap_in_the_dr_track(hole_s, kept):
     else:
         (d,) = of(events, CycleDropped)
         assert "gap of 40.2 s" in d.reason and not of(events, Surfaced)
+
+
+@pytest.mark.parametrize("hole_s", [40.0, 150.0])
+def test_paused_position_stream_while_aided_keeps_the_autopilot_track(hole_s):
+    """LOCAL_POSITION_NED (and ATTITUDE) pause and resume while EKF_STATUS_REPORT keeps saying
+    horizontal position is aided: the autopilot track is bridged, the drift exact."""
+    sim = Sim(drop=lambda t, kind: 200.0 <= t < 200.0 + hole_s and kind in ("ATTITUDE", "LOCAL_POSITION_NED"))
+    _, events = run(sim.messages())
+    assert not of(events, DrSourceChanged) and not of(events, CycleDropped)
+    (ev,) = of(events, Surfaced)
+    assert ev.dr_source == "autopilot"
+    check_cycle(sim, ev, 99.8, 400.0)
+
+
+def test_paused_position_stream_that_never_resumes_falls_back_to_own_dr():
+    sim = Sim(lpn_on=lambda t: not 200.0 <= t < 400.0)
+    _, events = run(sim.messages(), SurfacingDetector(DetectorConfig(speed_mps=1.0)))
+    (change,) = of(events, DrSourceChanged)
+    assert "did not come back" in change.reason
+    (ev,) = of(events, Surfaced)
+    assert ev.dr_source == "own" and ev.speed_source == "speed_mps"
+    check_cycle(sim, ev, 99.8, 400.0)
 
 
 def test_non_increasing_time_stamps_drop_the_cycle():
@@ -525,7 +572,7 @@ def test_errors_name_the_input_and_state():
     with pytest.raises(TypeError, match="WAITING"):
         det.handle(object())
     with pytest.raises(DetectorError, match=r"'decided'.*WAITING"):
-        det._fire("decided")
+        step(State.WAITING, Trigger.DECIDED)
     with pytest.raises(ValueError, match="max_hdop"):
         DetectorConfig(max_hdop=-1.0)
     with pytest.raises(ValueError, match="confirm_fixes"):
@@ -700,42 +747,29 @@ def test_thinned_stream_gives_one_dive_per_surfacing(period_s):
     assert np.allclose(cyc.fix_en_m, sim.x(ts), atol=0.02)
 
 
-@pytest.mark.parametrize("source", ["nominal", "vfr_hud"])
-def test_own_dr_speed_from_vfr_hud(source):
-    """Own DR at a speed the configuration does not know: only the measured water speed
-    (VFR_HUD.airspeed, as from a speed log) gives the true drift."""
-    sim = Sim(lpn_on=lambda t: False, speed=0.7)
-    sim.inject = lambda t: [mavlink.MAVLink_vfr_hud_message(0.7 if sim.submerged(t) else 0.0, 0.0, 0, 0, 0.0, 0.0)]
-    _, events = run(sim.messages(), SurfacingDetector(DetectorConfig(speed_source=source, speed_mps=1.0)))
-    (ev,) = of(events, Surfaced)
-    assert ev.dr_source == "own"
-    if source == "vfr_hud":   # the speed is known at its samples only: a 0.2 s step is interpolated
-        check_cycle(sim, ev, 99.8, 400.0, tol_m=0.7 * 0.2)
-    else:   # 0.3 m/s too fast for 300 s of diving
-        err = np.hypot(*(ev.cycle.drift_en_m - sim.expected_drift(99.8, 400.0)))
-        assert err == pytest.approx(0.3 * 300.0, rel=0.01)
-
-
 def test_speed_source_is_checked():
     with pytest.raises(ValueError, match="speed_source"):
-        DetectorConfig(speed_source="dvl")
+        DetectorConfig(speed_source="vfr_hud")      # a ground speed on ArduSub: not a choice
+    with pytest.raises(ValueError, match="throttle_speed_map"):
+        DetectorConfig(speed_source="throttle")
+    with pytest.raises(ValueError, match="row 1"):
+        DetectorConfig(throttle_speed_map=[[0, 0.0], [0, 0.5]])
+    with pytest.raises(ValueError, match="throttle_input"):
+        DetectorConfig(throttle_input="servo17")
+    with pytest.raises(ValueError, match="ned_convention"):
+        DetectorConfig(ned_convention="wgs84")
 
 
 @pytest.mark.parametrize("lpn", [True, False])
 def test_link_outage_mid_dive(lpn):
     """Nothing at all arrives for 100 s mid-dive (the link or the agent was down). The
-    autopilot kept dead reckoning, so its track is bridged and the drift exact; the own DR has
-    no heading for the hole, so that dive is dropped with the reason."""
+    autopilot kept dead reckoning, so its track is bridged; the own DR holds the last heading
+    across the hole. On a straight leg both give the exact drift."""
     sim = Sim(lpn_on=lambda t: lpn, drop=lambda t, kind: 200.0 <= t < 300.0)
     _, events = run(sim.messages())
-    if lpn:
-        (ev,) = of(events, Surfaced)
-        assert ev.dr_source == "autopilot" and not of(events, DrSourceChanged)
-        check_cycle(sim, ev, 99.8, 400.0)
-    else:
-        assert not of(events, Surfaced)
-        (drop,) = of(events, CycleDropped)
-        assert "gap" in drop.reason
+    (ev,) = of(events, Surfaced)
+    assert ev.dr_source == ("autopilot" if lpn else "own") and not of(events, DrSourceChanged)
+    check_cycle(sim, ev, 99.8, 400.0)
 
 
 @pytest.mark.parametrize("glitch_at", [[99.8], [99.6, 99.8]])

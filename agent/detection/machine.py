@@ -1,0 +1,69 @@
+"""The detector's states and its one transition table (h11 style).
+
+Helpers compute facts (a fix is valid, the stream stopped, the vehicle is submerged) and
+name a trigger; this table alone says which state follows and which action runs. A trigger
+with no row from the current state is a bug: `DetectorError` names both.
+
+    WAITING --fix--> SURFACE --submerged | fixes_stopped--> DIVING --fix--> CONFIRMING
+                        ^                                                     |
+                        +----------------------decided------------------------+
+    any state --reboot | origin_changed--> WAITING
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+
+class DetectorError(RuntimeError):
+    """A trigger with no transition from the current state (a bug in the detector)."""
+
+
+class State(enum.Enum):
+    WAITING = "WAITING"          # no accepted fix yet (start, reboot, EKF origin change)
+    SURFACE = "SURFACE"          # valid fixes arriving; the latest is the DR restart point
+    DIVING = "DIVING"            # submerged, dead reckoning
+    CONFIRMING = "CONFIRMING"    # back at the surface, collecting fixes to pick one
+
+
+class Trigger(enum.Enum):
+    FIX = "fix"                          # a valid, consistent GPS fix
+    SUBMERGED = "submerged"              # the newest fresh depth is below the surface
+    FIXES_STOPPED = "fixes_stopped"      # no valid fix for the GPS stream's timeout
+    DECIDED = "decided"                  # enough fixes, timeout, back under, or end of log
+    REBOOT = "reboot"                    # the boot clock stepped back
+    ORIGIN_CHANGED = "origin_changed"    # GPS_GLOBAL_ORIGIN moved
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One row: in `state`, `trigger` leads to `target` and runs the detector's `action`."""
+
+    state: State
+    trigger: Trigger
+    target: State
+    action: str
+
+
+TRANSITIONS: tuple[Transition, ...] = (
+    Transition(State.WAITING, Trigger.FIX, State.SURFACE, "anchor"),
+    Transition(State.SURFACE, Trigger.FIX, State.SURFACE, "anchor"),
+    Transition(State.SURFACE, Trigger.SUBMERGED, State.DIVING, "start_dive"),
+    Transition(State.SURFACE, Trigger.FIXES_STOPPED, State.DIVING, "start_dive"),
+    Transition(State.DIVING, Trigger.FIX, State.CONFIRMING, "first_candidate"),
+    Transition(State.CONFIRMING, Trigger.FIX, State.CONFIRMING, "add_candidate"),
+    Transition(State.CONFIRMING, Trigger.DECIDED, State.SURFACE, "decide"),
+    *(Transition(s, Trigger.REBOOT, State.WAITING, "forget_boot") for s in State),
+    *(Transition(s, Trigger.ORIGIN_CHANGED, State.WAITING, "forget_dive") for s in State),
+)
+
+_INDEX = {(row.state, row.trigger): row for row in TRANSITIONS}
+
+
+def step(state: State, trigger: Trigger) -> Transition:
+    """The row for `trigger` in `state`; DetectorError if there is none."""
+    row = _INDEX.get((state, trigger))
+    if row is None:
+        raise DetectorError(f"trigger {trigger.value!r} has no transition from state {state.name}")
+    return row
