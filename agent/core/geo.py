@@ -213,7 +213,7 @@ class ArduPilotNed:
         return lat_e7 / 1e7, _wrap_e7(lon_e7) / 1e7
 
     @staticmethod
-    def infer_origin(lat_e7: int, lon_e7: int, north_m: float, east_m: float) -> "ArduPilotNed":
+    def infer_origin(lat_e7: int, lon_e7: int, north_m: float, east_m: float) -> ArduPilotNed:
         """The origin from which `Location::offset(north, east)` gives (lat_e7, lon_e7).
 
         ArduPilot reports GLOBAL_POSITION_INT as the EKF origin offset by its NED position:

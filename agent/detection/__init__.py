@@ -8,11 +8,41 @@ transition table), `surfacing` (the detector).
 
 from agent.detection.config import SPEED_SOURCES, DetectorConfig
 from agent.detection.events import (
-    CycleDropped, DiveStarted, DrSourceChanged, Event, FixRejected, FixRejections, OriginSet, Rebooted, Surfaced,
+    CycleDropped,
+    DiveStarted,
+    DrSourceChanged,
+    Event,
+    FixRejected,
+    FixRejections,
+    OriginSet,
+    Rebooted,
+    Surfaced,
 )
-from agent.detection.machine import TRANSITIONS, DetectorError, State, Transition, Trigger
+from agent.detection.machine import (
+    TRANSITIONS,
+    DetectorError,
+    State,
+    Transition,
+    Trigger,
+)
 from agent.detection.surfacing import SurfacingDetector
 
-__all__ = ["SurfacingDetector", "DetectorConfig", "DetectorError", "State", "Trigger", "Transition", "TRANSITIONS",
-           "SPEED_SOURCES", "Event", "OriginSet", "DiveStarted", "Surfaced", "CycleDropped", "FixRejected",
-           "FixRejections", "Rebooted", "DrSourceChanged"]
+__all__ = [
+    "SPEED_SOURCES",
+    "TRANSITIONS",
+    "CycleDropped",
+    "DetectorConfig",
+    "DetectorError",
+    "DiveStarted",
+    "DrSourceChanged",
+    "Event",
+    "FixRejected",
+    "FixRejections",
+    "OriginSet",
+    "Rebooted",
+    "State",
+    "Surfaced",
+    "SurfacingDetector",
+    "Transition",
+    "Trigger",
+]

@@ -119,7 +119,7 @@ class OwnDeadReckoning:
             self.throttle.append((t, value))
 
     def _choose(self, config: DetectorConfig, t0: float, ts: float) -> str:
-        seen = lambda s: any(t0 <= t <= ts for t, _ in s)    # noqa: E731
+        seen = lambda s: any(t0 <= t <= ts for t, _ in s)
         order = ("dvl", "throttle", "speed_mps", "nominal")
         if config.speed_source != "auto":
             order = order[order.index(config.speed_source):]
