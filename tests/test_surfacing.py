@@ -1,16 +1,9 @@
-"""agent.detection.surfacing against constructed truth: a vehicle with a known current, heading and speed.
-
-`Sim` writes the MAVLink stream an autopilot would send (5 Hz; 1 Hz for SYSTEM_TIME, EKF
-status and heartbeat). The true position is `x(t) = start + w t + U TW(t)`, TW the integral of
-the heading's unit vector while submerged. The autopilot's estimate follows GPS at the surface
-and dead-reckons through water from the last fused fix underwater, so every cycle's drift is
-exactly `w * (t_surface_fix - t_start_fix)`.
-"""
+"""agent.detection against constructed truth: a vehicle with a known current, heading and speed
+(`tests.support.detector_stream.Sim`)."""
 
 from __future__ import annotations
 
 import copy
-import math
 
 import numpy as np
 import pytest
@@ -19,188 +12,33 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agent.core.geo import LocalFrame
-from agent.detection.surfacing import (
-    CycleDropped, DetectorConfig, DetectorError, DiveStarted, DrSourceChanged, Event, FixRejected,
-    OriginSet, Rebooted, State, Surfaced, SurfacingDetector, Trigger,
-)
-from agent.detection.machine import step
 from agent.core.records import Cycle
-
-UNIX0_US = 1_700_000_000_000_000
-AIDED = 0x3F          # attitude, velocities, horizontal rel/abs, vertical abs
-CONST_POS = 0xA1      # attitude, vertical abs, const-pos mode
-TICK_MS = 200
-
-
-def near(a: float, b: float) -> bool:
-    return abs(a - b) < 1e-9
-
-
-def ardupilot_ne(origin_deg, lat_deg, lon_deg):
-    """North/east of a point from the EKF origin as ArduPilot's Location::get_distance_NE has
-    it: 1e-7 deg of latitude is 0.011131884502145034 m (a 6378100 m sphere), longitude scaled
-    by the cosine of the int32 mean latitude (lat + lat0) / 2, truncated."""
-    scale_m = 0.011131884502145034
-    lat0, lon0 = round(origin_deg[0] * 1e7), round(origin_deg[1] * 1e7)
-    lat, lon = float(np.ravel(lat_deg)[0]) * 1e7, float(np.ravel(lon_deg)[0]) * 1e7
-    mean = math.trunc((round(lat) + lat0) / 2)
-    return (lat - lat0) * scale_m, (lon - lon0) * scale_m * max(math.cos(math.radians(mean * 1e-7)), 0.01)
-
-
-class Sim:
-    """A vehicle and its autopilot's message stream; see the module docstring."""
-
-    def __init__(self, *, origin=(-33.8, 151.3), ekf_origin="same", origin_at_s=0.0, origin_change=None,
-                 start_en=(100.0, -50.0), current=(0.12, -0.07), speed=1.0, yaw0=0.6, yaw_rate=0.0,
-                 dives=((100.0, 400.0),), start_s=0.0, end_s=460.0, boot_zero_s=0.0,
-                 gps_time="boot", gps_lag_ticks=0, gps_stamp_offset_s=0.0,
-                 gps_patch=None, lpn_patch=None, lpn_on=None, ekf_flags=None, drop=None, inject=None):
-        self.frame = LocalFrame(*origin)
-        self.ekf_origin = origin if ekf_origin == "same" else ekf_origin
-        self.origin_at_s, self.origin_change = origin_at_s, origin_change
-        self.start = np.asarray(start_en, float)
-        self.w = np.asarray(current, float)
-        self.speed, self.yaw0, self.yaw_rate = speed, yaw0, yaw_rate
-        self.dives = [tuple(d) for d in dives]
-        self.start_s, self.end_s, self.boot_zero_s = start_s, end_s, boot_zero_s
-        self.gps_time, self.gps_lag_ticks, self.gps_stamp_offset_s = gps_time, gps_lag_ticks, gps_stamp_offset_s
-        self.gps_patch, self.lpn_patch = gps_patch, lpn_patch
-        self.lpn_on = lpn_on or (lambda t: True)
-        self.ekf_flags = ekf_flags or (lambda t: AIDED)
-        self.drop = drop or (lambda t, kind: False)
-        self.inject = inject or (lambda t: [])
-
-    # ---- truth
-    def yaw(self, t):
-        return self.yaw0 + self.yaw_rate * t
-
-    def submerged(self, t):
-        return any(a <= t < b for a, b in self.dives)
-
-    def tw(self, t):
-        """Integral of (sin yaw, cos yaw) over the submerged time before t."""
-        total = np.zeros(2)
-        for a, b in self.dives:
-            if t <= a:
-                continue
-            up = min(t, b)
-            if self.yaw_rate == 0.0:
-                total += (up - a) * np.array([math.sin(self.yaw0), math.cos(self.yaw0)])
-            else:
-                ya, yb = self.yaw(a), self.yaw(up)
-                total += np.array([math.cos(ya) - math.cos(yb), math.sin(yb) - math.sin(ya)]) / self.yaw_rate
-        return total
-
-    def x(self, t):
-        return self.start + self.w * t + self.speed * self.tw(t)
-
-    def dr(self, t0, t):
-        """Through-water dead reckoning restarted at the true position at t0."""
-        return self.x(t0) + self.speed * (self.tw(t) - self.tw(t0))
-
-    def expected_drift(self, t0, ts):
-        return self.x(ts) - self.dr(t0, ts)
-
-    def latlon_e7(self, en):
-        lat, lon = self.frame.to_latlon(en)
-        return int(round(lat[0] * 1e7)), int(round(lon[0] * 1e7))
-
-    # ---- stream
-    def ekf_origin_at(self, t):
-        if self.origin_change is not None and t >= self.origin_change[0]:
-            return self.origin_change[1]
-        return self.ekf_origin
-
-    def messages(self):
-        out, pending = [], []
-        last_origin_sent, sent_origin = None, None
-        t_fused, prev_fused = None, False
-        k0, k1 = round(self.start_s * 1000 / TICK_MS), round(self.end_s * 1000 / TICK_MS)
-        for k in range(k0, k1 + 1):
-            ms = k * TICK_MS
-            t = ms / 1000.0
-            boot_ms = ms - round(self.boot_zero_s * 1000)
-            sub = self.submerged(t)
-            depth = 10.0 if sub else 0.0
-            tick = []
-            origin = self.ekf_origin_at(t) if t >= self.origin_at_s else None
-            if origin is not None and (origin != sent_origin or t - last_origin_sent >= 30.0):
-                tick.append(mavlink.MAVLink_gps_global_origin_message(
-                    round(origin[0] * 1e7), round(origin[1] * 1e7), 0, 0))
-                last_origin_sent, sent_origin = t, origin
-            if k % 5 == 0:
-                unix = UNIX0_US + ms * 1000 if self.gps_time != "unix_nomap" else 0
-                tick.append(mavlink.MAVLink_system_time_message(unix, boot_ms))
-            tick.append(mavlink.MAVLink_global_position_int_message(boot_ms, 0, 0, 0, round(-depth * 1000), 0, 0, 0, 0))
-            if sent_origin is not None and self.lpn_on(t):
-                if not sub and prev_fused:
-                    est, vel = self.x(t), self.w
-                else:
-                    est = self.x(t) if t_fused is None else self.dr(t_fused, t)
-                    vel = (self.speed * np.array([math.sin(self.yaw(t)), math.cos(self.yaw(t))])
-                           if sub else np.zeros(2))
-                north, east = ardupilot_ne(sent_origin, *self.frame.to_latlon(est))
-                vals = (north, east, depth, vel[1], vel[0])
-                if self.lpn_patch is not None:
-                    vals = self.lpn_patch(t, vals)
-                if vals is not None:
-                    tick.append(mavlink.MAVLink_local_position_ned_message(boot_ms, *vals[:3], *vals[3:], 0.0))
-            yaw = (self.yaw(t) + math.pi) % (2 * math.pi) - math.pi
-            tick.append(mavlink.MAVLink_attitude_message(boot_ms, 0.0, 0.0, yaw, 0.0, 0.0, 0.0))
-            if k % 5 == 0:
-                tick.append(mavlink.MAVLink_ekf_status_report_message(self.ekf_flags(t), 0.1, 0.1, 0.1, 0.1, 0.0))
-                tick.append(mavlink.MAVLink_heartbeat_message(12, 3, 81, 19, 4, 3))
-            offset_ms = round(self.gps_stamp_offset_s * 1000)
-            time_usec = (boot_ms + offset_ms) * 1000 if self.gps_time == "boot" else UNIX0_US + (ms + offset_ms) * 1000
-            lat, lon = self.latlon_e7(self.x(t))
-            fields = dict(time_usec=time_usec, fix_type=1 if sub else 3, lat=lat, lon=lon,
-                          eph=120, satellites_visible=10)
-            if self.gps_patch is not None:
-                fields = self.gps_patch(t, fields)
-            fused = fields["fix_type"] >= 3 and not sub
-            pending.append(mavlink.MAVLink_gps_raw_int_message(
-                fields["time_usec"], fields["fix_type"], fields["lat"], fields["lon"], 0, fields["eph"], 65535,
-                0, 0, fields["satellites_visible"]))
-            if len(pending) > self.gps_lag_ticks:
-                tick.append(pending.pop(0))
-            if fused:
-                t_fused = t
-            prev_fused = fused
-            tick.extend(self.inject(t))
-            out.extend(m for m in tick if not self.drop(t, m.get_type()))
-        return out
-
-    def frame_origin(self):
-        return (self.frame.lat0_deg, self.frame.lon0_deg)
-
-    def boot(self, t):
-        return t - self.boot_zero_s
-
-
-def run(messages, detector=None):
-    det = detector or SurfacingDetector()
-    events = []
-    for m in messages:
-        out = det.handle(m)
-        assert isinstance(out, list)
-        events.extend(out)
-    return det, events
-
-
-def of(events, kind):
-    return [e for e in events if isinstance(e, kind)]
-
-
-def check_cycle(sim, ev, t0, ts, tol_m=0.03):
-    """The cycle starts at the fix at t0, ends at the fix at ts, and its drift and track are the truth."""
-    cyc = ev.cycle
-    assert near(cyc.time_s[0], sim.boot(t0)) and near(cyc.time_s[-1], sim.boot(ts))
-    assert np.all(np.diff(cyc.time_s) > 0)
-    assert np.allclose(cyc.drift_en_m, sim.w * (ts - t0), atol=tol_m)
-    assert np.allclose(cyc.fix_en_m, sim.x(ts), atol=0.02)
-    truth = np.array([sim.dr(t0, t + sim.boot_zero_s) for t in cyc.time_s])
-    assert np.max(np.hypot(*(cyc.dr_en_m - truth).T)) < tol_m
-    assert cyc.start_std_m == 3.0 and cyc.fix_std_m == 3.0
+from agent.detection.machine import step
+from agent.detection.surfacing import (
+    CycleDropped,
+    DetectorConfig,
+    DetectorError,
+    DiveStarted,
+    DrSourceChanged,
+    Event,
+    FixRejected,
+    OriginSet,
+    Rebooted,
+    State,
+    Surfaced,
+    SurfacingDetector,
+    Trigger,
+)
+from tests.support.detector_stream import (
+    AIDED,
+    CONST_POS,
+    UNIX0_US,
+    Sim,
+    check_cycle,
+    near,
+    of,
+    run,
+)
 
 
 # ------------------------------------------------------------------ straight dive, both DR sources
@@ -654,8 +492,8 @@ def test_fuzz_random_messages_never_raise(seq):
 def _timed_stream(items):
     """Messages on a clock that mostly moves forward (sometimes stalls, jumps or steps back)."""
     t_ms, out = 10_000, []
-    for step, kind, u, odd in items:
-        t_ms = max(0, t_ms + step)
+    for dt_ms, kind, u, odd in items:
+        t_ms = max(0, t_ms + dt_ms)
         if kind == "gps":
             tu = UNIX0_US + t_ms * 1000 if u < 0.2 else t_ms * 1000
             f = [tu, 3 if u < 0.8 else int(u * 10) % 3, -338_000_000 + int(u * 3000), 1_513_000_000 - int(u * 2000),

@@ -49,8 +49,6 @@ from __future__ import annotations
 import math
 from collections import Counter
 
-import numpy as np
-
 from agent.core.geo import LocalFrame
 from agent.detection.autopilot import AutopilotTrack
 from agent.detection.cadence import CLOCK, Cadence
