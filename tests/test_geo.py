@@ -5,7 +5,19 @@ import math
 import numpy as np
 import pytest
 
-from agent.core.geo import LocalFrame, en_to_ned, from_degE7, ned_to_en, to_degE7, wrap_lon_deg
+from agent.core.geo import (
+    ArduPilotNed,
+    LocalFrame,
+    Px4Ned,
+    TangentNed,
+    autopilot_ned,
+    en_to_ned,
+    from_degE7,
+    infer_autopilot_origin,
+    ned_to_en,
+    to_degE7,
+    wrap_lon_deg,
+)
 
 WGS84_A = 6378137.0
 WGS84_F = 1 / 298.257223563
@@ -164,3 +176,83 @@ def test_degE7():
     assert np.array_equal(to_degE7(from_degE7(vals)), vals)
     with pytest.raises(ValueError):
         to_degE7(float("nan"))
+
+
+# ---------------------------------------------------------------- autopilot conventions
+def test_ardupilot_ne_worked_by_hand():
+    """Location::get_distance_NE from (-32.0, 115.0) to (-31.991, 115.01), by hand:
+    north = 90000 * 0.011131884502145034 = 1001.8696051930531 m; the int32 mean latitude is
+    (-319910000 - 320000000) / 2 = -319955000, so east = 100000 * 0.011131884502145034 *
+    cos(31.9955 deg) = 944.0836735940474 m."""
+    ned = ArduPilotNed(-320_000_000, 1_150_000_000)
+    north, east = ned.to_ne_m(-31.991, 115.01)
+    assert north[0] == pytest.approx(1001.8696051930531, abs=1e-6)
+    assert east[0] == pytest.approx(944.0836735940474, abs=1e-6)
+    lat, lon = ned.to_latlon(north, east)
+    assert lat[0] == pytest.approx(-31.991, abs=1e-12) and lon[0] == pytest.approx(115.01, abs=1e-12)
+    assert 6378100.0 * math.pi / 180.0 / 1e7 == pytest.approx(0.011131884502145034, rel=1e-15)
+
+
+def test_ardupilot_differs_from_the_tangent_plane_as_expected():
+    """30 km east of the origin on its parallel at 32 S: ArduPilot says due east; the tangent
+    plane puts the point x^2 tan(lat) / 2N poleward (~44 m); north scales differ by ~0.4 %."""
+    lat0, lon0 = -32.0, 151.0
+    ned = ArduPilotNed(to_degE7(lat0), to_degE7(lon0))
+    lat, lon = ned.to_latlon([0.0], [30_000.0])
+    assert lat[0] == pytest.approx(lat0, abs=1e-12)
+    en = LocalFrame(lat0, lon0).to_en_m(lat, lon)[0]
+    n_radius = 6378137.0 / math.sqrt(1 - WGS84_F * (2 - WGS84_F) * math.sin(math.radians(lat0)) ** 2)
+    assert en[1] == pytest.approx(-30_000.0**2 * math.tan(math.radians(32.0)) / (2 * n_radius), rel=0.01)
+    assert 40.0 < -en[1] < 48.0
+    north, _ = ned.to_ne_m(LocalFrame(lat0, lon0).to_latlon([[0.0, 10_000.0]])[0], lon0)
+    assert north[0] / 10_000.0 - 1.0 == pytest.approx(0.0041, abs=0.0005)
+
+
+@pytest.mark.parametrize("lat0_e7,lon0_e7", [(-320_000_000, 1_150_000_000), (431_234_567, -1_799_990_000),
+                                             (-700_000_001, 100)])
+def test_ardupilot_origin_is_recovered_exactly(lat0_e7, lon0_e7):
+    """GLOBAL_POSITION_INT = the origin offset by the float32 NED position (Location::offset,
+    truncating): inverting it gives the origin back to one 1e-7 deg."""
+    rng = np.random.default_rng(lat0_e7 % 97)
+    for north, east in rng.uniform(-60_000.0, 60_000.0, size=(20, 2)).astype(np.float32):
+        dlat = math.trunc(float(north) / 0.011131884502145034)
+        scale = max(math.cos(math.radians((lat0_e7 + math.trunc(dlat / 2)) * 1e-7)), 0.01)
+        lon = lon0_e7 + math.trunc(float(east) / 0.011131884502145034 / scale)
+        lon = (lon + 1_800_000_000) % 3_600_000_000 - 1_800_000_000
+        got = infer_autopilot_origin("ardupilot", lat0_e7 + dlat, lon, float(north), float(east))
+        assert abs(got.lat0_e7 - lat0_e7) <= 1
+        assert abs((got.lon0_e7 - lon0_e7 + 1_800_000_000) % 3_600_000_000 - 1_800_000_000) <= 1
+
+
+def test_px4_is_azimuthal_equidistant_on_its_sphere():
+    """A point at great-circle distance d and azimuth a from the origin on a 6371000 m sphere
+    (spherical direct formula) projects to (d cos a, d sin a), and back."""
+    r = 6371000.0
+    lat0, lon0 = 47.4, 8.5
+    ned = Px4Ned(lat0, lon0)
+    for d, az in [(1_000.0, 0.3), (30_000.0, 2.0), (150_000.0, -2.5)]:
+        p1, delta = math.radians(lat0), d / r
+        p2 = math.asin(math.sin(p1) * math.cos(delta) + math.cos(p1) * math.sin(delta) * math.cos(az))
+        l2 = math.radians(lon0) + math.atan2(math.sin(az) * math.sin(delta) * math.cos(p1),
+                                             math.cos(delta) - math.sin(p1) * math.sin(p2))
+        north, east = ned.to_ne_m(math.degrees(p2), math.degrees(l2))
+        assert north[0] == pytest.approx(d * math.cos(az), abs=1e-4)
+        assert east[0] == pytest.approx(d * math.sin(az), abs=1e-4)
+        lat, lon = ned.to_latlon(north, east)
+        assert lat[0] == pytest.approx(math.degrees(p2), abs=1e-11)
+        assert lon[0] == pytest.approx(math.degrees(l2), abs=1e-11)
+
+
+@pytest.mark.parametrize("convention", ["px4", "tangent"])
+def test_iterated_origin_inference(convention):
+    origin = autopilot_ned(convention, -338_000_000, 1_513_000_000)
+    lat, lon = origin.to_latlon([42_000.0], [-25_000.0])
+    got = infer_autopilot_origin(convention, round(lat[0] * 1e7), round(lon[0] * 1e7), 42_000.0, -25_000.0)
+    assert type(got) is {"px4": Px4Ned, "tangent": TangentNed}[convention]
+    # the position came as degE7: the origin is right to that rounding (0.5e-7 deg)
+    assert got.lat0_deg == pytest.approx(-33.8, abs=1e-7) and got.lon0_deg == pytest.approx(151.3, abs=1e-7)
+
+
+def test_unknown_convention_is_named():
+    with pytest.raises(ValueError, match="'utm'"):
+        autopilot_ned("utm", 0, 0)
