@@ -162,7 +162,7 @@ class Sim:
                 to_ne = ardupilot_ne if self.autopilot == "ardupilot" else px4_ne
                 north, east = to_ne(sent_origin, *self.frame.to_latlon(est))
                 if self.gpi_latlon:
-                    gpi[1:3] = ardupilot_offset_e7(sent_origin, np.float32(north), np.float32(east))
+                    gpi[1:3] = ardupilot_offset_e7(sent_origin, float(np.float32(north)), float(np.float32(east)))
                 vals = (north, east, depth, vel[1], vel[0])
                 if self.lpn_patch is not None:
                     vals = self.lpn_patch(t, vals)
