@@ -12,7 +12,13 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agent.core.geo import LocalFrame
-from agent.detection import CycleDropped, DetectorConfig, OriginSet, Surfaced, SurfacingDetector
+from agent.detection import (
+    CycleDropped,
+    DetectorConfig,
+    OriginSet,
+    Surfaced,
+    SurfacingDetector,
+)
 from tests.support.detector_stream import AIDED, Sim, check_cycle, near, of, run
 
 LSF = 0.011131884502145034       # ArduPilot LOCATION_SCALING_FACTOR: m per 1e-7 deg on a 6378100 m sphere
@@ -113,7 +119,7 @@ def _leg_stream(origin_e7, start_ne, heading_rad, speed_mps, current_ne, dive_s,
 
 
 def test_30_km_leg_far_from_the_ekf_origin():
-    """72 km from the EKF origin at 32 S, a 30 km leg at 2 m/s in a 0.058 m/s current: the
+    """72-100 km from the EKF origin at 32 S, a 30 km leg at 2 m/s in a 0.058 m/s current: the
     drift comes out within a few metres of the truth (the distance between where the autopilot
     thought it was and where GPS found it). Read as a tangent plane the same stream is off by
     tens of metres."""
@@ -128,6 +134,10 @@ def test_30_km_leg_far_from_the_ekf_origin():
         results[convention] = ev.cycle.drift_en_m
     got = results["auto"]
     assert abs(np.hypot(*got) - np.hypot(*want)) < 1.0
-    # the frame's axes at 72 km from its origin turn by the meridian convergence (~6 mrad here)
-    assert np.hypot(*(got - want)) < 0.008 * np.hypot(*want) + 1.0
+    # The agent's frame is a plane about the origin: ~100 km away its north axis is turned from
+    # the local meridian by the meridian convergence (lon - lon0) sin(lat) (~8 mrad here).
+    lat, lon = np.mean([truth["dr_end"], truth["fix"]], axis=0)
+    g = math.radians(lon - origin_e7[1] / 1e7) * math.sin(math.radians(lat))
+    turned = np.array([[math.cos(g), -math.sin(g)], [math.sin(g), math.cos(g)]]) @ want
+    assert np.hypot(*(got - turned)) < 1.0
     assert np.hypot(*(results["tangent"] - want)) > 30.0
