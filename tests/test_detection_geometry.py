@@ -74,7 +74,7 @@ def test_origin_inferred_from_a_position_pair():
     tell = mavlink.MAVLink_gps_global_origin_message(round(origin[0] * 1e7), round(origin[1] * 1e7), 0, 0)
     sim = Sim(ekf_origin=origin, announce_origin=False, gpi_latlon=True,
               inject=lambda t: [tell] if near(t, 250.0) else [])
-    det, events = run(sim.messages())
+    _, events = run(sim.messages())
     (o,) = of(events, OriginSet)
     assert o.source == "ekf_inferred"
     assert o.lat_deg == pytest.approx(origin[0], abs=1.5e-7) and o.lon_deg == pytest.approx(origin[1], abs=1.5e-7)
@@ -128,7 +128,7 @@ def test_30_km_leg_far_from_the_ekf_origin():
     want = local_m(*truth["dr_end"], *truth["fix"])
     results = {}
     for convention in ("auto", "tangent"):
-        det, events = run(msgs, SurfacingDetector(DetectorConfig(ned_convention=convention)))
+        _, events = run(msgs, SurfacingDetector(DetectorConfig(ned_convention=convention)))
         (ev,) = of(events, Surfaced)
         assert ev.dr_source == "autopilot" and near(ev.cycle.time_s[0], truth["start_s"])
         results[convention] = ev.cycle.drift_en_m
