@@ -105,10 +105,11 @@ def test_resume_feeds_two_runs_to_one_detector():
     live = [m for m in msgs if getattr(m, "time_boot_ms", 0) >= 1_850_000 or
             m.get_type() == "GPS_RAW_INT" and m.time_usec >= 1_850e6]
     _, first = run(earlier, det)
-    assert det.state is State.DIVING
+    assert det.state is State.DIVING and near(det.dive_start_s, 99.8)
     _, second = run(live, det)
     (ev,) = of(first + second, Surfaced)
     check_cycle(sim, ev, 99.8, 2000.0)
+    assert det.dive_start_s is None
 
 
 def test_own_dr_refuses_an_outage_in_which_the_vehicle_came_up():

@@ -25,7 +25,8 @@ class DetectorConfig:
     `throttle_speed_map` rows `[throttle, speed_mps]`, linear between rows, applied to
     `throttle_input`: "vfr_hud" = VFR_HUD.throttle in percent, "servoN" = SERVO_OUTPUT_RAW
     channel N in microseconds), "speed_mps" (the user's speed, when given), else "nominal"
-    (`nominal_speed_mps`, flagged so that a speed scale is learned with the field).
+    (`nominal_speed_mps`, flagged so that a speed scale is learned with the field). A named
+    source is tried first and falls back in the same order when it has nothing for a dive.
     `ned_convention`: how LOCAL_POSITION_NED measures from the EKF origin; "auto" follows
     HEARTBEAT.autopilot (ArduPilot, PX4; others "tangent").
     """
@@ -76,6 +77,12 @@ class DetectorConfig:
             raise ValueError("DetectorConfig.speed_source 'throttle' needs a throttle_speed_map")
         if self.speed_source == "speed_mps" and self.speed_mps is None:
             raise ValueError("DetectorConfig.speed_source 'speed_mps' needs speed_mps")
+
+
+    @property
+    def cruise_speed_mps(self) -> float:
+        """The user's through-water speed, else the nominal one (for planning, not for DR)."""
+        return float(self.nominal_speed_mps if self.speed_mps is None else self.speed_mps)
 
 
 def servo_channel(name: str) -> int | None:

@@ -132,6 +132,13 @@ class SurfacingDetector(MessageInputs):
 
     handle_end_of_log = finish
 
+    @property
+    def dive_start_s(self) -> float | None:
+        """Boot time of the open dive's start fix (its DR restart point); None when no dive is open."""
+        if self.state in (State.DIVING, State.CONFIRMING) and self._anchor is not None:
+            return self._anchor.time_s
+        return None
+
     # ---------------------------------------------------------------- the table
     def _fire(self, trigger: Trigger, events: list[Event], **facts) -> None:
         row = step(self.state, trigger)
