@@ -51,6 +51,9 @@ class DetectorConfig:
     ned_convention: str = "auto"
 
     def __post_init__(self) -> None:
+        if self.speed_source == "vfr_hud":
+            raise ValueError("DetectorConfig.speed_source 'vfr_hud' is gone: VFR_HUD.airspeed is a GPS ground speed "
+                             "on ArduSub; give a throttle_speed_map, a DVL, or speed_mps")
         if self.speed_source not in SPEED_SOURCES:
             raise ValueError(f"DetectorConfig.speed_source must be one of {SPEED_SOURCES}, got {self.speed_source!r}")
         if self.ned_convention not in NED_CONVENTIONS:
