@@ -132,8 +132,9 @@ class MessageInputs:
             self._suspect = None
             return False
         self._suspect = fix
-        self._count(Problem("jump", f"fix {d + c.fix_consistency_m:.0f} m from the previous one at the "
-                                    f"surface; held until another agrees"), fix.time_s, events)
+        dist, dt = math.hypot(*(fix.en_m - self._anchor.en_m)), fix.time_s - self._anchor.time_s
+        self._count(Problem("jump", f"fix {dist:.0f} m from the previous one {dt:.1f} s before at the surface; "
+                                    f"held until another agrees"), fix.time_s, events)
         return True
 
     def _on_local_position_ned(self, msg, events: list[Event]) -> None:

@@ -122,7 +122,7 @@ class Sim:
 
     def latlon_e7(self, en):
         lat, lon = self.frame.to_latlon(en)
-        return int(round(lat[0] * 1e7)), int(round(lon[0] * 1e7))
+        return round(lat[0] * 1e7), round(lon[0] * 1e7)
 
     # ---- stream
     def ekf_origin_at(self, t):
@@ -177,8 +177,8 @@ class Sim:
             offset_ms = round(self.gps_stamp_offset_s * 1000)
             time_usec = (boot_ms + offset_ms) * 1000 if self.gps_time == "boot" else UNIX0_US + (ms + offset_ms) * 1000
             lat, lon = self.latlon_e7(self.x(t))
-            fields = dict(time_usec=time_usec, fix_type=1 if sub else 3, lat=lat, lon=lon,
-                          eph=120, satellites_visible=10)
+            fields = {"time_usec": time_usec, "fix_type": 1 if sub else 3, "lat": lat, "lon": lon,
+                          "eph": 120, "satellites_visible": 10}
             if self.gps_patch is not None:
                 fields = self.gps_patch(t, fields)
             fused = fields["fix_type"] >= 3 and not sub
