@@ -13,7 +13,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agent.core.geo import LocalFrame
 from agent.core.records import Cycle
-from agent.detection.machine import step
+from agent.detection.machine import TRANSITIONS, step
 from agent.detection.surfacing import (
     CycleDropped,
     DetectorConfig,
@@ -27,6 +27,7 @@ from agent.detection.surfacing import (
     State,
     Surfaced,
     SurfacingDetector,
+    Transition,
     Trigger,
 )
 from tests.support.detector_stream import (
@@ -420,6 +421,20 @@ def test_errors_name_the_input_and_state():
     assert det.handle(mavlink.MAVLink_vfr_hud_message(1, 2, 3, 4, 5, 6)) == []
 
 
+def test_the_transition_table_has_named_rows_and_refuses_the_rest():
+    """Every row is a named Transition; a (state, trigger) pair without a row raises, naming both."""
+    assert all(isinstance(row, Transition) and row.action for row in TRANSITIONS)
+    pairs = {(row.state, row.trigger) for row in TRANSITIONS}
+    assert len(pairs) == len(TRANSITIONS)              # one row per pair: the table decides alone
+    for state in State:
+        for trigger in Trigger:
+            if (state, trigger) in pairs:
+                assert step(state, trigger).target in State
+            else:
+                with pytest.raises(DetectorError, match=f"'{trigger.value}'.*{state.name}"):
+                    step(state, trigger)
+
+
 def test_describe_is_one_line():
     cyc = Cycle(time_s=[0.0, 100.0], dr_en_m=[[0.0, 0.0], [100.0, 0.0]], fix_en_m=[110.0, 5.0])
     events = [OriginSet(1.0, 2.0, "first_fix"), DiveStarted(3.0, np.array([1.0, 2.0]), "own"),
@@ -433,7 +448,7 @@ def test_describe_is_one_line():
 
 # ------------------------------------------------------------------ fuzz
 FUZZ_CONFIG = DetectorConfig(min_dive_s=1.0, confirm_fixes=2, frozen_timeout_s=1.0, max_gap_s=5.0,
-                             confirm_timeout_s=1.0)
+                             confirm_timeout_s=1.0, throttle_speed_map=[[0, 0.0], [100, 1.5]])
 weird = st.sampled_from([float("nan"), float("inf"), -float("inf"), 0.0, -1.0, 1e300])
 small_f = st.one_of(st.floats(-50, 50), weird)
 time_ms = st.one_of(st.integers(0, 40_000), st.sampled_from([2**32 - 1, 2**40]), weird)
@@ -466,8 +481,15 @@ messages = st.one_of(
     st.builds(mavlink.MAVLink_ekf_status_report_message,
               st.one_of(st.sampled_from([AIDED, CONST_POS, 0, 2**40]), weird),
               st.just(0.0), st.just(0.0), st.just(0.0), st.just(0.0), st.just(0.0)),
-    st.builds(mavlink.MAVLink_heartbeat_message, st.just(12), st.just(3), st.just(0), st.just(0),
+    st.builds(mavlink.MAVLink_heartbeat_message, st.just(12), st.sampled_from([3, 12, 8, 0]), st.just(0), st.just(0),
               st.just(4), st.just(3)),
+    st.builds(mavlink.MAVLink_global_position_int_message, time_ms,
+              st.one_of(st.integers(-338_010_000, -337_990_000), weird), st.one_of(st.just(1_513_000_000), weird),
+              st.just(0), st.just(0), st.just(0), st.just(0), st.just(0), st.just(0)),
+    st.builds(mavlink.MAVLink_vfr_hud_message, small_f, small_f, st.just(0), st.sampled_from([0, 60, 100, 65535]),
+              small_f, small_f),
+    st.builds(lambda dt, d: mavlink.MAVLink_vision_position_delta_message(0, dt, [0.0] * 3, d, 50.0),
+              st.one_of(st.integers(0, 10**6), weird), st.lists(small_f, min_size=3, max_size=3)),
 )
 
 
