@@ -73,7 +73,7 @@ def leg(start_ne, leg_m, heading_deg=60.0, tick_s=2.0):
 
 def drift_error_m(msgs, dr_end, fix, convention):
     det = SurfacingDetector(DetectorConfig(ned_convention=convention, max_gap_s=30.0))
-    ev = [e for m in msgs for e in det.handle(m) if isinstance(e, Surfaced)][0]
+    ev = next(e for m in msgs for e in det.handle(m) if isinstance(e, Surfaced))
     got, want = ev.cycle.drift_en_m, local_m(*dr_end, *fix)
     # the agent's frame is a plane about the origin: far away its axes turn by the meridian convergence
     g = math.radians(0.5 * (dr_end[1] + fix[1]) - ORIGIN_E7[1] / 1e7) * math.sin(math.radians(0.5 * (dr_end[0] + fix[0])))
