@@ -25,7 +25,7 @@ def _drift_error_m(sim, ev, t0=99.8, ts=400.0):
     return float(np.hypot(*(ev.cycle.drift_en_m - sim.expected_drift(t0, ts))))
 
 
-@pytest.mark.parametrize("source", ["throttle", "dvl"])
+@pytest.mark.parametrize("source", ["throttle", "dvl", "dvl_speed"])
 def test_measured_water_speed_stops_when_unpropelled(source):
     """0.7 m/s through the water, then 40 s rising unpropelled. Only the autopilot's heading is
     known (no LOCAL_POSITION_NED): the throttle map or the DVL gives the speed, zero while
@@ -34,6 +34,10 @@ def test_measured_water_speed_stops_when_unpropelled(source):
     if source == "throttle":
         sim.inject = lambda t: [mavlink.MAVLink_vfr_hud_message(0.4, 0.4, 0, 60 if sim.propelled(t) else 0, 0.0, 0.0)]
         config = DetectorConfig(throttle_speed_map=THROTTLE_MAP)
+    elif source == "dvl_speed":
+        sim.inject = lambda t: [mavlink.MAVLink_vision_speed_estimate_message(
+            0, 0.7 if sim.propelled(t) else 0.0, 0.0, 0.0, [0.0] * 9, 0)]
+        config, source = DetectorConfig(), "dvl"
     else:
         step_m = 0.7 * 0.2
         sim.inject = lambda t: [mavlink.MAVLink_vision_position_delta_message(

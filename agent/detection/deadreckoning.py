@@ -10,8 +10,9 @@ course and speed meanwhile, which is what a vehicle on a leg to its next waypoin
 Speed, never a ground speed (LOCAL_POSITION_NED velocity and ArduSub's VFR_HUD.airspeed are
 GPS-aided ground speeds, and contain the current the drift is meant to measure), in order:
 1. "dvl": VISION_POSITION_DELTA, the message ArduSub's DVL integrations send (BlueOS's Water
-   Linked DVL extension: the DVL's velocity times the report interval, body frame, metres,
-   over `time_delta_usec`). Its horizontal length over the interval is the speed. A
+   Linked DVL extension by default: the DVL's velocity times the report interval, body frame,
+   metres, over `time_delta_usec`): its horizontal length over the interval is the speed; or
+   VISION_SPEED_ESTIMATE (the extension's other mode: the velocity itself). A
    bottom-tracking DVL measures over the ground, like GPS: use this only for a DVL in water
    track (or when the DVL has no bottom lock and reports water-relative velocity).
 2. "throttle": `throttle_speed_map` applied to VFR_HUD.throttle or a SERVO_OUTPUT_RAW channel;
@@ -108,11 +109,13 @@ class OwnDeadReckoning:
     # ---------------------------------------------------------------- speed
     def dvl_delta(self, t: float, dx_m: float, dy_m: float, dt_us: float) -> None:
         """A VISION_POSITION_DELTA at clock time t."""
-        if not (math.isfinite(dx_m) and math.isfinite(dy_m) and math.isfinite(dt_us) and dt_us > 0):
-            return
-        v = math.hypot(dx_m, dy_m) / (dt_us / 1e6)
-        if v < MAX_WATER_SPEED_MPS and (not self.dvl or t > self.dvl[-1][0]):
-            self.dvl.append((t, v))
+        if math.isfinite(dx_m) and math.isfinite(dy_m) and math.isfinite(dt_us) and dt_us > 0:
+            self.dvl_speed(t, math.hypot(dx_m, dy_m) / (dt_us / 1e6))
+
+    def dvl_speed(self, t: float, speed_mps: float) -> None:
+        """A DVL's horizontal speed at clock time t (VISION_SPEED_ESTIMATE, or from a delta)."""
+        if math.isfinite(speed_mps) and 0.0 <= speed_mps < MAX_WATER_SPEED_MPS and (not self.dvl or t > self.dvl[-1][0]):
+            self.dvl.append((t, speed_mps))
 
     def throttle_sample(self, t: float, value: float) -> None:
         if math.isfinite(value) and (not self.throttle or t > self.throttle[-1][0]):

@@ -6,7 +6,7 @@ advances the boot clock, records samples, and names the trigger a fact implies; 
 transition table in `agent.detection.machine` decides what follows. Messages read:
 GPS_RAW_INT, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_GLOBAL_ORIGIN, SYSTEM_TIME, ATTITUDE,
 EKF_STATUS_REPORT, HEARTBEAT (which autopilot, hence its NED convention), and the speed
-sources VFR_HUD.throttle, SERVO_OUTPUT_RAW and VISION_POSITION_DELTA (a DVL).
+sources VFR_HUD.throttle, SERVO_OUTPUT_RAW, VISION_POSITION_DELTA and VISION_SPEED_ESTIMATE (a DVL).
 """
 
 from __future__ import annotations
@@ -194,6 +194,10 @@ class MessageInputs:
         if self._clock_s is not None:
             self._own.dvl_delta(self._clock_s, dx, dy, _num(msg, "time_delta_usec"))
 
+    def _on_vision_speed_estimate(self, msg, events: list[Event]) -> None:
+        if self._clock_s is not None:
+            self._own.dvl_speed(self._clock_s, math.hypot(_num(msg, "x"), _num(msg, "y")))
+
     def _on_heartbeat(self, msg, events: list[Event]) -> None:
         kind = _num(msg, "autopilot")
         if math.isfinite(kind) and kind != MAV_AUTOPILOT_INVALID and _num(msg, "type") != MAV_TYPE_GCS:
@@ -238,6 +242,7 @@ class MessageInputs:
         "VFR_HUD": _on_vfr_hud,
         "SERVO_OUTPUT_RAW": _on_servo_output_raw,
         "VISION_POSITION_DELTA": _on_vision_position_delta,
+        "VISION_SPEED_ESTIMATE": _on_vision_speed_estimate,
         "HEARTBEAT": _on_heartbeat,
     }
 
