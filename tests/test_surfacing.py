@@ -1,16 +1,9 @@
-"""agent.detection.surfacing against constructed truth: a vehicle with a known current, heading and speed.
-
-`Sim` writes the MAVLink stream an autopilot would send (5 Hz; 1 Hz for SYSTEM_TIME, EKF
-status and heartbeat). The true position is `x(t) = start + w t + U TW(t)`, TW the integral of
-the heading's unit vector while submerged. The autopilot's estimate follows GPS at the surface
-and dead-reckons through water from the last fused fix underwater, so every cycle's drift is
-exactly `w * (t_surface_fix - t_start_fix)`.
-"""
+"""agent.detection against constructed truth: a vehicle with a known current, heading and speed
+(`tests.support.detector_stream.Sim`)."""
 
 from __future__ import annotations
 
 import copy
-import math
 
 import numpy as np
 import pytest
@@ -19,178 +12,34 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agent.core.geo import LocalFrame
-from agent.detection.surfacing import (
-    CycleDropped, DetectorConfig, DetectorError, DiveStarted, DrSourceChanged, Event, FixRejected,
-    OriginSet, Rebooted, State, Surfaced, SurfacingDetector,
-)
 from agent.core.records import Cycle
-
-UNIX0_US = 1_700_000_000_000_000
-AIDED = 0x3F          # attitude, velocities, horizontal rel/abs, vertical abs
-CONST_POS = 0xA1      # attitude, vertical abs, const-pos mode
-TICK_MS = 200
-
-
-def near(a: float, b: float) -> bool:
-    return abs(a - b) < 1e-9
-
-
-class Sim:
-    """A vehicle and its autopilot's message stream; see the module docstring."""
-
-    def __init__(self, *, origin=(-33.8, 151.3), ekf_origin="same", origin_at_s=0.0, origin_change=None,
-                 start_en=(100.0, -50.0), current=(0.12, -0.07), speed=1.0, yaw0=0.6, yaw_rate=0.0,
-                 dives=((100.0, 400.0),), start_s=0.0, end_s=460.0, boot_zero_s=0.0,
-                 gps_time="boot", gps_lag_ticks=0, gps_stamp_offset_s=0.0,
-                 gps_patch=None, lpn_patch=None, lpn_on=None, ekf_flags=None, drop=None, inject=None):
-        self.frame = LocalFrame(*origin)
-        self.ekf_origin = origin if ekf_origin == "same" else ekf_origin
-        self.origin_at_s, self.origin_change = origin_at_s, origin_change
-        self.start = np.asarray(start_en, float)
-        self.w = np.asarray(current, float)
-        self.speed, self.yaw0, self.yaw_rate = speed, yaw0, yaw_rate
-        self.dives = [tuple(d) for d in dives]
-        self.start_s, self.end_s, self.boot_zero_s = start_s, end_s, boot_zero_s
-        self.gps_time, self.gps_lag_ticks, self.gps_stamp_offset_s = gps_time, gps_lag_ticks, gps_stamp_offset_s
-        self.gps_patch, self.lpn_patch = gps_patch, lpn_patch
-        self.lpn_on = lpn_on or (lambda t: True)
-        self.ekf_flags = ekf_flags or (lambda t: AIDED)
-        self.drop = drop or (lambda t, kind: False)
-        self.inject = inject or (lambda t: [])
-
-    # ---- truth
-    def yaw(self, t):
-        return self.yaw0 + self.yaw_rate * t
-
-    def submerged(self, t):
-        return any(a <= t < b for a, b in self.dives)
-
-    def tw(self, t):
-        """Integral of (sin yaw, cos yaw) over the submerged time before t."""
-        total = np.zeros(2)
-        for a, b in self.dives:
-            if t <= a:
-                continue
-            up = min(t, b)
-            if self.yaw_rate == 0.0:
-                total += (up - a) * np.array([math.sin(self.yaw0), math.cos(self.yaw0)])
-            else:
-                ya, yb = self.yaw(a), self.yaw(up)
-                total += np.array([math.cos(ya) - math.cos(yb), math.sin(yb) - math.sin(ya)]) / self.yaw_rate
-        return total
-
-    def x(self, t):
-        return self.start + self.w * t + self.speed * self.tw(t)
-
-    def dr(self, t0, t):
-        """Through-water dead reckoning restarted at the true position at t0."""
-        return self.x(t0) + self.speed * (self.tw(t) - self.tw(t0))
-
-    def expected_drift(self, t0, ts):
-        return self.x(ts) - self.dr(t0, ts)
-
-    def latlon_e7(self, en):
-        lat, lon = self.frame.to_latlon(en)
-        return int(round(lat[0] * 1e7)), int(round(lon[0] * 1e7))
-
-    # ---- stream
-    def ekf_origin_at(self, t):
-        if self.origin_change is not None and t >= self.origin_change[0]:
-            return self.origin_change[1]
-        return self.ekf_origin
-
-    def messages(self):
-        out, pending = [], []
-        last_origin_sent, sent_origin = None, None
-        t_fused, prev_fused = None, False
-        k0, k1 = round(self.start_s * 1000 / TICK_MS), round(self.end_s * 1000 / TICK_MS)
-        for k in range(k0, k1 + 1):
-            ms = k * TICK_MS
-            t = ms / 1000.0
-            boot_ms = ms - round(self.boot_zero_s * 1000)
-            sub = self.submerged(t)
-            depth = 10.0 if sub else 0.0
-            tick = []
-            origin = self.ekf_origin_at(t) if t >= self.origin_at_s else None
-            if origin is not None and (origin != sent_origin or t - last_origin_sent >= 30.0):
-                tick.append(mavlink.MAVLink_gps_global_origin_message(
-                    round(origin[0] * 1e7), round(origin[1] * 1e7), 0, 0))
-                last_origin_sent, sent_origin = t, origin
-            if k % 5 == 0:
-                unix = UNIX0_US + ms * 1000 if self.gps_time != "unix_nomap" else 0
-                tick.append(mavlink.MAVLink_system_time_message(unix, boot_ms))
-            tick.append(mavlink.MAVLink_global_position_int_message(boot_ms, 0, 0, 0, round(-depth * 1000), 0, 0, 0, 0))
-            if sent_origin is not None and self.lpn_on(t):
-                if not sub and prev_fused:
-                    est, vel = self.x(t), self.w
-                else:
-                    est = self.x(t) if t_fused is None else self.dr(t_fused, t)
-                    vel = (self.speed * np.array([math.sin(self.yaw(t)), math.cos(self.yaw(t))])
-                           if sub else np.zeros(2))
-                if sent_origin != tuple(self.frame_origin()):
-                    ekf = LocalFrame(*sent_origin)
-                    est = ekf.to_en_m(*self.frame.to_latlon(est))[0]
-                vals = (est[1], est[0], depth, vel[1], vel[0])
-                if self.lpn_patch is not None:
-                    vals = self.lpn_patch(t, vals)
-                if vals is not None:
-                    tick.append(mavlink.MAVLink_local_position_ned_message(boot_ms, *vals[:3], *vals[3:], 0.0))
-            yaw = (self.yaw(t) + math.pi) % (2 * math.pi) - math.pi
-            tick.append(mavlink.MAVLink_attitude_message(boot_ms, 0.0, 0.0, yaw, 0.0, 0.0, 0.0))
-            if k % 5 == 0:
-                tick.append(mavlink.MAVLink_ekf_status_report_message(self.ekf_flags(t), 0.1, 0.1, 0.1, 0.1, 0.0))
-                tick.append(mavlink.MAVLink_heartbeat_message(12, 3, 81, 19, 4, 3))
-            offset_ms = round(self.gps_stamp_offset_s * 1000)
-            time_usec = (boot_ms + offset_ms) * 1000 if self.gps_time == "boot" else UNIX0_US + (ms + offset_ms) * 1000
-            lat, lon = self.latlon_e7(self.x(t))
-            fields = dict(time_usec=time_usec, fix_type=1 if sub else 3, lat=lat, lon=lon,
-                          eph=120, satellites_visible=10)
-            if self.gps_patch is not None:
-                fields = self.gps_patch(t, fields)
-            fused = fields["fix_type"] >= 3 and not sub
-            pending.append(mavlink.MAVLink_gps_raw_int_message(
-                fields["time_usec"], fields["fix_type"], fields["lat"], fields["lon"], 0, fields["eph"], 65535,
-                0, 0, fields["satellites_visible"]))
-            if len(pending) > self.gps_lag_ticks:
-                tick.append(pending.pop(0))
-            if fused:
-                t_fused = t
-            prev_fused = fused
-            tick.extend(self.inject(t))
-            out.extend(m for m in tick if not self.drop(t, m.get_type()))
-        return out
-
-    def frame_origin(self):
-        return (self.frame.lat0_deg, self.frame.lon0_deg)
-
-    def boot(self, t):
-        return t - self.boot_zero_s
-
-
-def run(messages, detector=None):
-    det = detector or SurfacingDetector()
-    events = []
-    for m in messages:
-        out = det.handle(m)
-        assert isinstance(out, list)
-        events.extend(out)
-    return det, events
-
-
-def of(events, kind):
-    return [e for e in events if isinstance(e, kind)]
-
-
-def check_cycle(sim, ev, t0, ts, tol_m=0.03):
-    """The cycle starts at the fix at t0, ends at the fix at ts, and its drift and track are the truth."""
-    cyc = ev.cycle
-    assert near(cyc.time_s[0], sim.boot(t0)) and near(cyc.time_s[-1], sim.boot(ts))
-    assert np.all(np.diff(cyc.time_s) > 0)
-    assert np.allclose(cyc.drift_en_m, sim.w * (ts - t0), atol=tol_m)
-    assert np.allclose(cyc.fix_en_m, sim.x(ts), atol=0.02)
-    truth = np.array([sim.dr(t0, t + sim.boot_zero_s) for t in cyc.time_s])
-    assert np.max(np.hypot(*(cyc.dr_en_m - truth).T)) < tol_m
-    assert cyc.start_std_m == 3.0 and cyc.fix_std_m == 3.0
+from agent.detection.machine import TRANSITIONS, step
+from agent.detection.surfacing import (
+    CycleDropped,
+    DetectorConfig,
+    DetectorError,
+    DiveStarted,
+    DrSourceChanged,
+    Event,
+    FixRejected,
+    OriginSet,
+    Rebooted,
+    State,
+    Surfaced,
+    SurfacingDetector,
+    Transition,
+    Trigger,
+)
+from tests.support.detector_stream import (
+    AIDED,
+    CONST_POS,
+    UNIX0_US,
+    Sim,
+    check_cycle,
+    near,
+    of,
+    run,
+)
 
 
 # ------------------------------------------------------------------ straight dive, both DR sources
@@ -380,10 +229,8 @@ def test_changed_ekf_origin_drops_the_dive_and_restarts():
 # ------------------------------------------------------------------ DR source
 @pytest.mark.parametrize("fault", ["const_pos", "stops", "frozen"])
 def test_autopilot_dr_fails_mid_dive_own_dr_takes_over(fault):
-    """Truth: 1.3 m/s (config says 1.0) on a turning heading; the autopilot's DR fails at 300 s.
-
-    The own DR must learn 1.3 m/s from the aided samples and reproduce the analytic track.
-    """
+    """Truth: 1.3 m/s (the user's speed_mps) on a turning heading; the autopilot's DR fails at
+    300 s. The own DR reproduces the analytic track from the start fix, at the user's speed."""
     frozen = {}
 
     def lpn_patch(t, vals):
@@ -396,16 +243,30 @@ def test_autopilot_dr_fails_mid_dive_own_dr_takes_over(fault):
             return (*frozen["xy"], *vals[2:]) if t < 500.0 else vals     # velocity still reported
         return vals
     flags = (lambda t: CONST_POS if 300.0 <= t < 500.0 else AIDED) if fault == "const_pos" else None
+    # "stops": nothing says the EKF still aids (a pause while aided is bridged instead)
     sim = Sim(speed=1.3, yaw_rate=0.004, dives=((100.0, 500.0),), end_s=560.0, lpn_patch=lpn_patch,
-              ekf_flags=flags, lpn_on=(lambda t: t < 300.0 or t >= 500.0) if fault == "stops" else None)
-    _, events = run(sim.messages())
+              ekf_flags=flags, lpn_on=(lambda t: t < 300.0 or t >= 500.0) if fault == "stops" else None,
+              drop=lambda t, kind: fault == "stops" and 300.0 <= t < 500.0 and kind == "EKF_STATUS_REPORT")
+    _, events = run(sim.messages(), SurfacingDetector(DetectorConfig(speed_mps=1.3)))
     (dive,) = of(events, DiveStarted)
     assert dive.dr_source == "autopilot"
     (change,) = of(events, DrSourceChanged)
     assert change.source == "own" and 300.0 <= change.time_s <= 306.0
     (ev,) = of(events, Surfaced)
-    assert ev.dr_source == "own"
+    assert ev.dr_source == "own" and ev.speed_source == "speed_mps" and ev.speed_mps == pytest.approx(1.3)
     check_cycle(sim, ev, 99.8, 500.0, tol_m=0.05)
+
+
+def test_own_dr_never_takes_a_ground_speed():
+    """The autopilot's aided samples report 1.3 m/s over the ground; nothing measures the speed
+    through the water, so the own DR runs at the nominal speed and says so."""
+    sim = Sim(speed=1.3, dives=((100.0, 500.0),), end_s=560.0, lpn_on=lambda t: t < 300.0 or t >= 500.0)
+    _, events = run(sim.messages())
+    (ev,) = of(events, Surfaced)
+    assert ev.dr_source == "own" and ev.speed_source == "nominal" and ev.speed_mps == pytest.approx(1.0)
+    err = np.hypot(*(ev.cycle.drift_en_m - sim.expected_drift(99.8, 500.0)))
+    assert err == pytest.approx(0.3 * 400.0, rel=0.01)
+    assert "(nominal)" in ev.describe()
 
 
 def test_dive_without_any_depth_reading():
@@ -462,7 +323,10 @@ def test_too_short_dive_is_dropped():
 
 @pytest.mark.parametrize("hole_s,kept", [(40.0, False), (20.0, True)])
 def test_gap_in_the_dr_track(hole_s, kept):
-    sim = Sim(drop=lambda t, kind: 200.0 <= t < 200.0 + hole_s and kind in ("ATTITUDE", "LOCAL_POSITION_NED"))
+    """ATTITUDE and LOCAL_POSITION_NED stop, and nothing says the EKF still aids: own DR, whose
+    hole drops the dive when longer than max_gap_s."""
+    drop = ("ATTITUDE", "LOCAL_POSITION_NED", "EKF_STATUS_REPORT")
+    sim = Sim(drop=lambda t, kind: 200.0 <= t < 200.0 + hole_s and kind in drop)
     _, events = run(sim.messages())
     assert of(events, DrSourceChanged)[0].reason == "LOCAL_POSITION_NED stopped"
     if kept:
@@ -472,6 +336,28 @@ def test_gap_in_the_dr_track(hole_s, kept):
     else:
         (d,) = of(events, CycleDropped)
         assert "gap of 40.2 s" in d.reason and not of(events, Surfaced)
+
+
+@pytest.mark.parametrize("hole_s", [40.0, 150.0])
+def test_paused_position_stream_while_aided_keeps_the_autopilot_track(hole_s):
+    """LOCAL_POSITION_NED (and ATTITUDE) pause and resume while EKF_STATUS_REPORT keeps saying
+    horizontal position is aided: the autopilot track is bridged, the drift exact."""
+    sim = Sim(drop=lambda t, kind: 200.0 <= t < 200.0 + hole_s and kind in ("ATTITUDE", "LOCAL_POSITION_NED"))
+    _, events = run(sim.messages())
+    assert not of(events, DrSourceChanged) and not of(events, CycleDropped)
+    (ev,) = of(events, Surfaced)
+    assert ev.dr_source == "autopilot"
+    check_cycle(sim, ev, 99.8, 400.0)
+
+
+def test_paused_position_stream_that_never_resumes_falls_back_to_own_dr():
+    sim = Sim(lpn_on=lambda t: not 200.0 <= t < 400.0)
+    _, events = run(sim.messages(), SurfacingDetector(DetectorConfig(speed_mps=1.0)))
+    (change,) = of(events, DrSourceChanged)
+    assert "did not come back" in change.reason
+    (ev,) = of(events, Surfaced)
+    assert ev.dr_source == "own" and ev.speed_source == "speed_mps"
+    check_cycle(sim, ev, 99.8, 400.0)
 
 
 def test_non_increasing_time_stamps_drop_the_cycle():
@@ -525,7 +411,7 @@ def test_errors_name_the_input_and_state():
     with pytest.raises(TypeError, match="WAITING"):
         det.handle(object())
     with pytest.raises(DetectorError, match=r"'decided'.*WAITING"):
-        det._fire("decided")
+        step(State.WAITING, Trigger.DECIDED)
     with pytest.raises(ValueError, match="max_hdop"):
         DetectorConfig(max_hdop=-1.0)
     with pytest.raises(ValueError, match="confirm_fixes"):
@@ -533,6 +419,20 @@ def test_errors_name_the_input_and_state():
     with pytest.raises(TypeError):
         SurfacingDetector(config={"min_satellites": 6})
     assert det.handle(mavlink.MAVLink_vfr_hud_message(1, 2, 3, 4, 5, 6)) == []
+
+
+def test_the_transition_table_has_named_rows_and_refuses_the_rest():
+    """Every row is a named Transition; a (state, trigger) pair without a row raises, naming both."""
+    assert all(isinstance(row, Transition) and row.action for row in TRANSITIONS)
+    pairs = {(row.state, row.trigger) for row in TRANSITIONS}
+    assert len(pairs) == len(TRANSITIONS)              # one row per pair: the table decides alone
+    for state in State:
+        for trigger in Trigger:
+            if (state, trigger) in pairs:
+                assert step(state, trigger).target in State
+            else:
+                with pytest.raises(DetectorError, match=f"'{trigger.value}'.*{state.name}"):
+                    step(state, trigger)
 
 
 def test_describe_is_one_line():
@@ -548,7 +448,7 @@ def test_describe_is_one_line():
 
 # ------------------------------------------------------------------ fuzz
 FUZZ_CONFIG = DetectorConfig(min_dive_s=1.0, confirm_fixes=2, frozen_timeout_s=1.0, max_gap_s=5.0,
-                             confirm_timeout_s=1.0)
+                             confirm_timeout_s=1.0, throttle_speed_map=[[0, 0.0], [100, 1.5]])
 weird = st.sampled_from([float("nan"), float("inf"), -float("inf"), 0.0, -1.0, 1e300])
 small_f = st.one_of(st.floats(-50, 50), weird)
 time_ms = st.one_of(st.integers(0, 40_000), st.sampled_from([2**32 - 1, 2**40]), weird)
@@ -581,8 +481,15 @@ messages = st.one_of(
     st.builds(mavlink.MAVLink_ekf_status_report_message,
               st.one_of(st.sampled_from([AIDED, CONST_POS, 0, 2**40]), weird),
               st.just(0.0), st.just(0.0), st.just(0.0), st.just(0.0), st.just(0.0)),
-    st.builds(mavlink.MAVLink_heartbeat_message, st.just(12), st.just(3), st.just(0), st.just(0),
+    st.builds(mavlink.MAVLink_heartbeat_message, st.just(12), st.sampled_from([3, 12, 8, 0]), st.just(0), st.just(0),
               st.just(4), st.just(3)),
+    st.builds(mavlink.MAVLink_global_position_int_message, time_ms,
+              st.one_of(st.integers(-338_010_000, -337_990_000), weird), st.one_of(st.just(1_513_000_000), weird),
+              st.just(0), st.just(0), st.just(0), st.just(0), st.just(0), st.just(0)),
+    st.builds(mavlink.MAVLink_vfr_hud_message, small_f, small_f, st.just(0), st.sampled_from([0, 60, 100, 65535]),
+              small_f, small_f),
+    st.builds(lambda dt, d: mavlink.MAVLink_vision_position_delta_message(0, dt, [0.0] * 3, d, 50.0),
+              st.one_of(st.integers(0, 10**6), weird), st.lists(small_f, min_size=3, max_size=3)),
 )
 
 
@@ -607,8 +514,8 @@ def test_fuzz_random_messages_never_raise(seq):
 def _timed_stream(items):
     """Messages on a clock that mostly moves forward (sometimes stalls, jumps or steps back)."""
     t_ms, out = 10_000, []
-    for step, kind, u, odd in items:
-        t_ms = max(0, t_ms + step)
+    for dt_ms, kind, u, odd in items:
+        t_ms = max(0, t_ms + dt_ms)
         if kind == "gps":
             tu = UNIX0_US + t_ms * 1000 if u < 0.2 else t_ms * 1000
             f = [tu, 3 if u < 0.8 else int(u * 10) % 3, -338_000_000 + int(u * 3000), 1_513_000_000 - int(u * 2000),
@@ -700,42 +607,29 @@ def test_thinned_stream_gives_one_dive_per_surfacing(period_s):
     assert np.allclose(cyc.fix_en_m, sim.x(ts), atol=0.02)
 
 
-@pytest.mark.parametrize("source", ["nominal", "vfr_hud"])
-def test_own_dr_speed_from_vfr_hud(source):
-    """Own DR at a speed the configuration does not know: only the measured water speed
-    (VFR_HUD.airspeed, as from a speed log) gives the true drift."""
-    sim = Sim(lpn_on=lambda t: False, speed=0.7)
-    sim.inject = lambda t: [mavlink.MAVLink_vfr_hud_message(0.7 if sim.submerged(t) else 0.0, 0.0, 0, 0, 0.0, 0.0)]
-    _, events = run(sim.messages(), SurfacingDetector(DetectorConfig(speed_source=source, speed_mps=1.0)))
-    (ev,) = of(events, Surfaced)
-    assert ev.dr_source == "own"
-    if source == "vfr_hud":   # the speed is known at its samples only: a 0.2 s step is interpolated
-        check_cycle(sim, ev, 99.8, 400.0, tol_m=0.7 * 0.2)
-    else:   # 0.3 m/s too fast for 300 s of diving
-        err = np.hypot(*(ev.cycle.drift_en_m - sim.expected_drift(99.8, 400.0)))
-        assert err == pytest.approx(0.3 * 300.0, rel=0.01)
-
-
 def test_speed_source_is_checked():
     with pytest.raises(ValueError, match="speed_source"):
-        DetectorConfig(speed_source="dvl")
+        DetectorConfig(speed_source="vfr_hud")      # a ground speed on ArduSub: not a choice
+    with pytest.raises(ValueError, match="throttle_speed_map"):
+        DetectorConfig(speed_source="throttle")
+    with pytest.raises(ValueError, match="row 1"):
+        DetectorConfig(throttle_speed_map=[[0, 0.0], [0, 0.5]])
+    with pytest.raises(ValueError, match="throttle_input"):
+        DetectorConfig(throttle_input="servo17")
+    with pytest.raises(ValueError, match="ned_convention"):
+        DetectorConfig(ned_convention="wgs84")
 
 
 @pytest.mark.parametrize("lpn", [True, False])
 def test_link_outage_mid_dive(lpn):
     """Nothing at all arrives for 100 s mid-dive (the link or the agent was down). The
-    autopilot kept dead reckoning, so its track is bridged and the drift exact; the own DR has
-    no heading for the hole, so that dive is dropped with the reason."""
+    autopilot kept dead reckoning, so its track is bridged; the own DR holds the last heading
+    across the hole. On a straight leg both give the exact drift."""
     sim = Sim(lpn_on=lambda t: lpn, drop=lambda t, kind: 200.0 <= t < 300.0)
     _, events = run(sim.messages())
-    if lpn:
-        (ev,) = of(events, Surfaced)
-        assert ev.dr_source == "autopilot" and not of(events, DrSourceChanged)
-        check_cycle(sim, ev, 99.8, 400.0)
-    else:
-        assert not of(events, Surfaced)
-        (drop,) = of(events, CycleDropped)
-        assert "gap" in drop.reason
+    (ev,) = of(events, Surfaced)
+    assert ev.dr_source == ("autopilot" if lpn else "own") and not of(events, DrSourceChanged)
+    check_cycle(sim, ev, 99.8, 400.0)
 
 
 @pytest.mark.parametrize("glitch_at", [[99.8], [99.6, 99.8]])
