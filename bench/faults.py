@@ -30,7 +30,7 @@ AGENT_TOML = """link_quiet_s = 2.0
 [detector]
 frozen_timeout_s = 240.0
 max_gap_s = 300.0
-speed_source = "vfr_hud"
+speed_mps = 1.0
 """
 
 FAULTS = [

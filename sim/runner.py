@@ -8,9 +8,8 @@ depth profile, the GPS receiver (`sim.gps`), the navigation filter (`sim.ekf`), 
 modes. `step()` advances one physics step and returns `Event`s; it records the ground truth
 of every cycle (dive to first fix) in `cycles`, in truth-frame metres (`sim.geodesy`).
 
-Determinism: physics steps have a fixed size, events fall on that grid (or on an exactly
-solved arrival time), and every random draw comes from one generator seeded by `seed`, in
-simulation order.
+Determinism: fixed physics steps, events on that grid (or on an exactly solved arrival time),
+every random draw from one generator seeded by `seed`, in simulation order.
 """
 
 from __future__ import annotations
@@ -257,9 +256,8 @@ class MissionRunner:
                         next_seq=-1 if nxt is None else nxt))
 
     def _uncompensated_arrival(self, seq: int) -> np.ndarray | None:
-        """Where the vehicle would have surfaced steering straight at the intended waypoint `seq`
-        from here and now (a copy of the vehicle flown through the same ocean): the baseline
-        that shows what compensation bought. None without an intended route or that waypoint."""
+        """Where a copy of the vehicle steering straight at intended waypoint `seq` from here and
+        now would surface: the baseline that shows what compensation bought (None: no such waypoint)."""
         route = self.intended_en_m
         if route is None or not 0 < seq < len(route):
             return None
@@ -500,6 +498,3 @@ class MissionRunner:
     @property
     def boot_time_s(self) -> float:
         return self.time_s - self.boot_s
-
-
-# ====================================================================== the MAVLink face

@@ -54,7 +54,7 @@ TOL_M = 20.0          # drift vs truth: GPS noise at both ends plus the surface 
 LOSSY_LINK = {"frozen_timeout_s": 240.0, "max_gap_s": 300.0}
 # The simulated vehicle reports its through-water speed in VFR_HUD (as the demo configures it):
 # the agent's own dead reckoning then knows when the vehicle is not propelled.
-SPEED_LOG = {"speed_source": "vfr_hud"}
+SPEED_LOG = {"speed_mps": 1.0}     # the simulated vehicle's through-water speed, as a user gives it
 # The harness streams telemetry every 10 s (5 s for some tests): a stream counts as stopped after
 # three missing samples, not after the 5 s floor meant for 2 Hz.
 THINNED = SPEED_LOG | {"frozen_timeout_s": 30.0}
@@ -227,6 +227,7 @@ def replace_fields(msg, **fields):
 
 
 def test_gps_outliers_zero_fixes_hdop_99_submerged_fixes_and_time_jumps(caplog):
+    caplog.set_level(logging.DEBUG, logger="driftnav")     # single rejections are debug lines
     h = Harness(sim_config(bad_fix_prob=1.0, max_wall_hz=200.0), tamper=_gps_faults).run()
     doc = h.ap.truth_document()
     assert all(c["first_fix_bad"] for c in truth_cycles(doc))       # every first fix 30-300 m off
@@ -235,6 +236,8 @@ def test_gps_outliers_zero_fixes_hdop_99_submerged_fixes_and_time_jumps(caplog):
     for needle in ("satellites 4 < min_satellites 6", "outlier first fix", "lat/lon is (0, 0)", "HDOP 99.00 > max_hdop", "fix while submerged",
                    "Unix (GPS) time jumped"):
         assert needle in text, needle
+    summaries = [r.getMessage() for r in caplog.records if r.levelno == logging.INFO and "fixes rejected" in r.getMessage()]
+    assert len(summaries) >= 3       # once per surfacing, counts by reason
 
 
 def test_fix_type_flapping_at_the_surface(caplog):

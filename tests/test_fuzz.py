@@ -104,7 +104,7 @@ def test_input_path_survives_a_million_random_and_mutated_bytes(caplog):
     classes = list(A.mavlink_map.values())
     sent: list = []
     clock = {"t": 0.0}
-    bed = AgentBed(AgentConfig(log_dir=None, learn_every=0, detector={"speed_source": "vfr_hud"}),
+    bed = AgentBed(AgentConfig(log_dir=None, learn_every=0, detector={"speed_mps": 1.0}),
                    send=sent.append, clock=lambda: clock["t"])
     parser = mavlink.MAVLink(None)          # what the Link's connection parses with
     parser.robust_parsing = True

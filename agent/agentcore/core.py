@@ -56,6 +56,7 @@ IDENTITY_REQUEST_S = 1.0
 IDENTITY_REQUESTS = 10
 TOPIC_TIMING = "/driftnav/timing"
 AUTOPILOT_METADATA_NAME = "driftnav.autopilot"
+LOG_LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING}
 
 
 def _first(a) -> float:
@@ -67,7 +68,10 @@ class AgentCore:
 
     def __init__(self, config: AgentConfig, *, intended: list | None = None, steering: bool | None = None):
         self.config = config
-        self.detector = SurfacingDetector(DetectorConfig(**config.detector))
+        detector = dict(config.detector)
+        if config.speed_mps is not None:
+            detector.setdefault("speed_mps", config.speed_mps)   # --speed-mps is the dead reckoning's speed too
+        self.detector = SurfacingDetector(DetectorConfig(**detector))
         self.target_system = config.target_system
         self.steering = (not config.passive) if steering is None else bool(steering)
         self.mission: MissionClient | None = None
@@ -116,7 +120,7 @@ class AgentCore:
         """Through-water speed for steering: the user's, else the nominal one times the learned scale."""
         if self.config.speed_mps:
             return float(self.config.speed_mps)
-        return float(self.detector.config.speed_mps) * float(self.hyperparameters.get("speed_scale", 1.0))
+        return float(self.detector.config.cruise_speed_mps) * float(self.hyperparameters.get("speed_scale", 1.0))
 
     def forecast_skill(self) -> SkillReport:
         """How well each cycle's drift was forecast before its fix: driftnav, persistence and the
@@ -182,6 +186,13 @@ class AgentCore:
         currents): into the estimate, no drift integral."""
         return [Submit(MeasureJob(np.asarray(time_s, float), np.asarray(points_en_m, float),
                                   np.asarray(currents_en_mps, float), float(std_mps)))]
+
+    def finish(self, t_ns: int) -> list:
+        """The log ended (replay): decide a surfacing still being confirmed with the fixes it has."""
+        out: list = []
+        for ev in self.detector.finish():
+            out += self._detector_event(ev, t_ns / 1e9)
+        return out
 
     def poll(self, t_ns: int) -> list:
         if self.mission is None:
@@ -266,11 +277,7 @@ class AgentCore:
         return self._telemetry.records(kind, msg, self._clock.unix_ns(msg))
 
     def _detector_event(self, ev, now: float) -> list:
-        if isinstance(ev, (CycleDropped, Rebooted)):
-            level = logging.WARNING
-        else:
-            level = logging.INFO
-        out: list = [Log(level, ev.describe())]
+        out: list = [Log(LOG_LEVELS[ev.level], ev.describe())]
         if isinstance(ev, DiveStarted):
             self.dive_start_s = ev.time_s
         elif isinstance(ev, Surfaced):

@@ -174,6 +174,7 @@ def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | 
                 first_ns = t
             if bar is not None and not rep.messages & 1023:
                 bar.update(rep.messages, rep, t, first_ns)
+        runner.run(core.finish(clock[0]))
     except KeyboardInterrupt:
         rep.interrupted = True
     finally:
