@@ -1,4 +1,4 @@
-"""agent.shell.link: signature checking, key files, and who the link talks to (real sockets, one process)."""
+"""agent.shell.link: signature checking, key files, who the link talks to, keeping up under a backlog (real sockets)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ import time
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.shell.link import COMPANION_COMPONENT, Link, check_signature, load_signing_key
+from agent.shell.link import (BATCH_MESSAGES, COMPANION_COMPONENT, NEVER_SHED, Link, LoadShedder, check_signature,
+                              load_signing_key, shed_class)
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
@@ -172,3 +173,169 @@ def test_udpin_with_signing_ignores_an_unsigned_spoof_of_the_autopilot():
     rx = receiver()
     assert all(m.get_type() != "BAD_DATA" for b in heard for m in rx.parse_buffer(b) or [])
     assert len(got) == 2 and link.rejected == 2
+
+
+# ----- keeping up -----
+def _datagrams(msgs: list[bytes], max_bytes: int = 1400) -> list[bytes]:
+    """Pack MAVLink packets into UDP datagrams of at most `max_bytes` (several per datagram)."""
+    out, cur = [], b""
+    for m in msgs:
+        if len(cur) + len(m) > max_bytes:
+            out.append(cur)
+            cur = b""
+        cur += m
+    return out + ([cur] if cur else [])
+
+
+def _attitude(mav, boot_ms: int) -> bytes:
+    return mavlink.MAVLink_attitude_message(boot_ms, 0.1, 0.2, 0.3, 0, 0, 0).pack(mav)
+
+
+def test_a_backlog_queued_before_the_loop_runs_lets_a_timer_fire_within_two_batches():
+    """6000 messages wait on the socket when the loop first looks at it; a timer scheduled then
+    fires after at most two reader batches, long before the backlog is read, and nothing is lost."""
+    port, n = _free_port(), 6000
+    tx = sender(sysid=1)
+    packets = [heartbeat().pack(tx)] + [_attitude(tx, 100 * k) for k in range(n - 1)]
+    got = []
+
+    async def main():
+        link = Link(f"udpin:127.0.0.1:{port}", lambda m, p, t: got.append(m.get_type()), target_system=1)
+        await link.start()
+        out = _udp()
+        for d in _datagrams(packets):    # all queued while the loop is not running
+            out.sendto(d, ("127.0.0.1", port))
+        fired = {}
+        asyncio.get_running_loop().call_later(0.0, lambda: fired.update(batches=link.batches, got=len(got)))
+        for _ in range(6000):            # until everything is read (or a generous bound)
+            if len(got) >= n:
+                break
+            await asyncio.sleep(0.01)
+        await link.close()
+        return fired, link
+
+    fired, link = asyncio.run(main())
+    assert fired["batches"] <= 2, fired
+    assert fired["got"] <= fired["batches"] * BATCH_MESSAGES < n, fired
+    assert len(got) == n and link.received == n      # bounded batches, nothing dropped
+    assert link.batches >= n // BATCH_MESSAGES
+
+
+def test_shed_classes_follow_the_stated_order():
+    for kind in ("ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"):
+        assert shed_class(kind) == 0
+    assert shed_class("SYS_STATUS") == 1
+    for kind in ("GPS_RAW_INT", "HEARTBEAT", "MISSION_ITEM_INT", "MISSION_ACK", "SYSTEM_TIME", "COMMAND_ACK"):
+        assert shed_class(kind) == 2 and (kind in NEVER_SHED or kind.startswith("MISSION_"))
+    s = LoadShedder(behind_s=1.0, more_s=5.0, caught_up_s=0.2)
+    assert [s.update(x) for x in (0.5, 1.5, 0.5, 6.0, 3.0, 0.5, 0.1, 0.5)] == [0, 1, 1, 2, 2, 1, 0, 0]
+    with pytest.raises(ValueError, match="caught_up_s < behind_s"):
+        LoadShedder(behind_s=1.0, caught_up_s=2.0)
+
+
+def _run_behind(shedder: LoadShedder, packets: list[bytes], block_s: float):
+    """Queue `packets`, keep the loop busy for `block_s` (a busy agent), then let the link read.
+    Returns (types given to on_raw with their shed flag, types given to on_message, link)."""
+    port = _free_port()
+    raw, delivered = [], []
+
+    async def main():
+        link = Link(f"udpin:127.0.0.1:{port}", lambda m, p, t: delivered.append(m.get_type()), target_system=1,
+                    on_raw=lambda p, t, m, shed: raw.append((m.get_type(), shed)), shedder=shedder)
+        await link.start()
+        out = _udp()
+        for d in _datagrams(packets):
+            out.sendto(d, ("127.0.0.1", port))
+        time.sleep(block_s)              # the loop is busy: every packet ages in the kernel
+        for _ in range(3000):
+            if len(raw) >= len(packets):
+                break
+            await asyncio.sleep(0.01)
+        await link.close()
+        return link
+
+    return raw, delivered, asyncio.run(main())
+
+
+def _mixed_traffic(seconds: int) -> list[bytes]:
+    """10 Hz ATTITUDE and LOCAL_POSITION_NED, 5 Hz GPS_RAW_INT and SYS_STATUS, 1 Hz HEARTBEAT and
+    MISSION_CURRENT, over `seconds` of vehicle time."""
+    tx, out = sender(sysid=1), []
+    for k in range(seconds * 10):
+        ms = 100 * k
+        out.append(_attitude(tx, ms))
+        out.append(mavlink.MAVLink_local_position_ned_message(ms, 1, 2, 3, 0, 0, 0).pack(tx))
+        if k % 2 == 0:
+            out.append(mavlink.MAVLink_gps_raw_int_message(ms * 1000, 3, -338000000, 1514000000, 0, 100, 100,
+                                                           0, 0, 10).pack(tx))
+            out.append(mavlink.MAVLink_sys_status_message(0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0).pack(tx))
+        if k % 10 == 0:
+            out.append(heartbeat().pack(tx))
+            out.append(mavlink.MAVLink_mission_current_message(k // 10).pack(tx))
+    return out
+
+
+def test_behind_the_link_thins_high_rate_telemetry_first_and_records_everything():
+    seconds = 20
+    packets = _mixed_traffic(seconds)
+    raw, delivered, link = _run_behind(LoadShedder(behind_s=0.3, more_s=60.0, caught_up_s=0.1), packets, 0.6)
+    assert len(raw) == len(packets)                   # on_raw: every packet, shed or not
+    count = {k: delivered.count(k) for k in set(delivered)}
+    for kind in ("ATTITUDE", "LOCAL_POSITION_NED"):   # one per second of vehicle time
+        assert count[kind] <= seconds + 1, count
+    assert count["GPS_RAW_INT"] == 10 * seconds // 2  # never shed
+    assert count["HEARTBEAT"] == count["MISSION_CURRENT"] == seconds
+    assert count["SYS_STATUS"] == 10 * seconds // 2   # class 1: only when far behind
+    assert sum(shed for _, shed in raw) == len(packets) - len(delivered) == link.stats().shed > 0
+    st = link.stats()
+    assert st.processing_lag_max_s >= 0.3 and st.delivered == len(delivered)
+
+
+def test_far_behind_the_link_thins_other_telemetry_too_but_never_fixes_heartbeats_or_mission():
+    seconds = 20
+    packets = _mixed_traffic(seconds)
+    raw, delivered, link = _run_behind(LoadShedder(behind_s=0.2, more_s=0.3, caught_up_s=0.1), packets, 0.6)
+    count = {k: delivered.count(k) for k in set(delivered)}
+    assert count["SYS_STATUS"] <= seconds + 1 and count["ATTITUDE"] <= seconds + 1, count
+    assert count["GPS_RAW_INT"] == 10 * seconds // 2
+    assert count["HEARTBEAT"] == count["MISSION_CURRENT"] == seconds
+    assert len(raw) == len(packets)
+
+
+def test_without_on_raw_nothing_is_shed():
+    packets = _mixed_traffic(5)
+    port = _free_port()
+    got = []
+
+    async def main():
+        link = Link(f"udpin:127.0.0.1:{port}", lambda m, p, t: got.append(m), target_system=1,
+                    shedder=LoadShedder(behind_s=0.2, more_s=0.3, caught_up_s=0.1))
+        await link.start()
+        out = _udp()
+        for d in _datagrams(packets):
+            out.sendto(d, ("127.0.0.1", port))
+        time.sleep(0.5)
+        for _ in range(3000):
+            if len(got) >= len(packets):
+                break
+            await asyncio.sleep(0.01)
+        await link.close()
+
+    asyncio.run(main())
+    assert len(got) == len(packets)
+
+
+def test_no_autopilot_says_waiting_once_and_never_reconnecting(caplog):
+    port = _free_port()
+
+    async def main():
+        link = Link(f"udpin:127.0.0.1:{port}", lambda m, p, t: None, quiet_s=0.1)
+        await link.start()
+        await asyncio.sleep(1.5)          # many quiet periods
+        await link.close()
+
+    with caplog.at_level("INFO", logger="driftnav"):
+        asyncio.run(main())
+    texts = [r.getMessage() for r in caplog.records]
+    assert sum("waiting for an autopilot on udpin:127.0.0.1" in t for t in texts) == 1, texts
+    assert not any("reconnect" in t for t in texts), texts

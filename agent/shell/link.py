@@ -1,12 +1,27 @@
 """The MAVLink link: one pymavlink connection read from the asyncio event loop, never blocking it.
 
-The connection's file descriptor is registered with `loop.add_reader`; each wake-up drains
-`recv_msg()` and hands every message (with its exact bytes and the host receive time) to the
-callback. The link also speaks for the companion computer: HEARTBEAT at 1 Hz as
+The connection's file descriptor is registered with `loop.add_reader`; each wake-up reads a
+bounded batch (at most `BATCH_MESSAGES` messages or `BATCH_S` seconds) and returns to the loop,
+so timers, heartbeats, estimation results, uploads and recorder flushes get their turn even
+under a backlog. The link also speaks for the companion computer: HEARTBEAT at 1 Hz as
 MAV_TYPE_ONBOARD_CONTROLLER / MAV_AUTOPILOT_INVALID from component 191 with the autopilot's
 system id (latched from its first HEARTBEAT, or `target_system`), and the stream requests the
-agent needs. When nothing arrives for `quiet_s` it closes and reopens the connection, and says so
-in the log.
+agent needs. Until an autopilot is heard it says "waiting for an autopilot on URL" (once, then
+every `WAITING_REPEAT_S`); when a heard autopilot falls quiet for `quiet_s` it reopens the
+connection.
+
+Keeping up (see `LinkStats`, `Link.stats()`)
+- Event-loop lag: how late a `LAG_PROBE_S` sleep wakes up. Processing lag: for UDP, how long
+  the packet being handled waited in the kernel since it arrived (SO_TIMESTAMPNS); elsewhere
+  the receive-queue size only. When either passes `BEHIND_S` the link logs one warning a
+  minute with the backlog.
+- Under overload it sheds load in this order (`LoadShedder`): first high-rate telemetry
+  (`THIN_FIRST`: ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT ...) is thinned to one per
+  `THIN_INTERVAL_S` of the vehicle's own clock per sender; past `SHED_MORE_S` of lag, all
+  other telemetry too. GPS fixes, heartbeats, the clock, the EKF origin, mission and command
+  traffic (`NEVER_SHED`) are never shed. Shedding only starts once `on_raw` is given: every
+  accepted packet goes to `on_raw` (the recorder keeps it), and only the ones not shed go on
+  to `on_message`.
 
 Who gets in (and out)
 - Signing (`signing_key`): everything sent is MAVLink 2 signed; an unsigned or wrongly signed
@@ -24,15 +39,18 @@ Who gets in (and out)
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import errno
 import functools
 import hashlib
 import hmac
 import logging
+import math
 import os
 import socket
 from pathlib import Path
 import struct
+import sys
 import time
 from typing import Callable
 
@@ -40,7 +58,17 @@ from pymavlink import mavutil
 
 from agent.core.mavlink import COMPANION_COMPONENT, is_autopilot_heartbeat, mavlink, signing_key
 
-log = logging.getLogger("driftnav.link")
+log = logging.getLogger("driftnav." + __name__.removeprefix("agent."))
+
+BATCH_MESSAGES = 256     # at most this many messages per wake-up ...
+BATCH_S = 0.02           # ... or this long (wall s): then back to the event loop
+LAG_PROBE_S = 0.1        # the event-loop lag probe's sleep
+BEHIND_S = 1.0           # processing or loop lag beyond one heartbeat period: behind
+CAUGHT_UP_S = 0.2        # shedding stops when the lag is back under this
+SHED_MORE_S = 5.0        # beyond this lag, all non-essential telemetry is thinned too
+THIN_INTERVAL_S = 1.0    # a thinned stream keeps one message per this much vehicle time
+BEHIND_WARN_S = 60.0     # at most one "falling behind" warning per this long
+WAITING_REPEAT_S = 600.0  # "still waiting for an autopilot" this rarely
 
 # message id -> interval (µs) the agent asks the autopilot for
 STREAMS_US = {
@@ -102,27 +130,148 @@ def _grow_receive_buffer(sock) -> None:
             continue
 
 
-def _guard_udp_server(conn) -> None:
-    """udpin: stop pymavlink from adding every sender to its destinations (see module docstring).
+_TIMESPEC = struct.Struct("@qq")
+# Linux socket options Python does not name (asm-generic/socket.h): the kernel's receive time of
+# each datagram as a timespec (SCM_TIMESTAMPNS == SO_TIMESTAMPNS), and sk_meminfo ([0]: the
+# receive queue's memory).
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+_SO_MEMINFO = getattr(socket, "SO_MEMINFO", 55 if sys.platform.startswith("linux") else None)
 
-    `conn.recv` is replaced by one that notes the sender of each datagram in `conn.rx_addr`
-    (None when this call read nothing); the Link adds it to `conn.clients` once trusted.
+
+def _timestamped_udp_recv(conn) -> None:
+    """Replace a pymavlink UDP connection's `recv` by one that also notes, per datagram, the
+    sender (`conn.rx_addr`, None when nothing was read) and the kernel's arrival time
+    (`conn.rx_time_ns`, Unix ns from SO_TIMESTAMPNS; the read time where unsupported).
+
+    udpin: unlike pymavlink's, it never adds the sender to `conn.clients` (see the module
+    docstring); the Link does that once the datagram proved to be the autopilot's.
     """
     port = conn.port
+    stamps = _SO_TIMESTAMPNS is not None
+    if stamps:
+        try:
+            port.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        except OSError:
+            stamps = False
+    anc_size = socket.CMSG_SPACE(_TIMESPEC.size) if stamps else 0
 
     def recv(n=None):
         conn.rx_addr = None
         try:
-            data, addr = port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+            data, anc, _flags, addr = port.recvmsg(mavutil.UDP_MAX_PACKET_LEN, anc_size)
         except socket.error as exc:
             if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
                 return ""
             raise
+        conn.rx_time_ns = time.time_ns()
+        for level, kind, payload in anc:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS:
+                sec, nsec = _TIMESPEC.unpack(payload[:_TIMESPEC.size])
+                conn.rx_time_ns = sec * 1_000_000_000 + nsec
         conn.rx_addr = addr
+        if not conn.udp_server and conn.broadcast:
+            conn.last_address = addr
         return data
 
     conn.rx_addr = None
+    conn.rx_time_ns = None
     conn.recv = recv
+
+
+def _queued_bytes(conn) -> int:
+    """Bytes waiting on the connection: the kernel's receive-queue memory for a socket (Linux
+    SO_MEMINFO; it counts per-datagram overhead too), pyserial's `in_waiting`, else 0."""
+    port = getattr(conn, "port", None)
+    try:
+        if isinstance(port, socket.socket) and _SO_MEMINFO is not None:
+            return struct.unpack_from("I", port.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 36))[0]
+        waiting = getattr(port, "in_waiting", None)
+        return int(waiting) if waiting is not None else 0
+    except (OSError, struct.error, TypeError, ValueError):
+        return 0
+
+
+# Shedding classes, by message name (see the module docstring for the order).
+THIN_FIRST = frozenset({"ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
+                        "VFR_HUD", "SCALED_IMU", "SCALED_IMU2", "RAW_IMU", "SCALED_PRESSURE",
+                        "SCALED_PRESSURE2", "SERVO_OUTPUT_RAW", "RC_CHANNELS", "AHRS", "AHRS2",
+                        "VIBRATION", "NAMED_VALUE_FLOAT", "TIMESYNC"})
+NEVER_SHED = frozenset({"HEARTBEAT", "GPS_RAW_INT", "GPS2_RAW", "SYSTEM_TIME", "GPS_GLOBAL_ORIGIN",
+                        "HOME_POSITION", "STATUSTEXT", "AUTOPILOT_VERSION", "COMMAND_ACK", "COMMAND_LONG",
+                        "COMMAND_INT", "PARAM_VALUE", "EKF_STATUS_REPORT"})
+
+
+def shed_class(msg_type: str) -> int:
+    """0: thinned first; 1: thinned when far behind; 2: never shed (MISSION_* included)."""
+    if msg_type in NEVER_SHED or msg_type.startswith("MISSION_"):
+        return 2
+    return 0 if msg_type in THIN_FIRST else 1
+
+
+class LoadShedder:
+    """Which messages to skip while the agent is behind; no clock of its own (times come in).
+
+    Level 0: nothing shed. Level 1 (lag > `behind_s`): class-0 streams keep one message per
+    `interval_s` of the sender's own clock (`time_boot_ms`, else the host clock) per
+    (system, component, message). Level 2 (lag > `more_s`): class-1 streams too. The level
+    drops to 1 once the lag is under `behind_s`, to 0 once under `caught_up_s` (hysteresis: no
+    flapping at the edge).
+    """
+
+    def __init__(self, behind_s: float = BEHIND_S, more_s: float = SHED_MORE_S,
+                 caught_up_s: float = CAUGHT_UP_S, interval_s: float = THIN_INTERVAL_S):
+        if not 0 <= caught_up_s < behind_s <= more_s:
+            raise ValueError(f"LoadShedder needs 0 <= caught_up_s < behind_s <= more_s, got "
+                             f"{caught_up_s}, {behind_s}, {more_s}")
+        self.behind_s, self.more_s, self.caught_up_s, self.interval_s = behind_s, more_s, caught_up_s, interval_s
+        self.level = 0
+        self.shed = 0
+        self.shed_by_type: dict[str, int] = {}
+        self._kept_s: dict[tuple[int, int, str], float] = {}
+
+    def update(self, lag_s: float) -> int:
+        """The shedding level for a lag of `lag_s` (the worse of processing and loop lag)."""
+        if lag_s > self.more_s:
+            self.level = 2
+        elif lag_s > self.behind_s:
+            self.level = max(self.level, 1)
+        elif lag_s < self.caught_up_s:
+            self.level = 0
+        else:
+            self.level = min(self.level, 1)
+        return self.level
+
+    def shed_message(self, msg_type: str, src: tuple[int, int], vehicle_s: float | None, host_s: float) -> bool:
+        """True: skip this message (at the current level). Kept ones are noted per stream."""
+        cls = shed_class(msg_type)
+        key = (src[0], src[1], msg_type)
+        t = vehicle_s if vehicle_s is not None else host_s
+        last = self._kept_s.get(key)
+        if self.level > cls and last is not None and last <= t < last + self.interval_s:
+            self.shed += 1
+            self.shed_by_type[msg_type] = self.shed_by_type.get(msg_type, 0) + 1
+            return True
+        self._kept_s[key] = t      # a reboot (t < last) starts the stream again
+        return False
+
+
+@dataclasses.dataclass(frozen=True)
+class LinkStats:
+    """How the link keeps up. Lags in wall seconds; `*_max_s` since the link started."""
+
+    received: int                # accepted messages (before shedding)
+    delivered: int               # given to on_message
+    shed: int                    # accepted but not given to on_message (still given to on_raw)
+    shed_by_type: dict
+    rejected: int                # unauthenticated packets dropped
+    batches: int                 # reader wake-ups
+    loop_lag_s: float
+    loop_lag_max_s: float
+    processing_lag_s: float      # the last handled packet's wait in the kernel (UDP), else 0
+    processing_lag_max_s: float
+    queued_bytes: int            # receive-queue size now (see _queued_bytes)
+    shedding_level: int          # LoadShedder.level
+    behind: bool
 
 
 def _describe_packet(buf: bytes) -> str:
@@ -140,31 +289,46 @@ def _describe_packet(buf: bytes) -> str:
 class Link:
     """A pymavlink connection wired into the event loop.
 
-    `on_message(msg, packet: bytes, host_time_ns)` gets every decoded message; `on_sent(msg,
-    packet, host_time_ns)` every message this link sent (for the recorder).
+    `on_raw(packet: bytes, host_time_ns, msg, shed: bool)` (optional) gets every accepted
+    packet, for the recorder; `on_message(msg, packet, host_time_ns)` every accepted message
+    that was not shed (all of them when `on_raw` is None: shedding needs a recorder to keep
+    what the agent skips). `on_sent(msg, packet, host_time_ns)` gets every message this link
+    sent. `host_time_ns` is the arrival time (Unix ns: the kernel's for UDP).
     """
 
     def __init__(self, url: str, on_message: Callable, on_sent: Callable | None = None, *,
-                 target_system: int | None = None, signing_key: bytes | None = None,
-                 quiet_s: float = 10.0, heartbeat_s: float = 1.0):
+                 on_raw: Callable | None = None, target_system: int | None = None,
+                 signing_key: bytes | None = None, quiet_s: float = 10.0, heartbeat_s: float = 1.0,
+                 shedder: LoadShedder | None = None):
         self.url = url
         self.on_message = on_message
         self.on_sent = on_sent
+        self.on_raw = on_raw
         self.target_system = target_system
         self.latched = target_system is not None
         self.signing_key = signing_key
         self.quiet_s = quiet_s
         self.heartbeat_s = heartbeat_s
+        self.shedder = shedder or LoadShedder()
         self.conn = None
         self.last_rx_s = time.monotonic()
         self.received = 0
+        self.delivered = 0
         self.rejected = 0               # unsigned or wrongly signed packets dropped
         self.reconnects = 0
+        self.batches = 0
         self.peers: set = set()         # udpin: the addresses we send to
+        self._udp = False
         self._udp_server = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: list[asyncio.Task] = []
         self._streams_requested = False
+        self._heard = False             # any accepted packet since the link started
+        self._waiting_logged_s = -math.inf
+        self._behind_logged_s = -math.inf
+        self._loop_lag_s = self._loop_lag_max_s = 0.0
+        self._proc_lag_s = self._proc_lag_max_s = 0.0
+        self._resume_scheduled = False
 
     # ----- connection -----
     def _open(self) -> None:
@@ -177,9 +341,11 @@ class Link:
             self.conn.setup_signing(self.signing_key, sign_outgoing=True,
                                     allow_unsigned_callback=lambda mav, msg_id: False)
             self.conn.mav.check_signature = functools.partial(check_signature, self.conn.mav)
-        self._udp_server = isinstance(self.conn, mavutil.mavudp) and self.conn.udp_server
+        self._udp = isinstance(self.conn, mavutil.mavudp)
+        self._udp_server = self._udp and self.conn.udp_server
+        if self._udp:
+            _timestamped_udp_recv(self.conn)
         if self._udp_server:
-            _guard_udp_server(self.conn)
             self.peers = set()
         self._loop.add_reader(self.conn.fd, self._readable)
         self.last_rx_s = time.monotonic()
@@ -197,7 +363,8 @@ class Link:
         self._loop = asyncio.get_running_loop()
         self._open()
         log.info("link open on %s", self.url)
-        self._tasks = [asyncio.create_task(self._heartbeat()), asyncio.create_task(self._watchdog())]
+        self._tasks = [asyncio.create_task(self._heartbeat()), asyncio.create_task(self._watchdog()),
+                       asyncio.create_task(self._lag_probe())]
 
     async def close(self) -> None:
         for t in self._tasks:
@@ -205,41 +372,110 @@ class Link:
         await asyncio.gather(*self._tasks, return_exceptions=True)
         self._close()
 
+    def stats(self) -> LinkStats:
+        lag = max(self._loop_lag_s, self._proc_lag_s)
+        return LinkStats(self.received, self.delivered, self.shedder.shed, dict(self.shedder.shed_by_type),
+                         self.rejected, self.batches, self._loop_lag_s, self._loop_lag_max_s, self._proc_lag_s,
+                         self._proc_lag_max_s, _queued_bytes(self.conn) if self.conn is not None else 0,
+                         self.shedder.level, lag > BEHIND_S)
+
+    # ----- reading -----
     def _readable(self) -> None:
+        """One bounded batch: at most BATCH_MESSAGES messages or BATCH_S seconds, then back to the loop."""
+        self._resume_scheduled = False
         conn = self.conn
-        while conn is not None:
+        if conn is None:
+            return
+        self.batches += 1
+        t_end = time.monotonic() + BATCH_S
+        for _ in range(BATCH_MESSAGES):
+            if conn is not self.conn:
+                return                  # a callback closed or reopened the link
             try:
                 msg = conn.recv_msg()
             except (OSError, ValueError, IndexError) as exc:  # a broken packet or socket hiccup
                 log.warning("link read error on %s: %s", self.url, exc)
-                break
+                return
             if msg is None:
+                return
+            self._accept(conn, msg)
+            if time.monotonic() > t_end:
                 break
-            if msg.get_type() == "BAD_DATA":
-                if self.signing_key is not None and "signature" in str(getattr(msg, "reason", "")):
-                    data = bytes(msg.data)
-                    self._reject(msg, "wrongly signed" if data[:1] == b"\xfd" and data[2] & 0x01 else "unsigned")
-                continue
-            if self.signing_key is not None and not getattr(msg, "_signed", False):
-                self._reject(msg, "unsigned")
-                continue  # unsigned traffic never reaches the agent when signing is on
-            self.last_rx_s = time.monotonic()
-            self.received += 1
-            first = (is_autopilot_heartbeat(msg) and not self._streams_requested
-                     and msg.get_srcSystem() == (self.target_system or msg.get_srcSystem()))
-            if first:
-                self.target_system = msg.get_srcSystem()
-                self.latched = True
-                conn.mav.srcSystem = self.target_system
-                log.info("autopilot is system %d (%s); companion speaks as %d/%d", self.target_system,
-                         mavlink.enums["MAV_TYPE"][msg.type].name, self.target_system, COMPANION_COMPONENT)
-            if msg.get_srcSystem() == conn.mav.srcSystem and msg.get_srcComponent() == COMPANION_COMPONENT:
-                continue  # our own packets echoed back by a router
-            if self._udp_server and self.latched and msg.get_srcSystem() == self.target_system:
-                self._trust_sender(conn)
-            if first:
-                self._request_streams()
-            self.on_message(msg, bytes(msg.get_msgbuf()), time.time_ns())
+        # Stopped with work left. The socket stays readable (level-triggered), but bytes already
+        # in pymavlink's buffer do not wake the loop: come back for them explicitly.
+        if conn is self.conn and conn.mav.buf_len() and not self._resume_scheduled:
+            self._resume_scheduled = True
+            self._loop.call_soon(self._readable)
+
+    def _accept(self, conn, msg) -> None:
+        if msg.get_type() == "BAD_DATA":
+            if self.signing_key is not None and "signature" in str(getattr(msg, "reason", "")):
+                data = bytes(msg.data)
+                self._reject(msg, "wrongly signed" if data[:1] == b"\xfd" and data[2] & 0x01 else "unsigned")
+            return
+        if self.signing_key is not None and not getattr(msg, "_signed", False):
+            self._reject(msg, "unsigned")
+            return  # unsigned traffic never reaches the agent when signing is on
+        now_ns = time.time_ns()
+        rx_ns = getattr(conn, "rx_time_ns", None) if self._udp else None
+        rx_ns = now_ns if rx_ns is None or rx_ns > now_ns else rx_ns
+        self.last_rx_s = time.monotonic()
+        self.received += 1
+        if not self._heard:
+            self._heard = True
+            if self._waiting_logged_s > -math.inf:
+                log.info("link: heard from %d/%d on %s", msg.get_srcSystem(), msg.get_srcComponent(), self.url)
+        first = (is_autopilot_heartbeat(msg) and not self._streams_requested
+                 and msg.get_srcSystem() == (self.target_system or msg.get_srcSystem()))
+        if first:
+            self.target_system = msg.get_srcSystem()
+            self.latched = True
+            conn.mav.srcSystem = self.target_system
+            log.info("autopilot is system %d (%s); companion speaks as %d/%d", self.target_system,
+                     mavlink.enums["MAV_TYPE"][msg.type].name, self.target_system, COMPANION_COMPONENT)
+        if msg.get_srcSystem() == conn.mav.srcSystem and msg.get_srcComponent() == COMPANION_COMPONENT:
+            return  # our own packets echoed back by a router
+        if self._udp_server and self.latched and msg.get_srcSystem() == self.target_system:
+            self._trust_sender(conn)
+        if first:
+            self._request_streams()
+        self._proc_lag_s = (now_ns - rx_ns) / 1e9
+        self._proc_lag_max_s = max(self._proc_lag_max_s, self._proc_lag_s)
+        packet = bytes(msg.get_msgbuf())
+        shed = False
+        if self.on_raw is not None:
+            self._note_lag()
+            boot_ms = getattr(msg, "time_boot_ms", None)
+            shed = self.shedder.level > 0 and self.shedder.shed_message(
+                msg.get_type(), (msg.get_srcSystem(), msg.get_srcComponent()),
+                boot_ms / 1e3 if isinstance(boot_ms, int) else None, rx_ns / 1e9)
+            self.on_raw(packet, rx_ns, msg, shed)
+        if not shed:
+            self.delivered += 1
+            self.on_message(msg, packet, rx_ns)
+
+    def _note_lag(self) -> None:
+        """Set the shedding level from the lags, and warn (once a minute) when behind."""
+        lag = max(self._proc_lag_s, self._loop_lag_s)
+        self.shedder.update(lag)
+        if lag > BEHIND_S:
+            now = time.monotonic()
+            if now - self._behind_logged_s >= BEHIND_WARN_S:
+                self._behind_logged_s = now
+                st = self.stats()
+                log.warning("link: falling behind on %s: handling packets %.1f s after they arrived, event loop "
+                            "%.1f s late, %.1f MB queued; thinning %s (%d messages shed so far, all recorded)",
+                            self.url, st.processing_lag_s, st.loop_lag_s, st.queued_bytes / 2**20,
+                            "all non-essential telemetry" if st.shedding_level >= 2 else "high-rate telemetry",
+                            st.shed)
+
+    async def _lag_probe(self) -> None:
+        """Event-loop lag: how late a LAG_PROBE_S sleep wakes up."""
+        while True:
+            t0 = time.monotonic()
+            await asyncio.sleep(LAG_PROBE_S)
+            self._loop_lag_s = max(0.0, time.monotonic() - t0 - LAG_PROBE_S)
+            self._loop_lag_max_s = max(self._loop_lag_max_s, self._loop_lag_s)
 
     def _trust_sender(self, conn) -> None:
         """Send to the sender of this datagram: it held exactly one accepted autopilot message."""
@@ -291,14 +527,26 @@ class Link:
         while True:
             await asyncio.sleep(min(1.0, self.quiet_s / 2))
             quiet = time.monotonic() - self.last_rx_s
-            if quiet > self.quiet_s:
+            if quiet <= self.quiet_s:
+                continue
+            now = time.monotonic()
+            if self._heard:
+                self._heard = False
                 self.reconnects += 1
-                log.warning("link quiet for %.0f s on %s: reconnecting (attempt %d)", quiet, self.url, self.reconnects)
-                self._close()
-                try:
-                    self._open()
-                    if self.latched:
-                        self._request_streams()
-                except OSError as exc:
-                    log.error("reconnect to %s failed: %s", self.url, exc)
-                    self.last_rx_s = time.monotonic()
+                log.warning("link quiet for %.0f s on %s: reconnecting; waiting for the autopilot", quiet, self.url)
+                self._waiting_logged_s = now
+            elif now - self._waiting_logged_s >= WAITING_REPEAT_S:
+                log.info("waiting for an autopilot on %s%s", self.url,
+                         "" if self._waiting_logged_s == -math.inf else " (still)")
+                self._waiting_logged_s = now
+            if self._udp_server:
+                self.last_rx_s = time.monotonic()
+                continue          # a listening socket has nothing to reconnect: keep listening
+            self._close()
+            try:
+                self._open()
+                if self.latched:
+                    self._request_streams()
+            except OSError as exc:
+                log.debug("reopening %s failed: %s", self.url, exc)
+                self.last_rx_s = time.monotonic()
