@@ -1,4 +1,8 @@
-"""driftnav command line: run | demo | replay | field | plot."""
+"""driftnav command line: run | demo | replay | field | plot.
+
+Every input is checked before anything runs; a bad one ends the command with one line on
+stderr naming the input and what was expected, and exit code 2 (never a traceback).
+"""
 
 from __future__ import annotations
 
@@ -8,6 +12,18 @@ import logging
 import re
 import sys
 from pathlib import Path
+
+EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130        # 128 + SIGINT, as shells report it
+MAX_DEMO_CYCLES = 1000
+MAX_SPEEDUP = 10_000.0        # the simulator's physics step grows with it; beyond this it is meaningless
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (no usage block), exit 2."""
+
+    def error(self, message: str):
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: {message} (see --help)\n")
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -28,13 +44,14 @@ def _join_negative_values(argv: list[str]) -> list[str]:
     return out
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m agent", description=__doc__)
+def _parser() -> _Parser:
+    ap = _Parser(prog="python -m agent", description=__doc__)
     ap.add_argument("-v", "--verbose", action="store_true")
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     run = sub.add_parser("run", help="run the agent on a live MAVLink link")
-    run.add_argument("--connect", required=True, help="pymavlink connection string, e.g. udpin:0.0.0.0:14550")
+    run.add_argument("--connect", required=True, help="udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+                     "tcpin:HOST:PORT or serial:DEVICE[:BAUD], e.g. udpin:0.0.0.0:14550")
     run.add_argument("--log-dir", type=Path, help="where MCAP recordings go (default logs/)")
     run.add_argument("--config", type=Path, help="TOML file with AgentConfig keys, [estimator], [detector]")
     run.add_argument("--passive", action="store_true", default=None, help="estimate and record, never upload")
@@ -71,61 +88,174 @@ def main(argv=None) -> int:
     fd.add_argument("log", type=Path, help=log_help)
     where = fd.add_mutually_exclusive_group(required=True)
     where.add_argument("--points", type=Path, help="CSV with a lat,lon header")
-    where.add_argument("--grid", help="LAT0,LAT1,LON0,LON1,NLAT,NLON")
-    fd.add_argument("--json", type=Path)
-    fd.add_argument("--csv", type=Path)
+    where.add_argument("--grid", help="LAT0,LAT1,LON0,LON1,NLAT,NLON (degrees, counts)")
+    fd.add_argument("--json", help="JSON output file, - for stdout (the default without --csv)")
+    fd.add_argument("--csv", help="CSV output file, - for stdout")
     fd.add_argument("--config", type=Path, help="TOML AgentConfig (default: the one the recording names)")
 
     pl = sub.add_parser("plot", help="the paper's Fig. 3 for a log")
     pl.add_argument("log", type=Path, help=log_help)
     pl.add_argument("--png", type=Path, required=True)
     pl.add_argument("--config", type=Path, help="TOML AgentConfig (default: the one the recording names)")
+    return ap
 
-    args = ap.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
-    _setup_logging(args.verbose)
-    log = logging.getLogger("driftnav")
-    try:
-        if args.cmd == "run":
-            from agent.shell.runtime import load_config, run_live
 
-            config = load_config(args.config, connect=args.connect, log_dir=args.log_dir, passive=args.passive,
-                                 mission_file=args.mission_file, speed_mps=args.speed_mps,
-                                 accept_radius_m=args.accept_radius_m, target_system=args.target_system,
-                                 signing_key_file=args.signing_key_file, summary_json=args.summary_json,
-                                 resume=args.resume)
-            asyncio.run(run_live(config))
-        elif args.cmd == "demo":
-            from agent.tools.demo import run_demo
+def _check_number(value, option: str, low: float, high: float, *, integer: bool = False) -> None:
+    from agent.shell.config import ConfigError
 
-            return run_demo(args)
-        elif args.cmd == "replay":
-            from agent.shell.replay import replay
-            from agent.shell.runtime import load_config
+    if not (low <= value <= high):
+        raise ConfigError(f"{option} {value:g}: expected {'an integer' if integer else 'a number'} in "
+                          f"[{low:g}, {high:g}]")
 
-            agent = replay(args.log, out_path=args.out, summary_json=args.summary_json,
-                           config=load_config(args.config) if args.config else None, progress=args.progress)
-            print(f"{len(agent.cycles)} cycles replayed from {args.log}" + (f" -> {args.out}" if args.out else ""))
-        elif args.cmd == "field":
-            from agent.tools.fieldmap import export_field, parse_grid, parse_points_csv
 
-            lat, lon = parse_grid(args.grid) if args.grid else parse_points_csv(args.points.read_text())
-            from agent.shell.runtime import load_config
+def _check_points(lat, lon, path) -> None:
+    import numpy as np
 
-            points = export_field(args.log, lat, lon, args.json, args.csv,
-                                  config=load_config(args.config) if args.config else None)
-            if not (args.json or args.csv):
-                import json
+    from agent.shell.config import ConfigError
 
-                print(json.dumps({"points": points}, indent=1))
-        elif args.cmd == "plot":
-            from agent.tools.fieldmap import plot_log
-            from agent.shell.runtime import load_config
+    if lat.size == 0:
+        raise ConfigError(f"--points {path}: no points; expected rows of lat,lon in degrees")
+    for name, v, limit in (("lat", lat, 90.0), ("lon", lon, 180.0)):
+        bad = np.flatnonzero(~(np.abs(v) <= limit))
+        if bad.size:
+            raise ConfigError(f"--points {path}: row {bad[0] + 2} {name} {v[bad[0]]:g}: expected degrees in "
+                              f"[{-limit:g}, {limit:g}]")
 
-            print(f"wrote {plot_log(args.log, args.png, config=load_config(args.config) if args.config else None)}")
-    except (ValueError, OSError, PermissionError) as exc:
-        log.error("%s", exc)
-        return 2
+
+def _optional_config(path):
+    from agent.shell.config import load_config
+
+    return load_config(path) if path else None
+
+
+def _run(args) -> int:
+    from agent.shell import config as cfg
+
+    ep = cfg.parse_connect(args.connect)
+    config = cfg.load_config(args.config, connect=args.connect, log_dir=args.log_dir, passive=args.passive,
+                             mission_file=args.mission_file, speed_mps=args.speed_mps,
+                             accept_radius_m=args.accept_radius_m, target_system=args.target_system,
+                             signing_key_file=args.signing_key_file, summary_json=args.summary_json,
+                             resume=args.resume)
+    if config.mission_file is not None:
+        cfg.check_mission(config.mission_file)
+    if config.signing_key_file is not None:
+        from agent.shell.link import load_signing_key
+
+        cfg.check_readable_file(config.signing_key_file, "--signing-key")
+        load_signing_key(config.signing_key_file)       # ValueError/PermissionError naming the file
+    if config.log_dir is not None:
+        cfg.check_output_dir(config.log_dir, "--log-dir")
+    if config.summary_json is not None and cfg.check_output_path(config.summary_json, "--summary-json") is None:
+        raise cfg.ConfigError("--summary-json -: expected a file name (the summary is rewritten during the run)")
+    cfg.check_endpoint_usable(ep, args.connect)
+    from agent.shell.runtime import run_live
+
+    asyncio.run(run_live(config))
     return 0
+
+
+def _demo(args) -> int:
+    from agent.shell import config as cfg
+
+    _check_number(args.cycles, "--cycles", 1, MAX_DEMO_CYCLES, integer=True)
+    _check_number(args.speedup, "--speedup", 1.0, MAX_SPEEDUP)
+    _check_number(args.timeout_s, "--timeout-s", 1.0, 7 * 24 * 3600.0)
+    cfg.check_output_dir(args.log_dir, "--log-dir")
+    for option, path in (("--png", args.png), ("--summary-json", args.summary_json)):
+        if path is not None:
+            cfg.check_output_path(path, option)
+    from agent.tools.demo import run_demo
+
+    return run_demo(args)
+
+
+def _replay(args) -> int:
+    from agent.recording.sniff import check_recording
+    from agent.shell import config as cfg
+
+    check_recording(args.log)
+    for option, path in (("--out", args.out), ("--summary-json", args.summary_json)):
+        if path is not None and cfg.check_output_path(path, option) is None:
+            raise cfg.ConfigError(f"{option} -: expected a file name")
+    config = _optional_config(args.config)
+    from agent.shell.replay import replay
+
+    agent = replay(args.log, out_path=args.out, summary_json=args.summary_json, config=config, progress=args.progress)
+    print(f"{len(agent.cycles)} cycles replayed from {args.log}" + (f" -> {args.out}" if args.out else ""))
+    return 0
+
+
+def _field(args) -> int:
+    import csv
+    import json
+
+    from agent.recording.sniff import check_recording
+    from agent.shell import config as cfg
+
+    check_recording(args.log)
+    if args.json == "-" and args.csv == "-":
+        raise cfg.ConfigError("--json - and --csv -: only one of them can go to stdout")
+    json_path = cfg.check_output_path(args.json, "--json") if args.json else None
+    csv_path = cfg.check_output_path(args.csv, "--csv") if args.csv else None
+    to_stdout = "json" if args.json == "-" or not (args.json or args.csv) else "csv" if args.csv == "-" else None
+    from agent.tools.fieldmap import export_field, parse_grid, parse_points_csv
+
+    if args.grid:
+        cfg.parse_grid_spec(args.grid)
+        lat, lon = parse_grid(args.grid)
+    else:
+        cfg.check_readable_file(args.points, "--points")
+        try:
+            lat, lon = parse_points_csv(args.points.read_text(encoding="utf-8"))
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise cfg.ConfigError(f"--points {args.points}: {exc}") from None
+        _check_points(lat, lon, args.points)
+    points = export_field(args.log, lat, lon, json_path, csv_path, config=_optional_config(args.config))
+    if to_stdout == "json":
+        print(json.dumps({"points": points}, indent=1, allow_nan=False))
+    elif to_stdout == "csv":
+        w = csv.DictWriter(sys.stdout, fieldnames=list(points[0]))
+        w.writeheader()
+        w.writerows(points)
+    return 0
+
+
+def _plot(args) -> int:
+    from agent.recording.sniff import check_recording
+    from agent.shell import config as cfg
+
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise cfg.ConfigError("plot needs matplotlib, which is not installed: pip install 'driftnav[plot]' "
+                              "(the plot extra)") from None
+    check_recording(args.log)
+    if cfg.check_output_path(args.png, "--png") is None:
+        raise cfg.ConfigError("--png -: expected a file name")
+    from agent.tools.fieldmap import plot_log
+
+    print(f"wrote {plot_log(args.log, args.png, config=_optional_config(args.config))}")
+    return 0
+
+
+COMMANDS = {"run": _run, "demo": _demo, "replay": _replay, "field": _field, "plot": _plot}
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+    _setup_logging(args.verbose)
+    log = logging.getLogger("driftnav.cli")
+    try:
+        return COMMANDS[args.cmd](args)
+    except KeyboardInterrupt:
+        log.error("%s interrupted", args.cmd)
+        return EXIT_INTERRUPTED
+    except (ValueError, OSError) as exc:   # ConfigError, NotARecording, PermissionError ... name their input
+        text = str(exc) if not isinstance(exc, OSError) or not exc.filename else \
+            f"{exc.filename}: {exc.strerror or exc}"
+        log.error("%s", " ".join(text.split()) or type(exc).__name__)
+        return EXIT_BAD_INPUT
 
 
 if __name__ == "__main__":

@@ -57,6 +57,7 @@ from typing import Callable
 from pymavlink import mavutil
 
 from agent.core.mavlink import COMPANION_COMPONENT, is_autopilot_heartbeat, mavlink, signing_key
+from agent.shell.config import parse_connect
 
 log = logging.getLogger("driftnav." + __name__.removeprefix("agent."))
 
@@ -332,7 +333,11 @@ class Link:
 
     # ----- connection -----
     def _open(self) -> None:
-        self.conn = mavutil.mavlink_connection(self.url, source_system=self.target_system or 1,
+        device, baud = self.url, 115200
+        if self.url.startswith(("serial:", "/dev/")):      # pymavlink takes the device and the baud apart
+            ep = parse_connect(self.url)
+            device, baud = ep.device, ep.baud
+        self.conn = mavutil.mavlink_connection(device, baud=baud, source_system=self.target_system or 1,
                                                source_component=COMPANION_COMPONENT, autoreconnect=True,
                                                dialect="ardupilotmega")
         self.conn.mav.robust_parsing = True
