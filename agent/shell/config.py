@@ -229,7 +229,8 @@ def read_toml(path) -> dict:
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+        where = f" (line {len(text.splitlines())}, the last)" if "end of document" in str(exc) else ""
+        raise ConfigError(f"{path}: invalid TOML: {exc}{where}") from None
 
 
 def load_config(path: str | Path | None, **overrides) -> AgentConfig:
