@@ -4,6 +4,10 @@ Checked against the simulator's ground truth (its --truth JSON), never against t
 own numbers: every surfacing is detected, drifts match the true drifts, the estimated field
 converges on the true field, and compensated legs land closer than the same legs flown
 uncompensated in the true current (the simulator's own physics, `sim.vehicle`).
+
+Runs go at the fastest speed-up the agent keeps up with on this machine (tests.support.demo:
+2000x, else 1000x, else 500x), so a busy machine slows them down instead of failing them; a
+simulator that did not finish fails the test with that reason.
 """
 
 from __future__ import annotations
@@ -11,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.tools.demo import drift_error_m, nearest_truth_cycle, score, truth_cycles
-from tests.conftest import run_demo_processes
+from agent.tools.demo import drift_error_m, nearest_truth_cycle, score, truth_cycles, verdict_failures
+from tests.support.demo import adaptive_demo
 
 pytestmark = pytest.mark.slow
 
@@ -55,8 +59,9 @@ def test_demo_run_detects_every_cycle_and_steers_better(demo_run):
     field = np.array([r["field_error"] for r in rows])
     assert field[-1] < 0.5 * field[0] and field[-1] < 0.1, field
     assert np.all(field[3:] < field[0]), field
-    # At 2000x the vehicle stays at the surface for 0.3 s of wall time; on a busy machine an
-    # upload can land after the next dive began, so that leg flies uncompensated.
+    # The vehicle stays at the surface for 600 s / speed-up of wall time; an upload that lands
+    # after the next dive began leaves that leg uncompensated (the speed-up was chosen so that
+    # at least half land in time).
     comp = [r for r in rows if r.get("compensated")]
     assert len(comp) >= len(rows) // 2, rows
     miss = np.array([r["miss_m"] for r in comp])
@@ -68,7 +73,7 @@ def test_demo_run_detects_every_cycle_and_steers_better(demo_run):
 def test_ardusub_nav_own_dead_reckoning(tmp_path):
     """ArduSub without velocity aiding stops LOCAL_POSITION_NED underwater: the agent must
     notice and dead-reckon itself from heading and speed, and still see every surfacing."""
-    run = run_demo_processes(tmp_path, cycles=6, nav="ardusub")
+    run = adaptive_demo(tmp_path, cycles=6, nav="ardusub", need_compensation=False)
     assert run["sim_rc"] == 0 and run["agent_rc"] == 0, run["agent_log_text"][-2000:]
     truth, summary = run["truth_data"], run["summary_data"]
     pairs = matched(summary, truth)
@@ -77,3 +82,27 @@ def test_ardusub_nav_own_dead_reckoning(tmp_path):
     errors = drift_errors_m(pairs)
     assert np.all(errors < 50.0), errors
     assert "LOCAL_POSITION_NED" in run["agent_log_text"] or "EKF" in run["agent_log_text"]
+
+
+def _truth(n_cycles: int, moved: bool = True) -> dict:
+    route = [[0.0, 0.0], [1000.0, 0.0], [1000.0, 1000.0]]
+    cycles = [{"index": k, "closed": True, "first_fix_time_s": 100.0 * (k + 1), "seq": 1 + k % 2,
+               "aim_en_m": [route[1 + k % 2][0] + (50.0 if moved and k else 0.0), route[1 + k % 2][1]]}
+              for k in range(n_cycles)]
+    return {"cycles": cycles, "route_en_m": route}
+
+
+def test_demo_verdict_names_what_is_missing():
+    truth = _truth(4)
+    live = [{"index": k, "surface_time_s": 100.0 * (k + 1), "update_ms": 5.0} for k in range(4)]
+    replayed = [dict(c, update_ms=9.0) for c in live]                  # host timings may differ
+    rows = [{"compensated": k > 0} for k in range(4)]
+    assert verdict_failures(truth, live, replayed, rows, True) == []
+    assert verdict_failures(truth, live[:3], replayed[:3], rows, True) == ["the agent detected 3 of 4 surfacings"]
+    assert verdict_failures(truth, live, replayed, [{"compensated": False}] * 4, True) == \
+        ["no leg flew a compensated aim"]
+    empty = verdict_failures(_truth(0), [], [], [], False)
+    assert "the simulator did not finish its cycles" in empty and "the simulator completed no cycle" in empty
+    assert any("nothing to compare" in r for r in empty)
+    assert verdict_failures(truth, live, [dict(c, drift_east_m=1.0) for c in live], rows, True) == \
+        ["the replay of the MCAP does not reproduce the live cycles"]

@@ -448,8 +448,8 @@ class Link:
         self._proc_lag_max_s = max(self._proc_lag_max_s, self._proc_lag_s)
         packet = bytes(msg.get_msgbuf())
         shed = False
+        self._note_lag()
         if self.on_raw is not None:
-            self._note_lag()
             boot_ms = getattr(msg, "time_boot_ms", None)
             shed = self.shedder.level > 0 and self.shedder.shed_message(
                 msg.get_type(), (msg.get_srcSystem(), msg.get_srcComponent()),
@@ -468,11 +468,12 @@ class Link:
             if now - self._behind_logged_s >= BEHIND_WARN_S:
                 self._behind_logged_s = now
                 st = self.stats()
+                shedding = ("no shedding (no raw recorder)" if self.on_raw is None else
+                            f"thinning {'all non-essential' if st.shedding_level >= 2 else 'high-rate'} telemetry "
+                            f"({st.shed} messages shed so far, all recorded)")
                 log.warning("link: falling behind on %s: handling packets %.1f s after they arrived, event loop "
-                            "%.1f s late, %.1f MB queued; thinning %s (%d messages shed so far, all recorded)",
-                            self.url, st.processing_lag_s, st.loop_lag_s, st.queued_bytes / 2**20,
-                            "all non-essential telemetry" if st.shedding_level >= 2 else "high-rate telemetry",
-                            st.shed)
+                            "%.1f s late, %.1f MB queued; %s", self.url, st.processing_lag_s, st.loop_lag_s,
+                            st.queued_bytes / 2**20, shedding)
 
     async def _lag_probe(self) -> None:
         """Event-loop lag: how late a LAG_PROBE_S sleep wakes up."""

@@ -106,7 +106,7 @@ def score(mcap_path: Path, truth: dict, speed_mps: float = 1.0, accept_radius_m:
     from sim.vehicle import Vehicle, VehicleConfig
 
     g = truth["grid"]
-    idx = np.arange(0, len(g["east_m"]), 2)  # method.md's 15x15 grid: every other truth point
+    idx = np.arange(0, len(g["east_m"]), 2)  # a 15x15 scoring grid: every other truth point
     lat = np.array(g["lat_deg"])[np.ix_(idx, idx)].ravel()
     lon = np.array(g["lon_deg"])[np.ix_(idx, idx)].ravel()
     w_true = np.column_stack([np.array(g["east_mps"])[np.ix_(idx, idx)].ravel(),
@@ -161,35 +161,64 @@ def print_rows(rows, file=sys.stdout) -> None:
               f"{r['current_north_mps']:+.3f} {miss}{mark}{unc}", file=file)
 
 
+def verdict_failures(truth: dict, live_cycles: list[dict], replay_cycles: list[dict], rows: list[dict],
+                     sim_finished: bool) -> list[str]:
+    """Why a demo run did not show what it should (empty: it did). Each reason is one line."""
+    reasons = []
+    if not sim_finished:
+        reasons.append("the simulator did not finish its cycles")
+    expected = len(truth_cycles(truth))
+    if expected == 0:
+        reasons.append("the simulator completed no cycle")
+    elif len(live_cycles) < expected:
+        reasons.append(f"the agent detected {len(live_cycles)} of {expected} surfacings")
+    if expected >= 2 and not any(r.get("compensated") for r in rows):
+        reasons.append("no leg flew a compensated aim")
+    if not live_cycles or not replay_cycles:
+        reasons.append("the replay check had nothing to compare (" +
+                       ("no live cycles" if not live_cycles else "the replay found no cycles") + ")")
+    elif _comparable(live_cycles) != _comparable(replay_cycles):
+        reasons.append("the replay of the MCAP does not reproduce the live cycles")
+    return reasons
+
+
+def _comparable(cycles: list[dict]) -> list[dict]:
+    """Cycle records without what is measured on the host (update_ms)."""
+    return [{k: v for k, v in c.items() if k != "update_ms"} for c in cycles]
+
+
 def run_demo(args) -> int:
+    """The demo; exit 0 only when every surfacing was seen, a compensated leg flew and the
+    replay reproduced the live cycles; else 1 and one line giving the reasons."""
     t0 = time.monotonic()
     stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     run_dir = Path(args.log_dir) / f"demo-{stamp}"
     print(f"driftnav demo: simulator + agent over UDP loopback, {args.cycles} cycles at {args.speedup:g}x "
           f"(a {SQUARE_KM:g} km square in a double gyre, nav {args.nav}); logs in {run_dir}", flush=True)
     agent, sim, paths = start_processes(run_dir, cycles=args.cycles, seed=args.seed, speedup=args.speedup, nav=args.nav)
+    sim_finished = True
     try:
-        sim.wait(timeout=args.timeout_s)
+        sim_finished = sim.wait(timeout=args.timeout_s) == 0
     except subprocess.TimeoutExpired:
         print(f"simulator did not finish within {args.timeout_s:.0f} s; stopping", file=sys.stderr)
         sim.kill()
+        sim_finished = False
     rc = stop_agent(agent)
     if rc != 0:
         print(f"agent exited with {rc}; see {paths['agent_log']}", file=sys.stderr)
     mcaps = sorted(run_dir.glob("driftnav-*.mcap"))
     if not mcaps or not paths["truth"].exists():
-        print(f"no recording or truth in {run_dir}; see {paths['agent_log']} and {paths['sim_log']}", file=sys.stderr)
+        print(f"demo FAILED: no recording or truth in {run_dir}; see {paths['agent_log']} and {paths['sim_log']}",
+              file=sys.stderr)
         return 1
     truth = json.loads(paths["truth"].read_text())
     result = score(mcaps[0], truth)
     rows = result["rows"]
     print("per cycle: measured drift, its error vs truth, the drift forecast before the fix and its error, "
-          "normalized field error (method.md), current at the vehicle,\narrival miss of that leg (* = "
+          "normalized field error, current at the vehicle,\narrival miss of that leg (* = "
           "compensated aim) and the same leg flown at the target without compensation")
     print_rows(rows)
     live = json.loads(paths["summary"].read_text())["cycles"] if paths["summary"].exists() else []
-    same = [{k: v for k, v in c.items() if k != "update_ms"} for c in live] == \
-           [{k: v for k, v in c.items() if k != "update_ms"} for c in result["replay_cycles"]]
     comp = [r for r in rows if r.get("compensated")]
     if comp:
         m_c = float(np.median([r["miss_m"] for r in comp]))
@@ -197,8 +226,12 @@ def run_demo(args) -> int:
         print(f"verdict: compensated legs missed their targets by {m_c:.0f} m (median of {len(comp)}), "
               f"uncompensated they would have missed by {m_u:.0f} m ({m_c / m_u:.2f}x)")
     else:
-        print("verdict: no compensated leg yet (too few cycles)")
-    print(f"replay of the MCAP reproduces the live cycles exactly: {'yes' if same else 'NO'}")
+        print("verdict: no compensated leg flew")
+    if live and result["replay_cycles"]:
+        same = _comparable(live) == _comparable(result["replay_cycles"])
+        print(f"replay of the MCAP reproduces the {len(live)} live cycles exactly: {'yes' if same else 'NO'}")
+    else:
+        print("replay of the MCAP: nothing to compare (no cycles)")
     png = args.png or run_dir / "map.png"
     try:
         from agent.tools.fieldmap import plot_log
@@ -209,7 +242,10 @@ def run_demo(args) -> int:
         print(f"map not drawn: {exc}", file=sys.stderr)
     print(f"MCAP: {mcaps[0]}   truth: {paths['truth']}   summary: {paths['summary']}")
     summary_path = args.summary_json
-    if summary_path:
+    if summary_path and paths["summary"].exists():
         Path(summary_path).write_text(paths["summary"].read_text())
     print(f"done in {time.monotonic() - t0:.0f} s")
-    return 0 if rows and same else 1
+    reasons = verdict_failures(truth, live, result["replay_cycles"], rows, sim_finished)
+    if reasons:
+        print(f"demo FAILED: {'; '.join(reasons)}", file=sys.stderr)
+    return 1 if reasons else 0
