@@ -97,7 +97,7 @@ def one_run(run_dir: Path, speedup: float, cycles: int, busy: bool) -> dict:
         except subprocess.TimeoutExpired:
             sim.kill()
             sim_rc = None
-        agent_rc = stop_agent(agent)
+        agent_rc = stop_agent(agent, port=paths["port"])
     finally:
         stop_hogs(hogs)
     wall_s = time.monotonic() - t0
@@ -137,11 +137,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, help="write the rows here")
     ap.add_argument("--cycles", type=int, default=CYCLES)
+    ap.add_argument("--keep", type=Path, help="keep the runs' files in this directory")
+    ap.add_argument("--only", choices=["idle", "busy"], help="run one machine state only")
     args = ap.parse_args(argv)
     rows = []
     with tempfile.TemporaryDirectory(prefix="driftnav-load-") as tmp:
+        tmp = args.keep or tmp
         for speedup in SPEEDUPS:
-            for busy in (False, True):
+            for busy in [b for b in (False, True) if args.only is None or args.only == ("busy" if b else "idle")]:
                 row = one_run(Path(tmp) / f"{speedup:.0f}-{'busy' if busy else 'idle'}", speedup, args.cycles, busy)
                 rows.append(row)
                 print_table([row])

@@ -14,8 +14,8 @@ import time
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.shell.link import (BATCH_MESSAGES, COMPANION_COMPONENT, NEVER_SHED, Link, LoadShedder, check_signature,
-                              load_signing_key, shed_class)
+from agent.shell.link import BATCH_MESSAGES, COMPANION_COMPONENT, Link, check_signature, load_signing_key
+from agent.shell.shedding import NEVER_SHED, LoadShedder, shed_class
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))

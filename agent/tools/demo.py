@@ -39,7 +39,7 @@ def start_processes(run_dir: Path, *, cycles: int, seed: int, speedup: float, na
     run_dir.mkdir(parents=True, exist_ok=True)
     port = free_udp_port()
     paths = {"truth": run_dir / "truth.json", "summary": run_dir / "summary.json", "agent_log": run_dir / "agent.log",
-             "sim_log": run_dir / "sim.log", "log_dir": run_dir}
+             "sim_log": run_dir / "sim.log", "log_dir": run_dir, "port": port}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     # The simulated vehicle reports its through-water speed in VFR_HUD.airspeed, as a speed log
     # does; the agent's own dead reckoning (needed with --nav ardusub) uses it.
@@ -58,7 +58,50 @@ def start_processes(run_dir: Path, *, cycles: int, seed: int, speedup: float, na
     return agent, sim, paths
 
 
-def stop_agent(agent: subprocess.Popen, timeout_s: float = 30.0) -> int:
+DRAIN_QUIET_S = 0.5       # the agent's socket must stay empty this long before it is stopped
+DRAIN_MAX_S = 30.0        # ... but the wait for that ends after this long
+
+
+def udp_receive_queue(port: int) -> int | None:
+    """Bytes waiting on the local UDP socket bound to `port` (Linux /proc/net/udp), None if unknown."""
+    try:
+        lines = Path("/proc/net/udp").read_text().splitlines()[1:]
+    except OSError:
+        return None
+    for line in lines:
+        f = line.split()
+        if len(f) > 4 and int(f[1].rsplit(":", 1)[1], 16) == port:
+            return int(f[4].split(":")[1], 16)
+    return None
+
+
+def wait_agent_caught_up(port: int, quiet_s: float = DRAIN_QUIET_S, max_s: float = DRAIN_MAX_S) -> bool:
+    """After the simulator stopped: wait until the agent has read everything sent to it (its
+    socket's queue empty for `quiet_s`), at most `max_s`. A busy agent may be seconds behind,
+    and stopping it then would lose the last surfacing. False if it never caught up (or the
+    queue cannot be seen: then it waits `quiet_s` only)."""
+    t0 = time.monotonic()
+    empty_since = None
+    while time.monotonic() - t0 < max_s:
+        queued = udp_receive_queue(port)
+        if queued is None:
+            time.sleep(quiet_s)
+            return False
+        now = time.monotonic()
+        if queued:
+            empty_since = None
+        elif empty_since is None:
+            empty_since = now
+        elif now - empty_since >= quiet_s:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def stop_agent(agent: subprocess.Popen, timeout_s: float = 30.0, port: int | None = None) -> int:
+    """SIGINT the agent (after it caught up with `port`'s queue, when given) and wait for it."""
+    if port is not None and agent.poll() is None:
+        wait_agent_caught_up(port)
     if agent.poll() is None:
         agent.send_signal(signal.SIGINT)
         try:
@@ -203,7 +246,7 @@ def run_demo(args) -> int:
         print(f"simulator did not finish within {args.timeout_s:.0f} s; stopping", file=sys.stderr)
         sim.kill()
         sim_finished = False
-    rc = stop_agent(agent)
+    rc = stop_agent(agent, port=paths["port"])
     if rc != 0:
         print(f"agent exited with {rc}; see {paths['agent_log']}", file=sys.stderr)
     mcaps = sorted(run_dir.glob("driftnav-*.mcap"))

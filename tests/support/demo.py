@@ -43,7 +43,7 @@ def run_demo_processes(run_dir: Path, *, cycles: int, nav: str = "dr", speedup: 
         sim.kill()
         sim.wait()
         sim_rc = None
-    agent_rc = stop_agent(agent)
+    agent_rc = stop_agent(agent, port=paths["port"])
     mcaps = sorted(run_dir.glob("driftnav-*.mcap"))
     out = dict(paths, sim_rc=sim_rc, agent_rc=agent_rc, mcaps=mcaps, mcap=mcaps[0] if mcaps else None,
                speedup=speedup, timeout_s=timeout_s, cycles_wanted=cycles)
