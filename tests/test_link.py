@@ -339,3 +339,22 @@ def test_no_autopilot_says_waiting_once_and_never_reconnecting(caplog):
     texts = [r.getMessage() for r in caplog.records]
     assert sum("waiting for an autopilot on udpin:127.0.0.1" in t for t in texts) == 1, texts
     assert not any("reconnect" in t for t in texts), texts
+
+
+def test_drain_reads_everything_already_queued():
+    port, n = _free_port(), 3000
+    tx = sender(sysid=1)
+    packets = [heartbeat().pack(tx)] + [_attitude(tx, 100 * k) for k in range(n - 1)]
+    got = []
+
+    async def main():
+        link = Link(f"udpin:127.0.0.1:{port}", lambda m, p, t: got.append(m), target_system=1)
+        await link.start()
+        out = _udp()
+        for d in _datagrams(packets):
+            out.sendto(d, ("127.0.0.1", port))
+        done = await link.drain(timeout_s=120.0)
+        await link.close()
+        return done
+
+    assert asyncio.run(main()) is True and len(got) == n

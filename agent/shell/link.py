@@ -290,6 +290,17 @@ class Link:
         await asyncio.gather(*self._tasks, return_exceptions=True)
         self._close()
 
+    async def drain(self, timeout_s: float = 5.0) -> bool:
+        """Read what has already arrived (batch by batch, letting the loop run in between), for a
+        clean shutdown: True once nothing is left, False after `timeout_s` (wall)."""
+        t_end = time.monotonic() + timeout_s
+        while self.conn is not None and time.monotonic() < t_end:
+            if _queued_bytes(self.conn) == 0 and not self.conn.mav.buf_len():
+                return True
+            self._readable()
+            await asyncio.sleep(0)
+        return self.conn is None
+
     def stats(self) -> LinkStats:
         lag = max(self._loop_lag_s, self._proc_lag_s)
         return LinkStats(self.received, self.delivered, self.shedder.shed, dict(self.shedder.shed_by_type),
