@@ -7,8 +7,9 @@ Per run: truth cycles vs cycles the agent detected (matched by the boot time of 
 fix), the surfacing-to-upload latency (median, max: wall time from the agent's receipt of the
 first telemetry stamped at or after the surfacing fix's boot time to its compensated upload
 landing, both host times from the agent's recording), how many legs flew a compensated aim, and the link's worst processing and
-event-loop lag when it said it fell behind. The busy runs start four `while 1: pass` processes
-(on a 2-core machine: three processes for every core) and stop them afterwards.
+event-loop lag when it said it fell behind, and the 1-minute load average at the end (the
+"idle" runs are only as idle as the machine). The busy runs start four `while 1: pass`
+processes (on a 2-core machine: three processes for every core) and stop them afterwards.
 """
 
 from __future__ import annotations
@@ -102,7 +103,7 @@ def one_run(run_dir: Path, speedup: float, cycles: int, busy: bool) -> dict:
         stop_hogs(hogs)
     wall_s = time.monotonic() - t0
     row = {"speedup": speedup, "busy": busy, "hogs": len(hogs), "sim_rc": sim_rc, "agent_rc": agent_rc,
-           "wall_s": round(wall_s, 1)}
+           "wall_s": round(wall_s, 1), "load_avg_1min": round(os.getloadavg()[0], 2)}
     truth = json.loads(paths["truth"].read_text()) if paths["truth"].exists() else {"cycles": []}
     summary = json.loads(paths["summary"].read_text()) if paths["summary"].exists() else {"cycles": [], "uploads": []}
     tcs = truth_cycles(truth)
@@ -124,13 +125,13 @@ def one_run(run_dir: Path, speedup: float, cycles: int, busy: bool) -> dict:
 
 def print_table(rows: list[dict]) -> None:
     print(f"{'speedup':>7} {'machine':>8} {'cycles':>9} {'uploads':>7} {'latency med s':>13} {'max s':>7} "
-          f"{'comp legs':>9} {'behind':>6} {'proc lag s':>10} {'loop lag s':>10} {'wall s':>7}")
+          f"{'comp legs':>9} {'behind':>6} {'proc lag s':>10} {'loop lag s':>10} {'wall s':>7} {'load':>5}")
     for r in rows:
         print(f"{r['speedup']:7.0f} {'busy' if r['busy'] else 'idle':>8} "
               f"{r['cycles_detected']:>4}/{r['truth_cycles']:<4} {r['uploads_ok']:>7} "
               f"{r['upload_latency_median_s']:13.3f} {r['upload_latency_max_s']:7.3f} "
               f"{r.get('compensated_legs', 0):>4}/{r.get('legs', 0):<4} {r['behind_warnings']:>6} "
-              f"{r['worst_processing_lag_s']:10.1f} {r['worst_loop_lag_s']:10.1f} {r['wall_s']:7.0f}")
+              f"{r['worst_processing_lag_s']:10.1f} {r['worst_loop_lag_s']:10.1f} {r['wall_s']:7.0f} {r['load_avg_1min']:5.1f}")
 
 
 def main(argv=None) -> int:

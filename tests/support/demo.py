@@ -1,14 +1,19 @@
 """The demo's two processes (simulator + agent over UDP loopback) for end-to-end tests, with
 a speed-up that adapts to what this machine lets the agent keep up with.
 
-Speed-up and margin: the simulated vehicle stays `SURFACE_S` (600 s) at the surface, i.e.
-600/speedup wall seconds; a compensated leg needs the surfacing detected (3 fixes), the
-estimate updated and the mission uploaded inside that window. Idle, that takes well under
-0.1 s (bench/load.py), so 2000x (a 0.3 s window) has a margin of 3 or more; on a busy machine
-the same work can take several times longer. So a run first tries 2000x and, if the agent did
-not keep up (a surfacing missed, or fewer than half the legs flown compensated), runs again
-at half the speed-up, down to 500x (a 1.2 s window). Tests then check behaviour on the run
-that kept up; if none did, or the simulator did not finish, they fail saying so.
+Speed-up and margin: the simulated vehicle stays 600 s at the surface, i.e. 600/speedup wall
+seconds, and a compensated leg needs the surfacing confirmed, the estimate updated and the
+plan verified and uploaded inside that window. bench/load.py measures that latency at
+0.1-0.5 s (median) on this kind of machine, mostly mission-protocol round trips, so 2000x
+(a 0.3 s window) has no margin to spare, 1000x about 1.5x and 500x 2.5x or more. The agent's
+work per wall second is set by the simulator's stream cap (`--max-wall-hz`, 200 Hz by default
+for position, GPS and attitude), not by the speed-up; so each slower attempt also lowers the
+cap in proportion (`WALL_HZ_PER_SPEEDUP`): the streams keep the same cadence in simulated
+time as at 2000x (a fix every 10 s) while the agent gets half the messages per wall second.
+
+A run first tries 2000x and, if the agent did not keep up (a surfacing missed, or fewer than
+half the legs flown compensated), runs again at 1000x, then 500x. Tests check behaviour on
+the run that kept up; if none did, or the simulator did not finish, they fail saying so.
 """
 
 from __future__ import annotations
@@ -24,15 +29,20 @@ from agent.tools.demo import start_processes, stop_agent, truth_cycles
 
 SPEEDUPS = (2000.0, 1000.0, 500.0)
 SIM_WALL_MARGIN = 3.0      # wall timeout: this many times the run's nominal wall duration ...
-SIM_MIN_TIMEOUT_S = 120.0  # ... and never less
+SIM_MIN_TIMEOUT_S = 150.0  # ... and never less
 LEG_S = 12_000.0           # a generous simulated duration of one cycle (10 km leg at 1 m/s + surface)
+WALL_HZ_PER_SPEEDUP = 0.1  # the simulator's stream cap: its default 200 Hz at 2000x
 
 
 def run_demo_processes(run_dir: Path, *, cycles: int, nav: str = "dr", speedup: float = 2000.0, seed: int = 0,
-                       extra_sim=(), extra_agent=(), timeout_s: float | None = None) -> dict:
+                       extra_sim=(), extra_agent=(), timeout_s: float | None = None,
+                       max_wall_hz: float | None = None) -> dict:
     """Run the simulator to completion against a live agent; returns the run's files, parsed.
     `sim_rc` is None when the simulator did not finish within `timeout_s` (default: from the
-    cycles and speed-up, with SIM_WALL_MARGIN)."""
+    cycles and speed-up, with SIM_WALL_MARGIN). `max_wall_hz`: the simulator's stream cap
+    (default: its own)."""
+    if max_wall_hz is not None:
+        extra_sim = [*extra_sim, "--max-wall-hz", f"{max_wall_hz:g}"]
     if timeout_s is None:
         timeout_s = max(SIM_MIN_TIMEOUT_S, SIM_WALL_MARGIN * cycles * LEG_S / speedup)
     agent, sim, paths = start_processes(run_dir, cycles=cycles, seed=seed, speedup=speedup, nav=nav,
@@ -100,7 +110,8 @@ def adaptive_demo(run_dir: Path, *, cycles: int, nav: str = "dr", speedups=SPEED
     did not finish, or the agent kept up at none."""
     tries = []
     for speedup in speedups:
-        run = run_demo_processes(run_dir / f"x{speedup:g}", cycles=cycles, nav=nav, speedup=speedup, **kwargs)
+        run = run_demo_processes(run_dir / f"x{speedup:g}", cycles=cycles, nav=nav, speedup=speedup,
+                                 max_wall_hz=WALL_HZ_PER_SPEEDUP * speedup, **kwargs)
         reason = unfinished_reason(run)
         if reason is not None:
             pytest.fail(reason, pytrace=False)
