@@ -249,7 +249,7 @@ def test_nonfinite_values_become_null_with_one_warning_per_topic(tmp_path, caplo
     rec.register_schema("test.Any", {"type": "object"})
     obj = {"a": float("nan"), "b": [1.0, float("inf")], "c": np.float32("nan"), "d": np.arange(3),
            "e": {"f": -np.inf}}
-    with caplog.at_level(logging.WARNING, logger="agent.recording.recorder"):
+    with caplog.at_level(logging.WARNING, logger="driftnav.recording.recorder"):
         rec.record("/any", "test.Any", obj)
         rec.record("/any", "test.Any", {"a": float("nan")})
     rec.close()
@@ -383,7 +383,7 @@ def test_flush_survives_sigkill(tmp_path, caplog):
             seen.append(m.data)
     assert seen == expected
 
-    with caplog.at_level(logging.WARNING, logger="agent.recording.readers"):
+    with caplog.at_level(logging.WARNING, logger="driftnav.recording.readers"):
         got = [r.packet for r in readers.iter_mcap_raw(path)]
     assert got == expected
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
@@ -421,7 +421,7 @@ def test_enospc_stops_recording_but_never_raises(tmp_path, caplog):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
     rec._file.write = disk_full
-    with caplog.at_level(logging.ERROR, logger="agent.recording.recorder"):
+    with caplog.at_level(logging.ERROR, logger="driftnav.recording.recorder"):
         for p in packets[20:40]:
             rec.raw("in", p)
         rec.flush()  # the open chunk cannot be written
@@ -439,7 +439,7 @@ def test_enospc_stops_recording_but_never_raises(tmp_path, caplog):
 def test_unwritable_directory_is_reported_once_and_tolerated(tmp_path, caplog):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
-    with caplog.at_level(logging.ERROR, logger="agent.recording.recorder"):
+    with caplog.at_level(logging.ERROR, logger="driftnav.recording.recorder"):
         rec = Recorder(blocker / "logs", metadata={}, time_ns=fake_clock())
         rec.raw("in", make_packets(1)[0])
         rec.record("/log", foxglove.LOG, foxglove.log(0, 2, "x", "n", "f", 1))
@@ -454,7 +454,7 @@ def test_a_really_full_device_is_reported_once_and_tolerated(tmp_path, caplog):
     """/dev/full: every write hands ENOSPC back when the buffer is flushed, as a full disk does."""
     if not os.access("/dev/full", os.W_OK):
         pytest.skip("/dev/full is not writable here")
-    with caplog.at_level(logging.ERROR, logger="agent.recording.recorder"):
+    with caplog.at_level(logging.ERROR, logger="driftnav.recording.recorder"):
         rec = Recorder(tmp_path, metadata={}, path="/dev/full", time_ns=fake_clock())
         for p in make_packets(30):
             rec.raw("in", p)
@@ -475,7 +475,7 @@ def test_a_read_only_directory_is_reported_once_and_tolerated(tmp_path, caplog):
         log_dir = tmp_path / "ro"
         log_dir.mkdir()
         log_dir.chmod(0o555)
-    with caplog.at_level(logging.ERROR, logger="agent.recording.recorder"):
+    with caplog.at_level(logging.ERROR, logger="driftnav.recording.recorder"):
         rec = Recorder(log_dir, metadata={}, time_ns=fake_clock())
         rec.raw("in", make_packets(1)[0])
         rec.close()

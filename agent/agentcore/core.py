@@ -116,6 +116,11 @@ class AgentCore:
     def dropped_packets(self) -> int:
         return self._seq.dropped
 
+    def publish_ns(self, msg) -> int | None:
+        """The autopilot's Unix time of `msg` (from SYSTEM_TIME), for recording a packet the core
+        did not handle."""
+        return self._clock.unix_ns(msg)
+
     def speed_mps(self) -> float:
         """Through-water speed for steering: the user's, else the nominal one times the learned scale."""
         if self.config.speed_mps:

@@ -190,7 +190,7 @@ SCHEMAS: dict[str, str] = {
 }
 """Schema name -> exact JSON Schema text, as registered in every recording."""
 
-_logger = logging.getLogger(__name__)
+_logger = logging.getLogger("driftnav.recording.foxglove")
 
 
 class LogLevel(enum.IntEnum):

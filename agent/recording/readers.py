@@ -40,7 +40,7 @@ from mcap.records import Channel, Chunk, Message, Metadata
 from agent.core.mavlink import frame_length
 from agent.recording.recorder import RAW_TOPICS
 
-logger = logging.getLogger(__name__)
+logger = logging.getLogger("driftnav.recording.readers")
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEAD = struct.Struct("<BQ")

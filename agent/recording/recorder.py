@@ -42,7 +42,9 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from agent.recording import foxglove
 
-RAW_TOPICS = {"in": "/mavlink/in", "out": "/mavlink/out"}
+# "shed": received packets the live agent was too busy to process (recorded, never replayed, so
+# a replay sees exactly what the live core saw)
+RAW_TOPICS = {"in": "/mavlink/in", "out": "/mavlink/out", "shed": "/mavlink/in/shed"}
 RAW_ENCODING = "mavlink2"
 RAW_METADATA = {"dialect": "ardupilotmega"}
 METADATA_NAME = "driftnav"
@@ -110,7 +112,7 @@ class Recorder:
         self.rotate_bytes = int(rotate_bytes)
         self.prefix = prefix
         self.time_ns = time_ns
-        self.logger = logger or logging.getLogger(__name__)
+        self.logger = logger or logging.getLogger("driftnav.recording.recorder")
         # Chunks end at least every second via maybe_flush(); this only bounds their size.
         self.chunk_bytes = max(1024, min(2**20, self.rotate_bytes // 8))
 
@@ -155,7 +157,7 @@ class Recorder:
         """Record one MAVLink packet, `direction` "in" (received) or "out" (sent)."""
         topic = RAW_TOPICS.get(direction)
         if topic is None:
-            raise ValueError(f"raw() direction must be 'in' or 'out', got {direction!r}")
+            raise ValueError(f"raw() direction must be one of {sorted(RAW_TOPICS)}, got {direction!r}")
         with self._lock:
             if not self._accepting():
                 return

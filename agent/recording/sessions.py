@@ -14,7 +14,7 @@ from pathlib import Path
 from agent.recording.readers import is_mcap, mcap_metadata
 from agent.recording.recorder import SESSION_METADATA_NAME
 
-logger = logging.getLogger(__name__)
+logger = logging.getLogger("driftnav.recording.sessions")
 
 RESUME_METADATA_NAME = "driftnav.resume"  # written by a resumed run: the sessions it rebuilt from
 

@@ -16,7 +16,7 @@ from agent.agentcore import AgentCore, EstimationWorker
 from agent.shell.files import write_json_atomic
 
 core_log = logging.getLogger("driftnav.core")
-log = logging.getLogger("driftnav.driver")
+log = logging.getLogger("driftnav.shell.driver")
 
 
 def timed_run(worker: EstimationWorker, job):

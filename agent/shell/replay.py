@@ -33,7 +33,7 @@ from agent.recording.sessions import session_files
 from agent.shell.driver import ActionRunner
 from agent.shell.runtime import close_recorder, open_recorder
 
-log = logging.getLogger("driftnav.replay")
+log = logging.getLogger("driftnav.shell.replay")
 
 PROGRESS_INTERVAL_S = 0.5
 

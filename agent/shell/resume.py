@@ -58,14 +58,14 @@ from agent.recording.readers import DecodeStats, decode, iter_mcap_json, iter_mc
 from agent.recording.sessions import RESUME_METADATA_NAME, Session, find_sessions
 from agent.shell.driver import ActionRunner
 
-log = logging.getLogger("driftnav.agent")
+log = logging.getLogger("driftnav.shell.resume")
 
 MAX_PAUSE_S = 6 * 3600.0
 _IDENTITY_SCAN_PACKETS = 20_000
 _SIM_SCAN_PACKETS = 2_000      # once the uid is known, look this far for a simulator's messages
 IDENTITY_WAIT_S = 3.0          # after the autopilot's HEARTBEAT, wait this long for its AUTOPILOT_VERSION
 QUEUE_LIMIT = 200_000          # packets held while deciding (all are recorded on arrival anyway)
-_PREFIXED_LOGGERS = ("driftnav.core", "driftnav.agent", "driftnav.replay", "agent.recording.readers")
+_PREFIXED_LOGGERS = ("driftnav.core", "driftnav.shell", "driftnav.recording")
 
 
 @dataclass(frozen=True)

@@ -29,10 +29,11 @@ from agent.shell.files import load_mission
 from agent.shell.link import Link, load_signing_key
 from agent.shell.resume import Resumer
 
-log = logging.getLogger("driftnav.agent")
+log = logging.getLogger("driftnav.shell.runtime")
 
 POLL_INTERVAL_S = 0.02
 DRAIN_TIMEOUT_S = 30.0
+LINK_DRAIN_S = 5.0          # at shutdown, read what already arrived before closing
 
 
 def open_recorder(config: AgentConfig, path=None, clock_ns=None) -> Recorder | None:
@@ -132,8 +133,12 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
         if recorder is not None:
             recorder.raw("out", packet)
 
-    link = Link(config.connect, resumer.on_message, on_sent, target_system=config.target_system,
-                signing_key=key, quiet_s=config.link_quiet_s)
+    def on_raw(packet: bytes, host_time_ns: int, msg, shed: bool) -> None:
+        if shed and recorder is not None:      # the rest is recorded by the core (or the resumer)
+            recorder.raw("shed", packet, core.publish_ns(msg))
+
+    link = Link(config.connect, resumer.on_message, on_sent, on_raw=on_raw if recorder is not None else None,
+                target_system=config.target_system, signing_key=key, quiet_s=config.link_quiet_s)
     await link.start()
     resumer.start()
     log.info("agent running on %s (%s), recording to %s", config.connect, "passive" if config.passive else "steering",
@@ -151,6 +156,7 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
             except asyncio.TimeoutError:
                 pass
     finally:
+        await link.drain(LINK_DRAIN_S)
         await runner.submit.drain()
         runner.write_summary()
         await link.close()
