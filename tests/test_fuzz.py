@@ -25,7 +25,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agent.core.config import AgentConfig
 from tests.support.agent_bed import AgentBed
-from tests.test_faults import Harness, sim_config
+from tests.support.harness import Harness, sim_config
 
 FUZZ_BYTES = int(os.environ.get("DRIFTNAV_FUZZ_BYTES", 10**6))
 A = mavlink
