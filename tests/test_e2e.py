@@ -95,6 +95,20 @@ def test_ardusub_nav_own_dead_reckoning(tmp_path):
     assert "LOCAL_POSITION_NED" in run["agent_log_text"] or "EKF" in run["agent_log_text"]
 
 
+def test_ardusub_with_a_dvl_and_no_config_measures_every_drift_within_15_m(tmp_path):
+    """As a real ArduSub reports (VFR_HUD.airspeed a frozen ground speed, LOCAL_POSITION_NED
+    stopping underwater) plus a DVL's water track (VISION_POSITION_DELTA): with no config the
+    agent picks the DVL, never a ground speed, and gets the drift of every leg of the square."""
+    run = adaptive_demo(tmp_path, cycles=4, nav="ardusub", need_compensation=False, extra_sim=["--dvl"])
+    assert run["sim_rc"] == 0 and run["agent_rc"] == 0, run["agent_log_text"][-2000:]
+    truth, summary = run["truth_data"], run["summary_data"]
+    pairs = matched(summary, truth)
+    assert len(pairs) == len(truth_cycles(truth)) >= 4
+    errors = drift_errors_m(pairs)
+    assert np.all(errors < 15.0), errors
+    assert run["agent_log_text"].count("(dvl)") >= len(pairs)      # each own-DR dive says it used the DVL
+
+
 def _truth(n_cycles: int, moved: bool = True) -> dict:
     route = [[0.0, 0.0], [1000.0, 0.0], [1000.0, 1000.0]]
     cycles = [{"index": k, "closed": True, "first_fix_time_s": 100.0 * (k + 1), "seq": 1 + k % 2,
