@@ -10,12 +10,12 @@ wall second at that speedup, as the live recorder does). Then, on this machine, 
 
 - pure decode: mcap's reader (`make_reader(...).iter_messages`) + one pymavlink parser
   (`parse_buffer`) over every /mavlink/in packet, nothing else;
-- replay: `agent.replay.replay(LOG)`, the full core (detector, estimator, summary), no output
+- replay: `agent.shell.replay.replay(LOG)`, the full core (detector, estimator, summary), no output
   file; and again with `out_path` (the replay's own MCAP, every channel), as
   `python -m agent replay LOG --out OUT` does.
 
 Throughput is messages per second (decoded MAVLink messages) of process CPU time (wall time
-is reported too; on a shared machine it mostly measures the other jobs). Goal (issue 5):
+is reported too; on a shared machine it mostly measures the other jobs). Goal:
 replay >= 0.8x pure decode. `--profile` adds a cProfile breakdown of one replay by module.
 
     python -m bench.replay --cycles 8 --json bench/results/replay.json
@@ -99,11 +99,10 @@ def timed(fn, *args, **kwargs):
 
 
 ENTRY_POINTS = [  # (label, file suffix, function): cumulative times of the replay's stages
-    ("agent.on_message (all per-message work)", "agent/runtime.py", "on_message"),
-    ("  detector: SurfacingDetector.handle", "agent/surfacing.py", "handle"),
-    ("  detector: _timeout (median of stream cadences)", "agent/surfacing.py", "_timeout"),
-    ("  recorder: Recorder.raw + record", "agent/recorder.py", ("raw", "record")),
-    ("  estimation: EstimatorWorker.update + learn", "agent/runtime.py", ("update", "learn")),
+    ("AgentCore.handle (all per-message work)", "agent/agentcore/core.py", "handle"),
+    ("  detector: SurfacingDetector.handle", "agent/detection/surfacing.py", "handle"),
+    ("  recorder: Recorder.raw + record", "agent/recording/recorder.py", ("raw", "record")),
+    ("  estimation: EstimationWorker.run", "agent/agentcore/jobs.py", "run"),
     ("read + decode: agent.recording.readers.decode", "agent/recording/readers.py", "decode"),
 ]
 
