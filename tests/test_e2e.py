@@ -81,17 +81,26 @@ def test_demo_run_detects_every_cycle_and_steers_better(demo_run):
     assert np.all(miss[1:] < uncomp[1:]), (miss, uncomp)
 
 
+# The simulator's forward throttle: speed = 2 m/s x sqrt(throttle / 100), 0 when not propelled.
+SIM_THROTTLE_MAP = [[t, 2.0 * (t / 100.0) ** 0.5] for t in (0, 1, 4, 9, 16, 25, 36, 49, 64, 81, 100)]
+
+
 def test_ardusub_nav_own_dead_reckoning(tmp_path):
     """ArduSub without velocity aiding stops LOCAL_POSITION_NED underwater: the agent must
-    notice and dead-reckon itself from heading and speed, and still see every surfacing."""
-    run = adaptive_demo(tmp_path, cycles=6, nav="ardusub", need_compensation=False)
+    notice and dead-reckon itself from heading and the mapped throttle (zero while the vehicle
+    rises unpropelled), never from the frozen ground speed in VFR_HUD, and see every surfacing."""
+    config = tmp_path / "throttle.toml"
+    config.write_text(f"[detector]\nthrottle_speed_map = {SIM_THROTTLE_MAP!r}\n")
+    run = adaptive_demo(tmp_path, cycles=6, nav="ardusub", need_compensation=False,
+                        extra_agent=["--config", str(config)])
     assert run["sim_rc"] == 0 and run["agent_rc"] == 0, run["agent_log_text"][-2000:]
     truth, summary = run["truth_data"], run["summary_data"]
     pairs = matched(summary, truth)
     assert len(pairs) == len(truth_cycles(truth)) >= 6
     assert all(c["dr_source"] == "own" for c, _ in pairs)
     errors = drift_errors_m(pairs)
-    assert np.all(errors < 50.0), errors
+    assert np.all(errors < 15.0), errors
+    assert run["agent_log_text"].count("(throttle)") >= len(pairs)
     assert "LOCAL_POSITION_NED" in run["agent_log_text"] or "EKF" in run["agent_log_text"]
 
 
