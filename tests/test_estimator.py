@@ -195,3 +195,68 @@ def test_paper_mode_keeps_pseudo_targets_and_dac_is_uniform():
     np.testing.assert_allclose(dac.predict(np.zeros((3, 2)))[0], np.tile(w, (3, 1)))
     with pytest.raises(ValueError, match="unknown mode"):
         CurrentEstimator(mode="fancy")
+
+
+def snapshot(est):
+    probe = np.array([[0.0, 0.0], [5e3, -8e3]])
+    mean, cov = est.predict(probe)
+    return est.n_cycles_, est.hyperparameters_, mean, cov, est.gp_.n_obs
+
+
+def assert_same(a, b):
+    assert a[0] == b[0] and a[1] == b[1] and a[4] == b[4]
+    np.testing.assert_array_equal(a[2], b[2])
+    np.testing.assert_array_equal(a[3], b[3])
+
+
+def test_constructor_only_stores_parameters_and_state_appears_on_first_use():
+    est = CurrentEstimator("helmholtz", length_m=20e3)
+    assert "_state" not in vars(est)
+    assert est.n_cycles_ == 0 and est.hyperparameters_["div_free_length_m"] == 20e3
+
+
+def test_copy_is_independent():
+    _, cycles = gyre_cycles(3)
+    est = CurrentEstimator("incompressible")
+    est.add_cycle(cycles[0].cycle)
+    before = snapshot(est)
+    twin = est.copy()
+    twin.add_cycle(cycles[1].cycle)
+    twin.add_current_measurements([[0.0, 0.0]], [[0.3, 0.1]], 0.01)
+    twin.learn_hyperparameters()
+    twin.refine()
+    assert_same(snapshot(est), before)
+    assert twin.n_cycles_ == 2
+    # and the original goes on exactly as a copy taken now would
+    other = est.copy()
+    np.testing.assert_array_equal(est.add_cycle(cycles[1].cycle).current_en_mps,
+                                  other.add_cycle(cycles[1].cycle).current_en_mps)
+
+
+class FailingClock:
+    """A clock that fails on its n-th reading: an exception in the middle of an update."""
+
+    def __init__(self, fail_at):
+        self.calls, self.fail_at = 0, fail_at
+
+    def __call__(self):
+        self.calls += 1
+        if self.calls == self.fail_at:
+            raise RuntimeError("clock failed")
+        return float(self.calls)
+
+
+def test_add_cycle_is_atomic_on_refusal_and_on_failure():
+    _, cycles = gyre_cycles(3)
+    est = CurrentEstimator("incompressible", clock=FailingClock(fail_at=4))
+    est.add_cycle(cycles[0].cycle)  # clock readings 1, 2
+    before = snapshot(est)
+    with pytest.raises(ValueError, match="m/s of current"):
+        c = cycles[1].cycle
+        est.add_cycle(Cycle(c.time_s, c.dr_en_m, c.dr_en_m[-1] + [1e6, 0.0]))
+    assert_same(snapshot(est), before)
+    with pytest.raises(RuntimeError, match="clock failed"):  # fails after the EM, before commit
+        est.add_cycle(cycles[1].cycle)
+    assert_same(snapshot(est), before)
+    r = est.add_cycle(cycles[1].cycle)
+    assert est.n_cycles_ == 2 and r.update_ms == 1e3

@@ -74,13 +74,14 @@ def test_posterior_matches_dense_solve():
 def test_appended_factor_equals_fresh_factorisation_and_refactor_is_consistent():
     rng = np.random.default_rng(1)
     gp = build(random_observations(rng, 7))
-    np.testing.assert_allclose(gp._chol @ gp._chol.T, gp.gram(), rtol=1e-10, atol=1e-9)
-    np.testing.assert_allclose(gp._chol, np.linalg.cholesky(gp.gram()), rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(gp.factor @ gp.factor.T, gp.gram(), rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(gp.factor, np.linalg.cholesky(gp.gram()), rtol=1e-8, atol=1e-9)
     pts = rng.uniform(-10e3, 10e3, size=(3, 2))
     before = gp.predict(pts)[0]
-    gp.set_hyperparameters(Standard(25e3, 0.2), NOISE)
-    gp.set_hyperparameters(KERNEL, NOISE)
-    np.testing.assert_allclose(gp.predict(pts)[0], before, rtol=1e-9)
+    other = gp.with_hyperparameters(Standard(25e3, 0.2), NOISE)
+    assert np.abs(other.predict(pts)[0] - before).max() > 1e-6
+    np.testing.assert_allclose(gp.predict(pts)[0], before, rtol=0)  # the original is untouched
+    np.testing.assert_allclose(other.with_hyperparameters(KERNEL, NOISE).predict(pts)[0], before, rtol=1e-9)
 
 
 def test_log_marginal_likelihood_matches_scipy():

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from agent.estimation.gp import FunctionalGP
+from agent.estimation.gp import DriftNoise, FunctionalGP
 from agent.estimation.kernels import CurlFree, Helmholtz, Incompressible, Standard, as_matrix, make_kernel
 
 L, VAR = 20e3, 0.3
@@ -105,3 +105,37 @@ def test_theta_round_trip_and_bounds():
     assert k.hyperparameters()["curl_free_length_m"] == pytest.approx(5e3)
     with pytest.raises(ValueError, match="unknown kernel 'rbf'"):
         make_kernel("rbf")
+
+
+@pytest.mark.parametrize("kernel", [Incompressible(L, VAR), Standard(L, VAR), CurlFree(L, VAR), Helmholtz(L, VAR, 8e3, 0.05)])
+def test_diag_is_the_covariance_of_a_point_with_itself(kernel):
+    pts = np.random.default_rng(4).uniform(-40e3, 40e3, size=(9, 2))
+    np.testing.assert_allclose(kernel.diag(pts), np.einsum("iiab->iab", kernel.cov(pts, pts)), rtol=1e-14)
+
+
+def test_sum_is_n_ary_and_generic():
+    a, b, c = Incompressible(L, VAR, label="a"), CurlFree(5e3, 0.01, label="b"), Standard(50e3, 0.2, label="c")
+    total = a + b + c
+    assert len(total.terms) == 3
+    pts = np.random.default_rng(5).uniform(-20e3, 20e3, size=(6, 2))
+    np.testing.assert_allclose(total.cov(pts, pts), a.cov(pts, pts) + b.cov(pts, pts) + c.cov(pts, pts), rtol=1e-13)
+    assert set(total.hyperparameters()) == {f"{p}_{n}" for p in "abc" for n in ("length_m", "var_mps2")}
+    theta = total.theta + 0.1
+    again = total.with_theta(theta)
+    np.testing.assert_allclose(again.theta, theta)
+    assert again.terms[2].length_m == pytest.approx(50e3 * np.exp(0.1))
+    with pytest.raises(ValueError, match="appears twice"):
+        (Incompressible() + Standard()).hyperparameters()
+
+
+def test_fixed_parameters_are_held_out_of_theta():
+    k = Incompressible(L, VAR, fixed=("length_m",))
+    assert k.n_params == 1 and list(k.hyperparameters()) == ["var_mps2"]
+    assert k.with_theta([np.log(0.2)]).length_m == L
+
+
+def test_drift_noise_uses_the_same_parameter_machinery():
+    noise = DriftNoise(2e-3, 0.05, 0.1)
+    np.testing.assert_allclose(noise.theta, np.log([2e-3, 0.05, 0.1]))
+    assert noise.with_theta(noise.theta + np.log(2)).rel == pytest.approx(0.1)
+    assert len(noise.bounds) == len(noise.prior_log_std) == 3

@@ -1,15 +1,18 @@
-"""GP-EM for one dive (paper Sec. V, Alg. 1), and the quadrature that stores a finished dive.
+"""GP-EM for one dive (Lee et al. 2019, Sec. V, Alg. 1), and the quadrature that stores a finished dive.
 
 A dive's dead-reckoned track is cut into M equal-duration segments; the current is constant
-on a segment and evaluated at its midpoint on the current guess of the true trajectory.
-With C = [dt_1 I2 ... dt_M I2] the drift is C W + noise. EM alternates:
+on a segment and evaluated at its midpoint, at the midpoint's time, on the current guess of
+the true trajectory. With C = [dt_1 I2 ... dt_M I2] the drift is C W + F theta + noise, where
+theta are the GP's optional linear unknowns (speed-scale error a and heading bias b, with
+F = [D, R90 D], D the dive's DR displacement). EM alternates:
 
-- M-step: W = mu + Sigma C^T (C Sigma C^T + R)^-1 (drift - C mu), with mu, Sigma the GP
-  posterior of W at the trajectory guess given every earlier observation;
-- E-step: the trajectory implied by W, P(t) = xhat(t) + integral_0^t W,
+- M-step: U = [W; theta] = mu + Sigma A^T (A Sigma A^T + R)^-1 (drift - A mu), A = [C, F],
+  with mu, Sigma the GP posterior of U at the trajectory guess given every earlier observation;
+- E-step: the trajectory implied by U,
+  P(t) = xhat(t) + a (xhat(t) - x0) + b R90 (xhat(t) - x0) + integral_0^t W,
 
 until the trajectory moves less than `tol_m` or `max_iter` is reached. Without a drift
-(`drift=None`) the same iteration forecasts the dive: W = mu(P), the prediction of the drift
+(`drift=None`) the same iteration forecasts the dive: U = mu, the prediction of the drift
 before the fix is used.
 """
 
@@ -21,39 +24,68 @@ import numpy as np
 
 from agent.estimation.gp import FunctionalGP
 from agent.estimation.kernels import as_matrix
-from agent.core.records import Cycle
+
+R90 = np.array([[0.0, -1.0], [1.0, 0.0]])  # rotation by +90 degrees (east -> north)
 
 
 @dataclass(frozen=True)
 class Segments:
     """A dive resampled into M equal-duration segments of its dead-reckoned track."""
 
-    dt_s: np.ndarray            # (M,)
+    dt_s: np.ndarray              # (M,)
     dr_boundary_en_m: np.ndarray  # (M+1, 2) DR at segment boundaries
-    dr_mid_en_m: np.ndarray     # (M, 2) DR at segment mid-times
+    dr_mid_en_m: np.ndarray       # (M, 2) DR at segment mid-times
+    start_time_s: float = 0.0     # time of the dive's start
 
     @property
     def boundary_time_s(self) -> np.ndarray:
+        """Times of the boundaries since the dive's start."""
         return np.concatenate([[0.0], np.cumsum(self.dt_s)])
 
+    @property
+    def mid_time_s(self) -> np.ndarray:
+        """Absolute times of the segment midpoints."""
+        tb = self.boundary_time_s
+        return self.start_time_s + 0.5 * (tb[:-1] + tb[1:])
 
-def segment_cycle(cycle: Cycle, n_segments: int) -> Segments:
-    """Resample a cycle's DR track (linear interpolation in time) into `n_segments` segments."""
-    t = cycle.time_s
+    @property
+    def design(self) -> np.ndarray:
+        """(2, 2) F: how a speed-scale error and a heading bias move the dive's end."""
+        d = self.dr_boundary_en_m[-1] - self.dr_boundary_en_m[0]
+        return np.column_stack([d, R90 @ d])
+
+
+def segment_track(time_s, dr_en_m, n_segments: int) -> Segments:
+    """Resample a DR track (linear interpolation in time) into `n_segments` segments."""
+    t = np.asarray(time_s, dtype=np.float64).reshape(-1)
+    dr = np.asarray(dr_en_m, dtype=np.float64).reshape(-1, 2)
     tb = np.linspace(t[0], t[-1], n_segments + 1)
     tm = 0.5 * (tb[:-1] + tb[1:])
 
     def interp(times):
-        return np.column_stack([np.interp(times, t, cycle.dr_en_m[:, 0]), np.interp(times, t, cycle.dr_en_m[:, 1])])
+        return np.column_stack([np.interp(times, t, dr[:, 0]), np.interp(times, t, dr[:, 1])])
 
-    return Segments(np.diff(tb), interp(tb), interp(tm))
+    return Segments(np.diff(tb), interp(tb), interp(tm), float(t[0]))
 
 
-def trajectory(seg: Segments, current_en_mps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """E-step: the true track implied by segment currents W -> (boundaries (M+1,2), midpoints (M,2))."""
+def segment_cycle(cycle, n_segments: int) -> Segments:
+    """A cycle's DR track as `n_segments` segments."""
+    return segment_track(cycle.time_s, cycle.dr_en_m, n_segments)
+
+
+def trajectory(seg: Segments, current_en_mps: np.ndarray, linear=None) -> tuple[np.ndarray, np.ndarray]:
+    """E-step: the true track implied by segment currents W (and the linear unknowns, if any)
+    -> (boundaries (M+1, 2), midpoints (M, 2))."""
     step = current_en_mps * seg.dt_s[:, None]
     cum = np.vstack([np.zeros((1, 2)), np.cumsum(step, axis=0)])
-    return seg.dr_boundary_en_m + cum, seg.dr_mid_en_m + cum[:-1] + 0.5 * step
+    boundary, mid = seg.dr_boundary_en_m, seg.dr_mid_en_m
+    if linear is not None and len(linear):
+        a, b = float(linear[0]), float(linear[1])
+        scale = a * np.eye(2) + b * R90
+        x0 = seg.dr_boundary_en_m[0]
+        boundary = boundary + (boundary - x0) @ scale.T
+        mid = mid + (mid - x0) @ scale.T
+    return boundary + cum, mid + cum[:-1] + 0.5 * step
 
 
 @dataclass(frozen=True)
@@ -62,17 +94,26 @@ class EmResult:
     boundary_en_m: np.ndarray    # (M+1, 2) corrected track
     mid_en_m: np.ndarray         # (M, 2) where W applies
     iterations: int
-    drift_mean_en_m: np.ndarray  # C mu at the final trajectory (prior forecast of the drift)
-    drift_cov_m2: np.ndarray     # C Sigma C^T (GP part, without observation noise)
-    last_eval: tuple             # (W whose track was evaluated, its GP moments): warm start
+    drift_mean_en_m: np.ndarray  # A mu at the final trajectory (prior forecast of the drift)
+    drift_cov_m2: np.ndarray     # A Sigma A^T (GP part, without observation noise)
+    linear: np.ndarray           # (P,) estimate of the linear unknowns from this dive's solve
+    last_eval: tuple             # (U whose track was evaluated, its GP moments): warm start
 
 
-def _moments(gp: FunctionalGP, mid: np.ndarray, c: np.ndarray):
-    """GP posterior of W at a trajectory guess: mu (2M,), Sigma C^T (2M, 2), C Sigma C^T (2, 2)."""
-    mu, kpo = gp.mean_and_cross(mid)
-    kpp_ct = as_matrix(gp.kernel.cov(mid, mid)) @ c.T
-    sigma_ct = kpp_ct - kpo @ gp.solve(kpo.T @ c.T) if gp.n_obs else kpp_ct
-    return mu, sigma_ct, c @ sigma_ct
+def _moments(gp: FunctionalGP, seg: Segments, mid: np.ndarray, a: np.ndarray):
+    """GP posterior of U = [W; theta] at a trajectory guess: mu (2M+P,), Sigma A^T, A Sigma A^T."""
+    pts = np.column_stack([mid, seg.mid_time_s])
+    mu, kpo = gp.mean_and_cross(pts)
+    p = gp.n_linear
+    m2 = 2 * len(mid)
+    k_uu_at = np.empty((m2 + p, 2))
+    k_uu_at[:m2] = as_matrix(gp.kernel.cov(pts, pts)) @ a[:, :m2].T
+    if p:
+        k_uu_at[m2:] = gp.linear_var[:, None] * a[:, m2:].T
+        kpo = np.vstack([kpo, gp.linear_cross()])
+        mu = np.concatenate([mu, kpo[m2:] @ gp._alpha if gp.n_obs else np.zeros(p)])
+    sigma_at = k_uu_at - kpo @ gp.solve(kpo.T @ a.T) if gp.n_obs else k_uu_at
+    return mu, sigma_at, a @ sigma_at
 
 
 def em_cycle(gp: FunctionalGP, seg: Segments, drift_en_m: np.ndarray | None = None,
@@ -83,44 +124,49 @@ def em_cycle(gp: FunctionalGP, seg: Segments, drift_en_m: np.ndarray | None = No
     `warm` is another run's `last_eval` on the same GP (the forecast's, for the fit): its
     moments are reused for the first M-step instead of being recomputed.
     """
-    m = len(seg.dt_s)
-    c = np.kron(seg.dt_s[None, :], np.eye(2))  # (2, 2M)
-    w = np.zeros((m, 2))
+    m, p = len(seg.dt_s), gp.n_linear
+    a = np.hstack([np.kron(seg.dt_s[None, :], np.eye(2)), seg.design if p else np.zeros((2, 0))])
+    u = np.zeros(2 * m + p)
     iterations = 0
     for iterations in range(1, max_iter + 1):
         if warm is not None and iterations == 1:
-            w, moments = warm
+            u, moments = warm
         else:
-            moments = _moments(gp, trajectory(seg, w)[1], c)
-        last_eval = (w, moments)
-        mu, sigma_ct, c_sigma_ct = moments
+            moments = _moments(gp, seg, trajectory(seg, u[:2 * m].reshape(m, 2), u[2 * m:])[1], a)
+        last_eval = (u, moments)
+        mu, sigma_at, a_sigma_at = moments
         if drift_en_m is None:
-            w_flat = mu
+            u_new = mu
         else:
-            s = c_sigma_ct + noise_var_m2 * np.eye(2)
-            w_flat = mu + sigma_ct @ np.linalg.solve(s, np.asarray(drift_en_m) - c @ mu)
-        w_new = w_flat.reshape(m, 2)
-        moved = float(np.max(np.hypot(*(trajectory(seg, w_new)[0] - trajectory(seg, w)[0]).T)))
-        w = w_new
+            s = a_sigma_at + noise_var_m2 * np.eye(2)
+            u_new = mu + sigma_at @ np.linalg.solve(s, np.asarray(drift_en_m) - a @ mu)
+        old = trajectory(seg, u[:2 * m].reshape(m, 2), u[2 * m:])[0]
+        new = trajectory(seg, u_new[:2 * m].reshape(m, 2), u_new[2 * m:])[0]
+        moved = float(np.max(np.hypot(*(new - old).T)))
+        u = u_new
         if moved < tol_m:
             break
-    boundary, mid = trajectory(seg, w)
-    return EmResult(w, boundary, mid, iterations, c @ mu, 0.5 * (c_sigma_ct + c_sigma_ct.T), last_eval)
+    w, lin = u[:2 * m].reshape(m, 2), u[2 * m:]
+    boundary, mid = trajectory(seg, w, lin)
+    return EmResult(w, boundary, mid, iterations, a @ mu, 0.5 * (a_sigma_at + a_sigma_at.T), lin, last_eval)
 
 
 def quadrature_nodes(seg: Segments, boundary_en_m: np.ndarray, n_nodes: int | None,
                      mid_en_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Nodes and weights (s) representing the dive's integral of w along its corrected track.
+    """Nodes (K, 3: east, north, time) and weights (s) representing the dive's integral of w
+    along its corrected track.
 
     `n_nodes=None` keeps the EM's own midpoint rule (exact to what EM used); otherwise
     Gauss-Legendre nodes on the piecewise-linear track, far cheaper to correlate with later
-    dives and accurate to ~1e-6 relative while the track is shorter than a few length scales.
+    dives and accurate to ~1e-6 relative while the track is shorter than a few length scales
+    (and the dive shorter than a few coherence times).
     """
     if n_nodes is None or n_nodes >= len(seg.dt_s):
-        return mid_en_m, seg.dt_s.copy()
+        return np.column_stack([mid_en_m, seg.mid_time_s]), seg.dt_s.copy()
     x, wq = np.polynomial.legendre.leggauss(n_nodes)
     tb = seg.boundary_time_s
     duration = tb[-1]
     tq = 0.5 * duration * (x + 1.0)
-    nodes = np.column_stack([np.interp(tq, tb, boundary_en_m[:, 0]), np.interp(tq, tb, boundary_en_m[:, 1])])
+    nodes = np.column_stack([np.interp(tq, tb, boundary_en_m[:, 0]), np.interp(tq, tb, boundary_en_m[:, 1]),
+                             seg.start_time_s + tq])
     return nodes, 0.5 * duration * wq

@@ -1,12 +1,19 @@
 """The current estimator: GP-EM per surfacing, with the past kept as integral observations.
 
-`CurrentEstimator` follows scikit-learn's habits: the constructor stores parameters, methods do
-the work, fitted state ends in an underscore. Two ways to keep the past (method.md):
+`CurrentEstimator` follows scikit-learn's habits: the constructor only stores parameters, the
+fitted state (names ending in an underscore) is created on first use, `copy()` gives an
+independent estimator, and every update computes first and commits last, so an exception or a
+refused cycle leaves the estimator exactly as it was. Two ways to keep the past:
 
 - mode="integral" (default): each finished dive stays a drift observation, a time integral of
-  the field along its corrected track: 2 numbers per dive, exact for the first dive, and it
-  never collapses the variance along old tracks.
+  the field along its corrected track (nodes in space and time): 2 numbers per dive, exact for
+  the first dive, and it never collapses the variance along old tracks.
 - mode="paper": the paper's Alg. 1, each dive's final (P, W) becomes pseudo-targets.
+
+The prior is a spatial kernel, optionally times a coherence factor in time (`time_model`),
+plus optional quasi-periodic terms for tidal constituents and the inertial oscillation
+(`constituents`); see `agent.estimation.prior`. With `learn_speed_scale` the drifts also
+carry the vehicle's through-water speed-scale error and heading bias as two Gaussian unknowns.
 
 `DacEstimator` is the depth-averaged-current baseline (one uniform current = last drift /
 last dive duration) with the same API.
@@ -14,16 +21,14 @@ last dive duration) with the same API.
 
 from __future__ import annotations
 
-import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.optimize import minimize
 
-from agent.estimation.em import Segments, em_cycle, quadrature_nodes, segment_cycle, trajectory
-from agent.estimation.gp import DIRECT, DRIFT, DriftNoise, FunctionalGP
-from agent.estimation.kernels import make_kernel
 from agent.core.records import MAX_DRIFT_SPEED_MPS, Cycle, CycleResult
+from agent.estimation.em import Segments, em_cycle, quadrature_nodes, segment_cycle, segment_track, trajectory
+from agent.estimation.gp import DIRECT, DRIFT, DriftNoise, FunctionalGP, with_time
+from agent.estimation.prior import build_kernel, learn, validate_prior_options
 
 
 def validate_cycle(cycle: Cycle, max_drift_speed_mps: float = MAX_DRIFT_SPEED_MPS) -> None:
@@ -45,6 +50,26 @@ def validate_cycle(cycle: Cycle, max_drift_speed_mps: float = MAX_DRIFT_SPEED_MP
         raise ValueError(f"cycle GPS std must be positive, got {cycle.start_std_m}, {cycle.fix_std_m}")
 
 
+@dataclass(frozen=True)
+class _Dive:
+    seg: Segments
+    cycle: Cycle
+    forecast_std_m: float  # the forecast's std at solve time (enters the drift noise)
+
+
+@dataclass(frozen=True)
+class _Fitted:
+    """Everything an update changes, replaced as a whole on commit."""
+
+    gp: FunctionalGP
+    kernel0: object  # the configured prior (centre of the hyperparameter priors)
+    noise0: DriftNoise
+    results: tuple = ()
+    dives: tuple = ()
+    direct: tuple = ()  # (points (N, 3), currents, std) batches
+    latest_time_s: float | None = None
+
+
 class CurrentEstimator:
     """Online ocean-current estimate from surfacing drifts (Lee et al. 2019 GP-EM).
 
@@ -52,27 +77,50 @@ class CurrentEstimator:
     ----------
     kernel : "incompressible" | "standard" | "helmholtz"
     mode : "integral" | "paper"
-    length_m, var_mps2 : initial kernel length scale and per-component variance
+    time_model : "static" | "se" | "matern52" -- coherence of the field in time
+    constituents : any of "M2", "S2", "K1", "O1", "inertial" -- quasi-periodic terms
+    latitude_deg : needed for "inertial" (f = 2 Omega sin(lat))
+    length_m, var_mps2 : initial kernel length scale and per-component variance (prior centre)
+    tau_s : initial coherence time of the time factor (prior centre)
+    tide_var_mps2 : initial variance of each oscillating term (prior centre: "absent")
+    tide_length_m, tide_tau_s : fixed spatial scale and coherence time of the oscillating terms
     noise_rate_mps, noise_rel : initial drift-noise scales (see `gp.DriftNoise`)
     n_segments : EM segments per dive
     max_em_iter, em_tol_m : EM stopping rule
     learn_every : re-learn hyperparameters after every k-th cycle (0 = never automatically)
     learn_window : learn on at most this many most recent observations
+    length_starts_m : extra length-scale starting points of the hyperparameter search
     store_nodes : Gauss-Legendre nodes kept per finished dive (None = keep all segments)
     pseudo_std_mps : noise of the paper mode's pseudo-targets
+    learn_speed_scale : learn the through-water speed-scale error and heading bias from the drifts
+    speed_scale_std, heading_bias_std_rad : prior std of those two unknowns
+    clock : optional zero-argument callable (seconds) used to time `update_ms`; without one
+        `update_ms` is 0 (the core reads no clock; a driver that wants timings passes one)
     """
 
-    def __init__(self, kernel: str = "incompressible", mode: str = "integral", *, length_m: float = 35e3,
-                 var_mps2: float = 0.5, noise_rate_mps: float = 1e-3, noise_rel: float = 0.03,
+    def __init__(self, kernel: str = "incompressible", mode: str = "integral", *, time_model: str = "static",
+                 constituents: tuple[str, ...] = (), latitude_deg: float | None = None,
+                 length_m: float = 35e3, var_mps2: float = 0.5, tau_s: float = 2 * 86400.0,
+                 tide_var_mps2: float = 1e-4, tide_length_m: float = 300e3, tide_tau_s: float = 10 * 86400.0,
+                 noise_rate_mps: float = 1e-3, noise_rel: float = 0.03,
                  n_segments: int = 40, max_em_iter: int = 30, em_tol_m: float = 1.0, learn_every: int = 1,
-                 learn_window: int = 60, store_nodes: int | None = 8, pseudo_std_mps: float = 0.01,
-                 max_drift_speed_mps: float = MAX_DRIFT_SPEED_MPS):
+                 learn_window: int = 60, length_starts_m: tuple[float, ...] = (),
+                 store_nodes: int | None = 8, pseudo_std_mps: float = 0.01,
+                 learn_speed_scale: bool = False, speed_scale_std: float = 0.3, heading_bias_std_rad: float = 0.1,
+                 max_drift_speed_mps: float = MAX_DRIFT_SPEED_MPS, clock=None):
         if mode not in ("integral", "paper"):
             raise ValueError(f"unknown mode {mode!r}: expected 'integral' or 'paper'")
         self.kernel = kernel
         self.mode = mode
+        self.time_model = time_model
+        self.constituents = tuple(constituents)
+        self.latitude_deg = latitude_deg
         self.length_m = length_m
         self.var_mps2 = var_mps2
+        self.tau_s = tau_s
+        self.tide_var_mps2 = tide_var_mps2
+        self.tide_length_m = tide_length_m
+        self.tide_tau_s = tide_tau_s
         self.noise_rate_mps = noise_rate_mps
         self.noise_rel = noise_rel
         self.n_segments = n_segments
@@ -80,86 +128,154 @@ class CurrentEstimator:
         self.em_tol_m = em_tol_m
         self.learn_every = learn_every
         self.learn_window = learn_window
+        self.length_starts_m = tuple(length_starts_m)
         self.store_nodes = store_nodes
         self.pseudo_std_mps = pseudo_std_mps
+        self.learn_speed_scale = learn_speed_scale
+        self.speed_scale_std = speed_scale_std
+        self.heading_bias_std_rad = heading_bias_std_rad
         self.max_drift_speed_mps = max_drift_speed_mps
-        self._kernel0 = make_kernel(kernel, length_m, var_mps2)
-        self._noise0 = DriftNoise(noise_rate_mps, noise_rel)
-        self.gp_ = FunctionalGP(self._kernel0, self._noise0)
-        self.results_: list[CycleResult] = []
-        self._dives: list[tuple[Segments, Cycle, float]] = []  # with the forecast std at solve time
-        self._direct: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self.clock = clock
+        validate_prior_options(kernel, time_model, self.constituents, latitude_deg)
 
     # ----- fitted state -----
+    def _fitted(self) -> _Fitted:
+        state = self.__dict__.get("_state")
+        if state is None:
+            kernel0 = build_kernel(self)
+            noise0 = DriftNoise(self.noise_rate_mps, self.noise_rel)
+            linear = (self.speed_scale_std**2, self.heading_bias_std_rad**2) if self.learn_speed_scale else ()
+            state = _Fitted(FunctionalGP(kernel0, noise0, linear), kernel0, noise0)
+            self._state = state
+        return state
+
+    def copy(self) -> "CurrentEstimator":
+        """An independent estimator: updating the copy never changes this one (and vice versa)."""
+        out = object.__new__(CurrentEstimator)
+        out.__dict__ = dict(self.__dict__)
+        if "_state" in out.__dict__:
+            out._state = replace(self._state, gp=self._state.gp.copy())
+        return out
+
+    @property
+    def gp_(self) -> FunctionalGP:
+        return self._fitted().gp
+
+    @property
+    def results_(self) -> list[CycleResult]:
+        return list(self._fitted().results)
+
     @property
     def n_cycles_(self) -> int:
-        return len(self.results_)
+        return len(self._fitted().results)
+
+    @property
+    def latest_time_s_(self) -> float:
+        """Time predictions default to: the latest surfacing (or measurement) time, 0 before any."""
+        t = self._fitted().latest_time_s
+        return 0.0 if t is None else t
+
+    @property
+    def speed_scale_(self) -> float:
+        """Learned ratio of the true through-water speed to the one dead reckoning used (1 if not learned)."""
+        return 1.0 + float(self._linear()[0][0]) if self.learn_speed_scale else 1.0
+
+    @property
+    def speed_scale_std_(self) -> float:
+        return float(np.sqrt(self._linear()[1][0, 0])) if self.learn_speed_scale else 0.0
+
+    @property
+    def heading_bias_rad_(self) -> float:
+        """Learned heading bias (true course minus DR course, counter-clockwise positive)."""
+        return float(self._linear()[0][1]) if self.learn_speed_scale else 0.0
+
+    @property
+    def heading_bias_std_rad_(self) -> float:
+        return float(np.sqrt(self._linear()[1][1, 1])) if self.learn_speed_scale else 0.0
+
+    def _linear(self):
+        return self._fitted().gp.linear_posterior()
 
     @property
     def hyperparameters_(self) -> dict[str, float]:
-        noise = self.gp_.noise
-        return self.gp_.kernel.hyperparameters() | {"noise_rate_mps": noise.rate_mps, "noise_rel": noise.rel,
-                                                     "noise_unknown": noise.unknown}
+        gp = self._fitted().gp
+        noise = gp.noise
+        out = gp.kernel.hyperparameters() | {"noise_rate_mps": noise.rate_mps, "noise_rel": noise.rel,
+                                             "noise_unknown": noise.unknown}
+        if self.learn_speed_scale:
+            out |= {"speed_scale": self.speed_scale_, "speed_scale_std": self.speed_scale_std_,
+                    "heading_bias_rad": self.heading_bias_rad_, "heading_bias_std_rad": self.heading_bias_std_rad_}
+        return out
 
-    def _drift_noise_var(self, cycle: Cycle, drift_m: float, forecast_std_m: float) -> float:
+    def _drift_noise_var(self, gp: FunctionalGP, cycle: Cycle, drift_m: float, forecast_std_m: float) -> float:
         gps_var = cycle.start_std_m**2 + cycle.fix_std_m**2
         if self.mode == "paper":
             return gps_var
-        return float(self.gp_.noise.var_m2(gps_var, cycle.duration_s, drift_m, forecast_std_m))
+        return float(gp.noise.var_m2(gps_var, cycle.duration_s, drift_m, forecast_std_m))
 
     # ----- updates -----
     def add_cycle(self, cycle: Cycle, learn: bool | None = None) -> CycleResult:
         """Solve one dive by GP-EM, keep it, and return what was learned from it.
 
         `learn=None` follows `learn_every`; re-learning is not counted in `update_ms`.
+        Atomic: on any exception the estimator is unchanged.
         """
         validate_cycle(cycle, self.max_drift_speed_mps)
-        t0 = time.perf_counter()
+        t0 = self.clock() if self.clock else 0.0
+        state = self._fitted()
+        gp = state.gp
         seg = segment_cycle(cycle, self.n_segments)
-        forecast = em_cycle(self.gp_, seg, None, max_iter=self.max_em_iter, tol_m=self.em_tol_m)
-        predicted = forecast.drift_mean_en_m if self.gp_.n_obs else np.zeros(2)
+        forecast = em_cycle(gp, seg, None, max_iter=self.max_em_iter, tol_m=self.em_tol_m)
+        predicted = forecast.drift_mean_en_m if gp.n_obs else np.zeros(2)
         forecast_std = float(np.sqrt(0.5 * np.trace(forecast.drift_cov_m2)))
-        pred_var = self._drift_noise_var(cycle, float(np.hypot(*predicted)), forecast_std)
+        pred_var = self._drift_noise_var(gp, cycle, float(np.hypot(*predicted)), forecast_std)
         predicted_cov = forecast.drift_cov_m2 + pred_var * np.eye(2)
         drift = cycle.drift_en_m
-        noise_var = self._drift_noise_var(cycle, float(np.hypot(*drift)), forecast_std)
-        fit = em_cycle(self.gp_, seg, drift, noise_var, self.max_em_iter, self.em_tol_m,
-                       warm=forecast.last_eval)
-        self._keep(seg, cycle, fit, forecast_std)
-        update_ms = 1e3 * (time.perf_counter() - t0)
-        result = CycleResult(
-            index=self.n_cycles_, segment_dt_s=seg.dt_s, segment_en_m=fit.mid_en_m,
-            current_en_mps=fit.current_en_mps, trajectory_en_m=fit.boundary_en_m, drift_en_m=drift,
-            predicted_drift_en_m=predicted, predicted_drift_cov_m2=predicted_cov,
-            em_iterations=fit.iterations, update_ms=update_ms, hyperparameters=self.hyperparameters_)
-        self.results_.append(result)
-        if learn if learn is not None else (self.learn_every and self.n_cycles_ % self.learn_every == 0):
-            self.learn_hyperparameters()
-        return result
-
-    def _keep(self, seg: Segments, cycle: Cycle, fit, forecast_std_m: float) -> None:
-        """Store the finished dive in the GP (Markov: it stays fixed from now on)."""
+        noise_var = self._drift_noise_var(gp, cycle, float(np.hypot(*drift)), forecast_std)
+        fit = em_cycle(gp, seg, drift, noise_var, self.max_em_iter, self.em_tol_m, warm=forecast.last_eval)
+        new_gp = gp.copy()
+        dive = _Dive(seg, cycle, forecast_std)
         if self.mode == "paper":
             var = self.pseudo_std_mps**2
-            for p, w in zip(fit.mid_en_m, fit.current_en_mps):
-                self.gp_.add(p[None], [1.0], w, kind=DIRECT, fixed_var_m2=(var, var))
+            for p, w in zip(np.column_stack([fit.mid_en_m, seg.mid_time_s]), fit.current_en_mps):
+                new_gp.add(p[None], [1.0], w, kind=DIRECT, fixed_var_m2=(var, var))
         else:
-            self._add_dive(self.gp_, seg, cycle, fit.boundary_en_m, fit.mid_en_m, forecast_std_m)
-        self._dives.append((seg, cycle, forecast_std_m))
+            self._add_dive(new_gp, dive, fit.boundary_en_m, fit.mid_en_m)
+        update_ms = 1e3 * (self.clock() - t0) if self.clock else 0.0
+        candidate = self.copy()
+        result = CycleResult(
+            index=len(state.results), segment_dt_s=seg.dt_s, segment_en_m=fit.mid_en_m,
+            current_en_mps=fit.current_en_mps, trajectory_en_m=fit.boundary_en_m, drift_en_m=drift,
+            predicted_drift_en_m=predicted, predicted_drift_cov_m2=predicted_cov,
+            em_iterations=fit.iterations, update_ms=update_ms)
+        latest = cycle.surface_time_s if state.latest_time_s is None else max(state.latest_time_s, cycle.surface_time_s)
+        candidate._state = replace(state, gp=new_gp, dives=state.dives + (dive,), latest_time_s=latest)
+        result = replace(result, hyperparameters=candidate.hyperparameters_)
+        candidate._state = replace(candidate._state, results=state.results + (result,))
+        n = len(candidate._state.results)
+        if learn if learn is not None else (self.learn_every and n % self.learn_every == 0):
+            candidate.learn_hyperparameters()
+        self._state = candidate._state
+        return result
 
-    def _add_dive(self, gp: FunctionalGP, seg: Segments, cycle: Cycle, boundary, mid, forecast_std_m) -> None:
-        nodes, weights = quadrature_nodes(seg, boundary, self.store_nodes, mid)
+    def _add_dive(self, gp: FunctionalGP, dive: _Dive, boundary, mid) -> None:
+        nodes, weights = quadrature_nodes(dive.seg, boundary, self.store_nodes, mid)
+        cycle = dive.cycle
         gps_var = cycle.start_std_m**2 + cycle.fix_std_m**2
         gp.add(nodes, weights, cycle.drift_en_m, kind=DRIFT, fixed_var_m2=(gps_var, gps_var),
-               duration_s=cycle.duration_s, forecast_std_m=forecast_std_m)
+               duration_s=cycle.duration_s, forecast_std_m=dive.forecast_std_m,
+               design=dive.seg.design if gp.n_linear else None)
 
     @staticmethod
     def _add_direct(gp: FunctionalGP, points, currents, std) -> None:
         for p, w, s in zip(points, currents, std):
             gp.add(p[None], [1.0], w, kind=DIRECT, fixed_var_m2=s**2)
 
-    def add_current_measurements(self, points_en_m, currents_en_mps, std_mps) -> None:
-        """Direct current observations (ADCP, mooring, forecast) at points, per-axis std in m/s."""
+    def add_current_measurements(self, points_en_m, currents_en_mps, std_mps, time_s=None) -> None:
+        """Direct current observations (ADCP, mooring, forecast) at points, per-axis std in m/s.
+
+        `time_s` (scalar or one per point) is when they were measured; default: the latest
+        surfacing time (the measurements count as "now")."""
         points = np.asarray(points_en_m, dtype=np.float64).reshape(-1, 2)
         currents = np.asarray(currents_en_mps, dtype=np.float64).reshape(-1, 2)
         if len(points) != len(currents):
@@ -168,74 +284,99 @@ class CurrentEstimator:
         std = np.broadcast_to(std[..., None] if std.ndim == 1 and std.shape[0] != 2 else std, (len(points), 2))
         if not (np.all(np.isfinite(points)) and np.all(np.isfinite(currents)) and np.all(std > 0)):
             raise ValueError("current measurements need finite points and currents and positive std")
-        self._add_direct(self.gp_, points, currents, std)
-        self._direct.append((points, currents, std))
+        state = self._fitted()
+        pts = with_time(points, self.latest_time_s_ if time_s is None else time_s)
+        if not np.all(np.isfinite(pts)):
+            raise ValueError(f"current measurement times must be finite, got {time_s!r}")
+        gp = state.gp.copy()
+        self._add_direct(gp, pts, currents, std)
+        latest = float(pts[:, 2].max()) if state.latest_time_s is None else max(state.latest_time_s, float(pts[:, 2].max()))
+        self._state = replace(state, gp=gp, direct=state.direct + ((pts, currents, std),), latest_time_s=latest)
 
     def learn_hyperparameters(self, maxiter: int = 60) -> dict[str, float]:
-        """Type-II maximum likelihood of kernel and drift-noise scales on the recent observations."""
-        gp = self.gp_
+        """MAP-II (type-II maximum likelihood with weak priors) of the kernel and drift-noise
+        scales on the recent observations, from several starts. Atomic."""
+        state = self._fitted()
+        gp = state.gp
         if gp.n_obs == 0 or self.mode == "paper":
             return self.hyperparameters_
         window = gp.subset(slice(max(0, gp.n_obs - self.learn_window), None))
-        kernel0, noise0 = gp.kernel, gp.noise
-        nk = len(kernel0.theta)
-        x0 = np.concatenate([kernel0.theta, noise0.theta])
-        bounds = kernel0.bounds + noise0.bounds
-        # weak log-normal priors centred on the configured starting values (MAP-II)
-        prior_mean = np.concatenate([self._kernel0.theta, self._noise0.theta])
-        prior_std = np.concatenate([kernel0.prior_log_std, noise0.prior_log_std])
-
-        def objective(x):
-            try:
-                lml = window.log_marginal_likelihood(kernel0.with_theta(x[:nk]), noise0.with_theta(x[nk:]))
-            except np.linalg.LinAlgError:
-                return 1e300
-            return -lml + 0.5 * np.sum(((x - prior_mean) / prior_std) ** 2)
-
-        res = minimize(objective, x0, method="L-BFGS-B", bounds=bounds, options={"maxiter": maxiter})
-        if np.all(np.isfinite(res.x)) and res.fun < objective(x0):
-            gp.set_hyperparameters(kernel0.with_theta(res.x[:nk]), noise0.with_theta(res.x[nk:]))
+        found = learn(window, state.kernel0, state.noise0, self.length_starts_m, maxiter)
+        if found is not None:
+            self._state = replace(state, gp=gp.with_hyperparameters(*found))
         return self.hyperparameters_
 
     def refine(self, max_sweeps: int = 20, tol_m: float = 1.0) -> "CurrentEstimator":
-        """Batch (non-Markov) EM: re-solve every dive's trajectory jointly with all drifts."""
-        if self.mode != "integral" or not self._dives:
+        """Batch (non-Markov) EM: re-solve every dive's trajectory jointly with all drifts. Atomic."""
+        state = self._fitted()
+        if self.mode != "integral" or not state.dives:
             return self
-        currents = [r.current_en_mps for r in self.results_]
+        currents = [r.current_en_mps for r in state.results]
+        linear = state.gp.linear_posterior()[0]
         for _ in range(max_sweeps):
-            gp = self._rebuild(currents)
+            gp = self._rebuild(state, currents, linear)
             moved = 0.0
             new_currents = []
-            for (seg, _, _), w_old in zip(self._dives, currents):
-                _, mid = trajectory(seg, w_old)
-                w = gp.mean_and_cross(mid)[0].reshape(-1, 2)
-                moved = max(moved, float(np.max(np.hypot(*(trajectory(seg, w)[0] - trajectory(seg, w_old)[0]).T))))
+            for dive, w_old in zip(state.dives, currents):
+                _, mid = trajectory(dive.seg, w_old, linear)
+                w = gp.mean_and_cross(np.column_stack([mid, dive.seg.mid_time_s]))[0].reshape(-1, 2)
+                new_linear = gp.linear_posterior()[0]
+                step = trajectory(dive.seg, w, new_linear)[0] - trajectory(dive.seg, w_old, linear)[0]
+                moved = max(moved, float(np.max(np.hypot(*step.T))))
                 new_currents.append(w)
-            currents = new_currents
+            currents, linear = new_currents, gp.linear_posterior()[0]
             if moved < tol_m:
                 break
-        self.gp_ = self._rebuild(currents)
-        for i, ((seg, _, _), w) in enumerate(zip(self._dives, currents)):
-            boundary, mid = trajectory(seg, w)
-            self.results_[i] = replace(self.results_[i], current_en_mps=w, trajectory_en_m=boundary, segment_en_m=mid)
+        gp = self._rebuild(state, currents, linear)
+        results = list(state.results)
+        for i, (dive, w) in enumerate(zip(state.dives, currents)):
+            boundary, mid = trajectory(dive.seg, w, linear)
+            results[i] = replace(results[i], current_en_mps=w, trajectory_en_m=boundary, segment_en_m=mid)
+        self._state = replace(state, gp=gp, results=tuple(results))
         return self
 
-    def _rebuild(self, currents) -> FunctionalGP:
-        gp = FunctionalGP(self.gp_.kernel, self.gp_.noise)
-        for (seg, cycle, forecast_std), w in zip(self._dives, currents):
-            self._add_dive(gp, seg, cycle, *trajectory(seg, w), forecast_std)
-        for direct in self._direct:
+    def _rebuild(self, state: _Fitted, currents, linear) -> FunctionalGP:
+        gp = FunctionalGP(state.gp.kernel, state.gp.noise, state.gp.linear_var)
+        for dive, w in zip(state.dives, currents):
+            self._add_dive(gp, dive, *trajectory(dive.seg, w, linear))
+        for direct in state.direct:
             self._add_direct(gp, *direct)
         return gp
 
     # ----- queries -----
-    def predict(self, points_en_m) -> tuple[np.ndarray, np.ndarray]:
-        """Current mean (N, 2) m/s and per-point 2x2 covariance (N, 2, 2) at ENU points."""
-        return self.gp_.predict(points_en_m)
+    def _at(self, points_en_m, time_s) -> np.ndarray:
+        return with_time(np.asarray(points_en_m, dtype=np.float64).reshape(-1, 2),
+                         self.latest_time_s_ if time_s is None else time_s)
 
-    def streamfunction(self, points_en_m) -> np.ndarray:
-        """Posterior mean streamfunction (m^2/s) for kernels that define one."""
-        return self.gp_.stream_mean(points_en_m)
+    def predict(self, points_en_m, time_s=None) -> tuple[np.ndarray, np.ndarray]:
+        """Current mean (N, 2) m/s and per-point 2x2 covariance (N, 2, 2) at ENU points, at
+        `time_s` (scalar or (N,); default: the latest surfacing)."""
+        return self._fitted().gp.predict(self._at(points_en_m, time_s))
+
+    def streamfunction(self, points_en_m, time_s=None) -> np.ndarray:
+        """Posterior mean streamfunction (m^2/s) for kernels that define one, at `time_s`."""
+        return self._fitted().gp.stream_mean(self._at(points_en_m, time_s))
+
+    def predict_drift(self, track_time_s, track_en_m) -> tuple[np.ndarray, np.ndarray]:
+        """Forecast drift (fix minus DR end) of a planned dive: mean (2,) m and covariance (2, 2) m^2.
+
+        `track_en_m` is the planned dead-reckoned track at `track_time_s` (future times, from
+        the dive's start). The current is integrated along the predicted true path at the
+        predicted times (EM without a fix); the speed-scale and heading-bias estimates are
+        included when learned. The covariance is the field's and those unknowns' posterior
+        plus the dead-reckoning/model noise of a dive that long (no GPS term)."""
+        t = np.asarray(track_time_s, dtype=np.float64).reshape(-1)
+        dr = np.asarray(track_en_m, dtype=np.float64).reshape(-1, 2)
+        if len(t) < 2 or len(t) != len(dr) or np.any(np.diff(t) <= 0) or not np.all(np.isfinite(dr)):
+            raise ValueError(f"predict_drift needs >= 2 finite track samples at increasing times, got {len(t)} times, "
+                             f"{len(dr)} positions")
+        gp = self._fitted().gp
+        seg = segment_track(t, dr, self.n_segments)
+        res = em_cycle(gp, seg, None, max_iter=self.max_em_iter, tol_m=self.em_tol_m)
+        mean = res.drift_mean_en_m if gp.n_obs else np.zeros(2)
+        std = float(np.sqrt(0.5 * np.trace(res.drift_cov_m2)))
+        var = float(gp.noise.var_m2(0.0, t[-1] - t[0], float(np.hypot(*mean)), std))
+        return mean, res.drift_cov_m2 + var * np.eye(2)
 
 
 class DacEstimator:
@@ -243,32 +384,56 @@ class DacEstimator:
 
     def __init__(self, max_drift_speed_mps: float = MAX_DRIFT_SPEED_MPS):
         self.max_drift_speed_mps = max_drift_speed_mps
-        self.results_: list[CycleResult] = []
-        self.current_en_mps_ = np.zeros(2)
-        self.var_mps2_ = 0.0
+
+    @property
+    def results_(self) -> list[CycleResult]:
+        return list(self.__dict__.get("_results", ()))
+
+    @property
+    def current_en_mps_(self) -> np.ndarray:
+        return self.__dict__.get("_current", np.zeros(2)).copy()
+
+    @property
+    def var_mps2_(self) -> float:
+        return self.__dict__.get("_var", 0.0)
+
+    @property
+    def n_cycles_(self) -> int:
+        return len(self.results_)
 
     @property
     def hyperparameters_(self) -> dict[str, float]:
         return {}
 
+    def copy(self) -> "DacEstimator":
+        out = object.__new__(DacEstimator)
+        out.__dict__ = dict(self.__dict__)
+        return out
+
     def add_cycle(self, cycle: Cycle, learn: bool | None = None) -> CycleResult:
         validate_cycle(cycle, self.max_drift_speed_mps)
-        t0 = time.perf_counter()
         duration = cycle.duration_s
         predicted = self.current_en_mps_ * duration
-        self.current_en_mps_ = cycle.drift_en_m / duration
-        self.var_mps2_ = (cycle.start_std_m**2 + cycle.fix_std_m**2) / duration**2
+        current = cycle.drift_en_m / duration
+        var = (cycle.start_std_m**2 + cycle.fix_std_m**2) / duration**2
         seg = segment_cycle(cycle, 1)
-        w = self.current_en_mps_[None, :]
+        w = current[None, :]
         boundary, mid = trajectory(seg, w)
         result = CycleResult(
-            index=len(self.results_), segment_dt_s=seg.dt_s, segment_en_m=mid, current_en_mps=w,
+            index=self.n_cycles_, segment_dt_s=seg.dt_s, segment_en_m=mid, current_en_mps=w,
             trajectory_en_m=boundary, drift_en_m=cycle.drift_en_m, predicted_drift_en_m=predicted,
-            predicted_drift_cov_m2=np.eye(2) * self.var_mps2_ * duration**2, em_iterations=0,
-            update_ms=1e3 * (time.perf_counter() - t0))
-        self.results_.append(result)
+            predicted_drift_cov_m2=np.eye(2) * var * duration**2, em_iterations=0, update_ms=0.0)
+        self._results, self._current, self._var = tuple(self.results_) + (result,), current, var
         return result
 
-    def predict(self, points_en_m):
+    def learn_hyperparameters(self) -> dict[str, float]:
+        return {}
+
+    def predict(self, points_en_m, time_s=None):
         n = len(np.asarray(points_en_m).reshape(-1, 2))
         return np.tile(self.current_en_mps_, (n, 1)), np.tile(np.eye(2) * self.var_mps2_, (n, 1, 1))
+
+    def predict_drift(self, track_time_s, track_en_m):
+        t = np.asarray(track_time_s, dtype=np.float64).reshape(-1)
+        duration = float(t[-1] - t[0])
+        return self.current_en_mps_ * duration, np.eye(2) * self.var_mps2_ * duration**2

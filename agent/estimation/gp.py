@@ -2,9 +2,15 @@
 
 Every observation is a weighted sum of the field at a few nodes, `sum_q weight_q w(node_q)`,
 plus Gaussian noise: a drift is the time integral of the current along a dive (weights are
-segment durations, method.md "way 2"), a direct measurement (ADCP, mooring) or one of the
-paper's pseudo-targets is a single node of weight 1. Covariances between observations are
-the kernel's blocks summed with those weights, so the GP never needs to know which is which.
+segment durations; each node is (east, north, time)), a direct measurement (ADCP, mooring) or
+one of the paper's pseudo-targets is a single node of weight 1. Covariances between
+observations are the kernel's blocks summed with those weights, so the GP never needs to know
+which is which.
+
+Optionally the observations also depend linearly on a few global Gaussian unknowns theta
+(the vehicle's speed-scale error and heading bias): observation i is `sum_q w_q w(node_q) +
+F_i theta + noise`, theta ~ N(0, diag(linear_var)). This adds `F_i Sigma F_j^T` to the Gram
+matrix; the posterior of theta comes from the same factor (`linear_posterior`).
 
 Numerics: the Gram matrix is held as a Cholesky factor. Adding an observation appends a block
 row to the factor (O(n^2)) instead of refactoring; changing hyperparameters refactors. No
@@ -13,19 +19,20 @@ explicit inverse anywhere; `cholesky` adds escalating jitter only when a factori
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import sparse
 from scipy.linalg import solve_triangular
 
-from agent.estimation.kernels import Kernel
+from agent.estimation.kernels import Kernel, Parameterised, parameter
 
 DRIFT, DIRECT = 0, 1
 # Kernel entries evaluated at once: 256 kB temporaries stay in cache (and out of the allocator's
 # mmap path, where every temporary page-faults), about twice as fast as one big evaluation.
 BLOCK_ENTRIES = 1 << 15
 MAX_POINTS = 512  # query points per cross-covariance block
+NOISE_PRIOR_LOG_STD = 1.5  # noise scales are known to within a factor of a few (log-normal prior spread)
 
 
 def cholesky(a: np.ndarray) -> np.ndarray:
@@ -40,69 +47,96 @@ def cholesky(a: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class DriftNoise:
-    """Per-axis variance of a drift observation (method.md, "the trap").
+class DriftNoise(Parameterised):
+    """Per-axis variance of a drift observation.
 
     GPS error at both ends of the dive (known from the fixes) plus a dead-reckoning / model term
-    that grows with the dive: `rate_mps * duration` and `rel * |drift|`. Both scales are learned.
+    that grows with the dive: `rate_mps * duration` and `rel * |drift|`, and a share `unknown`
+    of the forecast's own std (how far the field was from known before the dive). All learned.
     """
 
-    rate_mps: float = 1e-3
-    rel: float = 0.03
-    unknown: float = 0.01
-    _log_fields = ("rate_mps", "rel", "unknown")
-    _log_bounds = ((1e-5, 0.1), (1e-4, 0.5), (1e-5, 1.0))
-    prior_log_std = np.array([1.5, 1.5, 1.5])
+    rate_mps: float = parameter(1e-3, 1e-5, 0.1, NOISE_PRIOR_LOG_STD)
+    rel: float = parameter(0.03, 1e-4, 0.5, NOISE_PRIOR_LOG_STD)
+    unknown: float = parameter(0.01, 1e-5, 1.0, NOISE_PRIOR_LOG_STD)
 
     def var_m2(self, gps_var_m2, duration_s, drift_m, forecast_std_m=0.0):
         return (gps_var_m2 + (self.rate_mps * duration_s) ** 2 + (self.rel * drift_m) ** 2
                 + (self.unknown * forecast_std_m) ** 2)
 
-    @property
-    def theta(self) -> np.ndarray:
-        return np.log([getattr(self, f) for f in self._log_fields])
-
-    def with_theta(self, theta) -> "DriftNoise":
-        return replace(self, **{f: float(np.exp(t)) for f, t in zip(self._log_fields, theta)})
-
-    @property
-    def bounds(self):
-        return [(np.log(lo), np.log(hi)) for lo, hi in self._log_bounds]
-
 
 class FunctionalGP:
-    """GP posterior of w given observations that are weighted sums of w at nodes."""
+    """GP posterior of w given observations that are weighted sums of w at nodes.
 
-    def __init__(self, kernel: Kernel, noise: DriftNoise = DriftNoise()):
+    Arrays are never modified in place once stored (every update builds new ones), so `copy()`
+    is cheap and a copy is fully independent of the original.
+    """
+
+    def __init__(self, kernel: Kernel, noise: DriftNoise = DriftNoise(), linear_var=()):
         self.kernel = kernel
         self.noise = noise
-        self._nodes = np.empty((0, 2))
+        self.linear_var = np.asarray(linear_var, dtype=np.float64).reshape(-1)
+        p = len(self.linear_var)
+        self._nodes = np.empty((0, 3))
         self._weights = np.empty(0)
-        self._starts: list[int] = []
+        self._starts_arr = np.empty(0, dtype=np.intp)
         self._values = np.empty((0, 2))
         self._kind = np.empty(0, dtype=int)
         self._fixed_var = np.empty((0, 2))  # GPS variance for drifts, std^2 for direct ones
         self._duration = np.empty(0)
         self._forecast_std = np.empty(0)
-        self._starts_arr = np.empty(0, dtype=np.intp)
+        self._design = np.empty((0, 2, p))  # F_i per observation
         self._blocks_cache: tuple[int, list] = (-1, [])
         self._chol = np.empty((0, 0))
         self._alpha = np.empty(0)
 
+    def copy(self) -> "FunctionalGP":
+        """An independent GP with the same observations and factor (arrays are shared read-only)."""
+        out = object.__new__(FunctionalGP)
+        out.__dict__ = dict(self.__dict__)
+        return out
+
     # ----- data -----
     @property
     def n_obs(self) -> int:
-        return len(self._starts)
+        return len(self._starts_arr)
 
     @property
     def n_nodes(self) -> int:
         return len(self._weights)
+
+    @property
+    def n_linear(self) -> int:
+        return len(self.linear_var)
+
+    @property
+    def factor(self) -> np.ndarray:
+        """Lower Cholesky factor of the Gram matrix (read-only view)."""
+        view = self._chol.view()
+        view.flags.writeable = False
+        return view
+
+    @property
+    def values(self) -> np.ndarray:
+        """(n, 2) observed values."""
+        return self._values.copy()
+
+    @property
+    def latest_time_s(self) -> float:
+        """Largest node time (0 without observations)."""
+        return float(self._nodes[:, 2].max()) if self.n_nodes else 0.0
 
     def _noise_var(self, kind, fixed_var, duration, values, noise: DriftNoise, forecast_std) -> np.ndarray:
         """(n, 2) per-axis noise variance of observations."""
         drift_m = np.hypot(values[:, 0], values[:, 1])
         drift_var = noise.var_m2(fixed_var, duration[:, None], drift_m[:, None], forecast_std[:, None])
         return np.where((kind == DRIFT)[:, None], drift_var, fixed_var)
+
+    def _linear_gram(self, design_a: np.ndarray, design_b: np.ndarray, linear_var=None) -> np.ndarray:
+        """(2 n_a, 2 n_b) covariance F_a Sigma F_b^T of the linear unknowns' contribution."""
+        var = self.linear_var if linear_var is None else linear_var
+        fa = design_a.reshape(-1, len(var))
+        fb = design_b.reshape(-1, len(var))
+        return (fa * var) @ fb.T
 
     @staticmethod
     def _summer(weights: np.ndarray, starts: np.ndarray) -> sparse.csc_matrix:
@@ -140,7 +174,7 @@ class FunctionalGP:
         return self._blocks_cache[1]
 
     def cross(self, points: np.ndarray, kernel: Kernel | None = None) -> np.ndarray:
-        """(2N, 2n) covariance of w at `points` with every observation (before noise).
+        """(2N, 2n) covariance of w at `points` ((N, 2) or (N, 3) with times) with every observation.
 
         The kernel is evaluated nodes-major, a block of whole observations at a time, and each
         block summed over its observations' nodes by a sparse product that reads it in memory
@@ -148,7 +182,7 @@ class FunctionalGP:
         `parts(nodes, points)` is exactly `parts(points, nodes)` transposed, and every entry is
         summed in node order: the result does not depend on the blocking."""
         kernel = kernel or self.kernel
-        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        points = with_time(points)
         if self.n_obs == 0:
             return np.zeros((2 * len(points), 0))
         if len(points) > MAX_POINTS:
@@ -159,6 +193,10 @@ class FunctionalGP:
         for lo, hi, summer in self._block_summers(n):
             sums[lo:hi] = summer @ np.concatenate(kernel.parts(self._nodes[ends[lo]:ends[hi]], points), axis=1)
         return self._assemble(sums[:, :n].T, sums[:, n:2 * n].T, sums[:, 2 * n:].T)
+
+    def linear_cross(self) -> np.ndarray:
+        """(P, 2n) prior covariance of the linear unknowns with every observation: Sigma F^T."""
+        return self.linear_var[:, None] * self._design.reshape(-1, self.n_linear).T
 
     def _functional_gram(self, nodes_a, w_a, starts_a, nodes_b, w_b, starts_b, kernel) -> np.ndarray:
         """(2 n_a, 2 n_b) kernel covariance of functionals a with functionals b, in blocks of a.
@@ -176,34 +214,48 @@ class FunctionalGP:
             out[lo:hi] = (summer_a @ kwb).reshape(hi - lo, 3, nb)  # W_a^T (K W_b)
         return self._assemble(out[:, 0], out[:, 1], out[:, 2])
 
-    def gram(self, kernel: Kernel | None = None, noise: DriftNoise | None = None) -> np.ndarray:
+    def gram(self, kernel: Kernel | None = None, noise: DriftNoise | None = None, linear_var=None) -> np.ndarray:
         """(2n, 2n) covariance of all observations including their noise."""
         kernel = kernel or self.kernel
         noise = noise or self.noise
         k = self._functional_gram(self._nodes, self._weights, self._starts_arr,
                                   self._nodes, self._weights, self._starts_arr, kernel)
         r = self._noise_var(self._kind, self._fixed_var, self._duration, self._values, noise, self._forecast_std)
-        return k + np.diag(r.reshape(-1))
+        k = k + np.diag(r.reshape(-1))
+        if self.n_linear:
+            k = k + self._linear_gram(self._design, self._design, linear_var)
+        return k
 
-    def add(self, nodes_en_m, weights, value, *, kind: int = DRIFT, fixed_var_m2=(0.0, 0.0),
-            duration_s: float = 0.0, forecast_std_m: float = 0.0) -> None:
-        """Append one observation and extend the Cholesky factor by its block row."""
-        nodes = np.asarray(nodes_en_m, dtype=np.float64).reshape(-1, 2)
+    def add(self, nodes, weights, value, *, kind: int = DRIFT, fixed_var_m2=(0.0, 0.0),
+            duration_s: float = 0.0, forecast_std_m: float = 0.0, design=None) -> None:
+        """Append one observation, extending the Cholesky factor by its block row.
+
+        `nodes` are (M, 2) east/north or (M, 3) with times; `design` is the (2, P) matrix F of
+        the linear unknowns (zeros when omitted). Attributes are rebound to new arrays, never
+        written in place, so a `copy()` taken before is unaffected; on an error nothing changes."""
+        nodes = with_time(nodes)
         weights = np.asarray(weights, dtype=np.float64).reshape(-1)
         value = np.asarray(value, dtype=np.float64).reshape(1, 2)
         fixed = np.asarray(fixed_var_m2, dtype=np.float64).reshape(1, 2)
+        f_new = np.zeros((1, 2, self.n_linear)) if design is None else \
+            np.asarray(design, dtype=np.float64).reshape(1, 2, self.n_linear)
         if len(nodes) != len(weights) or len(nodes) == 0:
             raise ValueError(f"observation needs matching nodes and weights, got {len(nodes)} and {len(weights)}")
-        if not (np.all(np.isfinite(nodes)) and np.all(np.isfinite(weights)) and np.all(np.isfinite(value))):
-            raise ValueError("observation has non-finite nodes, weights or value")
+        if not (np.all(np.isfinite(nodes)) and np.all(np.isfinite(weights)) and np.all(np.isfinite(value))
+                and np.all(np.isfinite(f_new))):
+            raise ValueError("observation has non-finite nodes, weights, value or design")
         start = np.zeros(1, dtype=np.intp)
         k_new = self._functional_gram(nodes, weights, start, nodes, weights, start, self.kernel)
         r = self._noise_var(np.array([kind]), fixed, np.array([duration_s]), value, self.noise,
                             np.array([forecast_std_m]))
         k_new = k_new + np.diag(r.reshape(-1))
+        if self.n_linear:
+            k_new = k_new + self._linear_gram(f_new, f_new)
         if self.n_obs:
             k_old = self._functional_gram(self._nodes, self._weights, self._starts_arr,
                                           nodes, weights, start, self.kernel)
+            if self.n_linear:
+                k_old = k_old + self._linear_gram(self._design, f_new)
             l12 = self._forward(k_old)
             l22 = cholesky(k_new - l12.T @ l12)
             n = self._chol.shape[0]
@@ -213,25 +265,31 @@ class FunctionalGP:
             chol[n:, n:] = l22
         else:
             chol = cholesky(k_new)
-        self._starts.append(self.n_nodes)
-        self._starts_arr = np.asarray(self._starts, dtype=np.intp)
-        self._blocks_cache = (-1, [])
-        self._nodes = np.vstack([self._nodes, nodes])
-        self._weights = np.concatenate([self._weights, weights])
-        self._values = np.vstack([self._values, value])
-        self._kind = np.append(self._kind, kind)
-        self._fixed_var = np.vstack([self._fixed_var, fixed])
-        self._duration = np.append(self._duration, duration_s)
-        self._forecast_std = np.append(self._forecast_std, forecast_std_m)
-        self._chol = chol
-        self._alpha = self.solve(self._values.reshape(-1))
+        out = self
+        out._starts_arr = np.append(self._starts_arr, self.n_nodes).astype(np.intp)
+        out._blocks_cache = (-1, [])
+        out._nodes = np.vstack([self._nodes, nodes])
+        out._weights = np.concatenate([self._weights, weights])
+        out._values = np.vstack([self._values, value])
+        out._kind = np.append(self._kind, kind)
+        out._fixed_var = np.vstack([self._fixed_var, fixed])
+        out._duration = np.append(self._duration, duration_s)
+        out._forecast_std = np.append(self._forecast_std, forecast_std_m)
+        out._design = np.concatenate([self._design, f_new])
+        out._chol = chol
+        out._alpha = out.solve(out._values.reshape(-1))
 
-    def set_hyperparameters(self, kernel: Kernel, noise: DriftNoise) -> None:
-        """Change kernel and noise, refactoring the Gram matrix once."""
-        self.kernel, self.noise = kernel, noise
+    def with_hyperparameters(self, kernel: Kernel, noise: DriftNoise, linear_var=None) -> "FunctionalGP":
+        """A new GP with another kernel, noise (and linear prior), the Gram matrix refactored once."""
+        out = self.copy()
+        out.kernel, out.noise = kernel, noise
+        if linear_var is not None:
+            out.linear_var = np.asarray(linear_var, dtype=np.float64).reshape(self.n_linear)
+        out._blocks_cache = (-1, [])
         if self.n_obs:
-            self._chol = cholesky(self.gram())
-            self._alpha = self.solve(self._values.reshape(-1))
+            out._chol = cholesky(out.gram())
+            out._alpha = out.solve(out._values.reshape(-1))
+        return out
 
     # ----- inference -----
     def _forward(self, b: np.ndarray) -> np.ndarray:
@@ -249,58 +307,76 @@ class FunctionalGP:
         mean = kxo @ self._alpha if self.n_obs else np.zeros(kxo.shape[0])
         return mean, kxo
 
-    def predict(self, points_en_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean (N, 2) in m/s and per-point 2x2 covariance (N, 2, 2) in m^2/s^2."""
-        points = np.asarray(points_en_m, dtype=np.float64).reshape(-1, 2)
+        points = with_time(points)
         mean, kxo = self.mean_and_cross(points)
-        origin = np.zeros((1, 2))  # kernels are stationary: the prior variance is the same everywhere
-        prior_diag = np.broadcast_to(self.kernel.cov(origin, origin)[0, 0], (len(points), 2, 2))
+        cov = self.kernel.diag(points)
         if self.n_obs:
             v = self._forward(kxo.T).reshape(-1, len(points), 2)
-            cov = prior_diag - np.einsum("kia,kib->iab", v, v)
-        else:
-            cov = prior_diag
+            cov = cov - np.einsum("kia,kib->iab", v, v)
         return mean.reshape(-1, 2), cov
 
-    def stream_mean(self, points_en_m: np.ndarray) -> np.ndarray:
+    def linear_posterior(self) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior mean (P,) and covariance (P, P) of the linear unknowns."""
+        prior = np.diag(self.linear_var)
+        if not self.n_obs or not self.n_linear:
+            return np.zeros(self.n_linear), prior
+        sf = self.linear_cross()
+        v = self._forward(sf.T)
+        return sf @ self._alpha, prior - v.T @ v
+
+    def stream_mean(self, points: np.ndarray) -> np.ndarray:
         """Posterior mean of the streamfunction (m^2/s) where the kernel defines one."""
-        kernel = self.kernel
-        stream_cov = getattr(kernel, "stream_cov", None) or getattr(getattr(kernel, "left", None), "stream_cov", None)
-        if stream_cov is None:
-            raise ValueError(f"kernel {type(kernel).__name__} has no streamfunction")
-        points = np.asarray(points_en_m, dtype=np.float64).reshape(-1, 2)
+        points = with_time(points)
         if self.n_obs == 0:
+            self.kernel.stream_cov(points[:1], points[:1])  # raises for kernels without one
             return np.zeros(len(points))
-        block = stream_cov(points, self._nodes)
+        block = self.kernel.stream_cov(points, self._nodes)
         summer = self._summer(self._weights, self._starts_arr)
         per_obs = np.stack([(summer @ block[..., i].T).T for i in range(2)], axis=-1)
         return per_obs.reshape(len(points), -1) @ self._alpha
 
-    def log_marginal_likelihood(self, kernel: Kernel | None = None,
-                                noise: DriftNoise | None = None, subset: slice | None = None) -> float:
+    def log_marginal_likelihood(self, kernel: Kernel | None = None, noise: DriftNoise | None = None,
+                                subset: slice | None = None, linear_var=None) -> float:
         """log p(observations | hyperparameters), optionally on a contiguous range of observations."""
         gp = self if subset is None else self.subset(subset)
         if gp.n_obs == 0:
             return 0.0
-        chol = cholesky(gp.gram(kernel, noise))
+        chol = cholesky(gp.gram(kernel, noise, linear_var))
         z = gp._values.reshape(-1)
         a = solve_triangular(chol, z, lower=True)
         return float(-0.5 * a @ a - np.sum(np.log(np.diag(chol))) - 0.5 * len(z) * np.log(2 * np.pi))
 
     def subset(self, which: slice) -> "FunctionalGP":
-        """A GP holding only a contiguous range of this one's observations (no factorisation)."""
-        idx = range(self.n_obs)[which]
-        out = FunctionalGP(self.kernel, self.noise)
-        bounds = self._starts + [self.n_nodes]
+        """A GP holding only a contiguous range of this one's observations (not factorised)."""
+        idx = list(range(self.n_obs)[which])
+        out = FunctionalGP(self.kernel, self.noise, self.linear_var)
+        bounds = np.append(self._starts_arr, self.n_nodes)
         sel = [np.arange(bounds[i], bounds[i + 1]) for i in idx]
         nodes_idx = np.concatenate(sel) if sel else np.empty(0, dtype=int)
         out._nodes = self._nodes[nodes_idx]
         out._weights = self._weights[nodes_idx]
-        out._starts = [int(x) for x in np.cumsum([0] + [len(s) for s in sel[:-1]])] if sel else []
-        out._starts_arr = np.asarray(out._starts, dtype=np.intp)
-        out._values = self._values[list(idx)]
-        out._kind = self._kind[list(idx)]
-        out._fixed_var = self._fixed_var[list(idx)]
-        out._duration = self._duration[list(idx)]
-        out._forecast_std = self._forecast_std[list(idx)]
+        out._starts_arr = np.cumsum([0] + [len(s) for s in sel[:-1]]).astype(np.intp) if sel else out._starts_arr
+        out._values = self._values[idx]
+        out._kind = self._kind[idx]
+        out._fixed_var = self._fixed_var[idx]
+        out._duration = self._duration[idx]
+        out._forecast_std = self._forecast_std[idx]
+        out._design = self._design[idx]
         return out
+
+
+def with_time(points, time_s=None) -> np.ndarray:
+    """(N, 3) (east, north, time) from (N, 2) points and a time (scalar or (N,); default 0) or (N, 3)."""
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim == 1:
+        p = p.reshape(1, -1)
+    if p.ndim != 2 or p.shape[1] not in (2, 3):
+        raise ValueError(f"points must have shape (N, 2) or (N, 3), got {p.shape}")
+    if p.shape[1] == 3:
+        if time_s is not None:
+            raise ValueError("points already carry times (3 columns): time_s must be None")
+        return p
+    t = np.zeros(len(p)) if time_s is None else np.broadcast_to(np.asarray(time_s, dtype=np.float64), (len(p),))
+    return np.column_stack([p, t])

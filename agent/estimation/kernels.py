@@ -1,180 +1,363 @@
-"""Covariance kernels for a 2-D current field w = (east_mps, north_mps).
+"""Covariance kernels for a 2-D current field w = (east_mps, north_mps), in space and time.
 
-A kernel is a small frozen object holding its hyperparameters with one method, `parts(a, b)`,
-returning the three distinct entries (ee, en, nn), each (Na, Nb), of the symmetric 2x2 block
-covariance between w at points `a` and w at points `b` (ENU metres); `cov(a, b)` assembles
-them into (Na, Nb, 2, 2). Kernels compose by addition. For learning, each kernel exposes its
-hyperparameters as unconstrained logs (`theta`, `with_theta`, `bounds`).
+A kernel is a small frozen dataclass. `parts(a, b)` returns the three distinct entries
+(ee, en, nn), each (Na, Nb), of the symmetric 2x2 block covariance between w at points `a` and
+w at points `b`; `cov(a, b)` assembles them into (Na, Nb, 2, 2) and `diag(a)` is the prior
+covariance at each point, (Na, 2, 2). Points are (N, 2) ENU metres, or (N, 3) with the time in
+seconds as a third column (a point without a time is at t = 0).
 
-All kernels build on the squared exponential e(d) = var exp(-|d|^2 / 2 l^2), d = a - b:
+Parameters follow GPflow's habit: every learnable float field carries its transform to the
+real line (`Positive`: a bounded log) and the spread of its weak prior there, in the field's
+metadata. `theta`, `with_theta`, `bounds`, `prior_log_std` and `hyperparameters()` walk the
+fields and the child kernels generically, so `Sum` and `SpaceTime` know nothing of what they
+hold. A kernel's `label` prefixes its hyperparameter names; `fixed` names fields held out of
+learning.
 
-- `Incompressible`: w is the rotated gradient of a streamfunction phi ~ GP(0, s^2 exp(...)),
-  w = (d phi/d north, -d phi/d east), with var = s^2 / l^2 the variance of one component.
-  The block is the positive-definite covariance (method.md corrects the paper's sign).
+Spatial kernels share one squared exponential e(d) = var exp(-|d|^2 / 2 l^2), d = a - b, with
+the scaled offset u = d / l computed once:
+
+- `Incompressible`: w is the rotated gradient of a streamfunction psi ~ GP(0, s^2 exp(...)),
+  w = (d psi/d north, -d psi/d east), var = s^2 / l^2 the variance of one component:
+  ee = e (1 - u_n^2), en = e u_e u_n, nn = e (1 - u_e^2).
 - `CurlFree`: w = grad chi, the Hessian-form counterpart (no vorticity).
-- `Standard`: independent components, var * e * I2 (the usual comparison kernel).
-- `Helmholtz`: Incompressible + CurlFree with their own scales (Berlinghieri et al. 2023).
+- `Standard`: independent components, e I2 (the usual comparison kernel).
+- `Helmholtz`: the Sum of an incompressible and a curl-free part (Berlinghieri et al. 2023).
+
+In time, `SpaceTime(space, time)` multiplies a spatial kernel by a stationary factor of
+dt = t_a - t_b: `TimeSE`, `TimeMatern52` (learned coherence time tau; tau = inf is the static
+kernel exactly) or `Oscillation` (cos(omega dt) exp(-dt^2 / 2 tau^2): a tidal constituent or
+the inertial oscillation). The factor is a scalar covariance in time, so each product is still
+the covariance of the curl of a streamfunction: divergence-free at every instant.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+import math
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
 LENGTH_BOUNDS_M = (1e3, 3e5)
 VAR_BOUNDS_MPS2 = (1e-5, 4.0)
-# Spread (in log units) of the weak log-normal priors that keep type-II ML sane on a few dives:
+TAU_BOUNDS_S = (600.0, 1e8)
+# Spreads (log units) of the weak log-normal priors that keep type-II ML sane on a few dives:
 # without them the likelihood of 2-3 drifts is maximised by a length scale at its lower bound.
-PRIOR_LOG_STD = {"length_m": 0.35, "var_mps2": 2.0}
+LENGTH_PRIOR_LOG_STD = 0.35
+VAR_PRIOR_LOG_STD = 2.0
+TAU_PRIOR_LOG_STD = 1.5
+
+OMEGA_EARTH_RADPS = 7.2921e-5  # sidereal rotation rate of the Earth
+HOUR_S = 3600.0
+# Periods of the main tidal constituents (Doodson / IHO tables, rounded to 0.01 h).
+TIDAL_PERIODS_S = {"M2": 12.42 * HOUR_S, "S2": 12.00 * HOUR_S, "K1": 23.93 * HOUR_S, "O1": 25.82 * HOUR_S}
 
 
-def _diffs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
-    b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
-    return a[:, None, 0] - b[None, :, 0], a[:, None, 1] - b[None, :, 1]
+@dataclass(frozen=True)
+class Positive:
+    """Log transform of a positive parameter, bounded, with a log-normal prior spread."""
+
+    lower: float
+    upper: float
+    prior_log_std: float
+
+    def forward(self, value: float) -> float:
+        return math.log(value) if value < math.inf else math.log(self.upper)
+
+    @staticmethod
+    def backward(u: float) -> float:
+        return float(np.exp(u))
+
+    @property
+    def bounds(self) -> tuple[float, float]:
+        return math.log(self.lower), math.log(self.upper)
 
 
-class Kernel:
-    """Base: hyperparameters as log-space vectors, and composition by addition."""
+def parameter(default: float, lower: float, upper: float, prior_log_std: float):
+    """A dataclass field that is a learnable positive parameter."""
+    return field(default=default, metadata={"transform": Positive(lower, upper, prior_log_std)})
 
-    _log_fields: tuple[str, ...] = ()
-    _log_bounds: tuple[tuple[float, float], ...] = ()
 
-    def parts(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _length(default=35e3):
+    return parameter(default, *LENGTH_BOUNDS_M, LENGTH_PRIOR_LOG_STD)
+
+
+def _var(default=0.5):
+    return parameter(default, *VAR_BOUNDS_MPS2, VAR_PRIOR_LOG_STD)
+
+
+def _tau(default):
+    return parameter(default, *TAU_BOUNDS_S, TAU_PRIOR_LOG_STD)
+
+
+@dataclass(frozen=True)
+class Parameterised:
+    """Learnable fields (with a transform) plus child objects, flattened into one vector."""
+
+    label: str = field(default="", kw_only=True)
+    fixed: tuple[str, ...] = field(default=(), kw_only=True)
+
+    def _learnable(self):
+        return [f for f in fields(self) if "transform" in f.metadata and f.name not in self.fixed]
+
+    def _children(self) -> list[tuple[str, object]]:
+        out = []
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, Parameterised) or (isinstance(v, tuple) and v and isinstance(v[0], Parameterised)):
+                out.append((f.name, v))
+        return out
+
+    def _flat_children(self) -> list["Parameterised"]:
+        return [c for _, v in self._children() for c in (v if isinstance(v, tuple) else (v,))]
+
+    @property
+    def theta(self) -> np.ndarray:
+        own = [f.metadata["transform"].forward(getattr(self, f.name)) for f in self._learnable()]
+        return np.concatenate([np.asarray(own, dtype=np.float64)] + [c.theta for c in self._flat_children()])
+
+    def with_theta(self, theta) -> "Parameterised":
+        theta = np.asarray(theta, dtype=np.float64)
+        if len(theta) != self.n_params:
+            raise ValueError(f"{type(self).__name__} has {self.n_params} parameters, got theta of length {len(theta)}")
+        own = self._learnable()
+        changes = {f.name: f.metadata["transform"].backward(t) for f, t in zip(own, theta)}
+        i = len(own)
+        for name, v in self._children():
+            group = v if isinstance(v, tuple) else (v,)
+            new = []
+            for c in group:
+                new.append(c.with_theta(theta[i:i + c.n_params]))
+                i += c.n_params
+            changes[name] = tuple(new) if isinstance(v, tuple) else new[0]
+        return replace(self, **changes)
+
+    @property
+    def n_params(self) -> int:
+        return len(self._learnable()) + sum(c.n_params for c in self._flat_children())
+
+    def _collect(self, what) -> list:
+        own = [what(f.metadata["transform"]) for f in self._learnable()]
+        return own + [x for c in self._flat_children() for x in c._collect(what)]
+
+    @property
+    def bounds(self) -> list[tuple[float, float]]:
+        return self._collect(lambda tr: tr.bounds)
+
+    @property
+    def prior_log_std(self) -> np.ndarray:
+        return np.asarray(self._collect(lambda tr: tr.prior_log_std), dtype=np.float64)
+
+    def hyperparameters(self) -> dict[str, float]:
+        """Learnable values by name, children's merged in, all prefixed by this object's label."""
+        out = {f.name: float(getattr(self, f.name)) for f in self._learnable()}
+        for c in self._flat_children():
+            for k, v in c.hyperparameters().items():
+                if k in out:
+                    raise ValueError(f"hyperparameter {k!r} appears twice in {type(self).__name__}: label the terms")
+                out[k] = v
+        return {f"{self.label}_{k}" if self.label else k: v for k, v in out.items()}
+
+
+def _split(a) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2|3) points -> ((N, 2) east/north m, (N,) time s; 0 where no time is given)."""
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim == 1:
+        a = a.reshape(1, -1)
+    if a.shape[-1] not in (2, 3):
+        raise ValueError(f"points must have 2 (east, north) or 3 (east, north, time) columns, got shape {a.shape}")
+    return a[:, :2], (a[:, 2] if a.shape[1] == 3 else np.zeros(len(a)))
+
+
+@dataclass(frozen=True)
+class Kernel(Parameterised):
+    """A covariance of the 2-D current between point sets."""
+
+    def parts(self, a, b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise NotImplementedError
 
-    def cov(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    def diag(self, a) -> np.ndarray:
+        """(Na, 2, 2) prior covariance of w at each point."""
+        raise NotImplementedError
+
+    def stream_cov(self, a, b) -> np.ndarray:
+        """(Na, Nb, 2) covariance of the streamfunction at `a` with w at `b`, m^3/s^2."""
+        raise ValueError(f"kernel {type(self).__name__} has no streamfunction")
+
+    def cov(self, a, b) -> np.ndarray:
         kee, ken, knn = self.parts(a, b)
         out = np.empty(kee.shape + (2, 2))
         out[..., 0, 0], out[..., 1, 1] = kee, knn
         out[..., 0, 1] = out[..., 1, 0] = ken
         return out
 
-    @property
-    def theta(self) -> np.ndarray:
-        return np.log([getattr(self, f) for f in self._log_fields])
-
-    def with_theta(self, theta: np.ndarray) -> "Kernel":
-        return replace(self, **{f: float(np.exp(t)) for f, t in zip(self._log_fields, theta)})
-
-    @property
-    def bounds(self) -> list[tuple[float, float]]:
-        return [(np.log(lo), np.log(hi)) for lo, hi in self._log_bounds]
-
-    @property
-    def prior_log_std(self) -> np.ndarray:
-        return np.array([PRIOR_LOG_STD[f] for f in self._log_fields])
-
-    def hyperparameters(self) -> dict[str, float]:
-        return {f.name: float(getattr(self, f.name)) for f in fields(self)}
-
     def __add__(self, other: "Kernel") -> "Sum":
-        return Sum(self, other)
+        return Sum((self, other))
 
 
 @dataclass(frozen=True)
-class Incompressible(Kernel):
+class SquaredExponential(Kernel):
+    """The shared base: length scale, per-component variance, the scaled offset computed once."""
+
+    length_m: float = _length()
+    var_mps2: float = _var()
+
+    def scaled(self, a, b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(u_e, u_n, e): offsets a - b over the length scale, and var exp(-|u|^2/2)."""
+        (pa, _), (pb, _) = _split(a), _split(b)
+        inv = 1.0 / self.length_m
+        ue = (pa[:, None, 0] - pb[None, :, 0]) * inv
+        un = (pa[:, None, 1] - pb[None, :, 1]) * inv
+        return ue, un, self.var_mps2 * np.exp(-0.5 * (ue * ue + un * un))
+
+    def diag(self, a) -> np.ndarray:
+        return np.broadcast_to(self.var_mps2 * np.eye(2), (len(_split(a)[0]), 2, 2)).copy()
+
+
+@dataclass(frozen=True)
+class Incompressible(SquaredExponential):
     """Divergence-free kernel from a squared-exponential streamfunction."""
 
-    length_m: float = 35e3
-    var_mps2: float = 0.5
-    _log_fields = ("length_m", "var_mps2")
-    _log_bounds = (LENGTH_BOUNDS_M, VAR_BOUNDS_MPS2)
-
     def parts(self, a, b):
-        de, dn = _diffs(a, b)
-        il2 = 1.0 / self.length_m**2
-        e = self.var_mps2 * np.exp(-0.5 * (de * de + dn * dn) * il2)
-        ei = e * il2
-        return e - ei * dn * dn, ei * de * dn, e - ei * de * de
+        ue, un, e = self.scaled(a, b)
+        return e * (1.0 - un * un), e * ue * un, e * (1.0 - ue * ue)
 
     def stream_cov(self, a, b) -> np.ndarray:
-        """(Na, Nb, 2) covariance of the streamfunction phi(a) with w(b), in m^3/s^2."""
-        de, dn = _diffs(a, b)
-        e = self.var_mps2 * np.exp(-0.5 * (de * de + dn * dn) / self.length_m**2)
-        return np.stack([e * dn, -e * de], axis=-1)
+        ue, un, e = self.scaled(a, b)
+        el = e * self.length_m
+        return np.stack([el * un, -el * ue], axis=-1)
 
 
 @dataclass(frozen=True)
-class CurlFree(Kernel):
+class CurlFree(SquaredExponential):
     """Irrotational kernel from a squared-exponential velocity potential."""
 
-    length_m: float = 35e3
-    var_mps2: float = 0.05
-    _log_fields = ("length_m", "var_mps2")
-    _log_bounds = (LENGTH_BOUNDS_M, VAR_BOUNDS_MPS2)
+    var_mps2: float = _var(0.05)
 
     def parts(self, a, b):
-        de, dn = _diffs(a, b)
-        il2 = 1.0 / self.length_m**2
-        e = self.var_mps2 * np.exp(-0.5 * (de * de + dn * dn) * il2)
-        ei = e * il2
-        return e - ei * de * de, -ei * de * dn, e - ei * dn * dn
+        ue, un, e = self.scaled(a, b)
+        return e * (1.0 - ue * ue), -e * ue * un, e * (1.0 - un * un)
+
+    def stream_cov(self, a, b) -> np.ndarray:
+        # the potential is independent of the streamfunction: it adds nothing to psi's covariance
+        return np.zeros((len(_split(a)[0]), len(_split(b)[0]), 2))
 
 
 @dataclass(frozen=True)
-class Standard(Kernel):
-    """Independent squared-exponential components: var * e * I2."""
-
-    length_m: float = 35e3
-    var_mps2: float = 0.5
-    _log_fields = ("length_m", "var_mps2")
-    _log_bounds = (LENGTH_BOUNDS_M, VAR_BOUNDS_MPS2)
+class Standard(SquaredExponential):
+    """Independent squared-exponential components: e I2."""
 
     def parts(self, a, b):
-        de, dn = _diffs(a, b)
-        e = self.var_mps2 * np.exp(-0.5 * (de * de + dn * dn) / self.length_m**2)
+        _, _, e = self.scaled(a, b)
         return e, np.zeros_like(e), e
 
 
 @dataclass(frozen=True)
 class Sum(Kernel):
-    """Sum of two kernels; its theta is the concatenation of theirs."""
+    """Sum of any number of kernels; its theta is the concatenation of theirs."""
 
-    left: Kernel
-    right: Kernel
+    terms: tuple[Kernel, ...] = ()
 
     def parts(self, a, b):
-        return tuple(x + y for x, y in zip(self.left.parts(a, b), self.right.parts(a, b)))
+        out = None
+        for term in self.terms:
+            p = term.parts(a, b)
+            out = p if out is None else tuple(x + y for x, y in zip(out, p))
+        return out
 
-    @property
-    def theta(self):
-        return np.concatenate([self.left.theta, self.right.theta])
+    def diag(self, a):
+        return sum(term.diag(a) for term in self.terms)
 
-    def with_theta(self, theta):
-        n = len(self.left.theta)
-        return Sum(self.left.with_theta(theta[:n]), self.right.with_theta(theta[n:]))
+    def stream_cov(self, a, b):
+        return sum(term.stream_cov(a, b) for term in self.terms)
 
-    @property
-    def bounds(self):
-        return self.left.bounds + self.right.bounds
-
-    @property
-    def prior_log_std(self):
-        return np.concatenate([self.left.prior_log_std, self.right.prior_log_std])
-
-    def hyperparameters(self):
-        left = {f"div_free_{k}": v for k, v in self.left.hyperparameters().items()}
-        right = {f"curl_free_{k}": v for k, v in self.right.hyperparameters().items()}
-        return left | right
+    def __add__(self, other: Kernel) -> "Sum":
+        return Sum(self.terms + (other,))
 
 
 def Helmholtz(length_m: float = 35e3, var_mps2: float = 0.5,
               curl_length_m: float = 35e3, curl_var_mps2: float = 0.05) -> Sum:
     """Divergence-free plus curl-free parts, each with its own length scale and variance."""
-    return Incompressible(length_m, var_mps2) + CurlFree(curl_length_m, curl_var_mps2)
+    return Sum((Incompressible(length_m, var_mps2, label="div_free"),
+                CurlFree(curl_length_m, curl_var_mps2, label="curl_free")))
+
+
+# ----- time -----
+def _dt(a, b) -> np.ndarray:
+    ta, tb = _split(a)[1], _split(b)[1]
+    return ta[:, None] - tb[None, :]
+
+
+@dataclass(frozen=True)
+class TimeSE(Parameterised):
+    """exp(-dt^2 / 2 tau^2): smooth evolution over the coherence time tau (inf: static)."""
+
+    tau_s: float = _tau(2 * 86400.0)
+
+    def factor(self, dt: np.ndarray) -> np.ndarray:
+        r = dt / self.tau_s
+        return np.exp(-0.5 * r * r)
+
+
+@dataclass(frozen=True)
+class TimeMatern52(Parameterised):
+    """Matern-5/2 in time: (1 + sqrt5 r + 5 r^2 / 3) exp(-sqrt5 r), r = |dt| / tau; rougher than SE."""
+
+    tau_s: float = _tau(2 * 86400.0)
+
+    def factor(self, dt: np.ndarray) -> np.ndarray:
+        r = math.sqrt(5.0) * np.abs(dt) / self.tau_s
+        return (1.0 + r + r * r / 3.0) * np.exp(-r)
+
+
+@dataclass(frozen=True)
+class Oscillation(Parameterised):
+    """cos(2 pi dt / period) exp(-dt^2 / 2 tau^2): a quasi-periodic term (tide, inertial)."""
+
+    period_s: float = TIDAL_PERIODS_S["M2"]
+    tau_s: float = _tau(10 * 86400.0)
+
+    def factor(self, dt: np.ndarray) -> np.ndarray:
+        r = dt / self.tau_s
+        return np.cos((2.0 * math.pi / self.period_s) * dt) * np.exp(-0.5 * r * r)
+
+
+@dataclass(frozen=True)
+class SpaceTime(Kernel):
+    """A spatial kernel times a stationary covariance in time: k((x,t),(x',t')) = k_x(x,x') k_t(t-t')."""
+
+    space: Kernel = field(default_factory=Incompressible)
+    time: Parameterised = field(default_factory=TimeSE)
+
+    def parts(self, a, b):
+        f = self.time.factor(_dt(a, b))
+        return tuple(p * f for p in self.space.parts(a, b))
+
+    def diag(self, a):
+        return self.space.diag(a) * float(self.time.factor(np.zeros(1))[0])
+
+    def stream_cov(self, a, b):
+        return self.space.stream_cov(a, b) * self.time.factor(_dt(a, b))[..., None]
+
+
+def inertial_period_s(latitude_deg: float) -> float:
+    """2 pi / f, f = 2 Omega sin|lat|: the period of inertial oscillations (inf at the equator)."""
+    s = abs(math.sin(math.radians(latitude_deg)))
+    return math.inf if s < 1e-9 else 2.0 * math.pi / (2.0 * OMEGA_EARTH_RADPS * s)
+
+
+KERNEL_NAMES = ("incompressible", "standard", "helmholtz")
+TIME_MODELS = ("static", "se", "matern52")
 
 
 def make_kernel(name: str, length_m: float = 35e3, var_mps2: float = 0.5) -> Kernel:
-    """Kernel by name: "incompressible" (default), "standard" or "helmholtz"."""
+    """Spatial kernel by name: "incompressible" (default), "standard" or "helmholtz"."""
     if name == "incompressible":
         return Incompressible(length_m, var_mps2)
     if name == "standard":
         return Standard(length_m, var_mps2)
     if name == "helmholtz":
         return Helmholtz(length_m, var_mps2, length_m, 0.1 * var_mps2)
-    raise ValueError(f"unknown kernel {name!r}: expected 'incompressible', 'standard' or 'helmholtz'")
+    raise ValueError(f"unknown kernel {name!r}: expected one of {KERNEL_NAMES}")
 
 
 def as_matrix(block: np.ndarray) -> np.ndarray:

@@ -1,0 +1,108 @@
+"""The estimator's prior: which kernel its options build, and how its hyperparameters are learned.
+
+Kernel: the spatial kernel ("incompressible", "standard", "helmholtz"), times a coherence
+factor in time unless `time_model="static"`, plus one quasi-periodic term per constituent,
+each `Incompressible(l_c, s_c^2) * Oscillation(period_c, tau_c)` (`Standard` for the standard
+kernel) with fixed large l_c and tau_c and a learned amplitude s_c^2 whose prior centre is
+small: a constituent is absent unless the drifts say otherwise.
+
+Learning is MAP-II: maximise log p(drifts | theta) + log p(theta) over the unconstrained
+(log) parameters with L-BFGS-B, p(theta) log-normal about the configured starting values
+with the spreads the parameters carry. The likelihood of a few correlated drifts is
+multimodal in the length scale, so the search starts from the current values, the configured
+ones, and each of `length_starts_m`, and keeps the best.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import minimize
+
+from agent.estimation.gp import DriftNoise, FunctionalGP
+from agent.estimation.kernels import (
+    KERNEL_NAMES, TIDAL_PERIODS_S, TIME_MODELS, Incompressible, Kernel, Oscillation, SpaceTime, Standard, Sum,
+    TimeMatern52, TimeSE, inertial_period_s, make_kernel,
+)
+
+CONSTITUENTS = tuple(TIDAL_PERIODS_S) + ("inertial",)
+_FAILED = 1e300  # objective value of hyperparameters whose Gram matrix cannot be factorised
+
+
+def validate_prior_options(kernel: str, time_model: str, constituents, latitude_deg) -> None:
+    """Raise ValueError naming the first option the estimator cannot build a prior from."""
+    if kernel not in KERNEL_NAMES:
+        raise ValueError(f"unknown kernel {kernel!r}: expected one of {KERNEL_NAMES}")
+    if time_model not in TIME_MODELS:
+        raise ValueError(f"unknown time_model {time_model!r}: expected one of {TIME_MODELS}")
+    for c in constituents:
+        if c not in CONSTITUENTS:
+            raise ValueError(f"unknown constituent {c!r}: expected any of {CONSTITUENTS}")
+    if "inertial" in constituents and latitude_deg is None:
+        raise ValueError("constituent 'inertial' needs latitude_deg (f = 2 Omega sin(latitude))")
+    if "inertial" in constituents and not np.isfinite(inertial_period_s(latitude_deg)):
+        raise ValueError(f"no inertial oscillation at latitude {latitude_deg} (f = 0 at the equator)")
+
+
+def period_s(constituent: str, latitude_deg: float | None) -> float:
+    return inertial_period_s(latitude_deg) if constituent == "inertial" else TIDAL_PERIODS_S[constituent]
+
+
+def build_kernel(opts) -> Kernel:
+    """The prior kernel an estimator's options describe (`opts` has the estimator's attributes)."""
+    space = make_kernel(opts.kernel, opts.length_m, opts.var_mps2)
+    if opts.time_model == "static":
+        main = space
+    else:
+        factor = TimeSE(opts.tau_s) if opts.time_model == "se" else TimeMatern52(opts.tau_s)
+        main = SpaceTime(space, factor)
+    if not opts.constituents:
+        return main
+    family = Standard if opts.kernel == "standard" else Incompressible
+    terms = [SpaceTime(family(opts.tide_length_m, opts.tide_var_mps2, fixed=("length_m",)),
+                       Oscillation(period_s(c, opts.latitude_deg), opts.tide_tau_s, fixed=("tau_s",)), label=c)
+             for c in opts.constituents]
+    return Sum((main, *terms))
+
+
+def _with_length(kernel: Kernel, noise: DriftNoise, length_m: float) -> np.ndarray:
+    """theta of (kernel, noise) with every learnable `length_m` of the main term set to `length_m`."""
+    def set_length(k):
+        if isinstance(k, Sum):
+            return Sum((set_length(k.terms[0]), *k.terms[1:]), label=k.label, fixed=k.fixed)
+        if isinstance(k, SpaceTime):
+            return SpaceTime(set_length(k.space), k.time, label=k.label, fixed=k.fixed)
+        if hasattr(k, "length_m") and "length_m" not in k.fixed:
+            from dataclasses import replace
+            return replace(k, length_m=float(length_m))
+        return k
+    return np.concatenate([set_length(kernel).theta, noise.theta])
+
+
+def learn(gp: FunctionalGP, kernel0: Kernel, noise0: DriftNoise, length_starts_m=(), maxiter: int = 60):
+    """(kernel, noise) maximising the posterior on `gp`'s observations, or None if no start improves
+    on the current values."""
+    kernel, noise = gp.kernel, gp.noise
+    nk = kernel.n_params
+    bounds = kernel.bounds + noise.bounds
+    prior_mean = np.concatenate([kernel0.theta, noise0.theta])
+    prior_std = np.concatenate([kernel.prior_log_std, noise.prior_log_std])
+
+    def objective(x):
+        try:
+            lml = gp.log_marginal_likelihood(kernel.with_theta(x[:nk]), noise.with_theta(x[nk:]))
+        except np.linalg.LinAlgError:
+            return _FAILED
+        return -lml + 0.5 * np.sum(((x - prior_mean) / prior_std) ** 2)
+
+    lo, hi = np.array(bounds).T
+    x_now = np.clip(np.concatenate([kernel.theta, noise.theta]), lo, hi)
+    starts = [x_now] + [np.clip(_with_length(kernel, noise, l), lo, hi) for l in length_starts_m]
+    best_x, best_f = x_now, objective(x_now)
+    f_now = best_f
+    for x0 in starts:
+        res = minimize(objective, x0, method="L-BFGS-B", bounds=bounds, options={"maxiter": maxiter})
+        if np.all(np.isfinite(res.x)) and res.fun < best_f:
+            best_x, best_f = res.x, res.fun
+    if not best_f < f_now:
+        return None
+    return kernel.with_theta(best_x[:nk]), noise.with_theta(best_x[nk:])
