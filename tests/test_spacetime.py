@@ -1,0 +1,221 @@
+"""The space-time prior: static limit, divergence-free at every instant, dense brute force,
+forecasts in time, learning of amplitudes, and the learned speed scale."""
+
+import math
+
+import numpy as np
+import pytest
+
+from agent.core.records import Cycle
+from agent.estimation.estimator import CurrentEstimator
+from agent.estimation.gp import DIRECT, DRIFT, DriftNoise, FunctionalGP
+from agent.estimation.kernels import (
+    Incompressible, Oscillation, SpaceTime, Sum, TimeMatern52, TimeSE, inertial_period_s,
+)
+from sim.flows import DoubleGyre, UniformFlow
+from sim.vehicle import VehicleConfig, run_route, square_route
+
+HOUR = 3600.0
+
+
+def gyre_cycles(n=6, seed=4):
+    flow = DoubleGyre(0.3, 100e3, 0.7, (20e3, -15e3))
+    route = square_route(25e3, (3e3, -2e3))
+    return flow, run_route(flow, np.roll(route, -1, axis=0), route[0], n, VehicleConfig(gps_std_m=10.0), seed=seed)
+
+
+@pytest.mark.parametrize("time_model", ["se", "matern52"])
+def test_infinite_coherence_time_reproduces_the_static_estimator_exactly(time_model):
+    _, cycles = gyre_cycles(4)
+    static = CurrentEstimator("incompressible", learn_every=0)
+    timed = CurrentEstimator("incompressible", time_model=time_model, tau_s=math.inf, learn_every=0)
+    probe = np.random.default_rng(0).uniform(-20e3, 20e3, size=(7, 2))
+    for sc in cycles:
+        a, b = static.add_cycle(sc.cycle), timed.add_cycle(sc.cycle)
+        np.testing.assert_array_equal(a.current_en_mps, b.current_en_mps)
+        np.testing.assert_array_equal(a.predicted_drift_en_m, b.predicted_drift_en_m)
+    for t in (None, cycles[0].cycle.dive_time_s, 1e7):
+        np.testing.assert_array_equal(static.predict(probe, t)[0], timed.predict(probe, t)[0])
+        np.testing.assert_array_equal(static.predict(probe, t)[1], timed.predict(probe, t)[1])
+
+
+def divergence_fd(f, pts, h=10.0):
+    ex, ey = np.array([h, 0.0]), np.array([0.0, h])
+    return (f(pts + ex)[:, 0] - f(pts - ex)[:, 0] + f(pts + ey)[:, 1] - f(pts - ey)[:, 1]) / (2 * h)
+
+
+def vorticity_fd(f, pts, h=10.0):
+    ex, ey = np.array([h, 0.0]), np.array([0.0, h])
+    return (f(pts + ex)[:, 1] - f(pts - ex)[:, 1] - f(pts + ey)[:, 0] + f(pts - ey)[:, 0]) / (2 * h)
+
+
+def test_space_time_estimate_is_divergence_free_at_every_instant():
+    _, cycles = gyre_cycles(4)
+    est = CurrentEstimator("incompressible", time_model="se", tau_s=12 * HOUR, constituents=("M2", "K1", "inertial"),
+                           latitude_deg=43.0, tide_var_mps2=0.01, learn_every=0)
+    for sc in cycles:
+        est.add_cycle(sc.cycle)
+    grid = np.random.default_rng(1).uniform(-15e3, 15e3, size=(30, 2))
+    t_end = cycles[-1].cycle.surface_time_s
+    for t in (cycles[0].cycle.dive_time_s, 0.5 * t_end, t_end, t_end + 6 * HOUR):
+        f = lambda x: est.predict(x, t)[0]
+        ratio = np.abs(divergence_fd(f, grid)).mean() / np.abs(vorticity_fd(f, grid)).mean()
+        assert ratio < 1e-6
+        # the current is the curl of the streamfunction at the same time
+        h = 1.0
+        psi = lambda x: est.streamfunction(x, t)
+        curl = np.column_stack([(psi(grid + [0, h]) - psi(grid - [0, h])) / (2 * h),
+                                -(psi(grid + [h, 0]) - psi(grid - [h, 0])) / (2 * h)])
+        np.testing.assert_allclose(curl, f(grid), rtol=1e-5, atol=1e-9)
+
+
+KERNEL = Sum((SpaceTime(Incompressible(15e3, 0.1), TimeMatern52(8 * HOUR)),
+              SpaceTime(Incompressible(200e3, 0.02, label="tide"), Oscillation(12.42 * HOUR, 5 * 86400.0), label="M2")))
+
+
+def test_functional_gp_in_space_time_matches_dense_conditioning():
+    rng = np.random.default_rng(2)
+    noise = DriftNoise(2e-3, 0.02, 0.01)
+    gp = FunctionalGP(KERNEL, noise)
+    obs = []
+    for k in range(6):
+        m = int(rng.integers(1, 5))
+        nodes = np.column_stack([rng.uniform(-30e3, 30e3, size=(m, 2)), rng.uniform(0, 2 * 86400.0, size=m)])
+        weights = rng.uniform(100, 3000, size=m)
+        value = rng.normal(0, 500, size=2)
+        gp.add(nodes, weights, value, kind=DRIFT, fixed_var_m2=(50.0, 50.0), duration_s=weights.sum())
+        obs.append((nodes, weights, value))
+    pts = np.column_stack([rng.uniform(-30e3, 30e3, size=(4, 2)), rng.uniform(0, 3 * 86400.0, size=4)])
+
+    def k(a, b):
+        return KERNEL.cov(a[None], b[None])[0, 0]
+
+    n = len(obs)
+    koo = np.zeros((2 * n, 2 * n))
+    kxo = np.zeros((2 * len(pts), 2 * n))
+    for i, (ni, wi, _) in enumerate(obs):
+        for j, (nj, wj, _) in enumerate(obs):
+            koo[2 * i:2 * i + 2, 2 * j:2 * j + 2] = sum(wa * wb * k(a, b) for a, wa in zip(ni, wi) for b, wb in zip(nj, wj))
+        for q, x in enumerate(pts):
+            kxo[2 * q:2 * q + 2, 2 * i:2 * i + 2] = sum(wa * k(x, a) for a, wa in zip(ni, wi))
+        r = noise.var_m2(50.0, wi.sum(), np.hypot(*obs[i][2]))
+        koo[2 * i:2 * i + 2, 2 * i:2 * i + 2] += r * np.eye(2)
+    z = np.concatenate([o[2] for o in obs])
+    mean, cov = gp.predict(pts)
+    np.testing.assert_allclose(mean.reshape(-1), kxo @ np.linalg.solve(koo, z), rtol=1e-8, atol=1e-12)
+    kxx = np.block([[k(a, b) for b in pts] for a in pts])
+    full = kxx - kxo @ np.linalg.solve(koo, kxo.T)
+    for q in range(len(pts)):
+        np.testing.assert_allclose(cov[q], full[2 * q:2 * q + 2, 2 * q:2 * q + 2], rtol=1e-7, atol=1e-12)
+
+
+def test_forecast_uncertainty_grows_with_lead_time_as_the_time_kernel_says():
+    tau = 10 * HOUR
+    est = CurrentEstimator("incompressible", time_model="se", tau_s=tau, length_m=50e3, var_mps2=0.04, learn_every=0)
+    pts = np.array([[0.0, 0.0]])
+    est.add_current_measurements(pts, [[0.2, -0.1]], 1e-4, time_s=0.0)
+    leads = np.array([0.0, 0.5, 1.0, 2.0, 4.0]) * tau
+    var = np.array([est.predict(pts, t)[1][0, 0, 0] for t in leads])
+    mean = np.array([est.predict(pts, t)[0][0, 0] for t in leads])
+    assert np.all(np.diff(var) > 0)
+    rho = np.exp(-0.5 * (leads / tau) ** 2)  # a single direct measurement: analytic posterior
+    gain = 0.04 / (0.04 + 1e-8)
+    np.testing.assert_allclose(var, 0.04 * (1 - gain * rho**2), rtol=1e-6)
+    np.testing.assert_allclose(mean, 0.2 * gain * rho, rtol=1e-9)
+
+
+def test_oscillating_current_drift_integral_and_phase_forecast():
+    """A uniform M2 tidal current u(t) = A cos(omega t): a dive's drift is its analytic integral,
+    and after a day of drifts the estimator forecasts the next dive's drift with the right phase."""
+    amp, omega = 0.15, 2 * math.pi / (12.42 * HOUR)
+    rng = np.random.default_rng(3)
+    cycles, t0, x0 = [], 0.0, np.zeros(2)
+    for k in range(10):
+        dur = 3 * HOUR
+        t = np.linspace(t0, t0 + dur, 200)
+        heading = rng.uniform(0, 2 * math.pi)
+        dr = x0 + np.outer(t - t0, [math.cos(heading), math.sin(heading)])
+        drift = amp / omega * (math.sin(omega * (t0 + dur)) - math.sin(omega * t0))  # east only
+        fix = dr[-1] + [drift, 0.0] + rng.normal(0, 5.0, size=2)
+        cycles.append(Cycle(t, dr, fix, 5.0, 5.0))
+        t0, x0 = t0 + dur + 600.0, fix
+    static = CurrentEstimator("incompressible", length_m=100e3, var_mps2=0.05, learn_every=0)
+    tidal = CurrentEstimator("incompressible", constituents=("M2",), length_m=100e3, var_mps2=1e-4,
+                             tide_var_mps2=0.02, learn_every=0)
+    errs = {"static": [], "tidal": []}
+    for i, c in enumerate(cycles):
+        for name, est in (("static", static), ("tidal", tidal)):
+            r = est.add_cycle(c)
+            if i >= 6:
+                errs[name].append(np.hypot(*(r.predicted_drift_en_m - c.drift_en_m)))
+    drift_scale = amp / omega
+    assert np.mean(errs["tidal"]) < 0.15 * drift_scale
+    assert np.mean(errs["tidal"]) < 0.3 * np.mean(errs["static"])
+    t = cycles[-1].surface_time_s + 2 * HOUR
+    w = tidal.predict([[0.0, 0.0]], t)[0][0]
+    assert abs(w[0] - amp * math.cos(omega * t)) < 0.03
+
+
+def test_absent_constituents_shrink_to_nothing_and_present_ones_do_not():
+    _, cycles = gyre_cycles(8)
+    est = CurrentEstimator("incompressible", constituents=("M2", "K1"), tide_var_mps2=1e-3, learn_every=0)
+    for sc in cycles:
+        est.add_cycle(sc.cycle)
+    h = est.learn_hyperparameters()
+    for c in ("M2", "K1"):
+        assert math.sqrt(h[f"{c}_var_mps2"]) < 0.01, h  # < 1 cm/s of a tide that is not there
+
+
+def test_inertial_period():
+    # half a sidereal day (23.934 h) over sin(latitude): 17.5 h at 43 degrees
+    assert inertial_period_s(43.0) / HOUR == pytest.approx(0.5 * 23.9345 / math.sin(math.radians(43.0)), rel=1e-4)
+    assert inertial_period_s(-43.0) == inertial_period_s(43.0)
+    with pytest.raises(ValueError, match="latitude_deg"):
+        CurrentEstimator(constituents=("inertial",))
+    with pytest.raises(ValueError, match="unknown constituent"):
+        CurrentEstimator(constituents=("M4",))
+    with pytest.raises(ValueError, match="unknown time_model"):
+        CurrentEstimator(time_model="ar1")
+
+
+def with_wrong_speed(sc_cycle: Cycle, scale: float) -> Cycle:
+    """The same dive dead-reckoned with a speed `scale` times too small (DR shrunk about its start)."""
+    dr = sc_cycle.dr_en_m
+    return Cycle(sc_cycle.time_s, dr[0] + (dr - dr[0]) / scale, sc_cycle.fix_en_m, sc_cycle.start_std_m, sc_cycle.fix_std_m)
+
+
+def test_speed_scale_and_current_are_recovered_from_four_dives_in_four_directions():
+    flow = UniformFlow(0.3 * math.cos(0.6), 0.3 * math.sin(0.6))
+    true_scale = 1.3
+    # N, W, E, S legs of 10 km: the simulator flies at the true speed; DR assumes 1 m/s
+    start = np.zeros(2)
+    route = np.array([[0.0, 10e3], [-10e3, 10e3], [0.0, 10e3], [0.0, 0.0]])
+    sims = run_route(flow, route, start, 4, VehicleConfig(speed_mps=true_scale, gps_std_m=5.0), seed=7)
+    cycles = [with_wrong_speed(sc.cycle, true_scale) for sc in sims]
+    est = CurrentEstimator("incompressible", learn_speed_scale=True, length_m=100e3, var_mps2=0.1, learn_every=0)
+    plain = CurrentEstimator("incompressible", length_m=100e3, var_mps2=0.1, learn_every=0)
+    for c in cycles:
+        est.add_cycle(c)
+        plain.add_cycle(c)
+    est.refine()
+    probe = np.array([[0.0, 5e3], [-5e3, 10e3]])
+    err = np.hypot(*(est.predict(probe)[0] - flow.velocity(probe)).T).max()
+    assert err < 0.05
+    assert abs(est.speed_scale_ - true_scale) < 0.05 * true_scale
+    assert 0 < est.speed_scale_std_ < 0.1
+    assert abs(est.heading_bias_rad_) < 3 * est.heading_bias_std_rad_
+    assert est.hyperparameters_["speed_scale"] == est.speed_scale_
+    # without the speed scale the same drifts give a worse field
+    assert np.hypot(*(plain.predict(probe)[0] - flow.velocity(probe)).T).max() > 2 * err
+
+
+def test_predict_drift_matches_the_cycle_forecast():
+    _, cycles = gyre_cycles(4)
+    est = CurrentEstimator("incompressible", time_model="se", learn_every=0)
+    for sc in cycles[:3]:
+        est.add_cycle(sc.cycle)
+    c = cycles[3].cycle
+    mean, cov = est.predict_drift(c.time_s, c.dr_en_m)
+    r = est.add_cycle(c)
+    np.testing.assert_allclose(mean, r.predicted_drift_en_m, rtol=1e-9)
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
