@@ -1,12 +1,25 @@
-"""The paper's Monte Carlo (Fig. 5): normalized current error after each surfacing.
+"""The paper's Monte Carlo (Fig. 5), in static and time-varying oceans.
 
-Protocol (method.md): random double gyres (L = 100 km, peak 0.1-0.4 m/s, random rotation,
+Protocol: random double gyres (L = 100 km by default, peak 0.1-0.4 m/s, random rotation,
 offset and sign), a 25 km square route shifted by U[-10, 10] km visited in order and looped,
-1 m/s through water, 100 m surfacing tolerance, GPS sigma 10 m, 8 cycles, fixed seeds. Error
-= RMS |w_est - w_true| on a 15x15 grid over the route's bounding box + 5 km, divided by the
-RMS true speed there.
+1 m/s through water, 100 m surfacing tolerance, GPS sigma 10 m, 8 cycles, fixed seeds.
 
-    python -m bench.montecarlo --trials 100 --seed 0 --workers 2 --json bench/results/montecarlo.json
+Per cycle k and method:
+- field error at the surfacing time t_k: RMS |w_est(t_k) - w_true(t_k)| on a 15x15 grid over the
+  route's bounding box + 5 km, divided by the RMS true speed there;
+- forecast error: |predicted - true drift| (m) of dive k+1, forecast after k surfacings along
+  dive k+1's dead-reckoned track (a ninth dive is flown for cycle 8).
+
+Scenarios (`--scenario`): static (the paper's), oscillating (Shadden's time-dependent double
+gyre, eps = 0.25, period 2 days), tidal (the gyre plus a uniform M2 tidal ellipse of 0.05-0.2 m/s
+and a K1 one of half that), inertial (the gyre plus a 0.05-0.15 m/s inertial oscillation at
+43 N), drifting-eddy (a Gaussian eddy of 15-30 km radius drifting at 2-10 cm/s). Methods:
+incompressible (static), spacetime (incompressible x SE in time + tidal and inertial terms),
+standard, dac (last drift / duration, everywhere) and persistence (forecast only: the last
+dive's DAC times the next duration, which is also dac's forecast). `fixed-<km>` methods hold
+the length scale at that value (the hindsight comparison for `--gyre-km`).
+
+    python -m bench.montecarlo --scenario tidal --trials 100 --workers 1 --json bench/results/montecarlo-tidal.json
 """
 
 from __future__ import annotations
@@ -18,6 +31,7 @@ import agent  # noqa: E402,F401  -- first: one BLAS thread (see agent/__init__.p
 import argparse  # noqa: E402
 import datetime  # noqa: E402
 import json  # noqa: E402
+import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from concurrent.futures import ProcessPoolExecutor  # noqa: E402
@@ -26,30 +40,68 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from agent.estimation.estimator import CurrentEstimator, DacEstimator  # noqa: E402
+from bench.timeflows import (  # noqa: E402
+    K1_PERIOD_S, M2_PERIOD_S, DriftingEddy, Inertial, ShaddenGyre, Steady, TidalEllipse, run_route_t,
+)
 from sim.flows import random_double_gyre  # noqa: E402
 from sim.vehicle import VehicleConfig, run_route, square_route  # noqa: E402
 
 N_CYCLES = 8
 GRID_N = 15
 MARGIN_M = 5e3
+LATITUDE_DEG = 43.0
+SCENARIOS = ("static", "oscillating", "tidal", "inertial", "drifting-eddy")
+SPACETIME = dict(time_model="se", constituents=("M2", "S2", "K1", "O1", "inertial"), latitude_deg=LATITUDE_DEG)
+DEFAULT_METHODS = ("incompressible", "spacetime", "standard", "dac", "persistence")
 
 
-def method_factories():
-    """Each compared method as a zero-argument constructor of a fresh estimator."""
-    return {
-        "incompressible": lambda: CurrentEstimator("incompressible"),
-        "standard": lambda: CurrentEstimator("standard"),
-        "paper": lambda: CurrentEstimator("incompressible", mode="paper", learn_every=0),
-        "dac": DacEstimator,
-        "batch": lambda: CurrentEstimator("incompressible"),
-    }
+def make_estimator(name: str):
+    """A fresh estimator for a method name (None for the forecast-only persistence)."""
+    if name == "incompressible":
+        return CurrentEstimator("incompressible")
+    if name == "spacetime":
+        return CurrentEstimator("incompressible", **SPACETIME)
+    if name == "standard":
+        return CurrentEstimator("standard")
+    if name == "paper":
+        return CurrentEstimator("incompressible", mode="paper", learn_every=0)
+    if name in ("dac", "persistence"):
+        return DacEstimator()
+    if name == "batch":
+        return CurrentEstimator("incompressible")
+    if name.startswith("fixed-"):
+        return CurrentEstimator("incompressible", length_m=float(name[6:]) * 1e3, fixed=("length_m",))
+    raise ValueError(f"unknown method {name!r}")
 
 
-def make_case(seed: int):
-    """One Monte Carlo case: a random double gyre and a shifted 25 km square route."""
+def make_case(seed: int, scenario: str = "static", gyre_m: float = 100e3):
+    """One case: a truth flow (velocity(points, time_s)) and a shifted 25 km square route."""
     rng = np.random.default_rng(seed)
-    flow = random_double_gyre(rng)
+    gyre = random_double_gyre(rng, gyre_m)
     route = square_route(25e3, rng.uniform(-10e3, 10e3, size=2))
+    extra = np.random.default_rng([seed, 1])  # the time-varying parts: the static draw stays the same
+    if scenario == "static":
+        flow = Steady(gyre)
+    elif scenario == "oscillating":
+        flow = ShaddenGyre(gyre.peak_speed_mps, gyre.length_m, gyre.rotation_rad, gyre.offset_en_m,
+                           phase_rad=float(extra.uniform(0, 2 * math.pi)))
+    elif scenario == "tidal":
+        major = float(extra.uniform(0.05, 0.2))
+        m2 = TidalEllipse(Steady(gyre), major, major * float(extra.uniform(0, 0.5)), float(extra.uniform(0, math.pi)),
+                          M2_PERIOD_S, float(extra.uniform(0, 2 * math.pi)))
+        flow = TidalEllipse(m2, 0.5 * major, 0.25 * major * float(extra.uniform(0, 1)), float(extra.uniform(0, math.pi)),
+                            K1_PERIOD_S, float(extra.uniform(0, 2 * math.pi)))
+    elif scenario == "inertial":
+        flow = Inertial(Steady(gyre), float(extra.uniform(0.05, 0.15)), LATITUDE_DEG, float(extra.uniform(0, 2 * math.pi)))
+    elif scenario == "drifting-eddy":
+        centre = route.mean(axis=0) + extra.uniform(-20e3, 20e3, size=2)
+        heading = extra.uniform(0, 2 * math.pi)
+        speed = float(extra.uniform(0.02, 0.1))
+        flow = DriftingEddy(tuple(centre), float(extra.uniform(15e3, 30e3)),
+                            float(extra.uniform(0.1, 0.4)) * (1 if extra.random() < 0.5 else -1),
+                            (speed * math.cos(heading), speed * math.sin(heading)))
+    else:
+        raise ValueError(f"unknown scenario {scenario!r}: expected one of {SCENARIOS}")
     return flow, route
 
 
@@ -63,43 +115,65 @@ def normalized_error(w_est: np.ndarray, w_true: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((w_est - w_true) ** 2, axis=1)) / np.mean(np.sum(w_true**2, axis=1))))
 
 
-def run_trial(seed: int, methods: list[str] | None = None) -> dict[str, list[float]]:
-    """Errors after each cycle for every method on one case."""
-    flow, route = make_case(seed)
-    # start at the first corner and visit the others in order, looping
-    cycles = run_route(flow, np.roll(route, -1, axis=0), route[0], N_CYCLES, VehicleConfig(gps_std_m=10.0), seed=seed)
+def simulate(seed: int, scenario: str, gyre_m: float):
+    """(flow, route, dives): N_CYCLES + 1 dives, each (cycle, true drift)."""
+    flow, route = make_case(seed, scenario, gyre_m)
+    if scenario == "static":  # the paper's protocol exactly, on the bundled simulator
+        sims = run_route(flow.flow, np.roll(route, -1, axis=0), route[0], N_CYCLES + 1,
+                         VehicleConfig(gps_std_m=10.0), seed=seed)
+    else:
+        sims = run_route_t(flow, np.roll(route, -1, axis=0), route[0], N_CYCLES + 1, gps_std_m=10.0, seed=seed)
+    return flow, route, [(s.cycle, s.true_drift_en_m) for s in sims]
+
+
+def run_trial(seed: int, methods=None, scenario: str = "static", gyre_m: float = 100e3) -> dict:
+    """{method: {"field": [per cycle], "forecast_m": [per cycle]}} on one case."""
+    flow, route, dives = simulate(seed, scenario, gyre_m)
     grid = error_grid(route)
-    w_true = flow.velocity(grid)
     out = {}
-    for name, factory in method_factories().items():
-        if methods and name not in methods:
-            continue
-        est = factory()
-        errors = []
-        for sc in cycles:
-            est.add_cycle(sc.cycle)
+    for name in methods or DEFAULT_METHODS:
+        est = make_estimator(name)
+        field, forecast = [], []
+        for k in range(N_CYCLES):
+            cycle = dives[k][0]
+            est.add_cycle(cycle)
             if name == "batch":
                 est.refine()
-            errors.append(normalized_error(est.predict(grid)[0], w_true))
-        out[name] = errors
+            t = cycle.surface_time_s
+            if name != "persistence":
+                field.append(normalized_error(est.predict(grid, t)[0], flow.velocity(grid, t)))
+            nxt, true_drift = dives[k + 1]
+            forecast.append(float(np.hypot(*(est.predict_drift(nxt.time_s, nxt.dr_en_m)[0] - true_drift))))
+        out[name] = {"field": field, "forecast_m": forecast}
     return out
 
 
-def summarize(trials: list[dict[str, list[float]]]) -> dict:
+def summarize(trials: list[dict], scenario: str) -> dict:
     methods = {}
     for name in trials[0]:
-        errs = np.array([t[name] for t in trials])
-        methods[name] = {"median": np.median(errs, axis=0).round(4).tolist(),
-                         "p90": np.percentile(errs, 90, axis=0).round(4).tolist()}
-    return {"cycles": list(range(1, N_CYCLES + 1)), "methods": methods}
+        row = {}
+        if trials[0][name]["field"]:
+            errs = np.array([t[name]["field"] for t in trials])
+            row |= {"median": np.median(errs, axis=0).round(4).tolist(),
+                    "p90": np.percentile(errs, 90, axis=0).round(4).tolist()}
+        fc = np.array([t[name]["forecast_m"] for t in trials])
+        row |= {"forecast_median_m": np.median(fc, axis=0).round(1).tolist(),
+                "forecast_p90_m": np.percentile(fc, 90, axis=0).round(1).tolist()}
+        methods[name] = row
+    return {"scenario": scenario, "cycles": list(range(1, N_CYCLES + 1)), "methods": methods}
 
 
 def print_table(summary: dict, file=sys.stdout) -> None:
     cycles = summary["cycles"]
-    print("normalized current error (median / p90) after each surfacing", file=file)
+    print(f"scenario {summary['scenario']}: normalized current error at the surfacing time (median / p90)", file=file)
     print(f"{'method':<15}" + "".join(f"{c:>13}" for c in cycles), file=file)
     for name, s in summary["methods"].items():
-        cells = "".join(f"{m:>6.3f}/{p:<6.3f}" for m, p in zip(s["median"], s["p90"]))
+        if "median" in s:
+            cells = "".join(f"{m:>6.3f}/{p:<6.3f}" for m, p in zip(s["median"], s["p90"]))
+            print(f"{name:<15}{cells}", file=file)
+    print("next-dive drift forecast error, m (median / p90)", file=file)
+    for name, s in summary["methods"].items():
+        cells = "".join(f"{m:>6.0f}/{p:<6.0f}" for m, p in zip(s["forecast_median_m"], s["forecast_p90_m"]))
         print(f"{name:<15}{cells}", file=file)
 
 
@@ -112,14 +186,16 @@ def plot(summary: dict, trials, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 4.5))
     cycles = np.array(summary["cycles"])
     for name in summary["methods"]:
-        errs = np.array([t[name] for t in trials])
+        if not trials[0][name]["field"]:
+            continue
+        errs = np.array([t[name]["field"] for t in trials])
         lo, med, hi = np.percentile(errs, [10, 50, 90], axis=0)
         ax.plot(cycles, med, marker="o", label=name)
         ax.fill_between(cycles, lo, hi, alpha=0.15)
     ax.set_xlabel("surfacing (cycle)")
     ax.set_ylabel("normalized error")
     ax.set_ylim(0, 1)
-    ax.set_title(f"Monte Carlo, {len(trials)} double gyres (median, 10-90 % band)")
+    ax.set_title(f"Monte Carlo ({summary['scenario']}), {len(trials)} trials (median, 10-90 % band)")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -131,7 +207,10 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0, help="trial i uses seed + i")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--methods", nargs="*", help="subset of: " + " ".join(method_factories()))
+    ap.add_argument("--scenario", choices=SCENARIOS, default="static")
+    ap.add_argument("--gyre-km", type=float, default=100.0, help="gyre size L")
+    ap.add_argument("--methods", nargs="*", help="default: " + " ".join(DEFAULT_METHODS) +
+                    "; also paper, batch, fixed-<km>")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--png", type=Path)
     args = ap.parse_args(argv)
@@ -139,10 +218,11 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     seeds = [args.seed + i for i in range(args.trials)]
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
-        trials = list(pool.map(run_trial, seeds, [args.methods] * len(seeds)))
-    summary = summarize(trials)
+        n = len(seeds)
+        trials = list(pool.map(run_trial, seeds, [args.methods] * n, [args.scenario] * n, [args.gyre_km * 1e3] * n))
+    summary = summarize(trials, args.scenario)
     load_end = os.getloadavg()
-    summary |= {"trials": args.trials, "seed": args.seed, "workers": args.workers,
+    summary |= {"trials": args.trials, "seed": args.seed, "gyre_km": args.gyre_km, "workers": args.workers,
                 "seconds": round(time.perf_counter() - t0, 1),
                 "loadavg_start": [round(x, 2) for x in load_start], "loadavg_end": [round(x, 2) for x in load_end],
                 "cpu_count": os.cpu_count(),

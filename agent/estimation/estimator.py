@@ -89,6 +89,7 @@ class CurrentEstimator:
     max_em_iter, em_tol_m : EM stopping rule
     learn_every : re-learn hyperparameters after every k-th cycle (0 = never automatically)
     learn_window : learn on at most this many most recent observations
+    fixed : spatial-kernel parameters held at their configured values ("length_m", "var_mps2")
     length_starts_m : extra length-scale starting points of the hyperparameter search
     store_nodes : Gauss-Legendre nodes kept per finished dive (None = keep all segments)
     pseudo_std_mps : noise of the paper mode's pseudo-targets
@@ -104,7 +105,7 @@ class CurrentEstimator:
                  tide_var_mps2: float = 1e-4, tide_length_m: float = 300e3, tide_tau_s: float = 10 * 86400.0,
                  noise_rate_mps: float = 1e-3, noise_rel: float = 0.03,
                  n_segments: int = 40, max_em_iter: int = 30, em_tol_m: float = 1.0, learn_every: int = 1,
-                 learn_window: int = 60, length_starts_m: tuple[float, ...] = (),
+                 learn_window: int = 60, fixed: tuple[str, ...] = (), length_starts_m: tuple[float, ...] = (),
                  store_nodes: int | None = 8, pseudo_std_mps: float = 0.01,
                  learn_speed_scale: bool = False, speed_scale_std: float = 0.3, heading_bias_std_rad: float = 0.1,
                  max_drift_speed_mps: float = MAX_DRIFT_SPEED_MPS, clock=None):
@@ -128,6 +129,7 @@ class CurrentEstimator:
         self.em_tol_m = em_tol_m
         self.learn_every = learn_every
         self.learn_window = learn_window
+        self.fixed = tuple(fixed)
         self.length_starts_m = tuple(length_starts_m)
         self.store_nodes = store_nodes
         self.pseudo_std_mps = pseudo_std_mps

@@ -89,6 +89,9 @@ def _tau(default):
     return parameter(default, *TAU_BOUNDS_S, TAU_PRIOR_LOG_STD)
 
 
+_SPECS: dict = {}  # (class, fixed) -> (learnable fields, other field names): fields() is slow
+
+
 @dataclass(frozen=True)
 class Parameterised:
     """Learnable fields (with a transform) plus child objects, flattened into one vector."""
@@ -97,14 +100,21 @@ class Parameterised:
     fixed: tuple[str, ...] = field(default=(), kw_only=True)
 
     def _learnable(self):
-        return [f for f in fields(self) if "transform" in f.metadata and f.name not in self.fixed]
+        key = (type(self), self.fixed)
+        spec = _SPECS.get(key)
+        if spec is None:
+            own = [f for f in fields(self) if "transform" in f.metadata and f.name not in self.fixed]
+            kids = [f.name for f in fields(self) if f.name not in ("label", "fixed") and "transform" not in f.metadata]
+            spec = _SPECS[key] = (own, kids)
+        return spec[0]
 
     def _children(self) -> list[tuple[str, object]]:
+        self._learnable()
         out = []
-        for f in fields(self):
-            v = getattr(self, f.name)
+        for name in _SPECS[(type(self), self.fixed)][1]:
+            v = getattr(self, name)
             if isinstance(v, Parameterised) or (isinstance(v, tuple) and v and isinstance(v[0], Parameterised)):
-                out.append((f.name, v))
+                out.append((name, v))
         return out
 
     def _flat_children(self) -> list["Parameterised"]:
@@ -126,14 +136,19 @@ class Parameterised:
             group = v if isinstance(v, tuple) else (v,)
             new = []
             for c in group:
-                new.append(c.with_theta(theta[i:i + c.n_params]))
-                i += c.n_params
+                n = c.n_params
+                new.append(c.with_theta(theta[i:i + n]))
+                i += n
             changes[name] = tuple(new) if isinstance(v, tuple) else new[0]
         return replace(self, **changes)
 
     @property
     def n_params(self) -> int:
-        return len(self._learnable()) + sum(c.n_params for c in self._flat_children())
+        n = self.__dict__.get("_n_params")
+        if n is None:  # cached on the (immutable) instance
+            n = len(self._learnable()) + sum(c.n_params for c in self._flat_children())
+            object.__setattr__(self, "_n_params", n)
+        return n
 
     def _collect(self, what) -> list:
         own = [what(f.metadata["transform"]) for f in self._learnable()]
@@ -349,14 +364,17 @@ KERNEL_NAMES = ("incompressible", "standard", "helmholtz")
 TIME_MODELS = ("static", "se", "matern52")
 
 
-def make_kernel(name: str, length_m: float = 35e3, var_mps2: float = 0.5) -> Kernel:
-    """Spatial kernel by name: "incompressible" (default), "standard" or "helmholtz"."""
+def make_kernel(name: str, length_m: float = 35e3, var_mps2: float = 0.5, fixed: tuple[str, ...] = ()) -> Kernel:
+    """Spatial kernel by name: "incompressible" (default), "standard" or "helmholtz"; `fixed`
+    names parameters ("length_m", "var_mps2") held out of learning."""
+    fixed = tuple(fixed)
     if name == "incompressible":
-        return Incompressible(length_m, var_mps2)
+        return Incompressible(length_m, var_mps2, fixed=fixed)
     if name == "standard":
-        return Standard(length_m, var_mps2)
+        return Standard(length_m, var_mps2, fixed=fixed)
     if name == "helmholtz":
-        return Helmholtz(length_m, var_mps2, length_m, 0.1 * var_mps2)
+        return Sum((Incompressible(length_m, var_mps2, label="div_free", fixed=fixed),
+                    CurlFree(length_m, 0.1 * var_mps2, label="curl_free", fixed=fixed)))
     raise ValueError(f"unknown kernel {name!r}: expected one of {KERNEL_NAMES}")
 
 

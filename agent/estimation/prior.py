@@ -49,7 +49,7 @@ def period_s(constituent: str, latitude_deg: float | None) -> float:
 
 def build_kernel(opts) -> Kernel:
     """The prior kernel an estimator's options describe (`opts` has the estimator's attributes)."""
-    space = make_kernel(opts.kernel, opts.length_m, opts.var_mps2)
+    space = make_kernel(opts.kernel, opts.length_m, opts.var_mps2, opts.fixed)
     if opts.time_model == "static":
         main = space
     else:
