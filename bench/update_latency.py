@@ -4,9 +4,13 @@ Times `add_cycle` (40 segments, hyperparameters held fixed: the work done at eve
 after 1..N accumulated cycles, and, apart, one hyperparameter re-learning at the same points
 (the agent runs it in the background so it never delays a surfacing). The machine may be
 shared, so each point is the median of `--repeats` runs of the same update on copies of the
-same state, and the load average is recorded with the results.
+same state, and the load average is recorded with the results. A 1000 x 1000 Cholesky
+factorisation is timed in the same run as the yardstick (the goal: an update at 500 cycles
+costs at most half of it). `--time-model` / `--constituents` time the space-time prior.
 
     python -m bench.update_latency --cycles 500 --json bench/results/update_latency.json
+    python -m bench.update_latency --cycles 500 --time-model se --constituents M2 S2 K1 O1 inertial \
+        --json bench/results/update_latency-spacetime.json
 """
 
 from __future__ import annotations
@@ -16,7 +20,6 @@ import os
 import agent  # noqa: E402,F401  -- first: one BLAS thread (see agent/__init__.py), before numpy loads
 
 import argparse  # noqa: E402
-import copy  # noqa: E402
 import datetime  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
@@ -42,12 +45,25 @@ def median_ms(state: CurrentEstimator, action, repeats: int) -> tuple[float, flo
     a busy machine adds."""
     wall, cpu = [], []
     for _ in range(repeats):
-        trial = copy.deepcopy(state)
+        trial = state.copy()
         t0, c0 = time.perf_counter(), time.process_time()
         action(trial)
         wall.append(1e3 * (time.perf_counter() - t0))
         cpu.append(1e3 * (time.process_time() - c0))
     return float(np.median(wall)), float(np.min(wall)), float(np.max(wall)), float(np.median(cpu))
+
+
+def cholesky_ms(repeats: int, n: int = 1000) -> float:
+    """Median wall time (ms) of one n x n Cholesky factorisation (numpy/LAPACK, this process's BLAS threads)."""
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((n, n))
+    a = a @ a.T + n * np.eye(n)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        np.linalg.cholesky(a)
+        times.append(1e3 * (time.perf_counter() - t0))
+    return float(np.median(times))
 
 
 def main(argv=None) -> int:
@@ -56,6 +72,8 @@ def main(argv=None) -> int:
     ap.add_argument("--segments", type=int, default=40)
     ap.add_argument("--repeats", type=int, default=7, help="update timings per point (median kept)")
     ap.add_argument("--relearn-repeats", type=int, default=3)
+    ap.add_argument("--time-model", default="static", choices=("static", "se", "matern52"))
+    ap.add_argument("--constituents", nargs="*", default=[])
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
 
@@ -64,7 +82,8 @@ def main(argv=None) -> int:
     flow = DoubleGyre(0.25, 100e3, 0.4, (15e3, -10e3))
     route = square_route(25e3)
     cycles = run_route(flow, np.roll(route, -1, axis=0), route[0], args.cycles, VehicleConfig(), seed=1)
-    est = CurrentEstimator("incompressible", n_segments=args.segments, learn_every=0)
+    est = CurrentEstimator("incompressible", n_segments=args.segments, learn_every=0, time_model=args.time_model,
+                           constituents=tuple(args.constituents), latitude_deg=43.0)
     marks = set(checkpoints(args.cycles))
     rows = []
     for k, sc in enumerate(cycles, start=1):
@@ -76,6 +95,7 @@ def main(argv=None) -> int:
             relearn = median_ms(est, lambda e: e.learn_hyperparameters(), args.relearn_repeats)
             rows.append({"cycles": k, "update_ms": update, "relearn_ms": relearn, "load1": os.getloadavg()[0]})
             print(f"{k:>6} cycles  update {update[0]:8.2f} ms  relearn {relearn[0]:9.1f} ms", file=sys.stderr)
+    chol_ms = cholesky_ms(args.repeats)
     load_end = os.getloadavg()
 
     by_k = {r["cycles"]: r["update_ms"][0] for r in rows}
@@ -89,6 +109,9 @@ def main(argv=None) -> int:
         "update_cpu_ms": [round(r["update_ms"][3], 3) for r in rows],
         "load1_at_point": [round(r["load1"], 2) for r in rows],
         f"update_ratio_{args.cycles}_over_10": None if ratio is None else round(ratio, 2),
+        "cholesky_1000_ms": round(chol_ms, 3),
+        f"update_{args.cycles}_over_cholesky_1000": round(by_k[args.cycles] / chol_ms, 3),
+        "time_model": args.time_model, "constituents": list(args.constituents),
         "repeats": args.repeats, "relearn_repeats": args.relearn_repeats,
         "segments": args.segments, "learn_window": est.learn_window, "store_nodes": est.store_nodes,
         "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
@@ -105,6 +128,8 @@ def main(argv=None) -> int:
         print(f"{r['cycles']:>8} {u:>10.2f} {lo:>8.2f} {hi:>8.2f} {cpu:>8.2f} {rl:>11.1f} {r['load1']:>6.2f}")
     if ratio is not None:
         print(f"update_ms({args.cycles}) / update_ms(10) = {ratio:.2f}")
+    print(f"1000x1000 Cholesky {chol_ms:.2f} ms; update_ms({args.cycles}) / Cholesky = "
+          f"{by_k[args.cycles] / chol_ms:.3f}")
     print(f"load average {load_start[0]:.2f} -> {load_end[0]:.2f} on {os.cpu_count()} CPUs, {result['seconds']} s")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -28,7 +28,7 @@ import numpy as np
 from agent.core.records import MAX_DRIFT_SPEED_MPS, Cycle, CycleResult
 from agent.estimation.em import Segments, em_cycle, quadrature_nodes, segment_cycle, segment_track, trajectory
 from agent.estimation.gp import DIRECT, DRIFT, DriftNoise, FunctionalGP, with_time
-from agent.estimation.prior import build_kernel, learn, validate_prior_options
+from agent.estimation.prior import LENGTH_GRID_M, build_kernel, learn, validate_prior_options
 
 
 def validate_cycle(cycle: Cycle, max_drift_speed_mps: float = MAX_DRIFT_SPEED_MPS) -> None:
@@ -90,7 +90,7 @@ class CurrentEstimator:
     learn_every : re-learn hyperparameters after every k-th cycle (0 = never automatically)
     learn_window : learn on at most this many most recent observations
     fixed : spatial-kernel parameters held at their configured values ("length_m", "var_mps2")
-    length_starts_m : extra length-scale starting points of the hyperparameter search
+    length_starts_m : length scales scanned for the hyperparameter search's second start
     store_nodes : Gauss-Legendre nodes kept per finished dive (None = keep all segments)
     pseudo_std_mps : noise of the paper mode's pseudo-targets
     learn_speed_scale : learn the through-water speed-scale error and heading bias from the drifts
@@ -105,7 +105,8 @@ class CurrentEstimator:
                  tide_var_mps2: float = 1e-4, tide_length_m: float = 300e3, tide_tau_s: float = 10 * 86400.0,
                  noise_rate_mps: float = 1e-3, noise_rel: float = 0.03,
                  n_segments: int = 40, max_em_iter: int = 30, em_tol_m: float = 1.0, learn_every: int = 1,
-                 learn_window: int = 60, fixed: tuple[str, ...] = (), length_starts_m: tuple[float, ...] = (),
+                 learn_window: int = 60, fixed: tuple[str, ...] = (),
+                 length_starts_m: tuple[float, ...] = LENGTH_GRID_M,
                  store_nodes: int | None = 8, pseudo_std_mps: float = 0.01,
                  learn_speed_scale: bool = False, speed_scale_std: float = 0.3, heading_bias_std_rad: float = 0.1,
                  max_drift_speed_mps: float = MAX_DRIFT_SPEED_MPS, clock=None):

@@ -37,12 +37,13 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-LENGTH_BOUNDS_M = (1e3, 3e5)
-VAR_BOUNDS_MPS2 = (1e-5, 4.0)
+LENGTH_BOUNDS_M = (1e3, 1e6)
+VAR_BOUNDS_MPS2 = (1e-7, 4.0)
 TAU_BOUNDS_S = (600.0, 1e8)
-# Spreads (log units) of the weak log-normal priors that keep type-II ML sane on a few dives:
-# without them the likelihood of 2-3 drifts is maximised by a length scale at its lower bound.
-LENGTH_PRIOR_LOG_STD = 0.35
+# Spreads (log units) of the weak log-normal priors about the configured values. Length: real
+# mesoscale scales (10-150 km) lie within ~1.5 spreads of a 35 km centre; variances: an order of
+# magnitude between regions; coherence time: hours to weeks within two spreads of 2 days.
+LENGTH_PRIOR_LOG_STD = 0.7
 VAR_PRIOR_LOG_STD = 2.0
 TAU_PRIOR_LOG_STD = 1.5
 

@@ -9,11 +9,14 @@ small: a constituent is absent unless the drifts say otherwise.
 Learning is MAP-II: maximise log p(drifts | theta) + log p(theta) over the unconstrained
 (log) parameters with L-BFGS-B, p(theta) log-normal about the configured starting values
 with the spreads the parameters carry. The likelihood of a few correlated drifts is
-multimodal in the length scale, so the search starts from the current values, the configured
-ones, and each of `length_starts_m`, and keeps the best.
+multimodal in the length scale, so the posterior is first evaluated on a grid of length
+scales (`length_starts_m`, the other parameters at their current values) and the optimiser
+starts both from the current values and from the best grid point; the best result is kept.
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 from scipy.optimize import minimize
@@ -25,6 +28,8 @@ from agent.estimation.kernels import (
 )
 
 CONSTITUENTS = tuple(TIDAL_PERIODS_S) + ("inertial",)
+# Length scales scanned before optimising: log-spaced over the 10-250 km of ocean mesoscale fields.
+LENGTH_GRID_M = (15e3, 25e3, 40e3, 60e3, 100e3, 150e3, 250e3)
 _FAILED = 1e300  # objective value of hyperparameters whose Gram matrix cannot be factorised
 
 
@@ -72,7 +77,6 @@ def _with_length(kernel: Kernel, noise: DriftNoise, length_m: float) -> np.ndarr
         if isinstance(k, SpaceTime):
             return SpaceTime(set_length(k.space), k.time, label=k.label, fixed=k.fixed)
         if hasattr(k, "length_m") and "length_m" not in k.fixed:
-            from dataclasses import replace
             return replace(k, length_m=float(length_m))
         return k
     return np.concatenate([set_length(kernel).theta, noise.theta])
@@ -96,9 +100,12 @@ def learn(gp: FunctionalGP, kernel0: Kernel, noise0: DriftNoise, length_starts_m
 
     lo, hi = np.array(bounds).T
     x_now = np.clip(np.concatenate([kernel.theta, noise.theta]), lo, hi)
-    starts = [x_now] + [np.clip(_with_length(kernel, noise, l), lo, hi) for l in length_starts_m]
     best_x, best_f = x_now, objective(x_now)
     f_now = best_f
+    # a cheap scan of the length-scale grid (one likelihood each); the optimiser then starts from
+    # the current values and from the best grid point
+    grid = [np.clip(_with_length(kernel, noise, l), lo, hi) for l in length_starts_m]
+    starts = [x_now] + ([min(grid, key=objective)] if grid else [])
     for x0 in starts:
         res = minimize(objective, x0, method="L-BFGS-B", bounds=bounds, options={"maxiter": maxiter})
         if np.all(np.isfinite(res.x)) and res.fun < best_f:
