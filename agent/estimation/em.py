@@ -111,7 +111,7 @@ def _moments(gp: FunctionalGP, seg: Segments, mid: np.ndarray, a: np.ndarray):
     if p:
         k_uu_at[m2:] = gp.linear_var[:, None] * a[:, m2:].T
         kpo = np.vstack([kpo, gp.linear_cross()])
-        mu = np.concatenate([mu, kpo[m2:] @ gp._alpha if gp.n_obs else np.zeros(p)])
+        mu = np.concatenate([mu, gp.linear_posterior()[0]])
     sigma_at = k_uu_at - kpo @ gp.solve(kpo.T @ a.T) if gp.n_obs else k_uu_at
     return mu, sigma_at, a @ sigma_at
 

@@ -41,7 +41,8 @@ LENGTH_BOUNDS_M = (1e3, 1e6)
 VAR_BOUNDS_MPS2 = (1e-7, 4.0)
 TAU_BOUNDS_S = (600.0, 1e8)
 # Spreads (log units) of the weak log-normal priors about the configured values. Length: real
-# mesoscale scales (10-150 km) lie within ~1.5 spreads of a 35 km centre; variances: an order of
+# mesoscale scales (10-150 km) lie within ~2 spreads of a 35 km centre (a wider spread lets the
+# few drifts of one survey square pick scales beyond what they resolve); variances: an order of
 # magnitude between regions; coherence time: hours to weeks within two spreads of 2 days.
 LENGTH_PRIOR_LOG_STD = 0.7
 VAR_PRIOR_LOG_STD = 2.0
