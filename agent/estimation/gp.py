@@ -32,6 +32,7 @@ DRIFT, DIRECT = 0, 1
 # mmap path, where every temporary page-faults), about twice as fast as one big evaluation.
 BLOCK_ENTRIES = 1 << 15
 MAX_POINTS = 512  # query points per cross-covariance block
+DENSE_GRAM_NODES = 1500  # up to this many nodes the Gram matrix is one dense product (18 MB of kernel)
 NOISE_PRIOR_LOG_STD = 1.5  # noise scales are known to within a factor of a few (log-normal prior spread)
 
 
@@ -173,6 +174,14 @@ class FunctionalGP:
             self._blocks_cache = (n_cols, blocks)
         return self._blocks_cache[1]
 
+    def _dense_summer(self) -> np.ndarray:
+        """(observations, nodes) dense weights matrix, kept with the observations it was built for."""
+        cached = self.__dict__.get("_dense_cache")
+        if cached is None or cached[0] is not self._weights:
+            cached = (self._weights, self._summer(self._weights, self._starts_arr).toarray())
+            self._dense_cache = cached
+        return cached[1]
+
     def cross(self, points: np.ndarray, kernel: Kernel | None = None) -> np.ndarray:
         """(2N, 2n) covariance of w at `points` ((N, 2) or (N, 3) with times) with every observation.
 
@@ -218,8 +227,12 @@ class FunctionalGP:
         """(2n, 2n) covariance of all observations including their noise."""
         kernel = kernel or self.kernel
         noise = noise or self.noise
-        k = self._functional_gram(self._nodes, self._weights, self._starts_arr,
-                                  self._nodes, self._weights, self._starts_arr, kernel)
+        if self.n_nodes <= DENSE_GRAM_NODES:  # learning calls this often on small windows: one dense product
+            summer = self._dense_summer()
+            k = self._assemble(*(summer @ part @ summer.T for part in kernel.parts(self._nodes, self._nodes)))
+        else:
+            k = self._functional_gram(self._nodes, self._weights, self._starts_arr,
+                                      self._nodes, self._weights, self._starts_arr, kernel)
         r = self._noise_var(self._kind, self._fixed_var, self._duration, self._values, noise, self._forecast_std)
         k = k + np.diag(r.reshape(-1))
         if self.n_linear:

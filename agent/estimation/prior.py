@@ -30,6 +30,7 @@ from agent.estimation.kernels import (
 CONSTITUENTS = tuple(TIDAL_PERIODS_S) + ("inertial",)
 # Length scales scanned before optimising: log-spaced over the 10-250 km of ocean mesoscale fields.
 LENGTH_GRID_M = (15e3, 25e3, 40e3, 60e3, 100e3, 150e3, 250e3)
+GRID_SAME_LOG = np.log(1.5)  # a grid point within this factor of the current length is no new start
 _FAILED = 1e300  # objective value of hyperparameters whose Gram matrix cannot be factorised
 
 
@@ -105,7 +106,11 @@ def learn(gp: FunctionalGP, kernel0: Kernel, noise0: DriftNoise, length_starts_m
     # a cheap scan of the length-scale grid (one likelihood each); the optimiser then starts from
     # the current values and from the best grid point
     grid = [np.clip(_with_length(kernel, noise, l), lo, hi) for l in length_starts_m]
-    starts = [x_now] + ([min(grid, key=objective)] if grid else [])
+    starts = [x_now]
+    if grid:
+        x_grid = min(grid, key=objective)
+        if np.max(np.abs(x_grid - x_now)) > GRID_SAME_LOG:
+            starts.append(x_grid)
     for x0 in starts:
         res = minimize(objective, x0, method="L-BFGS-B", bounds=bounds, options={"maxiter": maxiter})
         if np.all(np.isfinite(res.x)) and res.fun < best_f:
