@@ -219,3 +219,20 @@ def test_predict_drift_matches_the_cycle_forecast():
     r = est.add_cycle(c)
     np.testing.assert_allclose(mean, r.predicted_drift_en_m, rtol=1e-9)
     assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+@pytest.mark.parametrize("kernel, names", [("standard", {"length_m", "var_mps2"}),
+                                           ("helmholtz", {"div_free_length_m", "curl_free_var_mps2"})])
+def test_standard_and_helmholtz_get_the_same_time_factor(kernel, names):
+    _, cycles = gyre_cycles(2)
+    est = CurrentEstimator(kernel, time_model="se", tau_s=6 * HOUR, learn_every=0)
+    for sc in cycles:
+        est.add_cycle(sc.cycle)
+    assert names | {"tau_s"} <= set(est.hyperparameters_)
+    p = np.array([[0.0, 0.0]])
+    t = cycles[-1].cycle.surface_time_s
+    static = CurrentEstimator(kernel, learn_every=0)
+    prior = static.predict(p)[1][0]
+    # far in the future the estimate returns to the prior (the same as a static estimator's prior)
+    np.testing.assert_allclose(est.predict(p, t + 30 * 86400.0)[1][0], prior, rtol=1e-9)
+    assert np.trace(est.predict(p, t)[1][0]) < 0.9 * np.trace(prior)  # the dives inform the present
