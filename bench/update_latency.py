@@ -22,6 +22,7 @@ import agent  # noqa: E402,F401  -- first: one BLAS thread (see agent/__init__.p
 import argparse  # noqa: E402
 import datetime  # noqa: E402
 import json  # noqa: E402
+import math  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -71,7 +72,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cycles", type=int, default=500)
     ap.add_argument("--segments", type=int, default=40)
     ap.add_argument("--repeats", type=int, default=7, help="update timings per point (median kept)")
-    ap.add_argument("--relearn-repeats", type=int, default=3)
+    ap.add_argument("--relearn-repeats", type=int, default=3, help="0: do not time re-learning")
     ap.add_argument("--time-model", default="static", choices=("static", "se", "matern52"))
     ap.add_argument("--constituents", nargs="*", default=[])
     ap.add_argument("--json", type=Path)
@@ -92,7 +93,8 @@ def main(argv=None) -> int:
             update = median_ms(est, lambda e: e.add_cycle(sc.cycle, learn=False), args.repeats)
         est.add_cycle(sc.cycle, learn=False)
         if k in marks:
-            relearn = median_ms(est, lambda e: e.learn_hyperparameters(), args.relearn_repeats)
+            relearn = median_ms(est, lambda e: e.learn_hyperparameters(), args.relearn_repeats) \
+                if args.relearn_repeats else (math.nan,) * 4
             rows.append({"cycles": k, "update_ms": update, "relearn_ms": relearn, "load1": os.getloadavg()[0]})
             print(f"{k:>6} cycles  update {update[0]:8.2f} ms  relearn {relearn[0]:9.1f} ms", file=sys.stderr)
     chol_ms = cholesky_ms(args.repeats)
@@ -103,7 +105,7 @@ def main(argv=None) -> int:
     result = {
         "cycles": [r["cycles"] for r in rows],
         "update_ms": [round(r["update_ms"][0], 3) for r in rows],
-        "relearn_ms": [round(r["relearn_ms"][0], 1) for r in rows],
+        "relearn_ms": [None if math.isnan(r["relearn_ms"][0]) else round(r["relearn_ms"][0], 1) for r in rows],
         "update_ms_min": [round(r["update_ms"][1], 3) for r in rows],
         "update_ms_max": [round(r["update_ms"][2], 3) for r in rows],
         "update_cpu_ms": [round(r["update_ms"][3], 3) for r in rows],

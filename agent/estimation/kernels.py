@@ -41,10 +41,11 @@ LENGTH_BOUNDS_M = (1e3, 1e6)
 VAR_BOUNDS_MPS2 = (1e-7, 4.0)
 TAU_BOUNDS_S = (600.0, 1e8)
 # Spreads (log units) of the weak log-normal priors about the configured values. Length: real
-# mesoscale scales (10-150 km) lie within ~2 spreads of a 35 km centre (a wider spread lets the
-# few drifts of one survey square pick scales beyond what they resolve); variances: an order of
-# magnitude between regions; coherence time: hours to weeks within two spreads of 2 days.
-LENGTH_PRIOR_LOG_STD = 0.7
+# mesoscale scales (10-150 km) lie within 3 spreads of a 35 km centre, reachable when the drifts
+# say so (a wider spread lets the few drifts of one survey square pick scales beyond what they
+# resolve; a narrower one pins large gyres near the centre); variances: an order of magnitude
+# between regions; coherence time: hours to weeks within two spreads of 2 days.
+LENGTH_PRIOR_LOG_STD = 0.5
 VAR_PRIOR_LOG_STD = 2.0
 TAU_PRIOR_LOG_STD = 1.5
 
