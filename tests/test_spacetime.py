@@ -236,3 +236,15 @@ def test_standard_and_helmholtz_get_the_same_time_factor(kernel, names):
     # far in the future the estimate returns to the prior (the same as a static estimator's prior)
     np.testing.assert_allclose(est.predict(p, t + 30 * 86400.0)[1][0], prior, rtol=1e-9)
     assert np.trace(est.predict(p, t)[1][0]) < 0.9 * np.trace(prior)  # the dives inform the present
+
+
+def test_grouped_oscillating_terms_equal_the_sum_of_their_covariances():
+    terms = [SpaceTime(Incompressible(15e3, 0.1), TimeSE(9 * HOUR))] + [
+        SpaceTime(Incompressible(300e3, v, fixed=("length_m",)), Oscillation(p * HOUR, 10 * 86400.0), label=n)
+        for n, p, v in (("M2", 12.42, 0.02), ("K1", 23.93, 0.005), ("inertial", 17.5, 0.01))]
+    total = Sum(tuple(terms))
+    rng = np.random.default_rng(8)
+    a = np.column_stack([rng.uniform(-50e3, 50e3, size=(7, 2)), 1e6 + rng.uniform(0, 3 * 86400.0, size=7)])
+    b = np.column_stack([rng.uniform(-50e3, 50e3, size=(5, 2)), 1e6 + rng.uniform(0, 3 * 86400.0, size=5)])
+    expected = sum(t.cov(a, b) for t in terms)
+    np.testing.assert_allclose(total.cov(a, b), expected, rtol=1e-10, atol=1e-14)

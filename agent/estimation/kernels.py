@@ -219,13 +219,20 @@ class SquaredExponential(Kernel):
     length_m: float = _length()
     var_mps2: float = _var()
 
-    def scaled(self, a, b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def scaled(self, a, b, var: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(u_e, u_n, e): offsets a - b over the length scale, and var exp(-|u|^2/2)."""
         (pa, _), (pb, _) = _split(a), _split(b)
         inv = 1.0 / self.length_m
         ue = (pa[:, None, 0] - pb[None, :, 0]) * inv
         un = (pa[:, None, 1] - pb[None, :, 1]) * inv
-        return ue, un, self.var_mps2 * np.exp(-0.5 * (ue * ue + un * un))
+        return ue, un, (self.var_mps2 if var is None else var) * np.exp(-0.5 * (ue * ue + un * un))
+
+    def combine(self, ue, un, e) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The (ee, en, nn) blocks from the scaled offsets and the squared exponential."""
+        raise NotImplementedError
+
+    def parts(self, a, b):
+        return self.combine(*self.scaled(a, b))
 
     def diag(self, a) -> np.ndarray:
         return np.broadcast_to(self.var_mps2 * np.eye(2), (len(_split(a)[0]), 2, 2)).copy()
@@ -235,8 +242,7 @@ class SquaredExponential(Kernel):
 class Incompressible(SquaredExponential):
     """Divergence-free kernel from a squared-exponential streamfunction."""
 
-    def parts(self, a, b):
-        ue, un, e = self.scaled(a, b)
+    def combine(self, ue, un, e):
         return e * (1.0 - un * un), e * ue * un, e * (1.0 - ue * ue)
 
     def stream_cov(self, a, b) -> np.ndarray:
@@ -251,8 +257,7 @@ class CurlFree(SquaredExponential):
 
     var_mps2: float = _var(0.05)
 
-    def parts(self, a, b):
-        ue, un, e = self.scaled(a, b)
+    def combine(self, ue, un, e):
         return e * (1.0 - ue * ue), -e * ue * un, e * (1.0 - un * un)
 
     def stream_cov(self, a, b) -> np.ndarray:
@@ -264,8 +269,7 @@ class CurlFree(SquaredExponential):
 class Standard(SquaredExponential):
     """Independent squared-exponential components: e I2."""
 
-    def parts(self, a, b):
-        _, _, e = self.scaled(a, b)
+    def combine(self, ue, un, e):
         return e, np.zeros_like(e), e
 
 
@@ -276,9 +280,20 @@ class Sum(Kernel):
     terms: tuple[Kernel, ...] = ()
 
     def parts(self, a, b):
+        """Oscillating terms with the same spatial kernel and envelope are evaluated together:
+        sum_c s_c^2 cos(w_c (t_a - t_b)) = sum_c s_c^2 (cos w_c t_a cos w_c t_b + sin w_c t_a sin w_c t_b)
+        is one small matrix product, and the spatial part and envelope are computed once."""
+        groups: dict = {}
         out = None
         for term in self.terms:
-            p = term.parts(a, b)
+            key = _oscillation_key(term)
+            if key is None:
+                p = term.parts(a, b)
+                out = p if out is None else tuple(x + y for x, y in zip(out, p))
+            else:
+                groups.setdefault(key, []).append(term)
+        for terms in groups.values():
+            p = _oscillation_parts(terms, a, b)
             out = p if out is None else tuple(x + y for x, y in zip(out, p))
         return out
 
@@ -355,6 +370,27 @@ class SpaceTime(Kernel):
 
     def stream_cov(self, a, b):
         return self.space.stream_cov(a, b) * self.time.factor(_dt(a, b))[..., None]
+
+
+def _oscillation_key(term):
+    """Grouping key of an oscillating space-time term (None for any other term)."""
+    if isinstance(term, SpaceTime) and isinstance(term.time, Oscillation) and \
+            type(term.space) in (Incompressible, CurlFree, Standard):
+        return type(term.space), term.space.length_m, term.time.tau_s
+    return None
+
+
+def _oscillation_parts(terms, a, b):
+    space = terms[0].space
+    ue, un, e1 = space.scaled(a, b, var=1.0)
+    ta, tb = _split(a)[1], _split(b)[1]
+    omega = np.array([2.0 * math.pi / t.time.period_s for t in terms])
+    amp = np.sqrt(np.array([t.space.var_mps2 for t in terms]))
+    wa, wb = np.outer(ta, omega), np.outer(tb, omega)
+    left = np.hstack([amp * np.cos(wa), amp * np.sin(wa)])
+    right = np.hstack([amp * np.cos(wb), amp * np.sin(wb)])
+    r = (ta[:, None] - tb[None, :]) / terms[0].time.tau_s
+    return space.combine(ue, un, e1 * np.exp(-0.5 * r * r) * (left @ right.T))
 
 
 def inertial_period_s(latitude_deg: float) -> float:
