@@ -81,6 +81,9 @@ def test_demo_run_detects_every_cycle_and_steers_better(demo_run):
     assert np.all(miss[1:] < uncomp[1:]), (miss, uncomp)
 
 
+# 3 km legs: own dead reckoning from heading samples 5-10 s apart (the simulator's streams thinned
+# at 1000-2000x) is good to ~0.2 % of the leg, so a 15 m budget needs legs of a few km.
+SHORT_LEGS = ["--square-km", "3"]
 # The simulator's forward throttle: speed = 2 m/s x sqrt(throttle / 100), 0 when not propelled.
 SIM_THROTTLE_MAP = [[t, 2.0 * (t / 100.0) ** 0.5] for t in (0, 1, 4, 9, 16, 25, 36, 49, 64, 81, 100)]
 
@@ -92,7 +95,7 @@ def test_ardusub_nav_own_dead_reckoning(tmp_path):
     config = tmp_path / "throttle.toml"
     config.write_text(f"[detector]\nthrottle_speed_map = {SIM_THROTTLE_MAP!r}\n")
     run = adaptive_demo(tmp_path, cycles=6, nav="ardusub", need_compensation=False,
-                        extra_agent=["--config", str(config)])
+                        extra_agent=["--config", str(config)], extra_sim=SHORT_LEGS)
     assert run["sim_rc"] == 0 and run["agent_rc"] == 0, run["agent_log_text"][-2000:]
     truth, summary = run["truth_data"], run["summary_data"]
     pairs = matched(summary, truth)
@@ -108,7 +111,7 @@ def test_ardusub_with_a_dvl_and_no_config_measures_every_drift_within_15_m(tmp_p
     """As a real ArduSub reports (VFR_HUD.airspeed a frozen ground speed, LOCAL_POSITION_NED
     stopping underwater) plus a DVL's water track (VISION_POSITION_DELTA): with no config the
     agent picks the DVL, never a ground speed, and gets the drift of every leg of the square."""
-    run = adaptive_demo(tmp_path, cycles=4, nav="ardusub", need_compensation=False, extra_sim=["--dvl"])
+    run = adaptive_demo(tmp_path, cycles=4, nav="ardusub", need_compensation=False, extra_sim=["--dvl", *SHORT_LEGS])
     assert run["sim_rc"] == 0 and run["agent_rc"] == 0, run["agent_log_text"][-2000:]
     truth, summary = run["truth_data"], run["summary_data"]
     pairs = matched(summary, truth)
