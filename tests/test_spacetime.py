@@ -8,7 +8,7 @@ import pytest
 
 from agent.core.records import Cycle
 from agent.estimation.estimator import CurrentEstimator
-from agent.estimation.gp import DIRECT, DRIFT, DriftNoise, FunctionalGP
+from agent.estimation.gp import DRIFT, DriftNoise, FunctionalGP
 from agent.estimation.kernels import (
     Incompressible, Oscillation, SpaceTime, Sum, TimeMatern52, TimeSE, inertial_period_s,
 )

@@ -340,7 +340,8 @@ class AgentCore:
         frame = self.frame
         cycle = up.surfaced.cycle
         rec = channels.cycle_record(len(self.cycles), up.surfaced, up.result, up.hyperparameters)
-        self.cycles.append(rec | {"update_ms": round(float(up.result.update_ms), 3)})
+        spent = elapsed_ms if elapsed_ms is not None else up.result.update_ms
+        self.cycles.append(rec | {"update_ms": round(float(spent), 3)})
         std = np.sqrt(np.maximum(np.diag(up.current_cov), 0.0))
         pred_err = math.hypot(*(up.result.predicted_drift_en_m - cycle.drift_en_m))
         out: list = [Log(logging.INFO, f"estimate updated (cycle {rec['index']}): current at vehicle E "

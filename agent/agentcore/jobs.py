@@ -125,9 +125,22 @@ class EstimationWorker:
     def __init__(self, estimator_kwargs: dict | None = None, learn_every: int = 1):
         kwargs = dict(estimator_kwargs or {})
         kwargs.setdefault("learn_every", 0)  # re-learning is its own job, scheduled by the core
+        self._kwargs = kwargs
         self.estimator = CurrentEstimator(**kwargs)
         self.learn_every = learn_every
         self._area: list[np.ndarray] = []
+        self._cycles: list = []
+
+    def _with_speed_scale(self) -> CurrentEstimator:
+        """The estimate, learning the speed scale from now on (rebuilt from the cycles so far):
+        a dive dead-reckoned at a nominal speed has an unknown scale the drifts reveal. The
+        user's explicit `learn_speed_scale` is left alone."""
+        if self.estimator.learn_speed_scale or "learn_speed_scale" in self._kwargs:
+            return self.estimator.copy()
+        rebuilt = CurrentEstimator(**(self._kwargs | {"learn_speed_scale": True}))
+        for cycle in self._cycles:
+            rebuilt.add_cycle(cycle, learn=False)
+        return rebuilt
 
     def run(self, job):
         if isinstance(job, UpdateJob):
@@ -143,8 +156,11 @@ class EstimationWorker:
 
     def _update(self, job: UpdateJob) -> UpdateResult:
         cycle = job.surfaced.cycle
-        candidate = self.estimator.copy()
         try:
+            if job.surfaced.speed_source == "nominal":
+                candidate = self._with_speed_scale()
+            else:
+                candidate = self.estimator.copy()
             result = candidate.add_cycle(cycle, learn=False)
             area = self._area + [cycle.dr_en_m[0], cycle.fix_en_m]
             mean, cov = candidate.predict(cycle.fix_en_m)
@@ -160,6 +176,7 @@ class EstimationWorker:
             return UpdateResult(job.index, job.surfaced, error=error,
                                 hyperparameters=dict(self.estimator.hyperparameters_))
         self.estimator, self._area = candidate, area
+        self._cycles.append(cycle)
         up = UpdateResult(job.index, job.surfaced, result, "", dict(candidate.hyperparameters_), mean[0], cov[0],
                           grid, gmean, gcov)
         if job.plan is not None:
