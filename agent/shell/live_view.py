@@ -53,7 +53,7 @@ class LiveView:
         ch = self._channels.get(topic)
         if ch is not None:
             return ch
-        schema = None
+        schema = self._sdk.Schema(name="", encoding="", data=b"")   # schema-less, as in the MCAP
         if schema_name is not None:
             text = self._schemas.get(schema_name)
             if text is None:
