@@ -1,0 +1,250 @@
+"""What the agent records besides raw MAVLink: topics, their JSON schemas, and pure builders.
+
+Foxglove well-known schemas (foxglove.LocationFix, foxglove.GeoJSON, foxglove.Log) come from
+`agent.recording.foxglove`; the plain channels below are for Foxglove's Plot panel and for tools.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from agent.core.geo import LocalFrame
+
+TOPIC_GPS = "/gps/fix"                 # foxglove.LocationFix, every 3-D GPS fix
+TOPIC_DR = "/dr/position"              # foxglove.LocationFix, the autopilot's dead-reckoned position
+TOPIC_FIELD = "/current/field"         # foxglove.GeoJSON, arrows of the estimated current
+TOPIC_TRACKS = "/cycle/tracks"         # foxglove.GeoJSON, dead-reckoned and corrected track, fixes
+TOPIC_WAYPOINTS = "/mission/waypoints"  # foxglove.GeoJSON, intended and compensated together (older files)
+TOPIC_INTENDED = "/mission/intended"   # foxglove.GeoJSON, the operator's waypoints
+TOPIC_COMPENSATED = "/mission/compensated"  # foxglove.GeoJSON, the aim points sent, each tied to its target
+TOPIC_LOG = "/log"                     # foxglove.Log
+TOPIC_CYCLE = "/driftnav/cycle"        # driftnav.Cycle
+TOPIC_ESTIMATE = "/driftnav/estimate"  # driftnav.Estimate
+TOPIC_UPLOAD = "/driftnav/upload"      # driftnav.Upload
+
+_NUM = {"type": "number"}
+_INT = {"type": "integer"}
+_STR = {"type": "string"}
+
+
+def _object(title: str, props: dict, required: list[str] | None = None) -> dict:
+    return {"$schema": "http://json-schema.org/draft-07/schema#", "title": title, "type": "object",
+            "properties": props, "required": required or list(props)}
+
+
+CYCLE_SCHEMA = _object("driftnav.Cycle", {
+    "index": _INT, "dive_time_s": _NUM, "surface_time_s": _NUM, "duration_s": _NUM,
+    "gps_lat": _NUM, "gps_lon": _NUM, "dr_lat": _NUM, "dr_lon": _NUM,
+    "drift_east_m": _NUM, "drift_north_m": _NUM,
+    "predicted_drift_east_m": _NUM, "predicted_drift_north_m": _NUM,
+    "predicted_drift_std_m": _NUM, "em_iterations": _INT, "update_ms": _NUM, "dr_source": _STR,
+    "hyperparameters": {"type": "object", "additionalProperties": _NUM},
+})
+ESTIMATE_SCHEMA = _object("driftnav.Estimate", {
+    "cycles": _INT, "time_s": _NUM, "lat": _NUM, "lon": _NUM,
+    "east_mps": _NUM, "north_mps": _NUM, "std_east_mps": _NUM, "std_north_mps": _NUM,
+    "speed_mps": _NUM,
+})
+UPLOAD_SCHEMA = _object("driftnav.Upload", {
+    "time_s": _NUM, "ok": {"type": "boolean"}, "count": _INT, "next_seq": _INT, "reason": _STR,
+    "aims": {"type": "array", "items": _object("driftnav.Aim", {
+        "seq": _INT, "target_lat": _NUM, "target_lon": _NUM, "aim_lat": _NUM, "aim_lon": _NUM,
+        "predicted_drift_east_m": _NUM, "predicted_drift_north_m": _NUM,
+        "arrival_std_east_m": _NUM, "arrival_std_north_m": _NUM, "duration_s": _NUM})},
+}, ["time_s", "ok", "count", "next_seq", "reason", "aims"])
+SUMMARY_CYCLE_KEYS = ("index", "dive_time_s", "surface_time_s", "duration_s", "gps_lat", "gps_lon", "dr_lat",
+                      "dr_lon", "drift_east_m", "drift_north_m", "predicted_drift_east_m",
+                      "predicted_drift_north_m", "em_iterations", "update_ms")
+ORIGIN_METADATA_NAME = "driftnav.origin"
+SCHEMAS = {"driftnav.Cycle": CYCLE_SCHEMA, "driftnav.Estimate": ESTIMATE_SCHEMA, "driftnav.Upload": UPLOAD_SCHEMA}
+
+
+def cycle_record(index: int, surfaced, result, hyperparameters: dict) -> dict:
+    """driftnav.Cycle from a detector `Surfaced` event and the estimator's CycleResult."""
+    c = surfaced.cycle
+    cov = np.asarray(result.predicted_drift_cov_m2)
+    return {
+        "index": index, "dive_time_s": c.dive_time_s, "surface_time_s": c.surface_time_s,
+        "duration_s": c.duration_s, "gps_lat": surfaced.fix_lat_deg, "gps_lon": surfaced.fix_lon_deg,
+        "dr_lat": surfaced.dr_lat_deg, "dr_lon": surfaced.dr_lon_deg,
+        "drift_east_m": float(c.drift_en_m[0]), "drift_north_m": float(c.drift_en_m[1]),
+        "predicted_drift_east_m": float(result.predicted_drift_en_m[0]),
+        "predicted_drift_north_m": float(result.predicted_drift_en_m[1]),
+        "predicted_drift_std_m": float(math.sqrt(max(0.5 * np.trace(cov), 0.0))),
+        "em_iterations": int(result.em_iterations), "update_ms": round(float(result.update_ms), 3),
+        "dr_source": surfaced.dr_source, "hyperparameters": {k: float(v) for k, v in hyperparameters.items()},
+    }
+
+
+def summary(cycles: list[dict], hyperparameters: dict) -> dict:
+    """The summary JSON of `replay`/`run`/`demo --summary-json`: `{"cycles": [...], "hyperparameters"}`,
+    each cycle with exactly SUMMARY_CYCLE_KEYS (taken from its driftnav.Cycle record)."""
+    return {"cycles": [{k: c[k] for k in SUMMARY_CYCLE_KEYS} for c in cycles],
+            "hyperparameters": {k: float(v) for k, v in hyperparameters.items()}}
+
+
+def origin_metadata(frame: LocalFrame) -> dict:
+    """The "driftnav.origin" metadata record: the local ENU frame every east/north is relative to."""
+    return {"lat_deg": float(frame.lat0_deg), "lon_deg": float(frame.lon0_deg)}
+
+
+def field_grid_en_m(points_en_m: np.ndarray, margin_m: float = 5e3, n: int = 12) -> np.ndarray:
+    """An n x n grid over the bounding box of `points_en_m` plus a margin."""
+    lo, hi = points_en_m.min(axis=0) - margin_m, points_en_m.max(axis=0) + margin_m
+    e, nn = np.meshgrid(np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n))
+    return np.column_stack([e.ravel(), nn.ravel()])
+
+
+# ----------------------------------------------------------------------------- map layers
+# Foxglove's Map panel draws GeoJSON with Leaflet and takes each feature's `properties.style` as
+# Leaflet path options (color, weight, opacity, fillColor, fillOpacity, dashArray); the status
+# page reads the same properties, so one set of layers serves both.
+
+ARROW_CELL_FRACTION = 0.8    # the fastest arrow spans this much of one grid cell
+ARROW_HEAD_FRACTION = 0.3    # head length as a fraction of the arrow's length
+ARROW_HEAD_HALF_ANGLE_DEG = 25.0
+ELLIPSE_SIGMA = 1.0          # uncertainty ellipses at 1 sigma of the current, in arrow scale
+ELLIPSE_VERTICES = 16
+# Stops of matplotlib's viridis (0, .25, .5, .75, 1): perceptually even, readable by the colour-blind.
+SPEED_COLORS = ("#440154", "#3b528b", "#21918c", "#5ec962", "#fde725")
+STYLE_INTENDED = {"color": "#000000", "fillColor": "#ffd700", "fillOpacity": 1.0, "weight": 2}
+STYLE_COMPENSATED = {"color": "#c2185b", "fillColor": "#c2185b", "fillOpacity": 0.9, "weight": 2}
+STYLE_AIM_LINE = {"color": "#c2185b", "weight": 1, "dashArray": "4 4"}
+
+
+COORD_DECIMALS = 7           # 1e-7 degree ~ 1 cm: finer than any fix, and half the JSON
+
+
+def _lonlat(frame: LocalFrame, en: np.ndarray) -> list[list[float]]:
+    lat, lon = frame.to_latlon(np.asarray(en, float).reshape(-1, 2))
+    return [[round(float(a), COORD_DECIMALS), round(float(b), COORD_DECIMALS)]
+            for a, b in zip(np.atleast_1d(lon), np.atleast_1d(lat))]
+
+
+def speed_color(speed_mps: float, peak_mps: float) -> str:
+    """Hex colour of a current speed on the SPEED_COLORS ramp, 0 .. `peak_mps` (nearest stop)."""
+    x = 0.0 if peak_mps <= 0 else min(max(speed_mps / peak_mps, 0.0), 1.0)
+    return SPEED_COLORS[int(round(x * (len(SPEED_COLORS) - 1)))]
+
+
+def arrow_scale_s(grid_en_m: np.ndarray, mean: np.ndarray) -> float:
+    """Seconds of flow one arrow shows (metres per m/s): the fastest arrow spans
+    ARROW_CELL_FRACTION of a grid cell, so arrows never overlap their neighbours."""
+    grid_en_m = np.asarray(grid_en_m, float)
+    side = max(1, int(math.sqrt(len(grid_en_m))) - 1)
+    spacing = float(np.min(np.ptp(grid_en_m, axis=0)) / side) if len(grid_en_m) > 1 else 1.0
+    peak = float(np.max(np.hypot(mean[:, 0], mean[:, 1]))) if len(mean) else 0.0
+    return ARROW_CELL_FRACTION * (spacing or 1.0) / (peak or 1.0)
+
+
+def arrow_en_m(tail_en_m: np.ndarray, vec_en_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The shaft (tail, tip) and head (left barb, tip, right barb) of an arrow, in ENU metres."""
+    tail = np.asarray(tail_en_m, float)
+    tip = tail + vec_en_m
+    length = float(np.hypot(*vec_en_m))
+    if length == 0.0:
+        return np.array([tail, tip]), np.array([tip, tip, tip])
+    back = -np.asarray(vec_en_m, float) / length * ARROW_HEAD_FRACTION * length
+    a = math.radians(ARROW_HEAD_HALF_ANGLE_DEG)
+    rot = lambda t: np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])  # noqa: E731
+    return np.array([tail, tip]), np.array([tip + rot(a) @ back, tip, tip + rot(-a) @ back])
+
+
+def ellipse_en_m(center_en_m: np.ndarray, cov_m2: np.ndarray, sigma: float = ELLIPSE_SIGMA,
+                 n: int = ELLIPSE_VERTICES) -> np.ndarray:
+    """A closed ring (n+1, 2) of the `sigma` ellipse of a 2x2 covariance about a centre."""
+    w, v = np.linalg.eigh(0.5 * (np.asarray(cov_m2, float) + np.asarray(cov_m2, float).T))
+    t = np.linspace(0.0, 2 * math.pi, n + 1)
+    unit = np.column_stack([np.cos(t), np.sin(t)])
+    ring = np.asarray(center_en_m, float) + sigma * (unit * np.sqrt(np.maximum(w, 0.0))) @ v.T
+    ring[-1] = ring[0]
+    return ring
+
+
+def field_geojson(frame: LocalFrame, grid_en_m: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict:
+    """The current on a grid: per point an arrow (shaft + head, MultiLineString) coloured by speed,
+    and under it the ELLIPSE_SIGMA uncertainty ellipse of the current in the same arrow scale
+    (a shaded Polygon; `kind` "uncertainty"). Properties carry the numbers and the style."""
+    grid_en_m, mean, cov = np.asarray(grid_en_m, float), np.asarray(mean, float), np.asarray(cov, float)
+    scale_s = arrow_scale_s(grid_en_m, mean)
+    speed = np.hypot(mean[:, 0], mean[:, 1])
+    peak = float(speed.max()) if len(speed) else 0.0
+    ellipses, arrows = [], []
+    for p, w, c, s in zip(grid_en_m, mean, cov, speed):
+        std = np.sqrt(np.maximum(np.diag(c), 0.0))
+        props = {"east_mps": float(w[0]), "north_mps": float(w[1]), "speed_mps": float(s),
+                 "std_east_mps": float(std[0]), "std_north_mps": float(std[1]), "arrow_scale_s": scale_s}
+        ring = ellipse_en_m(p + w * scale_s, c * scale_s**2)
+        ellipses.append({"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [_lonlat(frame, ring)]},
+                         "properties": props | {"kind": "uncertainty", "sigma": ELLIPSE_SIGMA, "style": {
+                             "color": "#607d8b", "weight": 0.5, "opacity": 0.5,
+                             "fillColor": "#607d8b", "fillOpacity": 0.15}}})
+        shaft, head = arrow_en_m(p, w * scale_s)
+        color = speed_color(float(s), peak)
+        arrows.append({"type": "Feature", "geometry": {"type": "MultiLineString", "coordinates": [
+            _lonlat(frame, shaft), _lonlat(frame, head)]},
+            "properties": props | {"kind": "current", "style": {"color": color, "weight": 2, "opacity": 0.9}}})
+    return {"type": "FeatureCollection", "features": ellipses + arrows}
+
+
+def tracks_geojson(frame: LocalFrame, cycle, result) -> dict:
+    """One cycle's dead-reckoned track (dashed grey), corrected EM track (blue), the drift from
+    the dead-reckoned surfacing to the GPS fix (red), and the start and surfacing fixes."""
+    index = int(result.index)
+
+    def line(en, name, style):
+        return {"type": "Feature", "geometry": {"type": "LineString", "coordinates": _lonlat(frame, en)},
+                "properties": {"name": name, "kind": name, "cycle": index, "style": style}}
+
+    def point(en, name, style):
+        return {"type": "Feature", "geometry": {"type": "Point", "coordinates": _lonlat(frame, en)[0]},
+                "properties": {"name": name, "kind": name, "cycle": index, "style": style}}
+
+    step = max(1, len(cycle.dr_en_m) // 200)
+    dr = np.vstack([cycle.dr_en_m[::step], cycle.dr_en_m[-1:]])
+    return {"type": "FeatureCollection", "features": [
+        line(dr, "dead-reckoned", {"color": "#888888", "weight": 1, "dashArray": "4 3"}),
+        line(result.trajectory_en_m, "corrected", {"color": "#1f77b4", "weight": 2}),
+        line(np.vstack([cycle.dr_en_m[-1], cycle.fix_en_m]), "drift", {"color": "#d62728", "weight": 2}),
+        point(cycle.dr_en_m[0], "start fix", {"color": "#2ca02c", "fillColor": "#2ca02c", "fillOpacity": 1.0}),
+        point(cycle.fix_en_m, "surfacing fix", {"color": "#d62728", "fillColor": "#d62728", "fillOpacity": 1.0})]}
+
+
+def intended_waypoints_geojson(intended_latlon: list[tuple[float, float]]) -> dict:
+    """The operator's waypoints: Points joined by the planned route (STYLE_INTENDED)."""
+    feats = [{"type": "Feature", "geometry": {"type": "Point", "coordinates": [lon, lat]},
+              "properties": {"name": "intended", "kind": "intended", "index": i, "style": STYLE_INTENDED}}
+             for i, (lat, lon) in enumerate(intended_latlon)]
+    if len(intended_latlon) > 1:
+        feats.append({"type": "Feature", "geometry": {"type": "LineString",
+                                                      "coordinates": [[lon, lat] for lat, lon in intended_latlon]},
+                      "properties": {"name": "intended route", "kind": "intended",
+                                     "style": {"color": "#000000", "weight": 1, "opacity": 0.6}}})
+    return {"type": "FeatureCollection", "features": feats}
+
+
+def compensated_waypoints_geojson(intended_latlon: list[tuple[float, float]],
+                                  aims: list[tuple[float, float]]) -> dict:
+    """The compensated aim points sent to the autopilot (STYLE_COMPENSATED), each with a dashed
+    line to the intended waypoint it stands for (pairs by index; extra aims stand alone)."""
+    feats = []
+    for i, (lat, lon) in enumerate(aims):
+        feats.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": [lon, lat]},
+                      "properties": {"name": "compensated", "kind": "compensated", "index": i,
+                                     "style": STYLE_COMPENSATED}})
+        if i < len(intended_latlon):
+            tlat, tlon = intended_latlon[i]
+            feats.append({"type": "Feature", "geometry": {"type": "LineString",
+                                                          "coordinates": [[tlon, tlat], [lon, lat]]},
+                          "properties": {"name": "aim offset", "kind": "compensated", "index": i,
+                                         "style": STYLE_AIM_LINE}})
+    return {"type": "FeatureCollection", "features": feats}
+
+
+def waypoints_geojson(intended_latlon: list[tuple[float, float]], aims: list[tuple[float, float]]) -> dict:
+    """Both waypoint layers in one collection (the TOPIC_WAYPOINTS layout): intended, then compensated."""
+    return {"type": "FeatureCollection",
+            "features": intended_waypoints_geojson(intended_latlon)["features"]
+            + compensated_waypoints_geojson(intended_latlon, aims)["features"]}

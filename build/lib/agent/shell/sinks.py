@@ -1,0 +1,74 @@
+"""Fan-out of what the agent records, and feeding a recording back into sinks.
+
+A sink is anything with the recorder's four calls: `register_schema(name, schema)`,
+`record(topic, schema_name, obj, publish_time_ns)`, `raw(direction, packet, publish_time_ns)`
+and `close()` (agent.recording.recorder.Recorder, agent.shell.web.StatusSink,
+agent.shell.live_view.LiveView). `Fanout` hands every call to each of them, so the runtime talks
+to one object; a sink that raises is logged (once per sink and call) and never stops the others.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+log = logging.getLogger("driftnav.sinks")
+
+
+class Fanout:
+    """One sink standing for several (None entries are skipped)."""
+
+    def __init__(self, *sinks) -> None:
+        self.sinks = [s for s in sinks if s is not None]
+        self._warned: set[tuple[int, str]] = set()
+
+    def _each(self, call: str, *args) -> None:
+        for sink in self.sinks:
+            try:
+                getattr(sink, call)(*args)
+            except Exception as exc:  # one failing view must never stop the recording
+                key = (id(sink), call)
+                if key not in self._warned:
+                    self._warned.add(key)
+                    log.error("%s.%s failed: %r (further failures of this call not logged)",
+                              type(sink).__name__, call, exc)
+
+    def register_schema(self, name: str, schema) -> None:
+        self._each("register_schema", name, schema)
+
+    def record(self, topic: str, schema_name: str, obj: dict, publish_time_ns: int | None = None) -> None:
+        self._each("record", topic, schema_name, obj, publish_time_ns)
+
+    def raw(self, direction: str, packet: bytes, publish_time_ns: int | None = None) -> None:
+        self._each("raw", direction, packet, publish_time_ns)
+
+    def close(self) -> None:
+        self._each("close")
+
+
+RAW_DIRECTIONS = {"/mavlink/in": "in", "/mavlink/out": "out"}
+
+
+def feed_recording(path, sink, *, raw: bool = True) -> int:
+    """Play an MCAP recording into `sink` as the agent recorded it (schemas, JSON records with
+    their publish times, and with `raw` the MAVLink packets); returns the messages fed."""
+    from mcap.reader import make_reader
+
+    n = 0
+    seen: set[str] = set()
+    with open(Path(path), "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            if channel.topic in RAW_DIRECTIONS:
+                if raw:
+                    sink.raw(RAW_DIRECTIONS[channel.topic], message.data, message.publish_time)
+                    n += 1
+                continue
+            if channel.message_encoding != "json" or schema is None:
+                continue
+            if schema.name not in seen:
+                seen.add(schema.name)
+                sink.register_schema(schema.name, schema.data.decode())
+            sink.record(channel.topic, schema.name, json.loads(message.data), message.publish_time)
+            n += 1
+    return n

@@ -1,0 +1,125 @@
+"""Current maps for planners, and the paper's Fig. 3 for a log.
+
+Both rebuild the final estimate by replaying the log's raw MAVLink through the core
+(deterministic, so it is the estimate the agent had), then evaluate it where asked.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from agent.recording.channels import TOPIC_UPLOAD
+from agent.recording.readers import is_mcap, iter_mcap_json, session_files
+from agent.shell.replay import replay
+
+
+def parse_grid(spec: str) -> tuple[np.ndarray, np.ndarray]:
+    """"LAT0,LAT1,LON0,LON1,NLAT,NLON" -> flat (lat, lon) arrays of the grid's points."""
+    parts = spec.split(",")
+    if len(parts) != 6:
+        raise ValueError(f"--grid needs LAT0,LAT1,LON0,LON1,NLAT,NLON, got {spec!r}")
+    lat0, lat1, lon0, lon1 = map(float, parts[:4])
+    nlat, nlon = int(parts[4]), int(parts[5])
+    if nlat < 1 or nlon < 1:
+        raise ValueError(f"--grid point counts must be >= 1, got {nlat}, {nlon}")
+    lat, lon = np.meshgrid(np.linspace(lat0, lat1, nlat), np.linspace(lon0, lon1, nlon), indexing="ij")
+    return lat.ravel(), lon.ravel()
+
+
+def parse_points_csv(text: str) -> tuple[np.ndarray, np.ndarray]:
+    """A CSV with a `lat,lon` header (other columns ignored) -> (lat, lon) arrays."""
+    rows = list(csv.DictReader(io.StringIO(text)))
+    if not rows or not {"lat", "lon"} <= set(rows[0]):
+        raise ValueError("points CSV needs a header with 'lat' and 'lon' columns")
+    try:
+        return np.array([float(r["lat"]) for r in rows]), np.array([float(r["lon"]) for r in rows])
+    except ValueError as exc:
+        raise ValueError(f"points CSV has a non-numeric lat/lon: {exc}") from None
+
+
+def field_at(agent, lat: np.ndarray, lon: np.ndarray) -> list[dict]:
+    """The agent's final current estimate (mean and 1-sigma per axis) at each (lat, lon)."""
+    frame = agent.detector.frame
+    if frame is None or not agent.cycles:
+        raise ValueError("the log holds no completed cycle: there is no current estimate to export")
+    mean, cov = agent.worker.estimator.predict(frame.to_en_m(lat, lon))
+    std = np.sqrt(np.maximum(np.stack([cov[:, 0, 0], cov[:, 1, 1]], 1), 0.0))
+    return [{"lat": float(a), "lon": float(b), "east_mps": float(m[0]), "north_mps": float(m[1]),
+             "std_east_mps": float(s[0]), "std_north_mps": float(s[1])} for a, b, m, s in zip(lat, lon, mean, std)]
+
+
+def export_field(log_path, lat, lon, json_path=None, csv_path=None, config=None) -> list[dict]:
+    """field_at() of the final estimate in a log, written as `{"points": [...]}` JSON and/or CSV.
+    `config`: as for `replay` (default: the recording's own)."""
+    points = field_at(replay(log_path, progress=False, config=config), lat, lon)
+    if json_path:
+        Path(json_path).write_text(json.dumps({"points": points}, indent=1, allow_nan=False))
+    if csv_path:
+        with open(csv_path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(points[0]))
+            w.writeheader()
+            w.writerows(points)
+    return points
+
+
+def plot_log(log_path, png_path, config=None) -> Path:
+    """Fig. 3 of the paper for a log: tracks, fixes and drifts, current arrows with uncertainty,
+    intended vs compensated waypoints, on lat/lon axes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    agent = replay(log_path, progress=False, config=config)
+    frame = agent.detector.frame
+    if frame is None or not agent.cycles:
+        raise ValueError(f"{log_path}: no completed cycle to plot")
+    ups = [u for u in agent.updates if u.result is not None]
+    pts = np.vstack([np.vstack([u.surfaced.cycle.dr_en_m, u.result.trajectory_en_m]) for u in ups])
+    lo, hi = pts.min(0) - 3e3, pts.max(0) + 3e3
+    ge, gn = np.meshgrid(np.linspace(lo[0], hi[0], 60), np.linspace(lo[1], hi[1], 60))
+    grid = np.column_stack([ge.ravel(), gn.ravel()])
+    mean, cov = agent.worker.estimator.predict(grid)
+    glat, glon = frame.to_latlon(grid)
+    std = np.sqrt(0.5 * (cov[:, 0, 0] + cov[:, 1, 1]))
+
+    fig, ax = plt.subplots(figsize=(8, 7))
+    sh = ax.pcolormesh(glon.reshape(ge.shape), glat.reshape(ge.shape), std.reshape(ge.shape), cmap="Greys",
+                       shading="auto", alpha=0.6)
+    fig.colorbar(sh, ax=ax, label="current std (m/s)")
+    q = slice(None, None, 5)
+    ax.quiver(glon.reshape(ge.shape)[q, q], glat.reshape(ge.shape)[q, q], mean[:, 0].reshape(ge.shape)[q, q],
+              mean[:, 1].reshape(ge.shape)[q, q], color="tab:blue", alpha=0.8, label="estimated current")
+    for k, u in enumerate(ups):
+        c, r = u.surfaced.cycle, u.result
+        dlat, dlon = frame.to_latlon(c.dr_en_m)
+        tlat, tlon = frame.to_latlon(r.trajectory_en_m)
+        flat, flon = frame.to_latlon(np.vstack([c.dr_en_m[-1], c.fix_en_m]))
+        ax.plot(dlon, dlat, "--", color="grey", lw=1, label="dead-reckoned" if k == 0 else None)
+        ax.plot(tlon, tlat, "-", color="tab:green", lw=1.5, label="corrected (EM)" if k == 0 else None)
+        ax.plot(flon, flat, "-", color="tab:red", lw=1, label="drift" if k == 0 else None)
+        ax.plot(flon[1:], flat[1:], "o", color="tab:red", ms=4, label="GPS fix" if k == 0 else None)
+    uploads = [rec for f in session_files(log_path) if is_mcap(f) for _, rec in iter_mcap_json(f, TOPIC_UPLOAD)]
+    targets = {(a["target_lat"], a["target_lon"]) for rec in uploads for a in rec["aims"]}
+    if targets:
+        tlat, tlon = zip(*sorted(targets))
+        ax.plot(tlon, tlat, "k*", ms=12, label="intended waypoints")
+    flown = [rec["aims"][0] for rec in uploads if rec.get("ok") and rec["aims"]]  # the leg each upload steered
+    for k, a in enumerate(flown):
+        ax.plot([a["target_lon"], a["aim_lon"]], [a["target_lat"], a["aim_lat"]], ":", color="m", lw=1)
+        ax.plot(a["aim_lon"], a["aim_lat"], "m^", ms=7, label="compensated aim (flown)" if k == 0 else None)
+    ax.set_xlabel("longitude (deg)")
+    ax.set_ylabel("latitude (deg)")
+    ax.set_title(f"{Path(log_path).name}: {len(ups)} cycles")
+    ax.set_aspect(1 / np.cos(np.radians(frame.lat0_deg)))
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)
+    return Path(png_path)
+
