@@ -105,10 +105,11 @@ async def run_agent(log_path: Path, out_dir: Path) -> dict:
             return out
 
         def delivered(result):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             if callback is not None:
                 callback(result)
-            callbacks.append({"job": name, "loop_ms": 1e3 * (time.perf_counter() - t0)})
+            callbacks.append({"job": name, "loop_ms": 1e3 * (time.perf_counter() - t0),
+                              "loop_cpu_ms": 1e3 * (time.thread_time() - c0)})
             if name == "update":
                 series.append([len(agent.cycles), round(rss_mb()[0], 2)])
 
@@ -163,6 +164,7 @@ def summarise(res: dict) -> dict:
     relearns = [j for j in res["jobs"] if j["job"] == "learn" and j["ran"]]
     lags = np.array(res["lags_ms"]) if res["lags_ms"] else np.zeros(1)
     series = res["rss_series"]
+    cb_cpu = np.array([c["loop_cpu_ms"] for c in res["callbacks"] if c["job"] == "update"] or [0.0])
     rss = [r for _, r in series]
     warm = rss[len(rss) // 3] if rss else 0.0
     chol = min(res["cholesky_1000_ms"], res["cholesky_1000_ms_after"])
@@ -176,6 +178,9 @@ def summarise(res: dict) -> dict:
         "rss_growth_after_warmup_mb": r((rss[-1] - warm) if rss else 0.0),
         "loop_lag_p50_ms": r(np.percentile(lags, 50)), "loop_lag_p99_ms": r(np.percentile(lags, 99)),
         "loop_lag_max_ms": r(lags.max()), "loop_lag_samples": int(len(res["lags_ms"])),
+        # the loop's own share of the lag: CPU time of the work each finished update hands the loop
+        # (records, GeoJSON layers, sinks), free of other processes' load on the core
+        "loop_update_cpu_ms_p50": r(np.percentile(cb_cpu, 50)), "loop_update_cpu_ms_max": r(cb_cpu.max()),
         "update_ms_at_end": r(upd_end), "relearn_ms_at_end": r(rel_end, 1),
         "update_ms_series": [[i + 1, r(j["cpu_ms"])] for i, j in enumerate(updates)],
         "relearn_ms_series": [[i + 1, r(j["cpu_ms"], 1)] for i, j in enumerate(relearns)],
@@ -241,7 +246,8 @@ def main(argv=None) -> int:
     for key, g in result["goals"].items():
         print(f"{key:34} {g['value']:10.3f} {g['goal']:8.3g}  {'yes' if g['met'] else 'NO ':3}   {pi.get(key, '')}")
     for key in ("update_ms_at_end", "cholesky_1000_ms", "rss_mb_after_warmup", "rss_mb_end",
-                "rss_growth_after_warmup_mb", "loop_lag_p50_ms", "loop_lag_max_ms"):
+                "rss_growth_after_warmup_mb", "loop_lag_p50_ms", "loop_lag_max_ms", "loop_update_cpu_ms_p50",
+                "loop_update_cpu_ms_max"):
         print(f"{key:34} {result[key]:10.3f} {'':8}        {pi.get(key, '')}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -43,6 +43,7 @@ REFRESH_S = 3.0           # how often the page asks for the state
 
 API_VERSION = "1.0.0"
 SERVICE_ICON = "mdi-waves-arrow-right"
+PROJECT_URL = "https://github.com/driftnav/driftnav"   # the Dockerfile's `links` label says the same
 STATIC = "static"
 _PAGE_FILES = {"app.js": "text/javascript", "style.css": "text/css"}
 _HEARTBEAT_ID = 0
@@ -250,7 +251,7 @@ def register_service(version: str) -> dict:
     return {"name": "driftnav", "description": "Learns the ocean current from surfacing drifts and "
             "steers with current-compensated waypoints; live status and current map.",
             "icon": SERVICE_ICON, "company": "driftnav", "version": API_VERSION,
-            "webpage": "https://github.com/driftnav/driftnav", "api": "api/state",
+            "webpage": PROJECT_URL, "api": "api/state",
             "new_page": False, "driftnav_version": version}
 
 

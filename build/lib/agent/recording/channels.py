@@ -119,8 +119,7 @@ COORD_DECIMALS = 7           # 1e-7 degree ~ 1 cm: finer than any fix, and half 
 
 def _lonlat(frame: LocalFrame, en: np.ndarray) -> list[list[float]]:
     lat, lon = frame.to_latlon(np.asarray(en, float).reshape(-1, 2))
-    return [[round(float(a), COORD_DECIMALS), round(float(b), COORD_DECIMALS)]
-            for a, b in zip(np.atleast_1d(lon), np.atleast_1d(lat))]
+    return np.round(np.column_stack([np.atleast_1d(lon), np.atleast_1d(lat)]), COORD_DECIMALS).tolist()
 
 
 def speed_color(speed_mps: float, peak_mps: float) -> str:
@@ -139,27 +138,35 @@ def arrow_scale_s(grid_en_m: np.ndarray, mean: np.ndarray) -> float:
     return ARROW_CELL_FRACTION * (spacing or 1.0) / (peak or 1.0)
 
 
+def _rot(angle_rad: float) -> np.ndarray:
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([[c, -s], [s, c]])
+
+
 def arrow_en_m(tail_en_m: np.ndarray, vec_en_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The shaft (tail, tip) and head (left barb, tip, right barb) of an arrow, in ENU metres."""
+    """The shaft (tail, tip) and head (left barb, tip, right barb) of arrows, in ENU metres:
+    (..., 2) tails and vectors give (..., 2, 2) shafts and (..., 3, 2) heads. The barbs are
+    the vector turned back by +-ARROW_HEAD_HALF_ANGLE_DEG, ARROW_HEAD_FRACTION of its length."""
     tail = np.asarray(tail_en_m, float)
-    tip = tail + vec_en_m
-    length = float(np.hypot(*vec_en_m))
-    if length == 0.0:
-        return np.array([tail, tip]), np.array([tip, tip, tip])
-    back = -np.asarray(vec_en_m, float) / length * ARROW_HEAD_FRACTION * length
+    vec = np.asarray(vec_en_m, float)
+    tip = tail + vec
+    back = -ARROW_HEAD_FRACTION * vec
     a = math.radians(ARROW_HEAD_HALF_ANGLE_DEG)
-    rot = lambda t: np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])  # noqa: E731
-    return np.array([tail, tip]), np.array([tip + rot(a) @ back, tip, tip + rot(-a) @ back])
+    left, right = tip + back @ _rot(a).T, tip + back @ _rot(-a).T
+    return np.stack([tail, tip], axis=-2), np.stack([left, tip, right], axis=-2)
 
 
 def ellipse_en_m(center_en_m: np.ndarray, cov_m2: np.ndarray, sigma: float = ELLIPSE_SIGMA,
                  n: int = ELLIPSE_VERTICES) -> np.ndarray:
-    """A closed ring (n+1, 2) of the `sigma` ellipse of a 2x2 covariance about a centre."""
-    w, v = np.linalg.eigh(0.5 * (np.asarray(cov_m2, float) + np.asarray(cov_m2, float).T))
+    """Closed rings (..., n+1, 2) of the `sigma` ellipses of (..., 2, 2) covariances about
+    (..., 2) centres: the unit circle stretched by sigma*sqrt(eigenvalue) along each eigenvector."""
+    cov = np.asarray(cov_m2, float)
+    w, v = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, -1, -2)))
     t = np.linspace(0.0, 2 * math.pi, n + 1)
     unit = np.column_stack([np.cos(t), np.sin(t)])
-    ring = np.asarray(center_en_m, float) + sigma * (unit * np.sqrt(np.maximum(w, 0.0))) @ v.T
-    ring[-1] = ring[0]
+    ring = np.asarray(center_en_m, float)[..., None, :] + sigma * np.einsum(
+        "kj,...j,...ij->...ki", unit, np.sqrt(np.maximum(w, 0.0)), v)
+    ring[..., -1, :] = ring[..., 0, :]
     return ring
 
 
@@ -168,24 +175,27 @@ def field_geojson(frame: LocalFrame, grid_en_m: np.ndarray, mean: np.ndarray, co
     and under it the ELLIPSE_SIGMA uncertainty ellipse of the current in the same arrow scale
     (a shaded Polygon; `kind` "uncertainty"). Properties carry the numbers and the style."""
     grid_en_m, mean, cov = np.asarray(grid_en_m, float), np.asarray(mean, float), np.asarray(cov, float)
+    n = len(grid_en_m)
     scale_s = arrow_scale_s(grid_en_m, mean)
     speed = np.hypot(mean[:, 0], mean[:, 1])
-    peak = float(speed.max()) if len(speed) else 0.0
+    peak = float(speed.max()) if n else 0.0
+    std = np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0))
+    shafts, heads = arrow_en_m(grid_en_m, mean * scale_s)
+    rings = ellipse_en_m(grid_en_m + mean * scale_s, cov * scale_s**2)
+    # one conversion to lon/lat for every vertex: (n, 2 + 3 + ring, 2)
+    ll = np.asarray(_lonlat(frame, np.concatenate([shafts, heads, rings], axis=1).reshape(-1, 2))).reshape(n, -1, 2)
+    ll = ll.tolist()
     ellipses, arrows = [], []
-    for p, w, c, s in zip(grid_en_m, mean, cov, speed):
-        std = np.sqrt(np.maximum(np.diag(c), 0.0))
-        props = {"east_mps": float(w[0]), "north_mps": float(w[1]), "speed_mps": float(s),
-                 "std_east_mps": float(std[0]), "std_north_mps": float(std[1]), "arrow_scale_s": scale_s}
-        ring = ellipse_en_m(p + w * scale_s, c * scale_s**2)
-        ellipses.append({"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [_lonlat(frame, ring)]},
+    for k in range(n):
+        props = {"east_mps": float(mean[k, 0]), "north_mps": float(mean[k, 1]), "speed_mps": float(speed[k]),
+                 "std_east_mps": float(std[k, 0]), "std_north_mps": float(std[k, 1]), "arrow_scale_s": scale_s}
+        ellipses.append({"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [ll[k][5:]]},
                          "properties": props | {"kind": "uncertainty", "sigma": ELLIPSE_SIGMA, "style": {
                              "color": "#607d8b", "weight": 0.5, "opacity": 0.5,
                              "fillColor": "#607d8b", "fillOpacity": 0.15}}})
-        shaft, head = arrow_en_m(p, w * scale_s)
-        color = speed_color(float(s), peak)
-        arrows.append({"type": "Feature", "geometry": {"type": "MultiLineString", "coordinates": [
-            _lonlat(frame, shaft), _lonlat(frame, head)]},
-            "properties": props | {"kind": "current", "style": {"color": color, "weight": 2, "opacity": 0.9}}})
+        arrows.append({"type": "Feature", "geometry": {"type": "MultiLineString", "coordinates": [ll[k][:2], ll[k][2:5]]},
+                       "properties": props | {"kind": "current", "style": {
+                           "color": speed_color(float(speed[k]), peak), "weight": 2, "opacity": 0.9}}})
     return {"type": "FeatureCollection", "features": ellipses + arrows}
 
 

@@ -43,6 +43,7 @@ REFRESH_S = 3.0           # how often the page asks for the state
 
 API_VERSION = "1.0.0"
 SERVICE_ICON = "mdi-waves-arrow-right"
+PROJECT_URL = "https://github.com/driftnav/driftnav"   # the Dockerfile's `links` label says the same
 STATIC = "static"
 _PAGE_FILES = {"app.js": "text/javascript", "style.css": "text/css"}
 _HEARTBEAT_ID = 0
@@ -95,6 +96,20 @@ def _geo(obj: dict) -> dict | None:
         return json.loads(text) if text is not None else None
     except ValueError:
         return None
+
+
+class _Lazy:
+    """A foxglove.GeoJSON message, parsed on first use."""
+
+    __slots__ = ("obj", "geo")
+
+    def __init__(self, obj: dict) -> None:
+        self.obj, self.geo = obj, None
+
+    def get(self) -> dict | None:
+        if self.geo is None and self.obj is not None:
+            self.geo, self.obj = _geo(self.obj), None
+        return self.geo
 
 
 class StatusSink:
@@ -157,13 +172,10 @@ class StatusSink:
             elif topic == channels.TOPIC_ESTIMATE:
                 self._estimate = dict(obj)
             elif topic == channels.TOPIC_FIELD:
-                geo = _geo(obj)
-                if geo is not None:
-                    self._fields.append((publish_time_ns, geo))
+                # kept as recorded: parsed only when a page asks (the loop has better things to do)
+                self._fields.append((publish_time_ns, _Lazy(obj)))
             elif topic == channels.TOPIC_TRACKS:
-                geo = _geo(obj)
-                if geo is not None:
-                    self._tracks.append(geo.get("features", []))
+                self._tracks.append(_Lazy(obj))
             elif topic in (channels.TOPIC_INTENDED, channels.TOPIC_COMPENSATED, channels.TOPIC_WAYPOINTS):
                 self._waypoints(topic, _geo(obj))
             elif topic == channels.TOPIC_UPLOAD:
@@ -186,7 +198,7 @@ class StatusSink:
     def state(self) -> dict:
         """The page's JSON: link, autopilot, cycles, map layers and the rest (see the module doc)."""
         with self._lock:
-            field = self._fields[-1][1] if self._fields else None
+            field = self._fields[-1][1].get() if self._fields else None
             return {
                 "name": self.name,
                 "link": dict(self._link, packets_in=self._counts.get("in", 0),
@@ -198,8 +210,8 @@ class StatusSink:
                 "position": self._position,
                 "uploads": list(self._uploads),
                 "log": list(self._log),
-                "map": {"tracks": [f for feats in self._tracks for f in feats],
-                        "fixes": list(self._fixes), "field": field["features"] if field else [],
+                "map": {"tracks": [f for lazy in self._tracks for f in (lazy.get() or {}).get("features", [])],
+                        "fixes": list(self._fixes), "field": (field or {}).get("features", []),
                         "intended": list(self._intended), "compensated": list(self._compensated)},
             }
 
@@ -210,10 +222,10 @@ class StatusSink:
             if not self._fields:
                 return None
             if time_ns is not None:
-                for t, geo in reversed(self._fields):
+                for t, lazy in reversed(self._fields):
                     if t is not None and t <= time_ns:
-                        return geo
-            return self._fields[-1][1]
+                        return lazy.get()
+            return self._fields[-1][1].get()
 
     # ----- internals (lock held) -----
     def _add_fix(self, obj: dict, publish_time_ns: int | None) -> None:
@@ -239,7 +251,7 @@ def register_service(version: str) -> dict:
     return {"name": "driftnav", "description": "Learns the ocean current from surfacing drifts and "
             "steers with current-compensated waypoints; live status and current map.",
             "icon": SERVICE_ICON, "company": "driftnav", "version": API_VERSION,
-            "webpage": "https://github.com/driftnav/driftnav", "api": "api/state",
+            "webpage": PROJECT_URL, "api": "api/state",
             "new_page": False, "driftnav_version": version}
 
 

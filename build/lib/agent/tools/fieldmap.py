@@ -67,9 +67,32 @@ def export_field(log_path, lat, lon, json_path=None, csv_path=None, config=None)
     return points
 
 
+LEGEND_BAND = 0.1            # fraction of the figure height kept under the axes for the legend
+METRES_PER_DEG_LON_EQUATOR = 111_320.0
+
+
+def _nice(x: float) -> float:
+    """The largest 1, 2 or 5 x 10^k not above x (for keys and scale bars)."""
+    e = 10.0 ** np.floor(np.log10(x))
+    return float(next(f * e for f in (5, 2, 1) if f * e <= x))
+
+
+def _scale_bar(ax, lat0_deg: float) -> None:
+    """A distance bar (lower left, ~1/5 of the width) on lon/lat axes."""
+    from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
+
+    x0, x1 = ax.get_xlim()
+    m_per_deg = METRES_PER_DEG_LON_EQUATOR * np.cos(np.radians(lat0_deg))
+    length_m = _nice((x1 - x0) * m_per_deg / 5)
+    label = f"{length_m / 1000:g} km" if length_m >= 1000 else f"{length_m:g} m"
+    ax.add_artist(AnchoredSizeBar(ax.transData, length_m / m_per_deg, label, "lower left", pad=0.4,
+                                  frameon=True, size_vertical=0, fontproperties={"size": 8}))
+
+
 def plot_log(log_path, png_path, config=None) -> Path:
     """Fig. 3 of the paper for a log: tracks, fixes and drifts, current arrows with uncertainty,
-    intended vs compensated waypoints, on lat/lon axes."""
+    intended vs compensated waypoints, on lat/lon axes; a scale bar, an arrow-scale key, the
+    start marked, cycle numbers at the fixes, and the legend under the axes."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -91,10 +114,14 @@ def plot_log(log_path, png_path, config=None) -> Path:
     fig, ax = plt.subplots(figsize=(8, 7))
     sh = ax.pcolormesh(glon.reshape(ge.shape), glat.reshape(ge.shape), std.reshape(ge.shape), cmap="Greys",
                        shading="auto", alpha=0.6)
-    fig.colorbar(sh, ax=ax, label="current std (m/s)")
+    fig.colorbar(sh, ax=ax, label="current std (m/s)", shrink=0.8)
     q = slice(None, None, 5)
-    ax.quiver(glon.reshape(ge.shape)[q, q], glat.reshape(ge.shape)[q, q], mean[:, 0].reshape(ge.shape)[q, q],
-              mean[:, 1].reshape(ge.shape)[q, q], color="tab:blue", alpha=0.8, label="estimated current")
+    arrows = ax.quiver(glon.reshape(ge.shape)[q, q], glat.reshape(ge.shape)[q, q],
+                       mean[:, 0].reshape(ge.shape)[q, q], mean[:, 1].reshape(ge.shape)[q, q],
+                       color="tab:blue", alpha=0.8, label="estimated current")
+    speed_key = _nice(float(np.max(np.hypot(mean[:, 0], mean[:, 1]))) or 0.1)
+    ax.quiverkey(arrows, 0.9, 1.025, speed_key, f"{speed_key:g} m/s", labelpos="E", coordinates="axes",
+                 fontproperties={"size": 8})
     for k, u in enumerate(ups):
         c, r = u.surfaced.cycle, u.result
         dlat, dlon = frame.to_latlon(c.dr_en_m)
@@ -104,6 +131,10 @@ def plot_log(log_path, png_path, config=None) -> Path:
         ax.plot(tlon, tlat, "-", color="tab:green", lw=1.5, label="corrected (EM)" if k == 0 else None)
         ax.plot(flon, flat, "-", color="tab:red", lw=1, label="drift" if k == 0 else None)
         ax.plot(flon[1:], flat[1:], "o", color="tab:red", ms=4, label="GPS fix" if k == 0 else None)
+        ax.annotate(str(r.index), (flon[1], flat[1]), xytext=(4, 4), textcoords="offset points", fontsize=8,
+                    color="tab:red", fontweight="bold")
+    slat, slon = frame.to_latlon(ups[0].surfaced.cycle.dr_en_m[:1])
+    ax.plot(slon, slat, "s", color="tab:green", ms=9, mec="k", label="start", zorder=5)
     uploads = [rec for f in session_files(log_path) if is_mcap(f) for _, rec in iter_mcap_json(f, TOPIC_UPLOAD)]
     targets = {(a["target_lat"], a["target_lon"]) for rec in uploads for a in rec["aims"]}
     if targets:
@@ -113,12 +144,14 @@ def plot_log(log_path, png_path, config=None) -> Path:
     for k, a in enumerate(flown):
         ax.plot([a["target_lon"], a["aim_lon"]], [a["target_lat"], a["aim_lat"]], ":", color="m", lw=1)
         ax.plot(a["aim_lon"], a["aim_lat"], "m^", ms=7, label="compensated aim (flown)" if k == 0 else None)
+    _scale_bar(ax, frame.lat0_deg)
     ax.set_xlabel("longitude (deg)")
     ax.set_ylabel("latitude (deg)")
-    ax.set_title(f"{Path(log_path).name}: {len(ups)} cycles")
+    ax.set_title(f"{Path(log_path).name}: {len(ups)} cycles, numbered at their fix", fontsize=9, loc="left")
     ax.set_aspect(1 / np.cos(np.radians(frame.lat0_deg)))
-    ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
+    # the legend below the axes, never over the data
+    fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=4, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, LEGEND_BAND, 1, 1))
     fig.savefig(png_path, dpi=110)
     plt.close(fig)
     return Path(png_path)
