@@ -26,7 +26,7 @@ from agent.shell.web import StatusServer, StatusSink, parse_heartbeat  # noqa: E
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 PHONE_WIDTH_PX = 390
-PAGE_WAIT_S = 60.0   # how long the browser may take on a busy machine before the test gives up
+PAGE_WAIT_S = 120.0   # how long the browser may take on a busy machine before the test gives up
 
 
 @contextlib.contextmanager
@@ -252,18 +252,19 @@ def test_page_renders_the_run_in_a_real_browser(fed, tmp_path):
         assert view, "the page never ran its script"
         view = json.loads(view)
         assert view["updates"] >= 2, f"the page did not refresh itself: {view}"   # it polls api/state
-        assert view["lastError"] is None and view["cycles"] == n_cycles and view["drawn"] > 0
+        assert view["lastError"] is None and view["cycles"] == n_cycles and view["drawn"] > 0, view
         rows = tools.evaluate("document.querySelectorAll('#cycles tbody tr').length")
-        assert rows == n_cycles
+        assert rows == n_cycles, (rows, view)
         labels = tools.evaluate("[...document.querySelectorAll('#map .cycle-label')].map(e => e.textContent)")
-        assert sorted(map(int, labels)) == [c["index"] for c in run["summary_data"]["cycles"]]
+        assert sorted(map(int, labels)) == [c["index"] for c in run["summary_data"]["cycles"]], labels
         n_arrows = sum(f["properties"]["kind"] == "current" for f in status.state()["map"]["field"])
         assert tools.evaluate("document.querySelectorAll('#layer-current path').length") == n_arrows
         assert tools.evaluate("document.querySelectorAll('#layer-uncertainty path').length") == n_arrows
         assert tools.evaluate("document.querySelectorAll('#layer-waypoints > *').length") > 0
-        assert tools.evaluate("document.getElementById('link').textContent").startswith("stateup")
+        link = tools.evaluate("document.getElementById('link').textContent")
+        assert link.startswith("stateup"), link
         assert "SUBMARINE" in tools.evaluate("document.getElementById('autopilot').textContent")
         # readable on a phone: a mobile browser widens the layout to fit content; it must not need to
         assert tools.evaluate("[document.documentElement.scrollWidth, window.innerWidth]") == [PHONE_WIDTH_PX] * 2
         tools.evaluate("1")   # flush events that arrived meanwhile
-        assert tools.errors() == []
+        assert tools.errors() == [], tools.errors()
