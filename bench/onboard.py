@@ -111,12 +111,12 @@ async def run_agent(log_path: Path, out_dir: Path) -> dict:
             callbacks.append({"job": name, "loop_ms": 1e3 * (time.perf_counter() - t0),
                               "loop_cpu_ms": 1e3 * (time.thread_time() - c0)})
             if name == "update":
-                series.append([len(agent.cycles), round(rss_mb()[0], 2)])
+                series.append([len(live_agent.cycles), round(rss_mb()[0], 2)])
 
         timed_fn.__name__ = name
         threaded(timed_fn, args, delivered)
 
-    agent = Agent(config, recorder=Fanout(recorder, status), send=None, submit=submit)
+    live_agent = Agent(config, recorder=Fanout(recorder, status), send=None, submit=submit)
     lags: list[float] = []
     stop = asyncio.Event()
 
@@ -131,12 +131,12 @@ async def run_agent(log_path: Path, out_dir: Path) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
     batch = 0
     for raw, msg in decode(iter_raw(files)):
-        agent.on_message(msg, raw.packet, raw.log_time_ns)
+        live_agent.on_message(msg, raw.packet, raw.log_time_ns)
         n += 1
         batch += 1
         if batch >= BATCH:
             batch = 0
-            agent.poll(time.monotonic())
+            live_agent.poll(time.monotonic())
             await asyncio.sleep(BUSY_GAP_S if threaded.pending else 0)
     await threaded.drain(timeout_s=600.0)
     stop.set()
@@ -144,7 +144,7 @@ async def run_agent(log_path: Path, out_dir: Path) -> dict:
     wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     if recorder is not None:
         recorder.close()
-    return {"messages": n, "cycles": len(agent.cycles), "jobs": jobs, "rss_series": series, "lags_ms": lags,
+    return {"messages": n, "cycles": len(live_agent.cycles), "jobs": jobs, "rss_series": series, "lags_ms": lags,
             "wall_s": wall_s, "cpu_s": cpu_s, "callbacks": callbacks, "status_cycles": len(status.state()["cycles"])}
 
 
@@ -233,7 +233,7 @@ def main(argv=None) -> int:
         cmd = ["taskset", "-c", str(core), sys.executable, "-m", "bench.onboard", "--child", str(log), str(out)]
         subprocess.run(cmd, check=True, cwd=Path(__file__).resolve().parents[1])
         res = json.loads(out.read_text())
-    result = {"bench": "onboard", **summarise(res), "log": gen or {"path": str(args.log)},
+    result = {"bench": "onboard", **summarise(res), "log": gen or {"file": args.log.name},
               "loadavg_before": [round(x, 2) for x in load_before],
               "loadavg_after": [round(x, 2) for x in os.getloadavg()], "cpus": os.cpu_count(),
               "machine": platform.machine(), "python": platform.python_version(),
