@@ -98,10 +98,10 @@
     if (!arrows.length) return;
     const sc = arrows[0].properties.arrow_scale_s, peak = Math.max(...arrows.map((f) => f.properties.speed_mps));
     if (!(sc > 0 && peak > 0)) return;
-    const v = niceLength(peak), len = v * sc * p.pxPerM, x = W - 30 - len, y = H - 16;
-    el("rect", { x: x - 10, y: H - 52, width: Math.max(len, 80) + 30, height: 46, fill: "#fff", "fill-opacity": 0.8, rx: 4 }, g);
+    const v = niceLength(peak), len = v * sc * p.pxPerM, box = Math.max(len, 90) + 20, x = W - 22 - len, y = H - 16;
+    el("rect", { x: W - 12 - box, y: H - 52, width: box, height: 46, fill: "#fff", "fill-opacity": 0.8, rx: 4 }, g);
     el("path", { d: `M${x} ${y}h${len}m-8 -5l8 5l-8 5`, stroke: "#21918c", "stroke-width": 2, fill: "none" }, g);
-    el("text", { x, y: H - 26, "font-size": 20 }, g).textContent = `${v} m/s`;
+    el("text", { x: W - 22, y: H - 26, "font-size": 20, "text-anchor": "end" }, g).textContent = `${v} m/s`;
   }
 
   function drawMap(m) {
