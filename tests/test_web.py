@@ -129,6 +129,10 @@ def test_a_failing_sink_does_not_stop_the_others():
         fan.record(channels.TOPIC_ESTIMATE, "driftnav.Estimate", {"cycles": i}, None)
     fan.close()
     assert good.state()["estimate"] == {"cycles": 2} and good.closed
+    lead = StatusSink(name="lead")
+    assert Fanout(lead, good).name == "lead"          # the rest is the first sink's
+    with pytest.raises(ValueError):
+        Fanout(None)
 
 
 def test_http_api():

@@ -5,6 +5,8 @@ A sink is anything with the recorder's four calls: `register_schema(name, schema
 and `close()` (agent.recording.recorder.Recorder, agent.shell.web.StatusSink,
 agent.shell.live_view.LiveView). `Fanout` hands every call to each of them, so the runtime talks
 to one object; a sink that raises is logged (once per sink and call) and never stops the others.
+Anything else asked of a Fanout (the recorder's `rotate`, `add_metadata`, `maybe_flush`, `path`,
+`ok`, ...) is the first sink's, so a Fanout led by the Recorder stands in for the Recorder.
 """
 
 from __future__ import annotations
@@ -21,7 +23,14 @@ class Fanout:
 
     def __init__(self, *sinks) -> None:
         self.sinks = [s for s in sinks if s is not None]
+        if not self.sinks:
+            raise ValueError("Fanout needs at least one sink, got none")
         self._warned: set[tuple[int, str]] = set()
+
+    def __getattr__(self, name: str):
+        if name.startswith("__") or name in ("sinks", "_warned"):
+            raise AttributeError(name)
+        return getattr(self.sinks[0], name)
 
     def _each(self, call: str, *args) -> None:
         for sink in self.sinks:
