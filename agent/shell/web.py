@@ -251,7 +251,7 @@ def register_service(version: str) -> dict:
     return {"name": "driftnav", "description": "Learns the ocean current from surfacing drifts and "
             "steers with current-compensated waypoints; live status and current map.",
             "icon": SERVICE_ICON, "company": "driftnav", "version": API_VERSION,
-            "webpage": PROJECT_URL, "api": "api/state",
+            "webpage": PROJECT_URL, "api": PROJECT_URL + "/blob/main/docs/onboard.md#status-page",
             "new_page": False, "driftnav_version": version}
 
 
