@@ -4,6 +4,7 @@ script with `--version` and the same subcommands as `python -m agent`, and ships
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -57,7 +58,11 @@ def test_pip_install_gives_a_working_command(tmp_path):
     # Offline when the setuptools at hand builds wheels itself (>= 70.1, or with `wheel`);
     # otherwise pip fetches a build backend from the package index, as `make` does.
     offline = ["--no-build-isolation", "--no-index"] if _builds_wheels_offline() else []
-    subprocess.run([str(py), "-m", "pip", "install", "--quiet", "--no-deps", *offline, str(ROOT)],
+    # from a copy: pip builds a local directory in place, and must not leave build/ in the sources
+    src = tmp_path / "src"
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".git", ".venv", "build", "*.egg-info", "__pycache__",
+                                                             "logs", "bench", "tests", "*.mcap"))
+    subprocess.run([str(py), "-m", "pip", "install", "--quiet", "--no-deps", *offline, str(src)],
                    check=True, timeout=600, env=env, cwd=tmp_path)
     exe = venv / "bin" / "driftnav"
     assert exe.exists()
