@@ -61,6 +61,8 @@ def _parser() -> _Parser:
     run.add_argument("--target-system", type=int, help="autopilot system id (default: latched from its heartbeat)")
     run.add_argument("--signing-key", dest="signing_key_file", help="MAVLink 2 signing key file (32 bytes or 64 hex)")
     run.add_argument("--summary-json", type=Path)
+    run.add_argument("--http-port", type=int, help="serve the status page on this port (needs the web extra)")
+    run.add_argument("--foxglove-port", type=int, help="live Foxglove view on this port (needs the live extra)")
     run.add_argument("--no-resume", dest="resume", action="store_false", default=None,
                      help="start fresh: do not rebuild the estimate from earlier recordings in --log-dir")
 
@@ -141,7 +143,14 @@ def _run(args) -> int:
                              mission_file=args.mission_file, speed_mps=args.speed_mps,
                              accept_radius_m=args.accept_radius_m, target_system=args.target_system,
                              signing_key_file=args.signing_key_file, summary_json=args.summary_json,
-                             resume=args.resume)
+                             resume=args.resume, http_port=args.http_port, foxglove_port=args.foxglove_port)
+    for extra, module, port in (("web", "aiohttp", config.http_port), ("live", "foxglove", config.foxglove_port)):
+        if port is not None:
+            try:
+                __import__(module)
+            except ImportError:
+                raise cfg.ConfigError(f"port {port}: the {extra} extra is not installed: pip install "
+                                      f"'driftnav[{extra}]'") from None
     if config.mission_file is not None:
         cfg.check_mission(config.mission_file)
     if config.signing_key_file is not None:

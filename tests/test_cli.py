@@ -71,7 +71,7 @@ def test_a_recorded_file_is_not_a_live_link(tmp_path):
     ("[detector]\nmin_dive_sec = 60\n", ("[detector]", "min_dive_sec", "min_dive_s")),
     ("[detector]\nconfirm_fixes = 2.5\n", ("[detector]", "confirm_fixes", "integer")),
     ('[detector]\nspeed_source = "gps"\n', ("[detector]", "speed_source", "'dvl'")),
-    ("[detector]\nspeed_mps = -1\n", ("[detector]", "speed_mps", "> 0")),
+    ("[detector]\nspeed_mps = -1\n", ("[detector]", "speed_mps", "(0, 10]")),
     ('[estimator]\nlength_m = "far"\n', ("[estimator]", "length_m", "number")),
     ("[estimator]\nlengthscale = 3\n", ("[estimator]", "lengthscale", "length_m")),
     ('[estimator]\nkernel = "rbf"\n', ("[estimator]", "kernel", "'incompressible'")),

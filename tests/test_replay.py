@@ -33,7 +33,8 @@ ISSUE_CYCLE_KEYS = {"index", "dive_time_s", "surface_time_s", "duration_s", "gps
 SUMMARY_CYCLE_KEYS = ISSUE_CYCLE_KEYS | {"predicted_drift_std_m", "dr_source"}
 FOXGLOVE_TOPICS = {"/gps/fix": "foxglove.LocationFix", "/dr/position": "foxglove.LocationFix",
                    "/current/field": "foxglove.GeoJSON", "/cycle/tracks": "foxglove.GeoJSON",
-                   "/mission/waypoints": "foxglove.GeoJSON", "/log": "foxglove.Log",
+                   "/mission/intended": "foxglove.GeoJSON", "/mission/compensated": "foxglove.GeoJSON",
+                   "/log": "foxglove.Log",
                    "/driftnav/cycle": "driftnav.Cycle", "/driftnav/estimate": "driftnav.Estimate",
                    "/driftnav/upload": "driftnav.Upload"}
 
@@ -138,7 +139,7 @@ def test_demo_mcap_has_every_channel_with_valid_schemas_and_metadata(demo_run, r
         for _, channel, msg in reader.iter_messages(topics=list(FOXGLOVE_TOPICS)):
             obj = strict_json(msg.data)
             validators[channel.topic].validate(obj)
-            if channel.topic in ("/current/field", "/cycle/tracks", "/mission/waypoints"):
+            if channel.topic in ("/current/field", "/cycle/tracks", "/mission/intended", "/mission/compensated"):
                 geo = strict_json(obj["geojson"].encode())
                 assert geo["type"] == "FeatureCollection" and geo["features"]
             n += 1

@@ -54,7 +54,6 @@ ORIGIN_REQUEST_S = 0.25
 # Ask for AUTOPILOT_VERSION (the board's unique id: which vehicle this is) this often, a few times.
 IDENTITY_REQUEST_S = 1.0
 IDENTITY_REQUESTS = 10
-TOPIC_TIMING = "/driftnav/timing"
 AUTOPILOT_METADATA_NAME = "driftnav.autopilot"
 LOG_LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING}
 
@@ -318,7 +317,7 @@ class AgentCore:
 
     def _timing(self, job: str, index: int, elapsed_ms: float | None, **extra) -> Record:
         obj = {"job": job, "index": index, "elapsed_ms": float(elapsed_ms) if elapsed_ms is not None else None}
-        return Record(TOPIC_TIMING, channels.TIMING_SCHEMA_NAME, obj | extra)
+        return Record(channels.TOPIC_TIMING, channels.TIMING_SCHEMA_NAME, obj | extra)
 
     def _on_learned(self, res: LearnResult, elapsed_ms: float | None) -> list:
         if res.error:
@@ -441,6 +440,9 @@ class AgentCore:
         self.uploads.append(rec)
         intended = [(it.lat_deg, it.lon_deg) for it in waypoints(self.intended or [])]
         return [Record(channels.TOPIC_UPLOAD, "driftnav.Upload", rec),
-                Record(channels.TOPIC_WAYPOINTS, foxglove.GEOJSON, foxglove.geojson(
-                    channels.waypoints_geojson(intended, [(a["aim_lat"], a["aim_lon"]) for a in aims]))),
+                Record(channels.TOPIC_INTENDED, foxglove.GEOJSON, foxglove.geojson(
+                    channels.intended_waypoints_geojson(intended))),
+                Record(channels.TOPIC_COMPENSATED, foxglove.GEOJSON, foxglove.geojson(
+                    channels.compensated_waypoints_geojson([(a["target_lat"], a["target_lon"]) for a in aims],
+                                                           [(a["aim_lat"], a["aim_lon"]) for a in aims]))),
                 SummaryChanged()]

@@ -29,6 +29,8 @@ class AgentConfig:
     upload_retries: int = 3              # further attempts of a failed compensated upload ...
     upload_retry_s: float = 2.0          # ... the first after this long, each next one twice as late
     resume: bool = True                  # rebuild from earlier recordings in log_dir first
+    http_port: int | None = None         # the status page (agent.shell.web)
+    foxglove_port: int | None = None     # the live Foxglove view (agent.shell.live_view)
     estimator: dict = field(default_factory=dict)
     detector: dict = field(default_factory=dict)
 

@@ -19,6 +19,7 @@ TOPIC_FIELD = "/current/field"         # foxglove.GeoJSON, arrows of the estimat
 TOPIC_TRACKS = "/cycle/tracks"         # foxglove.GeoJSON, dead-reckoned and corrected track, fixes
 TOPIC_WAYPOINTS = "/mission/waypoints"  # foxglove.GeoJSON, intended and compensated together (older files)
 TOPIC_INTENDED = "/mission/intended"   # foxglove.GeoJSON, the operator's waypoints
+TOPIC_TIMING = "/driftnav/timing"        # driftnav.Timing, what the host measured (differs between replays)
 TOPIC_COMPENSATED = "/mission/compensated"  # foxglove.GeoJSON, the aim points sent, each tied to its target
 TOPIC_LOG = "/log"                     # foxglove.Log
 TOPIC_CYCLE = "/driftnav/cycle"        # driftnav.Cycle

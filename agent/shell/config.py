@@ -121,6 +121,8 @@ TOP_LEVEL = {
     "upload_retries": Rule("int", 0),
     "upload_retry_s": Rule("number", 0.0, low_open=True, unit="s"),
     "resume": Rule("bool"),
+    "http_port": Rule("int", 1, MAX_PORT, optional=True),
+    "foxglove_port": Rule("int", 1, MAX_PORT, optional=True),
     "estimator": Rule("table"),
     "detector": Rule("table"),
 }

@@ -26,6 +26,7 @@ from agent.recording import channels
 from agent.recording.recorder import Recorder, RecorderLogHandler
 from agent.shell.driver import ActionRunner, timed_run
 from agent.shell.files import load_mission
+from agent.shell.sinks import Fanout
 from agent.shell.link import Link, load_signing_key
 from agent.shell.resume import Resumer
 
@@ -96,6 +97,28 @@ class ThreadSubmit:
             await asyncio.sleep(0.02)
 
 
+async def _open_views(config: AgentConfig):
+    """(status sink, its HTTP server, live Foxglove view), each None unless its port is set."""
+    status = server = live = None
+    if config.http_port is not None:
+        from agent.shell.web import StatusServer, StatusSink
+
+        status = StatusSink()
+        for name, schema in channels.SCHEMAS.items():
+            status.register_schema(name, schema)
+        server = StatusServer(status, port=config.http_port)
+        await server.start()
+        log.info("status page on http://0.0.0.0:%d/", server.port)
+    if config.foxglove_port is not None:
+        from agent.shell.live_view import LiveView
+
+        live = LiveView(port=config.foxglove_port)
+        for name, schema in channels.SCHEMAS.items():
+            live.register_schema(name, schema)
+        log.info("live Foxglove view on ws://0.0.0.0:%d", config.foxglove_port)
+    return status, server, live
+
+
 @dataclass
 class LiveRun:
     """What a finished live run leaves: the core and the estimate."""
@@ -117,6 +140,9 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
     key = load_signing_key(config.signing_key_file) if config.signing_key_file else None
     intended = load_mission(config.mission_file) if config.mission_file else None
     recorder = open_recorder(config)
+    status, server, live = await _open_views(config)
+    sinks = [s for s in (recorder, status, live) if s is not None]
+    out = Fanout(*sinks) if recorder is not None and len(sinks) > 1 else recorder
     worker = EstimationWorker(config.estimator, config.learn_every)
     core = AgentCore(config, intended=intended, steering=False)
     link: Link | None = None
@@ -125,7 +151,7 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
         if link is not None:
             link.send(msg)
 
-    runner = ActionRunner(core, worker, clock_ns=time.monotonic_ns, send=send, recorder=recorder,
+    runner = ActionRunner(core, worker, clock_ns=time.monotonic_ns, send=send, recorder=out,
                           summary_json=config.summary_json, submit=ThreadSubmit(loop, worker))
     resumer = Resumer(core, runner, stop, send=None if config.passive else send)
 
@@ -141,6 +167,9 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
                 target_system=config.target_system, signing_key=key, quiet_s=config.link_quiet_s)
     await link.start()
     resumer.start()
+    if status is not None:
+        status.set_link({"state": "up", "connect": config.connect, "target_system": config.target_system,
+                         "signed": key is not None, "passive": config.passive})
     log.info("agent running on %s (%s), recording to %s", config.connect, "passive" if config.passive else "steering",
              recorder.path if recorder is not None and recorder.ok else "nowhere (see the recorder's error above)")
     try:
@@ -160,6 +189,10 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
         await runner.submit.drain()
         runner.write_summary()
         await link.close()
+        if server is not None:
+            await server.close()
+        if live is not None:
+            live.close()
         close_recorder(recorder)
         if recorder is not None and recorder.paths:
             log.info("recording closed: %s", ", ".join(map(str, recorder.paths)))

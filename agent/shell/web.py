@@ -124,6 +124,7 @@ class StatusSink:
         self._counts = {"in": 0, "out": 0}
         self._last_in_ns: int | None = None
         self._cycles: collections.deque = collections.deque(maxlen=MAX_CYCLES)
+        self._update_ms: dict[int, float] = {}      # cycle index -> its update job's time (from /driftnav/timing)
         self._tracks: collections.deque = collections.deque(maxlen=MAX_TRACKS)
         self._fixes: collections.deque = collections.deque(maxlen=MAX_FIXES)
         self._fields: collections.deque = collections.deque(maxlen=MAX_FIELDS)
@@ -162,8 +163,13 @@ class StatusSink:
     def record(self, topic: str, schema_name: str, obj: dict, publish_time_ns: int | None = None) -> None:
         with self._lock:
             self.records += 1
-            if topic == channels.TOPIC_CYCLE:
-                self._cycles.append(_cycle_row(obj))
+            if topic == channels.TOPIC_TIMING:
+                if obj.get("job") == "update" and obj.get("elapsed_ms") is not None:
+                    self._update_ms[obj["index"]] = round(float(obj["elapsed_ms"]), 3)
+            elif topic == channels.TOPIC_CYCLE:
+                row = _cycle_row(obj)
+                row["update_ms"] = self._update_ms.pop(obj.get("index"), row.get("update_ms"))
+                self._cycles.append(row)
                 self._hyperparameters = dict(obj.get("hyperparameters") or {})
             elif topic == channels.TOPIC_GPS:
                 self._add_fix(obj, publish_time_ns)
