@@ -216,6 +216,7 @@ def test_resume_rule_newest_session_of_the_same_autopilot_and_its_chain(tmp_path
     assert a.session_id not in plan.session_ids
     # a newer simulator recording of system 1 is left out, with the reason on one line
     sim = _session_file(tmp_path, uid=7, simulator=True)
+    caplog.clear()
     with caplog.at_level(logging.INFO, logger="driftnav"):
         assert plan_resume(tmp_path, now_s=time.time(), identity=me).session_ids == [b.session_id, c.session_id]
     skipped = [r.getMessage() for r in caplog.records if "left out" in r.getMessage()]
