@@ -2,8 +2,8 @@
 
 The log: the bundled simulator run for `--cycles` surfacings (bench.replay.generate, the demo's
 stream density). The agent: a child process pinned to one core with `taskset`, running the live
-arrangement on an asyncio event loop: the runtime's Agent with the estimation worker thread
-(ThreadSubmit), recording to MCAP, with the status page's sink fed alongside (Fanout). The log's
+arrangement on an asyncio event loop: AgentCore and its ActionRunner with the estimation worker
+thread (ThreadSubmit), recording to MCAP, with the status page's sink fed alongside (Fanout). The log's
 packets are handed to the agent on the loop in small batches, as the link's reader would; while
 the worker is busy (after a surfacing) they keep arriving at a trickle, so the loop must stay
 responsive while the worker computes; between surfacings as fast as the core allows.
@@ -74,9 +74,12 @@ def cholesky_ms(n: int = CHOLESKY_N, repeats: int = CHOLESKY_REPEATS) -> float:
 
 
 async def run_agent(log_path: Path, out_dir: Path) -> dict:
-    from agent.recording.readers import decode, iter_raw, session_files
+    from agent.agentcore import AgentCore, EstimationWorker, LearnResult, UpdateResult
+    from agent.recording.readers import decode, iter_raw
+    from agent.recording.sessions import session_files
+    from agent.shell.driver import ActionRunner, timed_run
     from agent.shell.replay import recorded_config
-    from agent.shell.runtime import Agent, AgentConfig, ThreadSubmit, open_recorder
+    from agent.shell.runtime import AgentConfig, ThreadSubmit, close_recorder, open_recorder
     from agent.shell.sinks import Fanout
     from agent.shell.web import StatusSink
 
@@ -89,34 +92,43 @@ async def run_agent(log_path: Path, out_dir: Path) -> dict:
                                  connect=None, resume=False)
     recorder = open_recorder(config)
     status = StatusSink()
-    threaded = ThreadSubmit(loop)
+    core = AgentCore(config, steering=False)
+    worker = EstimationWorker(config.estimator, config.learn_every)
     jobs: list[dict] = []
     series: list[list[float]] = []
     callbacks: list[dict] = []
 
-    def submit(fn, args, callback):
-        name = getattr(fn, "__name__", str(fn))
+    def cpu_timed(w, job):
+        """The worker's job with its thread CPU time (the update and re-learning costs)."""
+        c0 = time.thread_time()
+        result, wall_ms = timed_run(w, job)
+        name = "update" if isinstance(result, UpdateResult) else "learn" if isinstance(result, LearnResult) \
+            else type(job).__name__
+        ran = not (isinstance(result, LearnResult) and result.hyperparameters is None)
+        jobs.append({"job": name, "cpu_ms": 1e3 * (time.thread_time() - c0), "wall_ms": wall_ms, "ran": ran})
+        return result, wall_ms
 
-        def timed_fn(*a):
-            c0, t0 = time.thread_time(), time.perf_counter()
-            out = fn(*a)
-            jobs.append({"job": name, "cpu_ms": 1e3 * (time.thread_time() - c0),
-                         "wall_ms": 1e3 * (time.perf_counter() - t0), "ran": out is not None})
-            return out
+    class CpuThreadSubmit(ThreadSubmit):
+        def __call__(self, job, deliver) -> None:
+            self.pending += 1
 
-        def delivered(result):
-            t0, c0 = time.perf_counter(), time.thread_time()
-            if callback is not None:
-                callback(result)
-            callbacks.append({"job": name, "loop_ms": 1e3 * (time.perf_counter() - t0),
-                              "loop_cpu_ms": 1e3 * (time.thread_time() - c0)})
-            if name == "update":
-                series.append([len(live_agent.cycles), round(rss_mb()[0], 2)])
+            def done(fut):
+                self.pending -= 1
+                result, ms = fut.result()
+                t0, c0 = time.perf_counter(), time.thread_time()
+                deliver(result, ms)
+                name = "update" if isinstance(result, UpdateResult) else "learn" if isinstance(result, LearnResult) \
+                    else type(result).__name__
+                callbacks.append({"job": name, "loop_ms": 1e3 * (time.perf_counter() - t0),
+                                  "loop_cpu_ms": 1e3 * (time.thread_time() - c0)})
+                if isinstance(result, UpdateResult):
+                    series.append([len(core.cycles), round(rss_mb()[0], 2)])
 
-        timed_fn.__name__ = name
-        threaded(timed_fn, args, delivered)
+            self.loop.run_in_executor(self.pool, cpu_timed, self.worker, job).add_done_callback(done)
 
-    live_agent = Agent(config, recorder=Fanout(recorder, status), send=None, submit=submit)
+    threaded = CpuThreadSubmit(loop, worker)
+    runner = ActionRunner(core, worker, clock_ns=time.monotonic_ns, recorder=Fanout(recorder, status),
+                          submit=threaded)
     lags: list[float] = []
     stop = asyncio.Event()
 
@@ -131,20 +143,19 @@ async def run_agent(log_path: Path, out_dir: Path) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
     batch = 0
     for raw, msg in decode(iter_raw(files)):
-        live_agent.on_message(msg, raw.packet, raw.log_time_ns)
+        runner.run(core.handle(msg, raw.packet, time.monotonic_ns()))
         n += 1
         batch += 1
         if batch >= BATCH:
             batch = 0
-            live_agent.poll(time.monotonic())
+            runner.run(core.poll(time.monotonic_ns()))
             await asyncio.sleep(BUSY_GAP_S if threaded.pending else 0)
     await threaded.drain(timeout_s=600.0)
     stop.set()
     await tick
     wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
-    if recorder is not None:
-        recorder.close()
-    return {"messages": n, "cycles": len(live_agent.cycles), "jobs": jobs, "rss_series": series, "lags_ms": lags,
+    close_recorder(recorder)
+    return {"messages": n, "cycles": len(core.cycles), "jobs": jobs, "rss_series": series, "lags_ms": lags,
             "wall_s": wall_s, "cpu_s": cpu_s, "callbacks": callbacks, "status_cycles": len(status.state()["cycles"])}
 
 
