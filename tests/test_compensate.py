@@ -289,3 +289,27 @@ def test_a_current_too_strong_to_make_keeps_the_intended_waypoint():
 def test_ordinary_legs_are_not_limited():
     legs = compensate_plan(FlowField(UniformFlow(0.2, -0.1)), (0.0, 0.0), [[5e3, 0.0], [5e3, 5e3]], 1.0, 100.0)
     assert all(leg.converged and leg.limit == "" for leg in legs)
+
+
+class TidalField:
+    """A uniform current turning in time, w(t) = A (cos ωt, sin ωt): it exists only at a time."""
+
+    A, OMEGA = 0.3, 2 * np.pi / 44712.0       # M2
+
+    def predict(self, points_en_m, time_s=None):
+        assert time_s is not None, "a field that changes in time must be asked at a time"
+        t = np.broadcast_to(np.asarray(time_s, float), (len(points_en_m),))
+        w = self.A * np.column_stack([np.cos(self.OMEGA * t), np.sin(self.OMEGA * t)])
+        return w, np.zeros((len(t), 2, 2))
+
+
+def test_a_time_varying_field_is_integrated_at_the_times_the_vehicle_is_there():
+    t0 = 9000.0
+    legs = compensate_plan(TidalField(), (0.0, 0.0), [[8e3, 0.0], [8e3, 8e3]], 1.0, 100.0, start_time_s=t0)
+    a, om = TidalField.A, TidalField.OMEGA
+    for leg in legs:
+        t1 = t0 + leg.duration_s          # analytic ∫ w dt over the leg's own interval
+        exact = a / om * np.array([np.sin(om * t1) - np.sin(om * t0), np.cos(om * t0) - np.cos(om * t1)])
+        np.testing.assert_allclose(leg.predicted_drift_en_m, exact, atol=0.5)
+        np.testing.assert_allclose(leg.predicted_arrival_en_m, leg.target_en_m, atol=2.0)
+        t0 = t1

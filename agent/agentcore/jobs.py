@@ -109,13 +109,14 @@ def _nonfinite(named) -> list[str]:
     return [name for name, a in named if not np.all(np.isfinite(a))]
 
 
-def plan_after_surfacing(request: PlanRequest, start_en_m, field_model) -> SteeringPlan | None:
-    """The compensated mission from `start_en_m` (None if no waypoint is left to fly)."""
+def plan_after_surfacing(request: PlanRequest, start_en_m, field_model, start_time_s=None) -> SteeringPlan | None:
+    """The compensated mission from `start_en_m` (None if no waypoint is left to fly); a field
+    that changes in time is predicted from `start_time_s` on, at the times of the legs."""
     targets = remaining_targets(request.intended, request.current_seq, request.frame)
     if targets is None:
         return None
     aims = compensate_plan(field_model, np.asarray(start_en_m, float), targets.targets_en_m, request.speed_mps,
-                           request.accept_radius_m, max_shift_legs=request.max_shift_legs)
+                           request.accept_radius_m, max_shift_legs=request.max_shift_legs, start_time_s=start_time_s)
     return steering_plan(request.intended, targets, aims, request.frame)
 
 
@@ -150,7 +151,7 @@ class EstimationWorker:
         if isinstance(job, MeasureJob):
             return self._measure(job)
         if isinstance(job, ReplanJob):
-            plan, error = self._plan(job.plan, job.start_en_m)
+            plan, error = self._plan(job.plan, job.start_en_m, job.time_s)
             return ReplanResult(plan, error, job.plan.version, job.time_s)
         raise TypeError(f"estimation worker: unknown job {type(job).__name__}")
 
@@ -180,13 +181,14 @@ class EstimationWorker:
         up = UpdateResult(job.index, job.surfaced, result, "", dict(candidate.hyperparameters_), mean[0], cov[0],
                           grid, gmean, gcov)
         if job.plan is not None:
-            up.plan, up.plan_error = self._plan(job.plan, cycle.fix_en_m)
+            up.plan, up.plan_error = self._plan(job.plan, cycle.fix_en_m, cycle.surface_time_s)
             up.plan_version = job.plan.version
         return up
 
-    def _plan(self, request: PlanRequest, start_en_m) -> tuple[SteeringPlan | None, str]:
+    def _plan(self, request: PlanRequest, start_en_m, time_s: float) -> tuple[SteeringPlan | None, str]:
+        timed = getattr(self.estimator, "time_model", "static") != "static" or getattr(self.estimator, "constituents", ())
         try:
-            plan = plan_after_surfacing(request, start_en_m, self.estimator)
+            plan = plan_after_surfacing(request, start_en_m, self.estimator, time_s if timed else None)
             if plan is not None and not all(np.all(np.isfinite(a.aim_en_m)) for a in plan.aims):
                 raise FloatingPointError("non-finite aim point")
         except Exception as exc:

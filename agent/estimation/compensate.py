@@ -85,8 +85,8 @@ def _positive(value, name: str, allow_zero: bool = False) -> float:
     return x
 
 
-def _predict(field, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    mean, cov = field.predict(points)
+def _predict(field, points: np.ndarray, times=None) -> tuple[np.ndarray, np.ndarray]:
+    mean, cov = field.predict(points) if times is None else field.predict(points, time_s=times)
     mean = np.asarray(mean, dtype=np.float64).reshape(len(points), 2)
     cov = np.asarray(cov, dtype=np.float64).reshape(len(points), 2, 2)
     if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
@@ -130,12 +130,12 @@ class _Path:
     moved_m: float  # max |δ_new − δ_guess|: Picard inconsistency
 
 
-def _sweep(field, p0, v, duration, guess: _Path | None, dt_s: float) -> _Path:
+def _sweep(field, p0, v, duration, guess: _Path | None, dt_s: float, t0_s: float | None = None) -> _Path:
     n = max(1, min(math.ceil(duration / dt_s - 1e-9), MAX_PATH_NODES))
     t = np.linspace(0.0, duration, n + 1)
     delta_guess = np.zeros((n + 1, 2)) if guess is None else _resample(guess.time_s, guess.drift_en_m, t)
     points = p0 + t[:, None] * v + delta_guess
-    mean, cov = _predict(field, points)
+    mean, cov = _predict(field, points, None if t0_s is None else t0_s + t)
     delta = _cumtrapz(t, mean)
     moved = float(np.max(np.hypot(*(delta - delta_guess).T)))
     return _Path(t, points, delta, mean, cov, moved)
@@ -160,14 +160,17 @@ def _correlated_cov(path: _Path) -> np.ndarray:
     return np.array([[s[0] ** 2, rho * s[0] * s[1]], [rho * s[0] * s[1], s[1] ** 2]])
 
 
-def _joint_cov(gp, path: _Path) -> np.ndarray:
-    """Posterior covariance of ∫ w dt (trapezoid on ≤ MAX_JOINT_NODES path nodes) under a functional GP."""
+def _joint_cov(gp, path: _Path, t0_s: float | None = None) -> np.ndarray:
+    """Posterior covariance of ∫ w dt (trapezoid on ≤ MAX_JOINT_NODES path nodes) under a functional GP;
+    with `t0_s` the nodes carry their times (a space-time prior)."""
     t, pts = path.time_s, path.points_en_m
     if len(t) > MAX_JOINT_NODES:
         tq = np.linspace(t[0], t[-1], MAX_JOINT_NODES)
         pts = _resample(t, pts, tq)
         t = tq
     wq = _trapz_weights(t)
+    if t0_s is not None:
+        pts = np.column_stack([pts, t0_s + t])
     prior = np.einsum("i,j,ijab->ab", wq, wq, gp.kernel.cov(pts, pts))
     if gp.n_obs:
         _, kxo = gp.mean_and_cross(pts)  # (2N, 2n), point-major rows
@@ -185,10 +188,12 @@ def _jacobian(u: np.ndarray, d: float, r: float, w_bar: np.ndarray, speed: float
 
 
 def compensate(field, start_en_m, target_en_m, speed_mps, accept_radius_m=100.0, dt_s=60.0,
-               max_iter=30, tol_m=1.0, *, start_std_m=0.0, cov_mode="auto") -> AimPoint:
+               max_iter=30, tol_m=1.0, *, start_std_m=0.0, cov_mode="auto", start_time_s=None) -> AimPoint:
     """Aim point such that the predicted true surfacing position is `target_en_m`.
 
-    `field` is anything with `predict(points (N, 2)) -> (mean (N, 2) m/s, cov (N, 2, 2))`.
+    `field` is anything with `predict(points (N, 2)) -> (mean (N, 2) m/s, cov (N, 2, 2))`; with
+    `start_time_s` (the dive's start, for a field that changes in time) it is asked
+    `predict(points, time_s=times)` at the times the vehicle is predicted to be there.
     """
     p0 = _point(start_en_m, "start_en_m")
     g = _point(target_en_m, "target_en_m")
@@ -225,7 +230,7 @@ def compensate(field, start_en_m, target_en_m, speed_mps, accept_radius_m=100.0,
         path = None
         if duration > 0.0:
             u = off / d
-            path = _sweep(field, p0, speed * u, duration, guess, dt_s)
+            path = _sweep(field, p0, speed * u, duration, guess, dt_s, start_time_s)
             drift = path.drift_en_m[-1]
             resid = g - (p0 + speed * duration * u + drift)
             moved = path.moved_m
@@ -265,7 +270,7 @@ def compensate(field, start_en_m, target_en_m, speed_mps, accept_radius_m=100.0,
     if duration > 0.0 and path is not None and abs(path.time_s[-1] - duration) < 1e-9 * max(duration, 1.0):
         drift = path.drift_en_m[-1].copy()
         arrival = p0 + speed * duration * off / d + drift
-        cov = _joint_cov(gp, path) if mode == "joint" else _correlated_cov(path)
+        cov = _joint_cov(gp, path, start_time_s) if mode == "joint" else _correlated_cov(path)
     else:
         drift, arrival, cov = np.zeros(2), p0.copy(), np.zeros((2, 2))
     cov = cov + start_std**2 * np.eye(2)
@@ -307,7 +312,7 @@ MAX_SHIFT_LEGS = 2.0
 FLY_SWEEPS = 20
 
 
-def fly(field, start_en_m, aim_en_m, speed_mps, accept_radius_m=100.0, dt_s=60.0, tol_m=1.0):
+def fly(field, start_en_m, aim_en_m, speed_mps, accept_radius_m=100.0, dt_s=60.0, tol_m=1.0, start_time_s=None):
     """(arrival, drift, duration) of a leg steered at a fixed aim: Picard sweeps to a self-consistent path."""
     p0, a = _point(start_en_m, "start_en_m"), _point(aim_en_m, "aim_en_m")
     d = float(np.hypot(*(a - p0)))
@@ -317,47 +322,50 @@ def fly(field, start_en_m, aim_en_m, speed_mps, accept_radius_m=100.0, dt_s=60.0
     v = speed_mps * (a - p0) / d
     path = None
     for _ in range(FLY_SWEEPS):
-        path = _sweep(field, p0, v, duration, path, dt_s)
+        path = _sweep(field, p0, v, duration, path, dt_s, start_time_s)
         if path.moved_m < tol_m:
             break
     drift = path.drift_en_m[-1].copy()
     return p0 + v * duration + drift, drift, duration
 
 
-def _limited(field, leg: AimPoint, aim, speed_mps, accept_radius_m, reason: str) -> AimPoint:
-    arrival, drift, duration = fly(field, leg.start_en_m, aim, speed_mps, accept_radius_m)
+def _limited(field, leg: AimPoint, aim, speed_mps, accept_radius_m, reason: str, start_time_s=None) -> AimPoint:
+    arrival, drift, duration = fly(field, leg.start_en_m, aim, speed_mps, accept_radius_m, start_time_s=start_time_s)
     return AimPoint(np.asarray(aim, float), leg.target_en_m, arrival, drift, leg.arrival_std_m, duration,
                     leg.iterations, leg.converged, leg.arrival_cov_m2, leg.cov_mode, leg.start_en_m, reason)
 
 
 def compensate_plan(field, start_en_m, targets_en_m, speed_mps, accept_radius_m=100.0, *,
-                    max_shift_legs: float | None = MAX_SHIFT_LEGS, **kwargs) -> list[AimPoint]:
+                    max_shift_legs: float | None = MAX_SHIFT_LEGS, start_time_s=None, **kwargs) -> list[AimPoint]:
     """Compensate a sequence of legs, each starting from the previous leg's predicted arrival.
 
     A leg no aim can make (the current too strong for the vehicle) keeps its intended waypoint;
     an aim more than `max_shift_legs` leg lengths from its target is pulled back to that
-    distance (None: no cap). Either way the AimPoint's `limit` says why."""
+    distance (None: no cap). Either way the AimPoint's `limit` says why. With `start_time_s`
+    each leg is predicted at its own times (legs chained in time as in space)."""
     targets = np.asarray(targets_en_m, dtype=np.float64)
     if targets.ndim != 2 or targets.shape[1] != 2 or not np.all(np.isfinite(targets)):
         raise ValueError(f"targets_en_m must be a finite (K, 2) array, got shape {targets.shape}")
     if max_shift_legs is not None and not max_shift_legs > 0:
         raise ValueError(f"max_shift_legs must be > 0 or None, got {max_shift_legs!r}")
     start = _point(start_en_m, "start_en_m")
+    t0 = None if start_time_s is None else float(start_time_s)
     legs: list[AimPoint] = []
     for target in targets:
-        leg = compensate(field, start, target, speed_mps, accept_radius_m, **kwargs)
+        leg = compensate(field, start, target, speed_mps, accept_radius_m, start_time_s=t0, **kwargs)
         length = float(np.hypot(*(target - start)))
         shift = float(np.hypot(*(leg.aim_en_m - target)))
         if not leg.converged:
             leg = _limited(field, leg, target, speed_mps, accept_radius_m,
                            f"current too strong for {speed_mps:.2f} m/s: no aim reaches the target (the best "
-                           f"misses by {leg.predicted_miss_m:.0f} m); intended waypoint kept")
+                           f"misses by {leg.predicted_miss_m:.0f} m); intended waypoint kept", t0)
         elif max_shift_legs is not None and shift > max_shift_legs * max(length, accept_radius_m):
             cap = max_shift_legs * max(length, accept_radius_m)
             aim = target + (leg.aim_en_m - target) * (cap / shift)
             leg = _limited(field, leg, aim, speed_mps, accept_radius_m,
                            f"aim {shift:.0f} m from the target, capped at {cap:.0f} m ({max_shift_legs:g}x the "
-                           f"{length:.0f} m leg)")
+                           f"{length:.0f} m leg)", t0)
         legs.append(leg)
         start = leg.predicted_arrival_en_m
+        t0 = None if t0 is None else t0 + leg.duration_s
     return legs
