@@ -58,7 +58,7 @@ class Rule:
             return "one of " + ", ".join(repr(c) for c in self.choices)
         what = {"number": "a number", "int": "an integer", "bool": "true or false", "str": "a string",
                 "path": "a path (string)", "table": "a table",
-                "pairs": "a list of [number, number] rows"}[self.kind]
+                "pairs": "a list of [number, number] rows", "list": "a list"}[self.kind]
         if self.low is not None and self.high is not None:
             what += f" in {'(' if self.low_open else '['}{self.low:g}, {self.high:g}]"
         elif self.low is not None:
@@ -93,6 +93,10 @@ class Rule:
             if not isinstance(value, dict):
                 raise bad
             return value
+        if self.kind == "list":
+            if not isinstance(value, list) or (self.choices and not set(value) <= set(self.choices)):
+                raise bad
+            return tuple(value)
         if self.kind == "pairs":
             num = (int, float)
             if not isinstance(value, list) or not value or not all(
@@ -172,7 +176,13 @@ def _estimator_rules() -> dict[str, Rule]:
     for name, p in inspect.signature(CurrentEstimator.__init__).parameters.items():
         if name != "self" and p.default is not inspect.Parameter.empty:
             rules[name] = _rule_from_default(name, p.default)
+    rules.pop("clock", None)                      # the driver's, not a setting
     rules["kernel"] = Rule("str", choices=("incompressible", "standard", "helmholtz"))
+    rules["time_model"] = Rule("str", choices=("static", "se", "matern52"))
+    rules["constituents"] = Rule("list", choices=("M2", "S2", "K1", "O1", "inertial"))
+    rules["latitude_deg"] = Rule("number", -90.0, 90.0, unit="deg", optional=True)
+    rules["fixed"] = Rule("list")
+    rules["length_starts_m"] = Rule("list")
     rules["mode"] = Rule("str", choices=("integral", "paper"))
     for name in ("n_segments", "max_em_iter", "learn_window"):
         rules[name] = Rule("int", 1)

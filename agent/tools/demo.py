@@ -34,7 +34,8 @@ def free_udp_port() -> int:
 
 
 def start_processes(run_dir: Path, *, cycles: int, seed: int, speedup: float, nav: str = "dr",
-                    extra_sim: list[str] = (), extra_agent: list[str] = (), square_km: float = SQUARE_KM):
+                    extra_sim: list[str] = (), extra_agent: list[str] = (), square_km: float = SQUARE_KM,
+                    agent_toml: str = ""):
     """Start the agent (listening) and the simulator (sending to it); returns (agent, sim, paths)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     port = free_udp_port()
@@ -42,7 +43,7 @@ def start_processes(run_dir: Path, *, cycles: int, seed: int, speedup: float, na
              "sim_log": run_dir / "sim.log", "log_dir": run_dir, "port": port}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     config = run_dir / "agent.toml"
-    config.write_text("")   # the defaults: the agent must find its speed source without a config
+    config.write_text(agent_toml)   # by default empty: the agent must find its speed source without a config
     agent = subprocess.Popen([sys.executable, "-m", "agent", "run", "--connect", f"udpin:127.0.0.1:{port}",
                               "--log-dir", str(run_dir), "--summary-json", str(paths["summary"]), "--config", str(config),
                               *extra_agent],
@@ -223,7 +224,14 @@ def run_demo(args) -> int:
     run_dir = Path(args.log_dir) / f"demo-{stamp}"
     print(f"driftnav demo: simulator + agent over UDP loopback, {args.cycles} cycles at {args.speedup:g}x "
           f"(a {SQUARE_KM:g} km square in a double gyre, nav {args.nav}); logs in {run_dir}", flush=True)
-    agent, sim, paths = start_processes(run_dir, cycles=args.cycles, seed=args.seed, speedup=args.speedup, nav=args.nav)
+    extra_sim, agent_toml = [], ""
+    if getattr(args, "flow", None):
+        extra_sim += ["--flow", args.flow]
+    if getattr(args, "tide_mps", None):
+        extra_sim += ["--tide-mps", f"{args.tide_mps:g}"]
+        agent_toml = '[estimator]\ntime_model = "se"\nconstituents = ["M2", "S2", "K1", "O1"]\n'
+    agent, sim, paths = start_processes(run_dir, cycles=args.cycles, seed=args.seed, speedup=args.speedup, nav=args.nav,
+                                        extra_sim=extra_sim, agent_toml=agent_toml)
     sim_finished = True
     try:
         sim_finished = sim.wait(timeout=args.timeout_s) == 0
