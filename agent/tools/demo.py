@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.recording.channels import SUMMARY_CYCLE_KEYS
 from agent.shell.replay import replay
 
 SQUARE_KM = 10.0
@@ -212,8 +213,9 @@ def verdict_failures(truth: dict, live_cycles: list[dict], replay_cycles: list[d
 
 
 def _comparable(cycles: list[dict]) -> list[dict]:
-    """Cycle records without what is measured on the host (update_ms)."""
-    return [{k: v for k, v in c.items() if k != "update_ms"} for c in cycles]
+    """The summary's fields of each cycle but what is measured on the host (update_ms): the live
+    summary holds just those, a replay's records more."""
+    return [{k: c.get(k) for k in SUMMARY_CYCLE_KEYS if k != "update_ms"} for c in cycles]
 
 
 def run_demo(args) -> int:
