@@ -22,6 +22,7 @@ Measured in the child:
 from __future__ import annotations
 
 import agent  # noqa: F401  -- first: one BLAS thread (see agent/__init__.py), before numpy loads
+from bench import yardstick  # noqa: E402
 
 import argparse  # noqa: E402
 import asyncio  # noqa: E402
@@ -61,16 +62,8 @@ def rss_mb() -> tuple[float, float]:
 
 
 def cholesky_ms(n: int = CHOLESKY_N, repeats: int = CHOLESKY_REPEATS) -> float:
-    """Median CPU ms of one Cholesky factorisation of an n x n SPD matrix (single BLAS thread)."""
-    rng = np.random.default_rng(0)
-    a = rng.standard_normal((n, n))
-    spd = a @ a.T + n * np.eye(n)
-    times = []
-    for _ in range(repeats):
-        c0 = time.thread_time()
-        np.linalg.cholesky(spd)
-        times.append(1e3 * (time.thread_time() - c0))
-    return float(np.median(times))
+    """Median CPU ms of one n x n Cholesky (single BLAS thread): the bench's yardstick."""
+    return yardstick.cholesky_ms(n, repeats, clock=time.thread_time)
 
 
 async def run_agent(log_path: Path, out_dir: Path) -> dict:

@@ -31,6 +31,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from agent.estimation.estimator import CurrentEstimator  # noqa: E402
+from bench.yardstick import cholesky_ms  # noqa: E402
 from sim.flows import DoubleGyre  # noqa: E402
 from sim.vehicle import VehicleConfig, run_route, square_route  # noqa: E402
 
@@ -54,17 +55,6 @@ def median_ms(state: CurrentEstimator, action, repeats: int) -> tuple[float, flo
     return float(np.median(wall)), float(np.min(wall)), float(np.max(wall)), float(np.median(cpu))
 
 
-def cholesky_ms(repeats: int, n: int = 1000) -> float:
-    """Median wall time (ms) of one n x n Cholesky factorisation (numpy/LAPACK, this process's BLAS threads)."""
-    rng = np.random.default_rng(0)
-    a = rng.standard_normal((n, n))
-    a = a @ a.T + n * np.eye(n)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        np.linalg.cholesky(a)
-        times.append(1e3 * (time.perf_counter() - t0))
-    return float(np.median(times))
 
 
 def main(argv=None) -> int:
@@ -97,7 +87,7 @@ def main(argv=None) -> int:
                 if args.relearn_repeats else (math.nan,) * 4
             rows.append({"cycles": k, "update_ms": update, "relearn_ms": relearn, "load1": os.getloadavg()[0]})
             print(f"{k:>6} cycles  update {update[0]:8.2f} ms  relearn {relearn[0]:9.1f} ms", file=sys.stderr)
-    chol_ms = cholesky_ms(args.repeats)
+    chol_ms = cholesky_ms(repeats=args.repeats)
     load_end = os.getloadavg()
 
     by_k = {r["cycles"]: r["update_ms"][0] for r in rows}
