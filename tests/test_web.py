@@ -6,9 +6,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import re
 import shutil
+import signal
 import subprocess
+import sys
 import threading
 import time
 import urllib.error
@@ -272,3 +275,45 @@ def test_page_renders_the_run_in_a_real_browser(fed, tmp_path):
         assert tools.evaluate("[document.documentElement.scrollWidth, window.innerWidth]") == [PHONE_WIDTH_PX] * 2
         tools.evaluate("1")   # flush events that arrived meanwhile
         assert tools.errors() == [], tools.errors()
+
+
+def test_the_agent_serves_its_status_page_while_it_runs(tmp_path):
+    """`run --http-port`: the live agent, fed by a real simulator, answers /api/state with its
+    link and, after the first surfacing, the cycle it measured."""
+    from agent.tools.demo import free_udp_port
+
+    port, http = free_udp_port(), free_udp_port()
+    agent = subprocess.Popen([sys.executable, "-m", "agent", "run", "--connect", f"udpin:127.0.0.1:{port}",
+                              "--log-dir", str(tmp_path), "--http-port", str(http), "--no-resume"],
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    sim = None
+    try:
+        deadline = time.monotonic() + 60
+        state = None
+        while time.monotonic() < deadline and state is None:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{http}/api/state", timeout=2) as r:
+                    state = json.loads(r.read())
+            except (urllib.error.URLError, ConnectionError):
+                time.sleep(0.3)
+        assert state is not None, "the status page never answered"
+        assert state["link"]["connect"] == f"udpin:127.0.0.1:{port}" and state["cycles"] == []
+        sim = subprocess.Popen([sys.executable, "-m", "sim", "--connect", f"udpout:127.0.0.1:{port}", "--speedup",
+                                "1000", "--cycles", "2", "--square-km", "2", "--surface-s", "300", "--autostart",
+                                "heartbeat"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and not state["cycles"]:
+            time.sleep(1.0)
+            with urllib.request.urlopen(f"http://127.0.0.1:{http}/api/state", timeout=5) as r:
+                state = json.loads(r.read())
+        assert state["cycles"], "no cycle reached the status page"
+        c = state["cycles"][0]
+        assert c["index"] == 0 and math.isfinite(c["drift_east_m"]) and math.isfinite(c["forecast_error_m"])
+    finally:
+        for p in (sim, agent):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(30)
+                except subprocess.TimeoutExpired:
+                    p.kill()
