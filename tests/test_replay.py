@@ -11,6 +11,7 @@ import json
 import logging
 import math
 import os
+import re
 import struct
 import subprocess
 import sys
@@ -308,3 +309,17 @@ def test_two_replays_of_one_log_write_identical_channels_but_timing(demo_run, tm
     assert len(a) == len(b) and a == b
     timing = [m for m in outs[0] if m[0].endswith("/timing")]
     assert timing and all(strict_json(m[3])["elapsed_ms"] >= 0 for m in timing)
+
+
+def test_progress_is_in_vehicle_time_with_percentage_and_eta(demo_run, capsys, monkeypatch):
+    import agent.shell.replay as rp
+
+    monkeypatch.setattr(rp, "PROGRESS_INTERVAL_S", 0.0)     # redraw at every 1024 messages
+    rep = replay(demo_run["mcap"], progress=True)
+    err = capsys.readouterr().err
+    lines = [x for x in err.replace("\r", "\n").split("\n") if x.startswith("\x1b[Kreplay")]
+    assert lines, err[-500:]
+    last = lines[-1]
+    pct, hours = re.search(r"(\d+) %, ETA \d+ s, ([0-9.]+) h of vehicle time", last).groups()
+    truth_h = max(c["surface_time_s"] for c in rep.cycles) / 3600
+    assert 50 <= int(pct) <= 100 and float(hours) >= 0.5 * truth_h

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from mcap.reader import make_reader
 
 from agent.agentcore import AgentCore, EstimationWorker, UpdateResult
 from agent.core.config import AgentConfig
@@ -89,25 +90,71 @@ class Replayed:
 
 
 class _Progress:
-    """A one-line progress report on stderr, redrawn at most twice a second."""
+    """A one-line progress report on stderr, redrawn at most twice a second: vehicle time covered,
+    percentage and ETA (from the recordings' message counts), surfacings and cycles. A log line
+    first clears it (a filter on the root handlers), so the two never land on top of each other."""
 
-    def __init__(self, name: str) -> None:
+    def __init__(self, name: str, total: int | None) -> None:
         self.name = name
+        self.total = total
         self.t0 = self.last = time.monotonic()
         self.shown = False
+        self.vehicle_s = 0.0          # the autopilot's boot time covered (reboots restart its clock)
+        self._last_boot_s: float | None = None
+        self._handlers = list(logging.getLogger().handlers)
+        for h in self._handlers:
+            h.addFilter(self._clear)
 
-    def update(self, n: int, rep: Replayed, log_time_ns: int, first_ns: int) -> None:
+    def _clear(self, record) -> bool:
+        if self.shown:
+            print("\r\033[K", end="", file=sys.stderr, flush=True)
+        return True
+
+    def message(self, msg) -> None:
+        boot_ms = getattr(msg, "time_boot_ms", None)
+        if boot_ms is not None:
+            t = boot_ms / 1e3
+            if self._last_boot_s is not None and t > self._last_boot_s:
+                self.vehicle_s += t - self._last_boot_s
+            self._last_boot_s = t
+
+    def update(self, n: int, rep: Replayed) -> None:
         now = time.monotonic()
         if now - self.last < PROGRESS_INTERVAL_S:
             return
         self.last, self.shown = now, True
-        hours = (log_time_ns - first_ns) / 3.6e12
-        print(f"\rreplay {self.name}: {n} messages, {hours:.1f} h of log, {rep.surfacings} surfacings, "
-              f"{len(rep.cycles)} cycles, {n / (now - self.t0):.0f} msg/s ", end="", file=sys.stderr, flush=True)
+        hours = self.vehicle_s / 3600
+        done = ""
+        if self.total:
+            frac = min(n / self.total, 1.0)
+            eta = (now - self.t0) * (1 - frac) / frac if frac > 0 else float("nan")
+            done = f"{100 * frac:.0f} %, ETA {eta:.0f} s, "
+        print(f"\r\033[Kreplay {self.name}: {done}{hours:.1f} h of vehicle time, {rep.surfacings} surfacings, "
+              f"{len(rep.cycles)} cycles, {n / (now - self.t0):.0f} msg/s", end="", file=sys.stderr, flush=True)
 
     def done(self) -> None:
+        for h in self._handlers:
+            h.removeFilter(self._clear)
         if self.shown:
             print(file=sys.stderr, flush=True)
+
+
+def _message_count(files) -> int | None:
+    """Received packets in the recordings (their MCAP summaries), None when a file has none."""
+    total = 0
+    for f in files:
+        if not is_mcap(f):
+            return None
+        try:
+            with open(f, "rb") as fh:
+                summary = make_reader(fh).get_summary()
+        except Exception:
+            return None
+        if summary is None or summary.statistics is None:
+            return None
+        ids = [c.id for c in summary.channels.values() if c.topic == "/mavlink/in"]
+        total += sum(summary.statistics.channel_message_counts.get(i, 0) for i in ids)
+    return total
 
 
 def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | None = None,
@@ -159,21 +206,20 @@ def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | 
         log.info("replayed %s mission %s: %d dives, %d cycles", glider, log_path, len(mission.dives), len(rep.cycles))
         return rep
     show = sys.stderr.isatty() if progress is None else progress
-    bar = _Progress(log_path.name) if show else None
+    bar = _Progress(log_path.name, _message_count(files)) if show else None
     stats = stats if stats is not None else DecodeStats()
     if len(files) > 1:
         log.info("replaying %d parts of one session: %s", len(files), ", ".join(f.name for f in files))
     t0 = time.monotonic()
-    first_ns = None
     try:
         for raw, msg in decode(iter_raw(files), stats=stats):
             clock[0] = t = raw.log_time_ns
             runner.run(core.handle(msg, raw.packet, t))
             rep.messages += 1
-            if first_ns is None:
-                first_ns = t
-            if bar is not None and not rep.messages & 1023:
-                bar.update(rep.messages, rep, t, first_ns)
+            if bar is not None:
+                bar.message(msg)
+                if not rep.messages & 1023:
+                    bar.update(rep.messages, rep)
         runner.run(core.finish(clock[0]))
     except KeyboardInterrupt:
         rep.interrupted = True
