@@ -35,7 +35,8 @@ import numpy as np
 from agent.agentcore.actions import AddMetadata, Log, Record, RecordRaw, Rotate, Send, Submit, SummaryChanged
 from agent.agentcore.jobs import (LearnJob, LearnResult, MeasureJob, MeasureResult, PlanRequest, ReplanJob,
                                   ReplanResult, UpdateJob, UpdateResult)
-from agent.agentcore.telemetry import BootClock, SequenceFilter, TelemetryRecords
+from agent.agentcore.telemetry import SequenceFilter, TelemetryRecords, system_time
+from agent.core.clock import BootClock
 from agent.core.config import AgentConfig
 from agent.core.identity import AutopilotIdentity
 from agent.core.mavlink import COMPANION_COMPONENT, is_autopilot_heartbeat, mavlink
@@ -115,10 +116,14 @@ class AgentCore:
     def dropped_packets(self) -> int:
         return self._seq.dropped
 
+    def _unix_ns(self, msg) -> int | None:
+        boot_ms = getattr(msg, "time_boot_ms", None)
+        return None if boot_ms is None else self._clock.unix_ns(boot_ms)
+
     def publish_ns(self, msg) -> int | None:
         """The autopilot's Unix time of `msg` (from SYSTEM_TIME), for recording a packet the core
         did not handle."""
-        return self._clock.unix_ns(msg)
+        return self._unix_ns(msg)
 
     def speed_mps(self) -> float:
         """Through-water speed for steering: the user's, else the nominal one times the learned scale."""
@@ -158,7 +163,7 @@ class AgentCore:
 
     # ----------------------------------------------------------------- entry points
     def handle(self, msg, raw: bytes, t_ns: int) -> list:
-        out: list = [RecordRaw("in", bytes(raw), self._clock.unix_ns(msg))]
+        out: list = [RecordRaw("in", bytes(raw), self._unix_ns(msg))]
         try:
             if not self._seq.drop(msg, raw):
                 out += self._handle(msg, t_ns / 1e9)
@@ -273,12 +278,12 @@ class AgentCore:
 
     def _telemetry_in(self, kind: str, msg) -> list:
         if kind == "SYSTEM_TIME":
-            return self._clock.update(msg)
+            return system_time(self._clock, msg)
         if kind == "MISSION_CURRENT":
             self.mission_current = int(msg.seq)
         elif kind == "GPS_GLOBAL_ORIGIN":
             self._origin_seen = True
-        return self._telemetry.records(kind, msg, self._clock.unix_ns(msg))
+        return self._telemetry.records(kind, msg, self._unix_ns(msg))
 
     def _detector_event(self, ev, now: float) -> list:
         out: list = [Log(LOG_LEVELS[ev.level], ev.describe())]

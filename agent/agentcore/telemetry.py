@@ -7,9 +7,9 @@ import math
 from dataclasses import dataclass
 
 from agent.agentcore.actions import Log, Record
+from agent.core.clock import BootClock
 from agent.recording import channels, foxglove
 
-UNIX_MIN_US = 1e15                  # SYSTEM_TIME below this (2001) is no Unix time (GPS not locked yet)
 UNIX_TIME_JUMP_NS = 1_000_000_000   # a SYSTEM_TIME offset that moves more than this is a jump
 DR_RECORD_INTERVAL_S = 1.0          # /dr/position at most this often (GLOBAL_POSITION_INT streams faster)
 GPS_STD_PER_HDOP_M = 3.0            # horizontal std of a fix per unit of HDOP (a common rule of thumb)
@@ -56,34 +56,13 @@ class SequenceFilter:
         self._newest.clear()
 
 
-class BootClock:
-    """The autopilot's Unix time as boot time plus an offset, from SYSTEM_TIME (ns)."""
-
-    def __init__(self) -> None:
-        self.offset_ns: int | None = None
-        self._last_boot_ms = 0
-
-    def update(self, msg) -> list:
-        """Take a SYSTEM_TIME; a log line if the autopilot's Unix (GPS) time jumped."""
-        if not msg.time_unix_usec > UNIX_MIN_US:
-            return []
-        offset = int(msg.time_unix_usec * 1000 - msg.time_boot_ms * 1_000_000)
-        last = self.offset_ns
-        out = []
-        if last is not None and abs(offset - last) > UNIX_TIME_JUMP_NS and msg.time_boot_ms >= self._last_boot_ms:
-            out.append(Log(logging.WARNING, f"SYSTEM_TIME: the autopilot's Unix (GPS) time jumped by "
-                                            f"{(offset - last) / 1e9:+.0f} s; the agent keeps to the boot clock"))
-        self.offset_ns = offset
-        self._last_boot_ms = msg.time_boot_ms
-        return out
-
-    def unix_ns(self, msg) -> int | None:
-        """The message's time_boot_ms as Unix ns, None without a mapping or a boot time."""
-        boot_ms = getattr(msg, "time_boot_ms", None)
-        if self.offset_ns is None or boot_ms is None:
-            return None
-        t = int(self.offset_ns + boot_ms * 1_000_000)
-        return t if t >= 0 else None
+def system_time(clock: BootClock, msg) -> list:
+    """Take a SYSTEM_TIME into `clock`; a log line if the autopilot's Unix (GPS) time jumped."""
+    moved = clock.set(msg.time_unix_usec, msg.time_boot_ms)
+    if moved is not None and abs(moved) > UNIX_TIME_JUMP_NS:
+        return [Log(logging.WARNING, f"SYSTEM_TIME: the autopilot's Unix (GPS) time jumped by {moved / 1e9:+.0f} s; "
+                                     f"the agent keeps to the boot clock")]
+    return []
 
 
 @dataclass

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from typing import ClassVar
 
+from agent.core.clock import UNIX_MIN_US
 from agent.core.geo import LocalFrame
 from agent.detection.config import servo_channel
 from agent.detection.events import CycleDropped, Event
@@ -27,7 +28,6 @@ from agent.detection.fixes import (
 from agent.detection.machine import State, Trigger
 from agent.detection.origin import GLOBAL, LOCAL
 
-UNIX_MIN_US = 1e15
 MAX_RANGE_M = 500e3
 MAX_LOCAL_M = 1e6
 MAX_DEPTH_M = 1e5
@@ -75,7 +75,7 @@ class MessageInputs:
     def _gps_time(self, time_usec: float) -> float | None:
         now = self._clock_s
         if math.isfinite(time_usec) and time_usec > UNIX_MIN_US:
-            t = now if self._unix_offset_us is None else (time_usec - self._unix_offset_us) / 1e6
+            t = now if self._unix.offset_ns is None else self._unix.boot_s(time_usec)
         elif math.isfinite(time_usec) and time_usec > 0:
             t = time_usec / 1e6
         else:
@@ -228,8 +228,8 @@ class MessageInputs:
     def _on_system_time(self, msg, events: list[Event]) -> None:
         t = self._advance_clock(_num(msg, "time_boot_ms"), events)
         unix = _num(msg, "time_unix_usec")
-        if t is not None and math.isfinite(unix) and unix > UNIX_MIN_US:
-            self._unix_offset_us = unix - _num(msg, "time_boot_ms") * 1000.0
+        if t is not None and math.isfinite(unix):
+            self._unix.set(unix, _num(msg, "time_boot_ms"))
 
     _HANDLERS: ClassVar[dict] = {
         "GPS_RAW_INT": _on_gps_raw_int,

@@ -49,6 +49,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 
+from agent.core.clock import BootClock
 from agent.core.geo import LocalFrame
 from agent.detection.autopilot import AutopilotTrack
 from agent.detection.cadence import CLOCK, Cadence
@@ -213,7 +214,7 @@ class SurfacingDetector(MessageInputs):
     # ---------------------------------------------------------------- bookkeeping
     def _reset_session(self) -> None:
         """Forget everything tied to one boot of the autopilot (the frame stays)."""
-        self._unix_offset_us: float | None = None
+        self._unix = BootClock()
         self._origin = EkfOrigin()
         self._ekf_flags: int | None = None
         self._ekf_rx_s: float | None = None
