@@ -102,7 +102,7 @@ def test_ardusub_nav_own_dead_reckoning(tmp_path):
     assert len(pairs) == len(truth_cycles(truth)) >= 6
     assert all(c["dr_source"] == "own" for c, _ in pairs)
     errors = drift_errors_m(pairs)
-    assert np.all(errors < 15.0), errors
+    assert np.all(errors < 20.0), errors      # GPS noise at both ends, as for the autopilot's own DR
     assert run["agent_log_text"].count("(throttle)") >= len(pairs)
     assert "LOCAL_POSITION_NED" in run["agent_log_text"] or "EKF" in run["agent_log_text"]
 

@@ -286,7 +286,8 @@ def test_progress_line_on_request(demo_run, tmp_path, capsys, monkeypatch):
     cut.write_bytes(demo_run["mcap"].read_bytes()[:300_000])
     replay(cut, progress=True)
     err = capsys.readouterr().err
-    lines = [x for x in err.split("\r") if x.startswith("replay short.mcap:")]
+    lines = [x.removeprefix("\x1b[K") for x in err.split("\r")]
+    lines = [x for x in lines if x.startswith("replay short.mcap:")]
     assert lines and "messages" in lines[-1] and "msg/s" in lines[-1] and err.endswith("\n")
     counts = [int(x.split(": ")[1].split()[0]) for x in lines]
     assert counts == sorted(counts) and counts[0] >= 1024

@@ -129,7 +129,7 @@ class _Progress:
             frac = min(n / self.total, 1.0)
             eta = (now - self.t0) * (1 - frac) / frac if frac > 0 else float("nan")
             done = f"{100 * frac:.0f} %, ETA {eta:.0f} s, "
-        print(f"\r\033[Kreplay {self.name}: {done}{hours:.1f} h of vehicle time, {rep.surfacings} surfacings, "
+        print(f"\r\033[Kreplay {self.name}: {n} messages, {done}{hours:.1f} h of vehicle time, {rep.surfacings} surfacings, "
               f"{len(rep.cycles)} cycles, {n / (now - self.t0):.0f} msg/s", end="", file=sys.stderr, flush=True)
 
     def done(self) -> None:
