@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from agent.shell.replay import recorded_estimate, replay
@@ -50,3 +51,8 @@ def test_a_seaglider_folder_replays_into_cycles_mcap_summary_and_field(tmp_path)
                            cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert field.returncode == 0, field.stderr[-2000:]
     assert len(json.loads(field.stdout)["points"]) == 9
+    pytest.importorskip("matplotlib", reason="the Fig. 3 plot needs the plot extra")
+    png = tmp_path / "sg.png"
+    plot = subprocess.run([sys.executable, "-m", "agent", "plot", out, "--png", png], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300)
+    assert plot.returncode == 0 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", plot.stderr[-2000:]
