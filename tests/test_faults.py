@@ -39,7 +39,7 @@ from agent.agentcore.jobs import LearnJob
 from agent.agentcore.telemetry import SequenceFilter
 from agent.core.config import AgentConfig
 from tests.support.agent_bed import AgentBed
-from agent.detection.surfacing import Surfaced
+from agent.detection import Surfaced
 from agent.core.records import Cycle
 from sim.mission_server import MissionFaults
 

@@ -14,7 +14,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from agent.core.geo import LocalFrame
 from agent.core.records import Cycle
 from agent.detection.machine import TRANSITIONS, step
-from agent.detection.surfacing import (
+from agent.detection import (
     CycleDropped,
     DetectorConfig,
     DetectorError,

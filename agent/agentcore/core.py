@@ -41,8 +41,8 @@ from agent.core.config import AgentConfig
 from agent.core.identity import AutopilotIdentity
 from agent.core.mavlink import COMPANION_COMPONENT, is_autopilot_heartbeat, mavlink
 from agent.core.plans import waypoints
-from agent.detection.surfacing import (CycleDropped, DetectorConfig, DiveStarted, DrSourceChanged, OriginSet,
-                                       Rebooted, Surfaced, SurfacingDetector)
+from agent.detection import (CycleDropped, DetectorConfig, DiveStarted, DrSourceChanged, OriginSet,
+                             Rebooted, Surfaced, SurfacingDetector)
 from agent.navigation import scheduler as sched
 from agent.navigation.mission import MissionClient
 from agent.navigation.plan_watch import PlanWatch

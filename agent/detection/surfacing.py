@@ -53,7 +53,7 @@ from agent.core.clock import BootClock
 from agent.core.geo import LocalFrame
 from agent.detection.autopilot import AutopilotTrack
 from agent.detection.cadence import CLOCK, Cadence
-from agent.detection.config import SPEED_SOURCES, DetectorConfig
+from agent.detection.config import DetectorConfig
 from agent.detection.cycles import DrTrack, duration_problem, hole_problem, make_cycle
 from agent.detection.deadreckoning import OwnDeadReckoning
 from agent.detection.depth import DepthWatch
@@ -71,34 +71,12 @@ from agent.detection.events import (
 from agent.detection.fixes import Fix, Problem, consistent
 from agent.detection.inputs import MessageInputs
 from agent.detection.machine import (
-    TRANSITIONS,
-    DetectorError,
     State,
-    Transition,
     Trigger,
     step,
 )
 from agent.detection.origin import EkfOrigin
 
-__all__ = [
-    "SPEED_SOURCES",
-    "TRANSITIONS",
-    "CycleDropped",
-    "DetectorConfig",
-    "DetectorError",
-    "DiveStarted",
-    "DrSourceChanged",
-    "Event",
-    "FixRejected",
-    "FixRejections",
-    "OriginSet",
-    "Rebooted",
-    "State",
-    "Surfaced",
-    "SurfacingDetector",
-    "Transition",
-    "Trigger",
-]
 
 REBOOT_BACKSTEP_S = 1.0
 FREEZE_EPS_M = 1e-3

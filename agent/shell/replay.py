@@ -25,7 +25,7 @@ from mcap.reader import make_reader
 
 from agent.agentcore import AgentCore, EstimationWorker, UpdateResult
 from agent.core.config import AgentConfig
-from agent.detection.surfacing import Surfaced
+from agent.detection import Surfaced
 from agent.recording.gliders import FORMATS, GliderMission, detect_format, open_glider
 from agent.core.geo import LocalFrame
 from agent.recording import channels
