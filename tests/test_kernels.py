@@ -5,6 +5,7 @@ import pytest
 
 from agent.estimation.gp import DriftNoise, FunctionalGP
 from agent.estimation.kernels import CurlFree, Helmholtz, Incompressible, Standard, as_matrix, make_kernel
+from tests.support.finite_differences import divergence_fd, vorticity_fd
 
 L, VAR = 20e3, 0.3
 
@@ -70,16 +71,6 @@ def test_gram_matrices_are_symmetric_positive_semidefinite(kernel):
     # the cross block is the transpose of its mirror
     other = rng.uniform(-40e3, 40e3, size=(7, 2))
     np.testing.assert_allclose(as_matrix(kernel.cov(pts, other)), as_matrix(kernel.cov(other, pts)).T, atol=1e-14)
-
-
-def divergence_fd(f, pts, h=10.0):
-    ex, ey = np.array([h, 0.0]), np.array([0.0, h])
-    return (f(pts + ex)[:, 0] - f(pts - ex)[:, 0] + f(pts + ey)[:, 1] - f(pts - ey)[:, 1]) / (2 * h)
-
-
-def vorticity_fd(f, pts, h=10.0):
-    ex, ey = np.array([h, 0.0]), np.array([0.0, h])
-    return (f(pts + ex)[:, 1] - f(pts - ex)[:, 1] - f(pts + ey)[:, 0] + f(pts - ey)[:, 0]) / (2 * h)
 
 
 def test_incompressible_posterior_mean_is_divergence_free_and_standard_is_not():

@@ -14,6 +14,7 @@ from agent.estimation.kernels import (
 )
 from sim.flows import DoubleGyre, UniformFlow
 from sim.vehicle import VehicleConfig, run_route, square_route
+from tests.support.finite_differences import divergence_fd, vorticity_fd
 
 HOUR = 3600.0
 
@@ -37,16 +38,6 @@ def test_infinite_coherence_time_reproduces_the_static_estimator_exactly(time_mo
     for t in (None, cycles[0].cycle.dive_time_s, 1e7):
         np.testing.assert_array_equal(static.predict(probe, t)[0], timed.predict(probe, t)[0])
         np.testing.assert_array_equal(static.predict(probe, t)[1], timed.predict(probe, t)[1])
-
-
-def divergence_fd(f, pts, h=10.0):
-    ex, ey = np.array([h, 0.0]), np.array([0.0, h])
-    return (f(pts + ex)[:, 0] - f(pts - ex)[:, 0] + f(pts + ey)[:, 1] - f(pts - ey)[:, 1]) / (2 * h)
-
-
-def vorticity_fd(f, pts, h=10.0):
-    ex, ey = np.array([h, 0.0]), np.array([0.0, h])
-    return (f(pts + ex)[:, 1] - f(pts - ex)[:, 1] - f(pts + ey)[:, 0] + f(pts - ey)[:, 0]) / (2 * h)
 
 
 def test_space_time_estimate_is_divergence_free_at_every_instant():
