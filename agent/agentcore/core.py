@@ -163,10 +163,11 @@ class AgentCore:
 
     # ----------------------------------------------------------------- entry points
     def handle(self, msg, raw: bytes, t_ns: int) -> list:
-        out: list = [RecordRaw("in", bytes(raw), self._unix_ns(msg))]
+        publish_ns = self._unix_ns(msg)
+        out: list = [RecordRaw("in", bytes(raw), publish_ns)]
         try:
             if not self._seq.drop(msg, raw):
-                out += self._handle(msg, t_ns / 1e9)
+                out += self._handle(msg, t_ns / 1e9, publish_ns)
         except Exception as exc:  # one message the core cannot digest must never stop it
             self.failures += 1
             if self.failures & (self.failures - 1) == 0:   # 1st, 2nd, 4th ...: visible, never a flood
@@ -243,7 +244,7 @@ class AgentCore:
         raise TypeError(f"AgentCore.on_result: unknown result {type(result).__name__}")
 
     # ----------------------------------------------------------------- input
-    def _handle(self, msg, now: float) -> list:
+    def _handle(self, msg, now: float, publish_ns: int | None) -> list:
         if self.target_system is None and is_autopilot_heartbeat(msg):
             self.target_system = msg.get_srcSystem()
         if self.target_system is None or msg.get_srcSystem() != self.target_system \
@@ -259,7 +260,7 @@ class AgentCore:
             out += self._schedule(sched.Heard(msg), now)
             out += [Send(m) for m in self.mission.handle(msg, now)]
             out += self._mission_events(now)
-        out += self._telemetry_in(kind, msg)
+        out += self._telemetry_in(kind, msg, publish_ns)
         try:
             events = self.detector.handle(msg)
         except Exception as exc:  # a detector bug must not stop the agent
@@ -276,14 +277,14 @@ class AgentCore:
                                                 upload_retries=self.config.upload_retries,
                                                 upload_retry_s=self.config.upload_retry_s)
 
-    def _telemetry_in(self, kind: str, msg) -> list:
+    def _telemetry_in(self, kind: str, msg, publish_ns: int | None) -> list:
         if kind == "SYSTEM_TIME":
             return system_time(self._clock, msg)
         if kind == "MISSION_CURRENT":
             self.mission_current = int(msg.seq)
         elif kind == "GPS_GLOBAL_ORIGIN":
             self._origin_seen = True
-        return self._telemetry.records(kind, msg, self._unix_ns(msg))
+        return self._telemetry.records(kind, msg, publish_ns)
 
     def _detector_event(self, ev, now: float) -> list:
         out: list = [Log(LOG_LEVELS[ev.level], ev.describe())]

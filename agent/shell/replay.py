@@ -157,6 +157,31 @@ def _message_count(files) -> int | None:
     return total
 
 
+def _passive_config(config: AgentConfig) -> AgentConfig:
+    """`config` for a replay: passive, with no link, mission file, summary or log directory of its own."""
+    return dataclasses.replace(config, passive=True, log_dir=None, summary_json=None, mission_file=None, connect=None)
+
+
+def _passive_run(config: AgentConfig, clock: list, *, recorder=None, summary_json=None,
+                 on_update: Callable | None = None, min_log_level: int = logging.NOTSET) -> tuple[Replayed, ActionRunner]:
+    """A core that does not steer, its worker and an inline runner on the clock `clock[0]`
+    (ns), for a recording's contents (`_passive_config`)."""
+    config = _passive_config(config)
+    core = AgentCore(config, steering=False)
+    worker = EstimationWorker(config.estimator, config.learn_every)
+    rep = Replayed(core, worker, recorder)
+
+    def collect(result) -> None:
+        if isinstance(result, UpdateResult):
+            rep.updates.append(result)
+            if on_update is not None:
+                on_update(rep, result)
+
+    runner = ActionRunner(core, worker, clock_ns=lambda: clock[0], recorder=recorder, summary_json=summary_json,
+                          on_result=collect, min_log_level=min_log_level)
+    return rep, runner
+
+
 def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | None = None,
            on_update: Callable | None = None, progress: bool | None = None,
            stats: DecodeStats | None = None, format: str | None = None, current_correction: str = "auto",
@@ -177,22 +202,11 @@ def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | 
     files = [log_path] if glider else session_files(log_path)
     if config is None:
         config = (None if glider else recorded_config(files[0])) or AgentConfig()
-    config = dataclasses.replace(config, passive=True, log_dir=None, summary_json=None, mission_file=None,
-                                 connect=None)
+    config = _passive_config(config)
     clock = [0]
     recorder = open_recorder(config, path=Path(out_path), clock_ns=lambda: clock[0]) if out_path else None
-    core = AgentCore(config, steering=False)
-    worker = EstimationWorker(config.estimator, config.learn_every)
-    rep = Replayed(core, worker, recorder)
-
-    def collect(result) -> None:
-        if isinstance(result, UpdateResult):
-            rep.updates.append(result)
-            if on_update is not None:
-                on_update(rep, result)
-
-    runner = ActionRunner(core, worker, clock_ns=lambda: clock[0], recorder=recorder, summary_json=summary_json,
-                          on_result=collect)
+    rep, runner = _passive_run(config, clock, recorder=recorder, summary_json=summary_json, on_update=on_update)
+    core = rep.core
     if glider:
         try:
             mission = open_glider(log_path, format=glider, current_correction=current_correction,
@@ -274,18 +288,9 @@ def recorded_estimate(log_path, config: AgentConfig | None = None) -> Replayed:
         return replay(log_path, progress=False, config=config)
     if config is None:
         config = recorded_config(mcaps[0]) or AgentConfig()
-    config = dataclasses.replace(config, passive=True, log_dir=None, summary_json=None, mission_file=None,
-                                 connect=None)
-    core = AgentCore(config, steering=False)
-    worker = EstimationWorker(config.estimator, config.learn_every)
-    rep = Replayed(core, worker)
     clock = [0]
-
-    def collect(result) -> None:
-        if isinstance(result, UpdateResult):
-            rep.updates.append(result)
-
-    runner = ActionRunner(core, worker, clock_ns=lambda: clock[0], on_result=collect, min_log_level=logging.WARNING)
+    rep, runner = _passive_run(config, clock, min_log_level=logging.WARNING)
+    core = rep.core
     runner.run(core.set_frame(LocalFrame(float(origin["lat_deg"]), float(origin["lon_deg"]))))
     for r in sorted(records, key=lambda r: r["index"]):
         cycle = channels.cycle_from_record(r["track"])
