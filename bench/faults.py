@@ -7,9 +7,9 @@ UDP loopback, as the demo does, with one fault switched on. The table compares t
 cycles with the simulator's truth: truth cycles, cycles detected (matched by the boot time of
 the surfacing fix), the median and max |measured drift - true drift|, and the compensated uploads
 (attempts that landed / failed; plans abandoned after all retries). Every run uses the same
-agent configuration: the demo's speed log (VFR_HUD) and detector timeouts for a thinned, lossy
-link (telemetry every 10 s of simulated time at 2000x: 2 minutes before a stream counts as
-stopped, 3 before a DR hole drops a cycle), and a 2 s link watchdog.
+agent configuration: the simulator's through-water speed given (`speed_mps`), detector
+timeouts for a thinned, lossy link (telemetry every 10 s of simulated time at 2000x: 2 minutes
+before a stream counts as stopped, 3 before a DR hole drops a cycle), and a 2 s link watchdog.
 """
 
 from __future__ import annotations

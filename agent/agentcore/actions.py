@@ -2,23 +2,22 @@
 
 The core never sends, writes, logs or computes an estimate itself; it returns these and the
 driver (live, resume or replay) executes them. A driver may leave out what does not apply to
-it (replay sends nothing), but never reorders them.
+it (replay sends nothing), but never reorders them. They are named tuples: immutable, and
+built for every received packet, so cheap to make (a frozen dataclass costs 4x more).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 
-@dataclass(frozen=True)
-class Send:
+class Send(NamedTuple):
     """Send this pymavlink message to the autopilot."""
 
     msg: object
 
 
-@dataclass(frozen=True)
-class RecordRaw:
+class RecordRaw(NamedTuple):
     """Record this received packet on the raw channel ("in"), stamped with the autopilot's time."""
 
     direction: str
@@ -26,8 +25,7 @@ class RecordRaw:
     publish_ns: int | None
 
 
-@dataclass(frozen=True)
-class Record:
+class Record(NamedTuple):
     """Record `obj` on a channel (`topic`, schema `schema`). Timing records go to a `/timing` topic."""
 
     topic: str
@@ -36,23 +34,20 @@ class Record:
     publish_ns: int | None = None
 
 
-@dataclass(frozen=True)
-class AddMetadata:
+class AddMetadata(NamedTuple):
     """Write a metadata record into the recording (and every later part of it)."""
 
     name: str
     data: dict
 
 
-@dataclass(frozen=True)
-class Rotate:
+class Rotate(NamedTuple):
     """Start a new recording part (e.g. one per mission)."""
 
     reason: str
 
 
-@dataclass(frozen=True)
-class Submit:
+class Submit(NamedTuple):
     """Run this estimation job (`agent.agentcore.jobs`) and hand its result to `on_result`.
 
     Jobs must run one at a time in submission order: each one works on the estimate the
@@ -61,14 +56,12 @@ class Submit:
     job: object
 
 
-@dataclass(frozen=True)
-class Log:
+class Log(NamedTuple):
     """A log line for the operator (logging level, text)."""
 
     level: int
     text: str
 
 
-@dataclass(frozen=True)
-class SummaryChanged:
+class SummaryChanged(NamedTuple):
     """The summary (`AgentCore.summary()`) has news: write it out if the driver keeps one."""

@@ -12,8 +12,8 @@ the driver's time `t_ns` as an argument (the core reads no clock):
     on_result(result, t_ns)  the outcome of a `Submit`ted estimation job
 
 The road of one message: it is recorded raw; dropped if it is a duplicate or arrived late
-(`SequenceFilter`); the first autopilot HEARTBEAT latches the target (unless one was given);
-anything not from it is ignored. From the target it feeds the mission scheduler (signs of a
+(`SequenceFilter`); the first autopilot HEARTBEAT latches the target in the run's
+`AutopilotIdentity` (from the given system, if one was given); anything not from it is ignored. From the target it feeds the mission scheduler (signs of a
 foreign plan change), the mission client (transfer replies), telemetry records, and the
 surfacing detector. A `Surfaced` event submits an `UpdateJob` (GP-EM update, field and the
 compensated plan) and a `LearnJob`; their results become cycle, estimate, field and track
@@ -39,7 +39,7 @@ from agent.agentcore.telemetry import SequenceFilter, TelemetryRecords, system_t
 from agent.core.clock import BootClock
 from agent.core.config import AgentConfig
 from agent.core.identity import AutopilotIdentity
-from agent.core.mavlink import COMPANION_COMPONENT, is_autopilot_heartbeat, mavlink
+from agent.core.mavlink import COMPANION_COMPONENT, mavlink
 from agent.core.plans import waypoints
 from agent.detection import (CycleDropped, DetectorConfig, DiveStarted, DrSourceChanged, OriginSet,
                              Rebooted, Surfaced, SurfacingDetector)
@@ -66,13 +66,13 @@ def _first(a) -> float:
 class AgentCore:
     """Messages and results in, actions out (see the module docstring)."""
 
-    def __init__(self, config: AgentConfig, *, intended: list | None = None, steering: bool | None = None):
+    def __init__(self, config: AgentConfig, *, intended: list | None = None, steering: bool | None = None,
+                 identity: AutopilotIdentity | None = None):
         self.config = config
         detector = dict(config.detector)
         if config.speed_mps is not None:
             detector.setdefault("speed_mps", config.speed_mps)   # --speed-mps is the dead reckoning's speed too
         self.detector = SurfacingDetector(DetectorConfig(**detector))
-        self.target_system = config.target_system
         self.steering = (not config.passive) if steering is None else bool(steering)
         self.mission: MissionClient | None = None
         self.scheduler: sched.MissionScheduler | None = None
@@ -93,12 +93,19 @@ class AgentCore:
         self.failures = 0                  # messages the core could not digest
         self.dive_start_s: float | None = None
         self._frame = None
-        self.identity = AutopilotIdentity()
+        # shared with the link and the resumer when live: whoever hears the autopilot first latches it
+        self.identity = identity if identity is not None else AutopilotIdentity(wanted_system=config.target_system)
+        self._identity_recorded = -1       # the identity revision last written to the recording
         self._identity_asked = 0
         self._identity_due_s = 0.0
         self._onboard: dict[int, np.ndarray] = {}     # cycle index -> the vehicle's own current forecast
 
     # ----------------------------------------------------------------- public state
+    @property
+    def target_system(self) -> int | None:
+        """The autopilot's system id: the one given, else the latched one."""
+        return self.config.target_system if self.config.target_system is not None else self.identity.system_id
+
     @property
     def frame(self):
         """The local ENU frame every east/north is relative to (the detector's, or one given)."""
@@ -164,7 +171,7 @@ class AgentCore:
     # ----------------------------------------------------------------- entry points
     def handle(self, msg, raw: bytes, t_ns: int) -> list:
         publish_ns = self._unix_ns(msg)
-        out: list = [RecordRaw("in", bytes(raw), publish_ns)]
+        out: list = [RecordRaw("in", raw if type(raw) is bytes else bytes(raw), publish_ns)]
         try:
             if not self._seq.drop(msg, raw):
                 out += self._handle(msg, t_ns / 1e9, publish_ns)
@@ -205,23 +212,10 @@ class AgentCore:
         return out
 
     def poll(self, t_ns: int) -> list:
-        if self.mission is None:
-            return []
         now = t_ns / 1e9
-        out: list = []
-        if not self._origin_seen and now >= self._origin_due_s:
-            # sent once by the autopilot when set (and on request): ask until it is here, since
-            # the detector uses LOCAL_POSITION_NED only relative to a known EKF origin
-            self._origin_due_s = now + ORIGIN_REQUEST_S
-            out.append(Send(mavlink.MAVLink_command_long_message(
-                self.target_system, self.mission.target_component, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
-                mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0)))
-        if self.identity.uid is None and self._identity_asked < IDENTITY_REQUESTS and now >= self._identity_due_s:
-            self._identity_asked += 1
-            self._identity_due_s = now + IDENTITY_REQUEST_S
-            out.append(Send(mavlink.MAVLink_command_long_message(
-                self.target_system, self.mission.target_component, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
-                mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)))
+        out = self._requests(now)
+        if self.mission is None:
+            return out
         out += [Send(m) for m in self.mission.poll(now)]
         out += self._mission_events(now)
         out += self._schedule(sched.Tick(), now)
@@ -243,17 +237,41 @@ class AgentCore:
             return []
         raise TypeError(f"AgentCore.on_result: unknown result {type(result).__name__}")
 
+    def _requests(self, now: float) -> list:
+        """Ask the latched autopilot for what it tells only once: GPS_GLOBAL_ORIGIN until it is here
+        (the detector uses LOCAL_POSITION_NED only relative to a known EKF origin, and the
+        autopilot's one broadcast may be lost), AUTOPILOT_VERSION (which board this is) a few times."""
+        ident = self.identity
+        if ident.component_id is None:
+            return []
+        out: list = []
+        if not self._origin_seen and now >= self._origin_due_s:
+            self._origin_due_s = now + ORIGIN_REQUEST_S
+            out.append(Send(mavlink.MAVLink_command_long_message(
+                ident.system_id, ident.component_id, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0)))
+        if ident.uid is None and self._identity_asked < IDENTITY_REQUESTS and now >= self._identity_due_s:
+            self._identity_asked += 1
+            self._identity_due_s = now + IDENTITY_REQUEST_S
+            out.append(Send(mavlink.MAVLink_command_long_message(
+                ident.system_id, ident.component_id, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)))
+        return out
+
     # ----------------------------------------------------------------- input
     def _handle(self, msg, now: float, publish_ns: int | None) -> list:
-        if self.target_system is None and is_autopilot_heartbeat(msg):
-            self.target_system = msg.get_srcSystem()
-        if self.target_system is None or msg.get_srcSystem() != self.target_system \
-                or msg.get_srcComponent() == COMPANION_COMPONENT:
+        ident = self.identity
+        ident.observe(msg)
+        target = self.config.target_system
+        if target is None:
+            target = ident.system_id
+        if target is None or msg.get_srcSystem() != target or msg.get_srcComponent() == COMPANION_COMPONENT:
             return []  # only our autopilot steers the agent; never our own echoes
         kind = msg.get_type()
         out: list = []
-        if self.identity.observe(msg):
-            out.append(AddMetadata(AUTOPILOT_METADATA_NAME, self.identity.to_metadata()))
+        if ident.revision != self._identity_recorded:
+            self._identity_recorded = ident.revision
+            out.append(AddMetadata(AUTOPILOT_METADATA_NAME, ident.to_metadata()))
         if self.mission is None and self.steering and kind == "HEARTBEAT":
             self._start_mission(msg.get_srcComponent())
         if self.mission is not None:

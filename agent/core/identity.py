@@ -8,7 +8,7 @@ SITL's ground truth, never sent by a real vehicle) or by a simulator's vendor id
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from agent.core.mavlink import is_autopilot_heartbeat
 
@@ -20,23 +20,37 @@ SIMULATOR_BOARDS = frozenset({(0x1209, 0x5741)})
 
 @dataclass
 class AutopilotIdentity:
-    """What is known of one autopilot; `observe` every message of a stream to fill it in."""
+    """What is known of one autopilot; `observe` every message of a stream to fill it in.
 
+    This is the one place the agent latches its autopilot: the first autopilot HEARTBEAT (from
+    `wanted_system` when one is given) fixes `system_id`. The link, the resumer and the core
+    share one instance per run, whichever of them sees a message first.
+    """
+
+    wanted_system: int | None = None      # the operator's --target-system, if any
     system_id: int | None = None
+    component_id: int | None = None       # the HEARTBEAT's component: where commands go
     autopilot: int | None = None          # MAV_AUTOPILOT
     vehicle_type: int | None = None       # MAV_TYPE
     uid: str | None = None                # AUTOPILOT_VERSION uid (+ uid2), hex
     board: tuple[int, int] | None = None  # (vendor_id, product_id)
     simulated: bool = False
-    _sim_seen: set = field(default_factory=set, repr=False)
+    revision: int = 0                     # counts what `observe` learnt: a cheap "anything new?"
 
     def observe(self, msg) -> bool:
         """Take one message; True when it told something new."""
+        if self._learn(msg):
+            self.revision += 1
+            return True
+        return False
+
+    def _learn(self, msg) -> bool:
         kind = msg.get_type()
         if self.system_id is None:
-            if not is_autopilot_heartbeat(msg):
+            if not is_autopilot_heartbeat(msg) or self.wanted_system not in (None, msg.get_srcSystem()):
                 return False
-            self.system_id, self.autopilot, self.vehicle_type = msg.get_srcSystem(), msg.autopilot, msg.type
+            self.system_id, self.component_id = msg.get_srcSystem(), msg.get_srcComponent()
+            self.autopilot, self.vehicle_type = msg.autopilot, msg.type
             return True
         if msg.get_srcSystem() != self.system_id:
             return False

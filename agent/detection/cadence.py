@@ -33,6 +33,7 @@ class Cadence:
         self._arrival_s: dict[str, float] = {}
         self._periods: dict[str, deque[float]] = {}
         self._period_s: dict[str, float] = {}
+        self._timeouts: dict[str, float] = {}     # timeout_s per stream, until a period changes
         self.outages: list[tuple[float, float]] = []
 
     def note(self, stream: str, now_s: float | None) -> None:
@@ -41,9 +42,17 @@ class Cadence:
             return
         last = self._arrival_s.get(stream)
         if last is not None and now_s > last:
-            window = self._periods.setdefault(stream, deque(maxlen=CADENCE_WINDOW))
+            window = self._periods.get(stream)
+            if window is None:
+                window = self._periods[stream] = deque(maxlen=CADENCE_WINDOW)
             window.append(now_s - last)
-            self._period_s[stream] = _median(window)
+            period = _median(window)
+            if period != self._period_s.get(stream):
+                self._period_s[stream] = period
+                if stream == CLOCK:
+                    self._timeouts.clear()      # every stream's timeout counts the clock's step
+                else:
+                    self._timeouts.pop(stream, None)
         self._arrival_s[stream] = now_s
 
     def period_s(self, stream: str) -> float:
@@ -52,8 +61,11 @@ class Cadence:
 
     def timeout_s(self, stream: str) -> float:
         """How long `stream` may be silent before it counts as stopped."""
-        period = max(self._period_s.get(stream, 0.0), self._period_s.get(CLOCK, 0.0))
-        return max(self.floor_s, STREAM_TIMEOUT_PERIODS * period)
+        timeout = self._timeouts.get(stream)
+        if timeout is None:
+            period = max(self._period_s.get(stream, 0.0), self._period_s.get(CLOCK, 0.0))
+            timeout = self._timeouts[stream] = max(self.floor_s, STREAM_TIMEOUT_PERIODS * period)
+        return timeout
 
     def outage(self, t0: float, t1: float) -> None:
         """No clock message from t0 to t1: forget arrival times (periods stay)."""

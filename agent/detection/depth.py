@@ -18,10 +18,11 @@ class DepthWatch:
 
     def submerged(self, now_s: float | None, timeout_s) -> bool | None:
         """None when no reading is fresh; `timeout_s(stream)` says how long one stays fresh."""
-        fresh = [(t, d) for (s, (t, d)) in self.readings.items() if now_s is None or now_s - t <= timeout_s(s)]
-        if not fresh:
-            return None
-        return max(fresh)[1] > self.surface_depth_m
+        newest = None
+        for stream, reading in self.readings.items():
+            if (now_s is None or now_s - reading[0] <= timeout_s(stream)) and (newest is None or reading > newest):
+                newest = reading
+        return None if newest is None else newest[1] > self.surface_depth_m
 
     def deepest_m(self) -> float:
         return max(d for _, d in self.readings.values())

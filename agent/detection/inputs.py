@@ -55,11 +55,12 @@ class MessageInputs:
 
     def handle(self, msg) -> list[Event]:
         """Feed one decoded message; returns the events it caused (often none)."""
-        get_type = getattr(msg, "get_type", None)
-        if not callable(get_type):
+        try:
+            kind = msg.get_type()
+        except AttributeError:
             raise TypeError(f"handle() takes a decoded MAVLink message with get_type(); got "
-                            f"{type(msg).__name__} in state {self.state.name}")
-        handler = self._HANDLERS.get(get_type())
+                            f"{type(msg).__name__} in state {self.state.name}") from None
+        handler = self._HANDLERS.get(kind)
         events: list[Event] = []
         if handler is not None:
             handler(self, msg, events)

@@ -224,9 +224,6 @@ class SurfacingDetector(MessageInputs):
     def _now(self) -> float:
         return math.nan if self._clock_s is None else self._clock_s
 
-    def _timeout(self, stream: str) -> float:
-        return self._cadence.timeout_s(stream)
-
     def _confirm_timeout(self) -> float:
         return max(self.config.confirm_timeout_s, (self.config.confirm_fixes + 0.5) * self._cadence.period_s("GPS_RAW_INT"))
 
@@ -306,10 +303,10 @@ class SurfacingDetector(MessageInputs):
     def _tick(self, events: list[Event]) -> None:
         now = self._clock_s
         if (self.state is State.SURFACE and self._last_valid_rx_s is not None
-                and now - self._last_valid_rx_s > self._timeout("GPS_RAW_INT")):
+                and now - self._last_valid_rx_s > self._cadence.timeout_s("GPS_RAW_INT")):
             self._fire(Trigger.FIXES_STOPPED, events, fixes_stopped=True)
         if self.state is State.DIVING and self._source == "autopilot":
-            lpn_timeout = self._timeout("LOCAL_POSITION_NED")
+            lpn_timeout = self._cadence.timeout_s("LOCAL_POSITION_NED")
             if self._ap.rx_s is None or now - self._ap.rx_s > lpn_timeout:
                 if self._ekf_aiding_fresh():
                     self._ap.pause()
@@ -323,7 +320,7 @@ class SurfacingDetector(MessageInputs):
 
     # ---------------------------------------------------------------- depth
     def _submerged(self) -> bool | None:
-        return self._depth.submerged(self._clock_s, self._timeout)
+        return self._depth.submerged(self._clock_s, self._cadence.timeout_s)
 
     def _note_depth(self, stream: str, t: float, depth_m: float) -> None:
         in_dive = self.state in (State.DIVING, State.CONFIRMING)
@@ -356,11 +353,11 @@ class SurfacingDetector(MessageInputs):
     def _ekf_aiding_fresh(self) -> bool:
         """EKF_STATUS_REPORT came within its timeout and says horizontal position is aided."""
         return (self._ekf_flags is not None and self._ekf_rx_s is not None and self._aided()
-                and self._clock_s - self._ekf_rx_s <= self._timeout("EKF_STATUS_REPORT"))
+                and self._clock_s - self._ekf_rx_s <= self._cadence.timeout_s("EKF_STATUS_REPORT"))
 
     def _autopilot_ready(self, t0: float) -> bool:
         return (self._ned() is not None and self._aided()
-                and self._ap.ready(t0, self._clock_s, self._timeout("LOCAL_POSITION_NED")))
+                and self._ap.ready(t0, self._clock_s, self._cadence.timeout_s("LOCAL_POSITION_NED")))
 
     def _stamp_ok(self, stream: str, t: float, value: object, track: str) -> bool:
         """Accept a sample only with a time after the stream's previous one; flag the track if not."""
@@ -383,7 +380,7 @@ class SurfacingDetector(MessageInputs):
         if speed <= MOVING_SPEED_MPS or self._still is None or \
                 math.hypot(e - self._still[1], n - self._still[2]) > FREEZE_EPS_M:
             self._still = (t, e, n)
-        elif t - self._still[0] >= self._timeout("LOCAL_POSITION_NED"):
+        elif t - self._still[0] >= self._cadence.timeout_s("LOCAL_POSITION_NED"):
             self._switch_own(f"LOCAL_POSITION_NED frozen for {t - self._still[0]:.1f} s "
                              f"while reporting {speed:.2f} m/s", events)
 

@@ -55,7 +55,8 @@ from typing import Callable
 
 from pymavlink import mavutil
 
-from agent.core.mavlink import COMPANION_COMPONENT, is_autopilot_heartbeat, mavlink, signing_key
+from agent.core.identity import AutopilotIdentity
+from agent.core.mavlink import COMPANION_COMPONENT, mavlink, signing_key
 from agent.shell.config import parse_connect
 from agent.shell.shedding import BEHIND_S, LinkStats, LoadShedder
 
@@ -213,13 +214,14 @@ class Link:
     def __init__(self, url: str, on_message: Callable, on_sent: Callable | None = None, *,
                  on_raw: Callable | None = None, target_system: int | None = None,
                  signing_key: bytes | None = None, quiet_s: float = 10.0, heartbeat_s: float = 1.0,
-                 shedder: LoadShedder | None = None):
+                 shedder: LoadShedder | None = None, identity: AutopilotIdentity | None = None):
         self.url = url
         self.on_message = on_message
         self.on_sent = on_sent
         self.on_raw = on_raw
-        self.target_system = target_system
-        self.latched = target_system is not None
+        # the run's one autopilot latch (shared with the core: pass its `identity`, which knows
+        # any wanted system), filled here when heard first
+        self.identity = identity if identity is not None else AutopilotIdentity(wanted_system=target_system)
         self.signing_key = signing_key
         self.quiet_s = quiet_s
         self.heartbeat_s = heartbeat_s
@@ -354,11 +356,9 @@ class Link:
             self._heard = True
             if self._waiting_logged_s > -math.inf:
                 log.info("link: heard from %d/%d on %s", msg.get_srcSystem(), msg.get_srcComponent(), self.url)
-        first = (is_autopilot_heartbeat(msg) and not self._streams_requested
-                 and msg.get_srcSystem() == (self.target_system or msg.get_srcSystem()))
+        first = self.identity.observe(msg) and not self._streams_requested and self.identity.system_id is not None \
+            and msg.get_type() == "HEARTBEAT"
         if first:
-            self.target_system = msg.get_srcSystem()
-            self.latched = True
             conn.mav.srcSystem = self.target_system
             log.info("autopilot is system %d (%s); companion speaks as %d/%d", self.target_system,
                      mavlink.enums["MAV_TYPE"][msg.type].name, self.target_system, COMPANION_COMPONENT)
@@ -382,6 +382,16 @@ class Link:
         if not shed:
             self.delivered += 1
             self.on_message(msg, packet, rx_ns)
+
+    @property
+    def target_system(self) -> int | None:
+        """The autopilot's system id: latched, or the one given."""
+        ident = self.identity
+        return ident.system_id if ident.system_id is not None else ident.wanted_system
+
+    @property
+    def latched(self) -> bool:
+        return self.target_system is not None
 
     def _note_lag(self) -> None:
         """Set the shedding level from the lags, and warn (once a minute) when behind."""
@@ -443,8 +453,6 @@ class Link:
         for msg_id, interval in STREAMS_US.items():
             self.send(mavlink.MAVLink_command_long_message(
                 ts, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, interval, 0, 0, 0, 0, 0))
-        self.send(mavlink.MAVLink_command_long_message(
-            ts, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0))
         self._streams_requested = True
 
     async def _heartbeat(self) -> None:

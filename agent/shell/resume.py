@@ -50,7 +50,7 @@ from pathlib import Path
 
 from agent.agentcore import AgentCore
 from agent.core.identity import AutopilotIdentity
-from agent.core.mavlink import COMPANION_COMPONENT, mavlink
+from agent.core.mavlink import COMPANION_COMPONENT
 from agent.core.plans import item_from_msg, waypoints
 from agent.navigation.plan_watch import PlanWatch
 from agent.recording import channels
@@ -287,15 +287,14 @@ class Resumer:
     """
 
     def __init__(self, core: AgentCore, runner: ActionRunner, stop: asyncio.Event | None = None, *,
-                 send=None, now_s: float | None = None, identity_wait_s: float = IDENTITY_WAIT_S):
+                 now_s: float | None = None, identity_wait_s: float = IDENTITY_WAIT_S):
         self.core = core
         self.runner = runner
         self.stop = stop
-        self.send = send
         self.live = False
         self.report: ResumeReport | None = None
         self.plan: ResumePlan | None = None
-        self.identity = AutopilotIdentity()
+        self.identity = core.identity           # the run's one latch, shared with the core and the link
         self._now_s = now_s
         self._wait_s = identity_wait_s
         self._decide_at: float | None = None
@@ -313,18 +312,15 @@ class Resumer:
         if len(self._queue) >= QUEUE_LIMIT:
             self._queue.popleft()
         self._queue.append((msg, packet))
-        target = self.core.config.target_system
-        if self._deciding or (target is not None and msg.get_srcSystem() != target and not self.identity.known):
+        if self._deciding:
             return
-        if self.identity.observe(msg):
-            if self._decide_at is None:     # the autopilot's first HEARTBEAT: ask who it is
-                self._decide_at = time.monotonic() + self._wait_s
-                if self.send is not None:
-                    self.send(mavlink.MAVLink_command_long_message(
-                        self.identity.system_id, msg.get_srcComponent(), mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
-                        mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0))
-            elif self.identity.uid is not None:
-                self._decide()
+        self.identity.observe(msg)
+        if self._decide_at is None and self.identity.known:
+            # the autopilot is heard: wait a little for its AUTOPILOT_VERSION (the core asks for it)
+            self._decide_at = time.monotonic() + self._wait_s
+            self.runner.run(self.core.poll(time.monotonic_ns()))
+        if self.identity.uid is not None:
+            self._decide()
 
     def start(self) -> None:
         """Go live at once when there is nothing to resume from; else wait for the autopilot."""
@@ -335,8 +331,13 @@ class Resumer:
                      self.core.config.log_dir)
 
     def poll(self) -> None:
-        if not self.live and not self._deciding and self._decide_at is not None and time.monotonic() >= self._decide_at:
+        """While waiting: the core's requests (only those: it steers nothing before it is live)."""
+        if self.live or self._deciding:
+            return
+        if self._decide_at is not None and time.monotonic() >= self._decide_at:
             self._decide()
+        else:
+            self.runner.run(self.core.poll(time.monotonic_ns()))
 
     def _decide(self) -> None:
         self._deciding = True

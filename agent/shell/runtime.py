@@ -153,7 +153,7 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
 
     runner = ActionRunner(core, worker, clock_ns=time.monotonic_ns, send=send, recorder=out,
                           summary_json=config.summary_json, submit=ThreadSubmit(loop, worker))
-    resumer = Resumer(core, runner, stop, send=None if config.passive else send)
+    resumer = Resumer(core, runner, stop)
 
     def on_sent(msg, packet: bytes, host_time_ns: int) -> None:
         if recorder is not None:
@@ -164,7 +164,7 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
             recorder.raw("shed", packet, core.publish_ns(msg))
 
     link = Link(config.connect, resumer.on_message, on_sent, on_raw=on_raw if recorder is not None else None,
-                target_system=config.target_system, signing_key=key, quiet_s=config.link_quiet_s)
+                identity=core.identity, signing_key=key, quiet_s=config.link_quiet_s)
     await link.start()
     resumer.start()
     if status is not None:
