@@ -81,9 +81,14 @@ def test_demo_run_detects_every_cycle_and_steers_better(demo_run):
     assert np.all(miss[1:] < uncomp[1:]), (miss, uncomp)
 
 
-# 3 km legs: own dead reckoning from heading samples 5-10 s apart (the simulator's streams thinned
-# at 1000-2000x) is good to ~0.2 % of the leg, so a 15 m budget needs legs of a few km.
+# Own dead reckoning is as good as its samples: at the default test cadence (heading every 10 s
+# of simulated time, throttle and DVL every 20 s) a start or stop of the thruster is placed only
+# to +-10 s, i.e. +-10 m at 1 m/s per dive end. A real ArduSub streams ATTITUDE and VFR_HUD at
+# several Hz; these tests stream 4x denser than the default (every 2.5 s / 5 s of simulated
+# time) at a 4x lower speed-up, the same messages per wall second, on 3 km legs.
 SHORT_LEGS = ["--square-km", "3"]
+OWN_DR_STREAM_HZ = 0.4
+OWN_DR_SPEEDUPS = (500.0, 250.0)
 # The simulator's forward throttle: speed = 2 m/s x sqrt(throttle / 100), 0 when not propelled.
 SIM_THROTTLE_MAP = [[t, 2.0 * (t / 100.0) ** 0.5] for t in (0, 1, 4, 9, 16, 25, 36, 49, 64, 81, 100)]
 
@@ -94,32 +99,31 @@ def test_ardusub_nav_own_dead_reckoning(tmp_path):
     rises unpropelled), never from the frozen ground speed in VFR_HUD, and see every surfacing."""
     config = tmp_path / "throttle.toml"
     config.write_text(f"[detector]\nthrottle_speed_map = {SIM_THROTTLE_MAP!r}\n")
-    run = adaptive_demo(tmp_path, cycles=6, nav="ardusub", need_compensation=False,
-                        extra_agent=["--config", str(config)], extra_sim=SHORT_LEGS)
+    run = adaptive_demo(tmp_path, cycles=4, nav="ardusub", need_compensation=False, stream_hz=OWN_DR_STREAM_HZ,
+                        speedups=OWN_DR_SPEEDUPS, extra_agent=["--config", str(config)], extra_sim=SHORT_LEGS)
     assert run["sim_rc"] == 0 and run["agent_rc"] == 0, run["agent_log_text"][-2000:]
     truth, summary = run["truth_data"], run["summary_data"]
     pairs = matched(summary, truth)
-    assert len(pairs) == len(truth_cycles(truth)) >= 6
+    assert len(pairs) == len(truth_cycles(truth)) >= 4
     assert all(c["dr_source"] == "own" for c, _ in pairs)
     errors = drift_errors_m(pairs)
-    assert np.all(errors < 20.0), errors      # GPS noise at both ends, as for the autopilot's own DR
+    assert np.all(errors < 15.0), errors
     assert run["agent_log_text"].count("(throttle)") >= len(pairs)
     assert "LOCAL_POSITION_NED" in run["agent_log_text"] or "EKF" in run["agent_log_text"]
 
 
-def test_ardusub_with_a_dvl_and_no_config_measures_every_drift_within_30_m(tmp_path):
+def test_ardusub_with_a_dvl_and_no_config_measures_every_drift_within_15_m(tmp_path):
     """As a real ArduSub reports (VFR_HUD.airspeed a frozen ground speed, LOCAL_POSITION_NED
     stopping underwater) plus a DVL's water track (VISION_POSITION_DELTA): with no config the
     agent picks the DVL, never a ground speed, and gets the drift of every leg of the square."""
-    run = adaptive_demo(tmp_path, cycles=4, nav="ardusub", need_compensation=False, extra_sim=["--dvl", *SHORT_LEGS])
+    run = adaptive_demo(tmp_path, cycles=4, nav="ardusub", need_compensation=False, stream_hz=OWN_DR_STREAM_HZ,
+                        speedups=OWN_DR_SPEEDUPS, extra_sim=["--dvl", *SHORT_LEGS])
     assert run["sim_rc"] == 0 and run["agent_rc"] == 0, run["agent_log_text"][-2000:]
     truth, summary = run["truth_data"], run["summary_data"]
     pairs = matched(summary, truth)
     assert len(pairs) == len(truth_cycles(truth)) >= 4
     errors = drift_errors_m(pairs)
-    # The DVL's 5 Hz deltas reach the agent thinned to the simulator's stream cap: its mean speed
-    # comes out a few % low on some legs (measured 6-27 m on 3 km legs; the throttle map: < 15 m).
-    assert np.all(errors < 30.0), errors
+    assert np.all(errors < 15.0), errors
     assert run["agent_log_text"].count("(dvl)") >= len(pairs)      # each own-DR dive says it used the DVL
 
 

@@ -56,6 +56,10 @@ ORIGIN_REQUEST_S = 0.25
 IDENTITY_REQUEST_S = 1.0
 IDENTITY_REQUESTS = 10
 AUTOPILOT_METADATA_NAME = "driftnav.autopilot"
+# what `_telemetry_in` reads: the clock, the mission's progress, the EKF origin, and the fixes
+# and positions recorded as LocationFix
+TELEMETRY_KINDS = frozenset({"SYSTEM_TIME", "MISSION_CURRENT", "GPS_GLOBAL_ORIGIN", "GPS_RAW_INT",
+                             "GLOBAL_POSITION_INT"})
 LOG_LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING}
 
 
@@ -278,7 +282,8 @@ class AgentCore:
             out += self._schedule(sched.Heard(msg), now)
             out += [Send(m) for m in self.mission.handle(msg, now)]
             out += self._mission_events(now)
-        out += self._telemetry_in(kind, msg, publish_ns)
+        if kind in TELEMETRY_KINDS:
+            out += self._telemetry_in(kind, msg, publish_ns)
         try:
             events = self.detector.handle(msg)
         except Exception as exc:  # a detector bug must not stop the agent

@@ -30,26 +30,21 @@ class SequenceFilter:
         self._newest: dict[tuple[int, int], tuple[int, bytes]] = {}
         self.dropped = 0
 
-    def check(self, msg, packet: bytes) -> str | None:
-        """"duplicate", "late" or None (in order)."""
+    def drop(self, msg, packet: bytes) -> bool:
+        """Duplicates, and late packets except the mission protocol's (which copes with any order)."""
         key = (msg.get_srcSystem(), msg.get_srcComponent())
         seq = msg.get_seq()
         newest = self._newest.get(key)
-        ahead = 1 if newest is None else (seq - newest[0]) % 256
-        if ahead == 0 and packet == newest[1]:
-            return "duplicate"
-        if ahead > 255 - self.window:
-            return "late"
+        if newest is not None:
+            ahead = (seq - newest[0]) % 256
+            if (ahead == 0 and packet == newest[1]) or (
+                    ahead > 255 - self.window and not msg.get_type().startswith(("MISSION_", "COMMAND_ACK"))):
+                self.dropped += 1
+                return True
+            if ahead > 255 - self.window:
+                return False        # a late mission packet: taken, the count stays with the newest
         self._newest[key] = (seq, packet)
-        return None
-
-    def drop(self, msg, packet: bytes) -> bool:
-        """Duplicates, and late packets except the mission protocol's (which copes with any order)."""
-        verdict = self.check(msg, packet)
-        if verdict == "late" and msg.get_type().startswith(("MISSION_", "COMMAND_ACK")):
-            verdict = None
-        self.dropped += verdict is not None
-        return verdict is not None
+        return False
 
     def reset(self) -> None:
         """Forget every sender's count (after a gap in which counts moved on unseen)."""

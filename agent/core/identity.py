@@ -38,32 +38,27 @@ class AutopilotIdentity:
     revision: int = 0                     # counts what `observe` learnt: a cheap "anything new?"
 
     def observe(self, msg) -> bool:
-        """Take one message; True when it told something new."""
-        if self._learn(msg):
-            self.revision += 1
-            return True
-        return False
-
-    def _learn(self, msg) -> bool:
-        kind = msg.get_type()
+        """Take one message; True when it told something new (and `revision` counts it)."""
         if self.system_id is None:
             if not is_autopilot_heartbeat(msg) or self.wanted_system not in (None, msg.get_srcSystem()):
                 return False
             self.system_id, self.component_id = msg.get_srcSystem(), msg.get_srcComponent()
             self.autopilot, self.vehicle_type = msg.autopilot, msg.type
-            return True
-        if msg.get_srcSystem() != self.system_id:
+        elif msg.get_srcSystem() != self.system_id:
             return False
-        if kind in SIMULATOR_MESSAGES and not self.simulated:
-            self.simulated = True
-            return True
-        if kind == "AUTOPILOT_VERSION" and self.uid is None:
-            uid2 = bytes(getattr(msg, "uid2", b"") or b"")
-            self.uid = f"{int(msg.uid):016x}" + (uid2.hex() if any(uid2) else "")
-            self.board = (int(msg.vendor_id), int(msg.product_id))
-            self.simulated |= self.board in SIMULATOR_BOARDS
-            return True
-        return False
+        else:
+            kind = msg.get_type()
+            if kind in SIMULATOR_MESSAGES and not self.simulated:
+                self.simulated = True
+            elif kind == "AUTOPILOT_VERSION" and self.uid is None:
+                uid2 = bytes(getattr(msg, "uid2", b"") or b"")
+                self.uid = f"{int(msg.uid):016x}" + (uid2.hex() if any(uid2) else "")
+                self.board = (int(msg.vendor_id), int(msg.product_id))
+                self.simulated |= self.board in SIMULATOR_BOARDS
+            else:
+                return False
+        self.revision += 1
+        return True
 
     @property
     def known(self) -> bool:

@@ -104,14 +104,15 @@ def kept_up_reason(run: dict, need_compensation: bool = True) -> str | None:
 
 
 def adaptive_demo(run_dir: Path, *, cycles: int, nav: str = "dr", speedups=SPEEDUPS, need_compensation: bool = True,
-                  **kwargs) -> dict:
+                  stream_hz: float = WALL_HZ_PER_SPEEDUP, **kwargs) -> dict:
     """run_demo_processes at the first speed-up the agent keeps up with (see the module
     docstring); `tries` lists the reasons of the runs before it. pytest.fail if the simulator
-    did not finish, or the agent kept up at none."""
+    did not finish, or the agent kept up at none. `stream_hz`: the position, GPS and attitude
+    streams' rate in simulated time (the rest at half of it); the wall rate is that x speed-up."""
     tries = []
     for speedup in speedups:
         run = run_demo_processes(run_dir / f"x{speedup:g}", cycles=cycles, nav=nav, speedup=speedup,
-                                 max_wall_hz=WALL_HZ_PER_SPEEDUP * speedup, **kwargs)
+                                 max_wall_hz=stream_hz * speedup, **kwargs)
         reason = unfinished_reason(run)
         if reason is not None:
             pytest.fail(reason, pytrace=False)
