@@ -1,0 +1,488 @@
+"""A real ArduSub SITL, a scripted pilot on its first serial port, and the truth it reports.
+
+The binary is ArduPilot's `build/sitl/bin/ardusub` (docs/ardusub-sitl.md says how to build
+one). It is launched the way ArduPilot's autotest launches it: its own working directory (for
+its eeprom.bin and logs), the sub's default parameters, the built-in `vectored` frame, one
+MAVLink port for the pilot (serial0) and one for the agent (serial1, MAVLink 2 by default).
+
+The pilot flies as a person with a joystick would: ALT_HOLD (ArduSub's depth hold, which needs
+no position), MANUAL_CONTROL sticks (x forward, z vertical with 500 neutral, r yaw), the
+vehicle's heading from ATTITUDE and its depth from SIM_STATE. The simulation's water current is
+ArduPilot's simulated wind (SIM_WIND_SPD from SIM_WIND_DIR, the direction it comes from; with
+SIM_WIND_T=1 it is not scaled down below the surface); the submarine model's drag acts on the
+velocity relative to it, so the vehicle drifts with it. A dive without GPS is SIM_GPS1_ENABLE=0.
+Ground truth: SIM_STATE (true position and ground velocity), paired with the boot clock
+(time_boot_ms of the messages around it).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from pymavlink import mavutil
+
+ENV_BINARY = "ARDUSUB_SITL"
+ENV_DEFAULTS = "ARDUSUB_SITL_DEFAULTS"
+DEFAULTS_RELATIVE = Path("Tools/autotest/default_params/sub.parm")   # in the ArduPilot tree
+HOME_LAT_DEG, HOME_LON_DEG = 44.0, -30.0     # North Atlantic: far from (0, 0) and from the equator
+ALT_HOLD = 2                                 # ArduSub's mode numbers (ArduSub/mode.h)
+SITL_BASE_TCP_PORT = 5760                    # SITL's TCP ports: 5760 + 10 x instance (+ serial index)
+PILOT_SYSTEM_ID = 255                        # a ground station's customary system id
+STICK_NEUTRAL_Z = 500                        # MANUAL_CONTROL.z: 0..1000, 500 = no vertical thrust
+STICK_MAX = 1000
+FORCE_ARM_MAGIC = 21196                      # MAV_CMD_COMPONENT_ARM_DISARM param2: skip pre-arm checks
+CONTROL_PERIOD_S = 0.2                       # simulated seconds between MANUAL_CONTROL messages
+YAW_GAIN = 12.0                              # stick units per degree of heading error
+YAW_STICK_MAX = 400
+DEPTH_GAIN = 200.0                           # stick units per metre of depth error
+DEPTH_STICK_MAX = 300
+
+
+class SitlError(AssertionError):
+    """The SITL or the pilot could not do what a step needed; the message says which and why."""
+
+
+def skip_reason(env=os.environ) -> str | None:
+    """Why a live ArduSub test cannot run here (no binary named, or not an executable file)."""
+    path = env.get(ENV_BINARY)
+    if not path:
+        return f"{ENV_BINARY} does not name a built ardusub binary (see docs/ardusub-sitl.md)"
+    if not Path(path).is_file() or not os.access(path, os.X_OK):
+        return f"{ENV_BINARY}={path} is not an executable file (see docs/ardusub-sitl.md)"
+    return None
+
+
+def defaults_file(binary: Path, env=os.environ) -> Path:
+    """The sub's default parameters: ARDUSUB_SITL_DEFAULTS, else next to the binary's tree
+    (<root>/build/sitl/bin/ardusub -> <root>/Tools/autotest/default_params/sub.parm)."""
+    given = env.get(ENV_DEFAULTS)
+    path = Path(given) if given else Path(binary).resolve().parents[3] / DEFAULTS_RELATIVE
+    if not path.is_file():
+        raise SitlError(f"the sub's default parameters {path} do not exist; set {ENV_DEFAULTS} to "
+                        f"{DEFAULTS_RELATIVE} of the ArduPilot tree the binary was built from")
+    return path
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _tcp_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def free_instance(max_instance: int = 30) -> int:
+    """A SITL instance number whose TCP ports (the serials not given a UDP link) are free."""
+    for i in range(max_instance):
+        if all(_tcp_free(SITL_BASE_TCP_PORT + 10 * i + k) for k in range(4)):
+            return i
+    raise SitlError(f"no SITL instance 0..{max_instance - 1} has its TCP ports free")
+
+
+def start_sitl(binary: Path, run_dir: Path, pilot_port: int, agent_port: int, *, speedup: float) -> subprocess.Popen:
+    """The SITL process, run in `run_dir`, sending to the pilot's and the agent's UDP ports."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cmd = [str(Path(binary).resolve()), "--model", "vectored", "--speedup", f"{speedup:g}",
+           "-I", str(free_instance()), "--defaults", str(defaults_file(binary)),
+           "--home", f"{HOME_LAT_DEG},{HOME_LON_DEG},0,0",
+           "--serial0", f"udpclient:127.0.0.1:{pilot_port}", "--serial1", f"udpclient:127.0.0.1:{agent_port}"]
+    log = open(run_dir / "sitl.log", "w")
+    return subprocess.Popen(cmd, cwd=run_dir, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def stop_process(proc: subprocess.Popen | None, *, interrupt: bool = False, timeout_s: float = 20.0) -> int | None:
+    """Stop one process we started (SIGINT first when `interrupt`, else SIGTERM; SIGKILL after
+    `timeout_s`); its exit code."""
+    if proc is None:
+        return None
+    if proc.poll() is None:
+        if interrupt:
+            proc.send_signal(2)
+        else:
+            proc.terminate()
+        try:
+            return proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    return proc.wait()
+
+
+@dataclass(frozen=True)
+class Truth:
+    """One SIM_STATE sample: the true position, depth and ground velocity at boot time `time_s`."""
+
+    time_s: float
+    lat_deg: float
+    lon_deg: float
+    depth_m: float
+    north_mps: float
+    east_mps: float
+    yaw_deg: float
+
+
+def wrap_deg(a: float) -> float:
+    return (a + 180.0) % 360.0 - 180.0
+
+
+class Pilot:
+    """A ground station on the SITL's serial0 that sets parameters, uploads a plan, arms and
+    flies with sticks, keeping every SIM_STATE sample as ground truth."""
+
+    def __init__(self, port: int, speedup: float, sitl: subprocess.Popen):
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=PILOT_SYSTEM_ID,
+                                               source_component=mavutil.mavlink.MAV_COMP_ID_MISSIONPLANNER,
+                                               dialect="ardupilotmega")
+        self.speedup = speedup
+        self.sitl = sitl
+        self.target = 1
+        self.now_s = 0.0              # the autopilot's boot clock, from time_boot_ms
+        self.yaw_deg: float | None = None
+        self.truth: list[Truth] = []
+        self.params: dict[str, float] = {}
+        self.acks: dict[int, int] = {}
+        self.origin = None
+        self.mode: int | None = None
+        self.armed = False
+        self.texts: list[str] = []
+        self.x = 0
+        self.depth_target_m: float | None = None
+        self.heading_deg: float | None = None
+        self._last_control_s = -math.inf
+        self._last_heartbeat_wall = 0.0
+        self._pending: list = []
+
+    # ---------------------------------------------------------------- state
+    @property
+    def depth_m(self) -> float:
+        return self.truth[-1].depth_m if self.truth else 0.0
+
+    def _note(self, msg) -> None:
+        kind = msg.get_type()
+        if msg.get_srcSystem() != self.target and kind != "BAD_DATA":
+            return
+        t_ms = getattr(msg, "time_boot_ms", None)
+        if isinstance(t_ms, int) and t_ms / 1e3 > self.now_s:
+            self.now_s = t_ms / 1e3
+        if kind == "ATTITUDE":
+            self.yaw_deg = math.degrees(msg.yaw) % 360.0
+        elif kind == "SIM_STATE":
+            self.truth.append(Truth(self.now_s, msg.lat_int / 1e7, msg.lon_int / 1e7, -float(msg.alt),
+                                    float(msg.vn), float(msg.ve), math.degrees(msg.yaw) % 360.0))
+        elif kind == "HEARTBEAT" and msg.get_srcComponent() == 1:
+            self.mode = msg.custom_mode
+            self.armed = bool(msg.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        elif kind == "PARAM_VALUE":
+            self.params[msg.param_id] = msg.param_value
+        elif kind == "COMMAND_ACK":
+            self.acks[msg.command] = msg.result
+        elif kind == "GPS_GLOBAL_ORIGIN":
+            self.origin = (msg.latitude / 1e7, msg.longitude / 1e7)
+        elif kind == "STATUSTEXT":
+            self.texts.append(msg.text)
+        elif kind.startswith("MISSION_"):
+            self._pending.append(msg)
+
+    def pump(self, wait_s: float = 0.01) -> None:
+        """Read what has arrived, send the sticks when due and a 1 Hz heartbeat."""
+        if self.sitl.poll() is not None:
+            raise SitlError(f"the SITL exited with code {self.sitl.returncode} (see sitl.log)")
+        msg = self.conn.recv_match(blocking=True, timeout=wait_s)
+        while msg is not None:
+            self._note(msg)
+            msg = self.conn.recv_match(blocking=False)
+        wall = time.monotonic()
+        if wall - self._last_heartbeat_wall >= 1.0:
+            self._last_heartbeat_wall = wall
+            self.conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        if self.armed and self.now_s - self._last_control_s >= CONTROL_PERIOD_S:
+            self._last_control_s = self.now_s
+            self._send_sticks()
+
+    def _send_sticks(self) -> None:
+        r = 0
+        if self.heading_deg is not None and self.yaw_deg is not None:
+            r = int(max(-YAW_STICK_MAX, min(YAW_STICK_MAX, YAW_GAIN * wrap_deg(self.heading_deg - self.yaw_deg))))
+        z = STICK_NEUTRAL_Z
+        if self.depth_target_m is not None:
+            z -= int(max(-DEPTH_STICK_MAX, min(DEPTH_STICK_MAX, DEPTH_GAIN * (self.depth_target_m - self.depth_m))))
+        self.conn.mav.manual_control_send(self.target, int(self.x), 0, z, r, 0)
+
+    def wait(self, done, sim_s: float, what: str, wall_s: float | None = None) -> None:
+        """Fly on until `done()` holds; SitlError naming `what` after `sim_s` simulated seconds
+        (or `wall_s` wall seconds: a SITL that stopped advancing its clock)."""
+        start_sim, start_wall = self.now_s, time.monotonic()
+        wall_limit = wall_s if wall_s is not None else 60.0 + 5.0 * sim_s / self.speedup
+        while not done():
+            self.pump()
+            if self.now_s - start_sim > sim_s:
+                raise SitlError(f"{what}: not within {sim_s:g} s of simulated time")
+            if time.monotonic() - start_wall > wall_limit:
+                raise SitlError(f"{what}: not within {wall_limit:.0f} s of wall time (the SITL's clock "
+                                f"went {self.now_s - start_sim:.1f} s)")
+
+    def hold(self, sim_s: float, what: str = "holding") -> None:
+        until = self.now_s + sim_s
+        self.wait(lambda: self.now_s >= until, sim_s + 5.0, what)
+
+    # ---------------------------------------------------------------- set-up
+    def connect(self, wall_s: float = 60.0) -> None:
+        start = time.monotonic()
+        while True:
+            if self.sitl.poll() is not None:
+                raise SitlError(f"the SITL exited with code {self.sitl.returncode} before its first heartbeat")
+            msg = self.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+            if msg is not None and msg.get_srcComponent() == 1 and msg.type == mavutil.mavlink.MAV_TYPE_SUBMARINE:
+                self.target = msg.get_srcSystem()
+                self._note(msg)
+                return
+            if time.monotonic() - start > wall_s:
+                raise SitlError(f"SITL sent no submarine HEARTBEAT within {wall_s:g} s")
+
+    def request_interval(self, msg_id: int, hz: float) -> None:
+        self.conn.mav.command_long_send(self.target, 1, mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                        msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
+
+    def set_param(self, name: str, value: float, sim_s: float = 20.0) -> None:
+        """PARAM_SET until the autopilot echoes the value."""
+        self.params.pop(name, None)
+        last = [-math.inf]
+
+        def echoed() -> bool:
+            if self.now_s - last[0] > 1.0:
+                last[0] = self.now_s
+                self.conn.mav.param_set_send(self.target, 1, name.encode(), float(value),
+                                             mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+            return name in self.params and abs(self.params[name] - value) <= 1e-6 * max(1.0, abs(value))
+
+        self.wait(echoed, sim_s, f"parameter {name}={value:g} not acknowledged")
+
+    def wait_origin(self, sim_s: float = 60.0) -> tuple[float, float]:
+        last = [-math.inf]
+
+        def known() -> bool:
+            if self.now_s - last[0] > 1.0:
+                last[0] = self.now_s
+                self.conn.mav.command_long_send(self.target, 1, mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                mavutil.mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0)
+            return self.origin is not None
+
+        self.wait(known, sim_s, "SITL gave no EKF origin (GPS_GLOBAL_ORIGIN)")
+        return self.origin
+
+    def set_mode(self, mode: int, sim_s: float = 20.0) -> None:
+        last = [-math.inf]
+
+        def in_mode() -> bool:
+            if self.now_s - last[0] > 1.0:
+                last[0] = self.now_s
+                self.conn.mav.set_mode_send(self.target, mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
+            return self.mode == mode
+
+        self.wait(in_mode, sim_s, f"SITL did not enter mode {mode}")
+
+    def arm(self, sim_s: float = 60.0) -> None:
+        """Arm, with the pre-arm checks for half of `sim_s`, then without them (a SITL's checks
+        can wait on sensors a bench vehicle does not need)."""
+        start, last = self.now_s, [-math.inf]
+
+        def armed() -> bool:
+            if self.now_s - last[0] > 2.0:
+                last[0] = self.now_s
+                force = FORCE_ARM_MAGIC if self.now_s - start > sim_s / 2 else 0
+                self.conn.mav.command_long_send(self.target, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                                1, force, 0, 0, 0, 0, 0)
+            return self.armed
+
+        self.wait(armed, sim_s, "SITL would not arm (" + "; ".join(self.texts[-3:]) + ")")
+
+    def upload_mission(self, items: list[tuple[float, float, float]], sim_s: float = 30.0) -> None:
+        """Home plus NAV_WAYPOINTs at (lat, lon, alt m) by the mission protocol (the autopilot
+        asks for each item; ArduSub uses the legacy MISSION_REQUEST); SitlError unless accepted."""
+        m = mavutil.mavlink
+        rows = [(HOME_LAT_DEG, HOME_LON_DEG, 0.0)] + list(items)
+        self._pending.clear()
+        self.conn.mav.mission_count_send(self.target, 1, len(rows), m.MAV_MISSION_TYPE_MISSION)
+        result: list[int] = []
+
+        def answered() -> bool:
+            while self._pending:
+                msg = self._pending.pop(0)
+                if msg.get_type() in ("MISSION_REQUEST", "MISSION_REQUEST_INT"):
+                    lat, lon, alt = rows[msg.seq]
+                    frame = m.MAV_FRAME_GLOBAL if msg.seq == 0 else m.MAV_FRAME_GLOBAL_RELATIVE_ALT
+                    self.conn.mav.mission_item_int_send(self.target, 1, msg.seq, frame, m.MAV_CMD_NAV_WAYPOINT,
+                                                        0, 1, 0, 0, 0, 0, int(round(lat * 1e7)),
+                                                        int(round(lon * 1e7)), alt, m.MAV_MISSION_TYPE_MISSION)
+                elif msg.get_type() == "MISSION_ACK":
+                    result.append(msg.type)
+            return bool(result)
+
+        self.wait(answered, sim_s, "SITL did not answer the mission upload")
+        if result[0] != m.MAV_MISSION_ACCEPTED:
+            raise SitlError(f"SITL refused the mission upload: MISSION_ACK type {result[0]}")
+
+    # ---------------------------------------------------------------- flying
+    def turn_to(self, heading_deg: float, tolerance_deg: float = 2.0, sim_s: float = 60.0) -> None:
+        self.heading_deg = heading_deg
+        self.wait(lambda: self.yaw_deg is not None and abs(wrap_deg(heading_deg - self.yaw_deg)) < tolerance_deg,
+                  sim_s, f"no turn to heading {heading_deg:g}")
+
+    def truth_between(self, t0: float, t1: float) -> list[Truth]:
+        return [s for s in self.truth if t0 <= s.time_s <= t1]
+
+    def truth_at(self, t: float) -> Truth:
+        """The SIM_STATE sample nearest boot time t."""
+        if not self.truth:
+            raise SitlError("SITL sent no SIM_STATE (ground truth)")
+        return min(self.truth, key=lambda s: abs(s.time_s - t))
+
+
+# ============================================================================ a session
+CURRENT_EN_MPS = (-0.30, 0.0)        # the water current: toward west
+CURRENT_FROM_DEG = 90.0              # SIM_WIND_DIR: where it comes from (east)
+TARGET_SPEED_MPS = 0.5               # through the water, for the pilot's forward stick
+DIVE_DEPTH_M = 3.0
+GPS_OFF_DEPTH_M = 1.0                # the antenna is under water below this
+GPS_ON_DEPTH_M = 0.3                 # ... and out of it above this
+LEG_S = 180.0                        # simulated seconds from leaving the surface to starting the ascent
+SURFACE_S = 60.0                     # at the surface between dives: fixes, the agent's upload
+CALIBRATION_X = 400                  # a first forward stick to measure the speed it gives
+CALIBRATION_S = 40.0                 # per calibration leg; the speed is the mean of its second half
+HEADINGS_DEG = (0.0, 270.0, 90.0, 180.0)     # N, W, E, S
+PLAN_LEG_M = 150.0
+
+
+@dataclass
+class Dive:
+    heading_deg: float
+    start_s: float                   # the forward stick went on at the surface
+    gps_off_s: float = math.nan
+    ascent_s: float = math.nan
+    surfaced_s: float = math.nan     # back above GPS_ON_DEPTH_M: stick off, GPS on
+
+
+def mean_speed_mps(samples: list[Truth]) -> float:
+    """Mean horizontal speed through still water (SIM_STATE ground velocity, no current)."""
+    if not samples:
+        raise SitlError("no SIM_STATE samples to measure a speed from")
+    return sum(math.hypot(s.north_mps, s.east_mps) for s in samples) / len(samples)
+
+
+def calibrate_speed(pilot: Pilot) -> tuple[int, float]:
+    """(forward stick, through-water speed m/s) in still water at depth, as an operator measures
+    it: one leg at CALIBRATION_X, then the stick scaled toward TARGET_SPEED_MPS (thrust and drag
+    are both quadratic in the model, so speed is about linear in the stick), measured again."""
+    pilot.turn_to(0.0)
+    pilot.depth_target_m = DIVE_DEPTH_M
+    pilot.wait(lambda: pilot.depth_m > DIVE_DEPTH_M - 0.5, 120.0, f"no dive to {DIVE_DEPTH_M:g} m in ALT_HOLD")
+    x = CALIBRATION_X
+    for _ in range(2):
+        pilot.x = x
+        t0 = pilot.now_s
+        pilot.hold(CALIBRATION_S, "calibration leg")
+        speed = mean_speed_mps(pilot.truth_between(t0 + CALIBRATION_S / 2, pilot.now_s))
+        if speed < 0.05:
+            raise SitlError(f"forward stick {x} gave {speed:.3f} m/s: the vehicle does not move")
+        last_x, x = x, int(max(50, min(STICK_MAX, round(x * TARGET_SPEED_MPS / speed))))
+    pilot.x = 0
+    pilot.depth_target_m = 0.0
+    pilot.wait(lambda: pilot.depth_m < GPS_ON_DEPTH_M, 120.0, "no ascent to the surface")
+    return last_x, speed
+
+
+def fly_dive(pilot: Pilot, heading_deg: float, x: int) -> Dive:
+    """Turn at the surface, then forward at `x` for the whole dive: down to DIVE_DEPTH_M, GPS off
+    below GPS_OFF_DEPTH_M, up after LEG_S, GPS on and stick off above GPS_ON_DEPTH_M."""
+    pilot.x, pilot.depth_target_m = 0, 0.0
+    pilot.turn_to(heading_deg)
+    dive = Dive(heading_deg, pilot.now_s)
+    pilot.x, pilot.depth_target_m = x, DIVE_DEPTH_M
+    pilot.wait(lambda: pilot.depth_m > GPS_OFF_DEPTH_M, 60.0, f"no dive below {GPS_OFF_DEPTH_M:g} m")
+    pilot.set_param("SIM_GPS1_ENABLE", 0)
+    dive.gps_off_s = pilot.now_s
+    pilot.wait(lambda: pilot.now_s - dive.start_s >= LEG_S, LEG_S + 10.0, "leg")
+    dive.ascent_s = pilot.now_s
+    pilot.depth_target_m = 0.0
+    pilot.wait(lambda: pilot.depth_m < GPS_ON_DEPTH_M, 120.0, "no ascent to the surface")
+    pilot.x = 0
+    dive.surfaced_s = pilot.now_s
+    pilot.set_param("SIM_GPS1_ENABLE", 1)
+    return dive
+
+
+def plan_items() -> list[tuple[float, float, float]]:
+    """A square of PLAN_LEG_M legs from home, flown N, W, E(back), S: the operator's intent."""
+    dlat = PLAN_LEG_M / 111_320.0
+    dlon = PLAN_LEG_M / (111_320.0 * math.cos(math.radians(HOME_LAT_DEG)))
+    la, lo = HOME_LAT_DEG, HOME_LON_DEG
+    return [(la + dlat, lo, -DIVE_DEPTH_M), (la + dlat, lo - dlon, -DIVE_DEPTH_M),
+            (la + dlat, lo, -DIVE_DEPTH_M), (la, lo, -DIVE_DEPTH_M)]
+
+
+def start_agent(run_dir: Path, port: int, speed_mps: float | None, env: dict) -> subprocess.Popen:
+    """`python -m agent run` as an operator starts it: a link, a log directory, a summary, and
+    nothing else but the vehicle's speed when it is known."""
+    import sys
+
+    cmd = [sys.executable, "-m", "agent", "run", "--connect", f"udpin:127.0.0.1:{port}",
+           "--log-dir", str(run_dir / "logs"), "--summary-json", str(run_dir / "summary.json")]
+    if speed_mps is not None:
+        cmd += ["--speed-mps", f"{speed_mps:.2f}"]
+    return subprocess.Popen(cmd, cwd=run_dir, stdout=open(run_dir / "agent.log", "w"), stderr=subprocess.STDOUT,
+                            env=env, start_new_session=True)
+
+
+def fly_session(binary: Path, run_dir: Path, *, speedup: float, give_speed: bool, agent_env: dict) -> dict:
+    """One live session: SITL up, still-water speed calibration, the current on, the agent
+    started, four dives N, W, E, S, the agent and the SITL stopped (on failure too). Returns
+    what the test checks: dives, calibrated stick and speed, SIM_STATE truth, the agent's exit code."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    pilot_port, agent_port = free_udp_port(), free_udp_port()
+    sitl = agent = None
+    out: dict = {"run_dir": run_dir}
+    try:
+        sitl = start_sitl(binary, run_dir / "sitl", pilot_port, agent_port, speedup=speedup)
+        pilot = Pilot(pilot_port, speedup, sitl)
+        out["pilot"] = pilot
+        pilot.connect()
+        m = mavutil.mavlink
+        for msg_id, hz in ((m.MAVLINK_MSG_ID_ATTITUDE, 10), (m.MAVLINK_MSG_ID_SIM_STATE, 10),
+                           (m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5), (m.MAVLINK_MSG_ID_SYSTEM_TIME, 2)):
+            pilot.request_interval(msg_id, hz)
+        for name, value in (("FS_PILOT_INPUT", 0), ("FS_GCS_ENABLE", 0), ("SIM_WIND_T", 1),
+                            ("SIM_WIND_SPD", 0), ("SIM_WIND_DIR", CURRENT_FROM_DEG)):
+            pilot.set_param(name, value)
+        out["origin"] = pilot.wait_origin(60.0)
+        pilot.upload_mission(plan_items())
+        pilot.set_mode(ALT_HOLD)
+        pilot.arm()
+        x, speed = calibrate_speed(pilot)
+        out["stick_x"], out["calibrated_speed_mps"] = x, speed
+        pilot.set_param("SIM_WIND_SPD", math.hypot(*CURRENT_EN_MPS))
+        agent = start_agent(run_dir, agent_port, round(speed, 2) if give_speed else None, agent_env)
+        out["speed_given_mps"] = round(speed, 2) if give_speed else None
+        pilot.hold(SURFACE_S, "waiting at the surface for the agent")
+        dives = out["dives"] = []
+        for heading in HEADINGS_DEG:
+            if agent.poll() is not None:
+                raise SitlError(f"the agent exited with code {agent.returncode} (see agent.log)")
+            dives.append(fly_dive(pilot, heading, x))
+            pilot.hold(SURFACE_S, "at the surface after a dive")
+    finally:
+        out["agent_rc"] = stop_process(agent, interrupt=True, timeout_s=60.0)
+        out["sitl_rc"] = stop_process(sitl)
+        out["agent_log_text"] = (run_dir / "agent.log").read_text() if (run_dir / "agent.log").exists() else ""
+    return out
