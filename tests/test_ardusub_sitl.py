@@ -6,7 +6,7 @@ build takes tens of minutes and cannot happen here on its own. The scripted pilo
 0.3 m/s westward current on, and flies four dives heading N, W, E, S at about 0.5 m/s with
 GPS off under water. Truth: the current is uniform and steady, so the drift of a dive from its
 start fix at t0 to its surfacing fix at ts is the current times ts - t0, whatever the vehicle
-did; SIM_STATE's ground velocity at the surface checks that the SITL's current is that one.
+did; SIM_STATE's ground velocity on opposite legs (c + u and c - u) checks that the SITL's current is that one.
 
 Checked: the agent latches, every surfacing becomes a cycle, each drift is within 15 m of
 truth when the speed is given, the current estimate is within 0.05 m/s of (-0.30, 0) after
@@ -36,8 +36,8 @@ pytestmark = [pytest.mark.slow, pytest.mark.skipif(SKIP is not None, reason=SKIP
 SPEEDUP = float(os.environ.get("ARDUSUB_SITL_SPEEDUP", "10"))
 DRIFT_TOLERANCE_M = 15.0
 CURRENT_TOLERANCE_MPS = 0.05
-SITL_CURRENT_TOLERANCE_MPS = 0.02       # the SITL's own current, measured at the surface
-SETTLED_AFTER_S = 20.0                  # at the surface: the vehicle has lost its way by then
+SITL_CURRENT_TOLERANCE_MPS = 0.02       # the SITL's own current, measured from opposite legs
+LEG_SETTLE_S = 20.0                     # a leg's speed is steady this long after the dive began
 
 
 def _cli(*args, timeout: float = 300.0) -> subprocess.CompletedProcess:
@@ -82,7 +82,7 @@ def truth_rows(run: dict) -> list[dict]:
     c = np.array(sitl.CURRENT_EN_MPS)
     for cyc in run["summary"]["cycles"]:
         t0, ts = cyc["dive_time_s"], cyc["surface_time_s"]
-        dive = next((d for d in run["dives"] if t0 <= d.start_s + 5.0 and d.surfaced_s <= ts), None)
+        dive = next((d for d in run["dives"] if t0 <= d.start_s + 30.0 and d.surfaced_s <= ts), None)
         true = c * (ts - t0)
         got = np.array([cyc["drift_east_m"], cyc["drift_north_m"]])
         a, b = run["pilot"].truth_at(t0), run["pilot"].truth_at(ts)
@@ -103,15 +103,21 @@ def _en_m(a: sitl.Truth, b: sitl.Truth) -> np.ndarray:
     return np.array([math.radians(b.lon_deg - a.lon_deg) * r * math.cos(lat), math.radians(b.lat_deg - a.lat_deg) * r])
 
 
-def surface_current(run: dict) -> np.ndarray:
-    """The SITL's current, from SIM_STATE: the mean ground velocity at the surface once the
-    vehicle has lost its way after a dive (stick off, no thrust)."""
-    pilot, samples = run["pilot"], []
-    for d in run["dives"]:
-        samples += pilot.truth_between(d.surfaced_s + SETTLED_AFTER_S, d.surfaced_s + sitl.SURFACE_S - 5.0)
+def leg_velocity(run: dict, dive) -> np.ndarray:
+    """Mean SIM_STATE ground velocity (east, north) over the steady middle of a dive's leg."""
+    samples = run["pilot"].truth_between(dive.gps_off_s + LEG_SETTLE_S, dive.ascent_s - LEG_SETTLE_S)
     if not samples:
-        pytest.fail("no SIM_STATE samples at the surface to measure the SITL's current from", pytrace=False)
+        pytest.fail(f"no SIM_STATE samples in the leg heading {dive.heading_deg:g}", pytrace=False)
     return np.array([np.mean([s.east_mps for s in samples]), np.mean([s.north_mps for s in samples])])
+
+
+def sitl_current(run: dict) -> np.ndarray:
+    """The SITL's current from SIM_STATE alone: on opposite legs flown at one speed through the
+    water the ground velocities are c + u and c - u, so their mean is c (N with S, W with E)."""
+    v = {d.heading_deg: leg_velocity(run, d) for d in run["dives"]}
+    if set(v) != set(sitl.HEADINGS_DEG):
+        pytest.fail(f"the session flew legs {sorted(v)}, not {sitl.HEADINGS_DEG}", pytrace=False)
+    return np.array([(v[0.0] + v[180.0]) / 2, (v[270.0] + v[90.0]) / 2])
 
 
 def final_current(run: dict) -> dict | None:
@@ -133,7 +139,11 @@ def figures(run: dict) -> dict:
             "speed_given_mps": run["speed_given_mps"], "cycles": run["truth_rows"],
             "current_en_mps": [f.get("east_mps"), f.get("north_mps")],
             "current_std_en_mps": [f.get("std_east_mps"), f.get("std_north_mps")],
-            "sitl_surface_current_en_mps": surface_current(run).tolist(),
+            "sitl_current_en_mps": {"from N+S legs": sitl_current(run)[0].tolist(),
+                                    "from W+E legs": sitl_current(run)[1].tolist()},
+            "leg_speed_through_water_mps": {d.heading_deg: float(np.hypot(*(leg_velocity(run, d)
+                                                                           - np.array(sitl.CURRENT_EN_MPS))))
+                                            for d in run["dives"]},
             "uploads": [{k: u.get(k) for k in ("time_s", "ok", "count", "next_seq", "reason")}
                         for u in run["summary"]["uploads"]],
             "hyperparameters": run["summary"]["hyperparameters"], "dropped": run["summary"]["dropped"]}
@@ -151,7 +161,9 @@ def print_report(name: str, run: dict) -> None:
     if f:
         print(f"  current at the last fix: E{f['east_mps']:+.3f} ± {f['std_east_mps']:.3f}, "
               f"N{f['north_mps']:+.3f} ± {f['std_north_mps']:.3f} m/s")
-    print(f"  SITL current at the surface (SIM_STATE): {surface_current(run).round(3).tolist()}")
+    print(f"  SITL current from opposite legs (SIM_STATE): N+S {sitl_current(run)[0].round(3).tolist()}, "
+          f"W+E {sitl_current(run)[1].round(3).tolist()}; leg speeds through the water: "
+          f"{[round(float(np.hypot(*(leg_velocity(run, d) - sitl.CURRENT_EN_MPS))), 3) for d in run['dives']]}")
     print(f"  uploads: {[(round(u['time_s']), u['ok']) for u in run['summary']['uploads']]}; "
           f"dropped: {run['summary']['dropped']}; hyperparameters: {run['summary']['hyperparameters']}")
 
@@ -167,8 +179,8 @@ def check_session(run: dict) -> None:
     text = run["agent_log_text"]
     assert run["agent_rc"] == 0, f"the agent exited with {run['agent_rc']}: {text[-2000:]}"
     assert "autopilot is system 1 (MAV_TYPE_SUBMARINE)" in text, f"the agent never latched: {text[-2000:]}"
-    assert np.allclose(surface_current(run), sitl.CURRENT_EN_MPS, atol=SITL_CURRENT_TOLERANCE_MPS), \
-        f"the SITL's current at the surface is {surface_current(run)}, not {sitl.CURRENT_EN_MPS}: the truth is wrong"
+    assert np.allclose(sitl_current(run), sitl.CURRENT_EN_MPS, atol=SITL_CURRENT_TOLERANCE_MPS), \
+        f"the SITL's current from SIM_STATE is {sitl_current(run)}, not {sitl.CURRENT_EN_MPS}: the truth is wrong"
     cycles = run["summary"]["cycles"]
     assert len(cycles) == len(run["dives"]) == 4, (cycles, run["summary"]["dropped"], text[-3000:])
     headings = [r["heading_deg"] for r in run["truth_rows"]]

@@ -38,10 +38,15 @@ STICK_NEUTRAL_Z = 500                        # MANUAL_CONTROL.z: 0..1000, 500 = 
 STICK_MAX = 1000
 FORCE_ARM_MAGIC = 21196                      # MAV_CMD_COMPONENT_ARM_DISARM param2: skip pre-arm checks
 CONTROL_PERIOD_S = 0.2                       # simulated seconds between MANUAL_CONTROL messages
-YAW_GAIN = 12.0                              # stick units per degree of heading error
+# ArduSub turns sticks into RC overrides of 1500 + 0.4 x gain x stick us (JS_GAIN_DEFAULT 0.5),
+# then ignores the yaw channel's 40 x gain us and THR_DZ (100) x gain us about the centre
+# (ArduSub/joystick.cpp, radio.cpp, Attitude.cpp): a stick must be past these to act.
+YAW_STICK_DEADBAND = 100
+YAW_GAIN = 15.0                              # stick units per degree of heading error, past the deadband
 YAW_STICK_MAX = 400
-DEPTH_GAIN = 200.0                           # stick units per metre of depth error
-DEPTH_STICK_MAX = 300
+YAW_HOLD_DEG = 0.5                           # closer than this: sticks off, ALT_HOLD holds the heading
+Z_DOWN, Z_UP_SLOW, Z_SURFACE = 300, 650, 800 # descend, rise a little, stay pinned at the surface
+DEPTH_BAND_M = 0.3                           # within this of the target depth: hold it
 
 
 class SitlError(AssertionError):
@@ -207,17 +212,25 @@ class Pilot:
         if wall - self._last_heartbeat_wall >= 1.0:
             self._last_heartbeat_wall = wall
             self.conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-        if self.armed and self.now_s - self._last_control_s >= CONTROL_PERIOD_S:
+        if self.now_s - self._last_control_s >= CONTROL_PERIOD_S:     # a joystick sends always
             self._last_control_s = self.now_s
             self._send_sticks()
 
     def _send_sticks(self) -> None:
         r = 0
         if self.heading_deg is not None and self.yaw_deg is not None:
-            r = int(max(-YAW_STICK_MAX, min(YAW_STICK_MAX, YAW_GAIN * wrap_deg(self.heading_deg - self.yaw_deg))))
+            err = wrap_deg(self.heading_deg - self.yaw_deg)
+            if abs(err) > YAW_HOLD_DEG:
+                r = int(math.copysign(min(YAW_STICK_MAX, YAW_STICK_DEADBAND + YAW_GAIN * abs(err)), err))
         z = STICK_NEUTRAL_Z
         if self.depth_target_m is not None:
-            z -= int(max(-DEPTH_STICK_MAX, min(DEPTH_STICK_MAX, DEPTH_GAIN * (self.depth_target_m - self.depth_m))))
+            err = self.depth_target_m - self.depth_m
+            if self.depth_target_m <= 0.0:
+                z = Z_SURFACE
+            elif err > DEPTH_BAND_M:
+                z = Z_DOWN
+            elif err < -DEPTH_BAND_M:
+                z = Z_UP_SLOW
         self.conn.mav.manual_control_send(self.target, int(self.x), 0, z, r, 0)
 
     def wait(self, done, sim_s: float, what: str, wall_s: float | None = None) -> None:
@@ -450,7 +463,12 @@ def fly_session(binary: Path, run_dir: Path, *, speedup: float, give_speed: bool
     started, four dives N, W, E, S, the agent and the SITL stopped (on failure too). Returns
     what the test checks: dives, calibrated stick and speed, SIM_STATE truth, the agent's exit code."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    pilot_port, agent_port = free_udp_port(), free_udp_port()
+    pilot_port = free_udp_port()
+    # The agent's port is held (and what arrives dropped) until the agent starts: no other
+    # process takes it meanwhile, and the SITL's serial1 never sends into a closed port.
+    holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    holder.bind(("127.0.0.1", 0))
+    agent_port = holder.getsockname()[1]
     sitl = agent = None
     out: dict = {"run_dir": run_dir}
     try:
@@ -472,6 +490,7 @@ def fly_session(binary: Path, run_dir: Path, *, speedup: float, give_speed: bool
         x, speed = calibrate_speed(pilot)
         out["stick_x"], out["calibrated_speed_mps"] = x, speed
         pilot.set_param("SIM_WIND_SPD", math.hypot(*CURRENT_EN_MPS))
+        holder.close()
         agent = start_agent(run_dir, agent_port, round(speed, 2) if give_speed else None, agent_env)
         out["speed_given_mps"] = round(speed, 2) if give_speed else None
         pilot.hold(SURFACE_S, "waiting at the surface for the agent")
@@ -482,6 +501,7 @@ def fly_session(binary: Path, run_dir: Path, *, speedup: float, give_speed: bool
             dives.append(fly_dive(pilot, heading, x))
             pilot.hold(SURFACE_S, "at the surface after a dive")
     finally:
+        holder.close()
         out["agent_rc"] = stop_process(agent, interrupt=True, timeout_s=60.0)
         out["sitl_rc"] = stop_process(sitl)
         out["agent_log_text"] = (run_dir / "agent.log").read_text() if (run_dir / "agent.log").exists() else ""
