@@ -41,7 +41,7 @@ CYCLE_SCHEMA = _object("driftnav.Cycle", {
     "gps_lat": _NUM, "gps_lon": _NUM, "dr_lat": _NUM, "dr_lon": _NUM,
     "drift_east_m": _NUM, "drift_north_m": _NUM,
     "predicted_drift_east_m": _NUM, "predicted_drift_north_m": _NUM,
-    "predicted_drift_std_m": _NUM, "em_iterations": _INT, "dr_source": _STR,
+    "predicted_drift_std_m": _NUM, "em_iterations": _INT, "dr_source": _STR, "speed_source": _STR,
     "hyperparameters": {"type": "object", "additionalProperties": _NUM},
     "track": _object("driftnav.CycleTrack", {
         "time_s": {"type": "array", "items": _NUM}, "east_m": {"type": "array", "items": _NUM},
@@ -77,7 +77,9 @@ SCHEMAS = {"driftnav.Cycle": CYCLE_SCHEMA, "driftnav.Estimate": ESTIMATE_SCHEMA,
 
 
 def cycle_record(index: int, surfaced, result, hyperparameters: dict) -> dict:
-    """driftnav.Cycle from a detector `Surfaced` event and the estimator's CycleResult."""
+    """driftnav.Cycle from a detector `Surfaced` event and the estimator's CycleResult.
+    `speed_source` is kept because it changes the estimate: a dive dead-reckoned at a nominal
+    speed turns on learning the speed scale, and a rebuild from these records must do the same."""
     c = surfaced.cycle
     cov = np.asarray(result.predicted_drift_cov_m2)
     return {
@@ -89,7 +91,8 @@ def cycle_record(index: int, surfaced, result, hyperparameters: dict) -> dict:
         "predicted_drift_north_m": float(result.predicted_drift_en_m[1]),
         "predicted_drift_std_m": float(math.sqrt(max(0.5 * np.trace(cov), 0.0))),
         "em_iterations": int(result.em_iterations),
-        "dr_source": surfaced.dr_source, "hyperparameters": {k: float(v) for k, v in hyperparameters.items()},
+        "dr_source": surfaced.dr_source, "speed_source": surfaced.speed_source,
+        "hyperparameters": {k: float(v) for k, v in hyperparameters.items()},
         "track": track_record(c),
     }
 

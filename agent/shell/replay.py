@@ -277,14 +277,14 @@ def _feed_glider(mission: GliderMission, core: AgentCore, runner: ActionRunner, 
 
 def recorded_estimate(log_path, config: AgentConfig | None = None) -> Replayed:
     """The estimate a recording ended with, rebuilt from the cycles it holds (`/driftnav/cycle`
-    with their tracks, in the frame of its "driftnav.origin") without decoding its MAVLink again;
-    a recording without such cycles (a .tlog, an older MCAP) is replayed instead."""
+    with their tracks and speed sources, in the frame of its "driftnav.origin") without decoding
+    its MAVLink again; a recording without such cycles (a .tlog, an older MCAP) is replayed instead."""
     log_path = Path(log_path)
     files = [] if detect_format(log_path) else session_files(log_path)
     mcaps = [f for f in files if is_mcap(f)]
     records = [rec for f in mcaps for _, rec in iter_mcap_json(f, channels.TOPIC_CYCLE)] if mcaps else []
     origin = mcap_metadata(mcaps[0]).get(channels.ORIGIN_METADATA_NAME) if mcaps else None
-    if not records or origin is None or not all("track" in r for r in records):
+    if not records or origin is None or not all("track" in r and "speed_source" in r for r in records):
         return replay(log_path, progress=False, config=config)
     if config is None:
         config = recorded_config(mcaps[0]) or AgentConfig()
@@ -295,6 +295,7 @@ def recorded_estimate(log_path, config: AgentConfig | None = None) -> Replayed:
     for r in sorted(records, key=lambda r: r["index"]):
         cycle = channels.cycle_from_record(r["track"])
         clock[0] = int(cycle.surface_time_s * 1e9)
-        ev = Surfaced(cycle, r["dr_source"], r["gps_lat"], r["gps_lon"], r["dr_lat"], r["dr_lon"], float("nan"), -1)
+        ev = Surfaced(cycle, r["dr_source"], r["gps_lat"], r["gps_lon"], r["dr_lat"], r["dr_lon"], float("nan"), -1,
+                      speed_source=r["speed_source"])
         runner.run(core.handle_surfacing(ev, clock[0]))
     return rep
