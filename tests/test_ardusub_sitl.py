@@ -173,12 +173,26 @@ def comparable(cycles: list[dict]) -> list[dict]:
     return [{k: c.get(k) for k in SUMMARY_CYCLE_KEYS if k != "update_ms"} for c in cycles]
 
 
+def check_vehicle_holds_last_upload(run: dict, upload: dict) -> None:
+    """Read back from the autopilot by the pilot: its plan is the agent's last upload (each moved
+    waypoint at its aim, the others at the intended targets) and its current item the one the
+    agent set."""
+    held, current = run["vehicle_mission"], run["vehicle_current_seq"]
+    intended = [(lat, lon) for lat, lon, _ in sitl.plan_items()]
+    assert len(held) == 1 + len(intended), held
+    expected = dict(enumerate(intended, start=1)) | {a["seq"]: (a["aim_lat"], a["aim_lon"]) for a in upload["aims"]}
+    for seq, (lat, lon) in expected.items():
+        assert abs(held[seq][0] - lat) < 2e-7 and abs(held[seq][1] - lon) < 2e-7, (seq, held[seq], (lat, lon))
+    assert current == upload["next_seq"], (current, upload)
+
+
 def check_session(run: dict) -> None:
     """What both runs must show: a clean stop, every surfacing a cycle, accepted uploads, an
     exact replay, and a SITL current that is the one the truth assumes."""
     text = run["agent_log_text"]
     assert run["agent_rc"] == 0, f"the agent exited with {run['agent_rc']}: {text[-2000:]}"
-    assert "autopilot is system 1 (MAV_TYPE_SUBMARINE)" in text, f"the agent never latched: {text[-2000:]}"
+    assert f"autopilot is system {run['pilot'].target} (MAV_TYPE_SUBMARINE)" in text, \
+        f"the agent never latched: {text[-2000:]}"
     assert np.allclose(sitl_current(run), sitl.CURRENT_EN_MPS, atol=SITL_CURRENT_TOLERANCE_MPS), \
         f"the SITL's current from SIM_STATE is {sitl_current(run)}, not {sitl.CURRENT_EN_MPS}: the truth is wrong"
     cycles = run["summary"]["cycles"]
@@ -189,6 +203,7 @@ def check_session(run: dict) -> None:
     # one plan per surfacing at least from the second on, each accepted by ArduSub's mission protocol
     done = [u for u in run["summary"]["uploads"] if u["ok"] is not None]
     assert len([u for u in done if u["ok"]]) >= 3 and all(u["ok"] for u in done), run["summary"]["uploads"]
+    check_vehicle_holds_last_upload(run, [u for u in done if u["ok"]][-1])
     rep_json = run["run_dir"] / "replay.json"
     proc = _cli("replay", run["logs"], "--summary-json", rep_json)
     assert proc.returncode == 0, proc.stderr[-2000:]

@@ -347,6 +347,41 @@ class Pilot:
         if result[0] != m.MAV_MISSION_ACCEPTED:
             raise SitlError(f"SITL refused the mission upload: MISSION_ACK type {result[0]}")
 
+    def download_mission(self, sim_s: float = 30.0) -> tuple[list[tuple[float, float]], int | None]:
+        """(lat, lon) of every item the autopilot holds (item 0 = home) and its current item
+        (MISSION_CURRENT.seq), read back by the mission protocol as a ground station does."""
+        m = mavutil.mavlink
+        self._pending.clear()
+        count: list[int] = []
+        items: dict[int, tuple[float, float]] = {}
+        current: list[int] = []
+        last = [-math.inf]
+
+        def complete() -> bool:
+            news = False
+            while self._pending:
+                msg = self._pending.pop(0)
+                if msg.get_type() == "MISSION_COUNT" and not count:
+                    count.append(msg.count)
+                    news = True
+                elif msg.get_type() == "MISSION_ITEM_INT" and msg.seq not in items:
+                    items[msg.seq] = (msg.x / 1e7, msg.y / 1e7)
+                    news = True
+                elif msg.get_type() == "MISSION_CURRENT":
+                    current.append(msg.seq)
+            missing = [k for k in range(count[0]) if k not in items] if count else None
+            if news or self.now_s - last[0] > 1.0:          # the next request, or a repeat of a lost one
+                last[0] = self.now_s
+                if not count:
+                    self.conn.mav.mission_request_list_send(self.target, 1, m.MAV_MISSION_TYPE_MISSION)
+                elif missing:
+                    self.conn.mav.mission_request_int_send(self.target, 1, missing[0], m.MAV_MISSION_TYPE_MISSION)
+            return bool(count) and not missing and bool(current)
+
+        self.wait(complete, sim_s, "SITL did not send its mission back")
+        self.conn.mav.mission_ack_send(self.target, 1, m.MAV_MISSION_ACCEPTED, m.MAV_MISSION_TYPE_MISSION)
+        return [items[k] for k in range(count[0])], current[-1]
+
     # ---------------------------------------------------------------- flying
     def turn_to(self, heading_deg: float, tolerance_deg: float = 2.0, sim_s: float = 60.0) -> None:
         self.heading_deg = heading_deg
@@ -500,6 +535,7 @@ def fly_session(binary: Path, run_dir: Path, *, speedup: float, give_speed: bool
                 raise SitlError(f"the agent exited with code {agent.returncode} (see agent.log)")
             dives.append(fly_dive(pilot, heading, x))
             pilot.hold(SURFACE_S, "at the surface after a dive")
+        out["vehicle_mission"], out["vehicle_current_seq"] = pilot.download_mission()
     finally:
         holder.close()
         out["agent_rc"] = stop_process(agent, interrupt=True, timeout_s=60.0)
