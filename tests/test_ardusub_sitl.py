@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 
 from agent.recording.channels import SUMMARY_CYCLE_KEYS
+from tests.support import ardusub_dives as dives
 from tests.support import ardusub_sitl as sitl
 from tests.support.cli import cli_env
 
@@ -42,13 +43,13 @@ LEG_SETTLE_S = 20.0                     # a leg's speed is steady this long afte
 
 def _cli(*args, timeout: float = 300.0) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "agent", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout, env=cli_env(), cwd=Path(__file__).resolve().parents[1])
+                          check=False, timeout=timeout, env=cli_env(), cwd=Path(__file__).resolve().parents[1])
 
 
 def _session(tmp_path_factory, name: str, give_speed: bool) -> dict:
     run_dir = tmp_path_factory.mktemp(name)
     try:
-        run = sitl.fly_session(Path(os.environ[sitl.ENV_BINARY]), run_dir, speedup=SPEEDUP, give_speed=give_speed,
+        run = dives.fly_session(Path(os.environ[sitl.ENV_BINARY]), run_dir, speedup=SPEEDUP, give_speed=give_speed,
                                agent_env=cli_env())
     except sitl.SitlError as exc:
         log = (run_dir / "agent.log").read_text()[-1500:] if (run_dir / "agent.log").exists() else ""
@@ -79,7 +80,7 @@ def truth_rows(run: dict) -> list[dict]:
     """Per agent cycle: the dive it belongs to, the true drift c x (ts - t0), the agent's drift
     and its error, and the SIM_STATE-derived through-water displacement of the dive."""
     rows = []
-    c = np.array(sitl.CURRENT_EN_MPS)
+    c = np.array(dives.CURRENT_EN_MPS)
     for cyc in run["summary"]["cycles"]:
         t0, ts = cyc["dive_time_s"], cyc["surface_time_s"]
         dive = next((d for d in run["dives"] if t0 <= d.start_s + 30.0 and d.surfaced_s <= ts), None)
@@ -115,8 +116,8 @@ def sitl_current(run: dict) -> np.ndarray:
     """The SITL's current from SIM_STATE alone: on opposite legs flown at one speed through the
     water the ground velocities are c + u and c - u, so their mean is c (N with S, W with E)."""
     v = {d.heading_deg: leg_velocity(run, d) for d in run["dives"]}
-    if set(v) != set(sitl.HEADINGS_DEG):
-        pytest.fail(f"the session flew legs {sorted(v)}, not {sitl.HEADINGS_DEG}", pytrace=False)
+    if set(v) != set(dives.HEADINGS_DEG):
+        pytest.fail(f"the session flew legs {sorted(v)}, not {dives.HEADINGS_DEG}", pytrace=False)
     return np.array([(v[0.0] + v[180.0]) / 2, (v[270.0] + v[90.0]) / 2])
 
 
@@ -142,7 +143,7 @@ def figures(run: dict) -> dict:
             "sitl_current_en_mps": {"from N+S legs": sitl_current(run)[0].tolist(),
                                     "from W+E legs": sitl_current(run)[1].tolist()},
             "leg_speed_through_water_mps": {d.heading_deg: float(np.hypot(*(leg_velocity(run, d)
-                                                                           - np.array(sitl.CURRENT_EN_MPS))))
+                                                                           - np.array(dives.CURRENT_EN_MPS))))
                                             for d in run["dives"]},
             "uploads": [{k: u.get(k) for k in ("time_s", "ok", "count", "next_seq", "reason")}
                         for u in run["summary"]["uploads"]],
@@ -163,7 +164,7 @@ def print_report(name: str, run: dict) -> None:
               f"N{f['north_mps']:+.3f} ± {f['std_north_mps']:.3f} m/s")
     print(f"  SITL current from opposite legs (SIM_STATE): N+S {sitl_current(run)[0].round(3).tolist()}, "
           f"W+E {sitl_current(run)[1].round(3).tolist()}; leg speeds through the water: "
-          f"{[round(float(np.hypot(*(leg_velocity(run, d) - sitl.CURRENT_EN_MPS))), 3) for d in run['dives']]}")
+          f"{[round(float(np.hypot(*(leg_velocity(run, d) - dives.CURRENT_EN_MPS))), 3) for d in run['dives']]}")
     print(f"  uploads: {[(round(u['time_s']), u['ok']) for u in run['summary']['uploads']]}; "
           f"dropped: {run['summary']['dropped']}; hyperparameters: {run['summary']['hyperparameters']}")
 
@@ -178,7 +179,7 @@ def check_vehicle_holds_last_upload(run: dict, upload: dict) -> None:
     waypoint at its aim, the others at the intended targets) and its current item the one the
     agent set."""
     held, current = run["vehicle_mission"], run["vehicle_current_seq"]
-    intended = [(lat, lon) for lat, lon, _ in sitl.plan_items()]
+    intended = [(lat, lon) for lat, lon, _ in dives.plan_items()]
     assert len(held) == 1 + len(intended), held
     expected = dict(enumerate(intended, start=1)) | {a["seq"]: (a["aim_lat"], a["aim_lon"]) for a in upload["aims"]}
     for seq, (lat, lon) in expected.items():
@@ -193,12 +194,12 @@ def check_session(run: dict) -> None:
     assert run["agent_rc"] == 0, f"the agent exited with {run['agent_rc']}: {text[-2000:]}"
     assert f"autopilot is system {run['pilot'].target} (MAV_TYPE_SUBMARINE)" in text, \
         f"the agent never latched: {text[-2000:]}"
-    assert np.allclose(sitl_current(run), sitl.CURRENT_EN_MPS, atol=SITL_CURRENT_TOLERANCE_MPS), \
-        f"the SITL's current from SIM_STATE is {sitl_current(run)}, not {sitl.CURRENT_EN_MPS}: the truth is wrong"
+    assert np.allclose(sitl_current(run), dives.CURRENT_EN_MPS, atol=SITL_CURRENT_TOLERANCE_MPS), \
+        f"the SITL's current from SIM_STATE is {sitl_current(run)}, not {dives.CURRENT_EN_MPS}: the truth is wrong"
     cycles = run["summary"]["cycles"]
     assert len(cycles) == len(run["dives"]) == 4, (cycles, run["summary"]["dropped"], text[-3000:])
     headings = [r["heading_deg"] for r in run["truth_rows"]]
-    assert headings == list(sitl.HEADINGS_DEG), f"cycles do not match the dives one to one: {headings}"
+    assert headings == list(dives.HEADINGS_DEG), f"cycles do not match the dives one to one: {headings}"
     assert all(c["dr_source"] == "own" for c in cycles), [c["dr_source"] for c in cycles]
     # one plan per surfacing at least from the second on, each accepted by ArduSub's mission protocol
     done = [u for u in run["summary"]["uploads"] if u["ok"] is not None]
@@ -218,7 +219,7 @@ def test_live_ardusub_with_the_speed_given(known_speed):
     errors = [r["error_m"] for r in run["truth_rows"]]
     assert max(errors) < DRIFT_TOLERANCE_M, run["truth_rows"]
     f = run["field"]
-    assert math.hypot(f["east_mps"] - sitl.CURRENT_EN_MPS[0], f["north_mps"] - sitl.CURRENT_EN_MPS[1]) \
+    assert math.hypot(f["east_mps"] - dives.CURRENT_EN_MPS[0], f["north_mps"] - dives.CURRENT_EN_MPS[1]) \
         < CURRENT_TOLERANCE_MPS, f
 
 
@@ -229,5 +230,5 @@ def test_live_ardusub_without_a_speed_learns_one(unknown_speed):
     check_session(run)
     assert run["agent_log_text"].count("(nominal)") >= 4, run["agent_log_text"][-3000:]
     f = run["field"]
-    assert math.hypot(f["east_mps"] - sitl.CURRENT_EN_MPS[0], f["north_mps"] - sitl.CURRENT_EN_MPS[1]) \
+    assert math.hypot(f["east_mps"] - dives.CURRENT_EN_MPS[0], f["north_mps"] - dives.CURRENT_EN_MPS[1]) \
         < CURRENT_TOLERANCE_MPS, (f, run["summary"]["hyperparameters"])
