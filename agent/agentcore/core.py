@@ -204,7 +204,9 @@ class AgentCore:
             out += self._detector_event(ev, t_ns / 1e9)
         return out
 
-    def poll(self, t_ns: int) -> list:
+    def poll(self, t_ns: int, heard_until_ns: int | None = None) -> list:
+        """Timers at `t_ns`. `heard_until_ns` (same clock): everything that arrived before it has
+        been handled; mission deadlines pass by it (see `MissionClient.poll`)."""
         if self.mission is None:
             return []
         now = t_ns / 1e9
@@ -222,7 +224,8 @@ class AgentCore:
             out.append(Send(mavlink.MAVLink_command_long_message(
                 self.target_system, self.mission.target_component, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
                 mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)))
-        out += [Send(m) for m in self.mission.poll(now)]
+        heard = None if heard_until_ns is None else heard_until_ns / 1e9
+        out += [Send(m) for m in self.mission.poll(now, heard)]
         out += self._mission_events(now)
         out += self._schedule(sched.Tick(), now)
         return out

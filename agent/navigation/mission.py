@@ -23,6 +23,9 @@ Rules of this module:
 4. Every message that expects an answer arms a deadline. When it passes, the message is
    resent; after `max_retries` resends without progress the operation fails (spec
    "Timeouts and Retries": 1500 ms default, 250 ms while waiting for mission items, 5 retries).
+   A deadline passes by the arrival time of what was heard, not by the time it is handled
+   (`poll(now_s, heard_until_s)`): a client that falls behind its input never times out an
+   answer that came in time.
 5. A MISSION_ACK carrying an error ends the operation (spec: errors are unrecoverable), with
    one exception: MAV_MISSION_INVALID_SEQUENCE is ignored, because ArduPilot answers an
    out-of-sequence item with that NACK instead of re-requesting and keeps the upload going
@@ -190,9 +193,19 @@ class MissionClient:
             return []
         return getattr(self, handler)(msg, now_s)
 
-    def poll(self, now_s: float) -> list:
-        """Resend on a passed deadline, or fail after `max_retries` resends."""
-        if self.state is State.IDLE or now_s < self._op.deadline_s:
+    def poll(self, now_s: float, heard_until_s: float | None = None) -> list:
+        """Resend on a passed deadline, or fail after `max_retries` resends.
+
+        `heard_until_s`: every message that arrived before this time has been handled (the
+        arrival time of the newest handled message while older input still waits to be read;
+        `now_s`, the default, when the caller is caught up). A deadline counts as passed only
+        once this is past it, so an answer that arrived in time but waits behind a backlog is
+        never taken for a timeout (ArduPilot stretches its own mission timeout by its stream
+        slowdown for the same reason: MissionItemProtocol.cpp, 1000 ms +
+        get_stream_slowdown_ms()). Resends are armed from `now_s`, when they go out.
+        """
+        heard_s = now_s if heard_until_s is None else min(now_s, heard_until_s)
+        if self.state is State.IDLE or heard_s < self._op.deadline_s:
             return []
         if self._op.retries >= self.max_retries:
             waiting = {

@@ -57,7 +57,7 @@ from pymavlink import mavutil
 
 from agent.core.mavlink import COMPANION_COMPONENT, is_autopilot_heartbeat, mavlink, signing_key
 from agent.shell.config import parse_connect
-from agent.shell.shedding import BEHIND_S, LinkStats, LoadShedder
+from agent.shell.shedding import BEHIND_S, LinkStats, LoadShedder, StreamThrottle
 
 log = logging.getLogger("driftnav." + __name__.removeprefix("agent."))
 
@@ -66,6 +66,7 @@ BATCH_S = 0.02           # ... or this long (wall s): then back to the event loo
 LAG_PROBE_S = 0.1        # the event-loop lag probe's sleep
 BEHIND_WARN_S = 60.0     # at most one "falling behind" warning per this long
 WAITING_REPEAT_S = 600.0  # "still waiting for an autopilot" this rarely
+AUTOPILOT_COMPONENT = 1   # MAV_COMP_ID_AUTOPILOT1: whose streams the agent sets
 
 # message id -> interval (µs) the agent asks the autopilot for
 STREAMS_US = {
@@ -109,6 +110,8 @@ def check_signature(mav, msgbuf, src_system: int, src_component: int) -> bool:
 
 
 RECEIVE_BUFFER_BYTES = 8 * 2**20
+# Python names SO_RCVBUFFORCE on few platforms; Linux's value (asm-generic/socket.h) otherwise.
+_SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33 if sys.platform.startswith("linux") else None)
 
 
 def _grow_receive_buffer(sock) -> None:
@@ -117,7 +120,7 @@ def _grow_receive_buffer(sock) -> None:
     effort: SO_RCVBUFFORCE needs CAP_NET_ADMIN; plain SO_RCVBUF is capped by net.core.rmem_max."""
     if sock is None or not hasattr(sock, "setsockopt"):
         return
-    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+    for opt in (_SO_RCVBUFFORCE, socket.SO_RCVBUF):
         if opt is None:
             continue
         try:
@@ -213,7 +216,7 @@ class Link:
     def __init__(self, url: str, on_message: Callable, on_sent: Callable | None = None, *,
                  on_raw: Callable | None = None, target_system: int | None = None,
                  signing_key: bytes | None = None, quiet_s: float = 10.0, heartbeat_s: float = 1.0,
-                 shedder: LoadShedder | None = None):
+                 shedder: LoadShedder | None = None, throttle: StreamThrottle | None = None):
         self.url = url
         self.on_message = on_message
         self.on_sent = on_sent
@@ -224,6 +227,10 @@ class Link:
         self.quiet_s = quiet_s
         self.heartbeat_s = heartbeat_s
         self.shedder = shedder or LoadShedder()
+        self.throttle = throttle or StreamThrottle(
+            {mavlink.mavlink_map[i].msgname: us for i, us in STREAMS_US.items()})
+        self._newest_rx_ns: int | None = None   # arrival time of the newest packet handled
+        self._vehicle_s: float | None = None    # the autopilot's latest time_boot_ms
         self.conn = None
         self.last_rx_s = time.monotonic()
         self.received = 0
@@ -369,6 +376,12 @@ class Link:
         if first:
             self._request_streams()
         self._proc_lag_s = (now_ns - rx_ns) / 1e9
+        self._newest_rx_ns = rx_ns
+        if msg.get_srcSystem() == self.target_system and msg.get_srcComponent() == AUTOPILOT_COMPONENT:
+            boot_ms = getattr(msg, "time_boot_ms", None)
+            self._vehicle_s = boot_ms / 1e3 if isinstance(boot_ms, int) else self._vehicle_s
+            if self._vehicle_s is not None:
+                self.throttle.observe(msg.get_type(), self._vehicle_s)
         self._proc_lag_max_s = max(self._proc_lag_max_s, self._proc_lag_s)
         packet = bytes(msg.get_msgbuf())
         shed = False
@@ -406,6 +419,29 @@ class Link:
             await asyncio.sleep(LAG_PROBE_S)
             self._loop_lag_s = max(0.0, time.monotonic() - t0 - LAG_PROBE_S)
             self._loop_lag_max_s = max(self._loop_lag_max_s, self._loop_lag_s)
+            self._throttle_streams()
+
+    def _throttle_streams(self) -> None:
+        """Slower telemetry while behind, the normal rates once caught up (`StreamThrottle`)."""
+        lag, before = max(self._proc_lag_s, self._loop_lag_s), self.throttle.factor
+        asked = self.throttle.update(lag, time.monotonic()) if self.target_system is not None else []
+        for name, interval_us in asked:
+            self.send(mavlink.MAVLink_command_long_message(
+                self.target_system, AUTOPILOT_COMPONENT, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                getattr(mavlink, "MAVLINK_MSG_ID_" + name), interval_us, 0, 0, 0, 0, 0))
+        if asked:
+            log.log(logging.WARNING if self.throttle.factor > before else logging.INFO,
+                    "link: %.1f s behind on %s: telemetry intervals asked for: %s", lag, self.url,
+                    ", ".join(f"{n} {us / 1e6:g} s" for n, us in asked))
+
+    def input_lag_s(self) -> float:
+        """How far the handled input trails the wall clock: 0 when nothing waits to be read,
+        else how long ago the newest handled packet arrived (the kernel's time, for UDP)."""
+        if self.conn is None or self._newest_rx_ns is None:
+            return 0.0
+        if _queued_bytes(self.conn) == 0 and not self.conn.mav.buf_len():
+            return 0.0
+        return max(0.0, (time.time_ns() - self._newest_rx_ns) / 1e9)
 
     def _trust_sender(self, conn) -> None:
         """Send to the sender of this datagram: it held exactly one accepted autopilot message."""
@@ -440,6 +476,7 @@ class Link:
 
     def _request_streams(self) -> None:
         ts = self.target_system
+        self.throttle.reset()
         for msg_id, interval in STREAMS_US.items():
             self.send(mavlink.MAVLink_command_long_message(
                 ts, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, interval, 0, 0, 0, 0, 0))

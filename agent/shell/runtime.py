@@ -175,7 +175,8 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
     try:
         while not stop.is_set():
             if resumer.live:
-                runner.run(core.poll(time.monotonic_ns()))
+                now_ns = time.monotonic_ns()
+                runner.run(core.poll(now_ns, now_ns - int(link.input_lag_s() * 1e9)))
             else:
                 resumer.poll()
             if recorder is not None:

@@ -6,6 +6,7 @@ lags and times come in as arguments (see docs/reliability.md for the order and t
 from __future__ import annotations
 
 import dataclasses
+import math
 
 BEHIND_S = 1.0           # processing or loop lag beyond one heartbeat period: behind
 CAUGHT_UP_S = 0.2        # shedding stops when the lag is back under this
@@ -93,3 +94,108 @@ class LinkStats:
     queued_bytes: int            # receive-queue size now (see _queued_bytes)
     shedding_level: int          # LoadShedder.level
     behind: bool
+
+
+SLOW_SETTLE_S = 2.0          # wall s between two slow-down steps: let the last request take effect
+SLOW_RESTORE_S = 5.0         # wall s caught up before each step back towards the normal rates
+SLOW_MAX_FACTOR = 8          # a stream is slowed to at most this many times its normal interval ...
+SLOW_MAX_INTERVAL_S = 10.0   # ... and never beyond this much vehicle time between two samples (a third
+                             # of the detector's default max_gap_s: one lost sample still leaves no gap
+                             # the detector refuses)
+INTERVAL_SAMPLES = 9         # a stream's normal interval: the median of this many of its gaps
+
+
+class StreamThrottle:
+    """Which telemetry intervals to ask the autopilot for (SET_MESSAGE_INTERVAL) while the agent
+    is behind, and which to restore once it caught up. No clock and no I/O: times come in.
+
+    Thinning at the agent (`LoadShedder`) still reads, decodes and records every packet; only the
+    sender can take load off the socket, and only that keeps the kernel from dropping datagrams at
+    random, GPS fixes and mission replies among them, once the receive buffer is full. ArduPilot
+    slows its own streams the same way for a radio whose buffer fills
+    (GCS_MAVLINK::handle_radio_status: stream_slowdown_ms grows while RADIO_STATUS.txbuf is low
+    and shrinks once it is high again).
+
+    Slowed: streams seen arriving that the shedder may thin (`shed_class` < 2), so never GPS
+    fixes, HEARTBEAT, SYSTEM_TIME, the EKF status or mission traffic. A stream's normal interval
+    is the agent's own request (`requested_us`) or, for the others, its median gap in vehicle
+    time measured while not slowed; slowed, it gets `factor` times the larger of that and what
+    it is measured at, at most `max_interval_s` (a stream already that sparse is left alone).
+    `factor` doubles every `settle_s` while behind (up to `max_factor`) and halves every
+    `restore_s` while caught up; back at 1 every slowed stream is given its normal interval.
+    """
+
+    def __init__(self, requested_us: dict[str, int] | None = None, *, settle_s: float = SLOW_SETTLE_S,
+                 restore_s: float = SLOW_RESTORE_S, max_factor: int = SLOW_MAX_FACTOR,
+                 max_interval_s: float = SLOW_MAX_INTERVAL_S, samples: int = INTERVAL_SAMPLES):
+        if not (settle_s >= 0 and restore_s >= 0 and max_factor >= 1 and max_interval_s > 0 and samples >= 1):
+            raise ValueError(f"StreamThrottle needs settle_s, restore_s >= 0, max_factor >= 1, max_interval_s > 0 "
+                             f"and samples >= 1, got {settle_s}, {restore_s}, {max_factor}, {max_interval_s}, {samples}")
+        self.requested_us = dict(requested_us or {})
+        self.settle_s, self.restore_s = settle_s, restore_s
+        self.max_factor, self.max_interval_s, self.samples = int(max_factor), max_interval_s, samples
+        self.factor = 1
+        self.slowed_us: dict[str, int] = {}         # stream -> interval asked for now (slowed streams only)
+        self._last_s: dict[str, float] = {}
+        self._gaps_s: dict[str, list[float]] = {}
+        self._changed_s: float | None = None
+
+    def observe(self, msg_type: str, vehicle_s: float) -> None:
+        """A message of stream `msg_type` from the autopilot at its own time `vehicle_s`."""
+        if shed_class(msg_type) >= 2:
+            return
+        last = self._last_s.get(msg_type)
+        self._last_s[msg_type] = vehicle_s
+        if last is None or vehicle_s <= last or self.factor > 1:
+            return              # first one, a reboot, or a gap that says how slow we asked it to be
+        gaps = self._gaps_s.setdefault(msg_type, [])
+        gaps.append(vehicle_s - last)
+        del gaps[:-self.samples]
+
+    def normal_interval_s(self, msg_type: str) -> float | None:
+        """The interval to restore: the agent's own request, else the median measured gap."""
+        if msg_type in self.requested_us:
+            return self.requested_us[msg_type] / 1e6
+        gaps = self._gaps_s.get(msg_type)
+        return sorted(gaps)[len(gaps) // 2] if gaps else None
+
+    def update(self, lag_s: float, now_s: float, *, behind_s: float = BEHIND_S,
+               caught_up_s: float = CAUGHT_UP_S) -> list[tuple[str, int]]:
+        """(stream, interval µs) requests to send now, for a lag of `lag_s` at wall time `now_s`."""
+        waited = math.inf if self._changed_s is None else now_s - self._changed_s
+        if lag_s > behind_s and self.factor < self.max_factor and waited >= self.settle_s:
+            self.factor = min(2 * self.factor, self.max_factor)
+        elif lag_s < caught_up_s and self.factor > 1 and waited >= self.restore_s:
+            self.factor //= 2
+        else:
+            return []
+        self._changed_s = now_s
+        out = []
+        for name in sorted(self._last_s):
+            want = self._interval_us(name)
+            if want is not None and want != self.slowed_us.get(name, self._normal_us(name)):
+                out.append((name, want))
+            if want is not None and self.factor > 1:
+                self.slowed_us[name] = want
+            else:
+                self.slowed_us.pop(name, None)
+        return out
+
+    def reset(self) -> None:
+        """The autopilot's rates were set afresh (a reconnect, a reboot): nothing is slowed any more."""
+        self.factor, self.slowed_us, self._changed_s = 1, {}, None
+        self._last_s.clear()
+
+    def _normal_us(self, name: str) -> int | None:
+        iv = self.normal_interval_s(name)
+        return None if iv is None else int(round(iv * 1e6))
+
+    def _interval_us(self, name: str) -> int | None:
+        normal = self.normal_interval_s(name)
+        if normal is None or shed_class(name) >= 2:
+            return None
+        if self.factor == 1:
+            return int(round(normal * 1e6))
+        gaps = self._gaps_s.get(name)
+        base = max(normal, sorted(gaps)[len(gaps) // 2]) if gaps else normal
+        return int(round(min(self.factor * base, max(base, self.max_interval_s)) * 1e6))
