@@ -44,10 +44,12 @@ class SequenceFilter:
         return None
 
     def drop(self, msg, packet: bytes) -> bool:
-        """Duplicates, and late packets except the mission protocol's (which copes with any order)."""
+        """Duplicates, and late packets, except the mission protocol's and command ACKs: they cope
+        with any order and repeats, and a link may hand them on ahead of telemetry read before
+        them, so they neither count as late nor move the sender's count on."""
+        if msg.get_type().startswith(("MISSION_", "COMMAND_ACK")):
+            return False
         verdict = self.check(msg, packet)
-        if verdict == "late" and msg.get_type().startswith(("MISSION_", "COMMAND_ACK")):
-            verdict = None
         self.dropped += verdict is not None
         return verdict is not None
 

@@ -39,17 +39,15 @@ Who gets in (and out)
 from __future__ import annotations
 
 import asyncio
-import errno
+import collections
 import functools
 import hashlib
 import hmac
 import logging
 import math
 import os
-import socket
 from pathlib import Path
 import struct
-import sys
 import time
 from typing import Callable
 
@@ -57,12 +55,16 @@ from pymavlink import mavutil
 
 from agent.core.mavlink import COMPANION_COMPONENT, is_autopilot_heartbeat, mavlink, signing_key
 from agent.shell.config import parse_connect
-from agent.shell.shedding import BEHIND_S, LinkStats, LoadShedder, StreamThrottle
+from agent.shell.shedding import BEHIND_S, URGENT, LinkStats, LoadShedder, StreamThrottle
+from agent.shell.udp import grow_receive_buffer as _grow_receive_buffer
+from agent.shell.udp import queued_bytes as _queued_bytes
+from agent.shell.udp import timestamped_udp_recv as _timestamped_udp_recv
 
 log = logging.getLogger("driftnav." + __name__.removeprefix("agent."))
 
 BATCH_MESSAGES = 256     # at most this many messages per wake-up ...
 BATCH_S = 0.02           # ... or this long (wall s): then back to the event loop
+READ_AHEAD_MESSAGES = 20_000   # at most this many read but not yet handled (UDP; see _readable)
 LAG_PROBE_S = 0.1        # the event-loop lag probe's sleep
 BEHIND_WARN_S = 60.0     # at most one "falling behind" warning per this long
 WAITING_REPEAT_S = 600.0  # "still waiting for an autopilot" this rarely
@@ -109,88 +111,6 @@ def check_signature(mav, msgbuf, src_system: int, src_component: int) -> bool:
     return True
 
 
-RECEIVE_BUFFER_BYTES = 8 * 2**20
-# Python names SO_RCVBUFFORCE on few platforms; Linux's value (asm-generic/socket.h) otherwise.
-_SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33 if sys.platform.startswith("linux") else None)
-
-
-def _grow_receive_buffer(sock) -> None:
-    """Ask the kernel for a large receive buffer, so a burst (a fast simulator, a radio catching
-    up, an event loop busy for a moment) waits in the socket instead of being dropped. Best
-    effort: SO_RCVBUFFORCE needs CAP_NET_ADMIN; plain SO_RCVBUF is capped by net.core.rmem_max."""
-    if sock is None or not hasattr(sock, "setsockopt"):
-        return
-    for opt in (_SO_RCVBUFFORCE, socket.SO_RCVBUF):
-        if opt is None:
-            continue
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, opt, RECEIVE_BUFFER_BYTES)
-            return
-        except OSError:
-            continue
-
-
-_TIMESPEC = struct.Struct("@qq")
-# Linux socket options Python does not name (asm-generic/socket.h): the kernel's receive time of
-# each datagram as a timespec (SCM_TIMESTAMPNS == SO_TIMESTAMPNS), and sk_meminfo ([0]: the
-# receive queue's memory).
-_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
-_SO_MEMINFO = getattr(socket, "SO_MEMINFO", 55 if sys.platform.startswith("linux") else None)
-
-
-def _timestamped_udp_recv(conn) -> None:
-    """Replace a pymavlink UDP connection's `recv` by one that also notes, per datagram, the
-    sender (`conn.rx_addr`, None when nothing was read) and the kernel's arrival time
-    (`conn.rx_time_ns`, Unix ns from SO_TIMESTAMPNS; the read time where unsupported).
-
-    udpin: unlike pymavlink's, it never adds the sender to `conn.clients` (see the module
-    docstring); the Link does that once the datagram proved to be the autopilot's.
-    """
-    port = conn.port
-    stamps = _SO_TIMESTAMPNS is not None
-    if stamps:
-        try:
-            port.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
-        except OSError:
-            stamps = False
-    anc_size = socket.CMSG_SPACE(_TIMESPEC.size) if stamps else 0
-
-    def recv(n=None):
-        conn.rx_addr = None
-        try:
-            data, anc, _flags, addr = port.recvmsg(mavutil.UDP_MAX_PACKET_LEN, anc_size)
-        except socket.error as exc:
-            if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
-                return ""
-            raise
-        conn.rx_time_ns = time.time_ns()
-        for level, kind, payload in anc:
-            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS:
-                sec, nsec = _TIMESPEC.unpack(payload[:_TIMESPEC.size])
-                conn.rx_time_ns = sec * 1_000_000_000 + nsec
-        conn.rx_addr = addr
-        if not conn.udp_server and conn.broadcast:
-            conn.last_address = addr
-        return data
-
-    conn.rx_addr = None
-    conn.rx_time_ns = None
-    conn.recv = recv
-
-
-def _queued_bytes(conn) -> int:
-    """Bytes waiting on the connection: the kernel's receive-queue memory for a socket (Linux
-    SO_MEMINFO; it counts per-datagram overhead too), pyserial's `in_waiting`, else 0."""
-    port = getattr(conn, "port", None)
-    try:
-        if isinstance(port, socket.socket) and _SO_MEMINFO is not None:
-            return struct.unpack_from("I", port.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 36))[0]
-        waiting = getattr(port, "in_waiting", None)
-        return int(waiting) if waiting is not None else 0
-    except (OSError, struct.error, TypeError, ValueError):
-        return 0
-
-
 def _describe_packet(buf: bytes) -> str:
     """"sys/comp MSGNAME" from a raw MAVLink 1 or 2 packet's header, for log lines."""
     if len(buf) >= 10 and buf[0] == 0xFD:
@@ -231,6 +151,8 @@ class Link:
             {mavlink.mavlink_map[i].msgname: us for i, us in STREAMS_US.items()})
         self._newest_rx_ns: int | None = None   # arrival time of the newest packet handled
         self._vehicle_s: float | None = None    # the autopilot's latest time_boot_ms
+        self._read_rx_ns: int | None = None     # arrival time of the newest packet read
+        self._ahead: collections.deque = collections.deque()   # (msg, arrival ns, sender): read, not handled
         self.conn = None
         self.last_rx_s = time.monotonic()
         self.received = 0
@@ -302,7 +224,7 @@ class Link:
         clean shutdown: True once nothing is left, False after `timeout_s` (wall)."""
         t_end = time.monotonic() + timeout_s
         while self.conn is not None and time.monotonic() < t_end:
-            if _queued_bytes(self.conn) == 0 and not self.conn.mav.buf_len():
+            if _queued_bytes(self.conn) == 0 and not self.conn.mav.buf_len() and not self._ahead:
                 return True
             self._readable()
             await asyncio.sleep(0)
@@ -317,29 +239,48 @@ class Link:
 
     # ----- reading -----
     def _readable(self) -> None:
-        """One bounded batch: at most BATCH_MESSAGES messages or BATCH_S seconds, then back to the loop."""
+        """One bounded batch: at most BATCH_MESSAGES messages or BATCH_S seconds, then back to the loop.
+
+        UDP reads ahead: it first takes up to READ_AHEAD_MESSAGES decoded packets off the socket
+        (cheap next to handling them) and handles mission-protocol answers and command ACKs
+        (`URGENT`) at once; the rest waits, in order, for the second half of the batch. So a
+        transfer's answers never queue behind a backlog of telemetry, and a starved agent's
+        backlog waits here instead of overflowing the kernel's buffer."""
         self._resume_scheduled = False
         conn = self.conn
         if conn is None:
             return
         self.batches += 1
         t_end = time.monotonic() + BATCH_S
-        for _ in range(BATCH_MESSAGES):
-            if conn is not self.conn:
-                return                  # a callback closed or reopened the link
+        read_ahead = self._udp
+        for _ in range(4 * BATCH_MESSAGES if read_ahead else BATCH_MESSAGES):
+            if conn is not self.conn or (read_ahead and len(self._ahead) >= READ_AHEAD_MESSAGES):
+                break                   # a callback closed or reopened the link, or enough read ahead
             try:
                 msg = conn.recv_msg()
             except (OSError, ValueError, IndexError) as exc:  # a broken packet or socket hiccup
                 log.warning("link read error on %s: %s", self.url, exc)
-                return
+                break
             if msg is None:
-                return
+                break
+            self._read_rx_ns = getattr(conn, "rx_time_ns", None)
+            if not read_ahead or msg.get_type() in URGENT:
+                self._accept(conn, msg)
+            else:
+                self._ahead.append((msg, self._read_rx_ns, conn.rx_addr if not conn.mav.buf_len() else None))
+            if time.monotonic() > t_end:
+                break
+        t_end = time.monotonic() + BATCH_S
+        for _ in range(BATCH_MESSAGES):
+            if not self._ahead or conn is not self.conn:
+                break
+            msg, conn.rx_time_ns, conn.rx_addr = self._ahead.popleft()   # as when it was read
             self._accept(conn, msg)
             if time.monotonic() > t_end:
                 break
         # Stopped with work left. The socket stays readable (level-triggered), but bytes already
-        # in pymavlink's buffer do not wake the loop: come back for them explicitly.
-        if conn is self.conn and conn.mav.buf_len() and not self._resume_scheduled:
+        # in pymavlink's buffer and packets read ahead do not wake the loop: come back for them.
+        if conn is self.conn and (conn.mav.buf_len() or self._ahead) and not self._resume_scheduled:
             self._resume_scheduled = True
             self._loop.call_soon(self._readable)
 
@@ -435,13 +376,14 @@ class Link:
                     ", ".join(f"{n} {us / 1e6:g} s" for n, us in asked))
 
     def input_lag_s(self) -> float:
-        """How far the handled input trails the wall clock: 0 when nothing waits to be read,
-        else how long ago the newest handled packet arrived (the kernel's time, for UDP)."""
-        if self.conn is None or self._newest_rx_ns is None:
+        """How far the urgent input (mission answers, command ACKs) trails the wall clock: 0 when
+        nothing waits to be read, else how long ago the newest packet read arrived."""
+        newest = self._read_rx_ns if self._udp else self._newest_rx_ns
+        if self.conn is None or newest is None:
             return 0.0
         if _queued_bytes(self.conn) == 0 and not self.conn.mav.buf_len():
             return 0.0
-        return max(0.0, (time.time_ns() - self._newest_rx_ns) / 1e9)
+        return max(0.0, (time.time_ns() - newest) / 1e9)
 
     def _trust_sender(self, conn) -> None:
         """Send to the sender of this datagram: it held exactly one accepted autopilot message."""

@@ -21,6 +21,10 @@ THIN_FIRST = frozenset({"ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED",
 NEVER_SHED = frozenset({"HEARTBEAT", "GPS_RAW_INT", "GPS2_RAW", "SYSTEM_TIME", "GPS_GLOBAL_ORIGIN",
                         "HOME_POSITION", "STATUSTEXT", "AUTOPILOT_VERSION", "COMMAND_ACK", "COMMAND_LONG",
                         "COMMAND_INT", "PARAM_VALUE", "EKF_STATUS_REPORT"})
+# Answers a transfer in flight waits for: handled as soon as they are read, ahead of telemetry
+# read before them (the mission protocol copes with any order).
+URGENT = frozenset({"MISSION_REQUEST", "MISSION_REQUEST_INT", "MISSION_ACK", "MISSION_COUNT", "MISSION_ITEM",
+                    "MISSION_ITEM_INT", "COMMAND_ACK"})
 
 
 def shed_class(msg_type: str) -> int:
@@ -122,7 +126,8 @@ class StreamThrottle:
     time measured while not slowed; slowed, it gets `factor` times the larger of that and what
     it is measured at, at most `max_interval_s` (a stream already that sparse is left alone).
     `factor` doubles every `settle_s` while behind (up to `max_factor`) and halves every
-    `restore_s` while caught up; back at 1 every slowed stream is given its normal interval.
+    `restore_s` once caught up (lag under `caught_up_s` for that long); back at 1 every slowed
+    stream is given its normal interval.
     """
 
     def __init__(self, requested_us: dict[str, int] | None = None, *, settle_s: float = SLOW_SETTLE_S,
@@ -139,6 +144,7 @@ class StreamThrottle:
         self._last_s: dict[str, float] = {}
         self._gaps_s: dict[str, list[float]] = {}
         self._changed_s: float | None = None
+        self._calm_since_s: float | None = None    # caught up since (wall s)
 
     def observe(self, msg_type: str, vehicle_s: float) -> None:
         """A message of stream `msg_type` from the autopilot at its own time `vehicle_s`."""
@@ -163,9 +169,14 @@ class StreamThrottle:
                caught_up_s: float = CAUGHT_UP_S) -> list[tuple[str, int]]:
         """(stream, interval µs) requests to send now, for a lag of `lag_s` at wall time `now_s`."""
         waited = math.inf if self._changed_s is None else now_s - self._changed_s
+        if lag_s >= caught_up_s:
+            self._calm_since_s = None
+        elif self._calm_since_s is None:
+            self._calm_since_s = now_s
         if lag_s > behind_s and self.factor < self.max_factor and waited >= self.settle_s:
             self.factor = min(2 * self.factor, self.max_factor)
-        elif lag_s < caught_up_s and self.factor > 1 and waited >= self.restore_s:
+        elif self._calm_since_s is not None and self.factor > 1 and \
+                min(waited, now_s - self._calm_since_s) >= self.restore_s:
             self.factor //= 2
         else:
             return []
@@ -183,19 +194,19 @@ class StreamThrottle:
 
     def reset(self) -> None:
         """The autopilot's rates were set afresh (a reconnect, a reboot): nothing is slowed any more."""
-        self.factor, self.slowed_us, self._changed_s = 1, {}, None
+        self.factor, self.slowed_us, self._changed_s, self._calm_since_s = 1, {}, None, None
         self._last_s.clear()
 
     def _normal_us(self, name: str) -> int | None:
         iv = self.normal_interval_s(name)
-        return None if iv is None else int(round(iv * 1e6))
+        return None if iv is None else round(iv * 1e6)
 
     def _interval_us(self, name: str) -> int | None:
         normal = self.normal_interval_s(name)
         if normal is None or shed_class(name) >= 2:
             return None
         if self.factor == 1:
-            return int(round(normal * 1e6))
+            return round(normal * 1e6)
         gaps = self._gaps_s.get(name)
         base = max(normal, sorted(gaps)[len(gaps) // 2]) if gaps else normal
-        return int(round(min(self.factor * base, max(base, self.max_interval_s)) * 1e6))
+        return round(min(self.factor * base, max(base, self.max_interval_s)) * 1e6)
