@@ -243,6 +243,9 @@ def _run_behind(shedder: LoadShedder, packets: list[bytes], block_s: float):
         link = Link(f"udpin:127.0.0.1:{port}", lambda m, p, t: delivered.append(m.get_type()), target_system=1,
                     on_raw=lambda p, t, m, shed: raw.append((m.get_type(), shed)), shedder=shedder)
         await link.start()
+        # Linux turns receive timestamps on for the first timestamping socket from a work queue:
+        # a datagram arriving before that is stamped when it is read. Let it happen first.
+        await asyncio.sleep(0.05)
         out = _udp()
         for d in _datagrams(packets):
             out.sendto(d, ("127.0.0.1", port))

@@ -65,6 +65,7 @@ log = logging.getLogger("driftnav." + __name__.removeprefix("agent."))
 BATCH_MESSAGES = 256     # at most this many messages per wake-up ...
 BATCH_S = 0.02           # ... or this long (wall s): then back to the event loop
 READ_AHEAD_MESSAGES = 20_000   # at most this many read but not yet handled (UDP; see _readable)
+READ_EVERY = 32          # while handling what was read ahead, read again after this many messages
 LAG_PROBE_S = 0.1        # the event-loop lag probe's sleep
 BEHIND_WARN_S = 60.0     # at most one "falling behind" warning per this long
 WAITING_REPEAT_S = 600.0  # "still waiting for an autopilot" this rarely
@@ -241,41 +242,26 @@ class Link:
     def _readable(self) -> None:
         """One bounded batch: at most BATCH_MESSAGES messages or BATCH_S seconds, then back to the loop.
 
-        UDP reads ahead: it first takes up to READ_AHEAD_MESSAGES decoded packets off the socket
-        (cheap next to handling them) and handles mission-protocol answers and command ACKs
-        (`URGENT`) at once; the rest waits, in order, for the second half of the batch. So a
-        transfer's answers never queue behind a backlog of telemetry, and a starved agent's
-        backlog waits here instead of overflowing the kernel's buffer."""
+        UDP reads ahead (`_read_ahead`): decoded packets are taken off the socket (cheap next to
+        handling them), mission-protocol answers and command ACKs (`URGENT`) are handled at once
+        and the rest waits, in order, for the handling half of the batch, which reads ahead
+        again every READ_EVERY messages. So a transfer's answers never queue behind a backlog of
+        telemetry, and a starved agent's backlog waits here instead of overflowing the kernel's
+        buffer (up to READ_AHEAD_MESSAGES)."""
         self._resume_scheduled = False
         conn = self.conn
         if conn is None:
             return
         self.batches += 1
+        self._read_ahead(conn, time.monotonic() + BATCH_S, 4 * BATCH_MESSAGES if self._udp else BATCH_MESSAGES)
         t_end = time.monotonic() + BATCH_S
-        read_ahead = self._udp
-        for _ in range(4 * BATCH_MESSAGES if read_ahead else BATCH_MESSAGES):
-            if conn is not self.conn or (read_ahead and len(self._ahead) >= READ_AHEAD_MESSAGES):
-                break                   # a callback closed or reopened the link, or enough read ahead
-            try:
-                msg = conn.recv_msg()
-            except (OSError, ValueError, IndexError) as exc:  # a broken packet or socket hiccup
-                log.warning("link read error on %s: %s", self.url, exc)
-                break
-            if msg is None:
-                break
-            self._read_rx_ns = getattr(conn, "rx_time_ns", None)
-            if not read_ahead or msg.get_type() in URGENT:
-                self._accept(conn, msg)
-            else:
-                self._ahead.append((msg, self._read_rx_ns, conn.rx_addr if not conn.mav.buf_len() else None))
-            if time.monotonic() > t_end:
-                break
-        t_end = time.monotonic() + BATCH_S
-        for _ in range(BATCH_MESSAGES):
+        for k in range(1, BATCH_MESSAGES + 1):
             if not self._ahead or conn is not self.conn:
                 break
             msg, conn.rx_time_ns, conn.rx_addr = self._ahead.popleft()   # as when it was read
             self._accept(conn, msg)
+            if k % READ_EVERY == 0:
+                self._read_ahead(conn, time.monotonic() + BATCH_S / 4, BATCH_MESSAGES)
             if time.monotonic() > t_end:
                 break
         # Stopped with work left. The socket stays readable (level-triggered), but bytes already
@@ -283,6 +269,27 @@ class Link:
         if conn is self.conn and (conn.mav.buf_len() or self._ahead) and not self._resume_scheduled:
             self._resume_scheduled = True
             self._loop.call_soon(self._readable)
+
+    def _read_ahead(self, conn, t_end: float, limit: int) -> None:
+        """Read up to `limit` messages (or until `t_end`, or the socket is empty): URGENT ones and
+        everything on a link without arrival times are handled now, the rest queued."""
+        for _ in range(limit):
+            if conn is not self.conn or len(self._ahead) >= READ_AHEAD_MESSAGES:
+                return                  # a callback closed or reopened the link, or enough read ahead
+            try:
+                msg = conn.recv_msg()
+            except (OSError, ValueError, IndexError) as exc:  # a broken packet or socket hiccup
+                log.warning("link read error on %s: %s", self.url, exc)
+                return
+            if msg is None:
+                return
+            self._read_rx_ns = getattr(conn, "rx_time_ns", None)
+            if not self._udp or msg.get_type() in URGENT:
+                self._accept(conn, msg)
+            else:
+                self._ahead.append((msg, self._read_rx_ns, conn.rx_addr if not conn.mav.buf_len() else None))
+            if time.monotonic() > t_end:
+                return
 
     def _accept(self, conn, msg) -> None:
         if msg.get_type() == "BAD_DATA":
