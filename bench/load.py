@@ -7,7 +7,9 @@ Per run: truth cycles vs cycles the agent detected (matched by the boot time of 
 fix), the surfacing-to-upload latency (median, max: wall time from the agent's receipt of the
 first telemetry stamped at or after the surfacing fix's boot time to its compensated upload
 landing, both host times from the agent's recording), how many legs flew a compensated aim, and the link's worst processing and
-event-loop lag when it said it fell behind, and the 1-minute load average at the end (the
+event-loop lag when it said it fell behind, how often it asked the autopilot for other telemetry
+intervals, the agent socket's largest receive queue and the datagrams the kernel dropped on it
+(Linux /proc/net/udp, sampled every 0.2 s), and the 1-minute load average at the end (the
 "idle" runs are only as idle as the machine). The busy runs start four `while 1: pass`
 processes (on a 2-core machine: three processes for every core) and stop them afterwards.
 """
@@ -23,6 +25,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -80,12 +83,47 @@ def upload_latencies_s(mcap: Path) -> list[float]:
     return out
 
 
+def udp_socket_figures(port: int) -> tuple[int, int] | None:
+    """(receive-queue bytes, datagrams dropped) of the local UDP socket bound to `port`, from
+    Linux /proc/net/udp; None where unknown."""
+    try:
+        lines = Path("/proc/net/udp").read_text().splitlines()[1:]
+    except OSError:
+        return None
+    for line in lines:
+        f = line.split()
+        if len(f) > 12 and int(f[1].rsplit(":", 1)[1], 16) == port:
+            return int(f[4].split(":")[1], 16), int(f[-1])
+    return None
+
+
+class SocketWatch:
+    """Samples the agent socket's receive queue and drop count every 0.2 s on a thread."""
+
+    def __init__(self, port: int):
+        self.port, self.max_queue, self.drops = port, 0, 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.2):
+            got = udp_socket_figures(self.port)
+            if got is not None:
+                self.max_queue, self.drops = max(self.max_queue, got[0]), max(self.drops, got[1])
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
 def _lags(log_text: str) -> dict:
     lags = [(float(a), float(b)) for a, b in
             re.findall(r"falling behind .*?handling packets ([\d.]+) s after they arrived, event loop ([\d.]+) s",
                        log_text)]
     return {"behind_warnings": len(lags), "worst_processing_lag_s": max((a for a, _ in lags), default=0.0),
-            "worst_loop_lag_s": max((b for _, b in lags), default=0.0)}
+            "worst_loop_lag_s": max((b for _, b in lags), default=0.0),
+            "interval_requests": len(re.findall(r"telemetry intervals asked for", log_text))}
 
 
 def one_run(run_dir: Path, speedup: float, cycles: int, busy: bool) -> dict:
@@ -93,17 +131,20 @@ def one_run(run_dir: Path, speedup: float, cycles: int, busy: bool) -> dict:
     t0 = time.monotonic()
     try:
         agent, sim, paths = start_processes(run_dir, cycles=cycles, seed=0, speedup=speedup)
+        watch = SocketWatch(paths["port"])
         try:
             sim_rc = sim.wait(timeout=SIM_TIMEOUT_S)
         except subprocess.TimeoutExpired:
             sim.kill()
             sim_rc = None
         agent_rc = stop_agent(agent, port=paths["port"])
+        watch.stop()
     finally:
         stop_hogs(hogs)
     wall_s = time.monotonic() - t0
     row = {"speedup": speedup, "busy": busy, "hogs": len(hogs), "sim_rc": sim_rc, "agent_rc": agent_rc,
-           "wall_s": round(wall_s, 1), "load_avg_1min": round(os.getloadavg()[0], 2)}
+           "wall_s": round(wall_s, 1), "load_avg_1min": round(os.getloadavg()[0], 2),
+           "max_socket_queue_bytes": watch.max_queue, "kernel_drops": watch.drops}
     truth = json.loads(paths["truth"].read_text()) if paths["truth"].exists() else {"cycles": []}
     summary = json.loads(paths["summary"].read_text()) if paths["summary"].exists() else {"cycles": [], "uploads": []}
     tcs = truth_cycles(truth)
@@ -125,13 +166,15 @@ def one_run(run_dir: Path, speedup: float, cycles: int, busy: bool) -> dict:
 
 def print_table(rows: list[dict]) -> None:
     print(f"{'speedup':>7} {'machine':>8} {'cycles':>9} {'uploads':>7} {'latency med s':>13} {'max s':>7} "
-          f"{'comp legs':>9} {'behind':>6} {'proc lag s':>10} {'loop lag s':>10} {'wall s':>7} {'load':>5}")
+          f"{'comp legs':>9} {'behind':>6} {'proc lag s':>10} {'loop lag s':>10} {'slowed':>6} {'queue MB':>8} "
+          f"{'drops':>6} {'wall s':>7} {'load':>5}")
     for r in rows:
         print(f"{r['speedup']:7.0f} {'busy' if r['busy'] else 'idle':>8} "
               f"{r['cycles_detected']:>4}/{r['truth_cycles']:<4} {r['uploads_ok']:>7} "
               f"{r['upload_latency_median_s']:13.3f} {r['upload_latency_max_s']:7.3f} "
               f"{r.get('compensated_legs', 0):>4}/{r.get('legs', 0):<4} {r['behind_warnings']:>6} "
-              f"{r['worst_processing_lag_s']:10.1f} {r['worst_loop_lag_s']:10.1f} {r['wall_s']:7.0f} {r['load_avg_1min']:5.1f}")
+              f"{r['worst_processing_lag_s']:10.1f} {r['worst_loop_lag_s']:10.1f} {r['interval_requests']:>6} "
+              f"{r['max_socket_queue_bytes'] / 2**20:8.1f} {r['kernel_drops']:>6} {r['wall_s']:7.0f} {r['load_avg_1min']:5.1f}")
 
 
 def main(argv=None) -> int:

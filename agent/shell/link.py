@@ -236,7 +236,7 @@ class Link:
         return LinkStats(self.received, self.delivered, self.shedder.shed, dict(self.shedder.shed_by_type),
                          self.rejected, self.batches, self._loop_lag_s, self._loop_lag_max_s, self._proc_lag_s,
                          self._proc_lag_max_s, _queued_bytes(self.conn) if self.conn is not None else 0,
-                         self.shedder.level, lag > BEHIND_S)
+                         self.shedder.level, lag > BEHIND_S, len(self._ahead))
 
     # ----- reading -----
     def _readable(self) -> None:
@@ -259,7 +259,9 @@ class Link:
             if not self._ahead or conn is not self.conn:
                 break
             msg, conn.rx_time_ns, conn.rx_addr = self._ahead.popleft()   # as when it was read
+            last_rx_s = self.last_rx_s
             self._accept(conn, msg)
+            self.last_rx_s = last_rx_s      # the link is alive when packets arrive, not when handled
             if k % READ_EVERY == 0:
                 self._read_ahead(conn, time.monotonic() + BATCH_S / 4, BATCH_MESSAGES)
             if time.monotonic() > t_end:
@@ -288,6 +290,8 @@ class Link:
                 self._accept(conn, msg)
             else:
                 self._ahead.append((msg, self._read_rx_ns, conn.rx_addr if not conn.mav.buf_len() else None))
+                if msg.get_type() != "BAD_DATA" and (self.signing_key is None or getattr(msg, "_signed", False)):
+                    self.last_rx_s = time.monotonic()
             if time.monotonic() > t_end:
                 return
 
@@ -357,8 +361,8 @@ class Link:
                             f"thinning {'all non-essential' if st.shedding_level >= 2 else 'high-rate'} telemetry "
                             f"({st.shed} messages shed so far, all recorded)")
                 log.warning("link: falling behind on %s: handling packets %.1f s after they arrived, event loop "
-                            "%.1f s late, %.1f MB queued; %s", self.url, st.processing_lag_s, st.loop_lag_s,
-                            st.queued_bytes / 2**20, shedding)
+                            "%.1f s late, %.1f MB queued, %d packets read ahead; %s", self.url, st.processing_lag_s,
+                            st.loop_lag_s, st.queued_bytes / 2**20, st.read_ahead, shedding)
 
     async def _lag_probe(self) -> None:
         """Event-loop lag: how late a LAG_PROBE_S sleep wakes up."""
@@ -378,8 +382,9 @@ class Link:
                 self.target_system, AUTOPILOT_COMPONENT, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                 getattr(mavlink, "MAVLINK_MSG_ID_" + name), interval_us, 0, 0, 0, 0, 0))
         if asked:
-            log.log(logging.WARNING if self.throttle.factor > before else logging.INFO,
-                    "link: %.1f s behind on %s: telemetry intervals asked for: %s", lag, self.url,
+            slower = self.throttle.factor > before
+            log.log(logging.WARNING if slower else logging.INFO, "link: %s on %s: telemetry intervals asked for: %s",
+                    f"{lag:.1f} s behind" if slower else "caught up", self.url,
                     ", ".join(f"{n} {us / 1e6:g} s" for n, us in asked))
 
     def input_lag_s(self) -> float:

@@ -98,6 +98,7 @@ class LinkStats:
     queued_bytes: int            # receive-queue size now (see _queued_bytes)
     shedding_level: int          # LoadShedder.level
     behind: bool
+    read_ahead: int = 0          # packets read off the socket, not yet handled
 
 
 SLOW_SETTLE_S = 2.0          # wall s between two slow-down steps: let the last request take effect
