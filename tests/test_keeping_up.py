@@ -132,6 +132,8 @@ def test_throttle_slows_only_thinnable_streams_and_restores_the_normal_intervals
                "HEARTBEAT": 1.0, "SYSTEM_TIME": 1.0}
     th = StreamThrottle(requested, settle_s=1.0, restore_s=3.0, max_factor=8, max_interval_s=10.0)
     _feed(th, streams, 0.0, 300.0)
+    for t in (100.0, 200.0):
+        th.observe("TIMESYNC", t)                           # twice: an answer, not a stream
     assert th.update(0.1, 0.0) == []                      # caught up: nothing to ask
     first = dict(th.update(2.0, 1.0))                       # behind: twice the interval it arrives at
     assert first == {"ATTITUDE": 10_000_000, "LOCAL_POSITION_NED": 4_000_000}

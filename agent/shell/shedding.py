@@ -108,6 +108,7 @@ SLOW_MAX_INTERVAL_S = 10.0   # ... and never beyond this much vehicle time betwe
                              # of the detector's default max_gap_s: one lost sample still leaves no gap
                              # the detector refuses)
 INTERVAL_SAMPLES = 9         # a stream's normal interval: the median of this many of its gaps
+MIN_GAPS = 3                 # a message seen fewer times is an answer or an event, not a stream
 
 
 class StreamThrottle:
@@ -164,7 +165,7 @@ class StreamThrottle:
         if msg_type in self.requested_us:
             return self.requested_us[msg_type] / 1e6
         gaps = self._gaps_s.get(msg_type)
-        return sorted(gaps)[len(gaps) // 2] if gaps else None
+        return sorted(gaps)[len(gaps) // 2] if gaps and len(gaps) >= MIN_GAPS else None
 
     def update(self, lag_s: float, now_s: float, *, behind_s: float = BEHIND_S,
                caught_up_s: float = CAUGHT_UP_S) -> list[tuple[str, int]]:
