@@ -104,9 +104,9 @@ class LinkStats:
 SLOW_SETTLE_S = 2.0          # wall s between two slow-down steps: let the last request take effect
 SLOW_RESTORE_S = 5.0         # wall s caught up before each step back towards the normal rates
 SLOW_MAX_FACTOR = 8          # a stream is slowed to at most this many times its normal interval ...
-SLOW_MAX_INTERVAL_S = 10.0   # ... and never beyond this much vehicle time between two samples (a third
-                             # of the detector's default max_gap_s: one lost sample still leaves no gap
-                             # the detector refuses)
+SLOW_MAX_INTERVAL_S = 2.0    # ... and never beyond this much vehicle time between two samples: the
+                             # detector's own dead reckoning integrates heading between ATTITUDE samples,
+                             # whose error at 2 s spacing stays far below a GPS fix's
 INTERVAL_SAMPLES = 9         # a stream's normal interval: the median of this many of its gaps
 MIN_GAPS = 3                 # a message seen fewer times is an answer or an event, not a stream
 
