@@ -211,4 +211,5 @@ class StreamThrottle:
             return round(normal * 1e6)
         gaps = self._gaps_s.get(name)
         base = max(normal, sorted(gaps)[len(gaps) // 2]) if gaps else normal
-        return round(min(self.factor * base, max(base, self.max_interval_s)) * 1e6)
+        slowed = min(self.factor * base, self.max_interval_s)
+        return round((slowed if slowed > base else normal) * 1e6)   # already that sparse: left alone
