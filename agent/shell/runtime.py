@@ -34,7 +34,8 @@ log = logging.getLogger("driftnav.shell.runtime")
 
 POLL_INTERVAL_S = 0.02
 DRAIN_TIMEOUT_S = 30.0
-LINK_DRAIN_S = 5.0          # at shutdown, read what already arrived before closing
+LINK_DRAIN_S = 20.0         # at shutdown, handle what already arrived (the socket and what was read
+                            # ahead of handling: a busy agent may hold seconds of it) before closing
 
 
 def open_recorder(config: AgentConfig, path=None, clock_ns=None) -> Recorder | None:
