@@ -16,7 +16,12 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agent.core.plans import build_mission, home_item
-from agent.navigation.mission import DownloadComplete, MissionClient, OperationFailed, UploadComplete
+from agent.navigation.mission import (
+    DownloadComplete,
+    MissionClient,
+    OperationFailed,
+    UploadComplete,
+)
 from agent.shell.link import BATCH_MESSAGES, Link
 from agent.shell.shedding import SLOW_MAX_INTERVAL_S, StreamThrottle
 from sim.mission_server import MissionServer
