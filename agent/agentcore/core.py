@@ -215,12 +215,15 @@ class AgentCore:
             out += self._detector_event(ev, t_ns / 1e9)
         return out
 
-    def poll(self, t_ns: int) -> list:
+    def poll(self, t_ns: int, heard_until_ns: int | None = None) -> list:
+        """Timers at `t_ns`. `heard_until_ns` (same clock): everything that arrived before it has
+        been handled; mission deadlines pass by it (see `MissionClient.poll`)."""
         now = t_ns / 1e9
         out = self._requests(now)
         if self.mission is None:
             return out
-        out += [Send(m) for m in self.mission.poll(now)]
+        heard = None if heard_until_ns is None else heard_until_ns / 1e9
+        out += [Send(m) for m in self.mission.poll(now, heard)]
         out += self._mission_events(now)
         out += self._schedule(sched.Tick(), now)
         return out

@@ -31,18 +31,19 @@ class SequenceFilter:
         self.dropped = 0
 
     def drop(self, msg, packet: bytes) -> bool:
-        """Duplicates, and late packets except the mission protocol's (which copes with any order)."""
+        """Duplicates, and late packets, except the mission protocol's and command ACKs: they cope
+        with any order and repeats, and a link may hand them on ahead of telemetry read before
+        them, so they neither count as late nor move the sender's count on."""
+        if msg.get_type().startswith(("MISSION_", "COMMAND_ACK")):
+            return False
         key = (msg.get_srcSystem(), msg.get_srcComponent())
         seq = msg.get_seq()
         newest = self._newest.get(key)
         if newest is not None:
             ahead = (seq - newest[0]) % 256
-            if (ahead == 0 and packet == newest[1]) or (
-                    ahead > 255 - self.window and not msg.get_type().startswith(("MISSION_", "COMMAND_ACK"))):
+            if (ahead == 0 and packet == newest[1]) or ahead > 255 - self.window:
                 self.dropped += 1
                 return True
-            if ahead > 255 - self.window:
-                return False        # a late mission packet: taken, the count stays with the newest
         self._newest[key] = (seq, packet)
         return False
 

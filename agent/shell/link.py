@@ -39,17 +39,15 @@ Who gets in (and out)
 from __future__ import annotations
 
 import asyncio
-import errno
+import collections
 import functools
 import hashlib
 import hmac
 import logging
 import math
 import os
-import socket
 from pathlib import Path
 import struct
-import sys
 import time
 from typing import Callable
 
@@ -58,15 +56,21 @@ from pymavlink import mavutil
 from agent.core.identity import AutopilotIdentity
 from agent.core.mavlink import COMPANION_COMPONENT, mavlink, signing_key
 from agent.shell.config import parse_connect
-from agent.shell.shedding import BEHIND_S, LinkStats, LoadShedder
+from agent.shell.shedding import BEHIND_S, URGENT, LinkStats, LoadShedder, StreamThrottle
+from agent.shell.udp import grow_receive_buffer as _grow_receive_buffer
+from agent.shell.udp import queued_bytes as _queued_bytes
+from agent.shell.udp import timestamped_udp_recv as _timestamped_udp_recv
 
 log = logging.getLogger("driftnav." + __name__.removeprefix("agent."))
 
 BATCH_MESSAGES = 256     # at most this many messages per wake-up ...
 BATCH_S = 0.02           # ... or this long (wall s): then back to the event loop
+READ_AHEAD_MESSAGES = 20_000   # at most this many read but not yet handled (UDP; see _readable)
+READ_EVERY = 32          # while handling what was read ahead, read again after this many messages
 LAG_PROBE_S = 0.1        # the event-loop lag probe's sleep
 BEHIND_WARN_S = 60.0     # at most one "falling behind" warning per this long
 WAITING_REPEAT_S = 600.0  # "still waiting for an autopilot" this rarely
+AUTOPILOT_COMPONENT = 1   # MAV_COMP_ID_AUTOPILOT1: whose streams the agent sets
 
 # message id -> interval (µs) the agent asks the autopilot for
 STREAMS_US = {
@@ -109,86 +113,6 @@ def check_signature(mav, msgbuf, src_system: int, src_component: int) -> bool:
     return True
 
 
-RECEIVE_BUFFER_BYTES = 8 * 2**20
-
-
-def _grow_receive_buffer(sock) -> None:
-    """Ask the kernel for a large receive buffer, so a burst (a fast simulator, a radio catching
-    up, an event loop busy for a moment) waits in the socket instead of being dropped. Best
-    effort: SO_RCVBUFFORCE needs CAP_NET_ADMIN; plain SO_RCVBUF is capped by net.core.rmem_max."""
-    if sock is None or not hasattr(sock, "setsockopt"):
-        return
-    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
-        if opt is None:
-            continue
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, opt, RECEIVE_BUFFER_BYTES)
-            return
-        except OSError:
-            continue
-
-
-_TIMESPEC = struct.Struct("@qq")
-# Linux socket options Python does not name (asm-generic/socket.h): the kernel's receive time of
-# each datagram as a timespec (SCM_TIMESTAMPNS == SO_TIMESTAMPNS), and sk_meminfo ([0]: the
-# receive queue's memory).
-_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
-_SO_MEMINFO = getattr(socket, "SO_MEMINFO", 55 if sys.platform.startswith("linux") else None)
-
-
-def _timestamped_udp_recv(conn) -> None:
-    """Replace a pymavlink UDP connection's `recv` by one that also notes, per datagram, the
-    sender (`conn.rx_addr`, None when nothing was read) and the kernel's arrival time
-    (`conn.rx_time_ns`, Unix ns from SO_TIMESTAMPNS; the read time where unsupported).
-
-    udpin: unlike pymavlink's, it never adds the sender to `conn.clients` (see the module
-    docstring); the Link does that once the datagram proved to be the autopilot's.
-    """
-    port = conn.port
-    stamps = _SO_TIMESTAMPNS is not None
-    if stamps:
-        try:
-            port.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
-        except OSError:
-            stamps = False
-    anc_size = socket.CMSG_SPACE(_TIMESPEC.size) if stamps else 0
-
-    def recv(n=None):
-        conn.rx_addr = None
-        try:
-            data, anc, _flags, addr = port.recvmsg(mavutil.UDP_MAX_PACKET_LEN, anc_size)
-        except socket.error as exc:
-            if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
-                return ""
-            raise
-        conn.rx_time_ns = time.time_ns()
-        for level, kind, payload in anc:
-            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS:
-                sec, nsec = _TIMESPEC.unpack(payload[:_TIMESPEC.size])
-                conn.rx_time_ns = sec * 1_000_000_000 + nsec
-        conn.rx_addr = addr
-        if not conn.udp_server and conn.broadcast:
-            conn.last_address = addr
-        return data
-
-    conn.rx_addr = None
-    conn.rx_time_ns = None
-    conn.recv = recv
-
-
-def _queued_bytes(conn) -> int:
-    """Bytes waiting on the connection: the kernel's receive-queue memory for a socket (Linux
-    SO_MEMINFO; it counts per-datagram overhead too), pyserial's `in_waiting`, else 0."""
-    port = getattr(conn, "port", None)
-    try:
-        if isinstance(port, socket.socket) and _SO_MEMINFO is not None:
-            return struct.unpack_from("I", port.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 36))[0]
-        waiting = getattr(port, "in_waiting", None)
-        return int(waiting) if waiting is not None else 0
-    except (OSError, struct.error, TypeError, ValueError):
-        return 0
-
-
 def _describe_packet(buf: bytes) -> str:
     """"sys/comp MSGNAME" from a raw MAVLink 1 or 2 packet's header, for log lines."""
     if len(buf) >= 10 and buf[0] == 0xFD:
@@ -214,7 +138,8 @@ class Link:
     def __init__(self, url: str, on_message: Callable, on_sent: Callable | None = None, *,
                  on_raw: Callable | None = None, target_system: int | None = None,
                  signing_key: bytes | None = None, quiet_s: float = 10.0, heartbeat_s: float = 1.0,
-                 shedder: LoadShedder | None = None, identity: AutopilotIdentity | None = None):
+                 shedder: LoadShedder | None = None, throttle: StreamThrottle | None = None,
+                 identity: AutopilotIdentity | None = None):
         self.url = url
         self.on_message = on_message
         self.on_sent = on_sent
@@ -226,6 +151,12 @@ class Link:
         self.quiet_s = quiet_s
         self.heartbeat_s = heartbeat_s
         self.shedder = shedder or LoadShedder()
+        self.throttle = throttle or StreamThrottle(
+            {mavlink.mavlink_map[i].msgname: us for i, us in STREAMS_US.items()})
+        self._newest_rx_ns: int | None = None   # arrival time of the newest packet handled
+        self._vehicle_s: float | None = None    # the autopilot's latest time_boot_ms
+        self._read_rx_ns: int | None = None     # arrival time of the newest packet read
+        self._ahead: collections.deque = collections.deque()   # (msg, arrival ns, sender): read, not handled
         self.conn = None
         self.last_rx_s = time.monotonic()
         self.received = 0
@@ -297,7 +228,7 @@ class Link:
         clean shutdown: True once nothing is left, False after `timeout_s` (wall)."""
         t_end = time.monotonic() + timeout_s
         while self.conn is not None and time.monotonic() < t_end:
-            if _queued_bytes(self.conn) == 0 and not self.conn.mav.buf_len():
+            if _queued_bytes(self.conn) == 0 and not self.conn.mav.buf_len() and not self._ahead:
                 return True
             self._readable()
             await asyncio.sleep(0)
@@ -308,20 +239,48 @@ class Link:
         return LinkStats(self.received, self.delivered, self.shedder.shed, dict(self.shedder.shed_by_type),
                          self.rejected, self.batches, self._loop_lag_s, self._loop_lag_max_s, self._proc_lag_s,
                          self._proc_lag_max_s, _queued_bytes(self.conn) if self.conn is not None else 0,
-                         self.shedder.level, lag > BEHIND_S)
+                         self.shedder.level, lag > BEHIND_S, len(self._ahead))
 
     # ----- reading -----
     def _readable(self) -> None:
-        """One bounded batch: at most BATCH_MESSAGES messages or BATCH_S seconds, then back to the loop."""
+        """One bounded batch: at most BATCH_MESSAGES messages or BATCH_S seconds, then back to the loop.
+
+        UDP reads ahead (`_read_ahead`): decoded packets are taken off the socket (cheap next to
+        handling them), mission-protocol answers and command ACKs (`URGENT`) are handled at once
+        and the rest waits, in order, for the handling half of the batch, which reads ahead
+        again every READ_EVERY messages. So a transfer's answers never queue behind a backlog of
+        telemetry, and a starved agent's backlog waits here instead of overflowing the kernel's
+        buffer (up to READ_AHEAD_MESSAGES)."""
         self._resume_scheduled = False
         conn = self.conn
         if conn is None:
             return
         self.batches += 1
+        self._read_ahead(conn, time.monotonic() + BATCH_S, 4 * BATCH_MESSAGES if self._udp else BATCH_MESSAGES)
         t_end = time.monotonic() + BATCH_S
-        for _ in range(BATCH_MESSAGES):
-            if conn is not self.conn:
-                return                  # a callback closed or reopened the link
+        for k in range(1, BATCH_MESSAGES + 1):
+            if not self._ahead or conn is not self.conn:
+                break
+            msg, conn.rx_time_ns, conn.rx_addr = self._ahead.popleft()   # as when it was read
+            last_rx_s = self.last_rx_s
+            self._accept(conn, msg)
+            self.last_rx_s = last_rx_s      # the link is alive when packets arrive, not when handled
+            if k % READ_EVERY == 0:
+                self._read_ahead(conn, time.monotonic() + BATCH_S / 4, BATCH_MESSAGES)
+            if time.monotonic() > t_end:
+                break
+        # Stopped with work left. The socket stays readable (level-triggered), but bytes already
+        # in pymavlink's buffer and packets read ahead do not wake the loop: come back for them.
+        if conn is self.conn and (conn.mav.buf_len() or self._ahead) and not self._resume_scheduled:
+            self._resume_scheduled = True
+            self._loop.call_soon(self._readable)
+
+    def _read_ahead(self, conn, t_end: float, limit: int) -> None:
+        """Read up to `limit` messages (or until `t_end`, or the socket is empty): URGENT ones and
+        everything on a link without arrival times are handled now, the rest queued."""
+        for _ in range(limit):
+            if conn is not self.conn or len(self._ahead) >= READ_AHEAD_MESSAGES:
+                return                  # a callback closed or reopened the link, or enough read ahead
             try:
                 msg = conn.recv_msg()
             except (OSError, ValueError, IndexError) as exc:  # a broken packet or socket hiccup
@@ -329,14 +288,15 @@ class Link:
                 return
             if msg is None:
                 return
-            self._accept(conn, msg)
+            self._read_rx_ns = getattr(conn, "rx_time_ns", None)
+            if not self._udp or msg.get_type() in URGENT:
+                self._accept(conn, msg)
+            else:
+                self._ahead.append((msg, self._read_rx_ns, conn.rx_addr if not conn.mav.buf_len() else None))
+                if msg.get_type() != "BAD_DATA" and (self.signing_key is None or getattr(msg, "_signed", False)):
+                    self.last_rx_s = time.monotonic()
             if time.monotonic() > t_end:
-                break
-        # Stopped with work left. The socket stays readable (level-triggered), but bytes already
-        # in pymavlink's buffer do not wake the loop: come back for them explicitly.
-        if conn is self.conn and conn.mav.buf_len() and not self._resume_scheduled:
-            self._resume_scheduled = True
-            self._loop.call_soon(self._readable)
+                return
 
     def _accept(self, conn, msg) -> None:
         if msg.get_type() == "BAD_DATA":
@@ -369,6 +329,12 @@ class Link:
         if first:
             self._request_streams()
         self._proc_lag_s = (now_ns - rx_ns) / 1e9
+        self._newest_rx_ns = rx_ns
+        if msg.get_srcSystem() == self.target_system and msg.get_srcComponent() == AUTOPILOT_COMPONENT:
+            boot_ms = getattr(msg, "time_boot_ms", None)
+            self._vehicle_s = boot_ms / 1e3 if isinstance(boot_ms, int) else self._vehicle_s
+            if self._vehicle_s is not None:
+                self.throttle.observe(msg.get_type(), self._vehicle_s)
         self._proc_lag_max_s = max(self._proc_lag_max_s, self._proc_lag_s)
         packet = bytes(msg.get_msgbuf())
         shed = False
@@ -406,8 +372,8 @@ class Link:
                             f"thinning {'all non-essential' if st.shedding_level >= 2 else 'high-rate'} telemetry "
                             f"({st.shed} messages shed so far, all recorded)")
                 log.warning("link: falling behind on %s: handling packets %.1f s after they arrived, event loop "
-                            "%.1f s late, %.1f MB queued; %s", self.url, st.processing_lag_s, st.loop_lag_s,
-                            st.queued_bytes / 2**20, shedding)
+                            "%.1f s late, %.1f MB queued, %d packets read ahead; %s", self.url, st.processing_lag_s,
+                            st.loop_lag_s, st.queued_bytes / 2**20, st.read_ahead, shedding)
 
     async def _lag_probe(self) -> None:
         """Event-loop lag: how late a LAG_PROBE_S sleep wakes up."""
@@ -416,6 +382,31 @@ class Link:
             await asyncio.sleep(LAG_PROBE_S)
             self._loop_lag_s = max(0.0, time.monotonic() - t0 - LAG_PROBE_S)
             self._loop_lag_max_s = max(self._loop_lag_max_s, self._loop_lag_s)
+            self._throttle_streams()
+
+    def _throttle_streams(self) -> None:
+        """Slower telemetry while behind, the normal rates once caught up (`StreamThrottle`)."""
+        lag, before = max(self._proc_lag_s, self._loop_lag_s), self.throttle.factor
+        asked = self.throttle.update(lag, time.monotonic()) if self.target_system is not None else []
+        for name, interval_us in asked:
+            self.send(mavlink.MAVLink_command_long_message(
+                self.target_system, AUTOPILOT_COMPONENT, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                getattr(mavlink, "MAVLINK_MSG_ID_" + name), interval_us, 0, 0, 0, 0, 0))
+        if asked:
+            slower = self.throttle.factor > before
+            log.log(logging.WARNING if slower else logging.INFO, "link: %s on %s: telemetry intervals asked for: %s",
+                    f"{lag:.1f} s behind" if slower else "caught up", self.url,
+                    ", ".join(f"{n} {us / 1e6:g} s" for n, us in asked))
+
+    def input_lag_s(self) -> float:
+        """How far the urgent input (mission answers, command ACKs) trails the wall clock: 0 when
+        nothing waits to be read, else how long ago the newest packet read arrived."""
+        newest = self._read_rx_ns if self._udp else self._newest_rx_ns
+        if self.conn is None or newest is None:
+            return 0.0
+        if _queued_bytes(self.conn) == 0 and not self.conn.mav.buf_len():
+            return 0.0
+        return max(0.0, (time.time_ns() - newest) / 1e9)
 
     def _trust_sender(self, conn) -> None:
         """Send to the sender of this datagram: it held exactly one accepted autopilot message."""
@@ -450,6 +441,7 @@ class Link:
 
     def _request_streams(self) -> None:
         ts = self.target_system
+        self.throttle.reset()
         for msg_id, interval in STREAMS_US.items():
             self.send(mavlink.MAVLink_command_long_message(
                 ts, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, interval, 0, 0, 0, 0, 0))
