@@ -36,7 +36,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from agent.recording.channels import TOPIC_UPLOAD  # noqa: E402
 from agent.recording.readers import iter_mcap_json, iter_mcap_raw  # noqa: E402
-from agent.tools.demo import nearest_truth_cycle, score, start_processes, stop_agent, truth_cycles  # noqa: E402
+from agent.tools.demo import (nearest_truth_cycle, score, start_processes, stop_agent, truth_cycles,
+                              udp_socket_figures)  # noqa: E402
 
 HOGS = 4
 SPEEDUPS = (1000.0, 2000.0)
@@ -81,20 +82,6 @@ def upload_latencies_s(mcap: Path) -> list[float]:
         if k < boot.size:
             out.append(log_ns / 1e9 - host[k])
     return out
-
-
-def udp_socket_figures(port: int) -> tuple[int, int] | None:
-    """(receive-queue bytes, datagrams dropped) of the local UDP socket bound to `port`, from
-    Linux /proc/net/udp; None where unknown."""
-    try:
-        lines = Path("/proc/net/udp").read_text().splitlines()[1:]
-    except OSError:
-        return None
-    for line in lines:
-        f = line.split()
-        if len(f) > 12 and int(f[1].rsplit(":", 1)[1], 16) == port:
-            return int(f[4].split(":")[1], 16), int(f[-1])
-    return None
 
 
 class SocketWatch:

@@ -25,6 +25,7 @@ from agent.navigation.mission import (
 from agent.shell.link import BATCH_MESSAGES, Link
 from agent.shell.shedding import SLOW_MAX_INTERVAL_S, StreamThrottle
 from sim.mission_server import MissionServer
+from tests.support.sockets import bound_udp, drain, free_udp_port
 
 AP = (1, 1)
 COMPANION = (1, 191)
@@ -162,19 +163,6 @@ def _sender(sysid=1, comp=1):
     return mavlink.MAVLink(None, srcSystem=sysid, srcComponent=comp)
 
 
-def _udp() -> socket.socket:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    s.setblocking(False)
-    return s
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _heartbeat():
     return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                              0, 0, 4, 3)
@@ -187,22 +175,13 @@ def _interval_requests(bufs: list[bytes]) -> list[tuple[int, int]]:
             if m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL]
 
 
-def _recv_all(s: socket.socket) -> list[bytes]:
-    out = []
-    while True:
-        try:
-            out.append(s.recv(65535))
-        except BlockingIOError:
-            return out
-
-
 def test_a_link_behind_asks_for_slower_attitude_and_restores_it_but_leaves_gps_alone():
     """The autopilot streams ATTITUDE and GPS_RAW_INT; the agent's loop is blocked long enough
     to fall behind. The link asks for a longer ATTITUDE interval (never for GPS_RAW_INT), and
     once it has caught up asks for its normal interval again."""
-    port = _free_port()
+    port = free_udp_port()
     tx = _sender()
-    ap = _udp()
+    ap = bound_udp()
     iv_ms = 100
 
     def stream(k0: int, n: int) -> list[bytes]:
@@ -224,7 +203,7 @@ def test_a_link_behind_asks_for_slower_attitude_and_restores_it_but_leaves_gps_a
                 ap.sendto(b, ("127.0.0.1", port))
             k += 2
             await asyncio.sleep(0.01)
-        _recv_all(ap)                                        # the link's start-up stream requests
+        drain(ap)                                        # the link's start-up stream requests
         for b in stream(k, 50):                              # a burst, then the loop is busy: behind
             ap.sendto(b, ("127.0.0.1", port))
         k += 50
@@ -232,7 +211,7 @@ def test_a_link_behind_asks_for_slower_attitude_and_restores_it_but_leaves_gps_a
         slowed = []
         for _ in range(500):
             await asyncio.sleep(0.01)
-            slowed += _interval_requests(_recv_all(ap))
+            slowed += _interval_requests(drain(ap))
             if slowed and link.input_lag_s() == 0.0:
                 break
         restored = []
@@ -241,7 +220,7 @@ def test_a_link_behind_asks_for_slower_attitude_and_restores_it_but_leaves_gps_a
                 ap.sendto(b, ("127.0.0.1", port))
             k += 1
             await asyncio.sleep(0.01)
-            restored += _interval_requests(_recv_all(ap))
+            restored += _interval_requests(drain(ap))
             if th.factor == 1 and restored:
                 break
         await link.close()
@@ -260,7 +239,7 @@ def test_a_link_behind_asks_for_slower_attitude_and_restores_it_but_leaves_gps_a
 def test_a_starved_link_keeps_every_gps_fix_of_a_burst():
     """3000 datagrams (one GPS fix in every 20) reach the agent while its loop is blocked, far
     more than a default receive buffer holds; the link's larger buffer keeps them all."""
-    port = _free_port()
+    port = free_udp_port()
     tx = _sender()
     n, fixes = 3000, []
 
@@ -277,11 +256,11 @@ def test_a_starved_link_keeps_every_gps_fix_of_a_burst():
         rcvbuf = link.conn.port.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
             default = probe.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
-        out, control = _udp(), _udp()                        # control: a socket left as the OS makes it
+        out, control = bound_udp(), bound_udp()                        # control: a socket left as the OS makes it
         for k in range(n):                                   # the loop does not run meanwhile
             out.sendto(datagram(k), ("127.0.0.1", port))
             out.sendto(datagram(k), control.getsockname())
-        got_control = len(_recv_all(control))
+        got_control = len(drain(control))
         for _ in range(3000):
             if len(got) >= n:
                 break
@@ -305,7 +284,7 @@ def test_a_mission_answer_behind_a_telemetry_backlog_is_handled_before_it():
     when the loop first looks, and handling a message costs the agent more than reading it:
     the ACK reaches the agent ahead of telemetry that arrived before it (in arrival order it
     would be the 2001st), and all of that telemetry still arrives, in order."""
-    port = _free_port()
+    port = free_udp_port()
     tx = _sender()
     got = []
 
@@ -318,7 +297,7 @@ def test_a_mission_answer_behind_a_telemetry_backlog_is_handled_before_it():
     async def main():
         link = Link(f"udpin:127.0.0.1:{port}", slow_agent, target_system=1)
         await link.start()
-        out = _udp()
+        out = bound_udp()
         for k in range(2000):
             out.sendto(mavlink.MAVLink_attitude_message(k, 0, 0, 0, 0, 0, 0).pack(tx), ("127.0.0.1", port))
         out.sendto(mavlink.MAVLink_mission_ack_message(1, 191, mavlink.MAV_MISSION_ACCEPTED, 0).pack(tx),

@@ -8,7 +8,6 @@ os.environ.setdefault("MAVLINK20", "1")
 
 import asyncio
 import functools
-import socket
 import time
 
 import pytest
@@ -16,6 +15,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agent.shell.link import BATCH_MESSAGES, COMPANION_COMPONENT, Link, check_signature, load_signing_key
 from agent.shell.shedding import NEVER_SHED, LoadShedder, shed_class
+from tests.support.sockets import bound_udp, drain, free_udp_port
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
@@ -97,31 +97,9 @@ def test_signing_key_files(tmp_path):
         load_signing_key(short)
 
 
-def _udp() -> socket.socket:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    s.setblocking(False)
-    return s
-
-
-def _drain(s: socket.socket) -> list[bytes]:
-    out = []
-    while True:
-        try:
-            out.append(s.recv(65535))
-        except BlockingIOError:
-            return out
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _run_link(target_system, key, script) -> tuple[list, Link]:
     """Start a udpin Link, run `script(send_to_link)` (a list of (delay_s, socket, bytes)), collect."""
-    port = _free_port()
+    port = free_udp_port()
     got = []
 
     async def main():
@@ -147,12 +125,12 @@ def _decoded(bufs: list[bytes]) -> list:
 def test_udpin_answers_only_the_autopilot_with_target_system():
     """--target-system 1: a stranger's autopilot HEARTBEAT (system 7), sent first, latches nothing
     and is answered with nothing; the real autopilot gets heartbeats and the stream requests."""
-    stranger, autopilot = _udp(), _udp()
+    stranger, autopilot = bound_udp(), bound_udp()
     script = [(0.05, stranger, heartbeat().pack(sender(sysid=7))), (0.05, stranger, heartbeat().pack(sender(sysid=7))),
               (0.1, autopilot, heartbeat().pack(sender(sysid=1)))]
     got, link = _run_link(1, None, script)
-    assert _drain(stranger) == []
-    heard = _decoded(_drain(autopilot))
+    assert drain(stranger) == []
+    heard = _decoded(drain(autopilot))
     assert {m.get_srcComponent() for m in heard} == {COMPANION_COMPONENT}
     assert {m.get_srcSystem() for m in heard} == {1}
     requests = [m for m in heard if m.get_type() == "COMMAND_LONG"]
@@ -161,14 +139,14 @@ def test_udpin_answers_only_the_autopilot_with_target_system():
 
 
 def test_udpin_with_signing_ignores_an_unsigned_spoof_of_the_autopilot():
-    stranger, autopilot = _udp(), _udp()
+    stranger, autopilot = bound_udp(), bound_udp()
     tx = sender(KEY, sysid=1)
     script = [(0.05, stranger, heartbeat().pack(sender(sysid=1))),            # unsigned, the autopilot's ids
               (0.05, stranger, heartbeat().pack(sender(OTHER_KEY, sysid=1, timestamp=2**47))),
               (0.1, autopilot, heartbeat().pack(tx)), (0.1, autopilot, heartbeat().pack(tx))]
     got, link = _run_link(None, KEY, script)
-    assert _drain(stranger) == []
-    heard = _drain(autopilot)
+    assert drain(stranger) == []
+    heard = drain(autopilot)
     assert heard and all(b[2] & 0x01 for b in heard)                         # everything we sent is signed
     rx = receiver()
     assert all(m.get_type() != "BAD_DATA" for b in heard for m in rx.parse_buffer(b) or [])
@@ -194,7 +172,7 @@ def _attitude(mav, boot_ms: int) -> bytes:
 def test_a_backlog_queued_before_the_loop_runs_lets_a_timer_fire_within_two_batches():
     """6000 messages wait on the socket when the loop first looks at it; a timer scheduled then
     fires after at most two reader batches, long before the backlog is read, and nothing is lost."""
-    port, n = _free_port(), 6000
+    port, n = free_udp_port(), 6000
     tx = sender(sysid=1)
     packets = [heartbeat().pack(tx)] + [_attitude(tx, 100 * k) for k in range(n - 1)]
     got = []
@@ -202,7 +180,7 @@ def test_a_backlog_queued_before_the_loop_runs_lets_a_timer_fire_within_two_batc
     async def main():
         link = Link(f"udpin:127.0.0.1:{port}", lambda m, p, t: got.append(m.get_type()), target_system=1)
         await link.start()
-        out = _udp()
+        out = bound_udp()
         for d in _datagrams(packets):    # all queued while the loop is not running
             out.sendto(d, ("127.0.0.1", port))
         fired = {}
@@ -236,7 +214,7 @@ def test_shed_classes_follow_the_stated_order():
 def _run_behind(shedder: LoadShedder, packets: list[bytes], block_s: float):
     """Queue `packets`, keep the loop busy for `block_s` (a busy agent), then let the link read.
     Returns (types given to on_raw with their shed flag, types given to on_message, link)."""
-    port = _free_port()
+    port = free_udp_port()
     raw, delivered = [], []
 
     async def main():
@@ -246,7 +224,7 @@ def _run_behind(shedder: LoadShedder, packets: list[bytes], block_s: float):
         # Linux turns receive timestamps on for the first timestamping socket from a work queue:
         # a datagram arriving before that is stamped when it is read. Let it happen first.
         await asyncio.sleep(0.05)
-        out = _udp()
+        out = bound_udp()
         for d in _datagrams(packets):
             out.sendto(d, ("127.0.0.1", port))
         time.sleep(block_s)              # the loop is busy: every packet ages in the kernel
@@ -307,14 +285,14 @@ def test_far_behind_the_link_thins_other_telemetry_too_but_never_fixes_heartbeat
 
 def test_without_on_raw_nothing_is_shed():
     packets = _mixed_traffic(5)
-    port = _free_port()
+    port = free_udp_port()
     got = []
 
     async def main():
         link = Link(f"udpin:127.0.0.1:{port}", lambda m, p, t: got.append(m), target_system=1,
                     shedder=LoadShedder(behind_s=0.2, more_s=0.3, caught_up_s=0.1))
         await link.start()
-        out = _udp()
+        out = bound_udp()
         for d in _datagrams(packets):
             out.sendto(d, ("127.0.0.1", port))
         time.sleep(0.5)
@@ -329,7 +307,7 @@ def test_without_on_raw_nothing_is_shed():
 
 
 def test_no_autopilot_says_waiting_once_and_never_reconnecting(caplog):
-    port = _free_port()
+    port = free_udp_port()
 
     async def main():
         link = Link(f"udpin:127.0.0.1:{port}", lambda m, p, t: None, quiet_s=0.1)
@@ -345,7 +323,7 @@ def test_no_autopilot_says_waiting_once_and_never_reconnecting(caplog):
 
 
 def test_drain_reads_everything_already_queued():
-    port, n = _free_port(), 3000
+    port, n = free_udp_port(), 3000
     tx = sender(sysid=1)
     packets = [heartbeat().pack(tx)] + [_attitude(tx, 100 * k) for k in range(n - 1)]
     got = []
@@ -353,7 +331,7 @@ def test_drain_reads_everything_already_queued():
     async def main():
         link = Link(f"udpin:127.0.0.1:{port}", lambda m, p, t: got.append(m), target_system=1)
         await link.start()
-        out = _udp()
+        out = bound_udp()
         for d in _datagrams(packets):
             out.sendto(d, ("127.0.0.1", port))
         done = await link.drain(timeout_s=120.0)

@@ -62,16 +62,17 @@ DRAIN_QUIET_S = 0.5       # the agent's socket must stay empty this long before 
 DRAIN_MAX_S = 30.0        # ... but the wait for that ends after this long
 
 
-def udp_receive_queue(port: int) -> int | None:
-    """Bytes waiting on the local UDP socket bound to `port` (Linux /proc/net/udp), None if unknown."""
+def udp_socket_figures(port: int) -> tuple[int, int] | None:
+    """(receive-queue bytes, datagrams dropped) of the local UDP socket bound to `port`, from
+    Linux /proc/net/udp; None where unknown."""
     try:
         lines = Path("/proc/net/udp").read_text().splitlines()[1:]
     except OSError:
         return None
     for line in lines:
         f = line.split()
-        if len(f) > 4 and int(f[1].rsplit(":", 1)[1], 16) == port:
-            return int(f[4].split(":")[1], 16)
+        if len(f) > 12 and int(f[1].rsplit(":", 1)[1], 16) == port:
+            return int(f[4].split(":")[1], 16), int(f[-1])
     return None
 
 
@@ -83,7 +84,8 @@ def wait_agent_caught_up(port: int, quiet_s: float = DRAIN_QUIET_S, max_s: float
     t0 = time.monotonic()
     empty_since = None
     while time.monotonic() - t0 < max_s:
-        queued = udp_receive_queue(port)
+        figures = udp_socket_figures(port)
+        queued = None if figures is None else figures[0]
         if queued is None:
             time.sleep(quiet_s)
             return False
