@@ -62,7 +62,8 @@ def _navigator(method: str):
 
 def run_trial(seed: int) -> dict:
     """Per-leg misses of every method on one case, plus driftnav's predicted arrival spread."""
-    flow, route = make_case(seed)
+    steady, route = make_case(seed)
+    flow = steady.flow            # the static scenario's gyre itself (make_case wraps it in time)
     targets, start = np.roll(route, -1, axis=0), route[0]
     out: dict = {}
     for method in METHODS:
