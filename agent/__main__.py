@@ -31,17 +31,25 @@ def _setup_logging(verbose: bool) -> None:
                         format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", datefmt="%H:%M:%S")
 
 
+NEGATIVE_VALUED = ("--grid", "--time")   # options whose value may start with '-'
+
+
 def _join_negative_values(argv: list[str]) -> list[str]:
-    """`--grid -33.9,-33.7,...` -> `--grid=-33.9,...`: argparse would take the value for an option."""
+    """`--grid -33.9,-33.7,...` -> `--grid=-33.9,...` (and `--time -30m`): argparse would take
+    the value for an option."""
     out, i = [], 0
     while i < len(argv):
-        if argv[i] == "--grid" and i + 1 < len(argv) and re.match(r"-[\d.]", argv[i + 1]):
-            out.append(f"--grid={argv[i + 1]}")
+        if argv[i] in NEGATIVE_VALUED and i + 1 < len(argv) and re.match(r"-[\d.]", argv[i + 1]):
+            out.append(f"{argv[i]}={argv[i + 1]}")
             i += 2
         else:
             out.append(argv[i])
             i += 1
     return out
+
+
+TIME_HELP = ("when: a UTC time like 2026-12-16T12:00:00Z, 'now', or an offset from the latest surfacing like "
+             "+3h, -30m, +2d (default: the latest surfacing)")
 
 
 def _parser() -> _Parser:
@@ -102,11 +110,13 @@ def _parser() -> _Parser:
     fd.add_argument("--json", help="JSON output file, - for stdout (the default without --csv)")
     fd.add_argument("--csv", help="CSV output file, - for stdout")
     fd.add_argument("--config", type=Path, help="TOML AgentConfig (default: the one the recording names)")
+    fd.add_argument("--time", help=TIME_HELP)
 
     pl = sub.add_parser("plot", help="the paper's Fig. 3 for a log")
     pl.add_argument("log", type=Path, help=log_help)
     pl.add_argument("--png", type=Path, required=True)
     pl.add_argument("--config", type=Path, help="TOML AgentConfig (default: the one the recording names)")
+    pl.add_argument("--time", help=TIME_HELP)
     return ap
 
 
@@ -130,6 +140,32 @@ def _check_points(lat, lon, path) -> None:
         if bad.size:
             raise ConfigError(f"--points {path}: row {bad[0] + 2} {name} {v[bad[0]]:g}: expected degrees in "
                               f"[{-limit:g}, {limit:g}]")
+
+
+def _field_time(spec):
+    """`--time` parsed (None without one), or a ConfigError naming it."""
+    from agent.shell.config import ConfigError
+    from agent.tools.fieldmap import FieldTimeError, parse_time
+
+    if spec is None:
+        return None
+    try:
+        return parse_time(spec)
+    except FieldTimeError as exc:
+        raise ConfigError(f"--time {exc}") from None
+
+
+def _resolving(call, *args, **kwargs):
+    """`call` with the wall clock for `--time now`; a time the recording cannot place names --time."""
+    import time
+
+    from agent.shell.config import ConfigError
+    from agent.tools.fieldmap import FieldTimeError
+
+    try:
+        return call(*args, now_unix_s=time.time(), **kwargs)
+    except FieldTimeError as exc:
+        raise ConfigError(f"--time {exc}") from None
 
 
 def _optional_config(path):
@@ -217,6 +253,7 @@ def _field(args) -> int:
     from agent.shell import config as cfg
 
     check_recording(args.log)
+    when = _field_time(args.time)
     if args.json == "-" and args.csv == "-":
         raise cfg.ConfigError("--json - and --csv -: only one of them can go to stdout")
     json_path = cfg.check_output_path(args.json, "--json") if args.json else None
@@ -234,9 +271,11 @@ def _field(args) -> int:
         except (ValueError, UnicodeDecodeError) as exc:
             raise cfg.ConfigError(f"--points {args.points}: {exc}") from None
         _check_points(lat, lon, args.points)
-    points = export_field(args.log, lat, lon, json_path, csv_path, config=_optional_config(args.config))
+    out = _resolving(export_field, args.log, lat, lon, json_path, csv_path, config=_optional_config(args.config),
+                     when=when)
+    points = out["points"]
     if to_stdout == "json":
-        print(json.dumps({"points": points}, indent=1, allow_nan=False))
+        print(json.dumps(out, indent=1, allow_nan=False))
     elif to_stdout == "csv":
         w = csv.DictWriter(sys.stdout, fieldnames=list(points[0]))
         w.writeheader()
@@ -254,11 +293,12 @@ def _plot(args) -> int:
         raise cfg.ConfigError("plot needs matplotlib, which is not installed: pip install 'driftnav[plot]' "
                               "(the plot extra)") from None
     check_recording(args.log)
+    when = _field_time(args.time)
     if cfg.check_output_path(args.png, "--png") is None:
         raise cfg.ConfigError("--png -: expected a file name")
     from agent.tools.fieldmap import plot_log
 
-    print(f"wrote {plot_log(args.log, args.png, config=_optional_config(args.config))}")
+    print(f"wrote {_resolving(plot_log, args.log, args.png, config=_optional_config(args.config), when=when)}")
     return 0
 
 

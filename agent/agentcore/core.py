@@ -120,6 +120,12 @@ class AgentCore:
         boot_ms = getattr(msg, "time_boot_ms", None)
         return None if boot_ms is None else self._clock.unix_ns(boot_ms)
 
+    @property
+    def unix_offset_s(self) -> float | None:
+        """Unix time minus the agent's (boot) time, from the autopilot's SYSTEM_TIME; None until known."""
+        offset = self._clock.offset_ns
+        return None if offset is None else offset / 1e9
+
     def publish_ns(self, msg) -> int | None:
         """The autopilot's Unix time of `msg` (from SYSTEM_TIME), for recording a packet the core
         did not handle."""
@@ -344,7 +350,8 @@ class AgentCore:
         self.hyperparameters = dict(up.hyperparameters)
         frame = self.frame
         cycle = up.surfaced.cycle
-        rec = channels.cycle_record(len(self.cycles), up.surfaced, up.result, up.hyperparameters)
+        rec = channels.cycle_record(len(self.cycles), up.surfaced, up.result, up.hyperparameters,
+                                    self.unix_offset_s)
         spent = elapsed_ms if elapsed_ms is not None else up.result.update_ms
         self.cycles.append(rec | {"update_ms": round(float(spent), 3)})
         std = np.sqrt(np.maximum(np.diag(up.current_cov), 0.0))

@@ -42,12 +42,15 @@ CYCLE_SCHEMA = _object("driftnav.Cycle", {
     "drift_east_m": _NUM, "drift_north_m": _NUM,
     "predicted_drift_east_m": _NUM, "predicted_drift_north_m": _NUM,
     "predicted_drift_std_m": _NUM, "em_iterations": _INT, "dr_source": _STR,
+    "surface_unix_s": {"type": ["number", "null"]},
     "hyperparameters": {"type": "object", "additionalProperties": _NUM},
     "track": _object("driftnav.CycleTrack", {
         "time_s": {"type": "array", "items": _NUM}, "east_m": {"type": "array", "items": _NUM},
         "north_m": {"type": "array", "items": _NUM}, "fix_east_m": _NUM, "fix_north_m": _NUM,
         "start_std_m": _NUM, "fix_std_m": _NUM}),
-})
+}, ["index", "dive_time_s", "surface_time_s", "duration_s", "gps_lat", "gps_lon", "dr_lat", "dr_lon",
+    "drift_east_m", "drift_north_m", "predicted_drift_east_m", "predicted_drift_north_m", "predicted_drift_std_m",
+    "em_iterations", "dr_source", "hyperparameters", "track"])
 ESTIMATE_SCHEMA = _object("driftnav.Estimate", {
     "cycles": _INT, "time_s": _NUM, "lat": _NUM, "lon": _NUM,
     "east_mps": _NUM, "north_mps": _NUM, "std_east_mps": _NUM, "std_north_mps": _NUM,
@@ -76,8 +79,10 @@ SCHEMAS = {"driftnav.Cycle": CYCLE_SCHEMA, "driftnav.Estimate": ESTIMATE_SCHEMA,
            TIMING_SCHEMA_NAME: TIMING_SCHEMA}
 
 
-def cycle_record(index: int, surfaced, result, hyperparameters: dict) -> dict:
-    """driftnav.Cycle from a detector `Surfaced` event and the estimator's CycleResult."""
+def cycle_record(index: int, surfaced, result, hyperparameters: dict, unix_offset_s: float | None = None) -> dict:
+    """driftnav.Cycle from a detector `Surfaced` event and the estimator's CycleResult.
+    `unix_offset_s`: Unix minus the cycle's clock when known; it gives `surface_unix_s` (else
+    None), which ties the estimator's time axis to UTC for tools that read the recording."""
     c = surfaced.cycle
     cov = np.asarray(result.predicted_drift_cov_m2)
     return {
@@ -89,7 +94,9 @@ def cycle_record(index: int, surfaced, result, hyperparameters: dict) -> dict:
         "predicted_drift_north_m": float(result.predicted_drift_en_m[1]),
         "predicted_drift_std_m": float(math.sqrt(max(0.5 * np.trace(cov), 0.0))),
         "em_iterations": int(result.em_iterations),
-        "dr_source": surfaced.dr_source, "hyperparameters": {k: float(v) for k, v in hyperparameters.items()},
+        "dr_source": surfaced.dr_source,
+        "surface_unix_s": None if unix_offset_s is None else float(c.surface_time_s + unix_offset_s),
+        "hyperparameters": {k: float(v) for k, v in hyperparameters.items()},
         "track": track_record(c),
     }
 

@@ -71,6 +71,13 @@ class Replayed:
     updates: list = field(default_factory=list)
     messages: int = 0
     interrupted: bool = False
+    recorded_unix_offset_s: float | None = None  # from the recording when the core cannot know it
+
+    @property
+    def unix_offset_s(self) -> float | None:
+        """Unix time minus the estimator's time axis (None when the recording never said)."""
+        own = self.core.unix_offset_s
+        return own if own is not None else self.recorded_unix_offset_s
 
     @property
     def frame(self):
@@ -208,6 +215,7 @@ def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | 
     rep, runner = _passive_run(config, clock, recorder=recorder, summary_json=summary_json, on_update=on_update)
     core = rep.core
     if glider:
+        rep.recorded_unix_offset_s = 0.0   # glider logs are stamped in Unix seconds
         try:
             mission = open_glider(log_path, format=glider, current_correction=current_correction,
                                   cache_dir=cache_dir)
@@ -297,4 +305,6 @@ def recorded_estimate(log_path, config: AgentConfig | None = None) -> Replayed:
         clock[0] = int(cycle.surface_time_s * 1e9)
         ev = Surfaced(cycle, r["dr_source"], r["gps_lat"], r["gps_lon"], r["dr_lat"], r["dr_lon"], float("nan"), -1)
         runner.run(core.handle_surfacing(ev, clock[0]))
+    offsets = [r["surface_unix_s"] - r["surface_time_s"] for r in records if r.get("surface_unix_s") is not None]
+    rep.recorded_unix_offset_s = offsets[-1] if offsets else None
     return rep

@@ -1,14 +1,21 @@
 """Current maps for planners, and the paper's Fig. 3 for a log.
 
 Both rebuild the final estimate by replaying the log's raw MAVLink through the core
-(deterministic, so it is the estimate the agent had), then evaluate it where asked.
+(deterministic, so it is the estimate the agent had), then evaluate it where asked and when
+asked: `--time` is a UTC instant (`2026-12-16T12:00:00Z`), `now`, or an offset from the latest
+surfacing (`+3h`, `-30m`, `+2d`, `+90s`). A static model gives the same field at every time; the
+space-time model's field evolves, and its uncertainty grows away from the data.
 """
 
 from __future__ import annotations
 
 import csv
+import datetime as _dt
 import io
 import json
+import math
+import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -43,29 +50,119 @@ def parse_points_csv(text: str) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"points CSV has a non-numeric lat/lon: {exc}") from None
 
 
-def field_at(replayed, lat: np.ndarray, lon: np.ndarray) -> list[dict]:
-    """The agent's final current estimate (mean and 1-sigma per axis) at each (lat, lon)."""
+TIME_UNITS_S = {"s": 1.0, "m": 60.0, "h": 3600.0, "d": 86400.0}
+_OFFSET = re.compile(r"^([+-])(\d+(?:\.\d*)?|\.\d+)([smhd])$")
+MAX_TIME_OFFSET_S = 366 * 86400.0   # a field asked for further than a year from its data is a typo
+
+
+class FieldTimeError(ValueError):
+    """A `--time` that cannot be read, or that the recording cannot place in time."""
+
+
+@dataclass(frozen=True)
+class FieldTime:
+    """A parsed `--time`: an offset from the latest surfacing (`offset_s`), or a Unix instant
+    (`unix_s`; `now` is resolved to one by the caller, which owns the clock)."""
+
+    text: str
+    offset_s: float | None = None
+    unix_s: float | None = None
+    is_now: bool = False
+
+
+def parse_time(text: str) -> FieldTime:
+    """`2026-12-16T12:00:00Z` (ISO 8601 with Z or an explicit UTC offset), `now`, or `+3h` /
+    `-30m` / `+2d` / `+90s` relative to the latest surfacing. ValueError says what was expected."""
+    spec = str(text).strip()
+    expected = "expected a UTC time like 2026-12-16T12:00:00Z, 'now', or an offset like +3h, -30m, +2d"
+    if spec.lower() == "now":
+        return FieldTime(spec, is_now=True)
+    m = _OFFSET.match(spec)
+    if m:
+        offset = float(m[2]) * TIME_UNITS_S[m[3]] * (-1.0 if m[1] == "-" else 1.0)
+        if not abs(offset) <= MAX_TIME_OFFSET_S:
+            raise FieldTimeError(f"{spec!r} is {offset / 86400:+.0f} d from the latest surfacing: expected within "
+                             f"{MAX_TIME_OFFSET_S / 86400:.0f} d")
+        return FieldTime(spec, offset_s=offset + 0.0)
+    try:
+        when = _dt.datetime.fromisoformat(spec)
+    except ValueError:
+        raise FieldTimeError(f"{spec!r}: {expected}") from None
+    if when.tzinfo is None or when.utcoffset() is None:
+        raise FieldTimeError(f"{spec!r} has no time zone: expected UTC, e.g. {spec}Z")
+    return FieldTime(spec, unix_s=when.timestamp())
+
+
+def resolve_time(when: FieldTime | None, latest_time_s: float, unix_offset_s: float | None,
+                 now_unix_s: float | None = None) -> float:
+    """The estimator time (its own clock) of a parsed `--time`; None -> the latest surfacing.
+    `unix_offset_s` is Unix time minus the estimator's (None when the recording never had
+    the autopilot's Unix time); `now_unix_s` is the caller's wall clock for `now`."""
+    if when is None:
+        return float(latest_time_s)
+    if when.offset_s is not None:
+        return float(latest_time_s) + when.offset_s
+    unix = now_unix_s if when.is_now else when.unix_s
+    if unix is None or not math.isfinite(unix):
+        raise FieldTimeError(f"{when.text!r}: no wall-clock time was given to resolve it")
+    if unix_offset_s is None:
+        raise FieldTimeError(f"{when.text!r}: the recording has no Unix (GPS) time to tie it to (no SYSTEM_TIME from "
+                         f"the autopilot); expected an offset from the latest surfacing like +3h")
+    t = unix - unix_offset_s
+    if not abs(t - latest_time_s) <= MAX_TIME_OFFSET_S:
+        raise FieldTimeError(f"{when.text!r} is {(t - latest_time_s) / 86400:+.0f} d from the latest surfacing "
+                         f"({utc_text(latest_time_s + unix_offset_s)}): expected within "
+                         f"{MAX_TIME_OFFSET_S / 86400:.0f} d")
+    return t
+
+
+def utc_text(unix_s: float | None) -> str | None:
+    """ISO 8601 UTC with a Z, to the second (None stays None)."""
+    if unix_s is None:
+        return None
+    return _dt.datetime.fromtimestamp(unix_s, tz=_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def latest_time_s(replayed) -> float:
+    """The time an estimate's predictions default to: its latest surfacing (or measurement)."""
+    own = getattr(replayed.estimator, "latest_time_s_", None)
+    if own is not None:
+        return float(own)
+    return float(max(c["surface_time_s"] for c in replayed.cycles)) if replayed.cycles else 0.0
+
+
+def field_at(replayed, lat: np.ndarray, lon: np.ndarray, time_s: float | None = None) -> list[dict]:
+    """The agent's final current estimate (mean and 1-sigma per axis) at each (lat, lon), at
+    `time_s` on the estimator's clock (default: the latest surfacing)."""
     frame = replayed.frame
     if frame is None or not replayed.cycles:
         raise ValueError("the log holds no completed cycle: there is no current estimate to export")
-    mean, cov = replayed.estimator.predict(frame.to_en_m(lat, lon))
+    mean, cov = replayed.estimator.predict(frame.to_en_m(lat, lon), time_s)
     std = np.sqrt(np.maximum(np.stack([cov[:, 0, 0], cov[:, 1, 1]], 1), 0.0))
     return [{"lat": float(a), "lon": float(b), "east_mps": float(m[0]), "north_mps": float(m[1]),
              "std_east_mps": float(s[0]), "std_north_mps": float(s[1])} for a, b, m, s in zip(lat, lon, mean, std)]
 
 
-def export_field(log_path, lat, lon, json_path=None, csv_path=None, config=None) -> list[dict]:
-    """field_at() of the final estimate in a log, written as `{"points": [...]}` JSON and/or CSV.
-    `config`: as for `replay` (default: the recording's own)."""
-    points = field_at(recorded_estimate(log_path, config=config), lat, lon)
+def export_field(log_path, lat, lon, json_path=None, csv_path=None, config=None, when: FieldTime | None = None,
+                 now_unix_s: float | None = None) -> dict:
+    """field_at() of the final estimate in a log at the time `when` (default: the latest
+    surfacing), written as `{"time_s", "time_utc", "points": [...]}` JSON and/or CSV (the
+    points). `time_s` is on the estimator's clock, `time_utc` is None when the recording has
+    no Unix time. `config`: as for `replay` (default: the recording's own)."""
+    rep = recorded_estimate(log_path, config=config)
+    t = resolve_time(when, latest_time_s(rep), rep.unix_offset_s, now_unix_s)
+    offset = rep.unix_offset_s
+    out = {"time_s": t, "time_utc": utc_text(None if offset is None else t + offset),
+           "points": field_at(rep, lat, lon, t)}
+    points = out["points"]
     if json_path:
-        Path(json_path).write_text(json.dumps({"points": points}, indent=1, allow_nan=False))
+        Path(json_path).write_text(json.dumps(out, indent=1, allow_nan=False))
     if csv_path:
         with open(csv_path, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(points[0]))
             w.writeheader()
             w.writerows(points)
-    return points
+    return out
 
 
 LEGEND_BAND = 0.1            # fraction of the figure height kept under the axes for the legend
@@ -90,10 +187,12 @@ def _scale_bar(ax, lat0_deg: float) -> None:
                                   frameon=True, size_vertical=0, fontproperties={"size": 8}))
 
 
-def plot_log(log_path, png_path, config=None) -> Path:
+def plot_log(log_path, png_path, config=None, when: FieldTime | None = None, now_unix_s: float | None = None) -> Path:
     """Fig. 3 of the paper for a log: tracks, fixes and drifts, current arrows with uncertainty,
     intended vs compensated waypoints, on lat/lon axes; a scale bar, an arrow-scale key, the
-    start marked, cycle numbers at the fixes, and the legend under the axes."""
+    start marked, cycle numbers at the fixes, and the legend under the axes. The current is
+    the estimate at `when` (as for `export_field`; default: the latest surfacing), named in
+    the title."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -108,7 +207,9 @@ def plot_log(log_path, png_path, config=None) -> Path:
     lo, hi = pts.min(0) - 3e3, pts.max(0) + 3e3
     ge, gn = np.meshgrid(np.linspace(lo[0], hi[0], 60), np.linspace(lo[1], hi[1], 60))
     grid = np.column_stack([ge.ravel(), gn.ravel()])
-    mean, cov = rep.estimator.predict(grid)
+    latest = latest_time_s(rep)
+    t = resolve_time(when, latest, rep.unix_offset_s, now_unix_s)
+    mean, cov = rep.estimator.predict(grid, t)
     glat, glon = frame.to_latlon(grid)
     std = np.sqrt(0.5 * (cov[:, 0, 0] + cov[:, 1, 1]))
 
@@ -148,7 +249,9 @@ def plot_log(log_path, png_path, config=None) -> Path:
     _scale_bar(ax, frame.lat0_deg)
     ax.set_xlabel("longitude (deg)")
     ax.set_ylabel("latitude (deg)")
-    ax.set_title(f"{Path(log_path).name}: {len(ups)} cycles, numbered at their fix", fontsize=9, loc="left")
+    utc = utc_text(None if rep.unix_offset_s is None else t + rep.unix_offset_s)
+    ax.set_title(f"{Path(log_path).name}: {len(ups)} cycles, numbered at their fix; current at "
+                 f"{utc or f't = {t:.0f} s'} ({(t - latest) / 3600:+.1f} h from the last fix)", fontsize=9, loc="left")
     ax.set_aspect(1 / np.cos(np.radians(frame.lat0_deg)))
     # the legend below the axes, never over the data
     fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=4, fontsize=8, frameon=False)

@@ -34,7 +34,8 @@ class Harness:
     link: what the autopilot addresses to it goes to it alone, as ArduPilot routes it.
     """
 
-    def __init__(self, sim: SimConfig, config: AgentConfig | None = None, *, rate: float = 100.0, tamper=None):
+    def __init__(self, sim: SimConfig, config: AgentConfig | None = None, *, rate: float = 100.0, tamper=None,
+                 recorder=None):
         self.ap = Autopilot(sim)
         self.rate = rate
         self.tamper = tamper
@@ -45,7 +46,7 @@ class Harness:
         self.dec.robust_parsing = True
         self.to_ap: list = []
         config = config or AgentConfig(log_dir=None, learn_every=0, detector=THINNED)
-        self.bed = AgentBed(config, send=self.to_ap.append, clock=self.wall)
+        self.bed = AgentBed(config, send=self.to_ap.append, clock=self.wall, recorder=recorder)
         self.agent = self.bed.core
         self.gcs: MissionClient | None = None
         self.gcs_events: list = []
@@ -113,3 +114,18 @@ def sim_config(**kw) -> SimConfig:
                 bad_fix_prob=0.0, autostart="heartbeat", flow="uniform", flow_params=dict(east_mps=0.2, north_mps=-0.1))
     base.update(kw)
     return SimConfig(**base)
+
+
+def recorded_run(sim: SimConfig, config: AgentConfig, mcap_path) -> Harness:
+    """`Harness(sim, config).run()` with the agent's recorder writing `mcap_path` (the live
+    wiring's recording, on the harness's clock)."""
+    from agent.shell.runtime import close_recorder, open_recorder
+
+    box: list[Harness] = []
+    rec = open_recorder(config, path=mcap_path, clock_ns=lambda: int(box[0].wall() * 1e9) if box else 0)
+    try:
+        box.append(Harness(sim, config, recorder=rec))
+        box[0].run()
+    finally:
+        close_recorder(rec)
+    return box[0]
