@@ -161,8 +161,9 @@ def test_inertial_period():
     # half a sidereal day (23.934 h) over sin(latitude): 17.5 h at 43 degrees
     assert inertial_period_s(43.0) / HOUR == pytest.approx(0.5 * 23.9345 / math.sin(math.radians(43.0)), rel=1e-4)
     assert inertial_period_s(-43.0) == inertial_period_s(43.0)
-    with pytest.raises(ValueError, match="latitude_deg"):
-        CurrentEstimator(constituents=("inertial",))
+    est = CurrentEstimator(constituents=("inertial",))   # the latitude may come later (the frame origin) ...
+    with pytest.raises(ValueError, match="latitude_deg"):  # ... but not never
+        est.predict(np.zeros((1, 2)))
     with pytest.raises(ValueError, match="unknown constituent"):
         CurrentEstimator(constituents=("M4",))
     with pytest.raises(ValueError, match="unknown time_model"):

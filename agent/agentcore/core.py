@@ -201,7 +201,12 @@ class AgentCore:
         """Direct, time-stamped current measurements (e.g. a glider archive's depth-averaged
         currents): into the estimate, no drift integral."""
         return [Submit(MeasureJob(np.asarray(time_s, float), np.asarray(points_en_m, float),
-                                  np.asarray(currents_en_mps, float), float(std_mps)))]
+                                  np.asarray(currents_en_mps, float), float(std_mps), self._origin_lat_deg()))]
+
+    def _origin_lat_deg(self) -> float | None:
+        """The frame origin's latitude (EKF origin, else the first good fix), None before one."""
+        frame = self.frame
+        return None if frame is None else float(frame.lat0_deg)
 
     def finish(self, t_ns: int) -> list:
         """The log ended (replay): decide a surfacing still being confirmed with the fixes it has."""
@@ -323,7 +328,7 @@ class AgentCore:
         self.surfacings += 1
         self._last_surfaced = ev
         out = self._schedule(sched.Surfaced(), now)   # verify the vehicle's plan before steering it
-        out.append(Submit(UpdateJob(index, ev, self._plan_request())))
+        out.append(Submit(UpdateJob(index, ev, self._plan_request(), self._origin_lat_deg())))
         out.append(Submit(LearnJob(index + 1)))
         return out
 

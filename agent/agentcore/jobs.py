@@ -42,6 +42,7 @@ class UpdateJob:
     index: int
     surfaced: object           # the detector's Surfaced event
     plan: PlanRequest | None
+    origin_lat_deg: float | None = None   # the frame origin's latitude (the inertial term's default)
 
 
 @dataclass(frozen=True)
@@ -62,6 +63,7 @@ class MeasureJob:
     points_en_m: np.ndarray    # (N, 2)
     currents_en_mps: np.ndarray
     std_mps: float
+    origin_lat_deg: float | None = None
 
 
 @dataclass
@@ -132,6 +134,28 @@ class EstimationWorker:
         self._area: list[np.ndarray] = []
         self._cycles: list = []
 
+    def _adopt_latitude(self, origin_lat_deg: float | None) -> None:
+        """The inertial term's latitude from the frame origin (the EKF origin or the first good
+        fix) when the configuration gives none; settled before the first observation, since
+        the prior's inertial period depends on it."""
+        if ("inertial" not in self._kwargs.get("constituents", ()) or self._kwargs.get("latitude_deg") is not None
+                or origin_lat_deg is None or self._area):
+            return
+        self._kwargs["latitude_deg"] = float(origin_lat_deg)
+        self.estimator = CurrentEstimator(**self._kwargs)
+
+    def _hyperparameters(self) -> dict:
+        """The estimate's hyperparameters; {} while its prior cannot be built (no latitude yet)."""
+        try:
+            return dict(self.estimator.hyperparameters_)
+        except ValueError:
+            return {}
+
+    @property
+    def latitude_deg(self) -> float | None:
+        """The latitude the inertial term uses (configured or adopted); None before either."""
+        return self._kwargs.get("latitude_deg")
+
     def _with_speed_scale(self) -> CurrentEstimator:
         """The estimate, learning the speed scale from now on (rebuilt from the cycles so far):
         a dive dead-reckoned at a nominal speed has an unknown scale the drifts reveal. The
@@ -157,6 +181,7 @@ class EstimationWorker:
 
     def _update(self, job: UpdateJob) -> UpdateResult:
         cycle = job.surfaced.cycle
+        self._adopt_latitude(job.origin_lat_deg)
         try:
             if job.surfaced.speed_source == "nominal":
                 candidate = self._with_speed_scale()
@@ -174,8 +199,7 @@ class EstimationWorker:
                 raise FloatingPointError(f"non-finite {', '.join(bad)}")
         except Exception as exc:  # refused (ValueError) or failed: the estimate stays as it was
             error = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
-            return UpdateResult(job.index, job.surfaced, error=error,
-                                hyperparameters=dict(self.estimator.hyperparameters_))
+            return UpdateResult(job.index, job.surfaced, error=error, hyperparameters=self._hyperparameters())
         self.estimator, self._area = candidate, area
         self._cycles.append(cycle)
         up = UpdateResult(job.index, job.surfaced, result, "", dict(candidate.hyperparameters_), mean[0], cov[0],
@@ -211,6 +235,7 @@ class EstimationWorker:
         return LearnResult(dict(hyper))
 
     def _measure(self, job: MeasureJob) -> MeasureResult:
+        self._adopt_latitude(job.origin_lat_deg)
         candidate = self.estimator.copy()
         try:
             candidate.add_current_measurements(job.points_en_m, job.currents_en_mps, job.std_mps, time_s=job.time_s)

@@ -79,7 +79,8 @@ class CurrentEstimator:
     mode : "integral" | "paper"
     time_model : "static" | "se" | "matern52" -- coherence of the field in time
     constituents : any of "M2", "S2", "K1", "O1", "inertial" -- quasi-periodic terms
-    latitude_deg : needed for "inertial" (f = 2 Omega sin(lat))
+    latitude_deg : needed for "inertial" (f = 2 Omega sin(lat)) by the first update; the agent
+        passes its frame origin's when none is configured
     length_m, var_mps2 : initial kernel length scale and per-component variance (prior centre)
     tau_s : initial coherence time of the time factor (prior centre)
     tide_var_mps2 : initial variance of each oscillating term (prior centre: "absent")

@@ -43,14 +43,19 @@ def validate_prior_options(kernel: str, time_model: str, constituents, latitude_
     for c in constituents:
         if c not in CONSTITUENTS:
             raise ValueError(f"unknown constituent {c!r}: expected any of {CONSTITUENTS}")
-    if "inertial" in constituents and latitude_deg is None:
-        raise ValueError("constituent 'inertial' needs latitude_deg (f = 2 Omega sin(latitude))")
-    if "inertial" in constituents and not np.isfinite(inertial_period_s(latitude_deg)):
+    if "inertial" in constituents and latitude_deg is not None and not np.isfinite(inertial_period_s(latitude_deg)):
         raise ValueError(f"no inertial oscillation at latitude {latitude_deg} (f = 0 at the equator)")
 
 
 def period_s(constituent: str, latitude_deg: float | None) -> float:
-    return inertial_period_s(latitude_deg) if constituent == "inertial" else TIDAL_PERIODS_S[constituent]
+    """A constituent's period; the inertial one needs the latitude (the agent passes its frame
+    origin's when none is configured)."""
+    if constituent != "inertial":
+        return TIDAL_PERIODS_S[constituent]
+    if latitude_deg is None:
+        raise ValueError("constituent 'inertial' needs latitude_deg (f = 2 Omega sin(latitude)): configure it, "
+                         "or let the agent take its frame origin's")
+    return inertial_period_s(latitude_deg)
 
 
 def build_kernel(opts) -> Kernel:
