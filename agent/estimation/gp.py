@@ -25,7 +25,7 @@ import numpy as np
 from scipy import sparse
 from scipy.linalg import solve_triangular
 
-from agent.estimation.kernels import Kernel, Parameterised, parameter
+from agent.estimation.kernels import Kernel, Offsets, Parameterised, parameter
 
 DRIFT, DIRECT = 0, 1
 # Kernel entries evaluated at once: 256 kB temporaries stay in cache (and out of the allocator's
@@ -88,12 +88,14 @@ class FunctionalGP:
         self._design = np.empty((0, 2, p))  # F_i per observation
         self._blocks_cache: tuple[int, list] = (-1, [])
         self._chol = np.empty((0, 0))
+        self._z = np.empty(0)        # L^-1 y, kept so that an added observation extends it
         self._alpha = np.empty(0)
 
     def copy(self) -> "FunctionalGP":
         """An independent GP with the same observations and factor (arrays are shared read-only)."""
         out = object.__new__(FunctionalGP)
         out.__dict__ = dict(self.__dict__)
+        out.__dict__.pop("_time_cache_kept", None)   # a working cache, not state: never carried over
         return out
 
     # ----- data -----
@@ -198,10 +200,32 @@ class FunctionalGP:
             return np.vstack([self.cross(points[i:i + MAX_POINTS], kernel) for i in range(0, len(points), MAX_POINTS)])
         n = len(points)
         ends = np.append(self._starts_arr, self.n_nodes)
+        blocks = self._block_summers(n)
+        caches = self._time_caches(kernel, points[:, 2], blocks)
         sums = np.empty((self.n_obs, 3 * n))  # [ee | en | nn] side by side: one sparse product per block
-        for lo, hi, summer in self._block_summers(n):
-            sums[lo:hi] = summer @ np.concatenate(kernel.parts(self._nodes[ends[lo]:ends[hi]], points), axis=1)
+        for (lo, hi, summer), (off_t, cache) in zip(blocks, caches):
+            off = Offsets(self._nodes[ends[lo]:ends[hi]], points)
+            off.ta, off.tb = off_t.ta, off_t.tb
+            if "dt" in off_t.__dict__:
+                off.dt = off_t.dt
+            sums[lo:hi] = summer @ np.concatenate(kernel.parts_at(off, cache), axis=1)
         return self._assemble(sums[:, :n].T, sums[:, n:2 * n].T, sums[:, 2 * n:].T)
+
+    def _time_caches(self, kernel: Kernel, times: np.ndarray, blocks) -> list:
+        """The kernel's time caches for each node block against query `times`, kept while the
+        kernel, the nodes and the times stay the same: EM evaluates one dive's times again and
+        again at moving positions, and only the spatial part has to be recomputed."""
+        kept = self.__dict__.get("_time_cache_kept")
+        if kept is not None and kept[0] is kernel and kept[1] is self._nodes and np.array_equal(kept[2], times):
+            return kept[3]
+        ends = np.append(self._starts_arr, self.n_nodes)
+        caches = []
+        for lo, hi, _ in blocks:
+            off = Offsets(np.column_stack([np.zeros((ends[hi] - ends[lo], 2)), self._nodes[ends[lo]:ends[hi], 2]]),
+                          np.column_stack([np.zeros((len(times), 2)), times]))
+            caches.append((off, kernel.time_cache(off)))
+        self._time_cache_kept = (kernel, self._nodes, times.copy(), caches)
+        return caches
 
     def linear_cross(self) -> np.ndarray:
         """(P, 2n) prior covariance of the linear unknowns with every observation: Sigma F^T."""
@@ -272,12 +296,16 @@ class FunctionalGP:
             l12 = self._forward(k_old)
             l22 = cholesky(k_new - l12.T @ l12)
             n = self._chol.shape[0]
-            chol = np.zeros((n + 2, n + 2))
+            chol = np.empty((n + 2, n + 2))
             chol[:n, :n] = self._chol
+            chol[:n, n:] = 0.0
             chol[n:, :n] = l12.T
             chol[n:, n:] = l22
+            # the forward half of Gram^-1 y grows by the new rows alone: L z = y, block-wise
+            z = np.concatenate([self._z, solve_triangular(l22, value.reshape(-1) - l12.T @ self._z, lower=True)])
         else:
             chol = cholesky(k_new)
+            z = solve_triangular(chol, value.reshape(-1), lower=True)
         out = self
         out._starts_arr = np.append(self._starts_arr, self.n_nodes).astype(np.intp)
         out._blocks_cache = (-1, [])
@@ -290,7 +318,8 @@ class FunctionalGP:
         out._forecast_std = np.append(self._forecast_std, forecast_std_m)
         out._design = np.concatenate([self._design, f_new])
         out._chol = chol
-        out._alpha = out.solve(out._values.reshape(-1))
+        out._z = z
+        out._alpha = solve_triangular(chol.T, z, lower=False, check_finite=False)
 
     def with_hyperparameters(self, kernel: Kernel, noise: DriftNoise, linear_var=None) -> "FunctionalGP":
         """A new GP with another kernel, noise (and linear prior), the Gram matrix refactored once."""
@@ -301,7 +330,8 @@ class FunctionalGP:
         out._blocks_cache = (-1, [])
         if self.n_obs:
             out._chol = cholesky(out.gram())
-            out._alpha = out.solve(out._values.reshape(-1))
+            out._z = out._forward(out._values.reshape(-1))
+            out._alpha = solve_triangular(out._chol.T, out._z, lower=False, check_finite=False)
         return out
 
     # ----- inference -----

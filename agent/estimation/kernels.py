@@ -32,6 +32,7 @@ the covariance of the curl of a streamfunction: divergence-free at every instant
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, fields, replace
 
@@ -186,11 +187,54 @@ def _split(a) -> tuple[np.ndarray, np.ndarray]:
     return a[:, :2], (a[:, 2] if a.shape[1] == 3 else np.zeros(len(a)))
 
 
+class Offsets:
+    """Pairwise offsets between two point sets, computed once and shared by every term of a
+    kernel evaluated on them (products of offsets are formed on first use)."""
+
+    def __init__(self, a, b):
+        (pa, self.ta), (pb, self.tb) = _split(a), _split(b)
+        self.de = pa[:, None, 0] - pb[None, :, 0]
+        self.dn = pa[:, None, 1] - pb[None, :, 1]
+
+    @functools.cached_property
+    def de2(self) -> np.ndarray:
+        return self.de * self.de
+
+    @functools.cached_property
+    def dn2(self) -> np.ndarray:
+        return self.dn * self.dn
+
+    @functools.cached_property
+    def dedn(self) -> np.ndarray:
+        return self.de * self.dn
+
+    @functools.cached_property
+    def d2(self) -> np.ndarray:
+        return self.de2 + self.dn2
+
+    @functools.cached_property
+    def dt(self) -> np.ndarray:
+        return self.ta[:, None] - self.tb[None, :]
+
+
 @dataclass(frozen=True)
 class Kernel(Parameterised):
-    """A covariance of the 2-D current between point sets."""
+    """A covariance of the 2-D current between point sets.
+
+    `parts` goes through `time_cache` (what depends only on the two sets' times) and
+    `parts_at` (the rest, from shared offsets): a caller evaluating the same times against
+    moving positions (EM moves a dive's track, never its times) keeps the time cache."""
 
     def parts(self, a, b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        off = Offsets(a, b)
+        return self.parts_at(off, self.time_cache(off))
+
+    def time_cache(self, off: Offsets):
+        """What `parts_at` needs that depends on the times alone (None: nothing)."""
+        return None
+
+    def parts_at(self, off: Offsets, cache, factor=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ee, en, nn) at the offsets `off`, times a scalar covariance `factor` (array) if given."""
         raise NotImplementedError
 
     def diag(self, a) -> np.ndarray:
@@ -212,6 +256,21 @@ class Kernel(Parameterised):
         return Sum((self, other))
 
 
+def _one_minus(sq: np.ndarray, inv_l2: float, e: np.ndarray) -> np.ndarray:
+    """e (1 - sq / l^2) in one new array."""
+    out = np.multiply(sq, -inv_l2)
+    out += 1.0
+    out *= e
+    return out
+
+
+def _times(prod: np.ndarray, scale: float, e: np.ndarray) -> np.ndarray:
+    """e prod scale in one new array."""
+    out = np.multiply(prod, scale)
+    out *= e
+    return out
+
+
 @dataclass(frozen=True)
 class SquaredExponential(Kernel):
     """The shared base: length scale, per-component variance, the scaled offset computed once."""
@@ -231,8 +290,18 @@ class SquaredExponential(Kernel):
         """The (ee, en, nn) blocks from the scaled offsets and the squared exponential."""
         raise NotImplementedError
 
-    def parts(self, a, b):
-        return self.combine(*self.scaled(a, b))
+    def combine_at(self, off: Offsets, e, inv_l2: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`combine` from the shared offset products (u_e u_n = de dn / l^2 ...); `e` may be reused."""
+        raise NotImplementedError
+
+    def parts_at(self, off, cache, factor=None):
+        inv_l2 = 1.0 / (self.length_m * self.length_m)
+        e = np.multiply(off.d2, -0.5 * inv_l2)
+        np.exp(e, out=e)
+        e *= self.var_mps2
+        if factor is not None:
+            e *= factor
+        return self.combine_at(off, e, inv_l2)
 
     def diag(self, a) -> np.ndarray:
         return np.broadcast_to(self.var_mps2 * np.eye(2), (len(_split(a)[0]), 2, 2)).copy()
@@ -244,6 +313,9 @@ class Incompressible(SquaredExponential):
 
     def combine(self, ue, un, e):
         return e * (1.0 - un * un), e * ue * un, e * (1.0 - ue * ue)
+
+    def combine_at(self, off, e, inv_l2):
+        return _one_minus(off.dn2, inv_l2, e), _times(off.dedn, inv_l2, e), _one_minus(off.de2, inv_l2, e)
 
     def stream_cov(self, a, b) -> np.ndarray:
         ue, un, e = self.scaled(a, b)
@@ -260,6 +332,9 @@ class CurlFree(SquaredExponential):
     def combine(self, ue, un, e):
         return e * (1.0 - ue * ue), -e * ue * un, e * (1.0 - un * un)
 
+    def combine_at(self, off, e, inv_l2):
+        return _one_minus(off.de2, inv_l2, e), _times(off.dedn, -inv_l2, e), _one_minus(off.dn2, inv_l2, e)
+
     def stream_cov(self, a, b) -> np.ndarray:
         # the potential is independent of the streamfunction: it adds nothing to psi's covariance
         return np.zeros((len(_split(a)[0]), len(_split(b)[0]), 2))
@@ -272,6 +347,9 @@ class Standard(SquaredExponential):
     def combine(self, ue, un, e):
         return e, np.zeros_like(e), e
 
+    def combine_at(self, off, e, inv_l2):
+        return e, np.zeros_like(e), e.copy()
+
 
 @dataclass(frozen=True)
 class Sum(Kernel):
@@ -279,22 +357,37 @@ class Sum(Kernel):
 
     terms: tuple[Kernel, ...] = ()
 
-    def parts(self, a, b):
+    def time_cache(self, off):
         """Oscillating terms with the same spatial kernel and envelope are evaluated together:
         sum_c s_c^2 cos(w_c (t_a - t_b)) = sum_c s_c^2 (cos w_c t_a cos w_c t_b + sin w_c t_a sin w_c t_b)
-        is one small matrix product, and the spatial part and envelope are computed once."""
+        is one small matrix product, the envelope is applied once and the spatial part computed
+        once: the cache is ([(a term, its cache)], [(a group's spatial kernel at unit variance,
+        the group's factor in time)])."""
         groups: dict = {}
-        out = None
+        singles = []
         for term in self.terms:
             key = _oscillation_key(term)
             if key is None:
-                p = term.parts(a, b)
-                out = p if out is None else tuple(x + y for x, y in zip(out, p))
+                singles.append((term, term.time_cache(off)))
             else:
                 groups.setdefault(key, []).append(term)
-        for terms in groups.values():
-            p = _oscillation_parts(terms, a, b)
-            out = p if out is None else tuple(x + y for x, y in zip(out, p))
+        return singles, [(replace(terms[0].space, var_mps2=1.0), _oscillation_factor(terms, off))
+                         for terms in groups.values()]
+
+    def parts_at(self, off, cache, factor=None):
+        singles, groups = cache
+        out = None
+        jobs = [(term, c, factor) for term, c in singles if not (isinstance(term, SpaceTime) and c[2])]
+        jobs += [(space, None, f if factor is None else f * factor) for space, f in groups]
+        if not jobs:   # only terms that vanish at these times
+            return singles[0][0].parts_at(off, singles[0][1], factor)
+        for term, c, f in jobs:
+            p = term.parts_at(off, c, f)
+            if out is None:
+                out = p
+            else:
+                for x, y in zip(out, p):
+                    x += y
         return out
 
     def diag(self, a):
@@ -361,9 +454,16 @@ class SpaceTime(Kernel):
     space: Kernel = field(default_factory=Incompressible)
     time: Parameterised = field(default_factory=TimeSE)
 
-    def parts(self, a, b):
-        f = self.time.factor(_dt(a, b))
-        return tuple(p * f for p in self.space.parts(a, b))
+    def time_cache(self, off):
+        f = self.time.factor(off.dt)
+        return f, self.space.time_cache(off), not f.any()
+
+    def parts_at(self, off, cache, factor=None):
+        f, inner, vanishes = cache
+        if vanishes:   # every pair further apart in time than the factor's float64 range: exactly 0
+            shape = (len(off.ta), len(off.tb))
+            return np.zeros(shape), np.zeros(shape), np.zeros(shape)
+        return self.space.parts_at(off, inner, f if factor is None else f * factor)
 
     def diag(self, a):
         return self.space.diag(a) * float(self.time.factor(np.zeros(1))[0])
@@ -380,17 +480,20 @@ def _oscillation_key(term):
     return None
 
 
-def _oscillation_parts(terms, a, b):
-    space = terms[0].space
-    ue, un, e1 = space.scaled(a, b, var=1.0)
-    ta, tb = _split(a)[1], _split(b)[1]
+def _oscillation_factor(terms, off: Offsets) -> np.ndarray:
+    """sum_c s_c^2 cos(w_c dt) exp(-dt^2 / 2 tau^2) of a group of oscillating terms (shared tau)."""
+    ta, tb = off.ta, off.tb
     omega = np.array([2.0 * math.pi / t.time.period_s for t in terms])
     amp = np.sqrt(np.array([t.space.var_mps2 for t in terms]))
     wa, wb = np.outer(ta, omega), np.outer(tb, omega)
     left = np.hstack([amp * np.cos(wa), amp * np.sin(wa)])
     right = np.hstack([amp * np.cos(wb), amp * np.sin(wb)])
-    r = (ta[:, None] - tb[None, :]) / terms[0].time.tau_s
-    return space.combine(ue, un, e1 * np.exp(-0.5 * r * r) * (left @ right.T))
+    r = off.dt * (1.0 / terms[0].time.tau_s)
+    r *= r
+    r *= -0.5
+    np.exp(r, out=r)
+    r *= left @ right.T
+    return r
 
 
 def inertial_period_s(latitude_deg: float) -> float:
