@@ -203,12 +203,10 @@ class FunctionalGP:
         blocks = self._block_summers(n)
         caches = self._time_caches(kernel, points[:, 2], blocks)
         sums = np.empty((self.n_obs, 3 * n))  # [ee | en | nn] side by side: one sparse product per block
-        for (lo, hi, summer), (off_t, cache) in zip(blocks, caches):
+        for (lo, hi, summer), cache in zip(blocks, caches):
             off = Offsets(self._nodes[ends[lo]:ends[hi]], points)
-            off.ta, off.tb = off_t.ta, off_t.tb
-            if "dt" in off_t.__dict__:
-                off.dt = off_t.dt
-            sums[lo:hi] = summer @ np.concatenate(kernel.parts_at(off, cache), axis=1)
+            for j, part in enumerate(kernel.parts_at(off, cache)):
+                sums[lo:hi, j * n:(j + 1) * n] = summer @ part
         return self._assemble(sums[:, :n].T, sums[:, n:2 * n].T, sums[:, 2 * n:].T)
 
     def _time_caches(self, kernel: Kernel, times: np.ndarray, blocks) -> list:
@@ -218,12 +216,11 @@ class FunctionalGP:
         kept = self.__dict__.get("_time_cache_kept")
         if kept is not None and kept[0] is kernel and kept[1] is self._nodes and np.array_equal(kept[2], times):
             return kept[3]
+        if type(kernel).time_cache is Kernel.time_cache:   # nothing in time to keep
+            return [None] * len(blocks)
         ends = np.append(self._starts_arr, self.n_nodes)
-        caches = []
-        for lo, hi, _ in blocks:
-            off = Offsets(np.column_stack([np.zeros((ends[hi] - ends[lo], 2)), self._nodes[ends[lo]:ends[hi], 2]]),
-                          np.column_stack([np.zeros((len(times), 2)), times]))
-            caches.append((off, kernel.time_cache(off)))
+        at = np.column_stack([np.zeros((len(times), 2)), times])
+        caches = [kernel.time_cache(Offsets(self._nodes[ends[lo]:ends[hi]], at)) for lo, hi, _ in blocks]
         self._time_cache_kept = (kernel, self._nodes, times.copy(), caches)
         return caches
 
