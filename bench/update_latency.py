@@ -6,7 +6,8 @@ after 1..N accumulated cycles, and, apart, one hyperparameter re-learning at the
 shared, so each point is the median of `--repeats` runs of the same update on copies of the
 same state, and the load average is recorded with the results. A 1000 x 1000 Cholesky
 factorisation is timed in the same run as the yardstick (the goal: an update at 500 cycles
-costs at most half of it). `--time-model` / `--constituents` time the space-time prior.
+costs at most half of it), in wall and in CPU time (the CPU ratio is the one a busy machine
+does not distort). `--time-model` / `--constituents` time the space-time prior.
 
     python -m bench.update_latency --cycles 500 --json bench/results/update_latency.json
     python -m bench.update_latency --cycles 500 --time-model se --constituents M2 S2 K1 O1 inertial \
@@ -88,9 +89,11 @@ def main(argv=None) -> int:
             rows.append({"cycles": k, "update_ms": update, "relearn_ms": relearn, "load1": os.getloadavg()[0]})
             print(f"{k:>6} cycles  update {update[0]:8.2f} ms  relearn {relearn[0]:9.1f} ms", file=sys.stderr)
     chol_ms = cholesky_ms(repeats=args.repeats)
+    chol_cpu_ms = cholesky_ms(repeats=args.repeats, clock=time.process_time)  # robust to a shared machine
     load_end = os.getloadavg()
 
     by_k = {r["cycles"]: r["update_ms"][0] for r in rows}
+    cpu_k = {r["cycles"]: r["update_ms"][3] for r in rows}
     ratio = by_k[args.cycles] / by_k[10] if 10 in by_k and args.cycles != 10 else None
     result = {
         "cycles": [r["cycles"] for r in rows],
@@ -103,6 +106,8 @@ def main(argv=None) -> int:
         f"update_ratio_{args.cycles}_over_10": None if ratio is None else round(ratio, 2),
         "cholesky_1000_ms": round(chol_ms, 3),
         f"update_{args.cycles}_over_cholesky_1000": round(by_k[args.cycles] / chol_ms, 3),
+        "cholesky_1000_cpu_ms": round(chol_cpu_ms, 3),
+        f"update_cpu_{args.cycles}_over_cholesky_cpu_1000": round(cpu_k[args.cycles] / chol_cpu_ms, 3),
         "time_model": args.time_model, "constituents": list(args.constituents),
         "repeats": args.repeats, "relearn_repeats": args.relearn_repeats,
         "segments": args.segments, "learn_window": est.learn_window, "store_nodes": est.store_nodes,
@@ -121,7 +126,8 @@ def main(argv=None) -> int:
     if ratio is not None:
         print(f"update_ms({args.cycles}) / update_ms(10) = {ratio:.2f}")
     print(f"1000x1000 Cholesky {chol_ms:.2f} ms; update_ms({args.cycles}) / Cholesky = "
-          f"{by_k[args.cycles] / chol_ms:.3f}")
+          f"{by_k[args.cycles] / chol_ms:.3f}; in CPU time {cpu_k[args.cycles]:.2f} / {chol_cpu_ms:.2f} ms = "
+          f"{cpu_k[args.cycles] / chol_cpu_ms:.3f}")
     print(f"load average {load_start[0]:.2f} -> {load_end[0]:.2f} on {os.cpu_count()} CPUs, {result['seconds']} s")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

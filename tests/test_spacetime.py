@@ -240,3 +240,48 @@ def test_grouped_oscillating_terms_equal_the_sum_of_their_covariances():
     b = np.column_stack([rng.uniform(-50e3, 50e3, size=(5, 2)), 1e6 + rng.uniform(0, 3 * 86400.0, size=5)])
     expected = sum(t.cov(a, b) for t in terms)
     np.testing.assert_allclose(total.cov(a, b), expected, rtol=1e-10, atol=1e-14)
+
+
+def _incompressible_by_hand(a, b, length_m, var_mps2):
+    """(Na, Nb, 2, 2) covariance of w from an SE streamfunction, from the formula."""
+    de = a[:, None, 0] - b[None, :, 0]
+    dn = a[:, None, 1] - b[None, :, 1]
+    e = var_mps2 * np.exp(-(de**2 + dn**2) / (2 * length_m**2))
+    out = np.empty(de.shape + (2, 2))
+    out[..., 0, 0] = e * (1 - dn**2 / length_m**2)
+    out[..., 1, 1] = e * (1 - de**2 / length_m**2)
+    out[..., 0, 1] = out[..., 1, 0] = e * de * dn / length_m**2
+    return out
+
+
+def test_cross_covariance_at_moving_points_matches_the_formula_across_blocks_and_repeated_times():
+    """EM evaluates one set of times at moving positions: what is kept between calls, and the
+    blocks of old nodes whose SE factor underflows, must give the formula's numbers."""
+    rng = np.random.default_rng(3)
+    tau, l_main, l_tide, period, tau_tide = 6 * HOUR, 20e3, 250e3, 12.42 * HOUR, 5 * 86400.0
+    kernel = Sum((SpaceTime(Incompressible(l_main, 0.05), TimeSE(tau)),
+                  SpaceTime(Incompressible(l_tide, 0.01, label="tide"), Oscillation(period, tau_tide), label="M2")))
+    gp = FunctionalGP(kernel, DriftNoise())
+    times = np.sort(rng.uniform(0, 60 * 86400.0, size=400))   # 60 days: most nodes > 38 tau from the points
+    nodes_all, weights_all = [], []
+    for t in times:
+        nodes = np.column_stack([rng.uniform(-20e3, 20e3, size=(4, 2)), t + rng.uniform(0, 3 * HOUR, size=4)])
+        weights = rng.uniform(500, 3000, size=4)
+        gp.add(nodes, weights, rng.normal(0, 300, size=2), fixed_var_m2=(50.0, 50.0), duration_s=weights.sum())
+        nodes_all.append(nodes)
+        weights_all.append(weights)
+    t_pts = times[-1] + np.linspace(0, 4 * HOUR, 40)
+    for step in range(3):      # the same times, positions moved as an EM iteration would
+        xy = np.column_stack([np.linspace(-5e3, 5e3, 40), np.linspace(2e3, -3e3, 40)]) + 400.0 * step
+        pts = np.column_stack([xy, t_pts])
+        got = gp.cross(pts)
+        want = np.zeros_like(got)
+        dt_tide = lambda a, b: a[:, None, 2] - b[None, :, 2]  # noqa: E731
+        for i, (nodes, weights) in enumerate(zip(nodes_all, weights_all)):
+            dt = dt_tide(pts, nodes)
+            k = (_incompressible_by_hand(pts, nodes, l_main, 0.05) * np.exp(-dt**2 / (2 * tau**2))[..., None, None]
+                 + _incompressible_by_hand(pts, nodes, l_tide, 0.01)
+                 * (np.cos(2 * np.pi * dt / period) * np.exp(-dt**2 / (2 * tau_tide**2)))[..., None, None])
+            block = np.einsum("pqab,q->pab", k, weights)
+            want[:, 2 * i:2 * i + 2] = block.reshape(-1, 2)
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12 * np.abs(want).max())
