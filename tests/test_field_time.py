@@ -79,8 +79,8 @@ def test_field_at_two_times_changes_as_the_tide_does(fields):
 
 def test_plus_zero_is_the_default_and_an_iso_time_is_the_same_instant(fields, tidal):
     assert fields["zero"] == fields["default"]
-    assert fields["default"]["time_utc"] == dt.datetime.fromtimestamp(
-        round(tidal["last"]["surface_unix_s"]), tz=dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    stamp = dt.datetime.fromisoformat(fields["default"]["time_utc"]).timestamp()   # to the second
+    assert 0.0 <= tidal["last"]["surface_unix_s"] - stamp < 1.0
     np.testing.assert_allclose(_mean(fields["iso"]), _mean(fields["back"]), rtol=0, atol=1e-9)
     assert fields["iso"]["time_s"] == pytest.approx(fields["back"]["time_s"], abs=1e-4)
 

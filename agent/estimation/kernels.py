@@ -13,8 +13,8 @@ fields and the child kernels generically, so `Sum` and `SpaceTime` know nothing 
 hold. A kernel's `label` prefixes its hyperparameter names; `fixed` names fields held out of
 learning.
 
-Spatial kernels share one squared exponential e(d) = var exp(-|d|^2 / 2 l^2), d = a - b, with
-the scaled offset u = d / l computed once:
+Spatial kernels share one squared exponential e(d) = var exp(-|d|^2 / 2 l^2), d = a - b, in
+u = d / l (the offsets and their products are computed once per evaluation, `Offsets`):
 
 - `Incompressible`: w is the rotated gradient of a streamfunction psi ~ GP(0, s^2 exp(...)),
   w = (d psi/d north, -d psi/d east), var = s^2 / l^2 the variance of one component:
@@ -273,7 +273,7 @@ def _times(prod: np.ndarray, scale: float, e: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class SquaredExponential(Kernel):
-    """The shared base: length scale, per-component variance, the scaled offset computed once."""
+    """The shared base: length scale and per-component variance over the shared offsets."""
 
     length_m: float = _length()
     var_mps2: float = _var()
@@ -286,12 +286,9 @@ class SquaredExponential(Kernel):
         un = (pa[:, None, 1] - pb[None, :, 1]) * inv
         return ue, un, (self.var_mps2 if var is None else var) * np.exp(-0.5 * (ue * ue + un * un))
 
-    def combine(self, ue, un, e) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The (ee, en, nn) blocks from the scaled offsets and the squared exponential."""
-        raise NotImplementedError
-
     def combine_at(self, off: Offsets, e, inv_l2: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """`combine` from the shared offset products (u_e u_n = de dn / l^2 ...); `e` may be reused."""
+        """The (ee, en, nn) blocks from the shared offset products (u_e u_n = de dn / l^2 ...)
+        and the squared exponential `e` (which the result may reuse)."""
         raise NotImplementedError
 
     def parts_at(self, off, cache, factor=None):
@@ -311,9 +308,6 @@ class SquaredExponential(Kernel):
 class Incompressible(SquaredExponential):
     """Divergence-free kernel from a squared-exponential streamfunction."""
 
-    def combine(self, ue, un, e):
-        return e * (1.0 - un * un), e * ue * un, e * (1.0 - ue * ue)
-
     def combine_at(self, off, e, inv_l2):
         return _one_minus(off.dn2, inv_l2, e), _times(off.dedn, inv_l2, e), _one_minus(off.de2, inv_l2, e)
 
@@ -329,9 +323,6 @@ class CurlFree(SquaredExponential):
 
     var_mps2: float = _var(0.05)
 
-    def combine(self, ue, un, e):
-        return e * (1.0 - ue * ue), -e * ue * un, e * (1.0 - un * un)
-
     def combine_at(self, off, e, inv_l2):
         return _one_minus(off.de2, inv_l2, e), _times(off.dedn, -inv_l2, e), _one_minus(off.dn2, inv_l2, e)
 
@@ -343,9 +334,6 @@ class CurlFree(SquaredExponential):
 @dataclass(frozen=True)
 class Standard(SquaredExponential):
     """Independent squared-exponential components: e I2."""
-
-    def combine(self, ue, un, e):
-        return e, np.zeros_like(e), e
 
     def combine_at(self, off, e, inv_l2):
         return e, np.zeros_like(e), e.copy()
