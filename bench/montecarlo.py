@@ -15,6 +15,7 @@ gyre, eps = 0.25, period 2 days), tidal (the gyre plus a uniform M2 tidal ellips
 and a K1 one of half that), inertial (the gyre plus a 0.05-0.15 m/s inertial oscillation at
 43 N), drifting-eddy (a Gaussian eddy of 15-30 km radius drifting at 2-10 cm/s). Methods:
 incompressible (static), spacetime (incompressible x SE in time + tidal and inertial terms),
+spacetime-steady (the same plus a steady incompressible part beside the evolving one),
 standard, dac (last drift / duration, everywhere) and persistence (forecast only: the last
 dive's DAC times the next duration, which is also dac's forecast). `fixed-<km>` methods hold
 the length scale at that value (the hindsight comparison for `--gyre-km`).
@@ -61,6 +62,8 @@ def make_estimator(name: str):
         return CurrentEstimator("incompressible")
     if name == "spacetime":
         return CurrentEstimator("incompressible", **SPACETIME)
+    if name == "spacetime-steady":   # a permanent part beside the evolving one
+        return CurrentEstimator("incompressible", **SPACETIME, steady_var_mps2=0.5)
     if name == "standard":
         return CurrentEstimator("standard")
     if name == "paper":

@@ -285,3 +285,41 @@ def test_cross_covariance_at_moving_points_matches_the_formula_across_blocks_and
             block = np.einsum("pqab,q->pab", k, weights)
             want[:, 2 * i:2 * i + 2] = block.reshape(-1, 2)
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12 * np.abs(want).max())
+
+
+def test_a_steady_part_beside_the_evolving_one():
+    """With tau -> inf the steady and evolving parts (same length scale) are one static field of
+    the summed variance; at finite tau the estimate stays divergence-free at every instant."""
+    _, cycles = gyre_cycles(4)
+    static = CurrentEstimator("incompressible", var_mps2=0.3, learn_every=0)
+    both = CurrentEstimator("incompressible", time_model="se", tau_s=math.inf, var_mps2=0.2, steady_var_mps2=0.1,
+                            learn_every=0)
+    probe = np.random.default_rng(0).uniform(-20e3, 20e3, size=(7, 2))
+    for sc in cycles:
+        a, b = static.add_cycle(sc.cycle), both.add_cycle(sc.cycle)
+        np.testing.assert_allclose(a.current_en_mps, b.current_en_mps, rtol=1e-9, atol=1e-12)
+    for t in (None, 1e7):
+        for x, y in zip(static.predict(probe, t), both.predict(probe, t)):
+            np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-14)
+    evolving = CurrentEstimator("incompressible", time_model="se", tau_s=6 * HOUR, steady_var_mps2=0.1, learn_every=0)
+    for sc in cycles:
+        evolving.add_cycle(sc.cycle)
+    assert {"steady_length_m", "steady_var_mps2", "length_m", "var_mps2", "tau_s"} <= set(evolving.hyperparameters_)
+    grid = np.random.default_rng(1).uniform(-15e3, 15e3, size=(30, 2))
+    t_end = cycles[-1].cycle.surface_time_s
+    for t in (cycles[0].cycle.dive_time_s, t_end, t_end + 12 * HOUR):
+        f = lambda x: evolving.predict(x, t)[0]  # noqa: E731
+        assert np.abs(divergence_fd(f, grid)).mean() / np.abs(vorticity_fd(f, grid)).mean() < 1e-6
+    # long after the data only the steady part is left: the estimate tends to the steady part's
+    far = evolving.predict(grid, t_end + 30 * 86400.0)[0]
+    assert np.sqrt(np.mean(far**2)) > 0.2 * np.sqrt(np.mean(evolving.predict(grid, t_end)[0] ** 2))
+    plain = CurrentEstimator("incompressible", time_model="se", tau_s=6 * HOUR, learn_every=0)
+    for sc in cycles:
+        plain.add_cycle(sc.cycle)
+    assert np.abs(plain.predict(grid, t_end + 30 * 86400.0)[0]).max() < 1e-12   # without it: nothing left
+    h = evolving.learn_hyperparameters()
+    assert all(np.isfinite(v) and v > 0 for v in h.values())
+    with pytest.raises(ValueError, match="steady_var_mps2"):
+        CurrentEstimator(steady_var_mps2=0.1)
+    with pytest.raises(ValueError, match="steady_var_mps2"):
+        CurrentEstimator(time_model="se", steady_var_mps2=-1.0)

@@ -85,6 +85,8 @@ class CurrentEstimator:
     tau_s : initial coherence time of the time factor (prior centre)
     tide_var_mps2 : initial variance of each oscillating term (prior centre: "absent")
     tide_length_m, tide_tau_s : fixed spatial scale and coherence time of the oscillating terms
+    steady_var_mps2 : with a time model, the initial variance of a permanent part of the field
+        beside the evolving one (its own length scale and variance, learned); None: no such part
     noise_rate_mps, noise_rel : initial drift-noise scales (see `gp.DriftNoise`)
     n_segments : EM segments per dive
     max_em_iter, em_tol_m : EM stopping rule
@@ -104,6 +106,7 @@ class CurrentEstimator:
                  constituents: tuple[str, ...] = (), latitude_deg: float | None = None,
                  length_m: float = 35e3, var_mps2: float = 0.5, tau_s: float = 2 * 86400.0,
                  tide_var_mps2: float = 1e-4, tide_length_m: float = 300e3, tide_tau_s: float = 10 * 86400.0,
+                 steady_var_mps2: float | None = None,
                  noise_rate_mps: float = 1e-3, noise_rel: float = 0.03,
                  n_segments: int = 40, max_em_iter: int = 30, em_tol_m: float = 1.0, learn_every: int = 1,
                  learn_window: int = 60, fixed: tuple[str, ...] = (),
@@ -124,6 +127,7 @@ class CurrentEstimator:
         self.tide_var_mps2 = tide_var_mps2
         self.tide_length_m = tide_length_m
         self.tide_tau_s = tide_tau_s
+        self.steady_var_mps2 = steady_var_mps2
         self.noise_rate_mps = noise_rate_mps
         self.noise_rel = noise_rel
         self.n_segments = n_segments
@@ -140,7 +144,7 @@ class CurrentEstimator:
         self.heading_bias_std_rad = heading_bias_std_rad
         self.max_drift_speed_mps = max_drift_speed_mps
         self.clock = clock
-        validate_prior_options(kernel, time_model, self.constituents, latitude_deg)
+        validate_prior_options(kernel, time_model, self.constituents, latitude_deg, steady_var_mps2)
 
     # ----- fitted state -----
     def _fitted(self) -> _Fitted:

@@ -34,8 +34,16 @@ GRID_SAME_LOG = np.log(1.5)  # a grid point within this factor of the current le
 _FAILED = 1e300  # objective value of hyperparameters whose Gram matrix cannot be factorised
 
 
-def validate_prior_options(kernel: str, time_model: str, constituents, latitude_deg) -> None:
+STEADY_LABEL = "steady"   # the permanent part's hyperparameters: steady_length_m, steady_var_mps2
+
+
+def validate_prior_options(kernel: str, time_model: str, constituents, latitude_deg, steady_var_mps2=None) -> None:
     """Raise ValueError naming the first option the estimator cannot build a prior from."""
+    if steady_var_mps2 is not None and time_model == "static":
+        raise ValueError("steady_var_mps2 adds a permanent part to a time-varying field: it needs time_model "
+                         "'se' or 'matern52', not 'static'")
+    if steady_var_mps2 is not None and not (np.isfinite(steady_var_mps2) and steady_var_mps2 > 0):
+        raise ValueError(f"steady_var_mps2 must be a positive variance (m^2/s^2), got {steady_var_mps2!r}")
     if kernel not in KERNEL_NAMES:
         raise ValueError(f"unknown kernel {kernel!r}: expected one of {KERNEL_NAMES}")
     if time_model not in TIME_MODELS:
@@ -66,6 +74,11 @@ def build_kernel(opts) -> Kernel:
     else:
         factor = TimeSE(opts.tau_s) if opts.time_model == "se" else TimeMatern52(opts.tau_s)
         main = SpaceTime(space, factor)
+        steady_var = getattr(opts, "steady_var_mps2", None)
+        if steady_var is not None:
+            # a permanent part beside the evolving one: the data share the variance between them
+            steady = make_kernel(opts.kernel, opts.length_m, steady_var, opts.fixed)
+            main = Sum((replace(steady, label=STEADY_LABEL), main))
     if not opts.constituents:
         return main
     family = Standard if opts.kernel == "standard" else Incompressible
@@ -78,6 +91,8 @@ def build_kernel(opts) -> Kernel:
 def _with_length(kernel: Kernel, noise: DriftNoise, length_m: float) -> np.ndarray:
     """theta of (kernel, noise) with every learnable `length_m` of the main term set to `length_m`."""
     def set_length(k):
+        if isinstance(k, Sum) and k.terms and k.terms[0].label == STEADY_LABEL:   # steady and evolving alike
+            return Sum(tuple(set_length(t) for t in k.terms), label=k.label, fixed=k.fixed)
         if isinstance(k, Sum):
             return Sum((set_length(k.terms[0]), *k.terms[1:]), label=k.label, fixed=k.fixed)
         if isinstance(k, SpaceTime):

@@ -181,6 +181,7 @@ def _estimator_rules() -> dict[str, Rule]:
     rules["time_model"] = Rule("str", choices=("static", "se", "matern52"))
     rules["constituents"] = Rule("list", choices=("M2", "S2", "K1", "O1", "inertial"))
     rules["latitude_deg"] = Rule("number", -90.0, 90.0, unit="deg", optional=True)
+    rules["steady_var_mps2"] = Rule("number", 0.0, 4.0, low_open=True, unit="m²/s²", optional=True)
     rules["fixed"] = Rule("list")
     rules["length_starts_m"] = Rule("list")
     rules["mode"] = Rule("str", choices=("integral", "paper"))
