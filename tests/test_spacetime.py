@@ -161,8 +161,9 @@ def test_inertial_period():
     # half a sidereal day (23.934 h) over sin(latitude): 17.5 h at 43 degrees
     assert inertial_period_s(43.0) / HOUR == pytest.approx(0.5 * 23.9345 / math.sin(math.radians(43.0)), rel=1e-4)
     assert inertial_period_s(-43.0) == inertial_period_s(43.0)
-    with pytest.raises(ValueError, match="latitude_deg"):
-        CurrentEstimator(constituents=("inertial",))
+    est = CurrentEstimator(constituents=("inertial",))   # the latitude may come later (the frame origin) ...
+    with pytest.raises(ValueError, match="latitude_deg"):  # ... but not never
+        est.predict(np.zeros((1, 2)))
     with pytest.raises(ValueError, match="unknown constituent"):
         CurrentEstimator(constituents=("M4",))
     with pytest.raises(ValueError, match="unknown time_model"):
@@ -239,3 +240,86 @@ def test_grouped_oscillating_terms_equal_the_sum_of_their_covariances():
     b = np.column_stack([rng.uniform(-50e3, 50e3, size=(5, 2)), 1e6 + rng.uniform(0, 3 * 86400.0, size=5)])
     expected = sum(t.cov(a, b) for t in terms)
     np.testing.assert_allclose(total.cov(a, b), expected, rtol=1e-10, atol=1e-14)
+
+
+def _incompressible_by_hand(a, b, length_m, var_mps2):
+    """(Na, Nb, 2, 2) covariance of w from an SE streamfunction, from the formula."""
+    de = a[:, None, 0] - b[None, :, 0]
+    dn = a[:, None, 1] - b[None, :, 1]
+    e = var_mps2 * np.exp(-(de**2 + dn**2) / (2 * length_m**2))
+    out = np.empty(de.shape + (2, 2))
+    out[..., 0, 0] = e * (1 - dn**2 / length_m**2)
+    out[..., 1, 1] = e * (1 - de**2 / length_m**2)
+    out[..., 0, 1] = out[..., 1, 0] = e * de * dn / length_m**2
+    return out
+
+
+def test_cross_covariance_at_moving_points_matches_the_formula_across_blocks_and_repeated_times():
+    """EM evaluates one set of times at moving positions: what is kept between calls, and the
+    blocks of old nodes whose SE factor underflows, must give the formula's numbers."""
+    rng = np.random.default_rng(3)
+    tau, l_main, l_tide, period, tau_tide = 6 * HOUR, 20e3, 250e3, 12.42 * HOUR, 5 * 86400.0
+    kernel = Sum((SpaceTime(Incompressible(l_main, 0.05), TimeSE(tau)),
+                  SpaceTime(Incompressible(l_tide, 0.01, label="tide"), Oscillation(period, tau_tide), label="M2")))
+    gp = FunctionalGP(kernel, DriftNoise())
+    times = np.sort(rng.uniform(0, 60 * 86400.0, size=400))   # 60 days: most nodes > 38 tau from the points
+    nodes_all, weights_all = [], []
+    for t in times:
+        nodes = np.column_stack([rng.uniform(-20e3, 20e3, size=(4, 2)), t + rng.uniform(0, 3 * HOUR, size=4)])
+        weights = rng.uniform(500, 3000, size=4)
+        gp.add(nodes, weights, rng.normal(0, 300, size=2), fixed_var_m2=(50.0, 50.0), duration_s=weights.sum())
+        nodes_all.append(nodes)
+        weights_all.append(weights)
+    t_pts = times[-1] + np.linspace(0, 4 * HOUR, 40)
+    for step in range(3):      # the same times, positions moved as an EM iteration would
+        xy = np.column_stack([np.linspace(-5e3, 5e3, 40), np.linspace(2e3, -3e3, 40)]) + 400.0 * step
+        pts = np.column_stack([xy, t_pts])
+        got = gp.cross(pts)
+        want = np.zeros_like(got)
+        dt_tide = lambda a, b: a[:, None, 2] - b[None, :, 2]  # noqa: E731
+        for i, (nodes, weights) in enumerate(zip(nodes_all, weights_all)):
+            dt = dt_tide(pts, nodes)
+            k = (_incompressible_by_hand(pts, nodes, l_main, 0.05) * np.exp(-dt**2 / (2 * tau**2))[..., None, None]
+                 + _incompressible_by_hand(pts, nodes, l_tide, 0.01)
+                 * (np.cos(2 * np.pi * dt / period) * np.exp(-dt**2 / (2 * tau_tide**2)))[..., None, None])
+            block = np.einsum("pqab,q->pab", k, weights)
+            want[:, 2 * i:2 * i + 2] = block.reshape(-1, 2)
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12 * np.abs(want).max())
+
+
+def test_a_steady_part_beside_the_evolving_one():
+    """With tau -> inf the steady and evolving parts (same length scale) are one static field of
+    the summed variance; at finite tau the estimate stays divergence-free at every instant."""
+    _, cycles = gyre_cycles(4)
+    static = CurrentEstimator("incompressible", var_mps2=0.3, learn_every=0)
+    both = CurrentEstimator("incompressible", time_model="se", tau_s=math.inf, var_mps2=0.2, steady_var_mps2=0.1,
+                            learn_every=0)
+    probe = np.random.default_rng(0).uniform(-20e3, 20e3, size=(7, 2))
+    for sc in cycles:
+        a, b = static.add_cycle(sc.cycle), both.add_cycle(sc.cycle)
+        np.testing.assert_allclose(a.current_en_mps, b.current_en_mps, rtol=1e-9, atol=1e-12)
+    for t in (None, 1e7):
+        for x, y in zip(static.predict(probe, t), both.predict(probe, t)):
+            np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-14)
+    evolving = CurrentEstimator("incompressible", time_model="se", tau_s=6 * HOUR, steady_var_mps2=0.1, learn_every=0)
+    for sc in cycles:
+        evolving.add_cycle(sc.cycle)
+    assert {"steady_length_m", "steady_var_mps2", "length_m", "var_mps2", "tau_s"} <= set(evolving.hyperparameters_)
+    grid = np.random.default_rng(1).uniform(-15e3, 15e3, size=(30, 2))
+    t_end = cycles[-1].cycle.surface_time_s
+    for t in (cycles[0].cycle.dive_time_s, t_end, t_end + 12 * HOUR):
+        f = lambda x: evolving.predict(x, t)[0]  # noqa: E731
+        assert np.abs(divergence_fd(f, grid)).mean() / np.abs(vorticity_fd(f, grid)).mean() < 1e-6
+    # long after the data only the steady part is left: the estimate tends to the steady part's
+    far = evolving.predict(grid, t_end + 30 * 86400.0)[0]
+    assert np.sqrt(np.mean(far**2)) > 0.2 * np.sqrt(np.mean(evolving.predict(grid, t_end)[0] ** 2))
+    plain = CurrentEstimator("incompressible", time_model="se", tau_s=6 * HOUR, learn_every=0)
+    for sc in cycles:
+        plain.add_cycle(sc.cycle)
+    assert np.abs(plain.predict(grid, t_end + 30 * 86400.0)[0]).max() < 1e-12   # without it: nothing left
+    h = evolving.learn_hyperparameters()
+    assert all(np.isfinite(v) and v > 0 for v in h.values())
+    with pytest.raises(ValueError, match="steady_var_mps2"):
+        CurrentEstimator(steady_var_mps2=0.1)
+    with pytest.raises(ValueError, match="steady_var_mps2"):
+        CurrentEstimator(time_model="se", steady_var_mps2=-1.0)

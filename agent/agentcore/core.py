@@ -131,6 +131,12 @@ class AgentCore:
         boot_ms = getattr(msg, "time_boot_ms", None)
         return None if boot_ms is None else self._clock.unix_ns(boot_ms)
 
+    @property
+    def unix_offset_s(self) -> float | None:
+        """Unix time minus the agent's (boot) time, from the autopilot's SYSTEM_TIME; None until known."""
+        offset = self._clock.offset_ns
+        return None if offset is None else offset / 1e9
+
     def publish_ns(self, msg) -> int | None:
         """The autopilot's Unix time of `msg` (from SYSTEM_TIME), for recording a packet the core
         did not handle."""
@@ -206,7 +212,12 @@ class AgentCore:
         """Direct, time-stamped current measurements (e.g. a glider archive's depth-averaged
         currents): into the estimate, no drift integral."""
         return [Submit(MeasureJob(np.asarray(time_s, float), np.asarray(points_en_m, float),
-                                  np.asarray(currents_en_mps, float), float(std_mps)))]
+                                  np.asarray(currents_en_mps, float), float(std_mps), self._origin_lat_deg()))]
+
+    def _origin_lat_deg(self) -> float | None:
+        """The frame origin's latitude (EKF origin, else the first good fix), None before one."""
+        frame = self.frame
+        return None if frame is None else float(frame.lat0_deg)
 
     def finish(self, t_ns: int) -> list:
         """The log ended (replay): decide a surfacing still being confirmed with the fixes it has."""
@@ -343,7 +354,7 @@ class AgentCore:
         self.surfacings += 1
         self._last_surfaced = ev
         out = self._schedule(sched.Surfaced(), now)   # verify the vehicle's plan before steering it
-        out.append(Submit(UpdateJob(index, ev, self._plan_request())))
+        out.append(Submit(UpdateJob(index, ev, self._plan_request(), self._origin_lat_deg())))
         out.append(Submit(LearnJob(index + 1)))
         return out
 
@@ -370,7 +381,8 @@ class AgentCore:
         self.hyperparameters = dict(up.hyperparameters)
         frame = self.frame
         cycle = up.surfaced.cycle
-        rec = channels.cycle_record(len(self.cycles), up.surfaced, up.result, up.hyperparameters)
+        rec = channels.cycle_record(len(self.cycles), up.surfaced, up.result, up.hyperparameters,
+                                    self.unix_offset_s)
         spent = elapsed_ms if elapsed_ms is not None else up.result.update_ms
         self.cycles.append(rec | {"update_ms": round(float(spent), 3)})
         std = np.sqrt(np.maximum(np.diag(up.current_cov), 0.0))
