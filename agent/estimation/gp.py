@@ -32,7 +32,8 @@ DRIFT, DIRECT = 0, 1
 # mmap path, where every temporary page-faults), about twice as fast as one big evaluation.
 BLOCK_ENTRIES = 1 << 15
 MAX_POINTS = 512  # query points per cross-covariance block
-DENSE_GRAM_NODES = 1500  # up to this many nodes the Gram matrix is one dense product (18 MB of kernel)
+DENSE_BLOCK_ROWS = 256   # ... evaluated this many kernel rows at a time (a few MB per array)
+DENSE_GRAM_NODES = 1500  # up to this many nodes the Gram matrix is one dense product
 NOISE_PRIOR_LOG_STD = 1.5  # noise scales are known to within a factor of a few (log-normal prior spread)
 
 
@@ -250,7 +251,13 @@ class FunctionalGP:
         noise = noise or self.noise
         if self.n_nodes <= DENSE_GRAM_NODES:  # learning calls this often on small windows: one dense product
             summer = self._dense_summer()
-            k = self._assemble(*(summer @ part @ summer.T for part in kernel.parts(self._nodes, self._nodes)))
+            left = np.zeros((3, summer.shape[0], self.n_nodes))   # W K, part by part
+            for lo in range(0, self.n_nodes, DENSE_BLOCK_ROWS):   # row blocks: the kernel's arrays stay small
+                hi = min(self.n_nodes, lo + DENSE_BLOCK_ROWS)
+                w = np.ascontiguousarray(summer[:, lo:hi])
+                for acc, part in zip(left, kernel.parts(self._nodes[lo:hi], self._nodes)):
+                    acc += w @ part
+            k = self._assemble(*(acc @ summer.T for acc in left))
         else:
             k = self._functional_gram(self._nodes, self._weights, self._starts_arr,
                                       self._nodes, self._weights, self._starts_arr, kernel)
