@@ -99,7 +99,7 @@ class AgentCore:
         self._frame = None
         # shared with the link and the resumer when live: whoever hears the autopilot first latches it
         self.identity = identity if identity is not None else AutopilotIdentity(wanted_system=config.target_system)
-        self._identity_recorded = -1       # the identity revision last written to the recording
+        self._identity_recorded = 0        # the identity revision last written (0: nothing learnt yet)
         self._identity_asked = 0
         self._identity_due_s = 0.0
         self._onboard: dict[int, np.ndarray] = {}     # cycle index -> the vehicle's own current forecast

@@ -71,8 +71,6 @@ class TelemetryRecords:
     last_dr_s: float = -math.inf
 
     def records(self, kind: str, msg, publish_ns: int | None) -> list:
-        if kind not in ("GPS_RAW_INT", "GLOBAL_POSITION_INT"):
-            return []
         stamp = publish_ns if publish_ns is not None else int(getattr(msg, "time_boot_ms", 0)) * 1_000_000
         if kind == "GPS_RAW_INT" and msg.fix_type >= 3 and (msg.lat, msg.lon) != (0, 0):
             hdop = msg.eph / 100.0 if msg.eph != 65535 else float("nan")

@@ -316,8 +316,8 @@ class Link:
             self._heard = True
             if self._waiting_logged_s > -math.inf:
                 log.info("link: heard from %d/%d on %s", msg.get_srcSystem(), msg.get_srcComponent(), self.url)
-        first = self.identity.observe(msg) and not self._streams_requested and self.identity.system_id is not None \
-            and msg.get_type() == "HEARTBEAT"
+        # until latched: the HEARTBEAT that latches (the core and the resumer observe the rest)
+        first = not self._streams_requested and self.identity.observe(msg) and msg.get_type() == "HEARTBEAT"
         if first:
             conn.mav.srcSystem = self.target_system
             log.info("autopilot is system %d (%s); companion speaks as %d/%d", self.target_system,
