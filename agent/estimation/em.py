@@ -103,8 +103,9 @@ class EmResult:
 def _moments(gp: FunctionalGP, seg: Segments, mid: np.ndarray, a: np.ndarray):
     """GP posterior of U = [W; theta] at a trajectory guess: mu (2M+P,), Sigma A^T, A Sigma A^T."""
     pts = np.column_stack([mid, seg.mid_time_s])
-    mu, kpo = gp.mean_and_cross(pts)
     p = gp.n_linear
+    first = 0 if p else gp.first_correlated(seg.mid_time_s)   # the linear unknowns touch every drift
+    mu, kpo = gp.mean_and_cross(pts, first)
     m2 = 2 * len(mid)
     k_uu_at = np.empty((m2 + p, 2))
     k_uu_at[:m2] = as_matrix(gp.kernel.cov(pts, pts)) @ a[:, :m2].T
@@ -112,7 +113,7 @@ def _moments(gp: FunctionalGP, seg: Segments, mid: np.ndarray, a: np.ndarray):
         k_uu_at[m2:] = gp.linear_var[:, None] * a[:, m2:].T
         kpo = np.vstack([kpo, gp.linear_cross()])
         mu = np.concatenate([mu, gp.linear_posterior()[0]])
-    sigma_at = k_uu_at - kpo @ gp.solve(kpo.T @ a.T) if gp.n_obs else k_uu_at
+    sigma_at = k_uu_at - kpo @ gp.solve(kpo.T @ a.T, first) if gp.n_obs > first else k_uu_at
     return mu, sigma_at, a @ sigma_at
 
 

@@ -25,7 +25,8 @@ import numpy as np
 from scipy import sparse
 from scipy.linalg import solve_triangular
 
-from agent.estimation.kernels import Kernel, Offsets, Parameterised, parameter
+from agent.estimation.kernels import Kernel, Offsets
+from agent.estimation.params import Parameterised, parameter
 
 DRIFT, DIRECT = 0, 1
 # Kernel entries evaluated at once: 256 kB temporaries stay in cache (and out of the allocator's
@@ -96,7 +97,8 @@ class FunctionalGP:
         """An independent GP with the same observations and factor (arrays are shared read-only)."""
         out = object.__new__(FunctionalGP)
         out.__dict__ = dict(self.__dict__)
-        out.__dict__.pop("_time_cache_kept", None)   # a working cache, not state: never carried over
+        for cache in ("_time_cache_kept", "_upper_kept"):   # working caches, not state: never carried over
+            out.__dict__.pop(cache, None)
         return out
 
     # ----- data -----
@@ -128,6 +130,22 @@ class FunctionalGP:
     def latest_time_s(self) -> float:
         """Largest node time (0 without observations)."""
         return float(self._nodes[:, 2].max()) if self.n_nodes else 0.0
+
+    def first_correlated(self, times, kernel: Kernel | None = None) -> int:
+        """Index of the first observation the kernel correlates with any of `times` (s): every
+        earlier one is further in time from all of them than the kernel's horizon, so its
+        covariance with them is exactly 0 (n_obs if none correlates; 0 for a static kernel)."""
+        horizon = (kernel or self.kernel).horizon_s
+        if self.n_obs == 0 or not np.isfinite(horizon):
+            return 0
+        kept = self.__dict__.get("_time_range_kept")
+        if kept is None or kept[0] is not self._nodes:
+            t = self._nodes[:, 2]
+            kept = (self._nodes, np.minimum.reduceat(t, self._starts_arr), np.maximum.reduceat(t, self._starts_arr))
+            self._time_range_kept = kept
+        times = np.asarray(times, dtype=np.float64)
+        live = (kept[2] >= times.min() - horizon) & (kept[1] <= times.max() + horizon)
+        return int(np.argmax(live)) if live.any() else self.n_obs
 
     def _noise_var(self, kind, fixed_var, duration, values, noise: DriftNoise, forecast_std) -> np.ndarray:
         """(n, 2) per-axis noise variance of observations."""
@@ -185,8 +203,9 @@ class FunctionalGP:
             self._dense_cache = cached
         return cached[1]
 
-    def cross(self, points: np.ndarray, kernel: Kernel | None = None) -> np.ndarray:
-        """(2N, 2n) covariance of w at `points` ((N, 2) or (N, 3) with times) with every observation.
+    def cross(self, points: np.ndarray, kernel: Kernel | None = None, start: int = 0) -> np.ndarray:
+        """(2N, 2(n - start)) covariance of w at `points` ((N, 2) or (N, 3) with times) with the
+        observations from `start` on (`first_correlated` says which ones can be nonzero).
 
         The kernel is evaluated nodes-major, a block of whole observations at a time, and each
         block summed over its observations' nodes by a sparse product that reads it in memory
@@ -195,34 +214,39 @@ class FunctionalGP:
         summed in node order: the result does not depend on the blocking."""
         kernel = kernel or self.kernel
         points = with_time(points)
-        if self.n_obs == 0:
+        if self.n_obs == start:
             return np.zeros((2 * len(points), 0))
         if len(points) > MAX_POINTS:
-            return np.vstack([self.cross(points[i:i + MAX_POINTS], kernel) for i in range(0, len(points), MAX_POINTS)])
+            return np.vstack([self.cross(points[i:i + MAX_POINTS], kernel, start)
+                              for i in range(0, len(points), MAX_POINTS)])
         n = len(points)
         ends = np.append(self._starts_arr, self.n_nodes)
         blocks = self._block_summers(n)
-        caches = self._time_caches(kernel, points[:, 2], blocks)
-        sums = np.empty((self.n_obs, 3 * n))  # [ee | en | nn] side by side: one sparse product per block
-        for (lo, hi, summer), cache in zip(blocks, caches):
+        first = next(i for i, (_, hi, _) in enumerate(blocks) if hi > start)
+        base = blocks[first][0]
+        caches = self._time_caches(kernel, points[:, 2], blocks, first)
+        sums = np.empty((self.n_obs - base, 3 * n))  # [ee | en | nn] side by side: one sparse product per block
+        for (lo, hi, summer), cache in zip(blocks[first:], caches):
             off = Offsets(self._nodes[ends[lo]:ends[hi]], points)
             for j, part in enumerate(kernel.parts_at(off, cache)):
-                sums[lo:hi, j * n:(j + 1) * n] = summer @ part
+                sums[lo - base:hi - base, j * n:(j + 1) * n] = summer @ part
+        sums = sums[start - base:]
         return self._assemble(sums[:, :n].T, sums[:, n:2 * n].T, sums[:, 2 * n:].T)
 
-    def _time_caches(self, kernel: Kernel, times: np.ndarray, blocks) -> list:
-        """The kernel's time caches for each node block against query `times`, kept while the
-        kernel, the nodes and the times stay the same: EM evaluates one dive's times again and
-        again at moving positions, and only the spatial part has to be recomputed."""
+    def _time_caches(self, kernel: Kernel, times: np.ndarray, blocks, first: int) -> list:
+        """The kernel's time caches for node blocks `first`.. against query `times`, kept while
+        the kernel, the nodes and the times stay the same: EM evaluates one dive's times again
+        and again at moving positions, and only the spatial part has to be recomputed."""
         kept = self.__dict__.get("_time_cache_kept")
-        if kept is not None and kept[0] is kernel and kept[1] is self._nodes and np.array_equal(kept[2], times):
-            return kept[3]
+        if kept is not None and kept[0] is kernel and kept[1] is self._nodes and kept[2] == first \
+                and np.array_equal(kept[3], times):
+            return kept[4]
         if type(kernel).time_cache is Kernel.time_cache:   # nothing in time to keep
-            return [None] * len(blocks)
+            return [None] * (len(blocks) - first)
         ends = np.append(self._starts_arr, self.n_nodes)
         at = np.column_stack([np.zeros((len(times), 2)), times])
-        caches = [kernel.time_cache(Offsets(self._nodes[ends[lo]:ends[hi]], at)) for lo, hi, _ in blocks]
-        self._time_cache_kept = (kernel, self._nodes, times.copy(), caches)
+        caches = [kernel.time_cache(Offsets(self._nodes[ends[lo]:ends[hi]], at)) for lo, hi, _ in blocks[first:]]
+        self._time_cache_kept = (kernel, self._nodes, first, times.copy(), caches)
         return caches
 
     def linear_cross(self) -> np.ndarray:
@@ -293,20 +317,24 @@ class FunctionalGP:
         if self.n_linear:
             k_new = k_new + self._linear_gram(f_new, f_new)
         if self.n_obs:
-            k_old = self._functional_gram(self._nodes, self._weights, self._starts_arr,
+            # observations the new one is uncorrelated with add nothing to its row of the factor
+            first = 0 if self.n_linear else self.first_correlated(nodes[:, 2])
+            q = int(np.append(self._starts_arr, self.n_nodes)[first])
+            k_old = self._functional_gram(self._nodes[q:], self._weights[q:], self._starts_arr[first:] - q,
                                           nodes, weights, start, self.kernel)
             if self.n_linear:
                 k_old = k_old + self._linear_gram(self._design, f_new)
-            l12 = self._forward(k_old)
+            l12 = self._forward(k_old, first) if first < self.n_obs else np.zeros((0, 2))
             l22 = cholesky(k_new - l12.T @ l12)
-            n = self._chol.shape[0]
+            n, s = self._chol.shape[0], 2 * first
             chol = np.empty((n + 2, n + 2))
             chol[:n, :n] = self._chol
             chol[:n, n:] = 0.0
-            chol[n:, :n] = l12.T
+            chol[n:, :s] = 0.0
+            chol[n:, s:n] = l12.T
             chol[n:, n:] = l22
             # the forward half of Gram^-1 y grows by the new rows alone: L z = y, block-wise
-            z = np.concatenate([self._z, solve_triangular(l22, value.reshape(-1) - l12.T @ self._z, lower=True)])
+            z = np.concatenate([self._z, solve_triangular(l22, value.reshape(-1) - l12.T @ self._z[s:], lower=True)])
         else:
             chol = cholesky(k_new)
             z = solve_triangular(chol, value.reshape(-1), lower=True)
@@ -339,28 +367,46 @@ class FunctionalGP:
         return out
 
     # ----- inference -----
-    def _forward(self, b: np.ndarray) -> np.ndarray:
-        """L^-1 b. The factor is C-ordered, so its transpose is the Fortran-ordered upper factor
-        LAPACK wants: solving with it avoids copying the whole factor on every call."""
-        return solve_triangular(self._chol.T, b, trans="T", lower=False, check_finite=False)
+    def _upper(self, start: int) -> np.ndarray:
+        """The upper factor L^T of observations `start`.. in the Fortran order LAPACK wants. The
+        factor is C-ordered, so the whole one is its transpose, never copied; a trailing block
+        is copied once and kept while the factor stays the same (EM solves with it repeatedly)."""
+        if start == 0:
+            return self._chol.T
+        kept = self.__dict__.get("_upper_kept")
+        if kept is None or kept[0] is not self._chol or kept[1] != start:
+            kept = (self._chol, start, np.asfortranarray(self._chol[2 * start:, 2 * start:].T))
+            self._upper_kept = kept
+        return kept[2]
 
-    def solve(self, b: np.ndarray) -> np.ndarray:
-        """Gram^-1 b through the Cholesky factor (two triangular solves)."""
-        return solve_triangular(self._chol.T, self._forward(b), lower=False, check_finite=False)
+    def _forward(self, b: np.ndarray, start: int = 0) -> np.ndarray:
+        """L^-1 b; with `start`, b and the result are the rows of observations `start`.. (b is 0 before)."""
+        return solve_triangular(self._upper(start), b, trans="T", lower=False, check_finite=False)
 
-    def mean_and_cross(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Posterior mean (2N,) of w at points and their prior cross-covariance (2N, 2n)."""
-        kxo = self.cross(points)
-        mean = kxo @ self._alpha if self.n_obs else np.zeros(kxo.shape[0])
+    def solve(self, b: np.ndarray, start: int = 0) -> np.ndarray:
+        """Gram^-1 b through the Cholesky factor (two triangular solves).
+
+        With `start`, b holds only the rows of observations `start`.. (it is 0 before them, as a
+        covariance with observations beyond the kernel's horizon is), and so does the result:
+        for c also 0 there, `c @ solve(b, start)` is c Gram^-1 b at the cost of the trailing block."""
+        u = self._upper(start)
+        return solve_triangular(u, self._forward(b, start), lower=False, check_finite=False)
+
+    def mean_and_cross(self, points: np.ndarray, start: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior mean (2N,) of w at points and their prior cross-covariance (2N, 2(n - start))
+        with the observations from `start` on (pass `first_correlated`: the rest is exactly 0)."""
+        kxo = self.cross(points, start=start)
+        mean = kxo @ self._alpha[2 * start:] if self.n_obs > start else np.zeros(kxo.shape[0])
         return mean, kxo
 
     def predict(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean (N, 2) in m/s and per-point 2x2 covariance (N, 2, 2) in m^2/s^2."""
         points = with_time(points)
-        mean, kxo = self.mean_and_cross(points)
+        first = self.first_correlated(points[:, 2])
+        mean, kxo = self.mean_and_cross(points, first)
         cov = self.kernel.diag(points)
-        if self.n_obs:
-            v = self._forward(kxo.T).reshape(-1, len(points), 2)
+        if self.n_obs > first:
+            v = self._forward(kxo.T, first).reshape(-1, len(points), 2)
             cov = cov - np.einsum("kia,kib->iab", v, v)
         return mean.reshape(-1, 2), cov
 

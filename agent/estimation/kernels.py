@@ -6,12 +6,8 @@ w at points `b`; `cov(a, b)` assembles them into (Na, Nb, 2, 2) and `diag(a)` is
 covariance at each point, (Na, 2, 2). Points are (N, 2) ENU metres, or (N, 3) with the time in
 seconds as a third column (a point without a time is at t = 0).
 
-Parameters follow GPflow's habit: every learnable float field carries its transform to the
-real line (`Positive`: a bounded log) and the spread of its weak prior there, in the field's
-metadata. `theta`, `with_theta`, `bounds`, `prior_log_std` and `hyperparameters()` walk the
-fields and the child kernels generically, so `Sum` and `SpaceTime` know nothing of what they
-hold. A kernel's `label` prefixes its hyperparameter names; `fixed` names fields held out of
-learning.
+Parameters are `agent.estimation.params` fields (a bounded log transform and a weak prior
+spread each), walked generically, so `Sum` and `SpaceTime` know nothing of what they hold.
 
 Spatial kernels share one squared exponential e(d) = var exp(-|d|^2 / 2 l^2), d = a - b, in
 u = d / l (the offsets and their products are computed once per evaluation, `Offsets`):
@@ -28,15 +24,20 @@ dt = t_a - t_b: `TimeSE`, `TimeMatern52` (learned coherence time tau; tau = inf 
 kernel exactly) or `Oscillation` (cos(omega dt) exp(-dt^2 / 2 tau^2): a tidal constituent or
 the inertial oscillation). The factor is a scalar covariance in time, so each product is still
 the covariance of the curl of a streamfunction: divergence-free at every instant.
+Each time factor is exactly 0 beyond a finite `horizon_s` (where it falls under
+NEGLIGIBLE_FACTOR): observations further apart in time than every term's horizon are
+uncorrelated, which the GP uses to skip them.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+
+from agent.estimation.params import Parameterised, parameter
 
 LENGTH_BOUNDS_M = (1e3, 1e6)
 VAR_BOUNDS_MPS2 = (1e-7, 4.0)
@@ -50,35 +51,28 @@ LENGTH_PRIOR_LOG_STD = 0.5
 VAR_PRIOR_LOG_STD = 2.0
 TAU_PRIOR_LOG_STD = 1.5
 
+# Time factors below this are set to exactly 0 (a covariance under float64 rounding of the
+# variances it is added to): each time factor then has a finite horizon, beyond which
+# observations cannot change the estimate, and updates skip them (cost bounded in mission length).
+NEGLIGIBLE_FACTOR = 1e-16
+SE_CUTOFF = math.sqrt(-2.0 * math.log(NEGLIGIBLE_FACTOR))   # |dt| / tau where exp(-r^2 / 2) = that
+
+
+def _matern52_cutoff() -> float:
+    """r = sqrt5 |dt| / tau where (1 + r + r^2 / 3) exp(-r) falls to NEGLIGIBLE_FACTOR (bisection)."""
+    lo, hi = 1.0, 100.0
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if (1.0 + mid + mid * mid / 3.0) * math.exp(-mid) > NEGLIGIBLE_FACTOR else (lo, mid)
+    return hi
+
+
+MATERN52_CUTOFF = _matern52_cutoff()
+
 OMEGA_EARTH_RADPS = 7.2921e-5  # sidereal rotation rate of the Earth
 HOUR_S = 3600.0
 # Periods of the main tidal constituents (Doodson / IHO tables, rounded to 0.01 h).
 TIDAL_PERIODS_S = {"M2": 12.42 * HOUR_S, "S2": 12.00 * HOUR_S, "K1": 23.93 * HOUR_S, "O1": 25.82 * HOUR_S}
-
-
-@dataclass(frozen=True)
-class Positive:
-    """Log transform of a positive parameter, bounded, with a log-normal prior spread."""
-
-    lower: float
-    upper: float
-    prior_log_std: float
-
-    def forward(self, value: float) -> float:
-        return math.log(value) if value < math.inf else math.log(self.upper)
-
-    @staticmethod
-    def backward(u: float) -> float:
-        return float(np.exp(u))
-
-    @property
-    def bounds(self) -> tuple[float, float]:
-        return math.log(self.lower), math.log(self.upper)
-
-
-def parameter(default: float, lower: float, upper: float, prior_log_std: float):
-    """A dataclass field that is a learnable positive parameter."""
-    return field(default=default, metadata={"transform": Positive(lower, upper, prior_log_std)})
 
 
 def _length(default=35e3):
@@ -91,90 +85,6 @@ def _var(default=0.5):
 
 def _tau(default):
     return parameter(default, *TAU_BOUNDS_S, TAU_PRIOR_LOG_STD)
-
-
-_SPECS: dict = {}  # (class, fixed) -> (learnable fields, other field names): fields() is slow
-
-
-@dataclass(frozen=True)
-class Parameterised:
-    """Learnable fields (with a transform) plus child objects, flattened into one vector."""
-
-    label: str = field(default="", kw_only=True)
-    fixed: tuple[str, ...] = field(default=(), kw_only=True)
-
-    def _learnable(self):
-        key = (type(self), self.fixed)
-        spec = _SPECS.get(key)
-        if spec is None:
-            own = [f for f in fields(self) if "transform" in f.metadata and f.name not in self.fixed]
-            kids = [f.name for f in fields(self) if f.name not in ("label", "fixed") and "transform" not in f.metadata]
-            spec = _SPECS[key] = (own, kids)
-        return spec[0]
-
-    def _children(self) -> list[tuple[str, object]]:
-        self._learnable()
-        out = []
-        for name in _SPECS[(type(self), self.fixed)][1]:
-            v = getattr(self, name)
-            if isinstance(v, Parameterised) or (isinstance(v, tuple) and v and isinstance(v[0], Parameterised)):
-                out.append((name, v))
-        return out
-
-    def _flat_children(self) -> list["Parameterised"]:
-        return [c for _, v in self._children() for c in (v if isinstance(v, tuple) else (v,))]
-
-    @property
-    def theta(self) -> np.ndarray:
-        own = [f.metadata["transform"].forward(getattr(self, f.name)) for f in self._learnable()]
-        return np.concatenate([np.asarray(own, dtype=np.float64)] + [c.theta for c in self._flat_children()])
-
-    def with_theta(self, theta) -> "Parameterised":
-        theta = np.asarray(theta, dtype=np.float64)
-        if len(theta) != self.n_params:
-            raise ValueError(f"{type(self).__name__} has {self.n_params} parameters, got theta of length {len(theta)}")
-        own = self._learnable()
-        changes = {f.name: f.metadata["transform"].backward(t) for f, t in zip(own, theta)}
-        i = len(own)
-        for name, v in self._children():
-            group = v if isinstance(v, tuple) else (v,)
-            new = []
-            for c in group:
-                n = c.n_params
-                new.append(c.with_theta(theta[i:i + n]))
-                i += n
-            changes[name] = tuple(new) if isinstance(v, tuple) else new[0]
-        return replace(self, **changes)
-
-    @property
-    def n_params(self) -> int:
-        n = self.__dict__.get("_n_params")
-        if n is None:  # cached on the (immutable) instance
-            n = len(self._learnable()) + sum(c.n_params for c in self._flat_children())
-            object.__setattr__(self, "_n_params", n)
-        return n
-
-    def _collect(self, what) -> list:
-        own = [what(f.metadata["transform"]) for f in self._learnable()]
-        return own + [x for c in self._flat_children() for x in c._collect(what)]
-
-    @property
-    def bounds(self) -> list[tuple[float, float]]:
-        return self._collect(lambda tr: tr.bounds)
-
-    @property
-    def prior_log_std(self) -> np.ndarray:
-        return np.asarray(self._collect(lambda tr: tr.prior_log_std), dtype=np.float64)
-
-    def hyperparameters(self) -> dict[str, float]:
-        """Learnable values by name, children's merged in, all prefixed by this object's label."""
-        out = {f.name: float(getattr(self, f.name)) for f in self._learnable()}
-        for c in self._flat_children():
-            for k, v in c.hyperparameters().items():
-                if k in out:
-                    raise ValueError(f"hyperparameter {k!r} appears twice in {type(self).__name__}: label the terms")
-                out[k] = v
-        return {f"{self.label}_{k}" if self.label else k: v for k, v in out.items()}
 
 
 def _split(a) -> tuple[np.ndarray, np.ndarray]:
@@ -232,6 +142,11 @@ class Kernel(Parameterised):
     def time_cache(self, off: Offsets):
         """What `parts_at` needs that depends on the times alone (None: nothing)."""
         return None
+
+    @property
+    def horizon_s(self) -> float:
+        """Time offset beyond which the covariance is exactly 0 (inf: the kernel never forgets)."""
+        return math.inf
 
     def parts_at(self, off: Offsets, cache, factor=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(ee, en, nn) at the offsets `off`, times a scalar covariance `factor` (array) if given."""
@@ -378,6 +293,10 @@ class Sum(Kernel):
                     x += y
         return out
 
+    @property
+    def horizon_s(self) -> float:
+        return max(term.horizon_s for term in self.terms)
+
     def diag(self, a):
         return sum(term.diag(a) for term in self.terms)
 
@@ -401,15 +320,29 @@ def _dt(a, b) -> np.ndarray:
     return ta[:, None] - tb[None, :]
 
 
+def _envelope(dt: np.ndarray, tau_s: float) -> np.ndarray:
+    """exp(-dt^2 / 2 tau^2), exactly 0 beyond SE_CUTOFF tau (one new array)."""
+    r = dt * (1.0 / tau_s)
+    r *= r
+    far = r > SE_CUTOFF * SE_CUTOFF
+    r *= -0.5
+    np.exp(r, out=r)
+    r[far] = 0.0
+    return r
+
+
 @dataclass(frozen=True)
 class TimeSE(Parameterised):
     """exp(-dt^2 / 2 tau^2): smooth evolution over the coherence time tau (inf: static)."""
 
     tau_s: float = _tau(2 * 86400.0)
 
+    @property
+    def horizon_s(self) -> float:
+        return SE_CUTOFF * self.tau_s
+
     def factor(self, dt: np.ndarray) -> np.ndarray:
-        r = dt / self.tau_s
-        return np.exp(-0.5 * r * r)
+        return _envelope(dt, self.tau_s)
 
 
 @dataclass(frozen=True)
@@ -418,9 +351,15 @@ class TimeMatern52(Parameterised):
 
     tau_s: float = _tau(2 * 86400.0)
 
+    @property
+    def horizon_s(self) -> float:
+        return MATERN52_CUTOFF * self.tau_s / math.sqrt(5.0)
+
     def factor(self, dt: np.ndarray) -> np.ndarray:
         r = math.sqrt(5.0) * np.abs(dt) / self.tau_s
-        return (1.0 + r + r * r / 3.0) * np.exp(-r)
+        out = (1.0 + r + r * r / 3.0) * np.exp(-r)
+        out[r > MATERN52_CUTOFF] = 0.0
+        return out
 
 
 @dataclass(frozen=True)
@@ -430,9 +369,12 @@ class Oscillation(Parameterised):
     period_s: float = TIDAL_PERIODS_S["M2"]
     tau_s: float = _tau(10 * 86400.0)
 
+    @property
+    def horizon_s(self) -> float:
+        return SE_CUTOFF * self.tau_s
+
     def factor(self, dt: np.ndarray) -> np.ndarray:
-        r = dt / self.tau_s
-        return np.cos((2.0 * math.pi / self.period_s) * dt) * np.exp(-0.5 * r * r)
+        return np.cos((2.0 * math.pi / self.period_s) * dt) * _envelope(dt, self.tau_s)
 
 
 @dataclass(frozen=True)
@@ -441,6 +383,10 @@ class SpaceTime(Kernel):
 
     space: Kernel = field(default_factory=Incompressible)
     time: Parameterised = field(default_factory=TimeSE)
+
+    @property
+    def horizon_s(self) -> float:
+        return min(self.time.horizon_s, self.space.horizon_s)
 
     def time_cache(self, off):
         f = self.time.factor(off.dt)
@@ -476,10 +422,7 @@ def _oscillation_factor(terms, off: Offsets) -> np.ndarray:
     wa, wb = np.outer(ta, omega), np.outer(tb, omega)
     left = np.hstack([amp * np.cos(wa), amp * np.sin(wa)])
     right = np.hstack([amp * np.cos(wb), amp * np.sin(wb)])
-    r = off.dt * (1.0 / terms[0].time.tau_s)
-    r *= r
-    r *= -0.5
-    np.exp(r, out=r)
+    r = _envelope(off.dt, terms[0].time.tau_s)
     r *= left @ right.T
     return r
 
