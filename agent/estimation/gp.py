@@ -23,8 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import sparse
-from scipy.linalg import solve_triangular
+from scipy.linalg import cho_solve, solve_triangular
 
+from agent.estimation.kernel_grads import learnable_names, parts_grads
 from agent.estimation.kernels import Kernel, Offsets, Parameterised, parameter
 
 DRIFT, DIRECT = 0, 1
@@ -34,6 +35,7 @@ BLOCK_ENTRIES = 1 << 15
 MAX_POINTS = 512  # query points per cross-covariance block
 DENSE_BLOCK_ROWS = 256   # ... evaluated this many kernel rows at a time (a few MB per array)
 DENSE_GRAM_NODES = 1500  # up to this many nodes the Gram matrix is one dense product
+KEPT_OFFSET_ENTRIES = 1 << 19  # node pairs whose offsets a learning window keeps (~7 arrays: <= 30 MB)
 NOISE_PRIOR_LOG_STD = 1.5  # noise scales are known to within a factor of a few (log-normal prior spread)
 
 
@@ -64,6 +66,12 @@ class DriftNoise(Parameterised):
     def var_m2(self, gps_var_m2, duration_s, drift_m, forecast_std_m=0.0):
         return (gps_var_m2 + (self.rate_mps * duration_s) ** 2 + (self.rel * drift_m) ** 2
                 + (self.unknown * forecast_std_m) ** 2)
+
+    def var_m2_log_grads(self, duration_s, drift_m, forecast_std_m=0.0) -> list:
+        """d var_m2 / d log p for each learnable parameter p, in the order of `theta`."""
+        term = {"rate_mps": self.rate_mps * duration_s, "rel": self.rel * drift_m,
+                "unknown": self.unknown * forecast_std_m}
+        return [2.0 * term[name] ** 2 for name in learnable_names(self)]
 
 
 class FunctionalGP:
@@ -96,8 +104,28 @@ class FunctionalGP:
         """An independent GP with the same observations and factor (arrays are shared read-only)."""
         out = object.__new__(FunctionalGP)
         out.__dict__ = dict(self.__dict__)
-        out.__dict__.pop("_time_cache_kept", None)   # a working cache, not state: never carried over
+        out.__dict__.pop("_time_cache_kept", None)   # working caches, not state: never carried over
+        out.__dict__.pop("_offsets_kept", None)
         return out
+
+    def keeping_offsets(self) -> "FunctionalGP":
+        """A copy that keeps its nodes' pairwise offsets across Gram evaluations, for evaluating
+        the same observations at many hyperparameters (learning); only while the node pairs are
+        at most KEPT_OFFSET_ENTRIES. The Gram matrices are the same numbers either way."""
+        out = self.copy()
+        if self.n_nodes * self.n_nodes <= KEPT_OFFSET_ENTRIES:
+            out._offsets_kept = {}
+        return out
+
+    def _node_offsets(self, lo: int, hi: int) -> Offsets:
+        """Offsets of nodes lo:hi against every node (kept if `keeping_offsets` asked for it)."""
+        kept = self.__dict__.get("_offsets_kept")
+        if kept is None:
+            return Offsets(self._nodes[lo:hi], self._nodes)
+        off = kept.get((lo, hi))
+        if off is None:
+            off = kept[(lo, hi)] = Offsets(self._nodes[lo:hi], self._nodes)
+        return off
 
     # ----- data -----
     @property
@@ -255,7 +283,8 @@ class FunctionalGP:
             for lo in range(0, self.n_nodes, DENSE_BLOCK_ROWS):   # row blocks: the kernel's arrays stay small
                 hi = min(self.n_nodes, lo + DENSE_BLOCK_ROWS)
                 w = np.ascontiguousarray(summer[:, lo:hi])
-                for acc, part in zip(left, kernel.parts(self._nodes[lo:hi], self._nodes)):
+                off = self._node_offsets(lo, hi)
+                for acc, part in zip(left, kernel.parts_at(off, kernel.time_cache(off))):
                     acc += w @ part
             k = self._assemble(*(acc @ summer.T for acc in left))
         else:
@@ -394,6 +423,44 @@ class FunctionalGP:
         z = gp._values.reshape(-1)
         a = solve_triangular(chol, z, lower=True)
         return float(-0.5 * a @ a - np.sum(np.log(np.diag(chol))) - 0.5 * len(z) * np.log(2 * np.pi))
+
+    def log_marginal_likelihood_and_grad(self, kernel: Kernel | None = None,
+                                         noise: DriftNoise | None = None) -> tuple[float, np.ndarray]:
+        """`log_marginal_likelihood` and its exact gradient with respect to the kernel's theta then
+        the noise's (log-parameters): d/d theta = 1/2 tr((alpha alpha^T - G^-1) dG/d theta),
+        alpha = G^-1 y. G^-1 itself comes from the Cholesky factor (the trace needs all of it);
+        the trace is summed over node pairs, S^T (alpha alpha^T - G^-1) S against each kernel
+        derivative (S: observations' node weights), a block of node rows at a time."""
+        kernel = kernel or self.kernel
+        noise = noise or self.noise
+        nk = kernel.n_params
+        grad = np.zeros(nk + noise.n_params)
+        if self.n_obs == 0:
+            return 0.0, grad
+        chol = cholesky(self.gram(kernel, noise))
+        y = self._values.reshape(-1)
+        a = solve_triangular(chol, y, lower=True)
+        lml = float(-0.5 * a @ a - np.sum(np.log(np.diag(chol))) - 0.5 * len(y) * np.log(2 * np.pi))
+        alpha = solve_triangular(chol.T, a, lower=False, check_finite=False)
+        w = np.outer(alpha, alpha)
+        w -= cho_solve((chol, True), np.eye(len(y)), check_finite=False)
+        summer = self._dense_summer()
+        ws = [m @ summer for m in (w[0::2, 0::2], w[0::2, 1::2] + w[1::2, 0::2], w[1::2, 1::2])]
+        for lo in range(0, self.n_nodes, DENSE_BLOCK_ROWS):
+            hi = min(self.n_nodes, lo + DENSE_BLOCK_ROWS)
+            s_t = summer[:, lo:hi].T
+            m = [s_t @ x for x in ws]   # (S^T W S) rows lo:hi, part by part
+            k = -1
+            for k, d in enumerate(parts_grads(kernel, self._node_offsets(lo, hi))):
+                grad[k] += 0.5 * sum(float(np.vdot(mi, di)) for mi, di in zip(m, d))
+            if k + 1 != nk:
+                raise ValueError(f"kernel {type(kernel).__name__} has {nk} parameters but {k + 1} derivatives")
+        drift = (self._kind == DRIFT)[:, None]
+        drift_m = np.hypot(self._values[:, 0], self._values[:, 1])[:, None]
+        w_diag = np.diag(w).reshape(-1, 2)
+        for j, dr in enumerate(noise.var_m2_log_grads(self._duration[:, None], drift_m, self._forecast_std[:, None])):
+            grad[nk + j] = 0.5 * float(np.sum(w_diag * np.where(drift, dr, 0.0)))
+        return lml, grad
 
     def subset(self, which: slice) -> "FunctionalGP":
         """A GP holding only a contiguous range of this one's observations (not factorised)."""

@@ -22,6 +22,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from agent.estimation.gp import DriftNoise, FunctionalGP
+from agent.estimation.kernel_grads import has_grads
 from agent.estimation.kernels import (
     KERNEL_NAMES, TIDAL_PERIODS_S, TIME_MODELS, Incompressible, Kernel, Oscillation, SpaceTime, Standard, Sum,
     TimeMatern52, TimeSE, inertial_period_s, make_kernel,
@@ -103,21 +104,54 @@ def _with_length(kernel: Kernel, noise: DriftNoise, length_m: float) -> np.ndarr
     return np.concatenate([set_length(kernel).theta, noise.theta])
 
 
+def has_exact_gradient(kernel: Kernel, noise: DriftNoise) -> bool:
+    """Whether every part of (kernel, noise) has a derivative rule (else: numerical differences)."""
+    return has_grads(kernel) and type(noise) is DriftNoise
+
+
+def log_posterior(gp: FunctionalGP, kernel0: Kernel, noise0: DriftNoise):
+    """The function learning minimises, of x = [kernel theta, noise theta] (log-parameters):
+    (value, gradient) of -log p(observations | x) - log p(x) up to a constant, p(x) log-normal
+    about (kernel0, noise0)'s values with the spreads the parameters carry. The gradient is
+    exact where every part of the kernel has a derivative rule, else None. Non-factorisable
+    hyperparameters give a huge value (and a zero gradient)."""
+    kernel, noise = gp.kernel, gp.noise
+    nk = kernel.n_params
+    prior_mean = np.concatenate([kernel0.theta, noise0.theta])
+    prior_var = np.concatenate([kernel.prior_log_std, noise.prior_log_std]) ** 2
+    exact = has_exact_gradient(kernel, noise)
+
+    def value_and_grad(x, with_grad: bool = True):
+        x = np.asarray(x, dtype=np.float64)
+        k, nz = kernel.with_theta(x[:nk]), noise.with_theta(x[nk:])
+        try:
+            if with_grad and exact:
+                lml, g = gp.log_marginal_likelihood_and_grad(k, nz)
+            else:
+                lml, g = gp.log_marginal_likelihood(k, nz), None
+        except np.linalg.LinAlgError:
+            return _FAILED, (np.zeros(len(x)) if with_grad and exact else None)
+        step = x - prior_mean
+        f = -lml + 0.5 * np.sum(step * step / prior_var)
+        return f, (None if g is None else -g + step / prior_var)
+
+    return value_and_grad
+
+
 def learn(gp: FunctionalGP, kernel0: Kernel, noise0: DriftNoise, length_starts_m=(), maxiter: int = 60):
     """(kernel, noise) maximising the posterior on `gp`'s observations, or None if no start improves
-    on the current values."""
+    on the current values. L-BFGS-B gets the exact gradient when the kernel has one (a forward
+    difference on a likelihood carrying ~1e-10 of rounding is wrong by ~1e-2 near the optimum,
+    so the search would stop wherever the rounding sends it)."""
+    gp = gp.keeping_offsets()   # the window's node offsets are the same at every evaluation
     kernel, noise = gp.kernel, gp.noise
     nk = kernel.n_params
     bounds = kernel.bounds + noise.bounds
-    prior_mean = np.concatenate([kernel0.theta, noise0.theta])
-    prior_std = np.concatenate([kernel.prior_log_std, noise.prior_log_std])
+    posterior = log_posterior(gp, kernel0, noise0)
+    exact = has_exact_gradient(kernel, noise)
 
     def objective(x):
-        try:
-            lml = gp.log_marginal_likelihood(kernel.with_theta(x[:nk]), noise.with_theta(x[nk:]))
-        except np.linalg.LinAlgError:
-            return _FAILED
-        return -lml + 0.5 * np.sum(((x - prior_mean) / prior_std) ** 2)
+        return posterior(x, with_grad=False)[0]
 
     lo, hi = np.array(bounds).T
     x_now = np.clip(np.concatenate([kernel.theta, noise.theta]), lo, hi)
@@ -132,7 +166,10 @@ def learn(gp: FunctionalGP, kernel0: Kernel, noise0: DriftNoise, length_starts_m
         if np.max(np.abs(x_grid - x_now)) > GRID_SAME_LOG:
             starts.append(x_grid)
     for x0 in starts:
-        res = minimize(objective, x0, method="L-BFGS-B", bounds=bounds, options={"maxiter": maxiter})
+        if exact:
+            res = minimize(posterior, x0, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": maxiter})
+        else:
+            res = minimize(objective, x0, method="L-BFGS-B", bounds=bounds, options={"maxiter": maxiter})
         if np.all(np.isfinite(res.x)) and res.fun < best_f:
             best_x, best_f = res.x, res.fun
     if not best_f < f_now:

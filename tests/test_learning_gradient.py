@@ -1,0 +1,93 @@
+"""Learning's objective: its exact gradient against central finite differences (at the start and
+at the optimum, for every kernel family), and a search that does not depend on rounding."""
+
+import numpy as np
+import pytest
+
+from agent.estimation.estimator import CurrentEstimator
+from agent.estimation.gp import DriftNoise
+from agent.estimation.kernel_grads import has_grads
+from agent.estimation.kernels import Incompressible, Oscillation, SpaceTime
+from agent.estimation.prior import build_kernel, has_exact_gradient, log_posterior
+from sim.flows import DoubleGyre
+from sim.vehicle import VehicleConfig, run_route, square_route
+from tests.support.finite_differences import gradient_fd
+
+MODELS = {
+    "static incompressible": dict(kernel="incompressible"),
+    "space-time with tides and inertial": dict(kernel="incompressible", time_model="se",
+                                               constituents=("M2", "K1", "inertial"), latitude_deg=43),
+    "helmholtz, matern, steady part, speed scale": dict(kernel="helmholtz", time_model="matern52",
+                                                        steady_var_mps2=0.05, learn_speed_scale=True),
+    "standard with a tide": dict(kernel="standard", constituents=("S2",)),
+}
+
+
+def cycles(n=10, seed=3):
+    flow = DoubleGyre(0.3, 100e3, 0.7, (20e3, -15e3))
+    route = square_route(25e3, (3e3, -2e3))
+    return run_route(flow, np.roll(route, -1, axis=0), route[0], n, VehicleConfig(gps_std_m=10.0), seed=seed)
+
+
+def estimator(options, n=10):
+    est = CurrentEstimator(**options, learn_every=0)
+    for sc in cycles(n):
+        est.add_cycle(sc.cycle)
+    return est
+
+
+def check_gradient(est):
+    gp = est.gp_
+    f = log_posterior(gp, build_kernel(est), DriftNoise(est.noise_rate_mps, est.noise_rel))
+    x = np.concatenate([gp.kernel.theta, gp.noise.theta])
+    value, grad = f(x)
+    assert grad is not None and np.all(np.isfinite(grad))
+    assert value == pytest.approx(f(x, with_grad=False)[0], rel=1e-12)
+    fd = gradient_fd(lambda y: f(y, with_grad=False)[0], x)
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-5 * max(1.0, float(np.max(np.abs(fd)))))
+    return grad
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_gradient_matches_central_differences_at_the_start_and_at_the_optimum(name):
+    est = estimator(MODELS[name])
+    assert has_exact_gradient(est.gp_.kernel, est.gp_.noise)
+    start = check_gradient(est)
+    assert np.max(np.abs(start)) > 0.1   # the start is not already stationary: the check means something
+    est.learn_hyperparameters()
+    check_gradient(est)
+
+
+def test_learned_hyperparameters_do_not_depend_on_rounding():
+    # a drift changed by a nanometre changes the likelihood by rounding only: the search must end
+    # at the same hyperparameters (a forward-difference gradient sent it 2 % away)
+    runs = []
+    for nudge_m in (0.0, 1e-9):
+        est = CurrentEstimator("incompressible", learn_every=0)
+        for k, sc in enumerate(cycles(20)):
+            c = sc.cycle
+            if k == 5:
+                c = type(c)(c.time_s, c.dr_en_m, c.fix_en_m + nudge_m, c.start_std_m, c.fix_std_m)
+            est.add_cycle(c)
+        runs.append(est.learn_hyperparameters())
+    for key in runs[0]:
+        assert runs[1][key] == pytest.approx(runs[0][key], rel=1e-5), key
+
+
+def test_kernels_without_a_derivative_rule_fall_back_to_differences():
+    class Mine(Incompressible):   # a subclass may change the formula: it gets no inherited rule
+        pass
+
+    assert has_grads(Incompressible()) and not has_grads(Mine())
+    assert not has_grads(SpaceTime(Incompressible(), Oscillation()) + Mine())
+    est = CurrentEstimator("incompressible", learn_every=0)
+    assert not has_exact_gradient(Mine(), est.gp_.noise)
+
+
+def test_kept_offsets_give_the_same_gram_bit_for_bit():
+    est = estimator(MODELS["space-time with tides and inertial"], n=6)
+    gp = est.gp_
+    kept = gp.keeping_offsets()
+    for scale in (1.0, 0.5):   # twice: the second evaluation reads the kept offsets
+        k = gp.kernel.with_theta(gp.kernel.theta + np.log(scale))
+        np.testing.assert_array_equal(kept.gram(k), gp.gram(k))
