@@ -201,7 +201,7 @@ class EstimationWorker:
             error = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
             return UpdateResult(job.index, job.surfaced, error=error, hyperparameters=self._hyperparameters())
         self.estimator, self._area = candidate, area
-        self._cycles.append(cycle)
+        self._cycles.append(candidate.compact_cycle(cycle))   # enough for a rebuild, bit for bit
         up = UpdateResult(job.index, job.surfaced, result, "", dict(candidate.hyperparameters_), mean[0], cov[0],
                           grid, gmean, gcov)
         if job.plan is not None:

@@ -53,8 +53,14 @@ def validate_cycle(cycle: Cycle, max_drift_speed_mps: float = MAX_DRIFT_SPEED_MP
 @dataclass(frozen=True)
 class _Dive:
     seg: Segments
-    cycle: Cycle
+    cycle: Cycle           # its ends only (`_ends`): the track lives on resampled in `seg`
     forecast_std_m: float  # the forecast's std at solve time (enters the drift noise)
+
+
+def _ends(cycle: Cycle) -> Cycle:
+    """The cycle with only the first and last track samples: the same drift, duration and fix
+    stds, without holding every telemetry sample of every dive for the whole mission."""
+    return replace(cycle, time_s=cycle.time_s[[0, -1]], dr_en_m=cycle.dr_en_m[[0, -1]])
 
 
 @dataclass(frozen=True)
@@ -242,7 +248,7 @@ class CurrentEstimator:
         noise_var = self._drift_noise_var(gp, cycle, float(np.hypot(*drift)), forecast_std)
         fit = em_cycle(gp, seg, drift, noise_var, self.max_em_iter, self.em_tol_m, warm=forecast.last_eval)
         new_gp = gp.copy()
-        dive = _Dive(seg, cycle, forecast_std)
+        dive = _Dive(seg, _ends(cycle), forecast_std)
         if self.mode == "paper":
             var = self.pseudo_std_mps**2
             for p, w in zip(np.column_stack([fit.mid_en_m, seg.mid_time_s]), fit.current_en_mps):
@@ -265,6 +271,19 @@ class CurrentEstimator:
             candidate.learn_hyperparameters()
         self._state = candidate._state
         return result
+
+    def compact_cycle(self, cycle: Cycle) -> Cycle:
+        """The cycle with its track kept only at the times `add_cycle` reads it (the segments'
+        boundaries and midpoints, 2 n_segments + 1 samples): an estimator with this one's
+        `n_segments` gets exactly the same result from it as from the whole telemetry track,
+        so a caller that keeps cycles to rebuild an estimate can keep these instead."""
+        t = cycle.time_s
+        boundary = np.linspace(t[0], t[-1], self.n_segments + 1)   # as `segment_track` cuts it
+        times = np.empty(2 * self.n_segments + 1)
+        times[0::2] = boundary
+        times[1::2] = 0.5 * (boundary[:-1] + boundary[1:])
+        dr = np.column_stack([np.interp(times, t, cycle.dr_en_m[:, 0]), np.interp(times, t, cycle.dr_en_m[:, 1])])
+        return replace(cycle, time_s=times, dr_en_m=dr)
 
     def _add_dive(self, gp: FunctionalGP, dive: _Dive, boundary, mid) -> None:
         nodes, weights = quadrature_nodes(dive.seg, boundary, self.store_nodes, mid)

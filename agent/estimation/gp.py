@@ -33,7 +33,7 @@ DRIFT, DIRECT = 0, 1
 # mmap path, where every temporary page-faults), about twice as fast as one big evaluation.
 BLOCK_ENTRIES = 1 << 15
 MAX_POINTS = 512  # query points per cross-covariance block
-DENSE_BLOCK_ROWS = 256   # ... evaluated this many kernel rows at a time (a few MB per array)
+DENSE_BLOCK_ENTRIES = 1 << 16   # ... evaluated this many node pairs at a time (512 kB per array)
 DENSE_GRAM_NODES = 1500  # up to this many nodes the Gram matrix is one dense product
 KEPT_OFFSET_ENTRIES = 1 << 19  # node pairs whose offsets a learning window keeps (~7 arrays: <= 30 MB)
 NOISE_PRIOR_LOG_STD = 1.5  # noise scales are known to within a factor of a few (log-normal prior spread)
@@ -116,6 +116,11 @@ class FunctionalGP:
         if self.n_nodes * self.n_nodes <= KEPT_OFFSET_ENTRIES:
             out._offsets_kept = {}
         return out
+
+    def _dense_row_blocks(self) -> list[tuple[int, int]]:
+        """Ranges of node rows whose kernel block against every node has ~DENSE_BLOCK_ENTRIES entries."""
+        rows = max(1, DENSE_BLOCK_ENTRIES // max(1, self.n_nodes))
+        return [(lo, min(self.n_nodes, lo + rows)) for lo in range(0, self.n_nodes, rows)]
 
     def _node_offsets(self, lo: int, hi: int) -> Offsets:
         """Offsets of nodes lo:hi against every node (kept if `keeping_offsets` asked for it)."""
@@ -206,12 +211,16 @@ class FunctionalGP:
         return self._blocks_cache[1]
 
     def _dense_summer(self) -> np.ndarray:
-        """(observations, nodes) dense weights matrix, kept with the observations it was built for."""
+        """(observations, nodes) dense weights matrix; kept with the observations it was built for
+        only by a copy `keeping_offsets` (learning reads it at every evaluation; the estimate
+        itself needs it once per refactoring)."""
         cached = self.__dict__.get("_dense_cache")
-        if cached is None or cached[0] is not self._weights:
-            cached = (self._weights, self._summer(self._weights, self._starts_arr).toarray())
-            self._dense_cache = cached
-        return cached[1]
+        if cached is not None and cached[0] is self._weights:
+            return cached[1]
+        dense = self._summer(self._weights, self._starts_arr).toarray()
+        if "_offsets_kept" in self.__dict__:
+            self._dense_cache = (self._weights, dense)
+        return dense
 
     def cross(self, points: np.ndarray, kernel: Kernel | None = None) -> np.ndarray:
         """(2N, 2n) covariance of w at `points` ((N, 2) or (N, 3) with times) with every observation.
@@ -280,8 +289,7 @@ class FunctionalGP:
         if self.n_nodes <= DENSE_GRAM_NODES:  # learning calls this often on small windows: one dense product
             summer = self._dense_summer()
             left = np.zeros((3, summer.shape[0], self.n_nodes))   # W K, part by part
-            for lo in range(0, self.n_nodes, DENSE_BLOCK_ROWS):   # row blocks: the kernel's arrays stay small
-                hi = min(self.n_nodes, lo + DENSE_BLOCK_ROWS)
+            for lo, hi in self._dense_row_blocks():   # row blocks: the kernel's arrays stay small
                 w = np.ascontiguousarray(summer[:, lo:hi])
                 off = self._node_offsets(lo, hi)
                 for acc, part in zip(left, kernel.parts_at(off, kernel.time_cache(off))):
@@ -446,8 +454,7 @@ class FunctionalGP:
         w -= cho_solve((chol, True), np.eye(len(y)), check_finite=False)
         summer = self._dense_summer()
         ws = [m @ summer for m in (w[0::2, 0::2], w[0::2, 1::2] + w[1::2, 0::2], w[1::2, 1::2])]
-        for lo in range(0, self.n_nodes, DENSE_BLOCK_ROWS):
-            hi = min(self.n_nodes, lo + DENSE_BLOCK_ROWS)
+        for lo, hi in self._dense_row_blocks():
             s_t = summer[:, lo:hi].T
             m = [s_t @ x for x in ws]   # (S^T W S) rows lo:hi, part by part
             k = -1
