@@ -299,9 +299,9 @@ class FunctionalGP:
             k = self._functional_gram(self._nodes, self._weights, self._starts_arr,
                                       self._nodes, self._weights, self._starts_arr, kernel)
         r = self._noise_var(self._kind, self._fixed_var, self._duration, self._values, noise, self._forecast_std)
-        k = k + np.diag(r.reshape(-1))
+        k[np.diag_indices_from(k)] += r.reshape(-1)   # in place: k is this call's own array
         if self.n_linear:
-            k = k + self._linear_gram(self._design, self._design, linear_var)
+            k += self._linear_gram(self._design, self._design, linear_var)
         return k
 
     def add(self, nodes, weights, value, *, kind: int = DRIFT, fixed_var_m2=(0.0, 0.0),

@@ -22,7 +22,7 @@ is given one, and `has_grads` tells learning to fall back on numerical differenc
 from __future__ import annotations
 
 import math
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import numpy as np
 
@@ -91,9 +91,40 @@ def _spacetime_grads(kernel: SpaceTime, off: Offsets, factor):
         yield kernel.space.parts_at(off, kernel.space.time_cache(off), df if factor is None else df * factor)
 
 
+def _amplitude_only_oscillation(term):
+    """Grouping key of an oscillating term whose one learnable parameter is its amplitude (None
+    for any other term): such terms share their spatial block at unit variance and envelope."""
+    if type(term) is SpaceTime and type(term.time) is Oscillation and \
+            type(term.space) in (Incompressible, CurlFree, Standard) and \
+            learnable_names(term.space) == ("var_mps2",) and not learnable_names(term.time):
+        return type(term.space), term.space.length_m, term.time.tau_s
+    return None
+
+
 def _sum_grads(kernel: Sum, off: Offsets, factor):
+    """The terms' derivatives in turn; an oscillating term's amplitude derivative is its own block,
+    the group's unit spatial block (one exponential for the group) times s^2 cos(w dt), formed
+    separably as s^2 (cos w t_a cos w t_b + sin w t_a sin w t_b) (no cosine per entry)."""
+    unit: dict = {}
     for term in kernel.terms:
-        yield from parts_grads(term, off, factor)
+        key = _amplitude_only_oscillation(term)
+        if key is None:
+            yield from parts_grads(term, off, factor)
+            continue
+        if key not in unit:
+            env = off.dt * (1.0 / term.time.tau_s)
+            env *= env
+            env *= -0.5
+            np.exp(env, out=env)
+            if factor is not None:
+                env *= factor
+            unit[key] = replace(term.space, var_mps2=1.0).parts_at(off, None, env)
+        omega = 2.0 * math.pi / term.time.period_s
+        wa, wb = omega * off.ta, omega * off.tb
+        c = np.outer(np.cos(wa), np.cos(wb))
+        c += np.outer(np.sin(wa), np.sin(wb))
+        c *= term.space.var_mps2
+        yield tuple(p * c for p in unit[key])
 
 
 _RULES = {Incompressible: _se_grads, CurlFree: _se_grads, Standard: _se_grads,
