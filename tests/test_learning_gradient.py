@@ -8,18 +8,18 @@ from agent.estimation.estimator import CurrentEstimator
 from agent.estimation.gp import DriftNoise
 from agent.estimation.kernel_grads import has_grads
 from agent.estimation.kernels import Incompressible, Oscillation, SpaceTime
-from agent.estimation.prior import build_kernel, has_exact_gradient, log_posterior
+from agent.estimation.prior import build_kernel, has_exact_gradient, learn, log_posterior
 from sim.flows import DoubleGyre
 from sim.vehicle import VehicleConfig, run_route, square_route
 from tests.support.finite_differences import gradient_fd
 
 MODELS = {
-    "static incompressible": dict(kernel="incompressible"),
-    "space-time with tides and inertial": dict(kernel="incompressible", time_model="se",
-                                               constituents=("M2", "K1", "inertial"), latitude_deg=43),
-    "helmholtz, matern, steady part, speed scale": dict(kernel="helmholtz", time_model="matern52",
-                                                        steady_var_mps2=0.05, learn_speed_scale=True),
-    "standard with a tide": dict(kernel="standard", constituents=("S2",)),
+    "static incompressible": {"kernel": "incompressible"},
+    "space-time with tides and inertial": {"kernel": "incompressible", "time_model": "se",
+                                           "constituents": ("M2", "K1", "inertial"), "latitude_deg": 43},
+    "helmholtz, matern, steady part, speed scale": {"kernel": "helmholtz", "time_model": "matern52",
+                                                    "steady_var_mps2": 0.05, "learn_speed_scale": True},
+    "standard with a tide": {"kernel": "standard", "constituents": ("S2",)},
 }
 
 
@@ -82,6 +82,16 @@ def test_kernels_without_a_derivative_rule_fall_back_to_differences():
     assert not has_grads(SpaceTime(Incompressible(), Oscillation()) + Mine())
     est = CurrentEstimator("incompressible", learn_every=0)
     assert not has_exact_gradient(Mine(), est.gp_.noise)
+
+    class MyNoise(DriftNoise):
+        pass
+
+    assert has_exact_gradient(Incompressible(), DriftNoise()) and not has_exact_gradient(Incompressible(), MyNoise())
+    # and learning still runs, by differences, on such a kernel
+    gp = estimator(MODELS["static incompressible"], n=6).gp_
+    mine = Mine(gp.kernel.length_m, gp.kernel.var_mps2)
+    found = learn(gp.with_hyperparameters(mine, gp.noise), mine, gp.noise)
+    assert found is not None and type(found[0]) is Mine
 
 
 def test_kept_offsets_give_the_same_gram_bit_for_bit():

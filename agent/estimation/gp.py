@@ -67,6 +67,10 @@ class DriftNoise(Parameterised):
         return (gps_var_m2 + (self.rate_mps * duration_s) ** 2 + (self.rel * drift_m) ** 2
                 + (self.unknown * forecast_std_m) ** 2)
 
+    def has_log_grads(self) -> bool:
+        """Whether `var_m2_log_grads` knows every learnable parameter (a subclass may change `var_m2`)."""
+        return type(self) is DriftNoise and set(learnable_names(self)) <= {"rate_mps", "rel", "unknown"}
+
     def var_m2_log_grads(self, duration_s, drift_m, forecast_std_m=0.0) -> list:
         """d var_m2 / d log p for each learnable parameter p, in the order of `theta`."""
         term = {"rate_mps": self.rate_mps * duration_s, "rel": self.rel * drift_m,

@@ -106,7 +106,7 @@ def _with_length(kernel: Kernel, noise: DriftNoise, length_m: float) -> np.ndarr
 
 def has_exact_gradient(kernel: Kernel, noise: DriftNoise) -> bool:
     """Whether every part of (kernel, noise) has a derivative rule (else: numerical differences)."""
-    return has_grads(kernel) and type(noise) is DriftNoise
+    return has_grads(kernel) and isinstance(noise, DriftNoise) and noise.has_log_grads()
 
 
 def log_posterior(gp: FunctionalGP, kernel0: Kernel, noise0: DriftNoise):
