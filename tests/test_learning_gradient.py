@@ -101,3 +101,13 @@ def test_kept_offsets_give_the_same_gram_bit_for_bit():
     for scale in (1.0, 0.5):   # twice: the second evaluation reads the kept offsets
         k = gp.kernel.with_theta(gp.kernel.theta + np.log(scale))
         np.testing.assert_array_equal(kept.gram(k), gp.gram(k))
+
+
+def test_gradient_with_more_nodes_than_one_dense_gram_product():
+    # every EM segment kept as a node: past the dense product, the Gram is built in blocks of
+    # observations and the gradient's trace in blocks of node rows against the whole window
+    est = CurrentEstimator(store_nodes=None, learn_every=0)
+    for sc in cycles(40):
+        est.add_cycle(sc.cycle)
+    assert est.gp_.n_nodes > 1500
+    check_gradient(est)
