@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
-from agent.estimation.gp import DIRECT, DRIFT, DriftNoise, FunctionalGP, cholesky
+from agent.estimation.gp import DIRECT, DRIFT, FunctionalGP, cholesky
+from agent.estimation.noise import DriftNoise
 from agent.estimation.kernels import Incompressible, Standard
 
 KERNEL = Incompressible(15e3, 0.1)

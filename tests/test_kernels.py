@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from agent.estimation.gp import DriftNoise, FunctionalGP
+from agent.estimation.gp import FunctionalGP
+from agent.estimation.noise import DriftNoise
 from agent.estimation.kernels import CurlFree, Helmholtz, Incompressible, Standard, as_matrix, make_kernel
 from tests.support.finite_differences import divergence_fd, vorticity_fd
 

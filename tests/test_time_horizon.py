@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from agent.estimation.estimator import CurrentEstimator
-from agent.estimation.gp import DriftNoise, FunctionalGP
+from agent.estimation.gp import FunctionalGP
+from agent.estimation.noise import DriftNoise
 from agent.estimation.kernels import (
     NEGLIGIBLE_FACTOR, Incompressible, Oscillation, SpaceTime, Sum, TimeMatern52, TimeSE,
 )

@@ -13,29 +13,29 @@ F_i theta + noise`, theta ~ N(0, diag(linear_var)). This adds `F_i Sigma F_j^T` 
 matrix; the posterior of theta comes from the same factor (`linear_posterior`).
 
 Numerics: the Gram matrix is held as a Cholesky factor. Adding an observation appends a block
-row to the factor (O(n^2)) instead of refactoring; changing hyperparameters refactors. No
-explicit inverse anywhere; `cholesky` adds escalating jitter only when a factorisation fails.
+row to the factor (O(n^2)) instead of refactoring; changing hyperparameters refactors. Systems
+are solved through the factor, never an inverse (only the learning gradient's trace term forms
+G^-1 from it: it needs every entry); `cholesky` adds jitter only when a factorisation fails.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from scipy import sparse
-from scipy.linalg import solve_triangular
+from scipy.linalg import cho_solve, solve_triangular
 
-from agent.estimation.kernels import Kernel, Offsets
-from agent.estimation.params import Parameterised, parameter
+from agent.estimation.kernel_grads import parts_grads
+from agent.estimation.kernels import Kernel, Offsets, with_time
+from agent.estimation.noise import DriftNoise
 
 DRIFT, DIRECT = 0, 1
 # Kernel entries evaluated at once: 256 kB temporaries stay in cache (and out of the allocator's
 # mmap path, where every temporary page-faults), about twice as fast as one big evaluation.
 BLOCK_ENTRIES = 1 << 15
 MAX_POINTS = 512  # query points per cross-covariance block
-DENSE_BLOCK_ROWS = 256   # ... evaluated this many kernel rows at a time (a few MB per array)
+DENSE_BLOCK_ENTRIES = 1 << 16   # ... evaluated this many node pairs at a time (512 kB per array)
 DENSE_GRAM_NODES = 1500  # up to this many nodes the Gram matrix is one dense product
-NOISE_PRIOR_LOG_STD = 1.5  # noise scales are known to within a factor of a few (log-normal prior spread)
+KEPT_OFFSET_ENTRIES = 1 << 19  # node pairs whose offsets a learning window keeps (~7 arrays: <= 30 MB)
 
 
 def cholesky(a: np.ndarray) -> np.ndarray:
@@ -47,24 +47,6 @@ def cholesky(a: np.ndarray) -> np.ndarray:
         except np.linalg.LinAlgError:
             continue
     raise np.linalg.LinAlgError(f"matrix of size {a.shape[0]} is not positive definite even with jitter")
-
-
-@dataclass(frozen=True)
-class DriftNoise(Parameterised):
-    """Per-axis variance of a drift observation.
-
-    GPS error at both ends of the dive (known from the fixes) plus a dead-reckoning / model term
-    that grows with the dive: `rate_mps * duration` and `rel * |drift|`, and a share `unknown`
-    of the forecast's own std (how far the field was from known before the dive). All learned.
-    """
-
-    rate_mps: float = parameter(1e-3, 1e-5, 0.1, NOISE_PRIOR_LOG_STD)
-    rel: float = parameter(0.03, 1e-4, 0.5, NOISE_PRIOR_LOG_STD)
-    unknown: float = parameter(0.01, 1e-5, 1.0, NOISE_PRIOR_LOG_STD)
-
-    def var_m2(self, gps_var_m2, duration_s, drift_m, forecast_std_m=0.0):
-        return (gps_var_m2 + (self.rate_mps * duration_s) ** 2 + (self.rel * drift_m) ** 2
-                + (self.unknown * forecast_std_m) ** 2)
 
 
 class FunctionalGP:
@@ -97,9 +79,33 @@ class FunctionalGP:
         """An independent GP with the same observations and factor (arrays are shared read-only)."""
         out = object.__new__(FunctionalGP)
         out.__dict__ = dict(self.__dict__)
-        for cache in ("_time_cache_kept", "_upper_kept"):   # working caches, not state: never carried over
+        for cache in ("_time_cache_kept", "_upper_kept", "_offsets_kept"):   # working caches, not state
             out.__dict__.pop(cache, None)
         return out
+
+    def keeping_offsets(self) -> "FunctionalGP":
+        """A copy that keeps its nodes' pairwise offsets across Gram evaluations, for evaluating
+        the same observations at many hyperparameters (learning); only while the node pairs are
+        at most KEPT_OFFSET_ENTRIES. The Gram matrices are the same numbers either way."""
+        out = self.copy()
+        if self.n_nodes * self.n_nodes <= KEPT_OFFSET_ENTRIES:
+            out._offsets_kept = {}
+        return out
+
+    def _dense_row_blocks(self) -> list[tuple[int, int]]:
+        """Ranges of node rows whose kernel block against every node has ~DENSE_BLOCK_ENTRIES entries."""
+        rows = max(1, DENSE_BLOCK_ENTRIES // max(1, self.n_nodes))
+        return [(lo, min(self.n_nodes, lo + rows)) for lo in range(0, self.n_nodes, rows)]
+
+    def _node_offsets(self, lo: int, hi: int) -> Offsets:
+        """Offsets of nodes lo:hi against every node (kept if `keeping_offsets` asked for it)."""
+        kept = self.__dict__.get("_offsets_kept")
+        if kept is None:
+            return Offsets(self._nodes[lo:hi], self._nodes)
+        off = kept.get((lo, hi))
+        if off is None:
+            off = kept[(lo, hi)] = Offsets(self._nodes[lo:hi], self._nodes)
+        return off
 
     # ----- data -----
     @property
@@ -196,12 +202,16 @@ class FunctionalGP:
         return self._blocks_cache[1]
 
     def _dense_summer(self) -> np.ndarray:
-        """(observations, nodes) dense weights matrix, kept with the observations it was built for."""
+        """(observations, nodes) dense weights matrix; kept with the observations it was built for
+        only by a copy `keeping_offsets` (learning reads it at every evaluation; the estimate
+        itself needs it once per refactoring)."""
         cached = self.__dict__.get("_dense_cache")
-        if cached is None or cached[0] is not self._weights:
-            cached = (self._weights, self._summer(self._weights, self._starts_arr).toarray())
-            self._dense_cache = cached
-        return cached[1]
+        if cached is not None and cached[0] is self._weights:
+            return cached[1]
+        dense = self._summer(self._weights, self._starts_arr).toarray()
+        if "_offsets_kept" in self.__dict__:
+            self._dense_cache = (self._weights, dense)
+        return dense
 
     def cross(self, points: np.ndarray, kernel: Kernel | None = None, start: int = 0) -> np.ndarray:
         """(2N, 2(n - start)) covariance of w at `points` ((N, 2) or (N, 3) with times) with the
@@ -276,19 +286,19 @@ class FunctionalGP:
         if self.n_nodes <= DENSE_GRAM_NODES:  # learning calls this often on small windows: one dense product
             summer = self._dense_summer()
             left = np.zeros((3, summer.shape[0], self.n_nodes))   # W K, part by part
-            for lo in range(0, self.n_nodes, DENSE_BLOCK_ROWS):   # row blocks: the kernel's arrays stay small
-                hi = min(self.n_nodes, lo + DENSE_BLOCK_ROWS)
+            for lo, hi in self._dense_row_blocks():   # row blocks: the kernel's arrays stay small
                 w = np.ascontiguousarray(summer[:, lo:hi])
-                for acc, part in zip(left, kernel.parts(self._nodes[lo:hi], self._nodes)):
+                off = self._node_offsets(lo, hi)
+                for acc, part in zip(left, kernel.parts_at(off, kernel.time_cache(off))):
                     acc += w @ part
             k = self._assemble(*(acc @ summer.T for acc in left))
         else:
             k = self._functional_gram(self._nodes, self._weights, self._starts_arr,
                                       self._nodes, self._weights, self._starts_arr, kernel)
         r = self._noise_var(self._kind, self._fixed_var, self._duration, self._values, noise, self._forecast_std)
-        k = k + np.diag(r.reshape(-1))
+        k[np.diag_indices_from(k)] += r.reshape(-1)   # in place: k is this call's own array
         if self.n_linear:
-            k = k + self._linear_gram(self._design, self._design, linear_var)
+            k += self._linear_gram(self._design, self._design, linear_var)
         return k
 
     def add(self, nodes, weights, value, *, kind: int = DRIFT, fixed_var_m2=(0.0, 0.0),
@@ -441,6 +451,43 @@ class FunctionalGP:
         a = solve_triangular(chol, z, lower=True)
         return float(-0.5 * a @ a - np.sum(np.log(np.diag(chol))) - 0.5 * len(z) * np.log(2 * np.pi))
 
+    def log_marginal_likelihood_and_grad(self, kernel: Kernel | None = None,
+                                         noise: DriftNoise | None = None) -> tuple[float, np.ndarray]:
+        """`log_marginal_likelihood` and its exact gradient with respect to the kernel's theta then
+        the noise's (log-parameters): d/d theta = 1/2 tr((alpha alpha^T - G^-1) dG/d theta),
+        alpha = G^-1 y. G^-1 itself comes from the Cholesky factor (the trace needs all of it);
+        the trace is summed over node pairs, S^T (alpha alpha^T - G^-1) S against each kernel
+        derivative (S: observations' node weights), a block of node rows at a time."""
+        kernel = kernel or self.kernel
+        noise = noise or self.noise
+        nk = kernel.n_params
+        grad = np.zeros(nk + noise.n_params)
+        if self.n_obs == 0:
+            return 0.0, grad
+        chol = cholesky(self.gram(kernel, noise))
+        y = self._values.reshape(-1)
+        a = solve_triangular(chol, y, lower=True)
+        lml = float(-0.5 * a @ a - np.sum(np.log(np.diag(chol))) - 0.5 * len(y) * np.log(2 * np.pi))
+        alpha = solve_triangular(chol.T, a, lower=False, check_finite=False)
+        w = np.outer(alpha, alpha)
+        w -= cho_solve((chol, True), np.eye(len(y)), check_finite=False)
+        summer = self._dense_summer()
+        ws = [m @ summer for m in (w[0::2, 0::2], w[0::2, 1::2] + w[1::2, 0::2], w[1::2, 1::2])]
+        for lo, hi in self._dense_row_blocks():
+            s_t = summer[:, lo:hi].T
+            m = [s_t @ x for x in ws]   # (S^T W S) rows lo:hi, part by part
+            k = -1
+            for k, d in enumerate(parts_grads(kernel, self._node_offsets(lo, hi))):
+                grad[k] += 0.5 * sum(float(np.vdot(mi, di)) for mi, di in zip(m, d))
+            if k + 1 != nk:
+                raise ValueError(f"kernel {type(kernel).__name__} has {nk} parameters but {k + 1} derivatives")
+        drift = (self._kind == DRIFT)[:, None]
+        drift_m = np.hypot(self._values[:, 0], self._values[:, 1])[:, None]
+        w_diag = np.diag(w).reshape(-1, 2)
+        for j, dr in enumerate(noise.var_m2_log_grads(self._duration[:, None], drift_m, self._forecast_std[:, None])):
+            grad[nk + j] = 0.5 * float(np.sum(w_diag * np.where(drift, dr, 0.0)))
+        return lml, grad
+
     def subset(self, which: slice) -> "FunctionalGP":
         """A GP holding only a contiguous range of this one's observations (not factorised)."""
         idx = list(range(self.n_obs)[which])
@@ -458,18 +505,3 @@ class FunctionalGP:
         out._forecast_std = self._forecast_std[idx]
         out._design = self._design[idx]
         return out
-
-
-def with_time(points, time_s=None) -> np.ndarray:
-    """(N, 3) (east, north, time) from (N, 2) points and a time (scalar or (N,); default 0) or (N, 3)."""
-    p = np.asarray(points, dtype=np.float64)
-    if p.ndim == 1:
-        p = p.reshape(1, -1)
-    if p.ndim != 2 or p.shape[1] not in (2, 3):
-        raise ValueError(f"points must have shape (N, 2) or (N, 3), got {p.shape}")
-    if p.shape[1] == 3:
-        if time_s is not None:
-            raise ValueError("points already carry times (3 columns): time_s must be None")
-        return p
-    t = np.zeros(len(p)) if time_s is None else np.broadcast_to(np.asarray(time_s, dtype=np.float64), (len(p),))
-    return np.column_stack([p, t])

@@ -97,6 +97,21 @@ def _split(a) -> tuple[np.ndarray, np.ndarray]:
     return a[:, :2], (a[:, 2] if a.shape[1] == 3 else np.zeros(len(a)))
 
 
+def with_time(points, time_s=None) -> np.ndarray:
+    """(N, 3) (east, north, time) from (N, 2) points and a time (scalar or (N,); default 0) or (N, 3)."""
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim == 1:
+        p = p.reshape(1, -1)
+    if p.ndim != 2 or p.shape[1] not in (2, 3):
+        raise ValueError(f"points must have shape (N, 2) or (N, 3), got {p.shape}")
+    if p.shape[1] == 3:
+        if time_s is not None:
+            raise ValueError("points already carry times (3 columns): time_s must be None")
+        return p
+    t = np.zeros(len(p)) if time_s is None else np.broadcast_to(np.asarray(time_s, dtype=np.float64), (len(p),))
+    return np.column_stack([p, t])
+
+
 class Offsets:
     """Pairwise offsets between two point sets, computed once and shared by every term of a
     kernel evaluated on them (products of offsets are formed on first use)."""
