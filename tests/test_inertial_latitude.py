@@ -14,8 +14,9 @@ import pytest
 from agent.core.config import AgentConfig
 from agent.estimation.estimator import CurrentEstimator
 from agent.estimation.kernels import Oscillation
-from agent.recording.channels import cycle_from_record
-from tests.support.harness import THINNED, Harness, sim_config
+from agent.recording.channels import TOPIC_CYCLE, cycle_from_record
+from agent.recording.readers import iter_mcap_json
+from tests.support.harness import THINNED, Harness, recorded_run, sim_config
 
 OMEGA_RADPS = 7.2921e-5     # Earth's rotation rate
 SIM = sim_config(flow="inertial", flow_params=dict(speed_mps=0.15), square_m=3000.0, cycles=3)
@@ -26,25 +27,30 @@ def _inertial_periods(estimator) -> list[float]:
     return [t.time.period_s for t in terms if getattr(t, "label", "") == "inertial" and isinstance(t.time, Oscillation)]
 
 
-def _run(estimator_options: dict) -> Harness:
+def _run(estimator_options: dict, mcap_path=None) -> Harness:
     cfg = AgentConfig(log_dir=None, learn_every=0, detector=THINNED, estimator=estimator_options)
-    h = Harness(SIM, cfg)
-    h.run()
+    if mcap_path is None:
+        h = Harness(SIM, cfg)
+        h.run()
+    else:
+        h = recorded_run(SIM, cfg, mcap_path)
     assert len(h.agent.cycles) >= 2, h.agent.dropped
     return h
 
 
-def test_inertial_latitude_defaults_to_the_frame_origin():
-    h = _run({"time_model": "se", "constituents": ["inertial"]})
+def test_inertial_latitude_defaults_to_the_frame_origin(tmp_path):
+    h = _run({"time_model": "se", "constituents": ["inertial"]}, tmp_path / "run.mcap")
     lat = h.agent.frame.lat0_deg
     assert lat == pytest.approx(SIM.origin_lat_deg, abs=1e-6)   # the simulator's EKF origin
     assert h.bed.worker.latitude_deg == lat
     by_hand = 2 * math.pi / (2 * OMEGA_RADPS * abs(math.sin(math.radians(lat))))
     assert _inertial_periods(h.bed.estimator) == [pytest.approx(by_hand, rel=1e-12)]
     assert by_hand / 3600 == pytest.approx(21.5, abs=0.1)       # 21.5 h at 33.8 S
-    # the same estimate as an estimator told that latitude, fed the same cycles
+    # the same estimate as an estimator told that latitude, fed the same cycles (as recorded)
     explicit = CurrentEstimator(time_model="se", constituents=("inertial",), latitude_deg=lat, learn_every=0)
-    for rec in h.agent.cycles:
+    records = [rec for _, rec in iter_mcap_json(tmp_path / "run.mcap", TOPIC_CYCLE)]
+    assert len(records) == len(h.agent.cycles)
+    for rec in records:
         explicit.add_cycle(cycle_from_record(rec["track"]))
     pts = np.array([[0.0, 0.0], [1500.0, -800.0]])
     t = h.bed.estimator.latest_time_s_

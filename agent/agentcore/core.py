@@ -384,7 +384,8 @@ class AgentCore:
         rec = channels.cycle_record(len(self.cycles), up.surfaced, up.result, up.hyperparameters,
                                     self.unix_offset_s)
         spent = elapsed_ms if elapsed_ms is not None else up.result.update_ms
-        self.cycles.append(rec | {"update_ms": round(float(spent), 3)})
+        # the track (~100 kB a dive) goes to the recording only: kept here it would grow memory per dive
+        self.cycles.append({k: v for k, v in rec.items() if k != "track"} | {"update_ms": round(float(spent), 3)})
         std = np.sqrt(np.maximum(np.diag(up.current_cov), 0.0))
         pred_err = math.hypot(*(up.result.predicted_drift_en_m - cycle.drift_en_m))
         out: list = [Log(logging.INFO, f"estimate updated (cycle {rec['index']}): current at vehicle E "
