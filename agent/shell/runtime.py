@@ -12,6 +12,8 @@ clock (mission deadlines); the recorder stamps log times with the host's Unix cl
 from __future__ import annotations
 
 import asyncio
+import ctypes
+import ctypes.util
 import json
 import logging
 import signal
@@ -69,6 +71,28 @@ def close_recorder(recorder: Recorder | None) -> None:
             logger.removeHandler(h)
 
 
+def _malloc_trim():
+    """glibc's malloc_trim, or None elsewhere (musl, macOS)."""
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+    except (OSError, AttributeError):
+        return None
+
+
+MALLOC_TRIM = _malloc_trim()
+
+
+def run_and_release(worker: EstimationWorker, job):
+    """One estimation job, then the C heap's free pages handed back to the system: a learning
+    frees tens of MB of temporaries that glibc would otherwise keep, and a long mission's RSS
+    would creep up by them."""
+    try:
+        return timed_run(worker, job)
+    finally:
+        if MALLOC_TRIM is not None:
+            MALLOC_TRIM(0)
+
+
 class ThreadSubmit:
     """Jobs on one worker thread; results delivered on the event loop in submission order."""
 
@@ -89,7 +113,7 @@ class ThreadSubmit:
             else:
                 deliver(*fut.result())
 
-        fut = self.loop.run_in_executor(self.pool, timed_run, self.worker, job)
+        fut = self.loop.run_in_executor(self.pool, run_and_release, self.worker, job)
         fut.add_done_callback(done)
 
     async def drain(self, timeout_s: float = DRAIN_TIMEOUT_S) -> None:
