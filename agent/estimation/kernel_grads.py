@@ -46,12 +46,7 @@ def _se_grads(kernel, off: Offsets, factor):
     names = learnable_names(kernel)
     if not names:
         return
-    inv_l2 = 1.0 / (kernel.length_m * kernel.length_m)
-    e = np.multiply(off.d2, -0.5 * inv_l2)
-    np.exp(e, out=e)
-    e *= kernel.var_mps2
-    if factor is not None:
-        e *= factor
+    e, inv_l2 = kernel.se_at(off, factor)
     parts = kernel.combine_at(off, e.copy(), inv_l2)   # a copy: `Standard` hands `e` back as a block
     for name in names:
         if name == "var_mps2":

@@ -221,14 +221,18 @@ class SquaredExponential(Kernel):
         and the squared exponential `e` (which the result may reuse)."""
         raise NotImplementedError
 
-    def parts_at(self, off, cache, factor=None):
+    def se_at(self, off: Offsets, factor=None) -> tuple[np.ndarray, float]:
+        """(var exp(-|d|^2 / 2 l^2) times `factor` if given, in a new array; 1 / l^2)."""
         inv_l2 = 1.0 / (self.length_m * self.length_m)
         e = np.multiply(off.d2, -0.5 * inv_l2)
         np.exp(e, out=e)
         e *= self.var_mps2
         if factor is not None:
             e *= factor
-        return self.combine_at(off, e, inv_l2)
+        return e, inv_l2
+
+    def parts_at(self, off, cache, factor=None):
+        return self.combine_at(off, *self.se_at(off, factor))
 
     def diag(self, a) -> np.ndarray:
         return np.broadcast_to(self.var_mps2 * np.eye(2), (len(_split(a)[0]), 2, 2)).copy()
