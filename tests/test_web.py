@@ -24,7 +24,7 @@ pytest.importorskip("aiohttp", reason="the status page needs the 'web' extra (ai
 from agent.core.mavlink import mavlink  # noqa: E402
 from agent.recording import channels, foxglove  # noqa: E402
 from agent.shell import web  # noqa: E402
-from agent.shell.sinks import Fanout, feed_recording  # noqa: E402
+from agent.shell.sinks import Fanout, feed_recording, one_sink  # noqa: E402
 from agent.shell.web import StatusServer, StatusSink, parse_heartbeat  # noqa: E402
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -136,6 +136,25 @@ def test_a_failing_sink_does_not_stop_the_others():
     assert Fanout(lead, good).name == "lead"          # the rest is the first sink's
     with pytest.raises(ValueError):
         Fanout(None)
+
+
+def test_the_status_page_is_fed_without_a_recording():
+    """No recording (log_dir=None) but a status page: the views get every cycle, and the
+    recording's own calls (metadata, rotation) are skipped rather than failing."""
+    from agent.core.config import AgentConfig
+    from tests.support.harness import THINNED, Harness, sim_config
+
+    status = StatusSink()
+    assert one_sink(None, status, None) is status and one_sink(None, None) is None
+    cfg = AgentConfig(log_dir=None, learn_every=0, detector=THINNED)
+    sink = one_sink(None, status, StatusSink(name="second view"))
+    h = Harness(sim_config(cycles=2), cfg, recorder=sink)
+    h.run()
+    assert len(h.agent.cycles) >= 1, h.agent.dropped
+    sink.add_metadata("driftnav.origin", {"lat": "1"})     # views have no metadata: skipped
+    sink.rotate("test")
+    state = status.state()
+    assert [c["index"] for c in state["cycles"]] == [c["index"] for c in h.agent.cycles]
 
 
 def test_http_api():

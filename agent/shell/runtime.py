@@ -28,7 +28,7 @@ from agent.recording import channels
 from agent.recording.recorder import Recorder, RecorderLogHandler
 from agent.shell.driver import ActionRunner, timed_run
 from agent.shell.files import load_mission
-from agent.shell.sinks import Fanout
+from agent.shell.sinks import one_sink
 from agent.shell.link import Link, load_signing_key
 from agent.shell.resume import Resumer
 
@@ -166,8 +166,7 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
     intended = load_mission(config.mission_file) if config.mission_file else None
     recorder = open_recorder(config)
     status, server, live = await _open_views(config)
-    sinks = [s for s in (recorder, status, live) if s is not None]
-    out = Fanout(*sinks) if recorder is not None and len(sinks) > 1 else recorder
+    out = one_sink(recorder, status, live)   # the views are fed with or without a recording
     worker = EstimationWorker(config.estimator, config.learn_every)
     core = AgentCore(config, intended=intended, steering=False)
     link: Link | None = None

@@ -5,8 +5,10 @@ A sink is anything with the recorder's four calls: `register_schema(name, schema
 and `close()` (agent.recording.recorder.Recorder, agent.shell.web.StatusSink,
 agent.shell.live_view.LiveView). `Fanout` hands every call to each of them, so the runtime talks
 to one object; a sink that raises is logged (once per sink and call) and never stops the others.
-Anything else asked of a Fanout (the recorder's `rotate`, `add_metadata`, `maybe_flush`, `path`,
-`ok`, ...) is the first sink's, so a Fanout led by the Recorder stands in for the Recorder.
+The recording's own calls `add_metadata` and `rotate` go to each sink that has them (views
+have neither, and without a recording nothing does); anything else asked of a Fanout
+(`maybe_flush`, `path`, `ok`, ...) is the first sink's, so a Fanout led by the Recorder stands in
+for the Recorder.
 """
 
 from __future__ import annotations
@@ -32,8 +34,10 @@ class Fanout:
             raise AttributeError(name)
         return getattr(self.sinks[0], name)
 
-    def _each(self, call: str, *args) -> None:
+    def _each(self, call: str, *args, only_if_defined: bool = False) -> None:
         for sink in self.sinks:
+            if only_if_defined and not hasattr(sink, call):
+                continue
             try:
                 getattr(sink, call)(*args)
             except Exception as exc:  # one failing view must never stop the recording
@@ -54,6 +58,18 @@ class Fanout:
 
     def close(self) -> None:
         self._each("close")
+
+    def add_metadata(self, name: str, data: dict) -> None:
+        self._each("add_metadata", name, data, only_if_defined=True)
+
+    def rotate(self, reason: str) -> None:
+        self._each("rotate", reason, only_if_defined=True)
+
+
+def one_sink(*sinks):
+    """What the runner records to: the only sink, a Fanout of several, or None without any."""
+    present = [s for s in sinks if s is not None]
+    return None if not present else present[0] if len(present) == 1 else Fanout(*present)
 
 
 RAW_DIRECTIONS = {"/mavlink/in": "in", "/mavlink/out": "out"}
