@@ -56,10 +56,6 @@ ORIGIN_REQUEST_S = 0.25
 IDENTITY_REQUEST_S = 1.0
 IDENTITY_REQUESTS = 10
 AUTOPILOT_METADATA_NAME = "driftnav.autopilot"
-# what `_telemetry_in` reads: the clock, the mission's progress, the EKF origin, and the fixes
-# and positions recorded as LocationFix
-TELEMETRY_KINDS = frozenset({"SYSTEM_TIME", "MISSION_CURRENT", "GPS_GLOBAL_ORIGIN", "GPS_RAW_INT",
-                             "GLOBAL_POSITION_INT"})
 LOG_LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING}
 
 
@@ -184,7 +180,7 @@ class AgentCore:
         out: list = [RecordRaw("in", raw if type(raw) is bytes else bytes(raw), publish_ns)]
         try:
             if not self._seq.drop(msg, raw):
-                out += self._handle(msg, t_ns / 1e9, publish_ns)
+                self._handle(msg, t_ns / 1e9, publish_ns, out)
         except Exception as exc:  # one message the core cannot digest must never stop it
             self.failures += 1
             if self.failures & (self.failures - 1) == 0:   # 1st, 2nd, 4th ...: visible, never a flood
@@ -277,16 +273,16 @@ class AgentCore:
         return out
 
     # ----------------------------------------------------------------- input
-    def _handle(self, msg, now: float, publish_ns: int | None) -> list:
+    def _handle(self, msg, now: float, publish_ns: int | None, out: list) -> None:
+        """One message past the sequence filter: its actions appended to `out`."""
         ident = self.identity
         ident.observe(msg)
         target = self.config.target_system
         if target is None:
             target = ident.system_id
         if target is None or msg.get_srcSystem() != target or msg.get_srcComponent() == COMPANION_COMPONENT:
-            return []  # only our autopilot steers the agent; never our own echoes
+            return  # only our autopilot steers the agent; never our own echoes
         kind = msg.get_type()
-        out: list = []
         if ident.revision != self._identity_recorded:
             self._identity_recorded = ident.revision
             out.append(AddMetadata(AUTOPILOT_METADATA_NAME, ident.to_metadata()))
@@ -296,15 +292,16 @@ class AgentCore:
             out += self._schedule(sched.Heard(msg), now)
             out += [Send(m) for m in self.mission.handle(msg, now)]
             out += self._mission_events(now)
-        if kind in TELEMETRY_KINDS:
-            out += self._telemetry_in(kind, msg, publish_ns)
+        telemetry = self._TELEMETRY.get(kind)
+        if telemetry is not None:
+            telemetry(self, msg, publish_ns, out)
         try:
             events = self.detector.handle(msg)
         except Exception as exc:  # a detector bug must not stop the agent
-            return out + [Log(logging.ERROR, f"surfacing detector failed on {kind}: {exc!r}")]
+            out.append(Log(logging.ERROR, f"surfacing detector failed on {kind}: {exc!r}"))
+            return
         for ev in events:
             out += self._detector_event(ev, now)
-        return out
 
     def _start_mission(self, component: int) -> None:
         self.mission = MissionClient(self.target_system, component, own_system=self.target_system,
@@ -314,14 +311,25 @@ class AgentCore:
                                                 upload_retries=self.config.upload_retries,
                                                 upload_retry_s=self.config.upload_retry_s)
 
-    def _telemetry_in(self, kind: str, msg, publish_ns: int | None) -> list:
-        if kind == "SYSTEM_TIME":
-            return system_time(self._clock, msg)
-        if kind == "MISSION_CURRENT":
-            self.mission_current = int(msg.seq)
-        elif kind == "GPS_GLOBAL_ORIGIN":
-            self._origin_seen = True
-        return self._telemetry.records(kind, msg, publish_ns)
+    # what the core itself reads of the telemetry, by message type: the clock, the mission's
+    # progress, the EKF origin, and the fixes and positions recorded as LocationFix
+    def _system_time_in(self, msg, publish_ns: int | None, out: list) -> None:
+        out += system_time(self._clock, msg)
+
+    def _mission_current_in(self, msg, publish_ns: int | None, out: list) -> None:
+        self.mission_current = int(msg.seq)
+
+    def _origin_in(self, msg, publish_ns: int | None, out: list) -> None:
+        self._origin_seen = True
+
+    def _gps_in(self, msg, publish_ns: int | None, out: list) -> None:
+        self._telemetry.gps_fix(msg, publish_ns, out)
+
+    def _dr_in(self, msg, publish_ns: int | None, out: list) -> None:
+        self._telemetry.dr_position(msg, publish_ns, out)
+
+    _TELEMETRY = {"SYSTEM_TIME": _system_time_in, "MISSION_CURRENT": _mission_current_in,
+                  "GPS_GLOBAL_ORIGIN": _origin_in, "GPS_RAW_INT": _gps_in, "GLOBAL_POSITION_INT": _dr_in}
 
     def _detector_event(self, ev, now: float) -> list:
         out: list = [Log(LOG_LEVELS[ev.level], ev.describe())]

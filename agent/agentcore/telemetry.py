@@ -13,6 +13,7 @@ from agent.recording import channels, foxglove
 UNIX_TIME_JUMP_NS = 1_000_000_000   # a SYSTEM_TIME offset that moves more than this is a jump
 DR_RECORD_INTERVAL_S = 1.0          # /dr/position at most this often (GLOBAL_POSITION_INT streams faster)
 GPS_STD_PER_HDOP_M = 3.0            # horizontal std of a fix per unit of HDOP (a common rule of thumb)
+ORDER_FREE_PREFIXES = ("MISSION_", "COMMAND_ACK")   # message types the sequence filter lets through
 
 
 class SequenceFilter:
@@ -28,16 +29,22 @@ class SequenceFilter:
     def __init__(self, window: int = 32):
         self.window = window
         self._newest: dict[tuple[int, int], tuple[int, bytes]] = {}
+        self._order_free: dict[str, bool] = {}    # message type -> exempt (see `drop`), as met
         self.dropped = 0
 
     def drop(self, msg, packet: bytes) -> bool:
         """Duplicates, and late packets, except the mission protocol's and command ACKs: they cope
         with any order and repeats, and a link may hand them on ahead of telemetry read before
         them, so they neither count as late nor move the sender's count on."""
-        if msg.get_type().startswith(("MISSION_", "COMMAND_ACK")):
+        kind = msg.get_type()
+        free = self._order_free.get(kind)
+        if free is None:
+            free = self._order_free[kind] = kind.startswith(ORDER_FREE_PREFIXES)
+        if free:
             return False
-        key = (msg.get_srcSystem(), msg.get_srcComponent())
-        seq = msg.get_seq()
+        header = msg.get_header()
+        key = (header.srcSystem, header.srcComponent)
+        seq = header.seq
         newest = self._newest.get(key)
         if newest is not None:
             ahead = (seq - newest[0]) % 256
@@ -70,18 +77,26 @@ class TelemetryRecords:
 
     last_dr_s: float = -math.inf
 
-    def records(self, kind: str, msg, publish_ns: int | None) -> list:
-        stamp = publish_ns if publish_ns is not None else int(getattr(msg, "time_boot_ms", 0)) * 1_000_000
-        if kind == "GPS_RAW_INT" and msg.fix_type >= 3 and (msg.lat, msg.lon) != (0, 0):
+    @staticmethod
+    def _stamp(msg, publish_ns: int | None) -> int:
+        return publish_ns if publish_ns is not None else int(getattr(msg, "time_boot_ms", 0)) * 1_000_000
+
+    def gps_fix(self, msg, publish_ns: int | None, out: list) -> None:
+        """A GPS_RAW_INT with a 3-D fix: its LocationFix record appended to `out`."""
+        if msg.fix_type >= 3 and (msg.lat, msg.lon) != (0, 0):
             hdop = msg.eph / 100.0 if msg.eph != 65535 else float("nan")
             std = GPS_STD_PER_HDOP_M * hdop if math.isfinite(hdop) else None
-            return [Record(channels.TOPIC_GPS, foxglove.LOCATION_FIX, foxglove.location_fix(
-                stamp, msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1e3, "gps", std, std), publish_ns)]
-        if kind == "GLOBAL_POSITION_INT" and (msg.lat, msg.lon) != (0, 0):
+            out.append(Record(channels.TOPIC_GPS, foxglove.LOCATION_FIX, foxglove.location_fix(
+                self._stamp(msg, publish_ns), msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1e3, "gps", std, std),
+                publish_ns))
+
+    def dr_position(self, msg, publish_ns: int | None, out: list) -> None:
+        """A GLOBAL_POSITION_INT: the autopilot's position record appended to `out`, at most
+        every `DR_RECORD_INTERVAL_S` of its boot time."""
+        if (msg.lat, msg.lon) != (0, 0):
             t = msg.time_boot_ms / 1e3
             if abs(t - self.last_dr_s) >= DR_RECORD_INTERVAL_S:
                 self.last_dr_s = t
-                return [Record(channels.TOPIC_DR, foxglove.LOCATION_FIX, foxglove.location_fix(
-                    stamp, msg.lat / 1e7, msg.lon / 1e7, msg.relative_alt / 1e3, "dead_reckoning", None, None),
-                    publish_ns)]
-        return []
+                out.append(Record(channels.TOPIC_DR, foxglove.LOCATION_FIX, foxglove.location_fix(
+                    self._stamp(msg, publish_ns), msg.lat / 1e7, msg.lon / 1e7, msg.relative_alt / 1e3,
+                    "dead_reckoning", None, None), publish_ns))

@@ -16,6 +16,7 @@ SIMULATOR_MESSAGES = frozenset({"SIMSTATE", "SIM_STATE", "HIL_STATE", "HIL_STATE
 # USB vendor:product ids of simulators (pid.codes' open-source vendor 0x1209 with the product
 # our bundled simulator reports)
 SIMULATOR_BOARDS = frozenset({(0x1209, 0x5741)})
+TELLING_MESSAGES = SIMULATOR_MESSAGES | {"AUTOPILOT_VERSION"}   # what `observe` reads once latched
 
 
 @dataclass
@@ -48,6 +49,8 @@ class AutopilotIdentity:
             return False
         else:
             kind = msg.get_type()
+            if kind not in TELLING_MESSAGES:
+                return False
             if kind in SIMULATOR_MESSAGES and not self.simulated:
                 self.simulated = True
             elif kind == "AUTOPILOT_VERSION" and self.uid is None:

@@ -46,8 +46,8 @@ def _num(msg, name: str) -> float:
         return math.nan
 
 
-def _fin(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)
+def _fin(a: float, b: float) -> bool:
+    return math.isfinite(a) and math.isfinite(b)
 
 
 class MessageInputs:
@@ -139,7 +139,8 @@ class MessageInputs:
         return True
 
     def _on_local_position_ned(self, msg, events: list[Event]) -> None:
-        t = self._advance_clock(_num(msg, "time_boot_ms"), events)
+        ms = _num(msg, "time_boot_ms")
+        t = self._advance_clock(ms, events)
         if t is None:
             return
         self._cadence.note("LOCAL_POSITION_NED", self._clock_s)
@@ -148,7 +149,7 @@ class MessageInputs:
         if math.isfinite(z) and abs(z) < MAX_DEPTH_M:
             self._note_depth("LOCAL_POSITION_NED", t, z)
         if _fin(x, y) and abs(x) < MAX_LOCAL_M and abs(y) < MAX_LOCAL_M:
-            self._pair(LOCAL, _num(msg, "time_boot_ms"), x, y, events)
+            self._pair(LOCAL, ms, x, y, events)
             if self._anchor is not None and self._stamp_ok("LOCAL_POSITION_NED", t, (x, y), "autopilot"):
                 vn, ve = (vx, vy) if _fin(vx, vy) and abs(vx) < MAX_SPEED_MPS and abs(vy) < MAX_SPEED_MPS else (0.0, 0.0)
                 self._ap.add(t, x, y, vn, ve, self._clock_s)
@@ -156,13 +157,14 @@ class MessageInputs:
         self._depth_transitions(events)
 
     def _on_global_position_int(self, msg, events: list[Event]) -> None:
-        t = self._advance_clock(_num(msg, "time_boot_ms"), events)
+        ms = _num(msg, "time_boot_ms")
+        t = self._advance_clock(ms, events)
         self._cadence.note("GLOBAL_POSITION_INT", self._clock_s)
         if t is None:
             return
         lat, lon = _num(msg, "lat"), _num(msg, "lon")
         if _fin(lat, lon) and not (lat == 0 and lon == 0) and abs(lat) <= 90e7 and abs(lon) <= 180e7:
-            self._pair(GLOBAL, _num(msg, "time_boot_ms"), lat, lon, events)
+            self._pair(GLOBAL, ms, lat, lon, events)
         rel = _num(msg, "relative_alt")
         if math.isfinite(rel) and abs(rel) < 1e8:
             self._note_depth("GLOBAL_POSITION_INT", t, -rel / 1000.0)
@@ -227,10 +229,11 @@ class MessageInputs:
             self._origin_known("ekf_origin", events)
 
     def _on_system_time(self, msg, events: list[Event]) -> None:
-        t = self._advance_clock(_num(msg, "time_boot_ms"), events)
+        ms = _num(msg, "time_boot_ms")
+        t = self._advance_clock(ms, events)
         unix = _num(msg, "time_unix_usec")
         if t is not None and math.isfinite(unix):
-            self._unix.set(unix, _num(msg, "time_boot_ms"))
+            self._unix.set(unix, ms)
 
     _HANDLERS: ClassVar[dict] = {
         "GPS_RAW_INT": _on_gps_raw_int,

@@ -266,6 +266,8 @@ class SurfacingDetector(MessageInputs):
             self._set_frame(ned.lat0_deg, ned.lon0_deg, source, events)
 
     def _pair(self, stream: str, ms: float, a: float, b: float, events: list[Event]) -> None:
+        if self._origin.key is not None:
+            return          # the origin is known: nothing left to infer
         known = self.config.ned_convention != "auto" or self._autopilot is not None   # else wait for HEARTBEAT
         if known and math.isfinite(ms) and self._origin.pair(stream, int(ms), a, b, self.ned_convention):
             self._origin_known("ekf_inferred", events)
