@@ -11,7 +11,7 @@ the driver's time `t_ns` as an argument (the core reads no clock):
     poll(t_ns)               timers (mission deadlines and retries, asking for the EKF origin)
     on_result(result, t_ns)  the outcome of a `Submit`ted estimation job
 
-The road of one message: it is recorded raw; dropped if it is a duplicate or arrived late
+The road of one message: it is recorded raw (unless the driver keeps no recording); dropped if it is a duplicate or arrived late
 (`SequenceFilter`); the first autopilot HEARTBEAT latches the target in the run's
 `AutopilotIdentity` (from the given system, if one was given); anything not from it is ignored. From the target it feeds the mission scheduler (signs of a
 foreign plan change), the mission client (transfer replies), telemetry records, and the
@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import logging
 import math
+from typing import ClassVar
 
 import numpy as np
 
@@ -67,8 +68,11 @@ class AgentCore:
     """Messages and results in, actions out (see the module docstring)."""
 
     def __init__(self, config: AgentConfig, *, intended: list | None = None, steering: bool | None = None,
-                 identity: AutopilotIdentity | None = None):
+                 identity: AutopilotIdentity | None = None, recording: bool = True):
         self.config = config
+        # False when the driver keeps no recording: then the per-packet record actions (RecordRaw,
+        # the GPS and dead-reckoning LocationFix records), which it would drop, are never built
+        self.recording = recording
         detector = dict(config.detector)
         if config.speed_mps is not None:
             detector.setdefault("speed_mps", config.speed_mps)   # --speed-mps is the dead reckoning's speed too
@@ -177,7 +181,7 @@ class AgentCore:
     # ----------------------------------------------------------------- entry points
     def handle(self, msg, raw: bytes, t_ns: int) -> list:
         publish_ns = self._unix_ns(msg)
-        out: list = [RecordRaw("in", raw if type(raw) is bytes else bytes(raw), publish_ns)]
+        out: list = [RecordRaw("in", raw if type(raw) is bytes else bytes(raw), publish_ns)] if self.recording else []
         try:
             if not self._seq.drop(msg, raw):
                 self._handle(msg, t_ns / 1e9, publish_ns, out)
@@ -323,12 +327,14 @@ class AgentCore:
         self._origin_seen = True
 
     def _gps_in(self, msg, publish_ns: int | None, out: list) -> None:
-        self._telemetry.gps_fix(msg, publish_ns, out)
+        if self.recording:
+            self._telemetry.gps_fix(msg, publish_ns, out)
 
     def _dr_in(self, msg, publish_ns: int | None, out: list) -> None:
-        self._telemetry.dr_position(msg, publish_ns, out)
+        if self.recording:
+            self._telemetry.dr_position(msg, publish_ns, out)
 
-    _TELEMETRY = {"SYSTEM_TIME": _system_time_in, "MISSION_CURRENT": _mission_current_in,
+    _TELEMETRY: ClassVar[dict] = {"SYSTEM_TIME": _system_time_in, "MISSION_CURRENT": _mission_current_in,
                   "GPS_GLOBAL_ORIGIN": _origin_in, "GPS_RAW_INT": _gps_in, "GLOBAL_POSITION_INT": _dr_in}
 
     def _detector_event(self, ev, now: float) -> list:

@@ -25,7 +25,7 @@ from agent.detection.fixes import (
     position_problem,
     quality_problem,
 )
-from agent.detection.machine import State, Trigger
+from agent.detection.machine import CONFIRMING, DIVING, SURFACE, Trigger
 from agent.detection.origin import GLOBAL, LOCAL
 
 MAX_RANGE_M = 500e3
@@ -98,7 +98,7 @@ class MessageInputs:
             problem = Problem("submerged", f"fix while submerged (depth {self._depth.deepest_m():.1f} m)")
         elif problem is None:
             problem = quality_problem(_num(msg, "eph"), _num(msg, "satellites_visible"), c.min_satellites, c.max_hdop)
-            if problem is not None and self.state is State.DIVING:
+            if problem is not None and self.state is DIVING:
                 self._set_cut(t)        # a 3-D fix: the autopilot may fuse it even if we do not
         if problem is not None:
             if problem.key != "repeat":
@@ -115,12 +115,12 @@ class MessageInputs:
             return
         fix = Fix(t, en, lat, lon, hdop, sats)
         self._last_fix_time_s = t
-        if self.state is State.SURFACE and self._jumped(fix, events):
+        if self.state is SURFACE and self._jumped(fix, events):
             return
         self._last_valid_rx_s = self._clock_s
         self._reject_key = None
         self._fire(Trigger.FIX, events, fix=fix)
-        if self.state is State.CONFIRMING and len(self._candidates) >= self.config.confirm_fixes:
+        if self.state is CONFIRMING and len(self._candidates) >= self.config.confirm_fixes:
             self._fire(Trigger.DECIDED, events)
 
     def _jumped(self, fix: Fix, events: list[Event]) -> bool:
@@ -212,7 +212,7 @@ class MessageInputs:
             return
         self._ekf_flags, self._ekf_rx_s = int(flags), self._clock_s
         self._cadence.note("EKF_STATUS_REPORT", self._clock_s)
-        if self.state is State.DIVING and self._source == "autopilot" and not self._aided():
+        if self.state is DIVING and self._source == "autopilot" and not self._aided():
             self._switch_own(f"EKF not aiding horizontal position (flags 0x{self._ekf_flags:x})", events)
 
     def _on_gps_global_origin(self, msg, events: list[Event]) -> None:
@@ -221,7 +221,7 @@ class MessageInputs:
             return
         verdict = self._origin.told((int(lat), int(lon)))
         if verdict == "changed":
-            if self.state in (State.DIVING, State.CONFIRMING):
+            if self.state in (DIVING, CONFIRMING):
                 events.append(CycleDropped(self._now(), f"EKF origin changed to {lat / 1e7:.7f}, "
                                                         f"{lon / 1e7:.7f} during the dive"))
             self._fire(Trigger.ORIGIN_CHANGED, events)

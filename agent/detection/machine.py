@@ -27,6 +27,11 @@ class State(enum.Enum):
     CONFIRMING = "CONFIRMING"    # back at the surface, collecting fixes to pick one
 
 
+# The states as module names: on Python 3.11 `State.DIVING` is an attribute lookup through the
+# enum's metaclass (several times a global's cost), and the detector tests its state on every message.
+WAITING, SURFACE, DIVING, CONFIRMING = State.WAITING, State.SURFACE, State.DIVING, State.CONFIRMING
+
+
 class Trigger(enum.Enum):
     FIX = "fix"                          # a valid, consistent GPS fix
     SUBMERGED = "submerged"              # the newest fresh depth is below the surface

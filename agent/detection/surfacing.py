@@ -70,11 +70,7 @@ from agent.detection.events import (
 )
 from agent.detection.fixes import Fix, Problem, consistent
 from agent.detection.inputs import MessageInputs
-from agent.detection.machine import (
-    State,
-    Trigger,
-    step,
-)
+from agent.detection.machine import CONFIRMING, DIVING, SURFACE, WAITING, Trigger, step
 from agent.detection.origin import EkfOrigin
 
 
@@ -94,7 +90,7 @@ class SurfacingDetector(MessageInputs):
         if not isinstance(self.config, DetectorConfig):
             raise TypeError(f"config must be a DetectorConfig, got {type(config).__name__}")
         self.frame: LocalFrame | None = None
-        self.state = State.WAITING
+        self.state = WAITING
         self._clock_s: float | None = None
         self._work: LocalFrame | None = None       # frame the fixes are compared in until `frame` is set
         self._first_fix: tuple[float, float] | None = None
@@ -105,7 +101,7 @@ class SurfacingDetector(MessageInputs):
     def finish(self) -> list[Event]:
         """The log ended: decide a surfacing still being confirmed with the fixes in hand."""
         events: list[Event] = []
-        if self.state is State.CONFIRMING:
+        if self.state is CONFIRMING:
             self._fire(Trigger.DECIDED, events)
         return events
 
@@ -114,7 +110,7 @@ class SurfacingDetector(MessageInputs):
     @property
     def dive_start_s(self) -> float | None:
         """Boot time of the open dive's start fix (its DR restart point); None when no dive is open."""
-        if self.state in (State.DIVING, State.CONFIRMING) and self._anchor is not None:
+        if self.state in (DIVING, CONFIRMING) and self._anchor is not None:
             return self._anchor.time_s
         return None
 
@@ -300,14 +296,14 @@ class SurfacingDetector(MessageInputs):
         if self._ap.rx_s is not None:
             self._ap.rx_s = t1
         self._depth.forget_readings()
-        self._outage_check = self.state is State.DIVING
+        self._outage_check = self.state is DIVING
 
     def _tick(self, events: list[Event]) -> None:
         now = self._clock_s
-        if (self.state is State.SURFACE and self._last_valid_rx_s is not None
+        if (self.state is SURFACE and self._last_valid_rx_s is not None
                 and now - self._last_valid_rx_s > self._cadence.timeout_s("GPS_RAW_INT")):
             self._fire(Trigger.FIXES_STOPPED, events, fixes_stopped=True)
-        if self.state is State.DIVING and self._source == "autopilot":
+        if self.state is DIVING and self._source == "autopilot":
             lpn_timeout = self._cadence.timeout_s("LOCAL_POSITION_NED")
             if self._ap.rx_s is None or now - self._ap.rx_s > lpn_timeout:
                 if self._ekf_aiding_fresh():
@@ -316,7 +312,7 @@ class SurfacingDetector(MessageInputs):
                     self._switch_own("LOCAL_POSITION_NED stopped", events)
             elif self._cut_rx_s is not None and now - self._cut_rx_s > lpn_timeout:
                 self._switch_own("a 3-D fix came mid-dive; the autopilot may have reset to it", events)
-        if (self.state is State.CONFIRMING and self._confirm_rx_s is not None
+        if (self.state is CONFIRMING and self._confirm_rx_s is not None
                 and now - self._confirm_rx_s >= self._confirm_timeout()):
             self._fire(Trigger.DECIDED, events)
 
@@ -325,7 +321,7 @@ class SurfacingDetector(MessageInputs):
         return self._depth.submerged(self._clock_s, self._cadence.timeout_s)
 
     def _note_depth(self, stream: str, t: float, depth_m: float) -> None:
-        in_dive = self.state in (State.DIVING, State.CONFIRMING)
+        in_dive = self.state in (DIVING, CONFIRMING)
         under = self._depth.note(stream, t, depth_m, in_dive)
         if in_dive and self._outage_check:
             self._outage_check = False
@@ -337,14 +333,14 @@ class SurfacingDetector(MessageInputs):
     def _moving_now(self) -> bool:
         """Whether the own DR should integrate: submerged, or DIVING when depth is unknown."""
         sub = self._submerged()
-        return sub is True or (sub is None and self.state is State.DIVING)
+        return sub is True or (sub is None and self.state is DIVING)
 
     def _depth_transitions(self, events: list[Event]) -> None:
-        if self._submerged() is not True:
+        if (self.state is not CONFIRMING and self.state is not SURFACE) or self._submerged() is not True:
             return
-        if self.state is State.CONFIRMING:
+        if self.state is CONFIRMING:
             self._fire(Trigger.DECIDED, events)     # went back under: decide with the fixes in hand
-        if self.state is State.SURFACE:
+        if self.state is SURFACE:
             self._fire(Trigger.SUBMERGED, events)
 
     # ---------------------------------------------------------------- DR sources
@@ -376,7 +372,7 @@ class SurfacingDetector(MessageInputs):
         """During an autopilot-DR dive, catch a frozen estimate: constant position while its own
         velocity says moving (constant with zero velocity is holding station or rising)."""
         after_cut = self._cut_s is not None and t >= self._cut_s
-        if self.state is not State.DIVING or self._source != "autopilot" or after_cut:
+        if self.state is not DIVING or self._source != "autopilot" or after_cut:
             return
         speed = math.hypot(ve, vn)
         if speed <= MOVING_SPEED_MPS or self._still is None or \

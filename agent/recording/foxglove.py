@@ -222,6 +222,10 @@ class PositionCovarianceType(enum.IntEnum):
     KNOWN = 3
 
 
+_DIAGONAL_KNOWN = int(PositionCovarianceType.DIAGONAL_KNOWN)
+_COVARIANCE_UNKNOWN = int(PositionCovarianceType.UNKNOWN)
+
+
 def timestamp(time_ns: int) -> dict[str, int]:
     """`{"sec", "nsec"}` of integer nanoseconds since the Unix epoch (must be >= 0)."""
     time_ns = int(time_ns)
@@ -275,10 +279,12 @@ def location_fix(time_ns: int, lat: float, lon: float, alt: float, frame_id: str
     The covariance is diagonal ENU; the up variance is not known here and is written as 0.
     A missing or non-finite std gives covariance type UNKNOWN with a zero matrix.
     """
-    for name, value in (("lat", lat), ("lon", lon), ("alt", alt)):
-        if not math.isfinite(float(value)):
-            raise ValueError(f"location_fix needs a finite {name}, got {value!r}")
-    known = all(s is not None and math.isfinite(float(s)) for s in (std_east_m, std_north_m))
+    lat, lon, alt = float(lat), float(lon), float(alt)
+    if not (math.isfinite(lat) and math.isfinite(lon) and math.isfinite(alt)):
+        name, value = next((n, v) for n, v in (("lat", lat), ("lon", lon), ("alt", alt)) if not math.isfinite(v))
+        raise ValueError(f"location_fix needs a finite {name}, got {value!r}")
+    known = (std_east_m is not None and std_north_m is not None
+             and math.isfinite(float(std_east_m)) and math.isfinite(float(std_north_m)))
     cov = [0.0] * 9
     if known:
         cov[0] = float(std_east_m) ** 2
@@ -286,12 +292,11 @@ def location_fix(time_ns: int, lat: float, lon: float, alt: float, frame_id: str
     return {
         "timestamp": timestamp(time_ns),
         "frame_id": str(frame_id),
-        "latitude": float(lat),
-        "longitude": float(lon),
-        "altitude": float(alt),
+        "latitude": lat,
+        "longitude": lon,
+        "altitude": alt,
         "position_covariance": cov,
-        "position_covariance_type": int(PositionCovarianceType.DIAGONAL_KNOWN if known
-                                        else PositionCovarianceType.UNKNOWN),
+        "position_covariance_type": _DIAGONAL_KNOWN if known else _COVARIANCE_UNKNOWN,
     }
 
 

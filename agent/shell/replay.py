@@ -174,7 +174,7 @@ def _passive_run(config: AgentConfig, clock: list, *, recorder=None, summary_jso
     """A core that does not steer, its worker and an inline runner on the clock `clock[0]`
     (ns), for a recording's contents (`_passive_config`)."""
     config = _passive_config(config)
-    core = AgentCore(config, steering=False)
+    core = AgentCore(config, steering=False, recording=recorder is not None)
     worker = EstimationWorker(config.estimator, config.learn_every)
     rep = Replayed(core, worker, recorder)
 
