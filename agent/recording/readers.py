@@ -28,7 +28,7 @@ import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Iterable, Iterator, NamedTuple
 
 import lz4.frame
 import zstandard
@@ -54,9 +54,10 @@ _MAX_RESYNC_WARNINGS = 5
 _MAGIC = re.compile(b"[\xfd\xfe]")
 
 
-@dataclass(frozen=True, slots=True)
-class RawPacket:
-    """One MAVLink packet as it crossed the link, with host (log) and autopilot (publish) time."""
+class RawPacket(NamedTuple):
+    """One MAVLink packet as it crossed the link, with host (log) and autopilot (publish) time.
+
+    A named tuple: one is made for every packet a replay reads (a frozen dataclass costs 2-3x more)."""
 
     direction: str
     packet: bytes
