@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from agent.agentcore import AddMetadata, AgentCore, Send
+from agent.agentcore import AddMetadata, AgentCore, Log, Record, RecordRaw, Send, Submit
 from agent.core.config import AgentConfig
 from agent.core.identity import AutopilotIdentity
 from agent.core.mavlink import mavlink
+from agent.recording import channels
+from tests.support.detector_stream import Sim
 
 
 def _packet(msg, system: int, component: int = 1) -> tuple:
@@ -67,3 +69,35 @@ def test_wanted_system_is_the_only_one_latched():
     other = AgentCore(AgentConfig(passive=True))
     other.handle(*_heartbeat(9, 190, autopilot=mavlink.MAV_AUTOPILOT_INVALID), 0)
     assert other.target_system is None
+
+
+def _dive_packets() -> list[tuple]:
+    """One dive of the constructed vehicle, as decoded messages and their packets from system 1."""
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    out = []
+    for m in Sim(dives=((100.0, 400.0),), end_s=460.0, gpi_latlon=True).messages():
+        buf = bytes(m.pack(mav))
+        mav.seq = (mav.seq + 1) % 256
+        out.append((mav.decode(bytearray(buf)), buf))
+    return out
+
+
+def test_a_core_keeping_no_recording_builds_no_records_and_decides_the_same():
+    """A driver without a recorder (a replay with no output file): the core leaves out the record
+    actions it would drop, and every other action, in order, is the recording core's."""
+    packets = _dive_packets()
+    kept, bare = AgentCore(AgentConfig(passive=True)), AgentCore(AgentConfig(passive=True), recording=False)
+    kept_out, bare_out = [], []
+    for i, (msg, buf) in enumerate(packets):
+        kept_out += kept.handle(msg, buf, i * 10_000_000)
+        bare_out += bare.handle(msg, buf, i * 10_000_000)
+    records = (Record, RecordRaw)
+    assert not [a for a in bare_out if isinstance(a, records)]
+    assert sum(isinstance(a, RecordRaw) for a in kept_out) == len(packets)
+    assert {a.topic for a in kept_out if isinstance(a, Record)} == {channels.TOPIC_GPS, channels.TOPIC_DR}
+    rest = [a for a in kept_out if not isinstance(a, records)]
+    assert [type(a) for a in rest] == [type(a) for a in bare_out]
+    assert [a.text for a in rest if isinstance(a, Log)] == [a.text for a in bare_out if isinstance(a, Log)]
+    jobs = [[type(a.job).__name__ for a in out if isinstance(a, Submit)] for out in (rest, bare_out)]
+    assert jobs[0] == jobs[1] == ["UpdateJob", "LearnJob"]       # the one surfacing, found by both
+    assert kept.surfacings == bare.surfacings == 1

@@ -11,14 +11,16 @@ the driver's time `t_ns` as an argument (the core reads no clock):
     poll(t_ns)               timers (mission deadlines and retries, asking for the EKF origin)
     on_result(result, t_ns)  the outcome of a `Submit`ted estimation job
 
-The road of one message: it is recorded raw (unless the driver keeps no recording); dropped if it is a duplicate or arrived late
-(`SequenceFilter`); the first autopilot HEARTBEAT latches the target in the run's
-`AutopilotIdentity` (from the given system, if one was given); anything not from it is ignored. From the target it feeds the mission scheduler (signs of a
-foreign plan change), the mission client (transfer replies), telemetry records, and the
-surfacing detector. A `Surfaced` event submits an `UpdateJob` (GP-EM update, field and the
-compensated plan) and a `LearnJob`; their results become cycle, estimate, field and track
-records, and the compensated plan goes to the `MissionScheduler`, whose commands the core
-carries out on the `MissionClient` (whose replies are `Send` actions).
+The road of one message: it is recorded raw (unless the driver keeps no recording, see
+`recording`); dropped if it is a duplicate or arrived late (`SequenceFilter`); the first
+autopilot HEARTBEAT latches the target in the run's `AutopilotIdentity` (from the given
+system, if one was given); anything not from it is ignored. From the target it feeds the
+mission scheduler (signs of a foreign plan change), the mission client (transfer replies),
+telemetry records (one handler per message type), and the surfacing detector. A `Surfaced`
+event submits an `UpdateJob` (GP-EM update, field and the compensated plan) and a
+`LearnJob`; their results become cycle, estimate, field and track records, and the
+compensated plan goes to the `MissionScheduler`, whose commands the core carries out on the
+`MissionClient` (whose replies are `Send` actions).
 
 The core steers (creates a mission client at the autopilot's HEARTBEAT) only when built with
 `steering=True` (the default unless the config is passive). Resume rebuilds a core with
