@@ -182,8 +182,11 @@ class AgentCore:
 
     # ----------------------------------------------------------------- entry points
     def handle(self, msg, raw: bytes, t_ns: int) -> list:
-        publish_ns = self._unix_ns(msg)
-        out: list = [RecordRaw("in", raw if type(raw) is bytes else bytes(raw), publish_ns)] if self.recording else []
+        out: list = []
+        publish_ns = None           # the autopilot's time of the message: it stamps records only
+        if self.recording:
+            publish_ns = self._unix_ns(msg)
+            out.append(RecordRaw("in", raw if type(raw) is bytes else bytes(raw), publish_ns))
         try:
             if not self._seq.drop(msg, raw):
                 self._handle(msg, t_ns / 1e9, publish_ns, out)

@@ -20,7 +20,7 @@ class DepthWatch:
         """None when no reading is fresh; `timeout_s(stream)` says how long one stays fresh."""
         newest = None
         for stream, reading in self.readings.items():
-            if (now_s is None or now_s - reading[0] <= timeout_s(stream)) and (newest is None or reading > newest):
+            if (newest is None or reading > newest) and (now_s is None or now_s - reading[0] <= timeout_s(stream)):
                 newest = reading
         return None if newest is None else newest[1] > self.surface_depth_m
 
