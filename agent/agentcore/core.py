@@ -339,8 +339,10 @@ class AgentCore:
         if self.recording:
             self._telemetry.dr_position(msg, publish_ns, out)
 
-    _TELEMETRY: ClassVar[dict] = {"SYSTEM_TIME": _system_time_in, "MISSION_CURRENT": _mission_current_in,
-                  "GPS_GLOBAL_ORIGIN": _origin_in, "GPS_RAW_INT": _gps_in, "GLOBAL_POSITION_INT": _dr_in}
+    _TELEMETRY: ClassVar[dict] = {
+        "SYSTEM_TIME": _system_time_in, "MISSION_CURRENT": _mission_current_in, "GPS_GLOBAL_ORIGIN": _origin_in,
+        "GPS_RAW_INT": _gps_in, "GLOBAL_POSITION_INT": _dr_in,
+    }
 
     def _detector_event(self, ev, now: float) -> list:
         out: list = [Log(LOG_LEVELS[ev.level], ev.describe())]

@@ -280,9 +280,9 @@ def location_fix(time_ns: int, lat: float, lon: float, alt: float, frame_id: str
     A missing or non-finite std gives covariance type UNKNOWN with a zero matrix.
     """
     lat, lon, alt = float(lat), float(lon), float(alt)
-    if not (math.isfinite(lat) and math.isfinite(lon) and math.isfinite(alt)):
-        name, value = next((n, v) for n, v in (("lat", lat), ("lon", lon), ("alt", alt)) if not math.isfinite(v))
-        raise ValueError(f"location_fix needs a finite {name}, got {value!r}")
+    for name, value in (("lat", lat), ("lon", lon), ("alt", alt)):
+        if not math.isfinite(value):
+            raise ValueError(f"location_fix needs a finite {name}, got {value!r}")
     known = (std_east_m is not None and std_north_m is not None
              and math.isfinite(float(std_east_m)) and math.isfinite(float(std_north_m)))
     cov = [0.0] * 9
