@@ -28,6 +28,7 @@ import numpy as np
 
 from agent.estimation.kernels import (
     CurlFree, Incompressible, Kernel, Offsets, Oscillation, SpaceTime, Standard, Sum, TimeMatern52, TimeSE,
+    gaussian_envelope,
 )
 
 _NAMES: dict = {}  # (class, fixed) -> names of the learnable fields, in theta order
@@ -107,10 +108,7 @@ def _sum_grads(kernel: Sum, off: Offsets, factor):
             yield from parts_grads(term, off, factor)
             continue
         if key not in unit:
-            env = off.dt * (1.0 / term.time.tau_s)
-            env *= env
-            env *= -0.5
-            np.exp(env, out=env)
+            env = gaussian_envelope(off.dt, term.time.tau_s)
             if factor is not None:
                 env *= factor
             unit[key] = replace(term.space, var_mps2=1.0).parts_at(off, None, env)

@@ -339,7 +339,7 @@ def _dt(a, b) -> np.ndarray:
     return ta[:, None] - tb[None, :]
 
 
-def _envelope(dt: np.ndarray, tau_s: float) -> np.ndarray:
+def gaussian_envelope(dt: np.ndarray, tau_s: float) -> np.ndarray:
     """exp(-dt^2 / 2 tau^2), exactly 0 beyond SE_CUTOFF tau (one new array)."""
     r = dt * (1.0 / tau_s)
     r *= r
@@ -361,7 +361,7 @@ class TimeSE(Parameterised):
         return SE_CUTOFF * self.tau_s
 
     def factor(self, dt: np.ndarray) -> np.ndarray:
-        return _envelope(dt, self.tau_s)
+        return gaussian_envelope(dt, self.tau_s)
 
 
 @dataclass(frozen=True)
@@ -393,7 +393,7 @@ class Oscillation(Parameterised):
         return SE_CUTOFF * self.tau_s
 
     def factor(self, dt: np.ndarray) -> np.ndarray:
-        return np.cos((2.0 * math.pi / self.period_s) * dt) * _envelope(dt, self.tau_s)
+        return np.cos((2.0 * math.pi / self.period_s) * dt) * gaussian_envelope(dt, self.tau_s)
 
 
 @dataclass(frozen=True)
@@ -441,7 +441,7 @@ def _oscillation_factor(terms, off: Offsets) -> np.ndarray:
     wa, wb = np.outer(ta, omega), np.outer(tb, omega)
     left = np.hstack([amp * np.cos(wa), amp * np.sin(wa)])
     right = np.hstack([amp * np.cos(wb), amp * np.sin(wb)])
-    r = _envelope(off.dt, terms[0].time.tau_s)
+    r = gaussian_envelope(off.dt, terms[0].time.tau_s)
     r *= left @ right.T
     return r
 
