@@ -10,6 +10,8 @@ costs at most half of it), in wall and in CPU time (the CPU ratio is the one a b
 does not distort). `--time-model` / `--constituents` time the space-time prior.
 
     python -m bench.update_latency --cycles 500 --json bench/results/update_latency.json
+    python -m bench.update_latency --cycles 500 --time-model se --relearn-repeats 0 \
+        --json bench/results/update_latency-se.json
     python -m bench.update_latency --cycles 500 --time-model se --constituents M2 S2 K1 O1 inertial \
         --json bench/results/update_latency-spacetime.json
 """
