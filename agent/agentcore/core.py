@@ -286,9 +286,7 @@ class AgentCore:
         """One message past the sequence filter: its actions appended to `out`."""
         ident = self.identity
         ident.observe(msg)
-        target = self.config.target_system
-        if target is None:
-            target = ident.system_id
+        target = self.target_system
         if target is None or msg.get_srcSystem() != target or msg.get_srcComponent() == COMPANION_COMPONENT:
             return  # only our autopilot steers the agent; never our own echoes
         kind = msg.get_type()
