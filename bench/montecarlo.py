@@ -20,7 +20,12 @@ standard, dac (last drift / duration, everywhere) and persistence (forecast only
 dive's DAC times the next duration, which is also dac's forecast). `fixed-<km>` methods hold
 the length scale at that value (the hindsight comparison for `--gyre-km`).
 
+`--vehicle glider` flies the same oceans the way a glider does: 0.3 m/s through water on a 4.5 km
+square (dives of ~4 h, the real missions' 3-5 h), 14 cycles; static flows there go through the
+same time-aware dive simulator as the others.
+
     python -m bench.montecarlo --scenario tidal --trials 100 --workers 1 --json bench/results/montecarlo-tidal.json
+    python -m bench.montecarlo --vehicle glider --scenario oscillating --json bench/results/montecarlo-glider-oscillating.json
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from concurrent.futures import ProcessPoolExecutor  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -47,13 +53,25 @@ from bench.timeflows import (  # noqa: E402
 from sim.flows import random_double_gyre  # noqa: E402
 from sim.vehicle import VehicleConfig, run_route, square_route  # noqa: E402
 
-N_CYCLES = 8
 GRID_N = 15
 MARGIN_M = 5e3
 LATITUDE_DEG = 43.0
 SCENARIOS = ("static", "oscillating", "tidal", "inertial", "drifting-eddy")
 SPACETIME = dict(time_model="se", constituents=("M2", "S2", "K1", "O1", "inertial"), latitude_deg=LATITUDE_DEG)
 DEFAULT_METHODS = ("incompressible", "spacetime", "standard", "dac", "persistence")
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """How the trials fly: route size, through-water speed, cycles scored."""
+
+    square_m: float
+    speed_mps: float
+    n_cycles: int
+
+
+VEHICLES = {"auv": Vehicle(25e3, 1.0, 8),        # the paper's protocol
+            "glider": Vehicle(4.5e3, 0.3, 14)}   # ~4 h dives, a few days' mission
 
 
 def make_estimator(name: str):
@@ -77,11 +95,11 @@ def make_estimator(name: str):
     raise ValueError(f"unknown method {name!r}")
 
 
-def make_case(seed: int, scenario: str = "static", gyre_m: float = 100e3):
-    """One case: a truth flow (velocity(points, time_s)) and a shifted 25 km square route."""
+def make_case(seed: int, scenario: str = "static", gyre_m: float = 100e3, square_m: float = 25e3):
+    """One case: a truth flow (velocity(points, time_s)) and a shifted square route."""
     rng = np.random.default_rng(seed)
     gyre = random_double_gyre(rng, gyre_m)
-    route = square_route(25e3, rng.uniform(-10e3, 10e3, size=2))
+    route = square_route(square_m, rng.uniform(-10e3, 10e3, size=2))
     extra = np.random.default_rng([seed, 1])  # the time-varying parts: the static draw stays the same
     if scenario == "static":
         flow = Steady(gyre)
@@ -118,26 +136,27 @@ def normalized_error(w_est: np.ndarray, w_true: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((w_est - w_true) ** 2, axis=1)) / np.mean(np.sum(w_true**2, axis=1))))
 
 
-def simulate(seed: int, scenario: str, gyre_m: float):
-    """(flow, route, dives): N_CYCLES + 1 dives, each (cycle, true drift)."""
-    flow, route = make_case(seed, scenario, gyre_m)
-    if scenario == "static":  # the paper's protocol exactly, on the bundled simulator
-        sims = run_route(flow.flow, np.roll(route, -1, axis=0), route[0], N_CYCLES + 1,
-                         VehicleConfig(gps_std_m=10.0), seed=seed)
+def simulate(seed: int, scenario: str, gyre_m: float, vehicle: Vehicle = VEHICLES["auv"]):
+    """(flow, route, dives): n_cycles + 1 dives, each (cycle, true drift)."""
+    flow, route = make_case(seed, scenario, gyre_m, vehicle.square_m)
+    n = vehicle.n_cycles + 1
+    if scenario == "static" and vehicle == VEHICLES["auv"]:  # the paper's protocol exactly, on the bundled simulator
+        sims = run_route(flow.flow, np.roll(route, -1, axis=0), route[0], n, VehicleConfig(gps_std_m=10.0), seed=seed)
     else:
-        sims = run_route_t(flow, np.roll(route, -1, axis=0), route[0], N_CYCLES + 1, gps_std_m=10.0, seed=seed)
+        sims = run_route_t(flow, np.roll(route, -1, axis=0), route[0], n, speed_mps=vehicle.speed_mps,
+                           gps_std_m=10.0, seed=seed)
     return flow, route, [(s.cycle, s.true_drift_en_m) for s in sims]
 
 
-def run_trial(seed: int, methods=None, scenario: str = "static", gyre_m: float = 100e3) -> dict:
+def run_trial(seed: int, methods=None, scenario: str = "static", gyre_m: float = 100e3, vehicle: str = "auv") -> dict:
     """{method: {"field": [per cycle], "forecast_m": [per cycle]}} on one case."""
-    flow, route, dives = simulate(seed, scenario, gyre_m)
+    flow, route, dives = simulate(seed, scenario, gyre_m, VEHICLES[vehicle])
     grid = error_grid(route)
     out = {}
     for name in methods or DEFAULT_METHODS:
         est = make_estimator(name)
         field, forecast = [], []
-        for k in range(N_CYCLES):
+        for k in range(len(dives) - 1):
             cycle = dives[k][0]
             est.add_cycle(cycle)
             if name == "batch":
@@ -151,6 +170,12 @@ def run_trial(seed: int, methods=None, scenario: str = "static", gyre_m: float =
     return out
 
 
+def mission_rms_m(forecast_m: np.ndarray) -> np.ndarray:
+    """Per trial, the RMS forecast error over every dive forecast from at least two surfacings
+    (as `agent replay` scores a mission: all dives but the first)."""
+    return np.sqrt(np.mean(np.square(forecast_m[:, 1:]), axis=1))
+
+
 def summarize(trials: list[dict], scenario: str) -> dict:
     methods = {}
     for name in trials[0]:
@@ -161,9 +186,16 @@ def summarize(trials: list[dict], scenario: str) -> dict:
                     "p90": np.percentile(errs, 90, axis=0).round(4).tolist()}
         fc = np.array([t[name]["forecast_m"] for t in trials])
         row |= {"forecast_median_m": np.median(fc, axis=0).round(1).tolist(),
-                "forecast_p90_m": np.percentile(fc, 90, axis=0).round(1).tolist()}
+                "forecast_p90_m": np.percentile(fc, 90, axis=0).round(1).tolist(),
+                "forecast_rms_median_m": round(float(np.median(mission_rms_m(fc))), 1)}
         methods[name] = row
-    return {"scenario": scenario, "cycles": list(range(1, N_CYCLES + 1)), "methods": methods}
+    if "persistence" in methods:   # the replay skill report's measure, trial by trial
+        base = mission_rms_m(np.array([t["persistence"]["forecast_m"] for t in trials]))
+        for name, row in methods.items():
+            rms = mission_rms_m(np.array([t[name]["forecast_m"] for t in trials]))
+            row["forecast_rms_vs_persistence_median"] = round(float(np.median(rms / base)), 3)
+    n_cycles = len(next(iter(trials[0].values()))["forecast_m"])
+    return {"scenario": scenario, "cycles": list(range(1, n_cycles + 1)), "methods": methods}
 
 
 def print_table(summary: dict, file=sys.stdout) -> None:
@@ -178,6 +210,11 @@ def print_table(summary: dict, file=sys.stdout) -> None:
     for name, s in summary["methods"].items():
         cells = "".join(f"{m:>6.0f}/{p:<6.0f}" for m, p in zip(s["forecast_median_m"], s["forecast_p90_m"]))
         print(f"{name:<15}{cells}", file=file)
+    print("mission forecast RMS (dives 2.., median over trials; and its ratio to persistence's)", file=file)
+    for name, s in summary["methods"].items():
+        ratio = s.get("forecast_rms_vs_persistence_median")
+        print(f"{name:<15}{s['forecast_rms_median_m']:>8.0f} m" + (f"  {ratio:.2f}x" if ratio is not None else ""),
+              file=file)
 
 
 def plot(summary: dict, trials, path: Path) -> None:
@@ -212,6 +249,8 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--scenario", choices=SCENARIOS, default="static")
     ap.add_argument("--gyre-km", type=float, default=100.0, help="gyre size L")
+    ap.add_argument("--vehicle", choices=tuple(VEHICLES), default="auv",
+                    help="auv: the paper's 25 km square at 1 m/s, 8 cycles; glider: 4.5 km at 0.3 m/s, 14 cycles")
     ap.add_argument("--methods", nargs="*", help="default: " + " ".join(DEFAULT_METHODS) +
                     "; also paper, batch, fixed-<km>")
     ap.add_argument("--json", type=Path)
@@ -222,10 +261,12 @@ def main(argv=None) -> int:
     seeds = [args.seed + i for i in range(args.trials)]
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         n = len(seeds)
-        trials = list(pool.map(run_trial, seeds, [args.methods] * n, [args.scenario] * n, [args.gyre_km * 1e3] * n))
+        trials = list(pool.map(run_trial, seeds, [args.methods] * n, [args.scenario] * n, [args.gyre_km * 1e3] * n,
+                               [args.vehicle] * n))
     summary = summarize(trials, args.scenario)
     load_end = os.getloadavg()
-    summary |= {"trials": args.trials, "seed": args.seed, "gyre_km": args.gyre_km, "workers": args.workers,
+    summary |= {"trials": args.trials, "seed": args.seed, "gyre_km": args.gyre_km, "vehicle": args.vehicle,
+                "workers": args.workers,
                 "seconds": round(time.perf_counter() - t0, 1),
                 "loadavg_start": [round(x, 2) for x in load_start], "loadavg_end": [round(x, 2) for x in load_end],
                 "cpu_count": os.cpu_count(),
