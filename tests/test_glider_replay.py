@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from agent.core.config import AgentConfig
 from agent.shell.replay import recorded_estimate, replay
 from tests.support.glider_files import simulate_mission, write_seaglider_mission
 
@@ -56,3 +57,31 @@ def test_a_seaglider_folder_replays_into_cycles_mcap_summary_and_field(tmp_path)
     plot = subprocess.run([sys.executable, "-m", "agent", "plot", out, "--png", png], cwd=ROOT, capture_output=True,
                           text=True, timeout=300)
     assert plot.returncode == 0 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", plot.stderr[-2000:]
+
+
+M2_PERIOD_S = 12.42 * 3600.0
+
+
+def _tidal_current(en_m, time_s):
+    """A steady current with a gentle shear plus a uniform M2 tidal ellipse (0.15 x 0.06 m/s)."""
+    en = np.atleast_2d(en_m)
+    phase = 2.0 * math.pi * time_s / M2_PERIOD_S
+    return np.column_stack([0.08 + 2e-6 * en[:, 1] + 0.15 * math.cos(phase),
+                            np.full(len(en), -0.04 + 0.06 * math.sin(phase))])
+
+
+def test_a_glider_replay_forecasts_a_tidal_mission_better_than_persistence(tmp_path):
+    """Without a configured time_model a glider log gets the time-aware prior: on 4 h dives in a
+    tide its next-dive forecast beats persistence by more than 30 %; a configured static model is
+    honoured (and forecasts worse)."""
+    mission = simulate_mission(n_dives=12, seed=0, dive_s=4 * 3600.0, current=_tidal_current)
+    folder = tmp_path / "sg"
+    write_seaglider_mission(folder, mission)
+    timed = replay(folder, progress=False)
+    static = replay(folder, progress=False, config=AgentConfig(estimator={"time_model": "static"}))
+    assert timed.estimator.time_model == "se" and "inertial" in timed.estimator.constituents
+    assert static.estimator.time_model == "static" and not static.estimator.constituents
+    skill, static_skill = timed.core.forecast_skill(), static.core.forecast_skill()
+    assert skill.n_dives == 11
+    assert skill.driftnav_rms_m < 0.7 * skill.persistence_rms_m, (skill.line(), static_skill.line())
+    assert skill.driftnav_rms_m < static_skill.driftnav_rms_m
