@@ -148,7 +148,7 @@ def test_oscillating_current_drift_integral_and_phase_forecast():
     assert abs(w[0] - amp * math.cos(omega * t)) < 0.03
 
 
-def test_absent_constituents_shrink_to_nothing_and_present_ones_do_not():
+def test_absent_constituents_shrink_to_nothing():
     _, cycles = gyre_cycles(8)
     est = CurrentEstimator("incompressible", constituents=("M2", "K1"), tide_var_mps2=1e-3, learn_every=0)
     for sc in cycles:
@@ -156,6 +156,35 @@ def test_absent_constituents_shrink_to_nothing_and_present_ones_do_not():
     h = est.learn_hyperparameters()
     for c in ("M2", "K1"):
         assert math.sqrt(h[f"{c}_var_mps2"]) < 0.01, h  # < 1 cm/s of a tide that is not there
+
+
+def test_a_present_tide_is_found_within_five_dives_with_the_default_priors():
+    """A uniform M2 current of 0.15 m/s beside a steady one, 3 h dives in random directions: the
+    default space-time prior (every constituent centred at 1 cm/s) learns the tide from the
+    drifts of five dives, and forecasts the next dives' drifts (analytic integrals) to a tenth
+    of the tide's own drift scale."""
+    amp, omega, steady_mps = 0.15, 2 * math.pi / (12.42 * HOUR), (0.05, 0.02)
+    rng = np.random.default_rng(3)
+    cycles, t0, x0 = [], 0.0, np.zeros(2)
+    for _ in range(10):
+        dur = 3 * HOUR
+        t = np.linspace(t0, t0 + dur, 200)
+        heading = rng.uniform(0, 2 * math.pi)
+        dr = x0 + np.outer(t - t0, [math.cos(heading), math.sin(heading)])
+        tide = amp / omega * (math.sin(omega * (t0 + dur)) - math.sin(omega * t0))   # east only
+        fix = dr[-1] + [tide + steady_mps[0] * dur, steady_mps[1] * dur] + rng.normal(0, 5.0, size=2)
+        cycles.append(Cycle(t, dr, fix, 5.0, 5.0))
+        t0, x0 = t0 + dur + 600.0, fix
+    est = CurrentEstimator("incompressible", time_model="se", constituents=("M2", "S2", "K1", "O1", "inertial"),
+                           latitude_deg=43.0)
+    errors = []
+    for i, c in enumerate(cycles):
+        r = est.add_cycle(c)
+        if i == 4:
+            assert math.sqrt(est.hyperparameters_["M2_var_mps2"]) > 0.03, est.hyperparameters_
+        if i >= 5:
+            errors.append(np.hypot(*(r.predicted_drift_en_m - c.drift_en_m)))
+    assert np.mean(errors) < 0.1 * amp / omega, errors
 
 
 def test_inertial_period():

@@ -11,7 +11,8 @@ Learning is MAP-II: maximise log p(drifts | theta) + log p(theta) over the uncon
 with the spreads the parameters carry. The likelihood of a few correlated drifts is
 multimodal in the length scale, so the posterior is first evaluated on a grid of length
 scales (`length_starts_m`, the other parameters at their current values) and the optimiser
-starts both from the current values and from the best grid point; the best result is kept.
+starts from the current values, from the best grid point and, with constituents, from every
+constituent present; the best result is kept.
 """
 
 from __future__ import annotations
@@ -32,6 +33,10 @@ from agent.estimation.kernels import (
 CONSTITUENTS = tuple(TIDAL_PERIODS_S) + ("inertial",)
 # Length scales scanned before optimising: log-spaced over the 10-250 km of ocean mesoscale fields.
 LENGTH_GRID_M = (15e3, 25e3, 40e3, 60e3, 100e3, 150e3, 250e3)
+# A start with every oscillating term present (5 cm/s): from the absent end, the optimiser
+# may not find a tide the drifts already show, since its amplitudes start at a flat prior
+# centre and the field's coherence time can absorb it.
+OSCILLATION_START_VAR_MPS2 = 0.05**2
 GRID_SAME_LOG = np.log(1.5)  # a grid point within this factor of the current length is no new start
 _FAILED = 1e300  # objective value of hyperparameters whose Gram matrix cannot be factorised
 
@@ -105,6 +110,21 @@ def _with_length(kernel: Kernel, noise: DriftNoise, length_m: float) -> np.ndarr
     return np.concatenate([set_length(kernel).theta, noise.theta])
 
 
+def _with_amplitudes(kernel: Kernel, noise: DriftNoise, var_mps2: float) -> np.ndarray | None:
+    """theta of (kernel, noise) with every learnable oscillating term's variance set to
+    `var_mps2` (None when the kernel has none)."""
+    if not isinstance(kernel, Sum):
+        return None
+    terms, changed = [], False
+    for t in kernel.terms:
+        if isinstance(t, SpaceTime) and isinstance(t.time, Oscillation) and "var_mps2" not in t.space.fixed:
+            t, changed = replace(t, space=replace(t.space, var_mps2=float(var_mps2))), True
+        terms.append(t)
+    if not changed:
+        return None
+    return np.concatenate([Sum(tuple(terms), label=kernel.label, fixed=kernel.fixed).theta, noise.theta])
+
+
 def has_exact_gradient(kernel: Kernel, noise: DriftNoise) -> bool:
     """Whether every part of (kernel, noise) has a derivative rule (else: numerical differences)."""
     return has_grads(kernel) and isinstance(noise, DriftNoise) and noise.has_log_grads()
@@ -166,6 +186,11 @@ def learn(gp: FunctionalGP, kernel0: Kernel, noise0: DriftNoise, length_starts_m
         x_grid = min(grid, key=objective)
         if np.max(np.abs(x_grid - x_now)) > GRID_SAME_LOG:
             starts.append(x_grid)
+    x_osc = _with_amplitudes(kernel, noise, OSCILLATION_START_VAR_MPS2)
+    if x_osc is not None:
+        x_osc = np.clip(x_osc, lo, hi)
+        if np.max(np.abs(x_osc - x_now)) > GRID_SAME_LOG:
+            starts.append(x_osc)
     for x0 in starts:
         if exact:
             res = minimize(posterior, x0, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": maxiter})
