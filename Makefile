@@ -19,8 +19,11 @@ $(STAMP): $(PY) pyproject.toml
 test: $(STAMP)
 	$(PY) -m pytest
 
+# e.g. make demo DEMO_ARGS="--tide-mps 0.2" (a tidal ocean), DEMO_ARGS="--flow unsteady-double-gyre"
+DEMO_ARGS ?=
+
 demo: $(STAMP)
-	$(PY) -m agent demo --log-dir logs
+	$(PY) -m agent demo --log-dir logs $(DEMO_ARGS)
 
 bench: $(STAMP)
 	$(PY) -m bench.montecarlo --json bench/results/montecarlo.json --png bench/results/montecarlo.png

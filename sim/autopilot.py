@@ -292,9 +292,16 @@ class Autopilot(TelemetryEncoders, CommandHandlers):
         w = self.flow.velocity(np.column_stack([E.ravel(), N.ravel()]), grid_time_s).reshape(n, n, 2)
         lat, lon = self.frame.to_latlon(np.column_stack([E.ravel(), N.ravel()]))
         params = _params(self.flow)
+        steady = bool(getattr(self.flow, "steady", True))
+        pts_grid = np.column_stack([E.ravel(), N.ravel()])
         cycles = []
         for c in self.runner.cycles:
-            cycles.append({k: v for k, v in c.items() if not k.startswith("_")})
+            rec = {k: v for k, v in c.items() if not k.startswith("_")}
+            if not steady and rec.get("first_fix_time_s") is not None:   # the field as it was at this fix
+                wc = self.flow.velocity(pts_grid, rec["first_fix_time_s"]).reshape(n, n, 2)
+                rec["grid_at_fix"] = {"east_mps": np.round(wc[:, :, 0], 9).tolist(),
+                                      "north_mps": np.round(wc[:, :, 1], 9).tolist()}
+            cycles.append(rec)
         conf = {k: v for k, v in asdict(cfg).items() if k != "mission_items"}
         conf["reboot_at_s"] = list(cfg.reboot_at_s)
         conf["silence_at_s"] = list(cfg.silence_at_s)
@@ -303,14 +310,15 @@ class Autopilot(TelemetryEncoders, CommandHandlers):
             "version": 1,
             "frame": "WGS84 tangent-plane ENU metres about origin; *_en_m = [east_m, north_m]; "
                      "times in simulated seconds since start (boot time = sim time - last reboot "
-                     "before it); grid current at grid.time_s (the last cycle's first fix)",
+                     "before it); grid current at grid.time_s (the last cycle's first fix), and for "
+                     "a flow that changes in time at each cycle's first fix (cycles[].grid_at_fix)",
             "origin": {"lat_deg": self.frame.lat0_deg, "lon_deg": self.frame.lon0_deg},
             "flow": {"name": cfg.flow, "type": type(self.flow).__name__,
                      "params": _jsonable(params)},
             "seed": cfg.seed,
             "nav": cfg.nav,
             "autopilot": cfg.autopilot,
-            "steady": bool(getattr(self.flow, "steady", True)),
+            "steady": steady,
             "config": _jsonable(conf),
             "physics_dt_s": self.runner.dt_s,
             "epoch_unix_s": cfg.epoch_unix_s,

@@ -145,16 +145,22 @@ def score(mcap_path: Path, truth: dict) -> dict:
     idx = np.arange(0, len(g["east_m"]), 2)  # a 15x15 scoring grid: every other truth point
     lat = np.array(g["lat_deg"])[np.ix_(idx, idx)].ravel()
     lon = np.array(g["lon_deg"])[np.ix_(idx, idx)].ravel()
-    w_true = np.column_stack([np.array(g["east_mps"])[np.ix_(idx, idx)].ravel(),
-                              np.array(g["north_mps"])[np.ix_(idx, idx)].ravel()])
+
+    def w_true(grid: dict) -> np.ndarray:
+        return np.column_stack([np.array(grid["east_mps"])[np.ix_(idx, idx)].ravel(),
+                                np.array(grid["north_mps"])[np.ix_(idx, idx)].ravel()])
+
     errors = []
 
     def on_update(rep, up):
         if up.result is None:
             return
-        pts = rep.frame.to_en_m(lat, lon)
-        mean = rep.estimator.predict(pts)[0]
-        errors.append(float(np.sqrt(np.mean(np.sum((mean - w_true) ** 2, 1)) / np.mean(np.sum(w_true**2, 1)))))
+        # the estimate at its surfacing (the default time) against the truth at that fix: a flow
+        # that changes in time has its grid per cycle
+        tc, _ = nearest_truth_cycle(up.surfaced.cycle.surface_time_s, truth)
+        truth_w = w_true((tc or {}).get("grid_at_fix", g))
+        mean = rep.estimator.predict(rep.frame.to_en_m(lat, lon))[0]
+        errors.append(float(np.sqrt(np.mean(np.sum((mean - truth_w) ** 2, 1)) / np.mean(np.sum(truth_w**2, 1)))))
 
     rep = replay(mcap_path, on_update=on_update, progress=False)
     rows = []

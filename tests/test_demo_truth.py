@@ -1,0 +1,46 @@
+"""The demo's scoring in a field that changes in time: the simulator's truth carries the field
+at every cycle's fix, and each cycle's estimate is scored against the field at its own fix."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import numpy as np
+
+from agent.core.config import AgentConfig
+from agent.tools.demo import score, truth_cycles
+from sim.config import make_flow
+from tests.support.harness import THINNED, Harness, recorded_run, sim_config
+
+
+def test_a_tidal_run_is_scored_against_the_field_at_each_fix(tmp_path):
+    sim = sim_config(cycles=3, tide_mps=0.3, tide_constituents=("M2",))
+    config = AgentConfig(log_dir=None, learn_every=0, detector=THINNED,
+                         estimator={"time_model": "se", "constituents": ("M2",)})
+    h = recorded_run(sim, config, tmp_path / "run.mcap")
+    truth = json.loads(json.dumps(h.ap.truth_document()))      # as the demo reads it from the file
+    flow, g = make_flow(sim), truth["grid"]
+    east, north = np.meshgrid(g["east_m"], g["north_m"])
+    points = np.column_stack([east.ravel(), north.ravel()])
+    cycles = truth_cycles(truth)
+    assert len(cycles) == 3 and not truth["steady"]
+    for c in cycles:    # the simulator's own field at that fix (to the file's 1e-9 rounding)
+        w = flow.velocity(points, c["first_fix_time_s"])
+        np.testing.assert_allclose(np.array(c["grid_at_fix"]["east_mps"]).ravel(), w[:, 0], atol=1e-8)
+        np.testing.assert_allclose(np.array(c["grid_at_fix"]["north_mps"]).ravel(), w[:, 1], atol=1e-8)
+    assert not np.allclose(cycles[0]["grid_at_fix"]["east_mps"], cycles[1]["grid_at_fix"]["east_mps"])
+    errors = [r["field_error"] for r in score(tmp_path / "run.mcap", truth)["rows"]]
+    # each cycle's error is the one a truth holding only that cycle's field gives
+    for k, c in enumerate(cycles):
+        alone = copy.deepcopy(truth)
+        alone["grid"] |= c["grid_at_fix"]
+        for other in alone["cycles"]:
+            other.pop("grid_at_fix", None)
+        assert score(tmp_path / "run.mcap", alone)["rows"][k]["field_error"] == errors[k]
+
+
+def test_a_steady_run_has_one_grid():
+    h = Harness(sim_config(cycles=1)).run()
+    truth = h.ap.truth_document()
+    assert truth["steady"] and all("grid_at_fix" not in c for c in truth["cycles"])
