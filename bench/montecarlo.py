@@ -16,9 +16,10 @@ and a K1 one of half that), inertial (the gyre plus a 0.05-0.15 m/s inertial osc
 43 N), drifting-eddy (a Gaussian eddy of 15-30 km radius drifting at 2-10 cm/s). Methods:
 incompressible (static), spacetime (incompressible x SE in time + tidal and inertial terms),
 spacetime-steady (the same plus a steady incompressible part beside the evolving one),
-standard, dac (last drift / duration, everywhere) and persistence (forecast only: the last
-dive's DAC times the next duration, which is also dac's forecast). `fixed-<km>` methods hold
-the length scale at that value (the hindsight comparison for `--gyre-km`).
+standard, dac (last drift / duration, everywhere) and persistence (the forecast a pilot makes: the
+last dive's DAC times the next duration; its field is the last DAC everywhere, as dac's).
+`fixed-<km>` methods hold the length scale at that value (the hindsight comparison for
+`--gyre-km`).
 
 `--vehicle glider` flies the same oceans the way a glider does: 0.3 m/s through water on a 4.5 km
 square (dives of ~4 h, the real missions' 3-5 h), 14 cycles; static flows there go through the
@@ -162,8 +163,7 @@ def run_trial(seed: int, methods=None, scenario: str = "static", gyre_m: float =
             if name == "batch":
                 est.refine()
             t = cycle.surface_time_s
-            if name != "persistence":
-                field.append(normalized_error(est.predict(grid, t)[0], flow.velocity(grid, t)))
+            field.append(normalized_error(est.predict(grid, t)[0], flow.velocity(grid, t)))
             nxt, true_drift = dives[k + 1]
             forecast.append(float(np.hypot(*(est.predict_drift(nxt.time_s, nxt.dr_en_m)[0] - true_drift))))
         out[name] = {"field": field, "forecast_m": forecast}

@@ -26,11 +26,13 @@ def gyre_cycles(n=6, seed=4):
     return flow, run_route(flow, np.roll(route, -1, axis=0), route[0], n, VehicleConfig(gps_std_m=10.0), seed=seed)
 
 
+@pytest.mark.parametrize("learn_every", [0, 1])
 @pytest.mark.parametrize("time_model", ["se", "matern52"])
-def test_infinite_coherence_time_reproduces_the_static_estimator_exactly(time_model):
+def test_infinite_coherence_time_reproduces_the_static_estimator_exactly(time_model, learn_every):
+    """tau = inf is the static estimator, with or without learning (tau stays infinite)."""
     _, cycles = gyre_cycles(4)
-    static = CurrentEstimator("incompressible", learn_every=0)
-    timed = CurrentEstimator("incompressible", time_model=time_model, tau_s=math.inf, learn_every=0)
+    static = CurrentEstimator("incompressible", learn_every=learn_every)
+    timed = CurrentEstimator("incompressible", time_model=time_model, tau_s=math.inf, learn_every=learn_every)
     probe = np.random.default_rng(0).uniform(-20e3, 20e3, size=(7, 2))
     for sc in cycles:
         a, b = static.add_cycle(sc.cycle), timed.add_cycle(sc.cycle)
@@ -39,6 +41,7 @@ def test_infinite_coherence_time_reproduces_the_static_estimator_exactly(time_mo
     for t in (None, cycles[0].cycle.dive_time_s, 1e7):
         np.testing.assert_array_equal(static.predict(probe, t)[0], timed.predict(probe, t)[0])
         np.testing.assert_array_equal(static.predict(probe, t)[1], timed.predict(probe, t)[1])
+    assert timed.hyperparameters_ == static.hyperparameters_   # tau is not among them
 
 
 def test_space_time_estimate_is_divergence_free_at_every_instant():

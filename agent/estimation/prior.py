@@ -17,6 +17,7 @@ constituent present; the best result is kept.
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -79,7 +80,8 @@ def build_kernel(opts) -> Kernel:
     if opts.time_model == "static":
         main = space
     else:
-        factor = TimeSE(opts.tau_s) if opts.time_model == "se" else TimeMatern52(opts.tau_s)
+        never = ("tau_s",) if math.isinf(opts.tau_s) else ()   # tau = inf is the static field, not a start
+        factor = (TimeSE if opts.time_model == "se" else TimeMatern52)(opts.tau_s, fixed=never)
         main = SpaceTime(space, factor)
         steady_var = getattr(opts, "steady_var_mps2", None)
         if steady_var is not None:
