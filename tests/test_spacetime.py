@@ -234,6 +234,28 @@ def test_speed_scale_and_current_are_recovered_from_four_dives_in_four_direction
     assert np.hypot(*(plain.predict(probe)[0] - flow.velocity(probe)).T).max() > 2 * err
 
 
+def test_a_heading_bias_is_recovered_with_the_speed_scale():
+    """DR whose course is turned 4 degrees clockwise of the true one and whose speed is 30 % low:
+    both errors come back from four dives in four directions, within their stated uncertainty."""
+    flow = UniformFlow(0.3 * math.cos(0.6), 0.3 * math.sin(0.6))
+    true_scale, true_bias = 1.3, math.radians(4.0)
+    route = np.array([[0.0, 10e3], [-10e3, 10e3], [0.0, 10e3], [0.0, 0.0]])
+    sims = run_route(flow, route, np.zeros(2), 4, VehicleConfig(speed_mps=true_scale, gps_std_m=5.0), seed=7)
+    c, s_ = math.cos(-true_bias), math.sin(-true_bias)
+    turn = np.array([[c, -s_], [s_, c]])
+    est = CurrentEstimator("incompressible", learn_speed_scale=True, length_m=100e3, var_mps2=0.1, learn_every=0)
+    for sc in sims:
+        slow = with_wrong_speed(sc.cycle, true_scale)
+        dr = slow.dr_en_m[0] + (slow.dr_en_m - slow.dr_en_m[0]) @ turn.T   # DR course = true course - bias
+        est.add_cycle(Cycle(slow.time_s, dr, slow.fix_en_m, slow.start_std_m, slow.fix_std_m))
+    est.refine()
+    assert abs(est.heading_bias_rad_ - true_bias) < max(0.01, 3 * est.heading_bias_std_rad_), est.hyperparameters_
+    assert est.heading_bias_std_rad_ < 0.02
+    assert abs(est.speed_scale_ - true_scale) < 0.05 * true_scale
+    probe = np.array([[0.0, 5e3], [-5e3, 10e3]])
+    assert np.hypot(*(est.predict(probe)[0] - flow.velocity(probe)).T).max() < 0.05
+
+
 def test_predict_drift_matches_the_cycle_forecast():
     _, cycles = gyre_cycles(4)
     est = CurrentEstimator("incompressible", time_model="se", learn_every=0)

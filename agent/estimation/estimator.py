@@ -21,6 +21,8 @@ last dive duration) with the same API.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -194,20 +196,33 @@ class CurrentEstimator:
     @property
     def speed_scale_(self) -> float:
         """Learned ratio of the true through-water speed to the one dead reckoning used (1 if not learned)."""
-        return 1.0 + float(self._linear()[0][0]) if self.learn_speed_scale else 1.0
+        return self._scale_and_bias()[0][0]
 
     @property
     def speed_scale_std_(self) -> float:
-        return float(np.sqrt(self._linear()[1][0, 0])) if self.learn_speed_scale else 0.0
+        return self._scale_and_bias()[1][0]
 
     @property
     def heading_bias_rad_(self) -> float:
         """Learned heading bias (true course minus DR course, counter-clockwise positive)."""
-        return float(self._linear()[0][1]) if self.learn_speed_scale else 0.0
+        return self._scale_and_bias()[0][1]
 
     @property
     def heading_bias_std_rad_(self) -> float:
-        return float(np.sqrt(self._linear()[1][1, 1])) if self.learn_speed_scale else 0.0
+        return self._scale_and_bias()[1][1]
+
+    def _scale_and_bias(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        """((scale, bias), their stds). The linear unknowns (a, b) move a dive's end by
+        (1 + a) d + b R90 d = s R(beta) d: exactly a scale s = |(1 + a, b)| and a turn
+        beta = atan2(b, 1 + a), whatever their size; the stds are propagated to first order."""
+        if not self.learn_speed_scale:
+            return (1.0, 0.0), (0.0, 0.0)
+        mean, cov = self._linear()
+        c, b = 1.0 + float(mean[0]), float(mean[1])
+        scale = math.hypot(c, b)
+        jac = np.array([[c / scale, b / scale], [-b / scale**2, c / scale**2]])
+        var = np.diag(jac @ cov[:2, :2] @ jac.T)
+        return (scale, math.atan2(b, c)), (float(np.sqrt(var[0])), float(np.sqrt(var[1])))
 
     def _linear(self):
         return self._fitted().gp.linear_posterior()
