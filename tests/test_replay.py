@@ -167,6 +167,31 @@ def test_tlog_replay_gives_the_same_cycles(demo_run, replays):
     assert replays["tlog_summary"]["hyperparameters"] == replays["summary"]["hyperparameters"]
 
 
+def test_a_log_ending_while_a_surfacing_is_confirmed_keeps_that_cycle(demo_run, replays, tmp_path):
+    """A .tlog cut right after the third surfacing's first fix (no fix left to confirm it with):
+    the replay decides that surfacing with the fix it has, and it is the cycle the whole log gives."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    full = replays["summary"]["cycles"]
+    surface_s = full[2]["surface_time_s"]
+    parser = mavlink.MAVLink(None)
+    cut, boot_s = tmp_path / "cut.tlog", 0.0
+    with open(demo_run["mcap"], "rb") as f, open(cut, "wb") as out:
+        for _, _, m in make_reader(f).iter_messages(topics=["/mavlink/in"], log_time_order=True):
+            out.write(struct.pack(">Q", m.log_time // 1000) + m.data)
+            msg = (parser.parse_buffer(m.data) or [None])[0]
+            boot_s = max(boot_s, getattr(msg, "time_boot_ms", 0) / 1e3)   # GPS_RAW_INT carries Unix time
+            if msg is not None and msg.get_type() == "GPS_RAW_INT" and boot_s >= surface_s - 1.0:
+                break
+    toml = Path(demo_run["log_dir"]) / "agent.toml"
+    proc = cli("replay", cut, "--summary-json", tmp_path / "cut.json", *(["--config", toml] if toml.exists() else []))
+    finish(proc)
+    cycles = json.loads((tmp_path / "cut.json").read_text())["cycles"]
+    assert len(cycles) == 3
+    assert without_update_ms(cycles, {"surface_time_s", "drift_east_m", "drift_north_m"}) == \
+        without_update_ms(full[:3], {"surface_time_s", "drift_east_m", "drift_north_m"})
+
+
 def test_summary_json_keys_and_first_forecast(replays):
     s = replays["summary"]
     assert set(s) == {"cycles", "hyperparameters", "uploads", "dropped", "partial", "forecast"} and s["partial"] is False

@@ -14,6 +14,7 @@ from agent.estimation.kernels import (
     Incompressible, Oscillation, SpaceTime, Sum, TimeMatern52, TimeSE, inertial_period_s,
 )
 from sim.flows import DoubleGyre, UniformFlow
+from sim.unsteady import TidalEllipse, WithTide
 from sim.vehicle import VehicleConfig, run_route, square_route
 from tests.support.finite_differences import divergence_fd, vorticity_fd
 
@@ -254,6 +255,37 @@ def test_a_heading_bias_is_recovered_with_the_speed_scale():
     assert abs(est.speed_scale_ - true_scale) < 0.05 * true_scale
     probe = np.array([[0.0, 5e3], [-5e3, 10e3]])
     assert np.hypot(*(est.predict(probe)[0] - flow.velocity(probe)).T).max() < 0.05
+
+
+def test_refine_in_space_time_brings_every_track_to_the_truth_in_a_tide():
+    """Batch EM with the time model: in a gyre with a 0.15 m/s M2 tide the first dives' tracks
+    were solved knowing no tide (errors over 700 m); re-solved jointly with every drift, each
+    dive's corrected track lies within 200 m of the simulator's true path. The static model's
+    refinement cannot, since no static field carries the tide."""
+    flow = WithTide(DoubleGyre(0.3, 100e3, 0.7, (20e3, -15e3)), TidalEllipse(0.15, ("M2",)))
+    route = square_route(25e3, (3e3, -2e3))
+    cycles = run_route(flow, np.roll(route, -1, axis=0), route[0], 6, VehicleConfig(gps_std_m=10.0), seed=4)
+
+    def track_errors_m(est):
+        out = []
+        for sc, r in zip(cycles, est.results_):
+            t = sc.cycle.time_s
+            tb = t[0] + np.concatenate([[0], np.cumsum(r.segment_dt_s)])
+            truth = np.column_stack([np.interp(tb, t, sc.true_en_m[:, i]) for i in range(2)])
+            out.append(np.max(np.hypot(*(r.trajectory_en_m - truth).T)))
+        return np.array(out)
+
+    timed = CurrentEstimator("incompressible", time_model="se", constituents=("M2",), tide_var_mps2=0.01,
+                             length_m=50e3, var_mps2=0.05, learn_every=0)
+    static = CurrentEstimator("incompressible", length_m=50e3, var_mps2=0.05, learn_every=0)
+    for sc in cycles:
+        timed.add_cycle(sc.cycle)
+        static.add_cycle(sc.cycle)
+    assert np.all(track_errors_m(timed)[:2] > 700.0)
+    timed.refine()
+    static.refine()
+    assert np.all(track_errors_m(timed) < 200.0), track_errors_m(timed)
+    assert np.all(track_errors_m(static) > 500.0), track_errors_m(static)
 
 
 def test_predict_drift_matches_the_cycle_forecast():

@@ -13,6 +13,7 @@ from agent.core.plans import MissionItem, build_mission, home_item
 from agent.agentcore.jobs import PlanRequest, plan_after_surfacing
 from agent.navigation.steering import next_target_seq
 from sim.flows import UniformFlow
+from sim.unsteady import TidalEllipse, WithTide
 from sim.vehicle import Vehicle, VehicleConfig
 
 FRAME = LocalFrame(-33.8, 151.4)
@@ -26,6 +27,18 @@ class KnownField:
     def predict(self, points_en_m):
         p = np.atleast_2d(points_en_m)
         return np.tile(CURRENT, (len(p), 1)), np.zeros((len(p), 2, 2))
+
+
+class KnownTide:
+    """A true uniform current with an M2 tide, known exactly at every time (zero uncertainty)."""
+
+    def __init__(self):
+        self.flow = WithTide(UniformFlow(*CURRENT), TidalEllipse(0.3, ("M2",)))
+
+    def predict(self, points_en_m, time_s=None):
+        p = np.atleast_2d(points_en_m)
+        t = np.broadcast_to(0.0 if time_s is None else np.asarray(time_s, float), (len(p),))
+        return np.vstack([self.flow.velocity(q[None], float(tq)) for q, tq in zip(p, t)]), np.zeros((len(p), 2, 2))
 
 
 def mission(points_en_m, with_speed_item=False) -> list[MissionItem]:
@@ -88,3 +101,27 @@ def test_flying_the_plan_in_the_true_current_reaches_every_target(speed_mps):
     # the predicted drifts are the true ones: current x leg duration
     for a in plan.aims:
         assert np.allclose(a.predicted_drift_en_m, CURRENT * a.duration_s, rtol=1e-6, atol=1e-3)
+
+
+def test_a_plan_in_a_tide_is_flown_at_the_times_it_was_planned_for():
+    """A field that changes in time is integrated along each leg at the times the vehicle flies
+    it: the aims, flown from the plan's start time with the simulator's vehicle in the true tidal
+    current, reach every target; the same field read at one time only misses by kilometres."""
+    targets = np.array([[-4000.0, -4000.0], [4000.0, -4000.0], [4000.0, 4000.0]])
+    start, t0 = np.array([0.0, 0.0]), 5 * 3600.0
+    field = KnownTide()
+    request = PlanRequest(mission(targets), 1, FRAME, 1.0, 100.0, 0)
+    timed = plan_after_surfacing(request, start, field, start_time_s=t0)
+    frozen = plan_after_surfacing(request, start, field)
+    cfg = VehicleConfig(speed_mps=1.0, accept_radius_m=100.0, dt_s=10.0)
+    for plan, label in ((timed, "timed"), (frozen, "frozen")):
+        veh = Vehicle(field.flow, start, cfg, time_s=t0)
+        misses = []
+        for item, target in zip(plan.items[1:], targets):
+            veh.reset_dr(veh.true_en_m)
+            veh.run_leg(en_of(item))
+            misses.append(math.hypot(*(veh.true_en_m - target)))
+        if label == "timed":
+            assert max(misses) < 20.0, misses
+        else:
+            assert max(misses) > 1000.0, misses

@@ -105,8 +105,6 @@ class SurfacingDetector(MessageInputs):
             self._fire(Trigger.DECIDED, events)
         return events
 
-    handle_end_of_log = finish
-
     @property
     def dive_start_s(self) -> float | None:
         """Boot time of the open dive's start fix (its DR restart point); None when no dive is open."""
