@@ -14,7 +14,7 @@ import pytest
 
 from agent.core.config import AgentConfig
 from agent.core.geo import LocalFrame
-from agent.tools.fieldmap import FieldTimeError, parse_time, resolve_time
+from agent.tools.fieldmap import FieldTimeError, parse_time, resolve_time, utc_text
 from sim.config import make_flow
 from tests.support.cli import error_lines, run_cli
 from tests.support.harness import THINNED, recorded_run, sim_config
@@ -101,11 +101,33 @@ def test_a_time_far_from_the_data_is_refused_after_the_replay(tidal):
     assert p.returncode == 2 and len(lines) == 1 and "--time" in lines[0] and "latest surfacing" in lines[0]
 
 
-def test_plot_at_a_time_names_it(tidal):
+def test_plot_at_a_time_names_it(tidal, monkeypatch):
+    """The CLI draws it; in-process, the drawn arrows are the field at that time (as `agent field`
+    gives it) and the title names that instant."""
+    pytest.importorskip("matplotlib", reason="the plot needs the plot extra")
+    from matplotlib.figure import Figure
+
+    from agent.tools.fieldmap import plot_log
+
     png = tidal["tmp"] / "at.png"
     p = run_cli("plot", tidal["mcap"], "--png", png, "--time", "-90m")
     assert p.returncode == 0, p.stderr[-3000:]
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    drawn = {}
+
+    def keep(fig, *args, **kwargs):
+        ax = fig.axes[0]
+        quiver = next(c for c in ax.collections if hasattr(c, "U"))
+        drawn[len(drawn)] = (ax.get_title(loc="left"), np.column_stack([quiver.U.ravel(), quiver.V.ravel()]))
+
+    monkeypatch.setattr(Figure, "savefig", keep)
+    plot_log(tidal["mcap"], png)
+    plot_log(tidal["mcap"], png, when=parse_time("-90m"))
+    (title_now, now), (title_back, back) = drawn[0], drawn[1]
+    last_unix = tidal["last"]["surface_unix_s"]
+    assert utc_text(last_unix) in title_now and "+0.0 h" in title_now
+    assert utc_text(last_unix - 5400.0) in title_back and "-1.5 h" in title_back
+    assert np.sqrt(np.mean(np.sum((now - back) ** 2, 1))) > 0.05     # the tide turned in 90 minutes
 
 
 def test_time_parsing_against_hand_computed_instants():
