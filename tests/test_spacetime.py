@@ -120,21 +120,28 @@ def test_forecast_uncertainty_grows_with_lead_time_as_the_time_kernel_says():
     np.testing.assert_allclose(mean, 0.2 * gain * rho, rtol=1e-9)
 
 
-def test_oscillating_current_drift_integral_and_phase_forecast():
-    """A uniform M2 tidal current u(t) = A cos(omega t): a dive's drift is its analytic integral,
-    and after a day of drifts the estimator forecasts the next dive's drift with the right phase."""
-    amp, omega = 0.15, 2 * math.pi / (12.42 * HOUR)
+def tidal_dives(amp_mps: float, omega_radps: float, steady_mps=(0.0, 0.0), n: int = 10) -> list[Cycle]:
+    """3 h dives at 1 m/s in random directions in u(t) = (A cos(omega t) + u0, v0): each drift is
+    the analytic integral of the current over its dive, plus 5 m of GPS noise."""
     rng = np.random.default_rng(3)
     cycles, t0, x0 = [], 0.0, np.zeros(2)
-    for k in range(10):
+    for _ in range(n):
         dur = 3 * HOUR
         t = np.linspace(t0, t0 + dur, 200)
         heading = rng.uniform(0, 2 * math.pi)
         dr = x0 + np.outer(t - t0, [math.cos(heading), math.sin(heading)])
-        drift = amp / omega * (math.sin(omega * (t0 + dur)) - math.sin(omega * t0))  # east only
-        fix = dr[-1] + [drift, 0.0] + rng.normal(0, 5.0, size=2)
+        tide = amp_mps / omega_radps * (math.sin(omega_radps * (t0 + dur)) - math.sin(omega_radps * t0))
+        fix = dr[-1] + [tide + steady_mps[0] * dur, steady_mps[1] * dur] + rng.normal(0, 5.0, size=2)
         cycles.append(Cycle(t, dr, fix, 5.0, 5.0))
         t0, x0 = t0 + dur + 600.0, fix
+    return cycles
+
+
+def test_oscillating_current_drift_integral_and_phase_forecast():
+    """A uniform M2 tidal current u(t) = A cos(omega t): a dive's drift is its analytic integral,
+    and after a day of drifts the estimator forecasts the next dive's drift with the right phase."""
+    amp, omega = 0.15, 2 * math.pi / (12.42 * HOUR)
+    cycles = tidal_dives(amp, omega)
     static = CurrentEstimator("incompressible", length_m=100e3, var_mps2=0.05, learn_every=0)
     tidal = CurrentEstimator("incompressible", constituents=("M2",), length_m=100e3, var_mps2=1e-4,
                              tide_var_mps2=0.02, learn_every=0)
@@ -167,18 +174,8 @@ def test_a_present_tide_is_found_within_five_dives_with_the_default_priors():
     default space-time prior (every constituent centred at 1 cm/s) learns the tide from the
     drifts of five dives, and forecasts the next dives' drifts (analytic integrals) to a tenth
     of the tide's own drift scale."""
-    amp, omega, steady_mps = 0.15, 2 * math.pi / (12.42 * HOUR), (0.05, 0.02)
-    rng = np.random.default_rng(3)
-    cycles, t0, x0 = [], 0.0, np.zeros(2)
-    for _ in range(10):
-        dur = 3 * HOUR
-        t = np.linspace(t0, t0 + dur, 200)
-        heading = rng.uniform(0, 2 * math.pi)
-        dr = x0 + np.outer(t - t0, [math.cos(heading), math.sin(heading)])
-        tide = amp / omega * (math.sin(omega * (t0 + dur)) - math.sin(omega * t0))   # east only
-        fix = dr[-1] + [tide + steady_mps[0] * dur, steady_mps[1] * dur] + rng.normal(0, 5.0, size=2)
-        cycles.append(Cycle(t, dr, fix, 5.0, 5.0))
-        t0, x0 = t0 + dur + 600.0, fix
+    amp, omega = 0.15, 2 * math.pi / (12.42 * HOUR)
+    cycles = tidal_dives(amp, omega, steady_mps=(0.05, 0.02))
     est = CurrentEstimator("incompressible", time_model="se", constituents=("M2", "S2", "K1", "O1", "inertial"),
                            latitude_deg=43.0)
     errors = []
