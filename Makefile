@@ -27,6 +27,10 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m bench.montecarlo --json bench/results/montecarlo.json --png bench/results/montecarlo.png
+	for s in static oscillating tidal inertial drifting-eddy; do \
+	  $(PY) -m bench.montecarlo --scenario $$s --json bench/results/montecarlo-$$s.json && \
+	  $(PY) -m bench.montecarlo --vehicle glider --scenario $$s --json bench/results/montecarlo-glider-$$s.json || exit 1; \
+	done
 	$(PY) -m bench.update_latency --json bench/results/update_latency.json
 	$(PY) -m bench.replay --json bench/results/replay.json
 	$(PY) -m bench.compensation --json bench/results/compensation.json
