@@ -289,11 +289,11 @@ class Autopilot(TelemetryEncoders, CommandHandlers):
         gn = np.linspace(lo[1], hi[1], n)
         E, N = np.meshgrid(ge, gn)  # rows: north index, columns: east index
         grid_time_s = self.runner.last_cycle_fix_s or 0.0
-        w = self.flow.velocity(np.column_stack([E.ravel(), N.ravel()]), grid_time_s).reshape(n, n, 2)
-        lat, lon = self.frame.to_latlon(np.column_stack([E.ravel(), N.ravel()]))
+        pts_grid = np.column_stack([E.ravel(), N.ravel()])
+        w = self.flow.velocity(pts_grid, grid_time_s).reshape(n, n, 2)
+        lat, lon = self.frame.to_latlon(pts_grid)
         params = _params(self.flow)
         steady = bool(getattr(self.flow, "steady", True))
-        pts_grid = np.column_stack([E.ravel(), N.ravel()])
         cycles = []
         for c in self.runner.cycles:
             rec = {k: v for k, v in c.items() if not k.startswith("_")}

@@ -22,7 +22,6 @@ last dive duration) with the same API.
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass, replace
 
 import numpy as np
