@@ -62,8 +62,7 @@ def _navigator(method: str):
 
 def run_trial(seed: int) -> dict:
     """Per-leg misses of every method on one case, plus driftnav's predicted arrival spread."""
-    steady, route = make_case(seed)
-    flow = steady.flow            # the static scenario's gyre itself (make_case wraps it in time)
+    flow, route = make_case(seed)   # the static scenario's gyre
     targets, start = np.roll(route, -1, axis=0), route[0]
     out: dict = {}
     for method in METHODS:

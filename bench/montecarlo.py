@@ -48,10 +48,10 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from agent.estimation.estimator import CurrentEstimator, DacEstimator  # noqa: E402
-from bench.timeflows import (  # noqa: E402
-    K1_PERIOD_S, M2_PERIOD_S, DriftingEddy, Inertial, ShaddenGyre, Steady, TidalEllipse, run_route_t,
-)
 from sim.flows import random_double_gyre  # noqa: E402
+from sim.unsteady import (  # noqa: E402
+    TIDAL_RELATIVE_AMPLITUDE, DriftingEddy, InertialOscillation, TidalEllipse, UnsteadyDoubleGyre, WithTide,
+)
 from sim.vehicle import VehicleConfig, run_route, square_route  # noqa: E402
 
 GRID_N = 15
@@ -103,18 +103,20 @@ def make_case(seed: int, scenario: str = "static", gyre_m: float = 100e3, square
     route = square_route(square_m, rng.uniform(-10e3, 10e3, size=2))
     extra = np.random.default_rng([seed, 1])  # the time-varying parts: the static draw stays the same
     if scenario == "static":
-        flow = Steady(gyre)
+        flow = gyre
     elif scenario == "oscillating":
-        flow = ShaddenGyre(gyre.peak_speed_mps, gyre.length_m, gyre.rotation_rad, gyre.offset_en_m,
-                           phase_rad=float(extra.uniform(0, 2 * math.pi)))
+        flow = UnsteadyDoubleGyre(gyre.peak_speed_mps, gyre.length_m, offset_en_m=gyre.offset_en_m,
+                                  rotation_rad=gyre.rotation_rad, phase_rad=float(extra.uniform(0, 2 * math.pi)))
     elif scenario == "tidal":
         major = float(extra.uniform(0.05, 0.2))
-        m2 = TidalEllipse(Steady(gyre), major, major * float(extra.uniform(0, 0.5)), float(extra.uniform(0, math.pi)),
-                          M2_PERIOD_S, float(extra.uniform(0, 2 * math.pi)))
-        flow = TidalEllipse(m2, 0.5 * major, 0.25 * major * float(extra.uniform(0, 1)), float(extra.uniform(0, math.pi)),
-                            K1_PERIOD_S, float(extra.uniform(0, 2 * math.pi)))
+        m2 = TidalEllipse(major, ("M2",), float(extra.uniform(0, 0.5)), float(extra.uniform(0, 180)),
+                          float(extra.uniform(0, 360)))
+        k1 = TidalEllipse(0.5 * major / TIDAL_RELATIVE_AMPLITUDE["K1"], ("K1",), 0.5 * float(extra.uniform(0, 1)),
+                          float(extra.uniform(0, 180)), float(extra.uniform(0, 360)))
+        flow = WithTide(WithTide(gyre, m2), k1)
     elif scenario == "inertial":
-        flow = Inertial(Steady(gyre), float(extra.uniform(0.05, 0.15)), LATITUDE_DEG, float(extra.uniform(0, 2 * math.pi)))
+        flow = WithTide(gyre, InertialOscillation(float(extra.uniform(0.05, 0.15)), LATITUDE_DEG,
+                                                  float(extra.uniform(0, 360))))
     elif scenario == "drifting-eddy":
         centre = route.mean(axis=0) + extra.uniform(-20e3, 20e3, size=2)
         heading = extra.uniform(0, 2 * math.pi)
@@ -140,12 +142,8 @@ def normalized_error(w_est: np.ndarray, w_true: np.ndarray) -> float:
 def simulate(seed: int, scenario: str, gyre_m: float, vehicle: Vehicle = VEHICLES["auv"]):
     """(flow, route, dives): n_cycles + 1 dives, each (cycle, true drift)."""
     flow, route = make_case(seed, scenario, gyre_m, vehicle.square_m)
-    n = vehicle.n_cycles + 1
-    if scenario == "static" and vehicle == VEHICLES["auv"]:  # the paper's protocol exactly, on the bundled simulator
-        sims = run_route(flow.flow, np.roll(route, -1, axis=0), route[0], n, VehicleConfig(gps_std_m=10.0), seed=seed)
-    else:
-        sims = run_route_t(flow, np.roll(route, -1, axis=0), route[0], n, speed_mps=vehicle.speed_mps,
-                           gps_std_m=10.0, seed=seed)
+    sims = run_route(flow, np.roll(route, -1, axis=0), route[0], vehicle.n_cycles + 1,
+                     VehicleConfig(speed_mps=vehicle.speed_mps, gps_std_m=10.0), seed=seed)
     return flow, route, [(s.cycle, s.true_drift_en_m) for s in sims]
 
 

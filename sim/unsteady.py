@@ -48,7 +48,9 @@ def _finite(value, name: str, positive: bool = False) -> float:
 @dataclass(frozen=True)
 class UnsteadyDoubleGyre:
     """Shadden et al.'s double gyre (module docstring) in metres: cells of `length_m`, the pair
-    spanning 2L east by L north of `offset_en_m`; `peak_speed_mps` is the steady (ε = 0) peak."""
+    spanning 2L along and L across a frame rotated by `rotation_rad` about `offset_en_m` (as
+    `sim.flows.DoubleGyre`); the sway is ε sin(ωt + `phase_rad`); `peak_speed_mps` is the
+    steady (ε = 0) peak (negative: the circulation reversed)."""
 
     steady = False
     peak_speed_mps: float = 0.3
@@ -56,11 +58,15 @@ class UnsteadyDoubleGyre:
     epsilon: float = 0.25
     period_s: float = 2.0 * DAY_S
     offset_en_m: tuple[float, float] = (0.0, 0.0)
+    rotation_rad: float = 0.0
+    phase_rad: float = 0.0
 
     def __post_init__(self) -> None:
         _finite(self.peak_speed_mps, "peak_speed_mps")
         _finite(self.length_m, "length_m", positive=True)
         _finite(self.period_s, "period_s", positive=True)
+        _finite(self.rotation_rad, "rotation_rad")
+        _finite(self.phase_rad, "phase_rad")
         if not (math.isfinite(self.epsilon) and 0.0 <= self.epsilon < 0.5):
             raise ValueError(f"epsilon must be in [0, 0.5), got {self.epsilon!r}")
         object.__setattr__(self, "offset_en_m", _pair(self.offset_en_m, "offset_en_m"))
@@ -70,29 +76,33 @@ class UnsteadyDoubleGyre:
         return self.peak_speed_mps * self.length_m / math.pi
 
     def _parts(self, e, n, time_s):
-        x = (e - self.offset_en_m[0]) / self.length_m
-        y = (n - self.offset_en_m[1]) / self.length_m
-        a = self.epsilon * math.sin(2.0 * math.pi * time_s / self.period_s)
+        """(f, df/dx, y) at the points: x, y the gyre frame's coordinates over L."""
+        c, s = math.cos(self.rotation_rad), math.sin(self.rotation_rad)
+        de, dn = e - self.offset_en_m[0], n - self.offset_en_m[1]
+        x = (c * de + s * dn) / self.length_m
+        y = (-s * de + c * dn) / self.length_m
+        a = self.epsilon * math.sin(2.0 * math.pi * time_s / self.period_s + self.phase_rad)
         f = a * x * x + (1.0 - 2.0 * a) * x
         dfdx = 2.0 * a * x + 1.0 - 2.0 * a
         return f, dfdx, y
 
+    def _en(self, f, dfdx, y):
+        """East and north current from the gyre frame's (∂ψ/∂y, −∂ψ/∂x), turned back."""
+        u = self.peak_speed_mps
+        wu = u * np.sin(np.pi * f) * np.cos(np.pi * y)
+        wv = -u * np.cos(np.pi * f) * np.sin(np.pi * y) * dfdx
+        c, s = math.cos(self.rotation_rad), math.sin(self.rotation_rad)
+        return c * wu - s * wv, s * wu + c * wv
+
     def velocity(self, points_en_m, time_s: float = 0.0) -> np.ndarray:
         p = _points(points_en_m)
-        f, dfdx, y = self._parts(p[:, 0], p[:, 1], time_s)
-        u = self.peak_speed_mps
-        out = np.empty_like(p)
-        out[:, 0] = u * np.sin(np.pi * f) * np.cos(np.pi * y)            # ∂ψ/∂n
-        out[:, 1] = -u * np.cos(np.pi * f) * np.sin(np.pi * y) * dfdx    # −∂ψ/∂e
-        return out
+        return np.column_stack(self._en(*self._parts(p[:, 0], p[:, 1], time_s)))
 
     __call__ = velocity
 
     def velocity_at(self, east_m: float, north_m: float, time_s: float = 0.0) -> tuple[float, float]:
-        f, dfdx, y = self._parts(east_m, north_m, time_s)
-        u = self.peak_speed_mps
-        return (u * math.sin(math.pi * f) * math.cos(math.pi * y),
-                -u * math.cos(math.pi * f) * math.sin(math.pi * y) * dfdx)
+        we, wn = self._en(*self._parts(east_m, north_m, time_s))
+        return float(we), float(wn)
 
     def streamfunction(self, points_en_m, time_s: float = 0.0) -> np.ndarray:
         p = _points(points_en_m)
@@ -129,14 +139,16 @@ class _Uniform:
 
 @dataclass(frozen=True)
 class TidalEllipse(_Uniform):
-    """Σ_c a_c [cos(ω_c t) M + r sin(ω_c t) m]: M the major-axis unit vector (`direction_deg`
-    clockwise from north), m = M turned 90° anticlockwise, r = `minor_ratio`; a_c =
-    `major_mps` × the constituent's equilibrium amplitude relative to M2 (TIDAL_RELATIVE_AMPLITUDE)."""
+    """Σ_c a_c [cos(ω_c t − g) M + r sin(ω_c t − g) m]: M the major-axis unit vector
+    (`direction_deg` clockwise from north), m = M turned 90° anticlockwise, r = `minor_ratio`,
+    g = `phase_deg` (the phase lag: the current lies along M at ω_c t = g); a_c = `major_mps` ×
+    the constituent's equilibrium amplitude relative to M2 (TIDAL_RELATIVE_AMPLITUDE)."""
 
     major_mps: float = 0.2
     constituents: tuple = ("M2",)
     minor_ratio: float = 0.5
     direction_deg: float = 0.0
+    phase_deg: float = 0.0
     _terms: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -152,13 +164,14 @@ class TidalEllipse(_Uniform):
         r = _finite(self.minor_ratio, "minor_ratio")
         terms = tuple((2.0 * math.pi / TIDAL_PERIODS_S[c], self.major_mps * TIDAL_RELATIVE_AMPLITUDE[c])
                       for c in names)
-        object.__setattr__(self, "_terms", (terms, major, (r * minor[0], r * minor[1])))
+        lag = math.radians(_finite(self.phase_deg, "phase_deg"))
+        object.__setattr__(self, "_terms", (terms, major, (r * minor[0], r * minor[1]), lag))
 
     def current(self, time_s: float) -> tuple[float, float]:
-        terms, major, minor = self._terms
+        terms, major, minor, lag = self._terms
         we = wn = 0.0
         for omega, a in terms:
-            c, s = a * math.cos(omega * time_s), a * math.sin(omega * time_s)
+            c, s = a * math.cos(omega * time_s - lag), a * math.sin(omega * time_s - lag)
             we += c * major[0] + s * minor[0]
             wn += c * major[1] + s * minor[1]
         return we, wn
@@ -232,7 +245,8 @@ class DriftingEddy:
 
 @dataclass(frozen=True)
 class WithTide:
-    """`base` plus a uniform `tide` (`TidalEllipse`)."""
+    """`base` plus a uniform current that changes in time (`tide`: a `TidalEllipse`, or an
+    `InertialOscillation`)."""
 
     base: object
     tide: TidalEllipse

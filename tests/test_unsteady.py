@@ -20,7 +20,9 @@ HOUR = 3600.0
 FLOWS = [
     UnsteadyDoubleGyre(0.3, length_m=100e3, epsilon=0.25, period_s=2 * 86400.0, offset_en_m=(-35e3, -40e3)),
     UnsteadyDoubleGyre(-0.2, length_m=40e3, epsilon=0.1, period_s=12 * HOUR),
+    UnsteadyDoubleGyre(0.3, length_m=50e3, offset_en_m=(-20e3, 10e3), rotation_rad=0.7, phase_rad=2.0),
     TidalEllipse(0.3, ("M2", "S2", "K1"), minor_ratio=0.3, direction_deg=40.0),
+    TidalEllipse(0.3, ("M2", "K1"), minor_ratio=0.3, direction_deg=40.0, phase_deg=75.0),
     InertialOscillation(0.15, latitude_deg=43.0),
     DriftingEddy((1e3, -2e3), 15e3, 0.4, (-0.05, 0.02)),
     WithTide(DoubleGyre(0.3), TidalEllipse(0.2)),
@@ -81,6 +83,28 @@ def test_unsteady_gyre_dividing_line_sways_as_shadden_et_al():
     assert np.max(np.abs(g(line, 0.0)[:, 0])) > 0.1                     # not at t = 0 ...
     line0 = np.column_stack([np.full_like(y, L), y])
     assert np.max(np.abs(g(line0, 0.0)[:, 0])) < 1e-12                  # ... where it is at x = L
+
+
+def test_a_rotated_unsteady_gyre_is_the_steady_rotated_gyre_at_zero_sway_and_phase_shifts_time():
+    """The rotation is sim.flows.DoubleGyre's (the two agree whenever the sway is zero), and a
+    phase is the same sway at a shifted time."""
+    kw = dict(length_m=60e3, offset_en_m=(-20e3, 10e3), rotation_rad=0.7)
+    period, phase = 48 * HOUR, 1.1
+    g = UnsteadyDoubleGyre(0.3, period_s=period, phase_rad=phase, **kw)
+    steady = DoubleGyre(0.3, **kw)
+    p = _points()
+    t_zero = -phase / (2 * math.pi) * period + period       # sin(ωt + phase) = 0
+    np.testing.assert_allclose(g(p, t_zero), steady(p), atol=1e-12)
+    plain = UnsteadyDoubleGyre(0.3, period_s=period, **kw)
+    np.testing.assert_allclose(g(p, 5 * HOUR), plain(p, 5 * HOUR + phase / (2 * math.pi) * period), atol=1e-12)
+
+
+def test_a_tidal_phase_lag_is_a_delay_of_each_constituent():
+    lagged = TidalEllipse(0.3, ("M2",), 0.4, 25.0, phase_deg=90.0)
+    plain = TidalEllipse(0.3, ("M2",), 0.4, 25.0)
+    quarter = TIDAL_PERIODS_S["M2"] / 4
+    for t in (0.0, 2 * HOUR, 9 * HOUR):
+        assert lagged.current(t + quarter) == pytest.approx(plain.current(t), abs=1e-12)
 
 
 def _drift(flow, duration_s, dt_s=60.0, t0=0.0):
