@@ -194,6 +194,7 @@ def config_from_args(args) -> SimConfig:
     elif args.flow == "unsteady-double-gyre":
         keys = {"peak_speed_mps": args.flow_speed_mps, "length_m": args.flow_length_m,
                 "epsilon": args.flow_epsilon, "offset_en_m": args.flow_offset_m,
+                "rotation_rad": None if args.flow_rotation_deg is None else math.radians(args.flow_rotation_deg),
                 "period_s": None if args.flow_period_h is None else args.flow_period_h * 3600.0}
     elif args.flow == "inertial":
         keys = {"speed_mps": args.flow_speed_mps}

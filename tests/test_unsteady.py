@@ -165,11 +165,11 @@ def test_with_tide_adds_the_tide_and_zero_tide_is_the_base():
 
 def test_cli_builds_time_varying_flows_and_tides():
     args = build_parser().parse_args(["--flow", "unsteady-double-gyre", "--flow-period-h", "24",
-                                      "--tide-mps", "0.2", "--tide-constituents", "m2,k1"])
+                                      "--flow-rotation-deg", "30", "--tide-mps", "0.2", "--tide-constituents", "m2,k1"])
     cfg = config_from_args(args)
     flow = make_flow(cfg)
     assert isinstance(flow, WithTide) and flow.tide.constituents == ("M2", "K1")
-    assert flow.base.period_s == 24 * HOUR
+    assert flow.base.period_s == 24 * HOUR and flow.base.rotation_rad == pytest.approx(math.radians(30))
     inertial = make_flow(SimConfig(flow="inertial", origin_lat_deg=43.0))
     assert inertial.latitude_deg == 43.0
     assert isinstance(flow_from_name("drifting-eddy"), DriftingEddy)
