@@ -22,8 +22,8 @@ last dive's DAC times the next duration; its field is the last DAC everywhere, a
 `--gyre-km`).
 
 `--vehicle glider` flies the same oceans the way a glider does: 0.3 m/s through water on a 4.5 km
-square (dives of ~4 h, the real missions' 3-5 h), 14 cycles; static flows there go through the
-same time-aware dive simulator as the others.
+square (dives of ~4 h, the real missions' 3-5 h), 14 cycles. Every case is the simulator's own:
+its flows (`sim.flows`, `sim.unsteady`) flown by its vehicle (`sim.vehicle.run_route`).
 
     python -m bench.montecarlo --scenario tidal --trials 100 --workers 1 --json bench/results/montecarlo-tidal.json
     python -m bench.montecarlo --vehicle glider --scenario oscillating --json bench/results/montecarlo-glider-oscillating.json
