@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -23,9 +24,15 @@ def run_cli(*args, timeout: float = 120.0, cwd=None, python_code: str | None = N
                           timeout=timeout, env=cli_env())
 
 
+def _interruptible() -> None:
+    """In the child: Ctrl-C as a terminal delivers it. A suite started in the background of a
+    non-interactive shell inherits SIGINT ignored, and Python then never raises KeyboardInterrupt."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start_cli(*args, cwd=None) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "agent", *map(str, args)], cwd=cwd or ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=cli_env())
+                            stderr=subprocess.PIPE, text=True, env=cli_env(), preexec_fn=_interruptible)
 
 
 def error_lines(proc: subprocess.CompletedProcess) -> list[str]:
