@@ -83,9 +83,9 @@ def _parser() -> _Parser:
     demo.add_argument("--nav", choices=["dr", "ardusub"], default="dr")
     demo.add_argument("--png", type=Path, help="Fig. 3 map of the run (default: next to the MCAP)")
     demo.add_argument("--timeout-s", type=float, default=170.0)
-    demo.add_argument("--flow", help="the simulator's current (python -m sim --help lists them; default double-gyre)")
-    demo.add_argument("--tide-mps", type=float, help="add a tidal ellipse of this semi-major axis (M2, S2, K1, O1); "
-                                                     "the agent then runs the space-time model with those constituents")
+    demo.add_argument("--flow", help="the simulator's current (python -m sim --help lists them; default double-gyre); "
+                                     "with --flow or --tide-mps the agent runs the space-time model")
+    demo.add_argument("--tide-mps", type=float, help="add a tidal ellipse of this semi-major axis (M2)")
 
     log_help = ("an MCAP recording (with the later parts of its session), a directory holding one "
                 "session, or a MAVLink .tlog")

@@ -26,6 +26,7 @@ from agent.shell.replay import replay
 
 SQUARE_KM = 10.0
 SURFACE_S = 600.0
+TIME_AWARE_TOML = '[estimator]\ntime_model = "se"\nconstituents = ["M2", "S2", "K1", "O1", "inertial"]\n'
 
 
 def free_udp_port() -> int:
@@ -234,12 +235,14 @@ def run_demo(args) -> int:
     run_dir = Path(args.log_dir) / f"demo-{stamp}"
     print(f"driftnav demo: simulator + agent over UDP loopback, {args.cycles} cycles at {args.speedup:g}x "
           f"(a {SQUARE_KM:g} km square in a double gyre, nav {args.nav}); logs in {run_dir}", flush=True)
-    extra_sim, agent_toml = [], ""
+    extra_sim = []
     if getattr(args, "flow", None):
         extra_sim += ["--flow", args.flow]
     if getattr(args, "tide_mps", None):
         extra_sim += ["--tide-mps", f"{args.tide_mps:g}"]
-        agent_toml = '[estimator]\ntime_model = "se"\nconstituents = ["M2", "S2", "K1", "O1"]\n'
+    # another ocean than the steady default gyre: the time-aware model (the inertial term at the
+    # frame origin's latitude)
+    agent_toml = TIME_AWARE_TOML if extra_sim else ""
     agent, sim, paths = start_processes(run_dir, cycles=args.cycles, seed=args.seed, speedup=args.speedup, nav=args.nav,
                                         extra_sim=extra_sim, agent_toml=agent_toml)
     sim_finished = True
