@@ -21,7 +21,6 @@ offers no hook between a surfacing and the next aim.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -33,6 +32,7 @@ import numpy as np
 from agent.estimation.compensate import compensate, dac_aim
 from agent.estimation.estimator import CurrentEstimator, DacEstimator
 from bench.montecarlo import make_case
+from bench.report import write_json
 from sim.vehicle import VehicleConfig, run_route
 
 N_LEGS = 8
@@ -144,9 +144,7 @@ def main(argv=None) -> int:
     summary |= {"trials": args.trials, "seed": args.seed, "seconds": round(time.perf_counter() - t0, 1)}
     print_table(summary)
     print(f"{args.trials} trials in {summary['seconds']} s")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(summary, indent=1))
+    write_json(args.json, summary)
     return 0
 
 

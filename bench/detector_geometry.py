@@ -13,7 +13,6 @@ detector does) and the old tangent-plane reading.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
@@ -21,6 +20,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agent.detection import DetectorConfig, Surfaced, SurfacingDetector
+from bench.report import write_json
 
 LSF = 0.011131884502145034            # ArduPilot LOCATION_SCALING_FACTOR (m per 1e-7 deg)
 WGS84_A, WGS84_E2 = 6378137.0, 0.0066943799901413165
@@ -95,9 +95,8 @@ def main(argv=None) -> None:
         rows.append({"leg_km": leg_km, "start_from_origin_km": off_km, "drift_m": round(drift, 2),
                      "error_ardupilot_m": round(err_ap, 3), "error_tangent_m": round(err_tan, 2)})
         print(f"{leg_km:7.0f} {off_km:15.0f} {drift:8.1f} {err_ap:16.3f} {err_tan:14.1f}")
-    if args.json:
-        args.json.write_text(json.dumps({"origin_e7": ORIGIN_E7, "speed_mps": SPEED_MPS, "current_ne_mps": CURRENT_NE,
-                                         "rows": rows}, indent=2) + "\n")
+    write_json(args.json, {"origin_e7": ORIGIN_E7, "speed_mps": SPEED_MPS, "current_ne_mps": CURRENT_NE,
+                           "rows": rows}, indent=2)
 
 
 if __name__ == "__main__":

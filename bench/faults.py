@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.tools.demo import drift_error_m, nearest_truth_cycle, start_processes, stop_agent, truth_cycles
+from bench.report import write_json
 
 AGENT_TOML = """link_quiet_s = 2.0
 [detector]
@@ -131,10 +132,8 @@ def main(argv=None) -> int:
     print(f"faults injected vs cycles still detected: simulator vs live agent, {args.cycles} cycles at "
           f"{args.speedup:g}x, seed {args.seed} ({time.monotonic() - t0:.0f} s; logs in {root})")
     print_table(rows)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"cycles": args.cycles, "speedup": args.speedup, "seed": args.seed,
-                                         "agent_config": AGENT_TOML, "rows": rows}, indent=1))
+    write_json(args.json, {"cycles": args.cycles, "speedup": args.speedup, "seed": args.seed,
+                           "agent_config": AGENT_TOML, "rows": rows})
     bad = [r["fault"] for r in rows if r.get("sim_rc") != 0 or r.get("agent_rc") != 0 or r.get("agent_traceback")]
     if bad:
         print(f"runs with a failed process or a traceback: {', '.join(bad)}", file=sys.stderr)

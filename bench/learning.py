@@ -19,8 +19,6 @@ from __future__ import annotations
 import agent  # noqa: F401  -- first: one BLAS thread (see agent/__init__.py), before numpy loads
 
 import argparse  # noqa: E402
-import datetime  # noqa: E402
-import json  # noqa: E402
 import os  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
@@ -34,6 +32,7 @@ from agent.estimation import prior  # noqa: E402
 from agent.estimation.estimator import CurrentEstimator  # noqa: E402
 from agent.estimation.gp import FunctionalGP  # noqa: E402
 from agent.estimation.noise import DriftNoise  # noqa: E402
+from bench.report import utc_stamp, write_json  # noqa: E402
 from sim.flows import DoubleGyre  # noqa: E402
 from sim.vehicle import VehicleConfig, run_route, square_route  # noqa: E402
 
@@ -130,11 +129,9 @@ def main(argv=None) -> int:
               "loadavg_start": [round(x, 2) for x in load_start],
               "loadavg_end": [round(x, 2) for x in os.getloadavg()],
               "cpu_count": os.cpu_count(), "machine": platform.machine(), "python": platform.python_version(),
-              "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+              "date_utc": utc_stamp(),
               "seconds": round(time.perf_counter() - t_start, 1)}
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=1))
+    write_json(args.json, result)
     return 0
 
 

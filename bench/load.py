@@ -38,6 +38,7 @@ from agent.recording.channels import TOPIC_UPLOAD  # noqa: E402
 from agent.recording.readers import iter_mcap_json, iter_mcap_raw  # noqa: E402
 from agent.tools.demo import (nearest_truth_cycle, score, start_processes, stop_agent, truth_cycles,
                               udp_socket_figures)  # noqa: E402
+from bench.report import write_json  # noqa: E402
 
 HOGS = 4
 SPEEDUPS = (1000.0, 2000.0)
@@ -181,10 +182,7 @@ def main(argv=None) -> int:
                 print_table([row])
     print()
     print_table(rows)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"cpu_count": os.cpu_count(), "hogs": HOGS, "cycles": args.cycles,
-                                         "rows": rows}, indent=1, allow_nan=True))
+    write_json(args.json, {"cpu_count": os.cpu_count(), "hogs": HOGS, "cycles": args.cycles, "rows": rows})
     return 0
 
 

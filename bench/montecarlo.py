@@ -36,8 +36,6 @@ import os
 import agent  # noqa: E402,F401  -- first: one BLAS thread (see agent/__init__.py), before numpy loads
 
 import argparse  # noqa: E402
-import datetime  # noqa: E402
-import json  # noqa: E402
 import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -48,6 +46,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from agent.estimation.estimator import CurrentEstimator, DacEstimator  # noqa: E402
+from bench.report import utc_stamp, write_json  # noqa: E402
 from sim.flows import random_double_gyre  # noqa: E402
 from sim.unsteady import (  # noqa: E402
     TIDAL_RELATIVE_AMPLITUDE, DriftingEddy, InertialOscillation, TidalEllipse, UnsteadyDoubleGyre, WithTide,
@@ -268,13 +267,11 @@ def main(argv=None) -> int:
                 "seconds": round(time.perf_counter() - t0, 1),
                 "loadavg_start": [round(x, 2) for x in load_start], "loadavg_end": [round(x, 2) for x in load_end],
                 "cpu_count": os.cpu_count(),
-                "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
+                "date_utc": utc_stamp()}
     print_table(summary)
     print(f"{args.trials} trials in {summary['seconds']} s on {args.workers} workers, "
           f"load average {load_start[0]:.2f} -> {load_end[0]:.2f} on {os.cpu_count()} CPUs")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(summary, indent=1))
+    write_json(args.json, summary)
     if args.png:
         plot(summary, trials, args.png)
     return 0

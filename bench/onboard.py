@@ -37,6 +37,7 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from bench.report import utc_stamp, write_json  # noqa: E402
 
 GOALS = {"rss_mb_max": 150.0, "loop_lag_p99_ms": 50.0, "update_over_cholesky": 0.5, "relearn_ms_at_end": 2000.0}
 LAG_TICK_S = 0.01
@@ -242,7 +243,7 @@ def main(argv=None) -> int:
               "loadavg_after": [round(x, 2) for x in os.getloadavg()], "cpus": os.cpu_count(),
               "machine": platform.machine(), "python": platform.python_version(),
               "seconds": round(time.perf_counter() - t_start, 1),
-              "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+              "time_utc": utc_stamp()}
     print(f"\n{result['cycles']} cycles, {result['messages']} messages on CPU {core}; "
           f"agent {result['agent_cpu_s']} s CPU in {result['agent_wall_s']} s")
     print(f"{'measure':34} {'value':>10} {'goal':>8}  met   Pi 4 (x{PI4_SLOWDOWN:g}, estimated)")
@@ -253,9 +254,8 @@ def main(argv=None) -> int:
                 "rss_growth_after_warmup_mb", "loop_lag_p50_ms", "loop_lag_max_ms", "loop_update_cpu_ms_p50",
                 "loop_update_cpu_ms_max"):
         print(f"{key:34} {result[key]:10.3f} {'':8}        {pi.get(key, '')}")
+    write_json(args.json, result)
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=1) + "\n")
         print(f"wrote {args.json}")
     return 0
 

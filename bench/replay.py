@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import cProfile
-import json
 import os
 import platform
 import pstats
@@ -40,6 +39,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from agent.recording.readers import DecodeStats, decode, iter_mcap_raw
 from agent.recording.recorder import Recorder, versions
 from agent.shell.replay import replay
+from bench.report import utc_stamp, write_json
 from sim.autopilot import Autopilot, SimConfig
 
 GOAL = 0.8
@@ -178,7 +178,7 @@ def main(argv=None) -> int:
             "goal": GOAL, "goal_met": ratio >= GOAL, "cycles": len(agent.cycles),
             "loadavg_before": [round(x, 2) for x in load_before], "loadavg_after": [round(x, 2) for x in load_after],
             "cpus": os.cpu_count(), "platform": platform.platform(), "versions": versions(),
-            "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "time_utc": utc_stamp(),
         }
         if args.profile:
             result["profile"] = profile(log, None)
@@ -186,9 +186,8 @@ def main(argv=None) -> int:
             print(f"\nprofile of one replay without output ({prof['total_s']:.1f} s under cProfile), cumulative:")
             for k, v in prof["cumulative_s"].items():
                 print(f"  {k:50} {v:7.2f} s {100 * v / prof['total_s']:5.0f}%")
+    write_json(args.json, result)
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=1) + "\n")
         print(f"wrote {args.json}")
     return 0
 

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
 import time
 from pathlib import Path
 
+from bench.report import write_json
 from sim.autopilot import Autopilot, SimConfig
 
 CASES = {
@@ -52,12 +52,9 @@ def main(argv=None) -> int:
     for name, r in rows.items():
         print(f"{name:22s} {r['sim_s'] / 3600:7.1f} {r['messages']:8d} {r['cpu_s']:7.2f} "
               f"{r['cpu_s_per_sim_day']:10.2f} {100 * r['cpu_share_at_speedup']:15.1f}%")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({
-            "bench": "sim_speed", "cycles": args.cycles, "speedup": args.speedup,
-            "date": datetime.date.today().isoformat(), "loadavg": list(os.getloadavg()),
-            "cases": rows}, indent=2) + "\n", encoding="utf-8")
+    write_json(args.json, {"bench": "sim_speed", "cycles": args.cycles, "speedup": args.speedup,
+                           "date": datetime.date.today().isoformat(), "loadavg": list(os.getloadavg()),
+                           "cases": rows}, indent=2)
     return 0
 
 

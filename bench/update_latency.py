@@ -23,8 +23,6 @@ import os
 import agent  # noqa: E402,F401  -- first: one BLAS thread (see agent/__init__.py), before numpy loads
 
 import argparse  # noqa: E402
-import datetime  # noqa: E402
-import json  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
@@ -35,6 +33,7 @@ import numpy as np  # noqa: E402
 
 from agent.estimation.estimator import CurrentEstimator  # noqa: E402
 from bench.yardstick import cholesky_ms  # noqa: E402
+from bench.report import utc_stamp, write_json  # noqa: E402
 from sim.flows import DoubleGyre  # noqa: E402
 from sim.vehicle import VehicleConfig, run_route, square_route  # noqa: E402
 
@@ -116,7 +115,7 @@ def main(argv=None) -> int:
         "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
         "loadavg_start": [round(x, 2) for x in load_start], "loadavg_end": [round(x, 2) for x in load_end],
         "cpu_count": os.cpu_count(), "machine": platform.machine(), "python": platform.python_version(),
-        "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "date_utc": utc_stamp(),
         "seconds": round(time.perf_counter() - t_start, 1),
     }
     print(f"per-surfacing update (median of {args.repeats}, hyperparameters fixed) and re-learning "
@@ -131,9 +130,7 @@ def main(argv=None) -> int:
           f"{by_k[args.cycles] / chol_ms:.3f}; in CPU time {cpu_k[args.cycles]:.2f} / {chol_cpu_ms:.2f} ms = "
           f"{cpu_k[args.cycles] / chol_cpu_ms:.3f}")
     print(f"load average {load_start[0]:.2f} -> {load_end[0]:.2f} on {os.cpu_count()} CPUs, {result['seconds']} s")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=1))
+    write_json(args.json, result)
     return 0
 
 
