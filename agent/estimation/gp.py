@@ -38,6 +38,12 @@ DENSE_GRAM_NODES = 1500  # up to this many nodes the Gram matrix is one dense pr
 KEPT_OFFSET_ENTRIES = 1 << 19  # node pairs whose offsets a learning window keeps (~7 arrays: <= 30 MB)
 
 
+def _log_density(chol: np.ndarray, z: np.ndarray) -> tuple[float, np.ndarray]:
+    """(log N(z; 0, L L^T), L^-1 z) from the lower Cholesky factor L."""
+    a = solve_triangular(chol, z, lower=True)
+    return float(-0.5 * a @ a - np.sum(np.log(np.diag(chol))) - 0.5 * len(z) * np.log(2 * np.pi)), a
+
+
 def cholesky(a: np.ndarray) -> np.ndarray:
     """Lower Cholesky factor of a symmetric PSD matrix, adding jitter only when needed."""
     scale = max(float(np.mean(np.diag(a))), 1e-300) if a.size else 1.0
@@ -446,10 +452,7 @@ class FunctionalGP:
         gp = self if subset is None else self.subset(subset)
         if gp.n_obs == 0:
             return 0.0
-        chol = cholesky(gp.gram(kernel, noise, linear_var))
-        z = gp._values.reshape(-1)
-        a = solve_triangular(chol, z, lower=True)
-        return float(-0.5 * a @ a - np.sum(np.log(np.diag(chol))) - 0.5 * len(z) * np.log(2 * np.pi))
+        return _log_density(cholesky(gp.gram(kernel, noise, linear_var)), gp._values.reshape(-1))[0]
 
     def log_marginal_likelihood_and_grad(self, kernel: Kernel | None = None,
                                          noise: DriftNoise | None = None) -> tuple[float, np.ndarray]:
@@ -466,8 +469,7 @@ class FunctionalGP:
             return 0.0, grad
         chol = cholesky(self.gram(kernel, noise))
         y = self._values.reshape(-1)
-        a = solve_triangular(chol, y, lower=True)
-        lml = float(-0.5 * a @ a - np.sum(np.log(np.diag(chol))) - 0.5 * len(y) * np.log(2 * np.pi))
+        lml, a = _log_density(chol, y)
         alpha = solve_triangular(chol.T, a, lower=False, check_finite=False)
         w = np.outer(alpha, alpha)
         w -= cho_solve((chol, True), np.eye(len(y)), check_finite=False)
