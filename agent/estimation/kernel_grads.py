@@ -22,7 +22,7 @@ is given one, and `has_grads` tells learning to fall back on numerical differenc
 from __future__ import annotations
 
 import math
-from dataclasses import fields, replace
+from dataclasses import replace
 
 import numpy as np
 
@@ -31,20 +31,8 @@ from agent.estimation.kernels import (
     gaussian_envelope,
 )
 
-_NAMES: dict = {}  # (class, fixed) -> names of the learnable fields, in theta order
-
-
-def learnable_names(obj) -> tuple[str, ...]:
-    """Names of `obj`'s own learnable fields (not its children's), in the order of its theta."""
-    key = (type(obj), obj.fixed)
-    names = _NAMES.get(key)
-    if names is None:
-        names = _NAMES[key] = tuple(f.name for f in fields(obj) if "transform" in f.metadata and f.name not in obj.fixed)
-    return names
-
-
 def _se_grads(kernel, off: Offsets, factor):
-    names = learnable_names(kernel)
+    names = kernel.learnable_names
     if not names:
         return
     e, inv_l2 = kernel.se_at(off, factor)
@@ -67,7 +55,7 @@ def _se_grads(kernel, off: Offsets, factor):
 def _time_grads(time, dt: np.ndarray) -> list[np.ndarray]:
     """dk_t / d log p for each learnable parameter p of a time factor."""
     out = []
-    for name in learnable_names(time):
+    for name in time.learnable_names:
         if name != "tau_s":
             raise ValueError(f"no derivative rule for parameter {name!r} of {type(time).__name__}")
         if type(time) is TimeMatern52:
@@ -92,7 +80,7 @@ def _amplitude_only_oscillation(term):
     for any other term): such terms share their spatial block at unit variance and envelope."""
     if type(term) is SpaceTime and type(term.time) is Oscillation and \
             type(term.space) in (Incompressible, CurlFree, Standard) and \
-            learnable_names(term.space) == ("var_mps2",) and not learnable_names(term.time):
+            term.space.learnable_names == ("var_mps2",) and not term.time.learnable_names:
         return type(term.space), term.space.length_m, term.time.tau_s
     return None
 
@@ -128,14 +116,14 @@ _TIME_RULES = (TimeSE, TimeMatern52, Oscillation)
 def has_grads(kernel) -> bool:
     """Whether `parts_grads` knows every part of `kernel` (and each of their learnable parameters)."""
     if type(kernel) in _TIME_RULES:
-        return set(learnable_names(kernel)) <= {"tau_s"}
+        return set(kernel.learnable_names) <= {"tau_s"}
     if type(kernel) not in _RULES:
         return False
     if type(kernel) is Sum:
         return all(has_grads(t) for t in kernel.terms)
     if type(kernel) is SpaceTime:
         return has_grads(kernel.space) and has_grads(kernel.time)
-    return set(learnable_names(kernel)) <= {"length_m", "var_mps2"}
+    return set(kernel.learnable_names) <= {"length_m", "var_mps2"}
 
 
 def parts_grads(kernel: Kernel, off: Offsets, factor=None):

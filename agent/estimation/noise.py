@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from agent.estimation.kernel_grads import learnable_names
 from agent.estimation.params import Parameterised, parameter
 
 NOISE_PRIOR_LOG_STD = 1.5  # noise scales are known to within a factor of a few (log-normal prior spread)
@@ -29,10 +28,10 @@ class DriftNoise(Parameterised):
 
     def has_log_grads(self) -> bool:
         """Whether `var_m2_log_grads` knows every learnable parameter (a subclass may change `var_m2`)."""
-        return type(self) is DriftNoise and set(learnable_names(self)) <= {"rate_mps", "rel", "unknown"}
+        return type(self) is DriftNoise and set(self.learnable_names) <= {"rate_mps", "rel", "unknown"}
 
     def var_m2_log_grads(self, duration_s, drift_m, forecast_std_m=0.0) -> list:
         """d var_m2 / d log p for each learnable parameter p, in the order of `theta`."""
         term = {"rate_mps": self.rate_mps * duration_s, "rel": self.rel * drift_m,
                 "unknown": self.unknown * forecast_std_m}
-        return [2.0 * term[name] ** 2 for name in learnable_names(self)]
+        return [2.0 * term[name] ** 2 for name in self.learnable_names]

@@ -39,7 +39,7 @@ def parameter(default: float, lower: float, upper: float, prior_log_std: float):
     return field(default=default, metadata={"transform": Positive(lower, upper, prior_log_std)})
 
 
-_SPECS: dict = {}  # (class, fixed) -> (learnable fields, other field names): fields() is slow
+_SPECS: dict = {}  # (class, fixed) -> (learnable fields, other field names, learnable names): fields() is slow
 
 
 @dataclass(frozen=True)
@@ -55,8 +55,14 @@ class Parameterised:
         if spec is None:
             own = [f for f in fields(self) if "transform" in f.metadata and f.name not in self.fixed]
             kids = [f.name for f in fields(self) if f.name not in ("label", "fixed") and "transform" not in f.metadata]
-            spec = _SPECS[key] = (own, kids)
+            spec = _SPECS[key] = (own, kids, tuple(f.name for f in own))
         return spec[0]
+
+    @property
+    def learnable_names(self) -> tuple[str, ...]:
+        """Names of this object's own learnable fields (not its children's), in the order of its theta."""
+        self._learnable()
+        return _SPECS[(type(self), self.fixed)][2]
 
     def _children(self) -> list[tuple[str, object]]:
         self._learnable()
