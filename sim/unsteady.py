@@ -60,16 +60,19 @@ class UnsteadyDoubleGyre:
     offset_en_m: tuple[float, float] = (0.0, 0.0)
     rotation_rad: float = 0.0
     phase_rad: float = 0.0
+    _cos: float = field(init=False, repr=False, compare=False)
+    _sin: float = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         _finite(self.peak_speed_mps, "peak_speed_mps")
         _finite(self.length_m, "length_m", positive=True)
         _finite(self.period_s, "period_s", positive=True)
-        _finite(self.rotation_rad, "rotation_rad")
         _finite(self.phase_rad, "phase_rad")
         if not (math.isfinite(self.epsilon) and 0.0 <= self.epsilon < 0.5):
             raise ValueError(f"epsilon must be in [0, 0.5), got {self.epsilon!r}")
         object.__setattr__(self, "offset_en_m", _pair(self.offset_en_m, "offset_en_m"))
+        object.__setattr__(self, "_cos", math.cos(_finite(self.rotation_rad, "rotation_rad")))
+        object.__setattr__(self, "_sin", math.sin(self.rotation_rad))
 
     @property
     def amplitude_m2ps(self) -> float:
@@ -77,7 +80,7 @@ class UnsteadyDoubleGyre:
 
     def _parts(self, e, n, time_s):
         """(f, df/dx, y) at the points: x, y the gyre frame's coordinates over L."""
-        c, s = math.cos(self.rotation_rad), math.sin(self.rotation_rad)
+        c, s = self._cos, self._sin
         de, dn = e - self.offset_en_m[0], n - self.offset_en_m[1]
         x = (c * de + s * dn) / self.length_m
         y = (-s * de + c * dn) / self.length_m
@@ -86,13 +89,13 @@ class UnsteadyDoubleGyre:
         dfdx = 2.0 * a * x + 1.0 - 2.0 * a
         return f, dfdx, y
 
-    def _en(self, f, dfdx, y):
-        """East and north current from the gyre frame's (∂ψ/∂y, −∂ψ/∂x), turned back."""
+    def _en(self, f, dfdx, y, fn=np):
+        """East and north current from the gyre frame's (∂ψ/∂y, −∂ψ/∂x), turned back (`fn`:
+        numpy for arrays, math for one point: the vehicle asks at every step)."""
         u = self.peak_speed_mps
-        wu = u * np.sin(np.pi * f) * np.cos(np.pi * y)
-        wv = -u * np.cos(np.pi * f) * np.sin(np.pi * y) * dfdx
-        c, s = math.cos(self.rotation_rad), math.sin(self.rotation_rad)
-        return c * wu - s * wv, s * wu + c * wv
+        wu = u * fn.sin(math.pi * f) * fn.cos(math.pi * y)
+        wv = -u * fn.cos(math.pi * f) * fn.sin(math.pi * y) * dfdx
+        return self._cos * wu - self._sin * wv, self._sin * wu + self._cos * wv
 
     def velocity(self, points_en_m, time_s: float = 0.0) -> np.ndarray:
         p = _points(points_en_m)
@@ -101,8 +104,7 @@ class UnsteadyDoubleGyre:
     __call__ = velocity
 
     def velocity_at(self, east_m: float, north_m: float, time_s: float = 0.0) -> tuple[float, float]:
-        we, wn = self._en(*self._parts(east_m, north_m, time_s))
-        return float(we), float(wn)
+        return self._en(*self._parts(east_m, north_m, time_s), fn=math)
 
     def streamfunction(self, points_en_m, time_s: float = 0.0) -> np.ndarray:
         p = _points(points_en_m)
