@@ -1,15 +1,30 @@
-"""driftnav: ocean-current estimation from surfacing drifts (GP-EM) and current-compensated steering."""
+"""driftnav: ocean-current estimation from surfacing drifts (GP-EM) and current-compensated steering.
 
-import os
+Importing the package loads nothing else: `from agent import CurrentEstimator` imports the
+estimator (numpy, scipy) on first use, so `import agent.core...` or the simulator stay light.
+"""
 
-# One BLAS thread unless the user chose otherwise: the GP's matrices (~1000 x 1000) gain nothing
-# from threads, which on a small companion computer only fight the event loop for the cores
-# (measured on 2 busy cores: a threaded update 130 ms, single-threaded 2 ms), and threaded BLAS
-# rounds differently from run to run. Must happen before numpy is first imported.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+from __future__ import annotations
 
-from agent.estimation.estimator import CurrentEstimator, DacEstimator
-from agent.core.records import Cycle, CycleResult
+import importlib
+from typing import TYPE_CHECKING
 
+if TYPE_CHECKING:
+    from agent.core.records import Cycle, CycleResult
+    from agent.estimation.estimator import CurrentEstimator, DacEstimator
+
+_HOMES = {"CurrentEstimator": "agent.estimation.estimator", "DacEstimator": "agent.estimation.estimator",
+          "Cycle": "agent.core.records", "CycleResult": "agent.core.records"}
 __all__ = ["CurrentEstimator", "DacEstimator", "Cycle", "CycleResult"]
+
+
+def __getattr__(name: str):
+    """The public names, imported from their modules when first asked for (PEP 562)."""
+    home = _HOMES.get(name)
+    if home is None:
+        raise AttributeError(f"module 'agent' has no attribute {name!r}")
+    return getattr(importlib.import_module(home), name)
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *__all__])

@@ -13,6 +13,10 @@ import re
 import sys
 from pathlib import Path
 
+from agent.core.blas import one_blas_thread
+
+one_blas_thread()   # before any subcommand loads numpy
+
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130        # 128 + SIGINT, as shells report it
 MAX_DEMO_CYCLES = 1000

@@ -16,25 +16,23 @@ the final objective (lower is better).
 
 from __future__ import annotations
 
-import agent  # noqa: F401  -- first: one BLAS thread (see agent/__init__.py), before numpy loads
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
 
-import argparse  # noqa: E402
-import os  # noqa: E402
-import platform  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from agent.core.records import Cycle  # noqa: E402
-from agent.estimation import prior  # noqa: E402
-from agent.estimation.estimator import CurrentEstimator  # noqa: E402
-from agent.estimation.gp import FunctionalGP  # noqa: E402
-from agent.estimation.noise import DriftNoise  # noqa: E402
-from bench.report import utc_stamp, write_json  # noqa: E402
-from sim.flows import DoubleGyre  # noqa: E402
-from sim.vehicle import VehicleConfig, run_route, square_route  # noqa: E402
+from agent.core.records import Cycle
+from agent.estimation import prior
+from agent.estimation.estimator import CurrentEstimator
+from agent.estimation.gp import FunctionalGP
+from agent.estimation.noise import DriftNoise
+from bench.report import utc_stamp, write_json
+from sim.flows import DoubleGyre
+from sim.vehicle import VehicleConfig, run_route, square_route
 
 MODELS = {
     "static": dict(),

@@ -31,27 +31,24 @@ its flows (`sim.flows`, `sim.unsteady`) flown by its vehicle (`sim.vehicle.run_r
 
 from __future__ import annotations
 
+import argparse
+import math
 import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
 
-import agent  # noqa: E402,F401  -- first: one BLAS thread (see agent/__init__.py), before numpy loads
+import numpy as np
 
-import argparse  # noqa: E402
-import math  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from concurrent.futures import ProcessPoolExecutor  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-from agent.estimation.estimator import CurrentEstimator, DacEstimator  # noqa: E402
-from bench.report import utc_stamp, write_json  # noqa: E402
-from sim.flows import random_double_gyre  # noqa: E402
-from sim.unsteady import (  # noqa: E402
+from agent.estimation.estimator import CurrentEstimator, DacEstimator
+from bench.report import utc_stamp, write_json
+from sim.flows import random_double_gyre
+from sim.unsteady import (
     TIDAL_RELATIVE_AMPLITUDE, DriftingEddy, InertialOscillation, TidalEllipse, UnsteadyDoubleGyre, WithTide,
 )
-from sim.vehicle import VehicleConfig, run_route, square_route  # noqa: E402
+from sim.vehicle import VehicleConfig, run_route, square_route
 
 GRID_N = 15
 MARGIN_M = 5e3

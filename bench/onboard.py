@@ -21,23 +21,22 @@ Measured in the child:
 
 from __future__ import annotations
 
-import agent  # noqa: F401  -- first: one BLAS thread (see agent/__init__.py), before numpy loads
-from bench import yardstick  # noqa: E402
+import argparse
+import asyncio
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
 
-import argparse  # noqa: E402
-import asyncio  # noqa: E402
-import json  # noqa: E402
-import os  # noqa: E402
-import platform  # noqa: E402
-import shutil  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import numpy as np
 
-import numpy as np  # noqa: E402
-from bench.report import utc_stamp, write_json  # noqa: E402
+from bench import yardstick
+from bench.report import utc_stamp, write_json
 
 GOALS = {"rss_mb_max": 150.0, "loop_lag_p99_ms": 50.0, "update_over_cholesky": 0.5, "relearn_ms_at_end": 2000.0}
 LAG_TICK_S = 0.01

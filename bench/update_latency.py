@@ -18,24 +18,21 @@ does not distort). `--time-model` / `--constituents` time the space-time prior.
 
 from __future__ import annotations
 
+import argparse
+import math
 import os
+import platform
+import sys
+import time
+from pathlib import Path
 
-import agent  # noqa: E402,F401  -- first: one BLAS thread (see agent/__init__.py), before numpy loads
+import numpy as np
 
-import argparse  # noqa: E402
-import math  # noqa: E402
-import platform  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-from agent.estimation.estimator import CurrentEstimator  # noqa: E402
-from bench.yardstick import cholesky_ms  # noqa: E402
-from bench.report import utc_stamp, write_json  # noqa: E402
-from sim.flows import DoubleGyre  # noqa: E402
-from sim.vehicle import VehicleConfig, run_route, square_route  # noqa: E402
+from agent.estimation.estimator import CurrentEstimator
+from bench.yardstick import cholesky_ms
+from bench.report import utc_stamp, write_json
+from sim.flows import DoubleGyre
+from sim.vehicle import VehicleConfig, run_route, square_route
 
 
 def checkpoints(n: int) -> list[int]:

@@ -16,13 +16,17 @@ import sys
 import time
 from pathlib import Path
 
-from agent.core.mavlink import signing_key
-from sim.autopilot import Autopilot
-from sim.config import DEFAULT_ORIGIN, SimConfig, load_config_mission
-from sim.flows import flow_names
-from sim.navframe import AUTOPILOTS
-from sim.unsteady import TIDAL_PERIODS_S
-from sim.wire import Faults, Transport
+from agent.core.blas import one_blas_thread
+
+one_blas_thread()   # before the simulator's modules load numpy
+
+from agent.core.mavlink import signing_key  # noqa: E402
+from sim.autopilot import Autopilot  # noqa: E402
+from sim.config import DEFAULT_ORIGIN, SimConfig, load_config_mission  # noqa: E402
+from sim.flows import flow_names  # noqa: E402
+from sim.navframe import AUTOPILOTS  # noqa: E402
+from sim.unsteady import TIDAL_PERIODS_S  # noqa: E402
+from sim.wire import Faults, Transport  # noqa: E402
 
 
 

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
-import pytest
+from agent.core.blas import one_blas_thread
+
+one_blas_thread()   # before any test module loads numpy (BLAS reads the caps once, at load)
+
+import pytest  # noqa: E402
 
 from tests.support.demo import adaptive_demo, run_demo_processes  # noqa: F401  (run_demo_processes: re-exported)
 

@@ -6,7 +6,7 @@ import ast
 from pathlib import Path
 
 SIM = Path(__file__).resolve().parents[1] / "sim"
-ALLOWED = {"agent.core.records", "agent.core.plans", "agent.core.mavlink"}
+ALLOWED = {"agent.core.records", "agent.core.plans", "agent.core.mavlink", "agent.core.blas"}
 
 
 def _imports(path: Path) -> set[str]:
