@@ -1,4 +1,4 @@
-"""Shared fixtures: one real demo run (simulator + agent processes over UDP loopback) per session."""
+"""Shared fixtures: the demo's mission recorded in one process, once per session."""
 
 from __future__ import annotations
 
@@ -8,14 +8,13 @@ one_blas_thread()   # before any test module loads numpy (BLAS reads the caps on
 
 import pytest  # noqa: E402
 
-from tests.support.demo import adaptive_demo, run_demo_processes  # noqa: F401  (run_demo_processes: re-exported)
+from tests.support.harness import demo_recording  # noqa: E402
 
 
 @pytest.fixture(scope="session")
-def demo_run(tmp_path_factory) -> dict:
-    """A 6-cycle demo in the double gyre, `--nav dr`, at the fastest speed-up the agent keeps up
-    with (tests.support.demo): keys truth_data, summary_data, mcap, mcaps, agent_log_text,
-    sim_rc, agent_rc, speedup, tries and the paths of `agent.tools.demo.start_processes`. Fails
-    (erroring every test that uses it, with the reason) when the simulator did not finish or
-    completed no cycle."""
-    return adaptive_demo(tmp_path_factory.mktemp("demo"), cycles=6)
+def sim_recording(tmp_path_factory) -> dict:
+    """The demo's 6-cycle mission in the double gyre, flown by the pure simulated autopilot
+    against the agent's core and recorded as the live agent records it
+    (`tests.support.harness.demo_recording`): keys mcap, truth_data, summary_data, log_dir,
+    config_toml. No processes, no clock: the same recording on any machine at any load."""
+    return demo_recording(tmp_path_factory.mktemp("recording"))

@@ -209,11 +209,10 @@ def test_ctrl_c_during_replay_leaves_no_traceback(tmp_path):
     assert "interrupted" in err
 
 
-# ----- "-" means stdout (needs a recording with cycles: the shared demo run)
-def test_field_json_and_csv_to_stdout(demo_run, tmp_path):
-    mcap = demo_run["mcap"]
-    assert mcap is not None, demo_run["agent_log_text"][-2000:]
-    truth = demo_run["truth_data"]["origin"]
+# ----- "-" means stdout (needs a recording with cycles: the shared one)
+def test_field_json_and_csv_to_stdout(sim_recording, tmp_path):
+    mcap = sim_recording["mcap"]
+    truth = sim_recording["truth_data"]["origin"]
     lat, lon = truth["lat_deg"], truth["lon_deg"]
     grid = f"{lat - 0.05},{lat + 0.05},{lon - 0.05},{lon + 0.05},3,4"
     j = run_cli("field", mcap, "--grid", grid, "--json", "-")

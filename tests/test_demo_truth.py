@@ -1,5 +1,6 @@
-"""The demo's scoring in a field that changes in time: the simulator's truth carries the field
-at every cycle's fix, and each cycle's estimate is scored against the field at its own fix."""
+"""The demo's scoring: in a field that changes in time the simulator's truth carries the field
+at every cycle's fix, and each cycle's estimate is scored against the field at its own fix; on
+the demo's own mission the score shows the field learned and the legs steered closer."""
 
 from __future__ import annotations
 
@@ -44,3 +45,20 @@ def test_a_steady_run_has_one_grid():
     h = Harness(sim_config(cycles=1)).run()
     truth = h.ap.truth_document()
     assert truth["steady"] and all("grid_at_fix" not in c for c in truth["cycles"])
+
+
+def test_the_demo_mission_learns_the_field_and_steers_better(sim_recording):
+    """The demo's mission in one process, where every plan lands while the vehicle is at the
+    surface: the estimate converges on the simulator's field, every leg after the first flies
+    a compensated aim, and each lands closer than the same leg flown straight at its target
+    in the true current (the simulator's own flight of it)."""
+    rows = score(sim_recording["mcap"], sim_recording["truth_data"])["rows"]
+    assert len(rows) == len(truth_cycles(sim_recording["truth_data"])) == 6
+    field = np.array([r["field_error"] for r in rows])
+    assert field[-1] < 0.5 * field[0] and field[-1] < 0.1, field
+    assert np.all(field[3:] < field[0]), field
+    assert [r["compensated"] for r in rows] == [False] + [True] * 5, rows
+    miss = np.array([r["miss_m"] for r in rows[1:]])
+    uncomp = np.array([r["uncompensated_miss_m"] for r in rows[1:]])
+    assert np.median(miss) < 0.5 * np.median(uncomp), (miss, uncomp)
+    assert np.all(miss < uncomp), (miss, uncomp)

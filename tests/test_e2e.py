@@ -2,12 +2,13 @@
 
 Checked against the simulator's ground truth (its --truth JSON), never against the agent's
 own numbers: every surfacing is detected, drifts match the true drifts, the estimated field
-converges on the true field, and compensated legs land closer than the same legs flown
-uncompensated in the true current (the simulator's own physics, `sim.vehicle`).
+converges on the true field, plans go over the real link and land (or the agent says why not),
+and a replay of the live agent's MCAP gives its cycles again.
 
-Runs go at the fastest speed-up the agent keeps up with on this machine (tests.support.demo:
-2000x, else 1000x, else 500x), so a busy machine slows them down instead of failing them; a
-simulator that did not finish fails the test with that reason.
+Each run goes at one speed-up and nothing here depends on the agent keeping up with it
+(tests.support.demo): how many legs fly compensated does, so what compensation buys is checked
+in one process (tests/test_demo_truth.py); a simulator that did not finish fails the test with
+that reason.
 """
 
 from __future__ import annotations
@@ -15,12 +16,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from agent.shell.replay import replay
 from agent.tools.demo import drift_error_m, nearest_truth_cycle, score, truth_cycles, verdict_failures
-from tests.support.demo import adaptive_demo
+from tests.support.demo import finished_run
 
 pytestmark = pytest.mark.slow
 
-
+SHORT_LEGS = ["--square-km", "3"]
+DEMO_SPEEDUP = 1000.0
+DEMO_WALL_HZ = 100.0   # the simulator's stream cap: a fix every 10 s of simulated time, as in the demo at 2000x
+DEMO_CYCLES = 5
 def matched(summary: dict, truth: dict) -> list[tuple[dict, dict]]:
     """(agent cycle, truth cycle) pairs, matched by the surfacing fix time (the same boot clock)."""
     pairs = []
@@ -35,11 +40,14 @@ def drift_errors_m(pairs) -> np.ndarray:
     return np.array([drift_error_m(c, tc) for c, tc in pairs])
 
 
-def test_demo_run_detects_every_cycle_and_steers_better(demo_run):
-    assert demo_run["sim_rc"] == 0, demo_run["sim_log"].read_text()[-2000:]
-    assert demo_run["agent_rc"] == 0, demo_run["agent_log_text"][-2000:]
-    truth, summary = demo_run["truth_data"], demo_run["summary_data"]
-    assert truth["finished"] and len(truth_cycles(truth)) >= 6
+def test_demo_run_detects_every_cycle_and_steers_better(tmp_path):
+    """The demo's processes on 3 km legs. "Steers better": every leg that flew a compensated aim
+    lands closer than the same leg flown straight; how many do depends on this machine's load."""
+    run = finished_run(tmp_path, cycles=DEMO_CYCLES, speedup=DEMO_SPEEDUP, max_wall_hz=DEMO_WALL_HZ,
+                       extra_sim=SHORT_LEGS)
+    assert run["agent_rc"] == 0, run["agent_log_text"][-2000:]
+    truth, summary = run["truth_data"], run["summary_data"]
+    assert truth["finished"] and len(truth_cycles(truth)) >= DEMO_CYCLES
     # every surfacing detected, once
     pairs = matched(summary, truth)
     assert len(summary["cycles"]) == len(truth_cycles(truth))
@@ -57,28 +65,26 @@ def test_demo_run_detects_every_cycle_and_steers_better(demo_run):
     for u in uploads:
         plans[u["time_s"]] = plans.get(u["time_s"], False) or bool(u["ok"])
     landed = [t for t, ok in plans.items() if ok]
-    text = demo_run["agent_log_text"]
+    text = run["agent_log_text"]
     explained = sum(text.count(s) for s in ("replaced by a newer one", "superseded by a newer one", "abandoned"))
     assert landed and len(landed) + explained >= len(pairs) - 2, (summary["uploads"], text[-3000:])
-    uploads = [u for u in uploads if u["ok"]]
-    # the simulator flew the compensated aims it was sent
     for u in uploads:
-        assert any(a["seq"] for a in u["aims"])
+        if u["ok"]:
+            assert any(a["seq"] for a in u["aims"])
+    # the live agent ran its estimates on a worker thread and took their results when they came;
+    # a replay runs them inline: the same cycles
+    keys = set(summary["cycles"][0]) - {"update_ms"}
+    assert [{k: c[k] for k in keys} for c in replay(run["mcap"], progress=False).cycles] == \
+        [{k: c[k] for k in keys} for c in summary["cycles"]]
 
-    scored = score(demo_run["mcap"], truth)
-    rows = scored["rows"]
+    rows = score(run["mcap"], truth)["rows"]
     field = np.array([r["field_error"] for r in rows])
     assert field[-1] < 0.5 * field[0] and field[-1] < 0.1, field
-    assert np.all(field[3:] < field[0]), field
-    # The vehicle stays at the surface for 600 s / speed-up of wall time; an upload that lands
-    # after the next dive began leaves that leg uncompensated (the speed-up was chosen so that
-    # at least half land in time).
+    assert np.all(field[2:] < field[0]), field
     comp = [r for r in rows if r.get("compensated")]
-    assert len(comp) >= len(rows) // 2, rows
     miss = np.array([r["miss_m"] for r in comp])
     uncomp = np.array([r["uncompensated_miss_m"] for r in comp])
-    assert np.median(miss) < 0.5 * np.median(uncomp), (miss, uncomp)
-    assert np.all(miss[1:] < uncomp[1:]), (miss, uncomp)
+    assert np.all(miss < uncomp), (miss, uncomp)
 
 
 # Own dead reckoning is as good as its samples: at the default test cadence (heading every 10 s
@@ -86,9 +92,8 @@ def test_demo_run_detects_every_cycle_and_steers_better(demo_run):
 # to +-10 s, i.e. +-10 m at 1 m/s per dive end. A real ArduSub streams ATTITUDE and VFR_HUD at
 # several Hz; these tests stream 4x denser than the default (every 2.5 s / 5 s of simulated
 # time) at a 4x lower speed-up, the same messages per wall second, on 3 km legs.
-SHORT_LEGS = ["--square-km", "3"]
-OWN_DR_STREAM_HZ = 0.4
-OWN_DR_SPEEDUPS = (500.0, 250.0)
+OWN_DR_SPEEDUP = 500.0
+OWN_DR_WALL_HZ = 200.0     # the stream cap at 500x: heading every 2.5 s of simulated time
 # The simulator's forward throttle: speed = 2 m/s x sqrt(throttle / 100), 0 when not propelled.
 SIM_THROTTLE_MAP = [[t, 2.0 * (t / 100.0) ** 0.5] for t in (0, 1, 4, 9, 16, 25, 36, 49, 64, 81, 100)]
 
@@ -99,8 +104,8 @@ def test_ardusub_nav_own_dead_reckoning(tmp_path):
     rises unpropelled), never from the frozen ground speed in VFR_HUD, and see every surfacing."""
     config = tmp_path / "throttle.toml"
     config.write_text(f"[detector]\nthrottle_speed_map = {SIM_THROTTLE_MAP!r}\n")
-    run = adaptive_demo(tmp_path, cycles=4, nav="ardusub", need_compensation=False, stream_hz=OWN_DR_STREAM_HZ,
-                        speedups=OWN_DR_SPEEDUPS, extra_agent=["--config", str(config)], extra_sim=SHORT_LEGS)
+    run = finished_run(tmp_path, cycles=4, nav="ardusub", speedup=OWN_DR_SPEEDUP, max_wall_hz=OWN_DR_WALL_HZ,
+                       extra_agent=["--config", str(config)], extra_sim=SHORT_LEGS)
     assert run["sim_rc"] == 0 and run["agent_rc"] == 0, run["agent_log_text"][-2000:]
     truth, summary = run["truth_data"], run["summary_data"]
     pairs = matched(summary, truth)
@@ -116,8 +121,8 @@ def test_ardusub_with_a_dvl_and_no_config_measures_every_drift_within_15_m(tmp_p
     """As a real ArduSub reports (VFR_HUD.airspeed a frozen ground speed, LOCAL_POSITION_NED
     stopping underwater) plus a DVL's water track (VISION_POSITION_DELTA): with no config the
     agent picks the DVL, never a ground speed, and gets the drift of every leg of the square."""
-    run = adaptive_demo(tmp_path, cycles=4, nav="ardusub", need_compensation=False, stream_hz=OWN_DR_STREAM_HZ,
-                        speedups=OWN_DR_SPEEDUPS, extra_sim=["--dvl", *SHORT_LEGS])
+    run = finished_run(tmp_path, cycles=4, nav="ardusub", speedup=OWN_DR_SPEEDUP, max_wall_hz=OWN_DR_WALL_HZ,
+                       extra_sim=["--dvl", *SHORT_LEGS])
     assert run["sim_rc"] == 0 and run["agent_rc"] == 0, run["agent_log_text"][-2000:]
     truth, summary = run["truth_data"], run["summary_data"]
     pairs = matched(summary, truth)

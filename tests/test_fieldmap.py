@@ -1,4 +1,5 @@
-"""`python -m agent field` and `plot` on the shared demo run, against the simulator's true current.
+"""`python -m agent field` and `plot` on the shared recording of the demo's mission, against the
+simulator's true current.
 
 Truth: the simulator's truth grid (its exact current at known lat/lon) and its flow's analytic
 velocity; the PNG format's signature and IHDR chunk.
@@ -35,11 +36,11 @@ def normalized_error(est: np.ndarray, true: np.ndarray) -> float:
 
 
 @pytest.fixture(scope="module")
-def outputs(demo_run, tmp_path_factory):
+def outputs(sim_recording, tmp_path_factory):
     """field --points (CSV of truth points) on a .tlog of the run, field --grid on the MCAP with
     --json and --csv, plot on the MCAP; run side by side."""
     tmp = tmp_path_factory.mktemp("field")
-    truth = demo_run["truth_data"]
+    truth = sim_recording["truth_data"]
     g = truth["grid"]
     idx = np.arange(0, len(g["east_m"]), 2)  # method.md's 15 x 15 grid
     lat = np.array(g["lat_deg"])[np.ix_(idx, idx)].ravel()
@@ -51,24 +52,23 @@ def outputs(demo_run, tmp_path_factory):
         out.writerow(["name", "lat", "lon"])
         out.writerows([f"p{i}", repr(float(a)), repr(float(b))] for i, (a, b) in enumerate(zip(lat, lon)))
     tlog = tmp / "run.tlog"
-    with open(demo_run["mcap"], "rb") as f, open(tlog, "wb") as t:
+    with open(sim_recording["mcap"], "rb") as f, open(tlog, "wb") as t:
         for _, _, m in make_reader(f).iter_messages(topics=["/mavlink/in"]):
             t.write(struct.pack(">Q", m.log_time // 1000) + m.data)
     all_lat, all_lon = np.array(g["lat_deg"]), np.array(g["lon_deg"])
     spec = (float(all_lat.min()), float(all_lat.max()), float(all_lon.min()), float(all_lon.max()), 11, 13)
     grid = ",".join(map(repr, spec[:4])) + f",{spec[4]},{spec[5]}"
-    toml = Path(demo_run["log_dir"]) / "agent.toml"  # a .tlog names no configuration
-    config = ["--config", toml] if toml.exists() else []
+    config = ["--config", sim_recording["config_toml"]]   # a .tlog names no configuration
     procs = [cli("field", tlog, "--points", tmp / "points.csv", "--json", tmp / "points.json", *config),
-             cli("field", demo_run["mcap"], "--grid", grid, "--json", tmp / "grid.json", "--csv", tmp / "grid.csv"),
-             cli("plot", demo_run["mcap"], "--png", tmp / "map.png")]
+             cli("field", sim_recording["mcap"], "--grid", grid, "--json", tmp / "grid.json", "--csv", tmp / "grid.csv"),
+             cli("plot", sim_recording["mcap"], "--png", tmp / "map.png")]
     results = [p.communicate(timeout=240) for p in procs]
     for p, (_, err) in zip(procs, results):
         assert p.returncode == 0, err[-3000:]
     return {"tmp": tmp, "lat": lat, "lon": lon, "w": w, "spec": spec, "truth": truth}
 
 
-def test_field_at_points_matches_the_true_current(outputs, demo_run):
+def test_field_at_points_matches_the_true_current(outputs, sim_recording):
     pts = json.loads((outputs["tmp"] / "points.json").read_text())["points"]
     assert len(pts) == len(outputs["lat"])
     assert all(set(p) == {"lat", "lon", "east_mps", "north_mps", "std_east_mps", "std_north_mps"} for p in pts)
@@ -117,12 +117,12 @@ def test_plot_writes_a_png(outputs):
     assert len(data) > 30_000 and data[-8:-4] == b"IEND"
 
 
-def test_field_errors_are_reported_not_raised(demo_run, tmp_path):
+def test_field_errors_are_reported_not_raised(sim_recording, tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("x,y\n1,2\n")
-    p = cli("field", demo_run["mcap"], "--points", bad, "--json", tmp_path / "o.json")
+    p = cli("field", sim_recording["mcap"], "--points", bad, "--json", tmp_path / "o.json")
     _, err = p.communicate(timeout=60)
     assert p.returncode == 2 and "lat" in err and "Traceback" not in err
-    p = cli("field", demo_run["mcap"], "--grid", "1,2,3", "--json", tmp_path / "o.json")
+    p = cli("field", sim_recording["mcap"], "--grid", "1,2,3", "--json", tmp_path / "o.json")
     _, err = p.communicate(timeout=60)
     assert p.returncode == 2 and "LAT0,LAT1,LON0,LON1,NLAT,NLON" in err

@@ -47,12 +47,12 @@ def receive_json(ws, op: str, deadline: float) -> dict:
     raise AssertionError(f"no {op!r} from the server within {WAIT_S} s")
 
 
-def test_live_view_advertises_the_mcap_channels_and_delivers_a_fix(demo_run):
+def test_live_view_advertises_the_mcap_channels_and_delivers_a_fix(sim_recording):
     view = LiveView("127.0.0.1", 0)
     try:
         # The agent's own recording of a simulated run, fed as the runtime feeds its sinks.
-        feed_recording(demo_run["mcap"], view)
-        recorded = mcap_channels(demo_run["mcap"])
+        feed_recording(sim_recording["mcap"], view)
+        recorded = mcap_channels(sim_recording["mcap"])
         with connect(f"ws://127.0.0.1:{view.port}", subprotocols=[SUBPROTOCOL], open_timeout=30,
                      max_size=None) as ws:
             assert ws.subprotocol == SUBPROTOCOL

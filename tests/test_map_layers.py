@@ -108,9 +108,9 @@ def test_waypoint_layers_are_apart_and_styled_apart():
     assert both["features"] == i["features"] + c["features"]
 
 
-def test_tracks_in_a_real_recording(demo_run):
-    cycles = {rec["index"]: rec for _, rec in iter_mcap_json(demo_run["mcap"], channels.TOPIC_CYCLE)}
-    tracks = [json.loads(rec["geojson"]) for _, rec in iter_mcap_json(demo_run["mcap"], channels.TOPIC_TRACKS)]
+def test_tracks_in_a_real_recording(sim_recording):
+    cycles = {rec["index"]: rec for _, rec in iter_mcap_json(sim_recording["mcap"], channels.TOPIC_CYCLE)}
+    tracks = [json.loads(rec["geojson"]) for _, rec in iter_mcap_json(sim_recording["mcap"], channels.TOPIC_TRACKS)]
     assert len(tracks) == len(cycles) > 0
     for fc in tracks:
         by_kind = {f["properties"]["kind"]: f for f in fc["features"]}

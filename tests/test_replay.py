@@ -1,12 +1,15 @@
-"""Replay of the shared demo run: determinism, the Foxglove channels, .tlog, cut files, rotation.
+"""Replay of the shared recording of the demo's mission: determinism, the Foxglove channels,
+.tlog, cut files, rotation.
 
-Truth: the live agent's own summary and recording (the run replay must reproduce), mcap's
+Truth: the agent's own summary and recording of the run (what replay must reproduce), mcap's
 reader, `jsonschema`, a .tlog written here byte by byte from the recording's raw packets, and
-the simulator's ground truth.
+the simulator's ground truth. The recording is made in one process (the `sim_recording`
+fixture); tests/test_e2e.py replays one made by the live agent process.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import math
@@ -19,7 +22,10 @@ from pathlib import Path
 
 import jsonschema
 import pytest
+from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
 
 from agent.tools.demo import drift_error_m, nearest_truth_cycle
 from agent.recording.readers import DecodeStats, mcap_metadata
@@ -80,31 +86,28 @@ def write_tlog(mcap_path, tlog_path) -> int:
 
 
 @pytest.fixture(scope="module")
-def replays(demo_run, tmp_path_factory):
-    """CLI replays of the demo MCAP and of a .tlog written from it, run side by side."""
-    assert demo_run["mcap"] is not None, demo_run["agent_log_text"][-2000:]
+def replays(sim_recording, tmp_path_factory):
+    """CLI replays of the recording and of a .tlog written from it, run side by side."""
     tmp = tmp_path_factory.mktemp("replay")
     tlog = tmp / "demo.tlog"
-    n_tlog = write_tlog(demo_run["mcap"], tlog)
-    # a .tlog names no configuration: give it the one the live agent ran with (the MCAP names it)
-    toml = Path(demo_run["log_dir"]) / "agent.toml"
-    config = ["--config", toml] if toml.exists() else []
-    procs = {"mcap": cli("replay", demo_run["mcap"], "--out", tmp / "out.mcap", "--summary-json", tmp / "s.json"),
-             "tlog": cli("replay", tlog, "--summary-json", tmp / "t.json", *config)}
+    n_tlog = write_tlog(sim_recording["mcap"], tlog)
+    # a .tlog names no configuration: give it the one the agent ran with (the MCAP names it)
+    procs = {"mcap": cli("replay", sim_recording["mcap"], "--out", tmp / "out.mcap", "--summary-json", tmp / "s.json"),
+             "tlog": cli("replay", tlog, "--summary-json", tmp / "t.json", "--config", sim_recording["config_toml"])}
     logs = {k: finish(p) for k, p in procs.items()}
     return {"out": tmp / "out.mcap", "summary": json.loads((tmp / "s.json").read_text()),
             "tlog_summary": json.loads((tmp / "t.json").read_text()), "n_tlog": n_tlog, "logs": logs}
 
 
-def test_replay_of_the_live_mcap_reproduces_its_cycles_and_estimates(demo_run, replays):
-    live = demo_run["summary_data"]
+def test_replay_of_the_live_mcap_reproduces_its_cycles_and_estimates(sim_recording, replays):
+    live = sim_recording["summary_data"]
     got = replays["summary"]
     assert len(live["cycles"]) >= 3
     assert without_update_ms(got["cycles"]) == without_update_ms(live["cycles"])
     assert got["hyperparameters"] == live["hyperparameters"]
     # every decoded channel the estimate drives is identical in the live and the replayed MCAP
     topics = ["/driftnav/cycle", "/driftnav/estimate", "/current/field", "/cycle/tracks", "/gps/fix"]
-    a, b = read_topics(demo_run["mcap"], topics), read_topics(replays["out"], topics)
+    a, b = read_topics(sim_recording["mcap"], topics), read_topics(replays["out"], topics)
     assert without_update_ms(b["/driftnav/cycle"]) == without_update_ms(a["/driftnav/cycle"])
     for t in topics[1:]:
         assert len(b[t]) == len(a[t]) > 0
@@ -117,8 +120,8 @@ def test_replay_of_the_live_mcap_reproduces_its_cycles_and_estimates(demo_run, r
         assert "/mavlink/out" not in {c.topic for c in make_reader(f).get_summary().channels.values()}
 
 
-def test_demo_mcap_has_every_channel_with_valid_schemas_and_metadata(demo_run, replays):
-    with open(demo_run["mcap"], "rb") as f:
+def test_demo_mcap_has_every_channel_with_valid_schemas_and_metadata(sim_recording, replays):
+    with open(sim_recording["mcap"], "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
         channels = {c.topic: c for c in summary.channels.values()}
@@ -147,7 +150,7 @@ def test_demo_mcap_has_every_channel_with_valid_schemas_and_metadata(demo_run, r
         assert n == sum(counts[channels[t].id] for t in FOXGLOVE_TOPICS)
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     config = json.loads(meta["driftnav"]["config"])
-    assert config["passive"] is False and config["log_dir"] == str(demo_run["log_dir"])
+    assert config["passive"] is False and config["log_dir"] == str(sim_recording["log_dir"])
     versions = json.loads(meta["driftnav"]["versions"])
     assert {"python", "driftnav", "numpy", "pymavlink", "mcap"} <= set(versions)
     assert meta["driftnav.session"]["part"] == "1"
@@ -155,19 +158,19 @@ def test_demo_mcap_has_every_channel_with_valid_schemas_and_metadata(demo_run, r
     origins = [mcap_metadata(replays["out"])["driftnav.origin"]] + \
         ([meta["driftnav.origin"]] if "driftnav.origin" in meta else [])
     for origin in origins:
-        truth = demo_run["truth_data"]["origin"]
+        truth = sim_recording["truth_data"]["origin"]
         d_north = (float(origin["lat_deg"]) - truth["lat_deg"]) * 111e3
         d_east = (float(origin["lon_deg"]) - truth["lon_deg"]) * 111e3 * math.cos(math.radians(truth["lat_deg"]))
         assert math.hypot(d_east, d_north) < 50.0
 
 
-def test_tlog_replay_gives_the_same_cycles(demo_run, replays):
+def test_tlog_replay_gives_the_same_cycles(sim_recording, replays):
     assert replays["n_tlog"] > 10_000
     assert without_update_ms(replays["tlog_summary"]["cycles"]) == without_update_ms(replays["summary"]["cycles"])
     assert replays["tlog_summary"]["hyperparameters"] == replays["summary"]["hyperparameters"]
 
 
-def test_a_log_ending_while_a_surfacing_is_confirmed_keeps_that_cycle(demo_run, replays, tmp_path):
+def test_a_log_ending_while_a_surfacing_is_confirmed_keeps_that_cycle(sim_recording, replays, tmp_path):
     """A .tlog cut right after the third surfacing's first fix (no fix left to confirm it with):
     the replay decides that surfacing with the fix it has, and it is the cycle the whole log gives."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -176,15 +179,14 @@ def test_a_log_ending_while_a_surfacing_is_confirmed_keeps_that_cycle(demo_run, 
     surface_s = full[2]["surface_time_s"]
     parser = mavlink.MAVLink(None)
     cut, boot_s = tmp_path / "cut.tlog", 0.0
-    with open(demo_run["mcap"], "rb") as f, open(cut, "wb") as out:
+    with open(sim_recording["mcap"], "rb") as f, open(cut, "wb") as out:
         for _, _, m in make_reader(f).iter_messages(topics=["/mavlink/in"], log_time_order=True):
             out.write(struct.pack(">Q", m.log_time // 1000) + m.data)
             msg = (parser.parse_buffer(m.data) or [None])[0]
             boot_s = max(boot_s, getattr(msg, "time_boot_ms", 0) / 1e3)   # GPS_RAW_INT carries Unix time
             if msg is not None and msg.get_type() == "GPS_RAW_INT" and boot_s >= surface_s - 1.0:
                 break
-    toml = Path(demo_run["log_dir"]) / "agent.toml"
-    proc = cli("replay", cut, "--summary-json", tmp_path / "cut.json", *(["--config", toml] if toml.exists() else []))
+    proc = cli("replay", cut, "--summary-json", tmp_path / "cut.json", "--config", sim_recording["config_toml"])
     finish(proc)
     cycles = json.loads((tmp_path / "cut.json").read_text())["cycles"]
     assert len(cycles) == 3
@@ -203,31 +205,37 @@ def test_summary_json_keys_and_first_forecast(replays):
     assert set(s["hyperparameters"]) and all(math.isfinite(v) for v in s["hyperparameters"].values())
 
 
-def test_replayed_drifts_match_the_simulators_truth(demo_run, replays):
+def test_replayed_drifts_match_the_simulators_truth(sim_recording, replays):
     for c in replays["summary"]["cycles"]:
-        tc, off_s = nearest_truth_cycle(c["surface_time_s"], demo_run["truth_data"])
+        tc, off_s = nearest_truth_cycle(c["surface_time_s"], sim_recording["truth_data"])
         assert off_s < 30.0
         err = drift_error_m(c, tc)
         assert err < 20.0, (c["index"], err)
 
 
 @pytest.fixture(scope="module")
-def cut_mcap(demo_run, tmp_path_factory):
-    """The demo MCAP cut in the middle of the chunk that ends past 40% of the file, as a killed
-    recorder leaves it; with the number of raw inbound packets in its complete chunks (mcap's index)."""
-    src = demo_run["mcap"]
+def cut_mcap(sim_recording, tmp_path_factory):
+    """The recording cut in the middle of the chunk that ends past 40% of the file, as a killed
+    recorder leaves it; with the number of raw inbound packets in its complete chunks (mcap's
+    index finds the chunk, mcap's stream reader counts the messages before the cut)."""
+    src = sim_recording["mcap"]
     with open(src, "rb") as f:
         summary = make_reader(f).get_summary()
     chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
-    # cut in the middle of the chunk that ends past 40% of the file
     cut_chunk = next(c for c in chunks if c.chunk_start_offset + c.chunk_length > 0.4 * src.stat().st_size)
     cut = cut_chunk.chunk_start_offset + cut_chunk.chunk_length // 2
-    complete = [c for c in chunks if c.chunk_start_offset + c.chunk_length <= cut]
-    end_ns = max(c.message_end_time for c in complete)
-    with open(src, "rb") as f:
-        expected = sum(1 for _, _, m in make_reader(f).iter_messages(topics=["/mavlink/in"]) if m.log_time <= end_ns)
+    data = src.read_bytes()[:cut]
+    topics, expected = {}, 0
+    try:
+        for record in StreamReader(io.BytesIO(data)).records:
+            if isinstance(record, Channel):
+                topics[record.id] = record.topic
+            elif isinstance(record, Message) and topics.get(record.channel_id) == "/mavlink/in":
+                expected += 1
+    except EndOfFile:       # the cut chunk
+        pass
     cut_path = tmp_path_factory.mktemp("cut") / "cut.mcap"
-    cut_path.write_bytes(src.read_bytes()[:cut])
+    cut_path.write_bytes(data)
     return cut_path, expected
 
 
@@ -245,14 +253,14 @@ def test_cut_mcap_replays_its_complete_chunks_with_a_warning(cut_mcap, replays, 
     assert without_update_ms(agent.cycles, SUMMARY_CYCLE_KEYS) == without_update_ms(full[:len(agent.cycles)])
 
 
-def test_rotated_and_resumed_sessions_replay_as_one(demo_run, replays, tmp_path):
+def test_rotated_and_resumed_sessions_replay_as_one(sim_recording, replays, tmp_path):
     """The demo's inbound packets recorded as a killed session A (tiny rotation size, a mission
     rotation) and a session B that resumed A (its "driftnav.resume" record names A, as
     agent.shell.resume writes it); replaying B's first part or the directory gives the live cycles."""
     parts_dir = tmp_path / "parts"
     now = [0]
-    live_config = mcap_metadata(demo_run["mcap"])["driftnav"]["config"]  # every live part names it
-    with open(demo_run["mcap"], "rb") as f:
+    live_config = mcap_metadata(sim_recording["mcap"])["driftnav"]["config"]  # every live part names it
+    with open(sim_recording["mcap"], "rb") as f:
         packets = [(m.log_time, m.data, m.publish_time)
                    for _, _, m in make_reader(f).iter_messages(topics=["/mavlink/in"])]
     a = Recorder(parts_dir, metadata={"config": live_config}, rotate_bytes=100_000, time_ns=lambda: now[0])
@@ -303,12 +311,12 @@ def test_full_disk_under_the_replays_recorder_keeps_it_going(cut_mcap, replays, 
     assert without_update_ms(agent.cycles, SUMMARY_CYCLE_KEYS) == without_update_ms(full[:len(agent.cycles)])
 
 
-def test_progress_line_on_request(demo_run, tmp_path, capsys, monkeypatch):
+def test_progress_line_on_request(sim_recording, tmp_path, capsys, monkeypatch):
     import agent.shell.replay as rp
 
     monkeypatch.setattr(rp, "PROGRESS_INTERVAL_S", 0.0)
     cut = tmp_path / "short.mcap"
-    cut.write_bytes(demo_run["mcap"].read_bytes()[:300_000])
+    cut.write_bytes(sim_recording["mcap"].read_bytes()[:300_000])
     replay(cut, progress=True)
     err = capsys.readouterr().err
     lines = [x.removeprefix("\x1b[K") for x in err.split("\r")]
@@ -318,13 +326,13 @@ def test_progress_line_on_request(demo_run, tmp_path, capsys, monkeypatch):
     assert counts == sorted(counts) and counts[0] >= 1024
 
 
-def test_two_replays_of_one_log_write_identical_channels_but_timing(demo_run, tmp_path):
+def test_two_replays_of_one_log_write_identical_channels_but_timing(sim_recording, tmp_path):
     """Determinism: every message of every channel, payload and log time, is the same in two
     replays; only /driftnav/timing (the host's measured durations) may differ."""
     outs = []
     for k in range(2):
         out = tmp_path / f"r{k}.mcap"
-        replay(demo_run["mcap"], out_path=out, progress=False)
+        replay(sim_recording["mcap"], out_path=out, progress=False)
         with open(out, "rb") as f:
             msgs = [(c.topic, m.log_time, m.publish_time, m.data) for _, c, m in
                     make_reader(f).iter_messages(log_time_order=True)]
@@ -337,11 +345,11 @@ def test_two_replays_of_one_log_write_identical_channels_but_timing(demo_run, tm
     assert timing and all(strict_json(m[3])["elapsed_ms"] >= 0 for m in timing)
 
 
-def test_progress_is_in_vehicle_time_with_percentage_and_eta(demo_run, capsys, monkeypatch):
+def test_progress_is_in_vehicle_time_with_percentage_and_eta(sim_recording, capsys, monkeypatch):
     import agent.shell.replay as rp
 
     monkeypatch.setattr(rp, "PROGRESS_INTERVAL_S", 0.0)     # redraw at every 1024 messages
-    rep = replay(demo_run["mcap"], progress=True)
+    rep = replay(sim_recording["mcap"], progress=True)
     err = capsys.readouterr().err
     lines = [x for x in err.replace("\r", "\n").split("\n") if x.startswith("\x1b[Kreplay")]
     assert lines, err[-500:]

@@ -1,4 +1,4 @@
-"""Status page: the sink's state against the agent's own summary of a real simulated run, the
+"""Status page: the sink's state against the agent's own summary of a simulated run, the
 HTTP API, and the page itself loaded in headless Chromium (Chrome DevTools protocol)."""
 
 from __future__ import annotations
@@ -56,10 +56,10 @@ def get_json(url: str):
 
 
 @pytest.fixture(scope="module")
-def fed(demo_run):
+def fed(sim_recording):
     status = StatusSink()
-    assert feed_recording(demo_run["mcap"], status) > 0
-    return status, demo_run
+    assert feed_recording(sim_recording["mcap"], status) > 0
+    return status, sim_recording
 
 
 def test_state_matches_the_agents_summary(fed):

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agent.core.config import AgentConfig
@@ -47,6 +50,7 @@ class Harness:
         self.to_ap: list = []
         config = config or AgentConfig(log_dir=None, learn_every=0, detector=THINNED)
         self.bed = AgentBed(config, send=self.to_ap.append, clock=self.wall, recorder=recorder)
+        self.recorder = recorder
         self.agent = self.bed.core
         self.gcs: MissionClient | None = None
         self.gcs_events: list = []
@@ -80,7 +84,10 @@ class Harness:
 
     def _to_ap(self, enc, msgs) -> None:
         for m in msgs:
-            for d in self.dec.parse_buffer(self._pack(enc, m)) or []:
+            buf = self._pack(enc, m)
+            if enc is self.enc_ag and self.recorder is not None:
+                self.recorder.raw("out", buf)       # as the live link records what it sends
+            for d in self.dec.parse_buffer(buf) or []:
                 self.to_agent(self.ap.handle(d, wall_s=self.wall()))
 
     def gcs_upload(self, items) -> None:
@@ -118,14 +125,39 @@ def sim_config(**kw) -> SimConfig:
 
 def recorded_run(sim: SimConfig, config: AgentConfig, mcap_path) -> Harness:
     """`Harness(sim, config).run()` with the agent's recorder writing `mcap_path` (the live
-    wiring's recording, on the harness's clock)."""
+    wiring's recording, on the harness's clock counted from the simulator's epoch: a host's Unix
+    clock, as a .tlog written from the recording needs)."""
     from agent.shell.runtime import close_recorder, open_recorder
 
     box: list[Harness] = []
-    rec = open_recorder(config, path=mcap_path, clock_ns=lambda: int(box[0].wall() * 1e9) if box else 0)
+    rec = open_recorder(config, path=mcap_path,
+                        clock_ns=lambda: int((sim.epoch_unix_s + (box[0].wall() if box else 0.0)) * 1e9))
     try:
         box.append(Harness(sim, config, recorder=rec))
         box[0].run()
     finally:
         close_recorder(rec)
     return box[0]
+
+
+def demo_recording(run_dir: Path, cycles: int = 6) -> dict:
+    """The demo's mission (`python -m agent demo`: a 10 km square in the simulator's default
+    double gyre, 600 s at the surface, seed 0) flown by the pure simulated autopilot against the
+    agent's core and recorded as the live agent records it, with the configuration read from a
+    TOML file (`--config` for the replays of a .tlog, which names none) and the summary JSON the
+    agent writes. Deterministic: every call gives the same recording. Keys: mcap, truth_data
+    (the simulator's truth document, as its --truth JSON holds it), summary_data, log_dir,
+    config_toml."""
+    from agent.shell.config import load_config
+    from agent.tools.demo import SQUARE_KM, SURFACE_S
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    toml = run_dir / "agent.toml"
+    toml.write_text("[detector]\n" + "".join(f"{k} = {v!r}\n" for k, v in THINNED.items()))
+    config = load_config(toml, log_dir=str(run_dir), summary_json=str(run_dir / "summary.json"))
+    sim = SimConfig(speedup=1000.0, dt_s=2.0, max_wall_hz=100.0, square_m=SQUARE_KM * 1e3, surface_s=SURFACE_S,
+                    cycles=cycles, seed=0, autostart="heartbeat")
+    h = recorded_run(sim, config, run_dir / "run.mcap")
+    return {"mcap": run_dir / "run.mcap", "truth_data": json.loads(json.dumps(h.ap.truth_document())),
+            "summary_data": json.loads((run_dir / "summary.json").read_text()), "log_dir": run_dir,
+            "config_toml": toml}
