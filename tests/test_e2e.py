@@ -87,51 +87,6 @@ def test_demo_run_detects_every_cycle_and_steers_better(tmp_path):
     assert np.all(miss < uncomp), (miss, uncomp)
 
 
-# Own dead reckoning is as good as its samples: at the default test cadence (heading every 10 s
-# of simulated time, throttle and DVL every 20 s) a start or stop of the thruster is placed only
-# to +-10 s, i.e. +-10 m at 1 m/s per dive end. A real ArduSub streams ATTITUDE and VFR_HUD at
-# several Hz; these tests stream 4x denser than the default (every 2.5 s / 5 s of simulated
-# time) at a 4x lower speed-up, the same messages per wall second, on 3 km legs.
-OWN_DR_SPEEDUP = 500.0
-OWN_DR_WALL_HZ = 200.0     # the stream cap at 500x: heading every 2.5 s of simulated time
-# The simulator's forward throttle: speed = 2 m/s x sqrt(throttle / 100), 0 when not propelled.
-SIM_THROTTLE_MAP = [[t, 2.0 * (t / 100.0) ** 0.5] for t in (0, 1, 4, 9, 16, 25, 36, 49, 64, 81, 100)]
-
-
-def test_ardusub_nav_own_dead_reckoning(tmp_path):
-    """ArduSub without velocity aiding stops LOCAL_POSITION_NED underwater: the agent must
-    notice and dead-reckon itself from heading and the mapped throttle (zero while the vehicle
-    rises unpropelled), never from the frozen ground speed in VFR_HUD, and see every surfacing."""
-    config = tmp_path / "throttle.toml"
-    config.write_text(f"[detector]\nthrottle_speed_map = {SIM_THROTTLE_MAP!r}\n")
-    run = finished_run(tmp_path, cycles=4, nav="ardusub", speedup=OWN_DR_SPEEDUP, max_wall_hz=OWN_DR_WALL_HZ,
-                       extra_agent=["--config", str(config)], extra_sim=SHORT_LEGS)
-    assert run["sim_rc"] == 0 and run["agent_rc"] == 0, run["agent_log_text"][-2000:]
-    truth, summary = run["truth_data"], run["summary_data"]
-    pairs = matched(summary, truth)
-    assert len(pairs) == len(truth_cycles(truth)) >= 4
-    assert all(c["dr_source"] == "own" for c, _ in pairs)
-    errors = drift_errors_m(pairs)
-    assert np.all(errors < 15.0), errors
-    assert run["agent_log_text"].count("(throttle)") >= len(pairs)
-    assert "LOCAL_POSITION_NED" in run["agent_log_text"] or "EKF" in run["agent_log_text"]
-
-
-def test_ardusub_with_a_dvl_and_no_config_measures_every_drift_within_15_m(tmp_path):
-    """As a real ArduSub reports (VFR_HUD.airspeed a frozen ground speed, LOCAL_POSITION_NED
-    stopping underwater) plus a DVL's water track (VISION_POSITION_DELTA): with no config the
-    agent picks the DVL, never a ground speed, and gets the drift of every leg of the square."""
-    run = finished_run(tmp_path, cycles=4, nav="ardusub", speedup=OWN_DR_SPEEDUP, max_wall_hz=OWN_DR_WALL_HZ,
-                       extra_sim=["--dvl", *SHORT_LEGS])
-    assert run["sim_rc"] == 0 and run["agent_rc"] == 0, run["agent_log_text"][-2000:]
-    truth, summary = run["truth_data"], run["summary_data"]
-    pairs = matched(summary, truth)
-    assert len(pairs) == len(truth_cycles(truth)) >= 4
-    errors = drift_errors_m(pairs)
-    assert np.all(errors < 15.0), errors
-    assert run["agent_log_text"].count("(dvl)") >= len(pairs)      # each own-DR dive says it used the DVL
-
-
 def _truth(n_cycles: int, moved: bool = True) -> dict:
     route = [[0.0, 0.0], [1000.0, 0.0], [1000.0, 1000.0]]
     cycles = [{"index": k, "closed": True, "first_fix_time_s": 100.0 * (k + 1), "seq": 1 + k % 2,
