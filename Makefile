@@ -16,8 +16,11 @@ $(STAMP): $(PY) pyproject.toml
 	$(PY) -m pip install --quiet --no-deps mavproxy
 	touch $(STAMP)
 
+# Two workers, a test module to each at a time (its module fixtures made once): the end-to-end
+# tests spend most of their time waiting for the simulator's clock, the other worker's tests use
+# the cores meanwhile.
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2 --dist loadscope
 
 # e.g. make demo DEMO_ARGS="--tide-mps 0.2" (a tidal ocean), DEMO_ARGS="--flow unsteady-double-gyre"
 DEMO_ARGS ?=
