@@ -609,8 +609,9 @@ def test_commands_params_and_mission_protocol_over_udp(sims, tmp_path):
             break
     assert m is not None and m.get_type() == "MISSION_ACK"
     assert m.type == A.MAV_MISSION_OPERATION_CANCELLED and len(reqs) == 6
-    gaps = np.diff(reqs)
-    assert np.all((0.15 < gaps) & (gaps < 0.5))
+    # one re-request every 0.25 s of wall time; this process reads each when the scheduler lets
+    # it (on a busy machine two can come in one read), so the spacing is judged over all five
+    assert 0.15 < (reqs[-1] - reqs[0]) / (len(reqs) - 1) < 0.5, np.diff(reqs)
 
 
 @pytest.mark.slow

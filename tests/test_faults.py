@@ -446,10 +446,9 @@ def test_process_loss_duplicates_reordering_corruption_and_bad_fixes(tmp_path):
     surfacing is still detected and every drift matches the truth. (A transfer at 30 % loss takes
     seconds of wall time, about one surfacing interval at 2000x, so most plans are superseded by
     the next one before they land.)"""
-    # 1000x (0.6 s of wall time at the surface): a transfer at 30 % loss needs retries of 0.25-1.5 s;
-    # 3 km legs: the faults are per packet, a shorter mission meets them as often
+    # 1000x (0.6 s of wall time at the surface): a transfer at 30 % loss needs retries of 0.25-1.5 s
     out = _run(tmp_path, 5, ["--loss", "0.3", "--duplicate", "0.2", "--reorder", "0.1", "--corrupt", "0.1",
-                             "--bad-fix-prob", "0.3", "--square-km", "3"], speedup=1000.0)
+                             "--bad-fix-prob", "0.3"], speedup=1000.0)
     doc, summary = out["truth_data"], out["summary_data"]
     pairs = match(summary["cycles"], doc)
     assert len(pairs) >= len(truth_cycles(doc)) - 1, (len(pairs), len(truth_cycles(doc)))

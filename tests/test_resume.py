@@ -29,7 +29,7 @@ from agent.shell.resume import RESUME_METADATA_NAME, plan_resume
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
-SIM_ARGS = ("--speedup", "2000", "--square-km", "10", "--surface-s", "600", "--autostart", "heartbeat")
+SIM_ARGS = ("--speedup", "2000", "--square-km", "25", "--surface-s", "600", "--autostart", "heartbeat")
 
 
 def start_agent(port: int, log_dir: Path, out: Path, *extra) -> subprocess.Popen:
@@ -67,14 +67,16 @@ def _strip(c: dict) -> dict:
 
 @pytest.fixture(scope="module")
 def killed_run(tmp_path_factory) -> dict:
-    """Agent + simulator; kill -9 the agent 1 s into the dive after its 2nd cycle; restart it."""
+    """Agent + simulator; kill -9 the agent 1 s into the dive after its 2nd cycle; restart it.
+    25 km legs at 2000x: the restarted agent must be listening before that dive ends (12 s
+    later), and a busy machine can take several seconds to start a Python process."""
     tmp_path = tmp_path_factory.mktemp("kill9")
     port = free_udp_port()
     log1, log2, sim_log = tmp_path / "agent1.log", tmp_path / "agent2.log", tmp_path / "sim.log"
     truth_path, s1, s2 = tmp_path / "truth.json", tmp_path / "summary1.json", tmp_path / "summary2.json"
     agent = start_agent(port, tmp_path, log1, "--summary-json", str(s1))
     time.sleep(0.5)
-    sim = start_sim(port, truth_path, sim_log, "--cycles", "5")
+    sim = start_sim(port, truth_path, sim_log, "--cycles", "4")
     try:
         def mid_dive():
             text = log1.read_text()
