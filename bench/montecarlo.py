@@ -45,6 +45,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from agent.estimation.ensemble import Ensemble  # noqa: E402
 from agent.estimation.estimator import CurrentEstimator, DacEstimator  # noqa: E402
 from bench.report import utc_stamp, write_json  # noqa: E402
 from sim.flows import random_double_gyre  # noqa: E402
@@ -58,7 +59,9 @@ MARGIN_M = 5e3
 LATITUDE_DEG = 43.0
 SCENARIOS = ("static", "oscillating", "tidal", "inertial", "drifting-eddy")
 SPACETIME = dict(time_model="se", constituents=("M2", "S2", "K1", "O1", "inertial"), latitude_deg=LATITUDE_DEG)
-DEFAULT_METHODS = ("incompressible", "spacetime", "standard", "dac", "persistence")
+DEFAULT_METHODS = ("ensemble", "incompressible", "spacetime", "standard", "dac", "persistence")
+# The forecast's 95 % circle: 2.45 per-axis standard deviations (chi-square, 2 degrees of freedom).
+CIRCLE_95 = math.sqrt(-2.0 * math.log(0.05))
 
 
 @dataclass(frozen=True)
@@ -76,6 +79,8 @@ VEHICLES = {"auv": Vehicle(25e3, 1.0, 8),        # the paper's protocol
 
 def make_estimator(name: str):
     """A fresh estimator for a method name (None for the forecast-only persistence)."""
+    if name == "ensemble":   # the agent's default: every candidate prior, combined by its forecasts
+        return Ensemble(latitude_deg=LATITUDE_DEG)
     if name == "incompressible":
         return CurrentEstimator("incompressible")
     if name == "spacetime":
@@ -153,7 +158,7 @@ def run_trial(seed: int, methods=None, scenario: str = "static", gyre_m: float =
     out = {}
     for name in methods or DEFAULT_METHODS:
         est = make_estimator(name)
-        field, forecast = [], []
+        field, forecast, covered = [], [], []
         for k in range(len(dives) - 1):
             cycle = dives[k][0]
             est.add_cycle(cycle)
@@ -162,8 +167,10 @@ def run_trial(seed: int, methods=None, scenario: str = "static", gyre_m: float =
             t = cycle.surface_time_s
             field.append(normalized_error(est.predict(grid, t)[0], flow.velocity(grid, t)))
             nxt, true_drift = dives[k + 1]
-            forecast.append(float(np.hypot(*(est.predict_drift(nxt.time_s, nxt.dr_en_m)[0] - true_drift))))
-        out[name] = {"field": field, "forecast_m": forecast}
+            mean, cov = est.predict_drift(nxt.time_s, nxt.dr_en_m)
+            forecast.append(float(np.hypot(*(mean - true_drift))))
+            covered.append(bool(forecast[-1] <= CIRCLE_95 * math.sqrt(0.5 * np.trace(cov))))
+        out[name] = {"field": field, "forecast_m": forecast, "covered": covered}
     return out
 
 
@@ -184,7 +191,8 @@ def summarize(trials: list[dict], scenario: str) -> dict:
         fc = np.array([t[name]["forecast_m"] for t in trials])
         row |= {"forecast_median_m": np.median(fc, axis=0).round(1).tolist(),
                 "forecast_p90_m": np.percentile(fc, 90, axis=0).round(1).tolist(),
-                "forecast_rms_median_m": round(float(np.median(mission_rms_m(fc))), 1)}
+                "forecast_rms_median_m": round(float(np.median(mission_rms_m(fc))), 1),
+                "coverage_95": round(float(np.mean([t[name]["covered"][1:] for t in trials])), 3)}
         methods[name] = row
     if "persistence" in methods:   # the replay skill report's measure, trial by trial
         base = mission_rms_m(np.array([t["persistence"]["forecast_m"] for t in trials]))
@@ -210,8 +218,8 @@ def print_table(summary: dict, file=sys.stdout) -> None:
     print("mission forecast RMS (dives 2.., median over trials; and its ratio to persistence's)", file=file)
     for name, s in summary["methods"].items():
         ratio = s.get("forecast_rms_vs_persistence_median")
-        print(f"{name:<15}{s['forecast_rms_median_m']:>8.0f} m" + (f"  {ratio:.2f}x" if ratio is not None else ""),
-              file=file)
+        print(f"{name:<15}{s['forecast_rms_median_m']:>8.0f} m" + (f"  {ratio:.2f}x" if ratio is not None else "")
+              + f"  95 % circle holds {100 * s['coverage_95']:.0f} %", file=file)
 
 
 def plot(summary: dict, trials, path: Path) -> None:

@@ -71,17 +71,18 @@ def _tidal_current(en_m, time_s):
 
 
 def test_a_glider_replay_forecasts_a_tidal_mission_better_than_persistence(tmp_path):
-    """Without a configured time_model a glider log gets the time-aware prior: on 4 h dives in a
-    tide its next-dive forecast beats persistence by more than 30 %; a configured static model is
-    honoured (and forecasts worse)."""
+    """Without a configured prior a glider log gets the ensemble of candidate priors: on 4 h dives
+    in a tide its next-dive forecast beats persistence by more than 30 %, the tidal member carries
+    the weight, and a configured single static prior is honoured (and forecasts worse)."""
     mission = simulate_mission(n_dives=12, seed=0, dive_s=4 * 3600.0, current=_tidal_current)
     folder = tmp_path / "sg"
     write_seaglider_mission(folder, mission)
-    timed = replay(folder, progress=False)
+    combined = replay(folder, progress=False)
     static = replay(folder, progress=False, config=AgentConfig(estimator={"time_model": "static"}))
-    assert timed.estimator.time_model == "se" and "inertial" in timed.estimator.constituents
+    weights = combined.estimator.weights_
+    assert max(weights, key=weights.get) == "tidal", weights
     assert static.estimator.time_model == "static" and not static.estimator.constituents
-    skill, static_skill = timed.core.forecast_skill(), static.core.forecast_skill()
+    skill, static_skill = combined.core.forecast_skill(), static.core.forecast_skill()
     assert skill.n_dives == 11
     assert skill.driftnav_rms_m < 0.7 * skill.persistence_rms_m, (skill.line(), static_skill.line())
     assert skill.driftnav_rms_m < static_skill.driftnav_rms_m

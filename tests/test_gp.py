@@ -23,11 +23,16 @@ def random_observations(rng, n=5):
     return obs
 
 
+def features(weights):
+    """A drift's noise features (duration, distance, surface time, forecast std) for a test dive."""
+    return np.array([weights.sum(), 0.4 * weights.sum(), 0.05 * weights.sum(), 300.0])
+
+
 def build(obs, kernel=KERNEL, noise=NOISE):
     gp = FunctionalGP(kernel, noise)
     for nodes, weights, value, is_drift in obs:
         if is_drift:
-            gp.add(nodes, weights, value, kind=DRIFT, fixed_var_m2=(50.0, 50.0), duration_s=weights.sum(), forecast_std_m=300.0)
+            gp.add(nodes, weights, value, kind=DRIFT, fixed_var_m2=(50.0, 50.0), features=features(weights))
         else:
             gp.add(nodes, weights, value, kind=DIRECT, fixed_var_m2=(20.0, 30.0))
     return gp
@@ -50,7 +55,10 @@ def dense_joint(obs, points, kernel=KERNEL, noise=NOISE):
     r = []
     for nodes, weights, value, is_drift in obs:
         if is_drift:
-            r += [NOISE.var_m2(50.0, weights.sum(), np.hypot(*value), 300.0)] * 2
+            duration, distance, surface, forecast_std = features(weights)
+            r += [50.0 + (NOISE.rate_mps * duration) ** 2 + (NOISE.rel * np.hypot(*value)) ** 2
+                  + (NOISE.distance_rel * distance) ** 2 + (NOISE.surface_mps * surface) ** 2
+                  + (NOISE.unknown * forecast_std) ** 2] * 2
         else:
             r += [20.0, 30.0]
     kxx = np.block([[k(a, b) for b in points] for a in points])

@@ -127,7 +127,7 @@ def test_fixed_parameters_are_held_out_of_theta():
 
 
 def test_drift_noise_uses_the_same_parameter_machinery():
-    noise = DriftNoise(2e-3, 0.05, 0.1)
-    np.testing.assert_allclose(noise.theta, np.log([2e-3, 0.05, 0.1]))
+    noise = DriftNoise(2e-3, 0.05, 0.1, 0.01, 0.03)
+    np.testing.assert_allclose(noise.theta, np.log([2e-3, 0.05, 0.1, 0.01, 0.03]))
     assert noise.with_theta(noise.theta + np.log(2)).rel == pytest.approx(0.1)
-    assert len(noise.bounds) == len(noise.prior_log_std) == 3
+    assert len(noise.bounds) == len(noise.prior_log_std) == 5

@@ -20,6 +20,7 @@ MODELS = {
     "helmholtz, matern, steady part, speed scale": {"kernel": "helmholtz", "time_model": "matern52",
                                                     "steady_var_mps2": 0.05, "learn_speed_scale": True},
     "standard with a tide": {"kernel": "standard", "constituents": ("S2",)},
+    "ornstein-uhlenbeck in time": {"kernel": "incompressible", "time_model": "matern12", "length_m": 300e3},
 }
 
 

@@ -79,7 +79,7 @@ def test_functional_gp_in_space_time_matches_dense_conditioning():
         nodes = np.column_stack([rng.uniform(-30e3, 30e3, size=(m, 2)), rng.uniform(0, 2 * 86400.0, size=m)])
         weights = rng.uniform(100, 3000, size=m)
         value = rng.normal(0, 500, size=2)
-        gp.add(nodes, weights, value, kind=DRIFT, fixed_var_m2=(50.0, 50.0), duration_s=weights.sum())
+        gp.add(nodes, weights, value, kind=DRIFT, fixed_var_m2=(50.0, 50.0), features=(weights.sum(), 0.0, 0.0, 0.0))
         obs.append((nodes, weights, value))
     pts = np.column_stack([rng.uniform(-30e3, 30e3, size=(4, 2)), rng.uniform(0, 3 * 86400.0, size=4)])
 
@@ -94,7 +94,7 @@ def test_functional_gp_in_space_time_matches_dense_conditioning():
             koo[2 * i:2 * i + 2, 2 * j:2 * j + 2] = sum(wa * wb * k(a, b) for a, wa in zip(ni, wi) for b, wb in zip(nj, wj))
         for q, x in enumerate(pts):
             kxo[2 * q:2 * q + 2, 2 * i:2 * i + 2] = sum(wa * k(x, a) for a, wa in zip(ni, wi))
-        r = noise.var_m2(50.0, wi.sum(), np.hypot(*obs[i][2]))
+        r = 50.0 + (noise.rate_mps * wi.sum()) ** 2 + (noise.rel * np.hypot(*obs[i][2])) ** 2
         koo[2 * i:2 * i + 2, 2 * i:2 * i + 2] += r * np.eye(2)
     z = np.concatenate([o[2] for o in obs])
     mean, cov = gp.predict(pts)
@@ -351,7 +351,7 @@ def test_cross_covariance_at_moving_points_matches_the_formula_across_blocks_and
     for t in times:
         nodes = np.column_stack([rng.uniform(-20e3, 20e3, size=(4, 2)), t + rng.uniform(0, 3 * HOUR, size=4)])
         weights = rng.uniform(500, 3000, size=4)
-        gp.add(nodes, weights, rng.normal(0, 300, size=2), fixed_var_m2=(50.0, 50.0), duration_s=weights.sum())
+        gp.add(nodes, weights, rng.normal(0, 300, size=2), fixed_var_m2=(50.0, 50.0), features=(weights.sum(), 0.0, 0.0, 0.0))
         nodes_all.append(nodes)
         weights_all.append(weights)
     t_pts = times[-1] + np.linspace(0, 4 * HOUR, 40)

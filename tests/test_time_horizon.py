@@ -9,7 +9,7 @@ from agent.estimation.estimator import CurrentEstimator
 from agent.estimation.gp import FunctionalGP
 from agent.estimation.noise import DriftNoise
 from agent.estimation.kernels import (
-    NEGLIGIBLE_FACTOR, Incompressible, Oscillation, SpaceTime, Sum, TimeMatern52, TimeSE,
+    NEGLIGIBLE_FACTOR, Incompressible, Oscillation, SpaceTime, Sum, TimeMatern12, TimeMatern52, TimeSE,
 )
 from sim.flows import DoubleGyre
 from sim.vehicle import VehicleConfig, run_route, square_route
@@ -22,6 +22,7 @@ DAY = 86400.0
     (TimeSE(5 * HOUR), lambda dt: np.exp(-0.5 * (dt / (5 * HOUR)) ** 2)),
     (TimeMatern52(5 * HOUR), lambda dt: (1 + math.sqrt(5) * np.abs(dt) / (5 * HOUR)
                                          + 5 * dt**2 / (3 * (5 * HOUR) ** 2)) * np.exp(-math.sqrt(5) * np.abs(dt) / (5 * HOUR))),
+    (TimeMatern12(5 * HOUR), lambda dt: np.exp(-np.abs(dt) / (5 * HOUR))),
     (Oscillation(12.42 * HOUR, 2 * DAY), lambda dt: np.cos(2 * np.pi * dt / (12.42 * HOUR)) * np.exp(-0.5 * (dt / (2 * DAY)) ** 2)),
 ])
 def test_a_time_factor_is_its_formula_inside_the_horizon_and_exactly_zero_beyond(factor, formula):
@@ -51,7 +52,7 @@ def _long_record(kernel, n=150, span_s=40 * DAY, seed=5):
     for t in np.sort(rng.uniform(0, span_s, size=n)):
         nodes = np.column_stack([rng.uniform(-20e3, 20e3, size=(3, 2)), t + np.array([0.0, 1.5, 3.0]) * HOUR])
         weights = rng.uniform(500, 3000, size=3)
-        gp.add(nodes, weights, rng.normal(0, 300, size=2), fixed_var_m2=(50.0, 50.0), duration_s=weights.sum())
+        gp.add(nodes, weights, rng.normal(0, 300, size=2), fixed_var_m2=(50.0, 50.0), features=(weights.sum(), 0.0, 0.0, 0.0))
     return gp
 
 

@@ -407,10 +407,13 @@ class AgentCore:
         self.cycles.append({k: v for k, v in rec.items() if k != "track"} | {"update_ms": round(float(spent), 3)})
         std = np.sqrt(np.maximum(np.diag(up.current_cov), 0.0))
         pred_err = math.hypot(*(up.result.predicted_drift_en_m - cycle.drift_en_m))
+        weights = rec["weights"]
+        models = ("; models " + ", ".join(f"{m} {w:.2f}" for m, w in weights.items())) if weights else ""
         out: list = [Log(logging.INFO, f"estimate updated (cycle {rec['index']}): current at vehicle E "
                                        f"{up.current_mean[0]:+.3f} N {up.current_mean[1]:+.3f} m/s (± {std[0]:.3f}, "
                                        f"{std[1]:.3f}); drift {math.hypot(*cycle.drift_en_m):.0f} m, forecast off by "
-                                       f"{pred_err:.0f} m; EM {up.result.em_iterations} it")]
+                                       f"{pred_err:.0f} m (± {rec['predicted_drift_std_m']:.0f}); EM "
+                                       f"{up.result.em_iterations} it{models}")]
         out.append(self._timing("update", rec["index"], elapsed_ms, update_ms=float(up.result.update_ms)))
         if frame is not None:
             lat, lon = frame.to_latlon(cycle.fix_en_m)

@@ -19,7 +19,7 @@ import numpy as np
 
 from agent.core.geo import LocalFrame
 from agent.estimation.compensate import compensate_plan
-from agent.estimation.estimator import CurrentEstimator
+from agent.estimation.ensemble import make_estimator
 from agent.navigation.steering import SteeringPlan, remaining_targets, steering_plan
 from agent.recording.channels import field_grid_en_m
 
@@ -123,13 +123,14 @@ def plan_after_surfacing(request: PlanRequest, start_en_m, field_model, start_ti
 
 
 class EstimationWorker:
-    """Owns the CurrentEstimator and runs jobs on it (see the module docstring)."""
+    """Owns the estimator (`make_estimator` of the configuration's options: by default the
+    ensemble of candidate priors) and runs jobs on it (see the module docstring)."""
 
     def __init__(self, estimator_kwargs: dict | None = None, learn_every: int = 1):
         kwargs = dict(estimator_kwargs or {})
         kwargs.setdefault("learn_every", 0)  # re-learning is its own job, scheduled by the core
         self._kwargs = kwargs
-        self.estimator = CurrentEstimator(**kwargs)
+        self.estimator = make_estimator(kwargs)
         self.learn_every = learn_every
         self._area: list[np.ndarray] = []
         self._cycles: list = []
@@ -138,11 +139,11 @@ class EstimationWorker:
         """The inertial term's latitude from the frame origin (the EKF origin or the first good
         fix) when the configuration gives none; settled before the first observation, since
         the prior's inertial period depends on it."""
-        if ("inertial" not in self._kwargs.get("constituents", ()) or self._kwargs.get("latitude_deg") is not None
+        if (not self.estimator.needs_latitude or self._kwargs.get("latitude_deg") is not None
                 or origin_lat_deg is None or self._area):
             return
         self._kwargs["latitude_deg"] = float(origin_lat_deg)
-        self.estimator = CurrentEstimator(**self._kwargs)
+        self.estimator = make_estimator(self._kwargs)
 
     def _hyperparameters(self) -> dict:
         """The estimate's hyperparameters; {} while its prior cannot be built (no latitude yet)."""
@@ -156,13 +157,13 @@ class EstimationWorker:
         """The latitude the inertial term uses (configured or adopted); None before either."""
         return self._kwargs.get("latitude_deg")
 
-    def _with_speed_scale(self) -> CurrentEstimator:
+    def _with_speed_scale(self):
         """The estimate, learning the speed scale from now on (rebuilt from the cycles so far):
         a dive dead-reckoned at a nominal speed has an unknown scale the drifts reveal. The
         user's explicit `learn_speed_scale` is left alone."""
         if self.estimator.learn_speed_scale or "learn_speed_scale" in self._kwargs:
             return self.estimator.copy()
-        rebuilt = CurrentEstimator(**(self._kwargs | {"learn_speed_scale": True}))
+        rebuilt = make_estimator(self._kwargs | {"learn_speed_scale": True})
         for cycle in self._cycles:
             rebuilt.add_cycle(cycle, learn=False)
         return rebuilt
@@ -210,9 +211,9 @@ class EstimationWorker:
         return up
 
     def _plan(self, request: PlanRequest, start_en_m, time_s: float) -> tuple[SteeringPlan | None, str]:
-        timed = getattr(self.estimator, "time_model", "static") != "static" or getattr(self.estimator, "constituents", ())
         try:
-            plan = plan_after_surfacing(request, start_en_m, self.estimator, time_s if timed else None)
+            plan = plan_after_surfacing(request, start_en_m, self.estimator,
+                                        time_s if self.estimator.varies_in_time else None)
             if plan is not None and not all(np.all(np.isfinite(a.aim_en_m)) for a in plan.aims):
                 raise FloatingPointError("non-finite aim point")
         except Exception as exc:

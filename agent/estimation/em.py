@@ -49,6 +49,14 @@ class Segments:
         return self.start_time_s + 0.5 * (tb[:-1] + tb[1:])
 
     @property
+    def path_length_m(self) -> float:
+        """Length of the dead-reckoned path through its boundaries and midpoints in time order
+        (the distance travelled through the water, as the estimator samples the track)."""
+        pts = np.empty((2 * len(self.dt_s) + 1, 2))
+        pts[0::2], pts[1::2] = self.dr_boundary_en_m, self.dr_mid_en_m
+        return float(np.sum(np.hypot(*np.diff(pts, axis=0).T)))
+
+    @property
     def design(self) -> np.ndarray:
         """(2, 2) F: how a speed-scale error and a heading bias move the dive's end."""
         d = self.dr_boundary_en_m[-1] - self.dr_boundary_en_m[0]

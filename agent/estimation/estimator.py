@@ -30,7 +30,7 @@ from agent.core.records import MAX_DRIFT_SPEED_MPS, Cycle, CycleResult
 from agent.estimation.em import Segments, em_cycle, quadrature_nodes, segment_cycle, segment_track, trajectory
 from agent.estimation.gp import DIRECT, DRIFT, FunctionalGP
 from agent.estimation.kernels import with_time
-from agent.estimation.noise import DriftNoise
+from agent.estimation.noise import DriftNoise, dive_features, still_ends
 from agent.estimation.prior import LENGTH_GRID_M, build_kernel, learn, validate_prior_options
 
 
@@ -57,7 +57,7 @@ def validate_cycle(cycle: Cycle, max_drift_speed_mps: float = MAX_DRIFT_SPEED_MP
 class _Dive:
     seg: Segments
     cycle: Cycle           # its ends only (`_ends`): the track lives on resampled in `seg`
-    forecast_std_m: float  # the forecast's std at solve time (enters the drift noise)
+    features: np.ndarray   # what its drift's error grows with (noise.FEATURES), forecast std at solve time
 
 
 def _ends(cycle: Cycle) -> Cycle:
@@ -86,7 +86,7 @@ class CurrentEstimator:
     ----------
     kernel : "incompressible" | "standard" | "helmholtz"
     mode : "integral" | "paper"
-    time_model : "static" | "se" | "matern52" -- coherence of the field in time
+    time_model : "static" | "se" | "matern52" | "matern12" -- coherence of the field in time
     constituents : any of "M2", "S2", "K1", "O1", "inertial" -- quasi-periodic terms
     latitude_deg : needed for "inertial" (f = 2 Omega sin(lat)) by the first update; the agent
         passes its frame origin's when none is configured
@@ -175,6 +175,16 @@ class CurrentEstimator:
         return out
 
     @property
+    def varies_in_time(self) -> bool:
+        """Whether the prior lets the field change in time (forecasts then need their times)."""
+        return self.time_model != "static" or bool(self.constituents)
+
+    @property
+    def needs_latitude(self) -> bool:
+        """Whether the prior has an inertial term (its period needs the latitude)."""
+        return "inertial" in self.constituents
+
+    @property
     def gp_(self) -> FunctionalGP:
         return self._fitted().gp
 
@@ -237,11 +247,11 @@ class CurrentEstimator:
                     "heading_bias_rad": self.heading_bias_rad_, "heading_bias_std_rad": self.heading_bias_std_rad_}
         return out
 
-    def _drift_noise_var(self, gp: FunctionalGP, cycle: Cycle, drift_m: float, forecast_std_m: float) -> float:
+    def _drift_noise_var(self, gp: FunctionalGP, cycle: Cycle, drift_m: float, features) -> float:
         gps_var = cycle.start_std_m**2 + cycle.fix_std_m**2
         if self.mode == "paper":
             return gps_var
-        return float(gp.noise.var_m2(gps_var, cycle.duration_s, drift_m, forecast_std_m))
+        return float(gp.noise.var_m2(gps_var, features, drift_m))
 
     # ----- updates -----
     def add_cycle(self, cycle: Cycle, learn: bool | None = None) -> CycleResult:
@@ -258,13 +268,14 @@ class CurrentEstimator:
         forecast = em_cycle(gp, seg, None, max_iter=self.max_em_iter, tol_m=self.em_tol_m)
         predicted = forecast.drift_mean_en_m if gp.n_obs else np.zeros(2)
         forecast_std = float(np.sqrt(0.5 * np.trace(forecast.drift_cov_m2)))
-        pred_var = self._drift_noise_var(gp, cycle, float(np.hypot(*predicted)), forecast_std)
+        features = dive_features(cycle.time_s, cycle.dr_en_m, seg.path_length_m, forecast_std)
+        pred_var = self._drift_noise_var(gp, cycle, float(np.hypot(*predicted)), features)
         predicted_cov = forecast.drift_cov_m2 + pred_var * np.eye(2)
         drift = cycle.drift_en_m
-        noise_var = self._drift_noise_var(gp, cycle, float(np.hypot(*drift)), forecast_std)
+        noise_var = self._drift_noise_var(gp, cycle, float(np.hypot(*drift)), features)
         fit = em_cycle(gp, seg, drift, noise_var, self.max_em_iter, self.em_tol_m, warm=forecast.last_eval)
         new_gp = gp.copy()
-        dive = _Dive(seg, _ends(cycle), forecast_std)
+        dive = _Dive(seg, _ends(cycle), features)
         if self.mode == "paper":
             var = self.pseudo_std_mps**2
             for p, w in zip(np.column_stack([fit.mid_en_m, seg.mid_time_s]), fit.current_en_mps):
@@ -292,12 +303,16 @@ class CurrentEstimator:
         """The cycle with its track kept only at the times `add_cycle` reads it (the segments'
         boundaries and midpoints, 2 n_segments + 1 samples): an estimator with this one's
         `n_segments` gets exactly the same result from it as from the whole telemetry track,
-        so a caller that keeps cycles to rebuild an estimate can keep these instead."""
+        so a caller that keeps cycles to rebuild an estimate can keep these instead. The samples
+        where the track's still ends meet its motion are kept too (the noise's surface time)."""
         t = cycle.time_s
         boundary = np.linspace(t[0], t[-1], self.n_segments + 1)   # as `segment_track` cuts it
-        times = np.empty(2 * self.n_segments + 1)
-        times[0::2] = boundary
-        times[1::2] = 0.5 * (boundary[:-1] + boundary[1:])
+        cuts = np.empty(2 * self.n_segments + 1)
+        cuts[0::2] = boundary
+        cuts[1::2] = 0.5 * (boundary[:-1] + boundary[1:])
+        h, k = still_ends(t, cycle.dr_en_m)
+        ends = t[[i for i in (h, h + 1, k - 1, k) if 0 <= i < len(t)]]
+        times = np.union1d(cuts, ends)
         dr = np.column_stack([np.interp(times, t, cycle.dr_en_m[:, 0]), np.interp(times, t, cycle.dr_en_m[:, 1])])
         return replace(cycle, time_s=times, dr_en_m=dr)
 
@@ -306,7 +321,7 @@ class CurrentEstimator:
         cycle = dive.cycle
         gps_var = cycle.start_std_m**2 + cycle.fix_std_m**2
         gp.add(nodes, weights, cycle.drift_en_m, kind=DRIFT, fixed_var_m2=(gps_var, gps_var),
-               duration_s=cycle.duration_s, forecast_std_m=dive.forecast_std_m,
+               features=dive.features,
                design=dive.seg.design if gp.n_linear else None)
 
     @staticmethod
@@ -418,7 +433,7 @@ class CurrentEstimator:
         res = em_cycle(gp, seg, None, max_iter=self.max_em_iter, tol_m=self.em_tol_m)
         mean = res.drift_mean_en_m if gp.n_obs else np.zeros(2)
         std = float(np.sqrt(0.5 * np.trace(res.drift_cov_m2)))
-        var = float(gp.noise.var_m2(0.0, t[-1] - t[0], float(np.hypot(*mean)), std))
+        var = float(gp.noise.var_m2(0.0, dive_features(t, dr, seg.path_length_m, std), float(np.hypot(*mean))))
         return mean, res.drift_cov_m2 + var * np.eye(2)
 
 

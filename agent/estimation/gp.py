@@ -26,7 +26,7 @@ from scipy.linalg import cho_solve, solve_triangular
 
 from agent.estimation.kernel_grads import parts_grads
 from agent.estimation.kernels import Kernel, Offsets, with_time
-from agent.estimation.noise import DriftNoise
+from agent.estimation.noise import N_FEATURES, DriftNoise
 
 DRIFT, DIRECT = 0, 1
 # Kernel entries evaluated at once: 256 kB temporaries stay in cache (and out of the allocator's
@@ -73,8 +73,7 @@ class FunctionalGP:
         self._values = np.empty((0, 2))
         self._kind = np.empty(0, dtype=int)
         self._fixed_var = np.empty((0, 2))  # GPS variance for drifts, std^2 for direct ones
-        self._duration = np.empty(0)
-        self._forecast_std = np.empty(0)
+        self._features = np.empty((0, N_FEATURES))   # what each drift's error grows with (noise.FEATURES)
         self._design = np.empty((0, 2, p))  # F_i per observation
         self._blocks_cache: tuple[int, list] = (-1, [])
         self._chol = np.empty((0, 0))
@@ -159,10 +158,11 @@ class FunctionalGP:
         live = (kept[2] >= times.min() - horizon) & (kept[1] <= times.max() + horizon)
         return int(np.argmax(live)) if live.any() else self.n_obs
 
-    def _noise_var(self, kind, fixed_var, duration, values, noise: DriftNoise, forecast_std) -> np.ndarray:
+    @staticmethod
+    def _noise_var(kind, fixed_var, features, values, noise: DriftNoise) -> np.ndarray:
         """(n, 2) per-axis noise variance of observations."""
         drift_m = np.hypot(values[:, 0], values[:, 1])
-        drift_var = noise.var_m2(fixed_var, duration[:, None], drift_m[:, None], forecast_std[:, None])
+        drift_var = fixed_var + noise.extra_var_m2(features, drift_m)[:, None]
         return np.where((kind == DRIFT)[:, None], drift_var, fixed_var)
 
     def _linear_gram(self, design_a: np.ndarray, design_b: np.ndarray, linear_var=None) -> np.ndarray:
@@ -301,17 +301,18 @@ class FunctionalGP:
         else:
             k = self._functional_gram(self._nodes, self._weights, self._starts_arr,
                                       self._nodes, self._weights, self._starts_arr, kernel)
-        r = self._noise_var(self._kind, self._fixed_var, self._duration, self._values, noise, self._forecast_std)
+        r = self._noise_var(self._kind, self._fixed_var, self._features, self._values, noise)
         k[np.diag_indices_from(k)] += r.reshape(-1)   # in place: k is this call's own array
         if self.n_linear:
             k += self._linear_gram(self._design, self._design, linear_var)
         return k
 
     def add(self, nodes, weights, value, *, kind: int = DRIFT, fixed_var_m2=(0.0, 0.0),
-            duration_s: float = 0.0, forecast_std_m: float = 0.0, design=None) -> None:
+            features=None, design=None) -> None:
         """Append one observation, extending the Cholesky factor by its block row.
 
-        `nodes` are (M, 2) east/north or (M, 3) with times; `design` is the (2, P) matrix F of
+        `nodes` are (M, 2) east/north or (M, 3) with times; `features` what a drift's error grows
+        with (`noise.dive_features`; zeros when omitted); `design` is the (2, P) matrix F of
         the linear unknowns (zeros when omitted). Attributes are rebound to new arrays, never
         written in place, so a `copy()` taken before is unaffected; on an error nothing changes."""
         nodes = with_time(nodes)
@@ -327,8 +328,9 @@ class FunctionalGP:
             raise ValueError("observation has non-finite nodes, weights, value or design")
         start = np.zeros(1, dtype=np.intp)
         k_new = self._functional_gram(nodes, weights, start, nodes, weights, start, self.kernel)
-        r = self._noise_var(np.array([kind]), fixed, np.array([duration_s]), value, self.noise,
-                            np.array([forecast_std_m]))
+        feats = np.zeros((1, N_FEATURES)) if features is None else \
+            np.asarray(features, dtype=np.float64).reshape(1, N_FEATURES)
+        r = self._noise_var(np.array([kind]), fixed, feats, value, self.noise)
         k_new = k_new + np.diag(r.reshape(-1))
         if self.n_linear:
             k_new = k_new + self._linear_gram(f_new, f_new)
@@ -362,8 +364,7 @@ class FunctionalGP:
         out._values = np.vstack([self._values, value])
         out._kind = np.append(self._kind, kind)
         out._fixed_var = np.vstack([self._fixed_var, fixed])
-        out._duration = np.append(self._duration, duration_s)
-        out._forecast_std = np.append(self._forecast_std, forecast_std_m)
+        out._features = np.vstack([self._features, feats])
         out._design = np.concatenate([self._design, f_new])
         out._chol = chol
         out._z = z
@@ -484,10 +485,10 @@ class FunctionalGP:
             if k + 1 != nk:
                 raise ValueError(f"kernel {type(kernel).__name__} has {nk} parameters but {k + 1} derivatives")
         drift = (self._kind == DRIFT)[:, None]
-        drift_m = np.hypot(self._values[:, 0], self._values[:, 1])[:, None]
+        drift_m = np.hypot(self._values[:, 0], self._values[:, 1])
         w_diag = np.diag(w).reshape(-1, 2)
-        for j, dr in enumerate(noise.var_m2_log_grads(self._duration[:, None], drift_m, self._forecast_std[:, None])):
-            grad[nk + j] = 0.5 * float(np.sum(w_diag * np.where(drift, dr, 0.0)))
+        for j, dr in enumerate(noise.var_m2_log_grads(self._features, drift_m)):
+            grad[nk + j] = 0.5 * float(np.sum(w_diag * np.where(drift, dr[:, None], 0.0)))
         return lml, grad
 
     def subset(self, which: slice) -> "FunctionalGP":
@@ -503,7 +504,6 @@ class FunctionalGP:
         out._values = self._values[idx]
         out._kind = self._kind[idx]
         out._fixed_var = self._fixed_var[idx]
-        out._duration = self._duration[idx]
-        out._forecast_std = self._forecast_std[idx]
+        out._features = self._features[idx]
         out._design = self._design[idx]
         return out

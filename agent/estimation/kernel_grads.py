@@ -13,7 +13,8 @@ A space-time block is the spatial block times the time factor k_t(dt): the spati
 derivatives are the spatial ones times k_t, a time parameter's is the spatial block times
 dk_t/d log tau, with (x = dt / tau)
 
-    SE and the oscillation's envelope: k_t x^2,    Matern-5/2 (s = sqrt5 |dt| / tau): s^2 (1 + s) e^-s / 3.
+    SE and the oscillation's envelope: k_t x^2,    Matern-5/2 (s = sqrt5 |dt| / tau): s^2 (1 + s) e^-s / 3,
+    Matern-1/2: k_t |x|.
 
 Rules are looked up by exact class: a subclass may change the formula, so it has none until it
 is given one, and `has_grads` tells learning to fall back on numerical differences.
@@ -27,7 +28,8 @@ from dataclasses import replace
 import numpy as np
 
 from agent.estimation.kernels import (
-    CurlFree, Incompressible, Kernel, Offsets, Oscillation, SpaceTime, Standard, Sum, TimeMatern52, TimeSE,
+    CurlFree, Incompressible, Kernel, Offsets, Oscillation, SpaceTime, Standard, Sum, TimeMatern12, TimeMatern52,
+    TimeSE,
     gaussian_envelope,
 )
 
@@ -61,6 +63,8 @@ def _time_grads(time, dt: np.ndarray) -> list[np.ndarray]:
         if type(time) is TimeMatern52:
             s = (math.sqrt(5.0) / time.tau_s) * np.abs(dt)
             out.append(s * s * (1.0 + s) * np.exp(-s) / 3.0)
+        elif type(time) is TimeMatern12:
+            out.append(time.factor(dt) * (np.abs(dt) / time.tau_s))
         else:
             x2 = dt * (1.0 / time.tau_s)
             x2 *= x2
@@ -110,7 +114,7 @@ def _sum_grads(kernel: Sum, off: Offsets, factor):
 
 _RULES = {Incompressible: _se_grads, CurlFree: _se_grads, Standard: _se_grads,
           SpaceTime: _spacetime_grads, Sum: _sum_grads}
-_TIME_RULES = (TimeSE, TimeMatern52, Oscillation)
+_TIME_RULES = (TimeSE, TimeMatern52, TimeMatern12, Oscillation)
 
 
 def has_grads(kernel) -> bool:

@@ -20,8 +20,8 @@ u = d / l (the offsets and their products are computed once per evaluation, `Off
 - `Helmholtz`: the Sum of an incompressible and a curl-free part (Berlinghieri et al. 2023).
 
 In time, `SpaceTime(space, time)` multiplies a spatial kernel by a stationary factor of
-dt = t_a - t_b: `TimeSE`, `TimeMatern52` (learned coherence time tau; tau = inf is the static
-kernel exactly) or `Oscillation` (cos(omega dt) exp(-dt^2 / 2 tau^2): a tidal constituent or
+dt = t_a - t_b: `TimeSE`, `TimeMatern52`, `TimeMatern12` (learned coherence time tau; tau = inf is the
+static kernel exactly) or `Oscillation` (cos(omega dt) exp(-dt^2 / 2 tau^2): a tidal constituent or
 the inertial oscillation). The factor is a scalar covariance in time, so each product is still
 the covariance of the curl of a streamfunction: divergence-free at every instant.
 Each time factor is exactly 0 beyond a finite `horizon_s` (where it falls under
@@ -68,6 +68,7 @@ def _matern52_cutoff() -> float:
 
 
 MATERN52_CUTOFF = _matern52_cutoff()
+MATERN12_CUTOFF = -math.log(NEGLIGIBLE_FACTOR)   # |dt| / tau where exp(-r) falls to NEGLIGIBLE_FACTOR
 
 OMEGA_EARTH_RADPS = 7.2921e-5  # sidereal rotation rate of the Earth
 HOUR_S = 3600.0
@@ -382,6 +383,27 @@ class TimeMatern52(Parameterised):
 
 
 @dataclass(frozen=True)
+class TimeMatern12(Parameterised):
+    """Matern-1/2 (Ornstein-Uhlenbeck) in time: exp(-|dt| / tau). A Markov process: the current
+    of each dive is the last one's plus a random change, so with a long spatial scale the
+    forecast is an exponentially weighted mean of past dive currents (persistence's smooth kin)."""
+
+    tau_s: float = _tau(2 * 86400.0)
+
+    @property
+    def horizon_s(self) -> float:
+        return MATERN12_CUTOFF * self.tau_s
+
+    def factor(self, dt: np.ndarray) -> np.ndarray:
+        r = np.abs(dt) * (1.0 / self.tau_s)
+        far = r > MATERN12_CUTOFF
+        np.negative(r, out=r)
+        np.exp(r, out=r)
+        r[far] = 0.0
+        return r
+
+
+@dataclass(frozen=True)
 class Oscillation(Parameterised):
     """cos(2 pi dt / period) exp(-dt^2 / 2 tau^2): a quasi-periodic term (tide, inertial)."""
 
@@ -453,7 +475,7 @@ def inertial_period_s(latitude_deg: float) -> float:
 
 
 KERNEL_NAMES = ("incompressible", "standard", "helmholtz")
-TIME_MODELS = ("static", "se", "matern52")
+TIME_MODELS = ("static", "se", "matern52", "matern12")
 
 
 def make_kernel(name: str, length_m: float = 35e3, var_mps2: float = 0.5, fixed: tuple[str, ...] = ()) -> Kernel:

@@ -28,7 +28,7 @@ from agent.estimation.noise import DriftNoise
 from agent.estimation.kernel_grads import has_grads
 from agent.estimation.kernels import (
     KERNEL_NAMES, TIDAL_PERIODS_S, TIME_MODELS, Incompressible, Kernel, Oscillation, SpaceTime, Standard, Sum,
-    TimeMatern52, TimeSE, inertial_period_s, make_kernel,
+    TimeMatern12, TimeMatern52, TimeSE, inertial_period_s, make_kernel,
 )
 
 CONSTITUENTS = tuple(TIDAL_PERIODS_S) + ("inertial",)
@@ -42,6 +42,7 @@ GRID_SAME_LOG = np.log(1.5)  # a grid point within this factor of the current le
 _FAILED = 1e300  # objective value of hyperparameters whose Gram matrix cannot be factorised
 
 
+TIME_FACTORS = {"se": TimeSE, "matern52": TimeMatern52, "matern12": TimeMatern12}
 STEADY_LABEL = "steady"   # the permanent part's hyperparameters: steady_length_m, steady_var_mps2
 
 
@@ -49,7 +50,7 @@ def validate_prior_options(kernel: str, time_model: str, constituents, latitude_
     """Raise ValueError naming the first option the estimator cannot build a prior from."""
     if steady_var_mps2 is not None and time_model == "static":
         raise ValueError("steady_var_mps2 adds a permanent part to a time-varying field: it needs time_model "
-                         "'se' or 'matern52', not 'static'")
+                         "'se', 'matern52' or 'matern12', not 'static'")
     if steady_var_mps2 is not None and not (np.isfinite(steady_var_mps2) and steady_var_mps2 > 0):
         raise ValueError(f"steady_var_mps2 must be a positive variance (m^2/s^2), got {steady_var_mps2!r}")
     if kernel not in KERNEL_NAMES:
@@ -81,7 +82,7 @@ def build_kernel(opts) -> Kernel:
         main = space
     else:
         never = ("tau_s",) if math.isinf(opts.tau_s) else ()   # tau = inf is the static field, not a start
-        factor = (TimeSE if opts.time_model == "se" else TimeMatern52)(opts.tau_s, fixed=never)
+        factor = TIME_FACTORS[opts.time_model](opts.tau_s, fixed=never)
         main = SpaceTime(space, factor)
         steady_var = getattr(opts, "steady_var_mps2", None)
         if steady_var is not None:

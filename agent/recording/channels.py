@@ -41,7 +41,10 @@ CYCLE_SCHEMA = _object("driftnav.Cycle", {
     "gps_lat": _NUM, "gps_lon": _NUM, "dr_lat": _NUM, "dr_lon": _NUM,
     "drift_east_m": _NUM, "drift_north_m": _NUM,
     "predicted_drift_east_m": _NUM, "predicted_drift_north_m": _NUM,
-    "predicted_drift_std_m": _NUM, "em_iterations": _INT, "dr_source": _STR, "speed_source": _STR,
+    "predicted_drift_std_m": _NUM,
+    "predicted_drift_cov_m2": {"type": "array", "items": {"type": "array", "items": _NUM}},
+    "weights": {"type": "object", "additionalProperties": _NUM},
+    "em_iterations": _INT, "dr_source": _STR, "speed_source": _STR,
     "surface_unix_s": {"type": ["number", "null"]},
     "hyperparameters": {"type": "object", "additionalProperties": _NUM},
     "track": _object("driftnav.CycleTrack", {
@@ -50,7 +53,7 @@ CYCLE_SCHEMA = _object("driftnav.Cycle", {
         "start_std_m": _NUM, "fix_std_m": _NUM}),
 }, ["index", "dive_time_s", "surface_time_s", "duration_s", "gps_lat", "gps_lon", "dr_lat", "dr_lon",
     "drift_east_m", "drift_north_m", "predicted_drift_east_m", "predicted_drift_north_m", "predicted_drift_std_m",
-    "em_iterations", "dr_source", "hyperparameters", "track"])
+    "predicted_drift_cov_m2", "weights", "em_iterations", "dr_source", "hyperparameters", "track"])
 ESTIMATE_SCHEMA = _object("driftnav.Estimate", {
     "cycles": _INT, "time_s": _NUM, "lat": _NUM, "lon": _NUM,
     "east_mps": _NUM, "north_mps": _NUM, "std_east_mps": _NUM, "std_north_mps": _NUM,
@@ -73,7 +76,9 @@ TIMING_SCHEMA = _object("driftnav.Timing", {
 }, ["job", "index", "elapsed_ms"])
 SUMMARY_CYCLE_KEYS = ("index", "dive_time_s", "surface_time_s", "duration_s", "gps_lat", "gps_lon", "dr_lat",
                       "dr_lon", "drift_east_m", "drift_north_m", "predicted_drift_east_m",
-                      "predicted_drift_north_m", "predicted_drift_std_m", "em_iterations", "update_ms", "dr_source")
+                      "predicted_drift_north_m", "predicted_drift_std_m", "predicted_drift_cov_m2", "weights",
+                      "em_iterations", "update_ms", "dr_source")
+WEIGHT_PREFIX = "weight_"   # hyperparameters named so are an ensemble's model weights
 ORIGIN_METADATA_NAME = "driftnav.origin"
 SCHEMAS = {"driftnav.Cycle": CYCLE_SCHEMA, "driftnav.Estimate": ESTIMATE_SCHEMA, "driftnav.Upload": UPLOAD_SCHEMA,
            TIMING_SCHEMA_NAME: TIMING_SCHEMA}
@@ -95,12 +100,19 @@ def cycle_record(index: int, surfaced, result, hyperparameters: dict, unix_offse
         "predicted_drift_east_m": float(result.predicted_drift_en_m[0]),
         "predicted_drift_north_m": float(result.predicted_drift_en_m[1]),
         "predicted_drift_std_m": float(math.sqrt(max(0.5 * np.trace(cov), 0.0))),
+        "predicted_drift_cov_m2": [[float(x) for x in row] for row in cov],
+        "weights": model_weights(hyperparameters),
         "em_iterations": int(result.em_iterations),
         "dr_source": surfaced.dr_source, "speed_source": surfaced.speed_source,
         "surface_unix_s": None if unix_offset_s is None else float(c.surface_time_s + unix_offset_s),
         "hyperparameters": {k: float(v) for k, v in hyperparameters.items()},
         "track": track_record(c),
     }
+
+
+def model_weights(hyperparameters: dict) -> dict:
+    """{member: weight} of an ensemble's hyperparameters (`weight_<member>`); {} for one prior."""
+    return {k[len(WEIGHT_PREFIX):]: float(v) for k, v in hyperparameters.items() if k.startswith(WEIGHT_PREFIX)}
 
 
 def track_record(cycle) -> dict:

@@ -25,7 +25,9 @@ from agent.core.config import AgentConfig
 from agent.core.plans import waypoints
 from agent.detection import SPEED_SOURCES, DetectorConfig
 from agent.detection.config import NED_CONVENTIONS
+from agent.estimation.ensemble import COMBINE_RULES, MEMBERS, make_estimator
 from agent.estimation.estimator import CurrentEstimator
+from agent.estimation.kernels import TIME_MODELS
 from agent.shell.files import load_mission
 
 MAX_SPEED_MPS = 10.0          # through-water speed: no AUV or glider is faster (most < 3 m/s)
@@ -178,7 +180,7 @@ def _estimator_rules() -> dict[str, Rule]:
             rules[name] = _rule_from_default(name, p.default)
     rules.pop("clock", None)                      # the driver's, not a setting
     rules["kernel"] = Rule("str", choices=("incompressible", "standard", "helmholtz"))
-    rules["time_model"] = Rule("str", choices=("static", "se", "matern52"))
+    rules["time_model"] = Rule("str", choices=TIME_MODELS)
     rules["constituents"] = Rule("list", choices=("M2", "S2", "K1", "O1", "inertial"))
     rules["latitude_deg"] = Rule("number", -90.0, 90.0, unit="deg", optional=True)
     rules["steady_var_mps2"] = Rule("number", 0.0, 4.0, low_open=True, unit="m²/s²", optional=True)
@@ -187,6 +189,10 @@ def _estimator_rules() -> dict[str, Rule]:
     rules["mode"] = Rule("str", choices=("integral", "paper"))
     for name in ("n_segments", "max_em_iter", "learn_window"):
         rules[name] = Rule("int", 1)
+    # an ensemble of candidate priors (the default when no prior option is named)
+    rules["members"] = Rule("list", choices=tuple(MEMBERS))
+    rules["combine"] = Rule("str", choices=COMBINE_RULES)
+    rules["prior_dives"] = Rule("number", 0.0, low_open=True)
     return rules
 
 
@@ -211,7 +217,7 @@ def validate_config(data: dict, source: str) -> dict:
     if "estimator" in out:
         out["estimator"] = _check_table(out["estimator"], _estimator_rules(), f"{source} [estimator]")
         try:
-            CurrentEstimator(**out["estimator"])
+            make_estimator(out["estimator"])
         except (ValueError, TypeError) as exc:
             raise ConfigError(f"{source} [estimator]: {exc}") from None
     return out

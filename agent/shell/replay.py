@@ -37,12 +37,6 @@ from agent.shell.runtime import close_recorder, open_recorder
 log = logging.getLogger("driftnav.shell.replay")
 
 PROGRESS_INTERVAL_S = 0.5
-# A glider mission lasts days, and from one dive to the next its current changes mostly with the
-# tides, inertial oscillations and evolving eddies: its replay takes the time-aware prior unless
-# the configuration's [estimator] names a time_model. On the simulated glider families
-# (bench.montecarlo --vehicle glider) it forecasts the next dive better than persistence in
-# every one; the static model does worse than persistence once the gyre evolves.
-GLIDER_ESTIMATOR = {"time_model": "se", "constituents": ("M2", "S2", "K1", "O1", "inertial")}
 
 
 def recorded_config(path) -> AgentConfig | None:
@@ -202,8 +196,7 @@ def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | 
     """Run a log through a core that does not steer, as fast as possible.
 
     `config`: default, the recording's own (recorded_config), else AgentConfig(); either way
-    passive, with no link, mission file or log directory. A glider log's estimator is
-    time-aware (GLIDER_ESTIMATOR) unless `config.estimator` names a time_model.
+    passive, with no link, mission file or log directory.
     `out_path`: record the replay (raw inbound packets and every decoded channel) there.
     `summary_json`: the summary (channels.summary) at the end; `"partial": true` when the replay
     was interrupted. `on_update(replayed, update_result)` after each estimate update.
@@ -216,8 +209,6 @@ def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | 
     files = [log_path] if glider else session_files(log_path)
     if config is None:
         config = (None if glider else recorded_config(files[0])) or AgentConfig()
-    if glider and "time_model" not in config.estimator:
-        config = dataclasses.replace(config, estimator=GLIDER_ESTIMATOR | config.estimator)
     config = _passive_config(config)
     clock = [0]
     recorder = open_recorder(config, path=Path(out_path), clock_ns=lambda: clock[0]) if out_path else None

@@ -1,0 +1,328 @@
+"""A forecast that cannot lose: candidate priors weighted by how well each forecast unseen dives.
+
+One rich prior whose hyperparameters are learned from 5-30 noisy dives overfits (it can forecast
+an oscillation the data cannot support). `Ensemble` runs several `CurrentEstimator`s side by
+side -- a persistence-like member (an Ornstein-Uhlenbeck time factor on a 300 km scale: its
+forecast is an exponentially weighted mean of past dive currents), the static incompressible
+field, the space-time field and the tidal/inertial terms -- and scores each by its predictive
+density of every dive's drift computed *before* that dive's fix (the prequential principle,
+Dawid 1984). Every forecast is the mixture of the members' Gaussian forecasts with weights
+from those scores (stacking of predictive distributions, Yao, Vehtari, Simpson & Gelman 2018,
+with a Dirichlet prior; or Bayesian model averaging): its mean is the weighted mean and its
+covariance carries the members' disagreement. The maths is in docs/estimation.md
+("Combining candidate priors").
+
+The same habits as `CurrentEstimator`: the constructor stores, fitted state appears on first
+use, `copy()` is independent, and each update computes first and commits last.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from agent.core.records import Cycle, CycleResult
+from agent.estimation.estimator import CurrentEstimator
+
+TIDES = ("M2", "S2", "K1", "O1", "inertial")
+# The candidate priors, by name: each a set of CurrentEstimator prior options.
+MEMBERS = {
+    "persistence": {"time_model": "matern12", "length_m": 300e3, "fixed": ("length_m",), "tau_s": 86400.0},
+    "static": {},
+    "spacetime": {"time_model": "se"},
+    "tidal": {"time_model": "se", "constituents": TIDES},
+}
+DEFAULT_MEMBERS = tuple(MEMBERS)
+# Prior weights: the persistence-like member carries half, so that before the dives say
+# otherwise the forecast stays near what a pilot would assume.
+PRIOR_WEIGHTS = {"persistence": 0.5, "static": 0.5 / 3, "spacetime": 0.5 / 3, "tidal": 0.5 / 3}
+PRIOR_DIVES = 2.0        # strength of the stacking prior, in dives
+COMBINE_RULES = ("bma", "stacking")
+# Options that shape a member's prior: set per member, never for the whole ensemble.
+PRIOR_OPTIONS = ("time_model", "constituents", "length_m", "var_mps2", "tau_s", "tide_var_mps2",
+                 "tide_length_m", "tide_tau_s", "steady_var_mps2", "fixed", "length_starts_m")
+ENSEMBLE_OPTIONS = ("members", "combine", "prior_weights", "prior_dives")
+_STACK_ITER = 200
+_STACK_TOL = 1e-10
+
+
+def gaussian_log_density(x, mean, cov) -> float:
+    """log N(x; mean, cov) of a 2-vector, through the Cholesky factor."""
+    chol = np.linalg.cholesky(np.asarray(cov, dtype=np.float64))
+    a = np.linalg.solve(chol, np.asarray(x, dtype=np.float64) - mean)
+    return float(-0.5 * a @ a - np.sum(np.log(np.diag(chol))) - math.log(2 * math.pi))
+
+
+def stacking_weights(log_densities: np.ndarray, prior: np.ndarray, prior_dives: float = PRIOR_DIVES) -> np.ndarray:
+    """Weights on the simplex maximising sum_k log sum_i w_i p_ik + prior_dives sum_i prior_i log w_i.
+
+    `log_densities` is (n dives, K members), log p_ik. The objective is concave; the EM
+    iteration w_i <- (sum_k r_ik + prior_dives prior_i) / (n + prior_dives), r_ik the share of
+    member i in the mixture's density of dive k, climbs it monotonically. No dives: the prior."""
+    prior = np.asarray(prior, dtype=np.float64)
+    lp = np.asarray(log_densities, dtype=np.float64).reshape(-1, len(prior))
+    w = prior.copy()
+    if len(lp) == 0:
+        return w
+    lp = lp - lp.max(axis=1, keepdims=True)
+    dens = np.exp(lp)
+    for _ in range(_STACK_ITER):
+        r = dens * w
+        r /= r.sum(axis=1, keepdims=True)
+        new = (r.sum(axis=0) + prior_dives * prior) / (len(lp) + prior_dives)
+        if np.max(np.abs(new - w)) < _STACK_TOL:
+            return new
+        w = new
+    return w
+
+
+def bma_weights(log_densities: np.ndarray, prior: np.ndarray) -> np.ndarray:
+    """Posterior model probabilities: prior_i prod_k p_ik, normalised (Bayesian model averaging)."""
+    prior = np.asarray(prior, dtype=np.float64)
+    score = np.log(prior) + np.asarray(log_densities, dtype=np.float64).reshape(-1, len(prior)).sum(axis=0)
+    score -= score.max()
+    w = np.exp(score)
+    return w / w.sum()
+
+
+def mixture(weights, means, covs) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and covariance of a Gaussian mixture: means (K, ..., 2), covs (K, ..., 2, 2)."""
+    w = np.asarray(weights, dtype=np.float64)
+    means = np.asarray(means, dtype=np.float64)
+    covs = np.asarray(covs, dtype=np.float64)
+    mean = np.tensordot(w, means, axes=1)
+    dev = means - mean
+    cov = np.tensordot(w, covs + dev[..., :, None] * dev[..., None, :], axes=1)
+    return mean, cov
+
+
+@dataclass(frozen=True)
+class _Fitted:
+    members: tuple            # CurrentEstimator per member, in `names` order
+    log_densities: np.ndarray  # (scored dives, K): each member's log predictive density of each dive
+    results: tuple = ()
+
+
+class Ensemble:
+    """Forecast and field from a weighted combination of candidate priors (module docstring).
+
+    Parameters
+    ----------
+    members : names from `MEMBERS` (each a CurrentEstimator prior), at least one
+    combine : "bma" (default) or "stacking"
+    prior_weights : {name: weight} before any dive is scored (normalised); default PRIOR_WEIGHTS
+    prior_dives : strength of the stacking prior, in dives
+    **options : CurrentEstimator options shared by every member (kernel, n_segments,
+        learn_every, latitude_deg, learn_speed_scale, noise scales, ...); not prior options
+    """
+
+    def __init__(self, members=DEFAULT_MEMBERS, combine: str = "bma", prior_weights: dict | None = None,
+                 prior_dives: float = PRIOR_DIVES, **options):
+        members = tuple(members)
+        if not members:
+            raise ValueError("an ensemble needs at least one member")
+        unknown = [m for m in members if m not in MEMBERS]
+        if unknown:
+            raise ValueError(f"unknown ensemble member {unknown[0]!r}: expected any of {tuple(MEMBERS)}")
+        if len(set(members)) != len(members):
+            raise ValueError(f"ensemble members repeat: {members}")
+        if combine not in COMBINE_RULES:
+            raise ValueError(f"unknown combine rule {combine!r}: expected one of {COMBINE_RULES}")
+        shaping = sorted(set(options) & set(PRIOR_OPTIONS))
+        if shaping:
+            raise ValueError(f"{shaping[0]!r} shapes one prior: give it to a CurrentEstimator, not to an ensemble "
+                             f"(whose members set their own)")
+        weights = dict(PRIOR_WEIGHTS if prior_weights is None else prior_weights)
+        if any(m not in weights for m in members) or not all(weights[m] > 0 for m in members):
+            raise ValueError(f"prior_weights must give every member a positive weight, got {weights}")
+        if not (math.isfinite(prior_dives) and prior_dives > 0):
+            raise ValueError(f"prior_dives must be positive, got {prior_dives!r}")
+        self.members = members
+        self.combine = combine
+        self.prior_weights = weights
+        self.prior_dives = float(prior_dives)
+        self.options = options
+        for name in members:   # every member's options must build (a bad option fails here, once)
+            CurrentEstimator(**self.member_options(name))
+
+    def member_options(self, name: str) -> dict:
+        """The CurrentEstimator options of member `name`."""
+        return self.options | MEMBERS[name]
+
+    # ----- fitted state -----
+    def _fitted(self) -> _Fitted:
+        state = self.__dict__.get("_state")
+        if state is None:
+            state = _Fitted(tuple(CurrentEstimator(**self.member_options(m)) for m in self.members),
+                            np.empty((0, len(self.members))))
+            self._state = state
+        return state
+
+    def copy(self) -> "Ensemble":
+        out = object.__new__(Ensemble)
+        out.__dict__ = dict(self.__dict__)
+        if "_state" in out.__dict__:
+            out._state = replace(self._state, members=tuple(m.copy() for m in self._state.members))
+        return out
+
+    @property
+    def prior_(self) -> np.ndarray:
+        p = np.array([self.prior_weights[m] for m in self.members], dtype=np.float64)
+        return p / p.sum()
+
+    def _weights(self, log_densities: np.ndarray) -> np.ndarray:
+        if self.combine == "bma":
+            return bma_weights(log_densities, self.prior_)
+        return stacking_weights(log_densities, self.prior_, self.prior_dives)
+
+    @property
+    def weights_(self) -> dict[str, float]:
+        """Each member's weight now (from every dive scored so far)."""
+        return dict(zip(self.members, self._weights(self._fitted().log_densities).tolist()))
+
+    @property
+    def log_scores_(self) -> dict[str, float]:
+        """Each member's summed one-step log predictive density (nats) over the scored dives."""
+        return dict(zip(self.members, self._fitted().log_densities.sum(axis=0).tolist()))
+
+    @property
+    def members_(self) -> dict[str, CurrentEstimator]:
+        return dict(zip(self.members, self._fitted().members))
+
+    @property
+    def leader_(self) -> CurrentEstimator:
+        """The member with the largest weight."""
+        w = self._weights(self._fitted().log_densities)
+        return self._fitted().members[int(np.argmax(w))]
+
+    @property
+    def results_(self) -> list[CycleResult]:
+        return list(self._fitted().results)
+
+    @property
+    def n_cycles_(self) -> int:
+        return len(self._fitted().results)
+
+    @property
+    def latest_time_s_(self) -> float:
+        return self._fitted().members[0].latest_time_s_
+
+    @property
+    def varies_in_time(self) -> bool:
+        return any(m.varies_in_time for m in self._fitted().members)
+
+    @property
+    def learn_speed_scale(self) -> bool:
+        return bool(self.options.get("learn_speed_scale", False))
+
+    @property
+    def needs_latitude(self) -> bool:
+        return any("inertial" in MEMBERS[m].get("constituents", ()) for m in self.members)
+
+    @property
+    def speed_scale_(self) -> float:
+        return self.leader_.speed_scale_
+
+    @property
+    def heading_bias_rad_(self) -> float:
+        return self.leader_.heading_bias_rad_
+
+    @property
+    def hyperparameters_(self) -> dict[str, float]:
+        """The weights (`weight_<member>`), then the leading member's hyperparameters."""
+        return {f"weight_{m}": w for m, w in self.weights_.items()} | self.leader_.hyperparameters_
+
+    def with_options(self, **options) -> "Ensemble":
+        """A new, empty ensemble like this one with some shared options changed."""
+        return Ensemble(self.members, self.combine, self.prior_weights, self.prior_dives, **(self.options | options))
+
+    # ----- updates -----
+    def add_cycle(self, cycle: Cycle, learn: bool | None = None) -> CycleResult:
+        """Every member solves the dive; the result's forecast is the mixture of the members'
+        forecasts with the weights before this dive, then the dive's densities join the scores.
+        Atomic: on any exception the ensemble is unchanged."""
+        state = self._fitted()
+        weights = self._weights(state.log_densities)
+        members = tuple(m.copy() for m in state.members)
+        scored = members[0].n_cycles_ > 0   # the first dive had nothing to be forecast from
+        results = [m.add_cycle(cycle, learn=learn) for m in members]
+        mean, cov = mixture(weights, [r.predicted_drift_en_m for r in results],
+                            [r.predicted_drift_cov_m2 for r in results])
+        log_densities = state.log_densities
+        if scored:
+            row = [gaussian_log_density(cycle.drift_en_m, r.predicted_drift_en_m, r.predicted_drift_cov_m2)
+                   for r in results]
+            log_densities = np.vstack([log_densities, row])
+        after = self._weights(log_densities)
+        lead = results[int(np.argmax(after))]
+        result = replace(
+            lead, index=len(state.results),
+            current_en_mps=np.tensordot(after, [r.current_en_mps for r in results], axes=1),
+            trajectory_en_m=np.tensordot(after, [r.trajectory_en_m for r in results], axes=1),
+            segment_en_m=np.tensordot(after, [r.segment_en_m for r in results], axes=1),
+            predicted_drift_en_m=mean, predicted_drift_cov_m2=cov,
+            em_iterations=max(r.em_iterations for r in results), update_ms=sum(r.update_ms for r in results))
+        candidate = replace(state, members=members, log_densities=log_densities)
+        self._state = candidate
+        result = replace(result, hyperparameters=self.hyperparameters_)
+        self._state = replace(candidate, results=state.results + (result,))
+        return result
+
+    def compact_cycle(self, cycle: Cycle) -> Cycle:
+        return self._fitted().members[0].compact_cycle(cycle)
+
+    def _each(self, update) -> None:
+        """Apply `update` to a copy of every member; commit all or none."""
+        state = self._fitted()
+        members = tuple(m.copy() for m in state.members)
+        for m in members:
+            update(m)
+        self._state = replace(state, members=members)
+
+    def add_current_measurements(self, points_en_m, currents_en_mps, std_mps, time_s=None) -> None:
+        """Direct current observations, given to every member (they are not scored)."""
+        self._each(lambda m: m.add_current_measurements(points_en_m, currents_en_mps, std_mps, time_s))
+
+    def learn_hyperparameters(self, maxiter: int = 60) -> dict[str, float]:
+        """Every member re-learns its own hyperparameters. Atomic."""
+        self._each(lambda m: m.learn_hyperparameters(maxiter))
+        return self.hyperparameters_
+
+    def refine(self, max_sweeps: int = 20, tol_m: float = 1.0) -> "Ensemble":
+        self._each(lambda m: m.refine(max_sweeps, tol_m))
+        return self
+
+    # ----- queries -----
+    def _weights_now(self) -> np.ndarray:
+        return self._weights(self._fitted().log_densities)
+
+    def predict(self, points_en_m, time_s=None) -> tuple[np.ndarray, np.ndarray]:
+        """Mixture mean (N, 2) and covariance (N, 2, 2) of the current at points, at `time_s`."""
+        out = [m.predict(points_en_m, time_s) for m in self._fitted().members]
+        return mixture(self._weights_now(), [o[0] for o in out], [o[1] for o in out])
+
+    def streamfunction(self, points_en_m, time_s=None) -> np.ndarray:
+        return np.tensordot(self._weights_now(), [m.streamfunction(points_en_m, time_s)
+                                                  for m in self._fitted().members], axes=1)
+
+    def predict_drift(self, track_time_s, track_en_m) -> tuple[np.ndarray, np.ndarray]:
+        """Mixture of the members' drift forecasts of a planned dive."""
+        out = [m.predict_drift(track_time_s, track_en_m) for m in self._fitted().members]
+        return mixture(self._weights_now(), [o[0] for o in out], [o[1] for o in out])
+
+
+def make_estimator(options: dict | None = None):
+    """The estimator an `[estimator]` configuration describes: a single CurrentEstimator when it
+    shapes a prior itself (any of `PRIOR_OPTIONS`, e.g. `time_model`), else an `Ensemble` (its
+    `members`, `combine`, ... and the shared options)."""
+    options = dict(options or {})
+    shaping = sorted(set(options) & set(PRIOR_OPTIONS))
+    if not shaping:
+        return Ensemble(**options)
+    combining = sorted(set(options) & set(ENSEMBLE_OPTIONS))
+    if combining:
+        raise ValueError(f"estimator options {shaping[0]!r} (one prior) and {combining[0]!r} (an ensemble of "
+                         f"priors) do not go together: choose one")
+    return CurrentEstimator(**options)

@@ -1,0 +1,165 @@
+"""The ensemble of candidate priors: its weights, its mixture, and that it forecasts before the fix."""
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import multivariate_normal
+
+from agent.estimation.ensemble import (
+    MEMBERS, Ensemble, bma_weights, make_estimator, mixture, stacking_weights,
+)
+from agent.estimation.estimator import CurrentEstimator
+from sim.flows import DoubleGyre
+from sim.vehicle import VehicleConfig, run_route, square_route
+
+
+class WanderingCurrent:
+    """A uniform current that wanders in time (piecewise linear through random values every
+    `step_s`): nothing in space to learn, everything in the last dives -- persistence's world."""
+
+    def __init__(self, seed=0, step_s=6 * 3600.0, mean_mps=(0.1, 0.05), spread_mps=0.08, days=10):
+        rng = np.random.default_rng(seed)
+        self.t = np.arange(0.0, days * 86400.0, step_s)
+        walk = np.cumsum(rng.normal(0.0, spread_mps / 3, size=(len(self.t), 2)), axis=0)
+        self.w = np.asarray(mean_mps) + walk
+
+    def velocity(self, points_en_m, time_s=0.0):
+        n = len(np.asarray(points_en_m).reshape(-1, 2))
+        t = np.broadcast_to(np.asarray(time_s, dtype=float), (n,))
+        return np.column_stack([np.interp(t, self.t, self.w[:, 0]), np.interp(t, self.t, self.w[:, 1])])
+
+    def velocity_at(self, east_m, north_m, time_s=0.0):
+        return tuple(self.velocity(np.array([[east_m, north_m]]), time_s)[0])
+
+
+def glider_dives(flow, n, seed=0):
+    route = square_route(4.5e3, (0.0, 0.0))
+    sims = run_route(flow, np.roll(route, -1, axis=0), route[0], n, VehicleConfig(speed_mps=0.3, gps_std_m=5.0),
+                     seed=seed)
+    return [s.cycle for s in sims]
+
+
+def test_stacking_weights_are_the_maximum_of_their_objective_on_the_simplex():
+    rng = np.random.default_rng(1)
+    lp = rng.normal(-10, 3, size=(6, 3))
+    prior = np.array([0.5, 0.3, 0.2])
+    w = stacking_weights(lp, prior, prior_dives=2.0)
+
+    def objective(v):
+        return np.sum(np.log(np.exp(lp) @ v)) + 2.0 * np.sum(prior * np.log(v))
+
+    grid = [np.array([a, b, 1 - a - b]) for a, b in itertools.product(np.linspace(0.005, 0.995, 199), repeat=2)
+            if a + b < 0.995]
+    best = max(grid, key=objective)
+    assert w.sum() == pytest.approx(1.0)
+    assert objective(w) >= objective(best) - 1e-9
+    np.testing.assert_allclose(w, best, atol=0.01)
+    np.testing.assert_allclose(stacking_weights(np.empty((0, 3)), prior), prior)
+
+
+def test_bma_weights_are_the_posterior_model_probabilities():
+    lp = np.log(np.array([[0.2, 0.1], [0.3, 0.05], [0.1, 0.4]]))
+    prior = np.array([0.25, 0.75])
+    evidence = prior * np.prod(np.exp(lp), axis=0)
+    np.testing.assert_allclose(bma_weights(lp, prior), evidence / evidence.sum(), rtol=1e-12)
+
+
+def test_the_mixture_has_the_moments_of_samples_drawn_from_it():
+    rng = np.random.default_rng(4)
+    w = np.array([0.6, 0.3, 0.1])
+    means = np.array([[0.0, 0.0], [300.0, -100.0], [-50.0, 400.0]])
+    covs = np.array([[[100.0, 20.0], [20.0, 50.0]], [[400.0, 0.0], [0.0, 30.0]], [[60.0, -10.0], [-10.0, 90.0]]])
+    pick = rng.choice(3, size=400_000, p=w)
+    draws = np.concatenate([rng.multivariate_normal(means[i], covs[i], size=int(np.sum(pick == i))) for i in range(3)])
+    mean, cov = mixture(w, means, covs)
+    np.testing.assert_allclose(mean, draws.mean(axis=0), atol=1.5)
+    np.testing.assert_allclose(cov, np.cov(draws.T), rtol=0.02, atol=30)
+
+
+def test_each_forecast_is_the_mixture_of_the_members_forecasts_with_the_weights_from_earlier_dives():
+    """Prequential: dive k's forecast and its score use dives 0..k-1 only; the members are exactly
+    the CurrentEstimators their options build."""
+    cycles = glider_dives(DoubleGyre(0.2, 60e3, 0.3, (5e3, -8e3)), 5)
+    ens = Ensemble(members=("persistence", "static"), learn_every=0)
+    alone = {m: CurrentEstimator(**ens.member_options(m)) for m in ens.members}
+    log_scores = np.zeros(2)
+    for k, cycle in enumerate(cycles):
+        before = np.array(list(ens.weights_.values()))
+        prior = ens.prior_
+        np.testing.assert_allclose(before, prior * np.exp(log_scores - log_scores.max())
+                                   / np.sum(prior * np.exp(log_scores - log_scores.max())), rtol=1e-9)
+        res = ens.add_cycle(cycle)
+        own = [alone[m].add_cycle(cycle) for m in ens.members]
+        mean, cov = mixture(before, [r.predicted_drift_en_m for r in own], [r.predicted_drift_cov_m2 for r in own])
+        np.testing.assert_allclose(res.predicted_drift_en_m, mean, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(res.predicted_drift_cov_m2, cov, rtol=1e-9)
+        if k:   # the first dive had nothing to be forecast from: it is not scored
+            log_scores += [multivariate_normal(r.predicted_drift_en_m, r.predicted_drift_cov_m2).logpdf(cycle.drift_en_m)
+                           for r in own]
+    np.testing.assert_allclose(list(ens.log_scores_.values()), log_scores, rtol=1e-9)
+
+
+def test_the_weights_find_the_member_whose_world_it_is():
+    """A steady gyre: the static field wins; a current that only wanders in time: persistence."""
+    steady = Ensemble(members=("persistence", "static"))
+    for c in glider_dives(DoubleGyre(0.3, 20e3, 0.4, (2e3, -1e3)), 9):
+        steady.add_cycle(c)
+    assert steady.weights_["static"] > 0.9, steady.weights_
+    wander = Ensemble(members=("persistence", "static"))
+    for c in glider_dives(WanderingCurrent(seed=3), 12, seed=2):
+        wander.add_cycle(c)
+    assert wander.weights_["persistence"] > 0.9, wander.weights_
+
+
+def test_the_field_is_the_mixture_of_the_members_fields():
+    ens = Ensemble(members=("persistence", "static", "spacetime"), learn_every=0)
+    for c in glider_dives(DoubleGyre(0.2, 30e3, 0.1, (1e3, 1e3)), 4):
+        ens.add_cycle(c)
+    pts = np.array([[0.0, 0.0], [3e3, -2e3], [10e3, 5e3]])
+    w = np.array(list(ens.weights_.values()))
+    each = [m.predict(pts) for m in ens.members_.values()]
+    mean, cov = ens.predict(pts)
+    np.testing.assert_allclose(mean, np.tensordot(w, [e[0] for e in each], axes=1), rtol=1e-12)
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+    drift_mean, drift_cov = ens.predict_drift(np.array([0.0, 3600.0, 7200.0]) + ens.latest_time_s_,
+                                              np.array([[0.0, 0.0], [1e3, 0.0], [2e3, 0.0]]))
+    assert drift_mean.shape == (2,) and np.all(np.linalg.eigvalsh(drift_cov) > 0)
+
+
+def test_a_refused_cycle_leaves_the_ensemble_as_it_was():
+    ens = Ensemble(members=("persistence", "static"), learn_every=0)
+    good = glider_dives(DoubleGyre(0.2, 30e3, 0.1, (1e3, 1e3)), 2)
+    ens.add_cycle(good[0])
+    before = (ens.weights_, ens.n_cycles_, ens.predict(np.zeros((1, 2)))[0].copy())
+    bad = good[1].__class__(time_s=good[1].time_s, dr_en_m=good[1].dr_en_m, fix_en_m=good[1].fix_en_m + 1e6)
+    with pytest.raises(ValueError, match="m/s of current"):
+        ens.add_cycle(bad)
+    assert (ens.weights_, ens.n_cycles_) == before[:2]
+    np.testing.assert_array_equal(ens.predict(np.zeros((1, 2)))[0], before[2])
+
+
+def test_make_estimator_builds_one_prior_or_the_ensemble_and_names_what_clashes():
+    assert isinstance(make_estimator({}), Ensemble)
+    assert isinstance(make_estimator({"members": ["static"], "combine": "stacking"}), Ensemble)
+    single = make_estimator({"time_model": "se"})
+    assert isinstance(single, CurrentEstimator) and single.time_model == "se"
+    with pytest.raises(ValueError, match="'time_model'.*'members'"):
+        make_estimator({"time_model": "se", "members": ["static"]})
+    with pytest.raises(ValueError, match="unknown ensemble member 'oracle'"):
+        Ensemble(members=("oracle",))
+    with pytest.raises(ValueError, match="'length_m' shapes one prior"):
+        Ensemble(length_m=10e3)
+    with pytest.raises(ValueError, match="unknown combine rule 'vote'"):
+        Ensemble(combine="vote")
+    assert set(MEMBERS) >= {"persistence", "static", "spacetime", "tidal"}
+
+
+def test_hyperparameters_carry_the_weights_and_the_leader():
+    ens = Ensemble(members=("persistence", "static"), learn_every=0)
+    for c in glider_dives(DoubleGyre(0.2, 30e3, 0.1, (1e3, 1e3)), 3):
+        ens.add_cycle(c)
+    hyper = ens.hyperparameters_
+    assert math.isclose(hyper["weight_persistence"] + hyper["weight_static"], 1.0)
+    assert set(ens.leader_.hyperparameters_) <= set(hyper)
