@@ -31,7 +31,6 @@ from agent.core.records import Cycle  # noqa: E402
 from agent.estimation import prior  # noqa: E402
 from agent.estimation.estimator import CurrentEstimator  # noqa: E402
 from agent.estimation.gp import FunctionalGP  # noqa: E402
-from agent.estimation.noise import DriftNoise  # noqa: E402
 from bench.report import utc_stamp, write_json  # noqa: E402
 from sim.flows import DoubleGyre  # noqa: E402
 from sim.vehicle import VehicleConfig, run_route, square_route  # noqa: E402
@@ -84,7 +83,7 @@ def learn_once(options: dict, cycles, nudge_m: float, exact: bool) -> dict:
         prior.has_exact_gradient = saved
     gp = est.gp_
     window = gp.subset(slice(max(0, gp.n_obs - est.learn_window), None))
-    f = prior.log_posterior(window, prior.build_kernel(est), DriftNoise(est.noise_rate_mps, est.noise_rel))
+    f = prior.log_posterior(window, prior.build_kernel(est), prior.build_noise(est))
     objective = f(np.concatenate([gp.kernel.theta, gp.noise.theta]), with_grad=False)[0]
     return {"value_evals": n.value, "grad_evals": n.grad, "cpu_s": cpu_s, "length_m": hp["length_m"],
             "objective": float(objective)}

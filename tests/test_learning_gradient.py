@@ -8,7 +8,7 @@ from agent.estimation.estimator import CurrentEstimator
 from agent.estimation.noise import DriftNoise
 from agent.estimation.kernel_grads import has_grads
 from agent.estimation.kernels import Incompressible, Oscillation, SpaceTime
-from agent.estimation.prior import build_kernel, has_exact_gradient, learn, log_posterior
+from agent.estimation.prior import build_kernel, build_noise, has_exact_gradient, learn, log_posterior
 from sim.flows import DoubleGyre
 from sim.vehicle import VehicleConfig, run_route, square_route
 from tests.support.finite_differences import gradient_fd
@@ -39,7 +39,7 @@ def estimator(options, n=10):
 
 def check_gradient(est):
     gp = est.gp_
-    f = log_posterior(gp, build_kernel(est), DriftNoise(est.noise_rate_mps, est.noise_rel))
+    f = log_posterior(gp, build_kernel(est), build_noise(est))
     x = np.concatenate([gp.kernel.theta, gp.noise.theta])
     value, grad = f(x)
     assert grad is not None and np.all(np.isfinite(grad))

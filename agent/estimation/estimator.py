@@ -30,8 +30,8 @@ from agent.core.records import MAX_DRIFT_SPEED_MPS, Cycle, CycleResult
 from agent.estimation.em import Segments, em_cycle, quadrature_nodes, segment_cycle, segment_track, trajectory
 from agent.estimation.gp import DIRECT, DRIFT, FunctionalGP
 from agent.estimation.kernels import with_time
-from agent.estimation.noise import DriftNoise, dive_features, still_ends
-from agent.estimation.prior import LENGTH_GRID_M, build_kernel, learn, validate_prior_options
+from agent.estimation.noise import dive_features, still_ends
+from agent.estimation.prior import LENGTH_GRID_M, build_kernel, build_noise, learn, validate_prior_options
 
 
 def validate_cycle(cycle: Cycle, max_drift_speed_mps: float = MAX_DRIFT_SPEED_MPS) -> None:
@@ -72,7 +72,7 @@ class _Fitted:
 
     gp: FunctionalGP
     kernel0: object  # the configured prior (centre of the hyperparameter priors)
-    noise0: DriftNoise
+    noise0: object  # the configured drift-noise prior (noise.DriftNoise)
     results: tuple = ()
     dives: tuple = ()
     direct: tuple = ()  # (points (N, 3), currents, std) batches
@@ -96,7 +96,8 @@ class CurrentEstimator:
     tide_length_m, tide_tau_s : fixed spatial scale and coherence time of the oscillating terms
     steady_var_mps2 : with a time model, the initial variance of a permanent part of the field
         beside the evolving one (its own length scale and variance, learned); None: no such part
-    noise_rate_mps, noise_rel : initial drift-noise scales (see `gp.DriftNoise`)
+    noise_rate_mps, noise_rel, noise_distance_rel, noise_surface_mps : initial drift-noise scales
+        (prior centres; see `noise.DriftNoise`)
     n_segments : EM segments per dive
     max_em_iter, em_tol_m : EM stopping rule
     learn_every : re-learn hyperparameters after every k-th cycle (0 = never automatically)
@@ -116,7 +117,8 @@ class CurrentEstimator:
                  length_m: float = 35e3, var_mps2: float = 0.5, tau_s: float = 2 * 86400.0,
                  tide_var_mps2: float = 1e-4, tide_length_m: float = 300e3, tide_tau_s: float = 10 * 86400.0,
                  steady_var_mps2: float | None = None,
-                 noise_rate_mps: float = 1e-3, noise_rel: float = 0.03,
+                 noise_rate_mps: float = 1e-3, noise_rel: float = 0.03, noise_distance_rel: float = 3e-3,
+                 noise_surface_mps: float = 0.02,
                  n_segments: int = 40, max_em_iter: int = 30, em_tol_m: float = 1.0, learn_every: int = 1,
                  learn_window: int = 60, fixed: tuple[str, ...] = (),
                  length_starts_m: tuple[float, ...] = LENGTH_GRID_M,
@@ -139,6 +141,8 @@ class CurrentEstimator:
         self.steady_var_mps2 = steady_var_mps2
         self.noise_rate_mps = noise_rate_mps
         self.noise_rel = noise_rel
+        self.noise_distance_rel = noise_distance_rel
+        self.noise_surface_mps = noise_surface_mps
         self.n_segments = n_segments
         self.max_em_iter = max_em_iter
         self.em_tol_m = em_tol_m
@@ -160,7 +164,7 @@ class CurrentEstimator:
         state = self.__dict__.get("_state")
         if state is None:
             kernel0 = build_kernel(self)
-            noise0 = DriftNoise(self.noise_rate_mps, self.noise_rel)
+            noise0 = build_noise(self)
             linear = (self.speed_scale_std**2, self.heading_bias_std_rad**2) if self.learn_speed_scale else ()
             state = _Fitted(FunctionalGP(kernel0, noise0, linear), kernel0, noise0)
             self._state = state
@@ -240,8 +244,7 @@ class CurrentEstimator:
     def hyperparameters_(self) -> dict[str, float]:
         gp = self._fitted().gp
         noise = gp.noise
-        out = gp.kernel.hyperparameters() | {"noise_rate_mps": noise.rate_mps, "noise_rel": noise.rel,
-                                             "noise_unknown": noise.unknown}
+        out = gp.kernel.hyperparameters() | {f"noise_{k}": v for k, v in noise.hyperparameters().items()}
         if self.learn_speed_scale:
             out |= {"speed_scale": self.speed_scale_, "speed_scale_std": self.speed_scale_std_,
                     "heading_bias_rad": self.heading_bias_rad_, "heading_bias_std_rad": self.heading_bias_std_rad_}

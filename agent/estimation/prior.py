@@ -98,6 +98,12 @@ def build_kernel(opts) -> Kernel:
     return Sum((main, *terms))
 
 
+def build_noise(opts) -> DriftNoise:
+    """The drift-noise prior an estimator's options describe (its scales are the prior centres)."""
+    return DriftNoise(opts.noise_rate_mps, opts.noise_rel, distance_rel=opts.noise_distance_rel,
+                      surface_mps=opts.noise_surface_mps)
+
+
 def _with_length(kernel: Kernel, noise: DriftNoise, length_m: float) -> np.ndarray:
     """theta of (kernel, noise) with every learnable `length_m` of the main term set to `length_m`."""
     def set_length(k):
