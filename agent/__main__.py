@@ -227,7 +227,7 @@ def _replay(args) -> int:
     from agent.recording.sniff import check_recording
     from agent.shell import config as cfg
 
-    check_recording(args.log)
+    check_recording(args.log, format=args.format)
     for option, path in (("--out", args.out), ("--summary-json", args.summary_json)):
         if path is not None and cfg.check_output_path(path, option) is None:
             raise cfg.ConfigError(f"{option} -: expected a file name")
@@ -314,7 +314,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         log.error("%s interrupted", args.cmd)
         return EXIT_INTERRUPTED
-    except (ValueError, OSError) as exc:   # ConfigError, NotARecording, PermissionError ... name their input
+    except (ValueError, OSError, ImportError) as exc:   # ConfigError, NotARecording, a missing extra ... name their input
         text = str(exc) if not isinstance(exc, OSError) or not exc.filename else \
             f"{exc.filename}: {exc.strerror or exc}"
         log.error("%s", " ".join(text.split()) or type(exc).__name__)

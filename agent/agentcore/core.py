@@ -105,6 +105,7 @@ class AgentCore:
         self._identity_asked = 0
         self._identity_due_s = 0.0
         self._onboard: dict[int, np.ndarray] = {}     # cycle index -> the vehicle's own current forecast
+        self._dive_names: dict[int, int | str] = {}   # cycle index -> the vehicle's own name for the dive
 
     # ----------------------------------------------------------------- public state
     @property
@@ -155,7 +156,7 @@ class AgentCore:
         vehicle's own estimate where known (`agent.recording.skill`)."""
         c = self.cycles
         forecasts = dive_forecasts(
-            [r["index"] for r in c], [r["duration_s"] for r in c],
+            [self._dive_names.get(r["index"], r["index"]) for r in c], [r["duration_s"] for r in c],
             [(r["drift_east_m"], r["drift_north_m"]) for r in c],
             [None if k == 0 else (r["predicted_drift_east_m"], r["predicted_drift_north_m"]) for k, r in enumerate(c)],
             [self._onboard.get(r["index"]) for r in c])
@@ -205,12 +206,15 @@ class AgentCore:
         self._frame = frame
         return [AddMetadata(channels.ORIGIN_METADATA_NAME, channels.origin_metadata(frame))]
 
-    def handle_surfacing(self, ev: Surfaced, t_ns: int, onboard_current_en_mps=None) -> list:
+    def handle_surfacing(self, ev: Surfaced, t_ns: int, onboard_current_en_mps=None, dive: int | str | None = None) -> list:
         """A surfacing that did not come through the detector (a glider log's dive, a test):
         the same estimation and steering as a detected one. `onboard_current_en_mps`: the
-        vehicle's own current estimate in force during the dive, for the forecast skill."""
+        vehicle's own current estimate in force during the dive, and `dive` the vehicle's own
+        name for it (a glider's dive number), for the forecast skill."""
         if onboard_current_en_mps is not None:
             self._onboard[len(self.cycles)] = np.asarray(onboard_current_en_mps, float)
+        if dive is not None:
+            self._dive_names[len(self.cycles)] = dive
         return self._on_surfaced(ev, t_ns / 1e9)
 
     def handle_measurements(self, time_s, points_en_m, currents_en_mps, std_mps: float, t_ns: int) -> list:

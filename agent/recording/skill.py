@@ -24,7 +24,7 @@ import numpy as np
 class DiveForecast:
     """What was known about one dive: its measured drift and each forecast of it (None if absent)."""
 
-    dive: int
+    dive: int | str
     duration_s: float
     measured_drift_en_m: np.ndarray
     driftnav_en_m: np.ndarray | None
@@ -40,9 +40,10 @@ class DiveForecast:
         return None if self.onboard_current_en_mps is None else np.asarray(self.onboard_current_en_mps, float) * self.duration_s
 
 
-def dive_forecasts(dives: Sequence[int], durations_s, measured_drift_en_m, driftnav_en_m,
+def dive_forecasts(dives: Sequence[int | str], durations_s, measured_drift_en_m, driftnav_en_m,
                    onboard_current_en_mps=None) -> list[DiveForecast]:
-    """DiveForecasts for consecutive dives; persistence uses the previous dive's measured drift / duration.
+    """DiveForecasts for consecutive dives, named by `dives` (the vehicle's own dive numbers where
+    known); persistence uses the previous dive's measured drift / duration.
 
     `driftnav_en_m[k]` and `onboard_current_en_mps[k]` may be None where there is no forecast.
     """
@@ -57,7 +58,8 @@ def dive_forecasts(dives: Sequence[int], durations_s, measured_drift_en_m, drift
     out = []
     for k in range(n):
         prev = drifts[k - 1] / T[k - 1] if k > 0 else None
-        out.append(DiveForecast(dive=int(dives[k]), duration_s=float(T[k]), measured_drift_en_m=drifts[k],
+        name = dives[k] if isinstance(dives[k], str) else int(dives[k])
+        out.append(DiveForecast(dive=name, duration_s=float(T[k]), measured_drift_en_m=drifts[k],
                                 driftnav_en_m=None if driftnav_en_m[k] is None else np.asarray(driftnav_en_m[k], float),
                                 previous_dac_en_mps=prev,
                                 onboard_current_en_mps=None if onboard[k] is None else np.asarray(onboard[k], float)))
@@ -82,7 +84,7 @@ def _rms(x: list[float]) -> float | None:
 class SkillReport:
     """Per-dive forecast errors (m) and their RMS over the scored dives."""
 
-    dives: tuple[int, ...]
+    dives: tuple[int | str, ...]
     driftnav_error_m: tuple[float, ...]
     persistence_error_m: tuple[float, ...]
     onboard_error_m: tuple[float | None, ...]

@@ -23,7 +23,7 @@ from mcap.stream_reader import StreamReader
 
 from agent.core.mavlink import frame_length, mavlink
 from agent.recording.channels import TOPIC_CYCLE
-from agent.recording.gliders import detect_format
+from agent.recording.gliders import FORMATS, detect_format
 from agent.recording.recorder import RAW_TOPICS
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -159,13 +159,17 @@ def describe(path) -> str:
     return f"binary data ({path.stat().st_size} bytes starting {head[:8].hex(' ')})"
 
 
-def check_recording(path) -> Path:
+def check_recording(path, *, format: str | None = None) -> Path:
     """`path` if it is something replay can read (see the module docstring); else
-    NotARecording (or FileNotFoundError) with one line saying what it is instead."""
+    NotARecording (or FileNotFoundError) with one line saying what it is instead. A glider
+    `format` named by the user is not second-guessed (its reader checks the files); "mavlink"
+    skips the glider formats."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file or directory")
-    if detect_format(path) is not None:      # a glider mission (Seaglider, Slocum, IOOS)
+    if format in FORMATS:
+        return path
+    if format != "mavlink" and detect_format(path) is not None:      # a glider mission (Seaglider, Slocum, IOOS)
         return path
     if path.is_dir():
         mcaps = sorted(path.glob("*.mcap"))

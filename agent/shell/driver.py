@@ -45,6 +45,7 @@ class ActionRunner:
         self.min_log_level = min_log_level
         self.record_raw_in = True
         self.suppressed_logs = 0
+        self.in_progress = False    # a replay under way: the summaries it writes are marked partial
 
     def run(self, actions: list) -> None:
         for a in actions:
@@ -84,10 +85,12 @@ class ActionRunner:
             self.on_result(result)
         self.run(self.core.on_result(result, self.clock_ns(), elapsed_ms))
 
-    def write_summary(self, *, partial: bool = False) -> None:
+    def write_summary(self, *, partial: bool | None = None) -> None:
+        """The summary JSON now; `partial` defaults to whether a replay is still under way."""
         if self.summary_json is None:
             return
         try:
-            write_json_atomic(self.summary_json, self.core.summary(partial=partial))
+            write_json_atomic(self.summary_json, self.core.summary(
+                partial=self.in_progress if partial is None else partial))
         except (OSError, ValueError) as exc:
             log.error("cannot write summary %s: %s", self.summary_json, exc)

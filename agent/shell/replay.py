@@ -78,6 +78,7 @@ class Replayed:
     messages: int = 0
     interrupted: bool = False
     recorded_unix_offset_s: float | None = None  # from the recording when the core cannot know it
+    mission: GliderMission | None = None          # a glider log: what its reader found
 
     @property
     def unix_offset_s(self) -> float | None:
@@ -205,8 +206,9 @@ def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | 
     passive, with no link, mission file or log directory. A glider log's estimator is
     time-aware (GLIDER_ESTIMATOR) unless `config.estimator` names a time_model.
     `out_path`: record the replay (raw inbound packets and every decoded channel) there.
-    `summary_json`: the summary (channels.summary) at the end; `"partial": true` when the replay
-    was interrupted. `on_update(replayed, update_result)` after each estimate update.
+    `summary_json`: the summary (channels.summary), `"partial": true` while the replay runs and
+    when it was interrupted; a replay that fails (an unreadable log, a glider log without a
+    dive) writes none. `on_update(replayed, update_result)` after each estimate update.
     `progress`: the progress line (default: when stderr is a terminal). `stats`: decode counts.
     `format`: "mavlink" or a glider format (`agent.recording.gliders.FORMATS`); default: from
     the content. `current_correction`, `cache_dir`: for Slocum logs.
@@ -223,48 +225,56 @@ def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | 
     recorder = open_recorder(config, path=Path(out_path), clock_ns=lambda: clock[0]) if out_path else None
     rep, runner = _passive_run(config, clock, recorder=recorder, summary_json=summary_json, on_update=on_update)
     core = rep.core
-    if glider:
-        rep.recorded_unix_offset_s = 0.0   # glider logs are stamped in Unix seconds
-        try:
-            mission = open_glider(log_path, format=glider, current_correction=current_correction,
-                                  cache_dir=cache_dir)
-            _feed_glider(mission, core, runner, clock)
-        except KeyboardInterrupt:
-            rep.interrupted = True
-        finally:
-            runner.write_summary(partial=rep.interrupted)
-            close_recorder(recorder)
-        log.info("replayed %s mission %s: %d dives, %d cycles", glider, log_path, len(mission.dives), len(rep.cycles))
-        return rep
-    show = sys.stderr.isatty() if progress is None else progress
+    runner.in_progress = True        # summaries written before the end say partial
+    completed = False
+    show = not glider and (sys.stderr.isatty() if progress is None else progress)
     bar = _Progress(log_path.name, _message_count(files)) if show else None
     stats = stats if stats is not None else DecodeStats()
-    if len(files) > 1:
-        log.info("replaying %d parts of one session: %s", len(files), ", ".join(f.name for f in files))
     t0 = time.monotonic()
     try:
-        for raw, msg in decode(iter_raw(files), stats=stats):
-            clock[0] = t = raw.log_time_ns
-            runner.run(core.handle(msg, raw.packet, t))
-            rep.messages += 1
-            if bar is not None:
-                bar.message(msg)
-                if not rep.messages & 1023:
-                    bar.update(rep.messages, rep)
-        runner.run(core.finish(clock[0]))
+        if glider:
+            rep.recorded_unix_offset_s = 0.0   # glider logs are stamped in Unix seconds
+            rep.mission = open_glider(log_path, format=glider, current_correction=current_correction,
+                                      cache_dir=cache_dir)
+            _feed_glider(rep.mission, core, runner, clock)
+        else:
+            _feed_mavlink(files, core, runner, clock, rep, bar, stats)
+        completed = True
     except KeyboardInterrupt:
         rep.interrupted = True
     finally:
         if bar is not None:
             bar.done()
-        runner.write_summary(partial=rep.interrupted)
+        runner.in_progress = False
+        if completed or rep.interrupted:   # a failed replay leaves no summary claiming it is whole
+            runner.write_summary(partial=rep.interrupted)
         close_recorder(recorder)
     if rep.cycles:
         log.info("%s", core.forecast_skill().line())
-    log.info("replayed %s: %d messages (%d bad CRC), %d surfacings, %d cycles in %.1f s%s", log_path, rep.messages,
-             stats.bad_crc, rep.surfacings, len(rep.cycles), time.monotonic() - t0,
-             " (interrupted: partial)" if rep.interrupted else "")
+    done = " (interrupted: partial)" if rep.interrupted else ""
+    if glider:
+        found = f"{len(rep.mission.dives)} dives" if rep.mission is not None else "reading interrupted"
+        log.info("replayed %s mission %s: %s, %d cycles in %.1f s%s", glider, log_path, found, len(rep.cycles),
+                 time.monotonic() - t0, done)
+    else:
+        log.info("replayed %s: %d messages (%d bad CRC), %d surfacings, %d cycles in %.1f s%s", log_path,
+                 rep.messages, stats.bad_crc, rep.surfacings, len(rep.cycles), time.monotonic() - t0, done)
     return rep
+
+
+def _feed_mavlink(files, core: AgentCore, runner: ActionRunner, clock: list, rep: Replayed, bar, stats) -> None:
+    """A MAVLink recording's received packets through the core, in log-time order, then its end."""
+    if len(files) > 1:
+        log.info("replaying %d parts of one session: %s", len(files), ", ".join(f.name for f in files))
+    for raw, msg in decode(iter_raw(files), stats=stats):
+        clock[0] = t = raw.log_time_ns
+        runner.run(core.handle(msg, raw.packet, t))
+        rep.messages += 1
+        if bar is not None:
+            bar.message(msg)
+            if not rep.messages & 1023:
+                bar.update(rep.messages, rep)
+    runner.run(core.finish(clock[0]))
 
 
 # The IOOS archive gives no error for its depth-averaged currents; a glider's DAC comes from its
@@ -285,7 +295,7 @@ def _feed_glider(mission: GliderMission, core: AgentCore, runner: ActionRunner, 
         ev = Surfaced(cycle, f"{mission.format} dive {dive.dive}", float(dive.fix_latlon_deg[0]),
                       float(dive.fix_latlon_deg[1]), float(np.ravel(dr_lat)[0]), float(np.ravel(dr_lon)[0]),
                       float("nan"), -1)
-        runner.run(core.handle_surfacing(ev, clock[0], dive.onboard_forecast_en_mps))
+        runner.run(core.handle_surfacing(ev, clock[0], dive.onboard_forecast_en_mps, dive=dive.dive))
     meas = mission.measurements
     if meas is not None and len(meas.time_s):
         clock[0] = int(float(np.max(meas.time_s)) * 1e9)

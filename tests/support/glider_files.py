@@ -110,12 +110,15 @@ def simulate_mission(*, n_dives: int = 8, seed: int = 0, lat0: float = 47.6, lon
 def write_seaglider_dive(path: Path, mission: SimMission, dive: SimDive, *, displacement: bool = True,
                          horz_speed_units: str = "cm/s", surface_units: str = "cm/s",
                          vehicle: int = 543, netcdf4: bool = False, qc: dict | None = None,
-                         gsm_scale: float | None = None) -> Path:
+                         gsm_scale: float | None = None, variables_total: int = 0) -> Path:
     """One basestation-style `pSSSDDDD.nc`, variables and units as the basestation writes them.
 
     NetCDF 3 (scipy) as older basestations wrote, or NetCDF 4 (h5netcdf) as basestation 3 does.
     `qc` adds one-character QC flags (e.g. {"GPSE_qc": "4"}); `gsm_scale` adds glide-slope
-    displacements equal to the true steps times that factor.
+    displacements equal to the true steps times that factor. `variables_total` pads the file
+    with variables a reader must not need, up to that many in all, in the proportions of a
+    real basestation file (SG005's: 63 % scalars, 20 % on the sample grids, 5 % on the
+    gc_event grid, 12 % strings).
     """
     frame = mission.frame
     lat, lon = frame.to_latlon(dive.gps_meas_en_m)
@@ -150,6 +153,7 @@ def write_seaglider_dive(path: Path, mission: SimMission, dive: SimDive, *, disp
             "string_1": 1}
     flags = dict(qc or {})
     attrs = {"dive_number": dive.number, "glider": vehicle, "platform_id": f"SG{vehicle:03d}"}
+    strings = _pad_variables(variables, dims, variables_total - len(variables) - len(flags), dive)
     if netcdf4:
         import h5netcdf
 
@@ -162,6 +166,10 @@ def write_seaglider_dive(path: Path, mission: SimMission, dive: SimDive, *, disp
                 v.attrs["units"] = units
             for name, flag in flags.items():
                 nc.create_variable(name, ("string_1",), "S1")[...] = np.array([flag.encode()])
+            for name, text in strings.items():
+                if f"string_{len(text)}" not in nc.dimensions:
+                    nc.dimensions[f"string_{len(text)}"] = len(text)
+                nc.create_variable(name, (f"string_{len(text)}",), "S1")[...] = np.array(list(text.encode()), "S1")
         return path
     from scipy.io import netcdf_file
 
@@ -176,7 +184,29 @@ def write_seaglider_dive(path: Path, mission: SimMission, dive: SimDive, *, disp
             v.units = units
         for name, flag in flags.items():
             nc.createVariable(name, "c", ("string_1",))[:] = np.array([flag.encode()], dtype="S1")
+        for name, text in strings.items():
+            if f"string_{len(text)}" not in nc.dimensions:
+                nc.createDimension(f"string_{len(text)}", len(text))
+            nc.createVariable(name, "c", (f"string_{len(text)}",))[:] = np.array(list(text.encode()), dtype="S1")
     return path
+
+
+def _pad_variables(variables: dict, dims: dict, n: int, dive: SimDive) -> dict:
+    """Add `n` filler variables to `variables` (and a gc_event dimension to `dims`); returns the
+    string ones (name -> text), which the writers store as character arrays."""
+    if n <= 0:
+        return {}
+    rng = np.random.default_rng(dive.number)
+    n_strings, n_events, n_samples = int(0.12 * n), int(0.05 * n), int(0.20 * n)
+    dims.setdefault("gc_event", 60)
+    for i in range(n - n_strings - n_events - n_samples):
+        variables[f"log_PAD{i:03d}"] = ((), float(rng.normal()), "1")
+    for i in range(n_samples):
+        grid = ("sg_data_point",) if i % 3 else ("ctd_data_point",)
+        variables[f"eng_pad{i:03d}"] = (grid, rng.normal(size=dive.sample_time_s.size), "1")
+    for i in range(n_events):
+        variables[f"gc_pad{i:03d}"] = (("gc_event",), rng.normal(size=60), "1")
+    return {f"log_TEXT{i:03d}": f"filler text {i} " + "x" * (i % 40) for i in range(n_strings)}
 
 
 def write_seaglider_mission(folder: Path, mission: SimMission, **kw) -> list[Path]:

@@ -16,6 +16,16 @@ from agent.core.records import Cycle
 FORMATS = ("seaglider", "slocum", "ioos")
 
 
+def displaced_en_m(frame: LocalFrame, start_latlon_deg, local_en_m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points given as east/north metres from `start_latlon_deg` in *its own* tangent plane (a
+    vehicle's through-water displacement, along true east and north where it is) as
+    (en_m in `frame`, lat_deg, lon_deg). Adding them in the mission frame's axes instead would
+    turn them by the meridian convergence between the two places (about 1 deg at 60 km east at
+    60 N: 50 m on a 3 km dive)."""
+    lat, lon = LocalFrame(float(start_latlon_deg[0]), float(start_latlon_deg[1])).to_latlon(local_en_m)
+    return frame.to_en_m(lat, lon), lat, lon
+
+
 @dataclass(frozen=True)
 class GliderDive:
     """One dive of a glider log as a driftnav cycle, plus what the vehicle itself estimated.
@@ -26,9 +36,11 @@ class GliderDive:
     `onboard_dac_en_mps` is the vehicle's own hindcast for this dive (computed from this
     dive's fix), kept for comparison and plots, never for forecasting this dive.
     `notes` says what was assumed for this dive (track source, correction removed, ...).
+    `dive` is the glider's own name for the dive: the Seaglider's dive number, the Slocum
+    segment (`2016-252-1-3`, from its file name) the descent was logged in.
     """
 
-    dive: int
+    dive: int | str
     cycle: Cycle
     start_latlon_deg: tuple[float, float]
     fix_latlon_deg: tuple[float, float]

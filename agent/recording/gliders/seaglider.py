@@ -1,9 +1,10 @@
 """Seaglider basestation per-dive NetCDF (`pSSSDDDD.nc`) to driftnav dives.
 
-NetCDF 3 (older basestations; read with scipy) or NetCDF 4 (basestation 3; needs h5netcdf).
+NetCDF 3 (older basestations; read with scipy) or NetCDF 4 (basestation 3; needs h5py). Only
+the variables below are read (NEEDED), not the ~570 a basestation file holds.
 
 What the basestation writes (MakeDiveProfiles.py and BaseNetCDF.py of the UW basestation3):
-- `log_gps_time/lat/lon` (dimension `gps_info`, 3 rows, decimal degrees, Unix seconds): row 0
+- `log_gps_time/lat/lon` (dimension `gps_info`, 3 rows, decimal degrees, CF times): row 0
   is GPS1 (first surface fix before the dive), row 1 GPS2 (the last fix before the dive,
   where the flight model's displacement starts), row 2 GPS (the first fix after the dive).
   `log_gps_hpe` is each fix's horizontal position error in metres (0 when unknown).
@@ -19,8 +20,10 @@ What the basestation writes (MakeDiveProfiles.py and BaseNetCDF.py of the UW bas
   north` in **cm/s** (drift between GPS1 and GPS2).
 - QC flags are one character each (`1` good ... `4` bad): a dive whose `GPS2_qc` or `GPSE_qc`
   is bad is skipped; with `hdm_qc` bad the glide-slope displacements are preferred.
-Units are taken from each variable's `units` attribute; the spellings above are only the
-fallback when a file lacks the attribute (and that is recorded as an assumption).
+Units are taken from each variable's `units` attribute (times by their CF units and calendar);
+the spellings above are only the fallback when a file lacks the attribute (and that is
+recorded as an assumption). The displacements are along true east/north where the glider is:
+the track is laid out in GPS2's own tangent plane and then taken to the mission's frame.
 """
 
 from __future__ import annotations
@@ -30,9 +33,9 @@ from pathlib import Path
 import numpy as np
 from agent.core.geo import LocalFrame
 from agent.core.records import Cycle
-from agent.recording.gliders.mission import GliderDive, GliderMission
-from agent.recording.gliders.netcdf import read_all, variable_names
-from agent.recording.gliders.units import si_factor, unit_text
+from agent.recording.gliders.mission import GliderDive, GliderMission, displaced_en_m
+from agent.recording.gliders.netcdf import netcdf_files, open_netcdf, variable_names
+from agent.recording.gliders.units import si_factor, unit_text, unix_time_s
 
 GPS1_ROW, GPS2_ROW, GPS_ROW = 0, 1, 2
 QC_BAD = 4  # basestation QC.py: "untrustworthy and irreparable"
@@ -43,20 +46,60 @@ DOCUMENTED_UNITS = {"horz_speed": "cm/s", "surface_curr_east": "cm/s", "surface_
                     "east_displacement": "meters", "north_displacement": "meters",
                     "east_displacement_gsm": "meters", "north_displacement_gsm": "meters",
                     "eng_head": "degrees", "log_gps_magvar": "degrees", "log_gps_hpe": "meters"}
+DOCUMENTED_TIME_UNITS = "seconds since 1970-1-1 00:00:00"
 DISPLACEMENT_SOURCES = (("east_displacement", "north_displacement", "hydrodynamic model"),
                         ("east_displacement_gsm", "north_displacement_gsm", "glide-slope model"))
+GPS_VARIABLES = ("log_gps_time", "log_gps_lat", "log_gps_lon")
 TIME_VARIABLES = ("ctd_time", "time")
-VARIABLE_ATTRIBUTES = ("units", "_FillValue")
+QC_FLAGS = ("GPS2_qc", "GPSE_qc", "hdm_qc")
+# The per-sample variables the track is built from; each needs the time of its grid.
+SAMPLED = ("east_displacement", "north_displacement", "east_displacement_gsm", "north_displacement_gsm",
+           "horz_speed", "eng_head")
+# Everything the reader uses: the only variables it reads of the ~570 a basestation file holds.
+NEEDED = GPS_VARIABLES + TIME_VARIABLES + QC_FLAGS + tuple(DOCUMENTED_UNITS) + ("eng_head",)
 GLOBAL_ATTRIBUTES = ("dive_number", "platform_id", "glider")
 
 
 class _Dive:
-    """One open file's variables, with units applied and fill values as NaN."""
+    """The variables a dive file holds of NEEDED (read once, the file closed again), times in
+    Unix seconds by their CF units, and the time of every sample grid the track uses."""
 
     def __init__(self, path: Path, notes: list[str]):
         self.path = path
         self.notes = notes
-        self.vars, self.globals = read_all(path, VARIABLE_ATTRIBUTES, GLOBAL_ATTRIBUTES)
+        self.vars: dict = {}
+        self._times: dict = {}
+        with open_netcdf(path) as nc:
+            for name in NEEDED:
+                if name in nc.names:
+                    self.vars[name] = self._decoded(name, nc.read(name), nc.dims(name), nc.attrs(name))
+            self.globals = {a: nc.global_attr(a) for a in GLOBAL_ATTRIBUTES}
+            for dims in {self.vars[n][1] for n in SAMPLED if n in self.vars}:
+                self._times[dims] = self._grid_time(nc, dims)
+
+    def _decoded(self, name: str, data, dims: tuple, attrs: dict) -> tuple:
+        """(data, dims, attrs), a time variable's data turned into Unix seconds by its units."""
+        if name not in TIME_VARIABLES + GPS_VARIABLES[:1] and " since " not in str(unit_text(attrs.get("units"))):
+            return data, dims, attrs
+        units = attrs.get("units")
+        if units is None:
+            units = DOCUMENTED_TIME_UNITS
+            note = f"{name} has no units attribute: taken as {units} (basestation convention)"
+            if note not in self.notes:
+                self.notes.append(note)
+        return unix_time_s(data, units, attrs.get("calendar"), variable=f"{self.path.name}:{name}"), dims, attrs
+
+    def _grid_time(self, nc, dims: tuple) -> np.ndarray | None:
+        """Unix seconds of the grid `dims`: ctd_time or time, else any variable there whose units
+        are a CF time (found from the metadata alone); None when there is none."""
+        for name in TIME_VARIABLES:
+            if name in self.vars and self.vars[name][1] == dims:
+                return self.vars[name][0]
+        for name in sorted(nc.names - set(self.vars)):
+            attrs = nc.attrs(name)
+            if " since " in str(unit_text(attrs.get("units"))) and nc.dims(name) == dims:
+                return self._decoded(name, nc.read(name), dims, attrs)[0]
+        return None
 
     def has(self, name: str) -> bool:
         return name in self.vars and isinstance(self.vars[name][0], np.ndarray)
@@ -69,12 +112,7 @@ class _Dive:
     def raw(self, name: str) -> np.ndarray:
         if not self.has(name):
             raise ValueError(f"{self.path}: Seaglider variable {name!r} is missing")
-        data, _, attrs = self.vars[name]
-        data = data.copy()
-        fill = attrs.get("_FillValue")
-        if fill is not None:
-            data[data == float(np.asarray(fill, dtype=np.float64).reshape(-1)[0])] = np.nan
-        return data
+        return self.vars[name][0]
 
     def si(self, name: str, kind: str) -> np.ndarray:
         """Values of `name` in SI (speeds m/s, lengths m, angles degrees) by its `units` attribute."""
@@ -86,36 +124,23 @@ class _Dive:
                 self.notes.append(note)
         return self.raw(name) * si_factor(units, kind, variable=f"{self.path.name}:{name}")
 
-    def dims(self, name: str) -> tuple[str, ...]:
-        return self.vars[name][1]
-
     def time_for(self, name: str) -> np.ndarray:
-        """Unix seconds of the grid `name` lives on (a 1-D time variable of the same dimension)."""
-        dims = self.dims(name)
-        for cand in TIME_VARIABLES:
-            if self.has(cand) and self.dims(cand) == dims:
-                return self.raw(cand)
-        for cand, (data, cdims, attrs) in self.vars.items():
-            if cdims == dims and isinstance(data, np.ndarray) and str(unit_text(attrs.get("units"))).startswith("seconds since 1970"):
-                return self.raw(cand)
-        raise ValueError(f"{self.path}: no time variable on the dimension {dims} of {name!r}")
+        """Unix seconds of the grid `name` lives on (a time variable of the same dimension)."""
+        dims = self.vars[name][1]
+        if self._times.get(dims) is None:
+            raise ValueError(f"{self.path}: no time variable on the dimension {dims} of {name!r}")
+        return self._times[dims]
 
     def attr(self, name: str):
         value = self.globals.get(name)
-        if isinstance(value, (bytes, np.bytes_)):
-            return value.decode("utf-8", "replace").strip()
-        if isinstance(value, np.ndarray):
-            return value.reshape(-1)[0].item() if value.size else None
-        return value
+        return value.strip() if isinstance(value, str) else value
 
 
 def is_seaglider(path) -> bool:
-    """True when `path` is a NetCDF (3 or 4) file holding a Seaglider dive's GPS log."""
-    try:
-        names = variable_names(path)
-    except ImportError:  # NetCDF 4 without h5netcdf: cannot look inside
-        return False
-    return names is not None and {"log_gps_time", "log_gps_lat", "log_gps_lon"} <= names
+    """True when `path` is a NetCDF (3 or 4) file holding a Seaglider dive's GPS log
+    (NetCDF4Unreadable for NetCDF 4 without h5py)."""
+    names = variable_names(path)
+    return names is not None and set(GPS_VARIABLES) <= names
 
 
 def _through_water_en_m(d: _Dive, t_start: float, t_end: float) -> tuple[np.ndarray, np.ndarray, str, np.ndarray]:
@@ -170,21 +195,12 @@ def _pair(d: _Dive, east: str, north: str, kind: str = "speed") -> np.ndarray | 
     return v if np.all(np.isfinite(v)) else None
 
 
-def seaglider_files(path) -> list[Path]:
-    """The Seaglider dive files under `path` (a file, a folder, or a list of either)."""
-    if isinstance(path, (list, tuple)):
-        return [f for p in path for f in seaglider_files(p)]
-    p = Path(path)
-    if p.is_dir():
-        return [f for f in sorted(p.iterdir()) if f.is_file() and is_seaglider(f)]
-    return [p]
-
-
 def read_seaglider(path) -> GliderMission:
-    """Every dive under `path` as a GliderDive, in dive order (by GPS2 time), in one frame."""
-    files = seaglider_files(path)
+    """Every dive under `path` (a file, a folder, or a list of either) as a GliderDive, in dive
+    order (by GPS2 time), in one frame. ValueError when no file holds a usable dive."""
+    files = netcdf_files(path, is_seaglider)
     if not files:
-        raise ValueError(f"{path}: no Seaglider dive files (NetCDF 3 with log_gps_*) found")
+        raise ValueError(f"{path}: no Seaglider dive files (NetCDF with {', '.join(GPS_VARIABLES)}) found")
     notes: list[str] = []
     dives = [_Dive(f, notes) for f in files]
     for d in dives:
@@ -216,14 +232,15 @@ def read_seaglider(path) -> GliderMission:
             notes.append(f"dive {number} ({d.path.name}) skipped: the basestation marks {', '.join(bad)} bad")
             previous_dac = None
             continue
-        fixes_en = frame.to_en_m(lat[rows], lon[rows])
         t_mid, cum, source, total = _through_water_en_m(d, t_gps[GPS2_ROW], t_gps[GPS_ROW])
         sources.add(source)
         time_s = np.concatenate([[t_gps[GPS2_ROW]], t_mid, [t_gps[GPS_ROW]]])
-        dr = fixes_en[0] + np.vstack([np.zeros((1, 2)), cum, total[None, :]])
-        cycle = Cycle(time_s=time_s, dr_en_m=dr, fix_en_m=fixes_en[1],
+        # The flight model's displacements are along true east/north at the glider: laid out in
+        # GPS2's own tangent plane, then taken to the mission's frame.
+        dr, track_lat, track_lon = displaced_en_m(frame, (lat[GPS2_ROW], lon[GPS2_ROW]),
+                                                  np.vstack([np.zeros((1, 2)), cum, total[None, :]]))
+        cycle = Cycle(time_s=time_s, dr_en_m=dr, fix_en_m=frame.to_en_m(lat[GPS_ROW], lon[GPS_ROW])[0],
                       start_std_m=_fix_std_m(d, GPS2_ROW), fix_std_m=_fix_std_m(d, GPS_ROW))
-        track_lat, track_lon = frame.to_latlon(dr)
         dac = _pair(d, "depth_avg_curr_east", "depth_avg_curr_north")
         err = d.si("depth_avg_curr_error", "speed").reshape(-1)[0] if d.has("depth_avg_curr_error") else None
         out.append(GliderDive(
@@ -236,6 +253,8 @@ def read_seaglider(path) -> GliderMission:
             surface_current_en_mps=_pair(d, "surface_curr_east", "surface_curr_north"),
             notes=(f"track: {source}",)))
         previous_dac = dac
+    if not out:
+        raise ValueError(f"{path}: no dive found in {len(files)} Seaglider files: " + "; ".join(notes))
     vehicle = dives[0].attr("platform_id") or (f"SG{int(dives[0].attr('glider')):03d}" if dives[0].attr("glider") is not None else "seaglider")
     notes.insert(0, "through-water track: " + "; ".join(sorted(sources)) + ", from GPS2; drift = GPS - its end")
     notes.insert(1, "onboard forecast for dive k = basestation depth-averaged current of dive k-1")
