@@ -15,7 +15,9 @@ from mcap.reader import make_reader
 
 from agent.core.config import AgentConfig
 from agent.shell.replay import recorded_estimate, replay
-from tests.support.glider_files import simulate_mission, write_seaglider_mission
+from tests.support.cli import error_lines, run_cli
+from tests.support.glider_files import (simulate_mission, write_ioos_profiles, write_seaglider_dive,
+                                        write_seaglider_mission)
 
 ROOT = Path(__file__).parents[1]
 
@@ -85,3 +87,64 @@ def test_a_glider_replay_forecasts_a_tidal_mission_better_than_persistence(tmp_p
     assert skill.n_dives == 11
     assert skill.driftnav_rms_m < 0.7 * skill.persistence_rms_m, (skill.line(), static_skill.line())
     assert skill.driftnav_rms_m < static_skill.driftnav_rms_m
+
+
+DATA = ROOT / "tests" / "data"
+
+
+def test_the_real_missions_in_tests_data_replay_as_a_user_types_it(tmp_path):
+    """`python -m agent replay tests/data/...` on the two real missions: every dive a cycle, the
+    forecast report names the gliders' own dives."""
+    sg = run_cli("replay", DATA / "sg005-demo", "--summary-json", tmp_path / "sg.json", timeout=300)
+    assert sg.returncode == 0, sg.stderr[-2000:]
+    assert "5 cycles replayed" in sg.stdout and "(4 dives)" in sg.stdout
+    s = json.loads((tmp_path / "sg.json").read_text())
+    assert s["partial"] is False and [d["dive"] for d in s["forecast"]["dives"]] == [2, 3, 4, 5]
+    usf = DATA / "usf-bass-2016"
+    sl = run_cli("replay", usf / "binary", "--cache-dir", usf / "cac", "--summary-json", tmp_path / "sl.json",
+                 timeout=300)
+    assert sl.returncode == 0, sl.stderr[-2000:]
+    s = json.loads((tmp_path / "sl.json").read_text())
+    assert len(s["cycles"]) == 17 and s["forecast"]["dives"][0]["dive"] == "2016-252-1-4"
+    assert "usf-bass:" in sl.stderr                         # the mission's assumptions, under its vehicle
+
+
+def test_a_glider_log_without_a_dive_fails_and_writes_no_summary(tmp_path):
+    mission = simulate_mission(n_dives=2, seed=4)
+    for d in mission.dives:
+        write_seaglider_dive(tmp_path / f"p543{d.number:04d}.nc", mission, d, qc={"GPS2_qc": "4"})
+    summary = tmp_path / "s.json"
+    proc = run_cli("replay", tmp_path, "--summary-json", summary)
+    lines = error_lines(proc)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    assert "no dive found in 2 Seaglider files" in lines[-1] and "GPS2_qc bad" in lines[-1]
+    assert not summary.exists()
+
+
+HIDE_H5PY = "import sys; sys.modules['h5py'] = None; from agent.__main__ import main; raise SystemExit(main(sys.argv[1:]))"
+
+
+def test_without_h5py_a_netcdf4_seaglider_folder_says_what_it_is_and_what_to_install(tmp_path):
+    pytest.importorskip("h5netcdf", reason="the NetCDF 4 test files are written with h5netcdf")
+    write_seaglider_mission(tmp_path, simulate_mission(n_dives=3, seed=4), netcdf4=True)
+    proc = run_cli("replay", tmp_path, python_code=HIDE_H5PY)
+    lines = error_lines(proc)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and len(lines) == 1, proc.stderr[-2000:]
+    assert "3 NetCDF 4 (HDF5) files (Seaglider basestation dive files)" in lines[0]
+    assert "pip install 'driftnav[netcdf4]'" in lines[0] and "IOOS" not in lines[0]
+
+
+def test_format_overrides_what_the_content_suggests(tmp_path):
+    """A folder of IOOS profiles (NetCDF 3) with one Seaglider dive file among them is no one
+    format; `--format ioos` reads its IOOS profiles; `--format seaglider` on a profile names
+    what is missing."""
+    mission = simulate_mission(n_dives=4, seed=4)
+    write_ioos_profiles(tmp_path, mission, netcdf3=True)
+    write_seaglider_dive(tmp_path / "p5430001.nc", mission, mission.dives[0])
+    assert run_cli("replay", tmp_path).returncode == 2
+    proc = run_cli("replay", tmp_path, "--format", "ioos")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "4 depth-averaged currents from 8 profile files" in proc.stderr
+    profile = next(tmp_path.glob("sg543-*.nc"))
+    wrong = run_cli("replay", profile, "--format", "seaglider")
+    assert wrong.returncode == 2 and "log_gps_time" in error_lines(wrong)[-1]

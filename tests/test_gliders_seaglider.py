@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
+from agent.core.geo import LocalFrame, meridional_radius_m
 from agent.recording.gliders import detect_format, open_glider
-from tests.support.glider_files import simulate_mission, write_seaglider_dive, write_seaglider_mission
+from tests.support.glider_files import (SimDive, SimMission, simulate_mission, write_seaglider_dive,
+                                        write_seaglider_mission)
 
 FIX_STD_M = 5.0
 # Drift error = fix noise at both ends: per component sigma*sqrt(2); 5 sigma bound on the norm.
@@ -137,3 +141,88 @@ def test_not_a_seaglider_file(tmp_path):
     assert detect_format(p) is None
     with pytest.raises(ValueError, match="not a recognised glider log"):
         open_glider(p)
+
+
+def _far_dive(frame, start_en_m, through_water_m, drift_m, t0_s: float, n=360, dive_s=3 * 3600.0) -> SimDive:
+    """One dive starting at `start_en_m` of the mission frame, flying `through_water_m` and drifting
+    `drift_m`, both east/north *at the start* (its own tangent plane), as the basestation's flight
+    model measures them; its fixes are taken to the mission frame geodetically."""
+    start = LocalFrame(*(float(x[0]) for x in frame.to_latlon(start_en_m)))
+    local = np.array([[0.0, 0.0], [0.0, 0.0], np.add(through_water_m, drift_m)])
+    gps_en = frame.to_en_m(*start.to_latlon(local))
+    t_gps = t0_s + np.array([0.0, 600.0, 600.0 + dive_s])
+    times = t_gps[1] + dive_s * np.arange(1, n + 1) / (n + 1)
+    steps = np.tile(np.asarray(through_water_m, float) / n, (n, 1))
+    return SimDive(number=7, gps_time_s=t_gps, gps_true_en_m=gps_en, gps_meas_en_m=gps_en, sample_time_s=times,
+                   true_en_m=np.zeros((n, 2)), heading_true_deg=np.zeros(n), speed_mps=np.full(n, 0.3),
+                   step_en_m=steps, depth_m=np.full(n, 100.0), drift_truth_en_m=np.asarray(drift_m, float))
+
+
+def test_a_dive_far_from_the_origin_is_flown_in_its_own_frame(tmp_path):
+    """60 km east of the first fix at 60 N the mission frame's north is turned by ~0.9 deg from
+    the local north: a 3 km northward through-water track must still run along the meridian."""
+    frame = LocalFrame(60.0, -8.0)
+    first = simulate_mission(n_dives=1, seed=1, lat0=60.0, lon0=-8.0, fix_std_m=0.0)  # the origin's dive
+    dive = _far_dive(frame, [60e3, 0.0], through_water_m=(0.0, 3000.0), drift_m=(200.0, 100.0),
+                     t0_s=first.dives[0].gps_time_s[2] + 3600.0)
+    mission = SimMission(frame=frame, dives=[first.dives[0], dive], fix_std_m=5.0)
+    write_seaglider_mission(tmp_path, mission)
+    m = open_glider(tmp_path)
+    got = m.dives[-1]
+    lat2, lon2 = got.start_latlon_deg
+    end_lat, end_lon = got.track_latlon_deg[-1]
+    # Due north stays on the meridian; the latitude grows by the meridian arc (3000 m / M).
+    assert end_lon == pytest.approx(lon2, abs=1e-9)
+    assert end_lat == pytest.approx(lat2 + np.degrees(3000.0 / meridional_radius_m(lat2)), abs=1e-7)
+    # The drift keeps its length and its angle to the track (the frames differ by a rotation only).
+    drift, track = got.drift_en_m, got.cycle.dr_en_m[-1] - got.cycle.dr_en_m[0]
+    assert np.linalg.norm(drift) == pytest.approx(np.hypot(200.0, 100.0), abs=0.05)
+    turn = np.degrees(np.arctan2(drift[0], drift[1]) - np.arctan2(track[0], track[1]))
+    assert turn == pytest.approx(np.degrees(np.arctan2(200.0, 100.0)), abs=0.01)
+
+
+def test_only_the_needed_variables_are_read_and_the_result_is_the_same(tmp_path, mission, monkeypatch):
+    """A basestation 3 file holds ~570 variables: padding does not change the dives, and the
+    reader reads only what it needs."""
+    pytest.importorskip("h5netcdf", reason="NetCDF 4 test files are written with h5netcdf")
+    from agent.recording.gliders import netcdf
+
+    write_seaglider_mission(tmp_path / "plain", mission, netcdf4=True)
+    write_seaglider_mission(tmp_path / "full", mission, netcdf4=True, variables_total=570)
+    read = []
+    original = netcdf.NetCDFFile.read
+    monkeypatch.setattr(netcdf.NetCDFFile, "read", lambda self, name: read.append(name) or original(self, name))
+    a, b = open_glider(tmp_path / "plain"), open_glider(tmp_path / "full")
+    for x, y in zip(a.dives, b.dives):
+        assert np.array_equal(x.cycle.dr_en_m, y.cycle.dr_en_m) and np.array_equal(x.cycle.fix_en_m, y.cycle.fix_en_m)
+    assert not [n for n in read if "pad" in n.lower() or "TEXT" in n]
+    assert len(set(read)) <= 20
+
+
+def test_no_usable_dive_is_an_error_naming_why(tmp_path, mission):
+    for d in mission.dives[:2]:
+        write_seaglider_dive(tmp_path / f"p543{d.number:04d}.nc", mission, d, qc={"GPSE_qc": "4"})
+    with pytest.raises(ValueError, match=r"no dive found in 2 Seaglider files: .*GPSE_qc bad"):
+        open_glider(tmp_path)
+
+
+REAL = Path(__file__).parent / "data" / "sg005-demo"
+
+
+def test_the_real_sg005_mission():
+    """SG005, Iceland-Faroe Ridge 2008 (tests/data/sg005-demo, PROVENANCE.md): five dives, the
+    first a 52 m test dive whose flight model failed (hdm_qc 4: glide-slope displacements)."""
+    m = open_glider(REAL)
+    assert m.format == "seaglider" and m.vehicle == "SG005"
+    assert [d.dive for d in m.dives] == [1, 2, 3, 4, 5]
+    assert "glide-slope" in m.dives[0].notes[0] and all("hydrodynamic" in d.notes[0] for d in m.dives[1:])
+    fixes = [d.cycle.surface_time_s for d in m.dives]
+    assert len(set(fixes)) == 5 and np.all(np.diff(fixes) > 0)
+    for prev, d in zip(m.dives, m.dives[1:]):
+        assert d.cycle.dive_time_s >= prev.cycle.surface_time_s       # one dive after the other
+    for d in m.dives:
+        rate = np.linalg.norm(d.drift_en_m) / d.duration_s
+        assert rate < 0.7, (d.dive, rate)                               # PROVENANCE: 0.2-0.5 m/s
+        if d.onboard_dac_en_mps is not None:     # our drift rate against the basestation's own DAC
+            assert np.linalg.norm(d.drift_en_m / d.duration_s - d.onboard_dac_en_mps) < 0.05
+    assert m.dives[0].onboard_dac_en_mps is None                        # the test dive has no DAC

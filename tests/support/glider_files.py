@@ -9,6 +9,7 @@ to the fix noise). Writers lay the mission out as the vehicles' own files.
 
 from __future__ import annotations
 
+import datetime
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -216,36 +217,75 @@ def write_seaglider_mission(folder: Path, mission: SimMission, **kw) -> list[Pat
             for d in reversed(mission.dives)]
 
 
-def write_ioos_profiles(folder: Path, mission: SimMission, *, profiles_per_dive: int = 2,
-                        units: str = "m s-1") -> list[Path]:
-    """IOOS Glider DAC profile files (NetCDF 4): each dive's DAC repeated on its down and up profile."""
-    import h5netcdf
+UNIX_EPOCH = datetime.datetime(1970, 1, 1, tzinfo=datetime.timezone.utc)
+TIME_UNIT_S = {"seconds": 1.0, "minutes": 60.0, "hours": 3600.0, "days": 86400.0}
 
+
+def write_ioos_profiles(folder: Path, mission: SimMission, *, profiles_per_dive: int = 2, units: str = "m s-1",
+                        netcdf3: bool = False, time_unit: str = "seconds",
+                        epoch: datetime.datetime = UNIX_EPOCH, epoch_text: str | None = None,
+                        calendar: str | None = None) -> list[Path]:
+    """IOOS Glider DAC profile files: each dive's DAC repeated on its down and up profile.
+
+    NetCDF 4 (h5netcdf) as the Glider DAC serves them, or NetCDF 3 (scipy) as older
+    converters wrote. Times are `<time_unit> since <epoch>`, the values computed here with
+    Python's datetime (not cftime, which the reader uses); `epoch_text` spells the epoch in the
+    units attribute (default ISO 8601 with a Z); `calendar` adds that attribute.
+    """
     folder.mkdir(parents=True, exist_ok=True)
     frame = mission.frame
     scale = {"m s-1": 1.0, "cm s-1": 100.0}[units]
+    t_units = f"{time_unit} since {epoch_text or epoch.strftime('%Y-%m-%dT%H:%M:%SZ')}"
+    offset_s = (epoch - UNIX_EPOCH).total_seconds()
+
+    def encode(unix_s):
+        return (np.asarray(unix_s, dtype=np.float64) - offset_s) / TIME_UNIT_S[time_unit]
+
     paths = []
     for d in mission.dives:
         dac = d.drift_truth_en_m / d.duration_s
         mid = 0.5 * (d.gps_true_en_m[1] + d.gps_true_en_m[2])
         lat_uv, lon_uv = frame.to_latlon(mid)
+        scalars = (("time_uv", encode(0.5 * (d.gps_time_s[1] + d.gps_time_s[2])), t_units),
+                   ("lat_uv", lat_uv[0], "degrees_north"), ("lon_uv", lon_uv[0], "degrees_east"),
+                   ("u", dac[0] * scale, units), ("v", dac[1] * scale, units))
         for j in range(profiles_per_dive):
             path = folder / f"sg543-{int(d.gps_time_s[1])}-{j}.nc"
+            paths.append(path)
+            if netcdf3:
+                from scipy.io import netcdf_file
+
+                with netcdf_file(path, "w", version=1) as nc:
+                    nc.platform_type = "Slocum Glider"
+                    nc.createDimension("time", 3)
+                    t = nc.createVariable("time", "d", ("time",))
+                    t[:] = encode(d.gps_time_s)
+                    t.units = t_units
+                    for name, value, unit in scalars:
+                        v = nc.createVariable(name, "d", ())
+                        v[...] = value
+                        v.units = unit
+                        v._FillValue = -999.0
+                        if calendar and name == "time_uv":
+                            v.calendar = calendar
+                    nc.createVariable("profile_id", "i", ())[...] = d.number * 10 + j
+                continue
+            import h5netcdf
+
             with h5netcdf.File(path, "w") as nc:
                 nc.attrs["platform_type"] = "Slocum Glider"
                 nc.dimensions["time"] = 3
                 t = nc.create_variable("time", ("time",), "f8")
-                t[:] = d.gps_time_s
-                t.attrs["units"] = "seconds since 1970-01-01T00:00:00Z"
-                for name, value, unit in (("time_uv", 0.5 * (d.gps_time_s[1] + d.gps_time_s[2]), "seconds since 1970-01-01T00:00:00Z"),
-                                          ("lat_uv", lat_uv[0], "degrees_north"), ("lon_uv", lon_uv[0], "degrees_east"),
-                                          ("u", dac[0] * scale, units), ("v", dac[1] * scale, units)):
+                t[:] = encode(d.gps_time_s)
+                t.attrs["units"] = t_units
+                for name, value, unit in scalars:
                     v = nc.create_variable(name, (), "f8", fillvalue=-999.0)
                     v[...] = value
                     v.attrs["units"] = unit
+                    if calendar and name == "time_uv":
+                        v.attrs["calendar"] = calendar
                 pid = nc.create_variable("profile_id", (), "i4")
                 pid[...] = d.number * 10 + j
-            paths.append(path)
     return paths
 
 
