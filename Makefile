@@ -34,6 +34,8 @@ bench: $(STAMP)
 	$(PY) -m bench.update_latency --json bench/results/update_latency.json
 	$(PY) -m bench.replay --json bench/results/replay.json
 	$(PY) -m bench.compensation --json bench/results/compensation.json
+	$(PY) -m bench.glider_read --json bench/results/glider_read.json
+	$(PY) -m bench.realmissions --json bench/results/realmissions.json
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -9,7 +9,8 @@ needs about fifteen. Measured on this machine, process CPU time and wall time:
 - replay: `agent.shell.replay.replay(folder)`, what `python -m agent replay FOLDER` runs (the
   reader, then the estimator on every dive).
 
-Goal: the replay in <= 10 s.
+Goal: the replay in <= 10 s (wall time). Before the readers read only what they need, reading
+took 1.04 s of CPU a dive and the replay 41 s (28 s CPU), on the same machine.
 
     python -m bench.glider_read --json bench/results/glider_read.json
 """
@@ -17,6 +18,7 @@ Goal: the replay in <= 10 s.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import tempfile
 import time
@@ -61,13 +63,15 @@ def main(argv=None) -> int:
     ap.add_argument("--netcdf3", action="store_true", help="write NetCDF 3 (older basestations) instead")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
+    load_before = os.getloadavg()
     r = run(args.dives, args.variables, args.sample_s, not args.netcdf3)
+    r["loadavg_before"], r["loadavg_after"] = [round(x, 2) for x in load_before], [round(x, 2) for x in os.getloadavg()]
     print(f"{r['format']} mission: {r['dives']} dives x {r['variables_per_file']} variables, "
           f"{r['samples_per_dive']} samples a dive, {r['mission_mb']} MB")
     print(f"{'':8} {'CPU s':>8} {'wall s':>8}")
     print(f"{'read':8} {r['read_cpu_s']:8.2f} {r['read_wall_s']:8.2f}   ({r['read_cpu_per_dive_s'] * 1e3:.1f} ms CPU a dive)")
     print(f"{'replay':8} {r['replay_cpu_s']:8.2f} {r['replay_wall_s']:8.2f}   goal <= {GOAL_REPLAY_S:g} s: "
-          f"{'met' if r['meets_goal'] else 'NOT met'}")
+          f"{'met' if r['meets_goal'] else 'NOT met'}; load {r['loadavg_before'][0]:.1f} -> {r['loadavg_after'][0]:.1f}")
     write_json(args.json, {"bench": "glider_read", "measured": utc_stamp(), "machine": platform.platform(), **r})
     return 0
 

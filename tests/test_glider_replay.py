@@ -107,6 +107,8 @@ def test_the_real_missions_in_tests_data_replay_as_a_user_types_it(tmp_path):
     s = json.loads((tmp_path / "sl.json").read_text())
     assert len(s["cycles"]) == 17 and s["forecast"]["dives"][0]["dive"] == "2016-252-1-4"
     assert "usf-bass:" in sl.stderr                         # the mission's assumptions, under its vehicle
+    folder = run_cli("replay", usf)                         # the mission folder: says where its log is
+    assert folder.returncode == 2 and "binary holds slocum files" in error_lines(folder)[-1]
 
 
 def test_a_glider_log_without_a_dive_fails_and_writes_no_summary(tmp_path):

@@ -174,7 +174,9 @@ def check_recording(path, *, format: str | None = None) -> Path:
     if path.is_dir():
         mcaps = sorted(path.glob("*.mcap"))
         if not mcaps:
-            raise NotARecording(f"{path}: a directory without MCAP recordings")
+            inside = [(sub, kind) for sub in sorted(path.iterdir()) if sub.is_dir() and (kind := detect_format(sub))]
+            hint = "".join(f"; {sub} holds {kind} files: replay that" for sub, kind in inside[:1])
+            raise NotARecording(f"{path}: a directory without MCAP recordings or glider logs{hint}")
         for f in mcaps:
             check_recording(f)
         return path

@@ -212,7 +212,5 @@ def variable_names(path) -> frozenset[str] | None:
     try:
         with open_netcdf(path) as nc:
             return nc.names
-    except NetCDF4Unreadable:
-        raise
-    except (OSError, ValueError, TypeError, KeyError):
+    except (OSError, ValueError, TypeError, KeyError):   # a damaged file; NetCDF4Unreadable passes
         return None
