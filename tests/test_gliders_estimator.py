@@ -34,7 +34,7 @@ def test_seaglider_mission_through_the_estimator_and_skill_report(tmp_path):
 
 
 def test_ioos_measurements_feed_the_estimator(tmp_path):
-    pytest.importorskip("h5netcdf", reason="the 'ioos' extra (h5netcdf) is not installed")
+    pytest.importorskip("h5netcdf", reason="the NetCDF 4 test files are written with h5netcdf")
     sim = simulate_mission(n_dives=5, seed=2)
     write_ioos_profiles(tmp_path, sim)
     m = open_glider(tmp_path)

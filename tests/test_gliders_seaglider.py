@@ -39,7 +39,7 @@ def test_every_dive_is_a_cycle_with_the_true_drift(tmp_path, mission):
 
 
 def test_basestation3_netcdf4_files_read_the_same(tmp_path, mission):
-    pytest.importorskip("h5netcdf", reason="NetCDF 4 needs the 'ioos' extra (h5netcdf)")
+    pytest.importorskip("h5netcdf", reason="the NetCDF 4 test files are written with h5netcdf")
     write_seaglider_mission(tmp_path / "nc3", mission)
     write_seaglider_mission(tmp_path / "nc4", mission, netcdf4=True)
     assert (tmp_path / "nc4" / "p5430001.nc").read_bytes()[:4] == b"\x89HDF"
@@ -120,7 +120,7 @@ def test_missing_fix_skips_the_dive_and_says_so(tmp_path, mission):
 @pytest.mark.parametrize("netcdf4", [False, True])
 def test_basestation_qc_flags(tmp_path, mission, netcdf4):
     if netcdf4:
-        pytest.importorskip("h5netcdf", reason="NetCDF 4 needs the 'ioos' extra (h5netcdf)")
+        pytest.importorskip("h5netcdf", reason="the NetCDF 4 test files are written with h5netcdf")
     a, b, c = mission.dives[:3]
     write_seaglider_dive(tmp_path / "a.nc", mission, a, netcdf4=netcdf4, qc={"GPS2_qc": "1", "GPSE_qc": "1"})
     write_seaglider_dive(tmp_path / "b.nc", mission, b, netcdf4=netcdf4, qc={"GPSE_qc": "4"})
