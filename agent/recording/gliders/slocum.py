@@ -143,7 +143,7 @@ def _fixes(s: SlocumSeries) -> tuple[np.ndarray, int]:
     """(N, 3) valid fixes (time, lat, lon in degrees) and how many m_gps_status marked invalid."""
     lat, lon = s.get("m_gps_lat"), s.get("m_gps_lon")
     if lat is None or lon is None:
-        raise ValueError(f"{s.vehicle}: no m_gps_lat/m_gps_lon in the log ({s.files} files)")
+        raise ValueError(f"{s.vehicle}: no m_gps_lat/m_gps_lon in the log ({s.files} file{'s' * (s.files != 1)})")
     same_times = lat[0].size == lon[0].size and np.array_equal(lat[0], lon[0])
     fixes = np.column_stack([lat[0], lat[1], lon[1] if same_times else np.interp(lat[0], lon[0], lon[1])])
     fixes = fixes[nmea_ok(fixes[:, 1], fixes[:, 2])]
@@ -313,7 +313,8 @@ def _correction_in_force(mode: str, s: SlocumSeries, t_down: float) -> bool | No
 def _no_dive(s: SlocumSeries, fixes, late: int, invalid: int, depths: _Depths, notes) -> ValueError:
     depth = (f"{depths.time_s.size} {depths.what.split()[0]} samples ({int(depths.under.sum())} underwater, "
              f"{len(depths.runs())} underwater stretches)")
-    return ValueError(f"{s.vehicle}: no dive found in {s.files or 'the'} files: {len(fixes)} surface GPS fixes "
+    files = f"{s.files} file{'s' * (s.files != 1)}" if s.files else "the log"
+    return ValueError(f"{s.vehicle}: no dive found in {files}: {len(fixes)} surface GPS fixes "
                       f"({late} stamped underwater and {invalid} marked invalid by m_gps_status dropped), {depth}"
                       + ("; " + "; ".join(notes) if notes else ""))
 
