@@ -1,8 +1,8 @@
 """Glider logs in: Seaglider basestation NetCDF, Slocum binary logs, IOOS Glider DAC profiles.
 
 `open_glider(path)` reads a file, a folder or a list of them (format detected from content:
-NetCDF 3 magic `CDF\\x01`/`CDF\\x02` with Seaglider GPS variables, HDF5 magic with the IOOS
-depth-averaged current variables, a Slocum header starting `dbd_label:`) into a
+a NetCDF file, 3 or 4, with Seaglider GPS variables or with the IOOS depth-averaged current
+variables, a Slocum header starting `dbd_label:`) into a
 `GliderMission`: the local frame (origin = the mission's first fix), the vehicle, per dive a
 driftnav `Cycle` with what the vehicle estimated itself, or (IOOS) time-stamped current
 measurements. Slocum needs the `slocum` extra (dbdreader), NetCDF 4 files (Seaglider
