@@ -5,10 +5,11 @@ import math
 
 import numpy as np
 import pytest
-from scipy.stats import multivariate_normal
+from scipy.stats import multivariate_normal, multivariate_t
 
 from agent.estimation.ensemble import (
-    MEMBERS, Ensemble, bma_weights, make_estimator, mixture, stacking_weights,
+    MEMBERS, Ensemble, calibration, dma_weights, make_estimator, mahalanobis2, mixture, stacking_weights,
+    student_log_density,
 )
 from agent.estimation.estimator import CurrentEstimator
 from sim.flows import DoubleGyre
@@ -59,11 +60,31 @@ def test_stacking_weights_are_the_maximum_of_their_objective_on_the_simplex():
     np.testing.assert_allclose(stacking_weights(np.empty((0, 3)), prior), prior)
 
 
-def test_bma_weights_are_the_posterior_model_probabilities():
+def test_model_averaging_weights_are_posterior_probabilities_with_discounted_evidence():
     lp = np.log(np.array([[0.2, 0.1], [0.3, 0.05], [0.1, 0.4]]))
     prior = np.array([0.25, 0.75])
-    evidence = prior * np.prod(np.exp(lp), axis=0)
-    np.testing.assert_allclose(bma_weights(lp, prior), evidence / evidence.sum(), rtol=1e-12)
+    evidence = prior * np.prod(np.exp(lp), axis=0)          # alpha = 1: Bayes' rule, dive after dive
+    np.testing.assert_allclose(dma_weights(lp, prior, 1.0), evidence / evidence.sum(), rtol=1e-12)
+    alpha = 0.7                                              # each earlier dive counts alpha times less
+    log_w = alpha**3 * np.log(prior) + sum(alpha ** (2 - k) * lp[k] for k in range(3))
+    np.testing.assert_allclose(dma_weights(lp, prior, alpha), np.exp(log_w) / np.exp(log_w).sum(), rtol=1e-12)
+    np.testing.assert_allclose(dma_weights(np.empty((0, 2)), prior), prior)
+
+
+def test_the_calibrated_density_is_the_student_t_and_learns_an_overconfident_scale():
+    rng = np.random.default_rng(3)
+    cov = np.array([[400.0, 120.0], [120.0, 900.0]])
+    x, mean = np.array([35.0, -60.0]), np.array([5.0, 10.0])
+    z2, log_det = mahalanobis2(x, mean, cov)
+    for dof in (4.0, 9.0, 30.0):
+        want = multivariate_t(loc=mean, shape=cov, df=dof).logpdf(x)
+        assert student_log_density(z2, log_det, dof) == pytest.approx(want, rel=1e-12)
+    # a member whose covariance is 4x too small: its errors' z^2 average 2 x 4; the scale finds 4
+    errors = rng.multivariate_normal(np.zeros(2), 4.0 * cov, size=400)
+    z2s = np.array([[mahalanobis2(e, np.zeros(2), cov)[0]] for e in errors])
+    scale, dof = calibration(z2s, 4.0)
+    assert dof == 4.0 + 2 * 400 and scale[0] == pytest.approx(4.0, rel=0.12)
+    assert calibration(np.empty((0, 1)), 4.0)[0][0] == 1.0    # no dives: the prior's scale
 
 
 def test_the_mixture_has_the_moments_of_samples_drawn_from_it():
@@ -78,27 +99,32 @@ def test_the_mixture_has_the_moments_of_samples_drawn_from_it():
     np.testing.assert_allclose(cov, np.cov(draws.T), rtol=0.02, atol=30)
 
 
-def test_each_forecast_is_the_mixture_of_the_members_forecasts_with_the_weights_from_earlier_dives():
+def test_each_forecast_is_the_mixture_of_the_members_calibrated_forecasts_with_the_weights_from_earlier_dives():
     """Prequential: dive k's forecast and its score use dives 0..k-1 only; the members are exactly
-    the CurrentEstimators their options build."""
+    the CurrentEstimators their options build; a member's density is the Student-t of its errors."""
     cycles = glider_dives(DoubleGyre(0.2, 60e3, 0.3, (5e3, -8e3)), 5)
-    ens = Ensemble(members=("persistence", "static"), learn_every=0)
+    ens = Ensemble(members=("persistence", "static"), learn_every=0, forgetting=0.8, calibration_dof=4.0)
     alone = {m: CurrentEstimator(**ens.member_options(m)) for m in ens.members}
-    log_scores = np.zeros(2)
+    log_w, z2_sum, n = np.log(ens.prior_), np.zeros(2), 0
     for k, cycle in enumerate(cycles):
-        before = np.array(list(ens.weights_.values()))
-        prior = ens.prior_
-        np.testing.assert_allclose(before, prior * np.exp(log_scores - log_scores.max())
-                                   / np.sum(prior * np.exp(log_scores - log_scores.max())), rtol=1e-9)
+        w = np.exp(log_w - log_w.max())
+        w /= w.sum()
+        np.testing.assert_allclose(list(ens.weights_.values()), w, rtol=1e-9)
+        scale = (4.0 + z2_sum) / (4.0 + 2 * n)
         res = ens.add_cycle(cycle)
         own = [alone[m].add_cycle(cycle) for m in ens.members]
-        mean, cov = mixture(before, [r.predicted_drift_en_m for r in own], [r.predicted_drift_cov_m2 for r in own])
+        dof = 4.0 + 2 * n
+        mean, cov = mixture(w, [r.predicted_drift_en_m for r in own],
+                            [s * dof / (dof - 2) * r.predicted_drift_cov_m2 for s, r in zip(scale, own)])
         np.testing.assert_allclose(res.predicted_drift_en_m, mean, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(res.predicted_drift_cov_m2, cov, rtol=1e-9)
         if k:   # the first dive had nothing to be forecast from: it is not scored
-            log_scores += [multivariate_normal(r.predicted_drift_en_m, r.predicted_drift_cov_m2).logpdf(cycle.drift_en_m)
-                           for r in own]
-    np.testing.assert_allclose(list(ens.log_scores_.values()), log_scores, rtol=1e-9)
+            lp = [multivariate_t(r.predicted_drift_en_m, s * r.predicted_drift_cov_m2, df=dof).logpdf(cycle.drift_en_m)
+                  for s, r in zip(scale, own)]
+            log_w = 0.8 * (log_w - log_w.max()) + lp
+            errors = [cycle.drift_en_m - r.predicted_drift_en_m for r in own]
+            z2_sum += [e @ np.linalg.solve(r.predicted_drift_cov_m2, e) for e, r in zip(errors, own)]
+            n += 1
 
 
 def test_the_weights_find_the_member_whose_world_it_is():
@@ -153,7 +179,9 @@ def test_make_estimator_builds_one_prior_or_the_ensemble_and_names_what_clashes(
         Ensemble(length_m=10e3)
     with pytest.raises(ValueError, match="unknown combine rule 'vote'"):
         Ensemble(combine="vote")
-    assert set(MEMBERS) >= {"persistence", "static", "spacetime", "tidal"}
+    with pytest.raises(ValueError, match="forgetting must be in"):
+        Ensemble(forgetting=1.5)
+    assert set(MEMBERS) >= {"persistence", "static", "spacetime", "tidal", "tidal-persistence"}
 
 
 def test_hyperparameters_carry_the_weights_and_the_leader():

@@ -31,7 +31,7 @@ ROOT = Path(__file__).parents[1]
 ISSUE_CYCLE_KEYS = {"index", "dive_time_s", "surface_time_s", "duration_s", "gps_lat", "gps_lon", "dr_lat",
                     "dr_lon", "drift_east_m", "drift_north_m", "predicted_drift_east_m",
                     "predicted_drift_north_m", "em_iterations", "update_ms"}
-SUMMARY_CYCLE_KEYS = ISSUE_CYCLE_KEYS | {"predicted_drift_std_m", "dr_source"}
+SUMMARY_CYCLE_KEYS = ISSUE_CYCLE_KEYS | {"predicted_drift_std_m", "predicted_drift_cov_m2", "weights", "dr_source"}
 FOXGLOVE_TOPICS = {"/gps/fix": "foxglove.LocationFix", "/dr/position": "foxglove.LocationFix",
                    "/current/field": "foxglove.GeoJSON", "/cycle/tracks": "foxglove.GeoJSON",
                    "/mission/intended": "foxglove.GeoJSON", "/mission/compensated": "foxglove.GeoJSON",

@@ -4,16 +4,25 @@ One rich prior whose hyperparameters are learned from 5-30 noisy dives overfits 
 an oscillation the data cannot support). `Ensemble` runs several `CurrentEstimator`s side by
 side -- a persistence-like member (an Ornstein-Uhlenbeck time factor on a 300 km scale: its
 forecast is an exponentially weighted mean of past dive currents), the static incompressible
-field, the space-time field and the tidal/inertial terms -- and scores each by its predictive
-density of every dive's drift computed *before* that dive's fix (the prequential principle,
-Dawid 1984). Every forecast is the mixture of the members' Gaussian forecasts with weights
-from those scores (stacking of predictive distributions, Yao, Vehtari, Simpson & Gelman 2018,
-with a Dirichlet prior; or Bayesian model averaging): its mean is the weighted mean and its
-covariance carries the members' disagreement. The maths is in docs/estimation.md
-("Combining candidate priors").
+field, the space-time field, and the tidal/inertial terms on each of the last two -- and scores
+each by its predictive density of every dive's drift computed *before* that dive's fix (the
+prequential principle, Dawid 1984).
 
-The same habits as `CurrentEstimator`: the constructor stores, fitted state appears on first
-use, `copy()` is independent, and each update computes first and commits last.
+- Calibration: each member's forecast covariance is known only up to a scale c. With an
+  inverse-gamma prior on c and the member's own standardised errors so far, its predictive
+  density is a Student-t whose scale grows if the member has been overconfident (and shrinks
+  if it has been too cautious); its reported covariance is that t's.
+- Weights: dynamic model averaging (Raftery, Karny & Ettler 2010): Bayes' rule on those
+  densities after each dive, with the previous weights flattened by a forgetting factor
+  (w^alpha): a member that has started to forecast well takes over within a few dives, which
+  plain model averaging (alpha = 1) would not let it do after a poor start. Or stacking of
+  predictive distributions (Yao, Vehtari, Simpson & Gelman 2018).
+- The forecast and the field are the mixture of the members' Gaussians: the weighted mean, and a
+  covariance that carries the members' disagreement.
+
+The maths is in docs/estimation.md ("Combining candidate priors"). The same habits as
+`CurrentEstimator`: the constructor stores, fitted state appears on first use, `copy()` is
+independent, and each update computes first and commits last.
 """
 
 from __future__ import annotations
@@ -22,37 +31,73 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.special import gammaln
 
 from agent.core.records import Cycle, CycleResult
 from agent.estimation.estimator import CurrentEstimator
 
 TIDES = ("M2", "S2", "K1", "O1", "inertial")
+_PERSISTENT = {"time_model": "matern12", "length_m": 300e3, "fixed": ("length_m",), "tau_s": 86400.0}
 # The candidate priors, by name: each a set of CurrentEstimator prior options.
 MEMBERS = {
-    "persistence": {"time_model": "matern12", "length_m": 300e3, "fixed": ("length_m",), "tau_s": 86400.0},
+    "persistence": _PERSISTENT,
     "static": {},
     "spacetime": {"time_model": "se"},
     "tidal": {"time_model": "se", "constituents": TIDES},
+    "tidal-persistence": _PERSISTENT | {"constituents": TIDES},
 }
 DEFAULT_MEMBERS = tuple(MEMBERS)
-# Prior weights: the persistence-like member carries half, so that before the dives say
-# otherwise the forecast stays near what a pilot would assume.
-PRIOR_WEIGHTS = {"persistence": 0.5, "static": 0.5 / 3, "spacetime": 0.5 / 3, "tidal": 0.5 / 3}
+# Prior weights: the persistence-like member as much as three others, so that before the dives
+# say otherwise the forecast stays near what a pilot would assume.
+PRIOR_WEIGHTS = {"persistence": 3.0, "static": 1.0, "spacetime": 1.0, "tidal": 1.0, "tidal-persistence": 1.0}
+FORGETTING = 0.8         # dynamic model averaging: the weights remember about 1 / (1 - 0.8) = 5 dives
+CALIBRATION_DOF = 4.0    # strength of the calibration prior (inverse-gamma, mean scale 1), in chi-square dof
 PRIOR_DIVES = 2.0        # strength of the stacking prior, in dives
 COMBINE_RULES = ("bma", "stacking")
 # Options that shape a member's prior: set per member, never for the whole ensemble.
 PRIOR_OPTIONS = ("time_model", "constituents", "length_m", "var_mps2", "tau_s", "tide_var_mps2",
                  "tide_length_m", "tide_tau_s", "steady_var_mps2", "fixed", "length_starts_m")
-ENSEMBLE_OPTIONS = ("members", "combine", "prior_weights", "prior_dives")
+ENSEMBLE_OPTIONS = ("members", "combine", "prior_weights", "forgetting", "calibration_dof", "prior_dives")
 _STACK_ITER = 200
 _STACK_TOL = 1e-10
 
 
-def gaussian_log_density(x, mean, cov) -> float:
-    """log N(x; mean, cov) of a 2-vector, through the Cholesky factor."""
+def mahalanobis2(x, mean, cov) -> tuple[float, float]:
+    """(squared Mahalanobis distance of x from mean, log det cov) of 2-vectors, via Cholesky."""
     chol = np.linalg.cholesky(np.asarray(cov, dtype=np.float64))
     a = np.linalg.solve(chol, np.asarray(x, dtype=np.float64) - mean)
-    return float(-0.5 * a @ a - np.sum(np.log(np.diag(chol))) - math.log(2 * math.pi))
+    return float(a @ a), float(2.0 * np.sum(np.log(np.diag(chol))))
+
+
+def student_log_density(z2: float, log_det: float, dof: float) -> float:
+    """log density of a bivariate Student-t with `dof` degrees of freedom at squared scaled
+    distance z2 from its centre, its scale matrix of log determinant `log_det`."""
+    return float(gammaln(0.5 * (dof + 2.0)) - gammaln(0.5 * dof) - math.log(dof * math.pi) - 0.5 * log_det
+                 - 0.5 * (dof + 2.0) * math.log1p(z2 / dof))
+
+
+def calibration(z2_history: np.ndarray, dof0: float = CALIBRATION_DOF) -> tuple[np.ndarray, float]:
+    """(scale per member, dof) of the members' forecast covariances after the dives scored so far.
+
+    A member's covariance S is right up to a factor c ~ InvGamma(dof0/2, dof0/2); each scored
+    dive adds its squared standardised error z^2 (chi-square with 2 dof if S were right), so
+    c | errors ~ InvGamma((dof0 + 2n)/2, (dof0 + sum z^2)/2), and the next error is Student-t
+    with dof0 + 2n degrees of freedom and scale matrix S (dof0 + sum z^2) / (dof0 + 2n)."""
+    z2 = np.asarray(z2_history, dtype=np.float64)
+    n = len(z2)
+    dof = dof0 + 2.0 * n
+    return (dof0 + z2.sum(axis=0)) / dof, dof
+
+
+def dma_weights(log_densities: np.ndarray, prior: np.ndarray, forgetting: float = FORGETTING) -> np.ndarray:
+    """Dynamic model averaging: w_k ~ w_{k-1}^alpha p_k, from the prior, dive by dive (alpha = 1
+    is Bayesian model averaging: prior times the product of the predictive densities)."""
+    prior = np.asarray(prior, dtype=np.float64)
+    log_w = np.log(prior)
+    for lp in np.asarray(log_densities, dtype=np.float64).reshape(-1, len(prior)):
+        log_w = forgetting * (log_w - log_w.max()) + lp
+    w = np.exp(log_w - log_w.max())
+    return w / w.sum()
 
 
 def stacking_weights(log_densities: np.ndarray, prior: np.ndarray, prior_dives: float = PRIOR_DIVES) -> np.ndarray:
@@ -78,15 +123,6 @@ def stacking_weights(log_densities: np.ndarray, prior: np.ndarray, prior_dives: 
     return w
 
 
-def bma_weights(log_densities: np.ndarray, prior: np.ndarray) -> np.ndarray:
-    """Posterior model probabilities: prior_i prod_k p_ik, normalised (Bayesian model averaging)."""
-    prior = np.asarray(prior, dtype=np.float64)
-    score = np.log(prior) + np.asarray(log_densities, dtype=np.float64).reshape(-1, len(prior)).sum(axis=0)
-    score -= score.max()
-    w = np.exp(score)
-    return w / w.sum()
-
-
 def mixture(weights, means, covs) -> tuple[np.ndarray, np.ndarray]:
     """Mean and covariance of a Gaussian mixture: means (K, ..., 2), covs (K, ..., 2, 2)."""
     w = np.asarray(weights, dtype=np.float64)
@@ -100,9 +136,16 @@ def mixture(weights, means, covs) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass(frozen=True)
 class _Fitted:
-    members: tuple            # CurrentEstimator per member, in `names` order
-    log_densities: np.ndarray  # (scored dives, K): each member's log predictive density of each dive
+    members: tuple             # CurrentEstimator per member, in `Ensemble.members` order
+    log_densities: np.ndarray  # (scored dives, K): each member's calibrated log predictive density
+    z2: np.ndarray             # (scored dives, K): each member's squared standardised forecast error
     results: tuple = ()
+
+
+def _positive(value, name: str) -> float:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a positive number, got {value!r}")
+    return float(value)
 
 
 class Ensemble:
@@ -111,14 +154,17 @@ class Ensemble:
     Parameters
     ----------
     members : names from `MEMBERS` (each a CurrentEstimator prior), at least one
-    combine : "bma" (default) or "stacking"
+    combine : "bma" (default: dynamic model averaging with `forgetting`) or "stacking"
     prior_weights : {name: weight} before any dive is scored (normalised); default PRIOR_WEIGHTS
+    forgetting : "bma"'s forgetting factor alpha in (0, 1] (1: plain Bayesian model averaging)
+    calibration_dof : strength of each member's calibration prior, in chi-square degrees of freedom
     prior_dives : strength of the stacking prior, in dives
     **options : CurrentEstimator options shared by every member (kernel, n_segments,
         learn_every, latitude_deg, learn_speed_scale, noise scales, ...); not prior options
     """
 
     def __init__(self, members=DEFAULT_MEMBERS, combine: str = "bma", prior_weights: dict | None = None,
+                 forgetting: float = FORGETTING, calibration_dof: float = CALIBRATION_DOF,
                  prior_dives: float = PRIOR_DIVES, **options):
         members = tuple(members)
         if not members:
@@ -137,12 +183,16 @@ class Ensemble:
         weights = dict(PRIOR_WEIGHTS if prior_weights is None else prior_weights)
         if any(m not in weights for m in members) or not all(weights[m] > 0 for m in members):
             raise ValueError(f"prior_weights must give every member a positive weight, got {weights}")
-        if not (math.isfinite(prior_dives) and prior_dives > 0):
-            raise ValueError(f"prior_dives must be positive, got {prior_dives!r}")
+        if _positive(forgetting, "forgetting") > 1:
+            raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
+        if _positive(calibration_dof, "calibration_dof") <= 2:
+            raise ValueError(f"calibration_dof must exceed 2 (a t with finite variance), got {calibration_dof!r}")
         self.members = members
         self.combine = combine
         self.prior_weights = weights
-        self.prior_dives = float(prior_dives)
+        self.forgetting = float(forgetting)
+        self.calibration_dof = float(calibration_dof)
+        self.prior_dives = _positive(prior_dives, "prior_dives")
         self.options = options
         for name in members:   # every member's options must build (a bad option fails here, once)
             CurrentEstimator(**self.member_options(name))
@@ -151,12 +201,17 @@ class Ensemble:
         """The CurrentEstimator options of member `name`."""
         return self.options | MEMBERS[name]
 
+    def with_options(self, **options) -> "Ensemble":
+        """A new, empty ensemble like this one with some shared options changed."""
+        return Ensemble(self.members, self.combine, self.prior_weights, self.forgetting, self.calibration_dof,
+                        self.prior_dives, **(self.options | options))
+
     # ----- fitted state -----
     def _fitted(self) -> _Fitted:
         state = self.__dict__.get("_state")
         if state is None:
-            state = _Fitted(tuple(CurrentEstimator(**self.member_options(m)) for m in self.members),
-                            np.empty((0, len(self.members))))
+            empty = np.empty((0, len(self.members)))
+            state = _Fitted(tuple(CurrentEstimator(**self.member_options(m)) for m in self.members), empty, empty)
             self._state = state
         return state
 
@@ -174,13 +229,24 @@ class Ensemble:
 
     def _weights(self, log_densities: np.ndarray) -> np.ndarray:
         if self.combine == "bma":
-            return bma_weights(log_densities, self.prior_)
+            return dma_weights(log_densities, self.prior_, self.forgetting)
         return stacking_weights(log_densities, self.prior_, self.prior_dives)
+
+    def _now(self) -> tuple[np.ndarray, np.ndarray]:
+        """(weights, covariance scale per member) after every dive scored so far."""
+        state = self._fitted()
+        scale, dof = calibration(state.z2, self.calibration_dof)
+        return self._weights(state.log_densities), scale * dof / (dof - 2.0)
 
     @property
     def weights_(self) -> dict[str, float]:
         """Each member's weight now (from every dive scored so far)."""
-        return dict(zip(self.members, self._weights(self._fitted().log_densities).tolist()))
+        return dict(zip(self.members, self._now()[0].tolist()))
+
+    @property
+    def calibration_(self) -> dict[str, float]:
+        """Each member's covariance scale now (> 1: it has been overconfident)."""
+        return dict(zip(self.members, self._now()[1].tolist()))
 
     @property
     def log_scores_(self) -> dict[str, float]:
@@ -194,8 +260,7 @@ class Ensemble:
     @property
     def leader_(self) -> CurrentEstimator:
         """The member with the largest weight."""
-        w = self._weights(self._fitted().log_densities)
-        return self._fitted().members[int(np.argmax(w))]
+        return self._fitted().members[int(np.argmax(self._now()[0]))]
 
     @property
     def results_(self) -> list[CycleResult]:
@@ -234,28 +299,27 @@ class Ensemble:
         """The weights (`weight_<member>`), then the leading member's hyperparameters."""
         return {f"weight_{m}": w for m, w in self.weights_.items()} | self.leader_.hyperparameters_
 
-    def with_options(self, **options) -> "Ensemble":
-        """A new, empty ensemble like this one with some shared options changed."""
-        return Ensemble(self.members, self.combine, self.prior_weights, self.prior_dives, **(self.options | options))
-
     # ----- updates -----
     def add_cycle(self, cycle: Cycle, learn: bool | None = None) -> CycleResult:
         """Every member solves the dive; the result's forecast is the mixture of the members'
-        forecasts with the weights before this dive, then the dive's densities join the scores.
+        calibrated forecasts with the weights before this dive; then the dive is scored.
         Atomic: on any exception the ensemble is unchanged."""
         state = self._fitted()
-        weights = self._weights(state.log_densities)
+        weights, cov_scale = self._now()
+        scale, dof = calibration(state.z2, self.calibration_dof)
         members = tuple(m.copy() for m in state.members)
         scored = members[0].n_cycles_ > 0   # the first dive had nothing to be forecast from
         results = [m.add_cycle(cycle, learn=learn) for m in members]
         mean, cov = mixture(weights, [r.predicted_drift_en_m for r in results],
-                            [r.predicted_drift_cov_m2 for r in results])
-        log_densities = state.log_densities
+                            [c * r.predicted_drift_cov_m2 for c, r in zip(cov_scale, results)])
+        log_densities, z2 = state.log_densities, state.z2
         if scored:
-            row = [gaussian_log_density(cycle.drift_en_m, r.predicted_drift_en_m, r.predicted_drift_cov_m2)
-                   for r in results]
-            log_densities = np.vstack([log_densities, row])
-        after = self._weights(log_densities)
+            dist = [mahalanobis2(cycle.drift_en_m, r.predicted_drift_en_m, r.predicted_drift_cov_m2) for r in results]
+            log_densities = np.vstack([log_densities, [student_log_density(d2 / c, ld + 2 * math.log(c), dof)
+                                                       for (d2, ld), c in zip(dist, scale)]])
+            z2 = np.vstack([z2, [d2 for d2, _ in dist]])
+        self._state = candidate = replace(state, members=members, log_densities=log_densities, z2=z2)
+        after = self._now()[0]
         lead = results[int(np.argmax(after))]
         result = replace(
             lead, index=len(state.results),
@@ -263,10 +327,8 @@ class Ensemble:
             trajectory_en_m=np.tensordot(after, [r.trajectory_en_m for r in results], axes=1),
             segment_en_m=np.tensordot(after, [r.segment_en_m for r in results], axes=1),
             predicted_drift_en_m=mean, predicted_drift_cov_m2=cov,
-            em_iterations=max(r.em_iterations for r in results), update_ms=sum(r.update_ms for r in results))
-        candidate = replace(state, members=members, log_densities=log_densities)
-        self._state = candidate
-        result = replace(result, hyperparameters=self.hyperparameters_)
+            em_iterations=max(r.em_iterations for r in results), update_ms=sum(r.update_ms for r in results),
+            hyperparameters=self.hyperparameters_)
         self._state = replace(candidate, results=state.results + (result,))
         return result
 
@@ -295,22 +357,22 @@ class Ensemble:
         return self
 
     # ----- queries -----
-    def _weights_now(self) -> np.ndarray:
-        return self._weights(self._fitted().log_densities)
+    def _mix(self, outputs) -> tuple[np.ndarray, np.ndarray]:
+        weights, cov_scale = self._now()
+        return mixture(weights, [o[0] for o in outputs], [c * o[1] for c, o in zip(cov_scale, outputs)])
 
     def predict(self, points_en_m, time_s=None) -> tuple[np.ndarray, np.ndarray]:
-        """Mixture mean (N, 2) and covariance (N, 2, 2) of the current at points, at `time_s`."""
-        out = [m.predict(points_en_m, time_s) for m in self._fitted().members]
-        return mixture(self._weights_now(), [o[0] for o in out], [o[1] for o in out])
+        """Mixture mean (N, 2) and covariance (N, 2, 2) of the current at points, at `time_s`
+        (each member's covariance scaled by its calibration)."""
+        return self._mix([m.predict(points_en_m, time_s) for m in self._fitted().members])
 
     def streamfunction(self, points_en_m, time_s=None) -> np.ndarray:
-        return np.tensordot(self._weights_now(), [m.streamfunction(points_en_m, time_s)
-                                                  for m in self._fitted().members], axes=1)
+        return np.tensordot(self._now()[0], [m.streamfunction(points_en_m, time_s)
+                                             for m in self._fitted().members], axes=1)
 
     def predict_drift(self, track_time_s, track_en_m) -> tuple[np.ndarray, np.ndarray]:
-        """Mixture of the members' drift forecasts of a planned dive."""
-        out = [m.predict_drift(track_time_s, track_en_m) for m in self._fitted().members]
-        return mixture(self._weights_now(), [o[0] for o in out], [o[1] for o in out])
+        """Mixture of the members' calibrated drift forecasts of a planned dive."""
+        return self._mix([m.predict_drift(track_time_s, track_en_m) for m in self._fitted().members])
 
 
 def make_estimator(options: dict | None = None):

@@ -62,8 +62,8 @@ class DriftNoise(Parameterised):
     rate_mps: float = parameter(1e-3, 1e-5, 0.1, NOISE_PRIOR_LOG_STD)
     rel: float = parameter(0.03, 1e-4, 0.5, NOISE_PRIOR_LOG_STD)
     unknown: float = parameter(0.01, 1e-5, 1.0, NOISE_PRIOR_LOG_STD)
-    distance_rel: float = parameter(3e-3, 1e-5, 0.2, NOISE_PRIOR_LOG_STD)
-    surface_mps: float = parameter(0.02, 1e-4, 1.0, NOISE_PRIOR_LOG_STD)
+    distance_rel: float = parameter(0.01, 1e-5, 0.2, NOISE_PRIOR_LOG_STD)
+    surface_mps: float = parameter(0.05, 1e-4, 1.0, NOISE_PRIOR_LOG_STD)
 
     def _terms(self, features, drift_m) -> dict:
         f = np.asarray(features, dtype=np.float64)

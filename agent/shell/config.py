@@ -193,6 +193,8 @@ def _estimator_rules() -> dict[str, Rule]:
     rules["members"] = Rule("list", choices=tuple(MEMBERS))
     rules["combine"] = Rule("str", choices=COMBINE_RULES)
     rules["prior_dives"] = Rule("number", 0.0, low_open=True)
+    rules["forgetting"] = Rule("number", 0.0, 1.0, low_open=True)
+    rules["calibration_dof"] = Rule("number", 2.0, low_open=True)
     return rules
 
 
