@@ -2,9 +2,10 @@
 
 One rich prior whose hyperparameters are learned from 5-30 noisy dives overfits (it can forecast
 an oscillation the data cannot support). `Ensemble` runs several `CurrentEstimator`s side by
-side -- a persistence-like member (an Ornstein-Uhlenbeck time factor on a 300 km scale: its
-forecast is an exponentially weighted mean of past dive currents), the static incompressible
-field, the space-time field, and the tidal/inertial terms on each of the last two -- and scores
+side -- a persistence-like member (an Ornstein-Uhlenbeck time factor: its forecast is an
+exponentially weighted mean of past dive currents nearby), the static incompressible field, the
+space-time field, and the tidal/inertial terms on the space-time field and on a long-scale
+persistence -- and scores
 each by its predictive density of every dive's drift computed *before* that dive's fix (the
 prequential principle, Dawid 1984).
 
@@ -37,14 +38,14 @@ from agent.core.records import Cycle, CycleResult
 from agent.estimation.estimator import CurrentEstimator
 
 TIDES = ("M2", "S2", "K1", "O1", "inertial")
-_PERSISTENT = {"time_model": "matern12", "length_m": 300e3, "fixed": ("length_m",), "tau_s": 86400.0}
+_MARKOV = {"time_model": "matern12", "tau_s": 86400.0}
 # The candidate priors, by name: each a set of CurrentEstimator prior options.
 MEMBERS = {
-    "persistence": _PERSISTENT,
+    "persistence": _MARKOV,
     "static": {},
     "spacetime": {"time_model": "se"},
     "tidal": {"time_model": "se", "constituents": TIDES},
-    "tidal-persistence": _PERSISTENT | {"constituents": TIDES},
+    "tidal-persistence": _MARKOV | {"length_m": 300e3, "constituents": TIDES},
 }
 DEFAULT_MEMBERS = tuple(MEMBERS)
 # Prior weights: the persistence-like member as much as three others, so that before the dives
