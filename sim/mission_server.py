@@ -165,10 +165,6 @@ class MissionServer:
     def home(self) -> MissionItem:
         return self.items[0]
 
-    def set_home(self, home: MissionItem) -> None:
-        """Move home (item 0), e.g. when the vehicle gets its first fix."""
-        self.items[0] = _as_home(home)
-
     def set_current(self, seq: int) -> list:
         """Make `seq` the current item: MISSION_CURRENT, or a STATUSTEXT if it does not exist."""
         ok, out = self._set_current(seq)

@@ -83,11 +83,6 @@ def throttle_pct(water_speed_mps: float) -> int:
     return int(min(100, round(100.0 * (water_speed_mps / FULL_THROTTLE_SPEED_MPS) ** 2)))
 
 
-def speed_from_throttle_mps(throttle: float) -> float:
-    """The inverse of `throttle_pct`: the through-water speed a throttle percentage gives."""
-    return FULL_THROTTLE_SPEED_MPS * math.sqrt(max(0.0, float(throttle)) / 100.0)
-
-
 def i32(x: float) -> int:
     return int(max(-2**31, min(2**31 - 1, round(x))))
 

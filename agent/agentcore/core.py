@@ -44,7 +44,7 @@ from agent.core.config import AgentConfig
 from agent.core.identity import AutopilotIdentity
 from agent.core.mavlink import COMPANION_COMPONENT, mavlink
 from agent.core.plans import waypoints
-from agent.detection import (CycleDropped, DetectorConfig, DiveStarted, DrSourceChanged, OriginSet,
+from agent.detection import (CycleDropped, DetectorConfig, DiveStarted, OriginSet,
                              Rebooted, Surfaced, SurfacingDetector)
 from agent.navigation import scheduler as sched
 from agent.navigation.mission import MissionClient
@@ -360,8 +360,6 @@ class AgentCore:
         elif isinstance(ev, Rebooted):
             self._origin_seen = False
             self.dive_start_s = None
-        elif isinstance(ev, DrSourceChanged):
-            pass
         return out
 
     # ----------------------------------------------------------------- estimation

@@ -103,11 +103,6 @@ def waypoints(items: list[MissionItem]) -> list[MissionItem]:
     return [it for it in items[1:] if it.command == MAV_CMD_NAV_WAYPOINT]
 
 
-def renumber(items: list[MissionItem]) -> list[MissionItem]:
-    """Copy of `items` with seq = list index."""
-    return [it if it.seq == k else replace(it, seq=k) for k, it in enumerate(items)]
-
-
 # --------------------------------------------------------------------------- MAVLink form
 
 
