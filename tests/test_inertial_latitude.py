@@ -13,7 +13,7 @@ import pytest
 
 from agent.core.config import AgentConfig
 from agent.estimation.estimator import CurrentEstimator
-from agent.estimation.kernels import Oscillation
+from agent.estimation.time_factors import Oscillation
 from agent.recording.channels import TOPIC_CYCLE, cycle_from_record
 from agent.recording.readers import iter_mcap_json
 from tests.support.harness import THINNED, Harness, recorded_run, sim_config

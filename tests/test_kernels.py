@@ -90,6 +90,15 @@ def test_incompressible_posterior_mean_is_divergence_free_and_standard_is_not():
     assert ratios["standard"] > 0.1
 
 
+def test_one_helmholtz_constructor():
+    # the estimator's "helmholtz" is `Helmholtz`: the curl-free part at the same length scale and a
+    # tenth of the variance unless given, `fixed` held in both parts
+    assert make_kernel("helmholtz", 20e3, 0.3, fixed=("length_m",)) == Helmholtz(20e3, 0.3, fixed=("length_m",))
+    curl = Helmholtz(20e3, 0.3).terms[1]
+    assert (curl.length_m, curl.var_mps2) == (20e3, pytest.approx(0.03))
+    assert Helmholtz(20e3, 0.3, fixed=("length_m",)).n_params == 2
+
+
 def test_theta_round_trip_and_bounds():
     k = Helmholtz(30e3, 0.4, 5e3, 0.02)
     np.testing.assert_allclose(k.with_theta(k.theta).theta, k.theta)

@@ -6,8 +6,8 @@ import pytest
 
 from agent.estimation.estimator import CurrentEstimator
 from agent.estimation.noise import DriftNoise
-from agent.estimation.kernel_grads import has_grads
-from agent.estimation.kernels import Incompressible, Oscillation, SpaceTime
+from agent.estimation.kernels import Incompressible, Offsets, SpaceTime, Sum
+from agent.estimation.time_factors import Oscillation, TimeMatern12, TimeMatern52, TimeSE
 from agent.estimation.prior import build_kernel, build_noise, has_exact_gradient, learn, log_posterior
 from sim.flows import DoubleGyre
 from sim.vehicle import VehicleConfig, run_route, square_route
@@ -79,8 +79,14 @@ def test_kernels_without_a_derivative_rule_fall_back_to_differences():
     class Mine(Incompressible):   # a subclass may change the formula: it gets no inherited rule
         pass
 
-    assert has_grads(Incompressible()) and not has_grads(Mine())
-    assert not has_grads(SpaceTime(Incompressible(), Oscillation()) + Mine())
+    class MyTide(Oscillation):
+        pass
+
+    assert Incompressible().has_gradient and not Mine().has_gradient
+    assert not (SpaceTime(Incompressible(), Oscillation()) + Mine()).has_gradient
+    assert SpaceTime(Incompressible(), Oscillation()).has_gradient
+    assert not SpaceTime(Incompressible(), MyTide()).has_gradient
+    assert not Sum((SpaceTime(Mine(), TimeSE()),)).has_gradient
     est = CurrentEstimator("incompressible", learn_every=0)
     assert not has_exact_gradient(Mine(), est.gp_.noise)
 
@@ -112,3 +118,29 @@ def test_gradient_with_more_nodes_than_one_dense_gram_product():
         est.add_cycle(sc.cycle)
     assert est.gp_.n_nodes > 1500
     check_gradient(est)
+
+
+@pytest.mark.parametrize("kernel", [
+    SpaceTime(Incompressible(20e3, 0.3), TimeSE(3 * 3600.0)),
+    SpaceTime(Incompressible(20e3, 0.3), TimeMatern52(3 * 3600.0)),
+    SpaceTime(Incompressible(20e3, 0.3), TimeMatern12(3 * 3600.0)),
+    SpaceTime(Incompressible(20e3, 0.3), Oscillation(12.42 * 3600.0, 2 * 86400.0)),
+    Sum((SpaceTime(Incompressible(300e3, 1e-3, fixed=("length_m",)), Oscillation(12.42 * 3600.0, fixed=("tau_s",)),
+                   label="M2"),
+         SpaceTime(Incompressible(300e3, 2e-3, fixed=("length_m",)), Oscillation(23.93 * 3600.0, fixed=("tau_s",)),
+                   label="K1"))),
+], ids=["se", "matern52", "matern12", "oscillation", "grouped amplitudes"])
+def test_each_kernel_block_derivative_matches_central_differences(kernel):
+    # every block's derivative in each log-parameter, against differences of the kernel itself
+    rng = np.random.default_rng(2)
+    a = np.column_stack([rng.uniform(-30e3, 30e3, (7, 2)), rng.uniform(0, 86400.0, 7)])
+    b = np.column_stack([rng.uniform(-30e3, 30e3, (5, 2)), rng.uniform(0, 86400.0, 5)])
+    assert kernel.has_gradient
+    grads = list(kernel.parts_grads(Offsets(a, b)))
+    assert len(grads) == kernel.n_params
+    theta = kernel.theta
+    for i, got in enumerate(grads):
+        for part in range(3):
+            fd = gradient_fd(lambda y: kernel.with_theta(theta[:i].tolist() + [y[0]] + theta[i + 1:].tolist())
+                             .parts(a, b)[part].sum(), theta[i:i + 1], h=1e-5)[0]
+            assert float(got[part].sum()) == pytest.approx(fd, rel=1e-6, abs=1e-12)

@@ -10,9 +10,8 @@ from agent.core.records import Cycle
 from agent.estimation.estimator import CurrentEstimator
 from agent.estimation.gp import DRIFT, FunctionalGP
 from agent.estimation.noise import DriftNoise
-from agent.estimation.kernels import (
-    Incompressible, Oscillation, SpaceTime, Sum, TimeMatern52, TimeSE, inertial_period_s,
-)
+from agent.estimation.kernels import Incompressible, SpaceTime, Sum
+from agent.estimation.time_factors import Oscillation, TimeMatern52, TimeSE, inertial_period_s
 from sim.flows import DoubleGyre, UniformFlow
 from sim.unsteady import TidalEllipse, WithTide
 from sim.vehicle import VehicleConfig, run_route, square_route

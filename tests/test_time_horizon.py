@@ -8,9 +8,8 @@ import pytest
 from agent.estimation.estimator import CurrentEstimator
 from agent.estimation.gp import FunctionalGP
 from agent.estimation.noise import DriftNoise
-from agent.estimation.kernels import (
-    NEGLIGIBLE_FACTOR, Incompressible, Oscillation, SpaceTime, Sum, TimeMatern12, TimeMatern52, TimeSE,
-)
+from agent.estimation.kernels import Incompressible, SpaceTime, Sum
+from agent.estimation.time_factors import NEGLIGIBLE_FACTOR, Oscillation, TimeMatern12, TimeMatern52, TimeSE
 from sim.flows import DoubleGyre
 from sim.vehicle import VehicleConfig, run_route, square_route
 

@@ -20,11 +20,12 @@ G^-1 from it: it needs every entry); `cholesky` adds jitter only when a factoris
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy import sparse
 from scipy.linalg import cho_solve, solve_triangular
 
-from agent.estimation.kernel_grads import parts_grads
 from agent.estimation.kernels import Kernel, Offsets, with_time
 from agent.estimation.noise import N_FEATURES, DriftNoise
 
@@ -55,6 +56,23 @@ def cholesky(a: np.ndarray) -> np.ndarray:
     raise np.linalg.LinAlgError(f"matrix of size {a.shape[0]} is not positive definite even with jitter")
 
 
+@dataclass
+class _Kept:
+    """A GP's working caches (not state: each is checked against what it was built from, or reset
+    when that changes; none changes a number). Named by the method that keeps it."""
+
+    blocks: tuple = (-1, [])          # `_block_summers`: (n_cols, [(lo, hi, summer)])
+    time_range: tuple | None = None   # `first_correlated`: (nodes, observations' first and last times)
+    dense: tuple | None = None        # `_dense_summer`: (weights, summer), only while `offsets` is kept
+    time_caches: tuple | None = None  # `_time_caches`: (kernel, nodes, first, times, caches)
+    upper: tuple | None = None        # `_upper`: (factor, start, its trailing upper block)
+    offsets: dict | None = None       # `_node_offsets`: {(lo, hi): Offsets}, set by `keeping_offsets`
+
+    def for_copy(self) -> "_Kept":
+        """A copy shares the observations' caches; one user's work (EM, a learning) starts afresh."""
+        return _Kept(self.blocks, self.time_range, self.dense)
+
+
 class FunctionalGP:
     """GP posterior of w given observations that are weighted sums of w at nodes.
 
@@ -75,7 +93,7 @@ class FunctionalGP:
         self._fixed_var = np.empty((0, 2))  # GPS variance for drifts, std^2 for direct ones
         self._features = np.empty((0, N_FEATURES))   # what each drift's error grows with (noise.FEATURES)
         self._design = np.empty((0, 2, p))  # F_i per observation
-        self._blocks_cache: tuple[int, list] = (-1, [])
+        self._kept = _Kept()
         self._chol = np.empty((0, 0))
         self._z = np.empty(0)        # L^-1 y, kept so that an added observation extends it
         self._alpha = np.empty(0)
@@ -83,9 +101,7 @@ class FunctionalGP:
     def copy(self) -> "FunctionalGP":
         """An independent GP with the same observations and factor (arrays are shared read-only)."""
         out = object.__new__(FunctionalGP)
-        out.__dict__ = dict(self.__dict__)
-        for cache in ("_time_cache_kept", "_upper_kept", "_offsets_kept"):   # working caches, not state
-            out.__dict__.pop(cache, None)
+        out.__dict__ = dict(self.__dict__, _kept=self._kept.for_copy())
         return out
 
     def keeping_offsets(self) -> "FunctionalGP":
@@ -94,7 +110,7 @@ class FunctionalGP:
         at most KEPT_OFFSET_ENTRIES. The Gram matrices are the same numbers either way."""
         out = self.copy()
         if self.n_nodes * self.n_nodes <= KEPT_OFFSET_ENTRIES:
-            out._offsets_kept = {}
+            out._kept.offsets = {}
         return out
 
     def _dense_row_blocks(self) -> list[tuple[int, int]]:
@@ -104,7 +120,7 @@ class FunctionalGP:
 
     def _node_offsets(self, lo: int, hi: int) -> Offsets:
         """Offsets of nodes lo:hi against every node (kept if `keeping_offsets` asked for it)."""
-        kept = self.__dict__.get("_offsets_kept")
+        kept = self._kept.offsets
         if kept is None:
             return Offsets(self._nodes[lo:hi], self._nodes)
         off = kept.get((lo, hi))
@@ -149,11 +165,11 @@ class FunctionalGP:
         horizon = (kernel or self.kernel).horizon_s
         if self.n_obs == 0 or not np.isfinite(horizon):
             return 0
-        kept = self.__dict__.get("_time_range_kept")
+        kept = self._kept.time_range
         if kept is None or kept[0] is not self._nodes:
             t = self._nodes[:, 2]
-            kept = (self._nodes, np.minimum.reduceat(t, self._starts_arr), np.maximum.reduceat(t, self._starts_arr))
-            self._time_range_kept = kept
+            kept = self._kept.time_range = (self._nodes, np.minimum.reduceat(t, self._starts_arr),
+                                            np.maximum.reduceat(t, self._starts_arr))
         times = np.asarray(times, dtype=np.float64)
         live = (kept[2] >= times.min() - horizon) & (kept[1] <= times.max() + horizon)
         return int(np.argmax(live)) if live.any() else self.n_obs
@@ -168,8 +184,7 @@ class FunctionalGP:
     def _linear_gram(self, design_a: np.ndarray, design_b: np.ndarray, linear_var=None) -> np.ndarray:
         """(2 n_a, 2 n_b) covariance F_a Sigma F_b^T of the linear unknowns' contribution."""
         var = self.linear_var if linear_var is None else linear_var
-        fa = design_a.reshape(-1, len(var))
-        fb = design_b.reshape(-1, len(var))
+        fa, fb = design_a.reshape(-1, len(var)), design_b.reshape(-1, len(var))
         return (fa * var) @ fb.T
 
     @staticmethod
@@ -198,25 +213,25 @@ class FunctionalGP:
     def _block_summers(self, n_cols: int) -> list[tuple[int, int, sparse.csc_matrix]]:
         """Observation blocks (lo, hi, their `_summer`) for kernel blocks with `n_cols` columns,
         kept until the next observation or another block shape."""
-        if self._blocks_cache[0] != n_cols:
+        if self._kept.blocks[0] != n_cols:
             ends = np.append(self._starts_arr, self.n_nodes)
             blocks = []
             for lo, hi in self._row_ranges(self._starts_arr, self.n_nodes, n_cols):
                 qa, qb = int(ends[lo]), int(ends[hi])
                 blocks.append((lo, hi, self._summer(self._weights[qa:qb], self._starts_arr[lo:hi] - qa)))
-            self._blocks_cache = (n_cols, blocks)
-        return self._blocks_cache[1]
+            self._kept.blocks = (n_cols, blocks)
+        return self._kept.blocks[1]
 
     def _dense_summer(self) -> np.ndarray:
         """(observations, nodes) dense weights matrix; kept with the observations it was built for
         only by a copy `keeping_offsets` (learning reads it at every evaluation; the estimate
         itself needs it once per refactoring)."""
-        cached = self.__dict__.get("_dense_cache")
+        cached = self._kept.dense
         if cached is not None and cached[0] is self._weights:
             return cached[1]
         dense = self._summer(self._weights, self._starts_arr).toarray()
-        if "_offsets_kept" in self.__dict__:
-            self._dense_cache = (self._weights, dense)
+        if self._kept.offsets is not None:
+            self._kept.dense = (self._weights, dense)
         return dense
 
     def cross(self, points: np.ndarray, kernel: Kernel | None = None, start: int = 0) -> np.ndarray:
@@ -253,7 +268,7 @@ class FunctionalGP:
         """The kernel's time caches for node blocks `first`.. against query `times`, kept while
         the kernel, the nodes and the times stay the same: EM evaluates one dive's times again
         and again at moving positions, and only the spatial part has to be recomputed."""
-        kept = self.__dict__.get("_time_cache_kept")
+        kept = self._kept.time_caches
         if kept is not None and kept[0] is kernel and kept[1] is self._nodes and kept[2] == first \
                 and np.array_equal(kept[3], times):
             return kept[4]
@@ -262,7 +277,7 @@ class FunctionalGP:
         ends = np.append(self._starts_arr, self.n_nodes)
         at = np.column_stack([np.zeros((len(times), 2)), times])
         caches = [kernel.time_cache(Offsets(self._nodes[ends[lo]:ends[hi]], at)) for lo, hi, _ in blocks[first:]]
-        self._time_cache_kept = (kernel, self._nodes, first, times.copy(), caches)
+        self._kept.time_caches = (kernel, self._nodes, first, times.copy(), caches)
         return caches
 
     def linear_cross(self) -> np.ndarray:
@@ -358,7 +373,7 @@ class FunctionalGP:
             z = solve_triangular(chol, value.reshape(-1), lower=True)
         out = self
         out._starts_arr = np.append(self._starts_arr, self.n_nodes).astype(np.intp)
-        out._blocks_cache = (-1, [])
+        out._kept.blocks = (-1, [])
         out._nodes = np.vstack([self._nodes, nodes])
         out._weights = np.concatenate([self._weights, weights])
         out._values = np.vstack([self._values, value])
@@ -376,7 +391,7 @@ class FunctionalGP:
         out.kernel, out.noise = kernel, noise
         if linear_var is not None:
             out.linear_var = np.asarray(linear_var, dtype=np.float64).reshape(self.n_linear)
-        out._blocks_cache = (-1, [])
+        out._kept.blocks = (-1, [])
         if self.n_obs:
             out._chol = cholesky(out.gram())
             out._z = out._forward(out._values.reshape(-1))
@@ -390,10 +405,9 @@ class FunctionalGP:
         is copied once and kept while the factor stays the same (EM solves with it repeatedly)."""
         if start == 0:
             return self._chol.T
-        kept = self.__dict__.get("_upper_kept")
+        kept = self._kept.upper
         if kept is None or kept[0] is not self._chol or kept[1] != start:
-            kept = (self._chol, start, np.asfortranarray(self._chol[2 * start:, 2 * start:].T))
-            self._upper_kept = kept
+            kept = self._kept.upper = (self._chol, start, np.asfortranarray(self._chol[2 * start:, 2 * start:].T))
         return kept[2]
 
     def _forward(self, b: np.ndarray, start: int = 0) -> np.ndarray:
@@ -480,7 +494,7 @@ class FunctionalGP:
             s_t = summer[:, lo:hi].T
             m = [s_t @ x for x in ws]   # (S^T W S) rows lo:hi, part by part
             k = -1
-            for k, d in enumerate(parts_grads(kernel, self._node_offsets(lo, hi))):
+            for k, d in enumerate(kernel.parts_grads(self._node_offsets(lo, hi))):
                 grad[k] += 0.5 * sum(float(np.vdot(mi, di)) for mi, di in zip(m, d))
             if k + 1 != nk:
                 raise ValueError(f"kernel {type(kernel).__name__} has {nk} parameters but {k + 1} derivatives")
@@ -501,9 +515,6 @@ class FunctionalGP:
         out._nodes = self._nodes[nodes_idx]
         out._weights = self._weights[nodes_idx]
         out._starts_arr = np.cumsum([0] + [len(s) for s in sel[:-1]]).astype(np.intp) if sel else out._starts_arr
-        out._values = self._values[idx]
-        out._kind = self._kind[idx]
-        out._fixed_var = self._fixed_var[idx]
-        out._features = self._features[idx]
-        out._design = self._design[idx]
+        out._values, out._kind, out._fixed_var, out._features, out._design = (
+            a[idx] for a in (self._values, self._kind, self._fixed_var, self._features, self._design))
         return out

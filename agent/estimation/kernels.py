@@ -20,13 +20,23 @@ u = d / l (the offsets and their products are computed once per evaluation, `Off
 - `Helmholtz`: the Sum of an incompressible and a curl-free part (Berlinghieri et al. 2023).
 
 In time, `SpaceTime(space, time)` multiplies a spatial kernel by a stationary factor of
-dt = t_a - t_b: `TimeSE`, `TimeMatern52`, `TimeMatern12` (learned coherence time tau; tau = inf is the
-static kernel exactly) or `Oscillation` (cos(omega dt) exp(-dt^2 / 2 tau^2): a tidal constituent or
-the inertial oscillation). The factor is a scalar covariance in time, so each product is still
-the covariance of the curl of a streamfunction: divergence-free at every instant.
-Each time factor is exactly 0 beyond a finite `horizon_s` (where it falls under
-NEGLIGIBLE_FACTOR): observations further apart in time than every term's horizon are
-uncorrelated, which the GP uses to skip them.
+dt = t_a - t_b (`agent.estimation.time_factors`): each product is still the covariance of the
+curl of a streamfunction, divergence-free at every instant, and vanishes beyond the factor's
+finite `horizon_s`, which the GP uses to skip observations.
+
+Gradients: every kernel owns its derivative. `parts_grads(off)` yields d(ee, en, nn)/d(log p),
+each (Na, Nb), for every learnable parameter p, in the order of `theta` (learning contracts each
+with the likelihood's weight matrix at once, so only one derivative is held at a time). With
+r = |d|^2 / l^2 every spatial block is e (c0 + c1 prod / l^2), e = var exp(-r / 2), c0 = 1 on
+the diagonal blocks and 0 off it (c1 = 0 for `Standard`):
+
+    d/d log var = the block itself,    d/d log l = block (r - 2) + 2 c0 e.
+
+A space-time block is the spatial block times k_t(dt): the spatial parameters' derivatives are
+the spatial ones times k_t, a time parameter's is the spatial block times dk_t/d log tau (the
+factor's own `log_grads`); a `Sum`'s are its terms' in turn. A class has an exact derivative
+only if it defines `parts_grads` itself (and so do its parts: `has_gradient`): a subclass may
+change the formula, and learning then falls back on numerical differences.
 """
 
 from __future__ import annotations
@@ -37,43 +47,20 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from agent.estimation.params import Parameterised, parameter
+from agent.estimation.params import Parameterised, defines_own, parameter
+from agent.estimation.time_factors import Oscillation, TimeFactor, TimeSE, gaussian_envelope
 
 LENGTH_BOUNDS_M = (1e3, 1e6)
 VAR_BOUNDS_MPS2 = (1e-7, 4.0)
-TAU_BOUNDS_S = (600.0, 1e8)
 # Spreads (log units) of the weak log-normal priors about the configured values. Length: real
 # mesoscale scales (10-150 km) lie within 3 spreads of a 35 km centre, reachable when the drifts
 # say so (a wider spread lets the few drifts of one survey square pick scales beyond what they
 # resolve; a narrower one pins large gyres near the centre); variances: an order of magnitude
-# between regions; coherence time: hours to weeks within two spreads of 2 days.
+# between regions.
 LENGTH_PRIOR_LOG_STD = 0.5
 VAR_PRIOR_LOG_STD = 2.0
-TAU_PRIOR_LOG_STD = 1.5
-
-# Time factors below this are set to exactly 0 (a covariance under float64 rounding of the
-# variances it is added to): each time factor then has a finite horizon, beyond which
-# observations cannot change the estimate, and updates skip them (cost bounded in mission length).
-NEGLIGIBLE_FACTOR = 1e-16
-SE_CUTOFF = math.sqrt(-2.0 * math.log(NEGLIGIBLE_FACTOR))   # |dt| / tau where exp(-r^2 / 2) = that
-
-
-def _matern52_cutoff() -> float:
-    """r = sqrt5 |dt| / tau where (1 + r + r^2 / 3) exp(-r) falls to NEGLIGIBLE_FACTOR (bisection)."""
-    lo, hi = 1.0, 100.0
-    for _ in range(80):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if (1.0 + mid + mid * mid / 3.0) * math.exp(-mid) > NEGLIGIBLE_FACTOR else (lo, mid)
-    return hi
-
-
-MATERN52_CUTOFF = _matern52_cutoff()
-MATERN12_CUTOFF = -math.log(NEGLIGIBLE_FACTOR)   # |dt| / tau where exp(-r) falls to NEGLIGIBLE_FACTOR
-
-OMEGA_EARTH_RADPS = 7.2921e-5  # sidereal rotation rate of the Earth
-HOUR_S = 3600.0
-# Periods of the main tidal constituents (Doodson / IHO tables, rounded to 0.01 h).
-TIDAL_PERIODS_S = {"M2": 12.42 * HOUR_S, "S2": 12.00 * HOUR_S, "K1": 23.93 * HOUR_S, "O1": 25.82 * HOUR_S}
+# The curl-free part of a Helmholtz kernel starts at this share of the divergence-free variance.
+CURL_VAR_RATIO = 0.1
 
 
 def _length(default=35e3):
@@ -82,10 +69,6 @@ def _length(default=35e3):
 
 def _var(default=0.5):
     return parameter(default, *VAR_BOUNDS_MPS2, VAR_PRIOR_LOG_STD)
-
-
-def _tau(default):
-    return parameter(default, *TAU_BOUNDS_S, TAU_PRIOR_LOG_STD)
 
 
 def _split(a) -> tuple[np.ndarray, np.ndarray]:
@@ -176,6 +159,16 @@ class Kernel(Parameterised):
         """(Na, Nb, 2) covariance of the streamfunction at `a` with w at `b`, m^3/s^2."""
         raise ValueError(f"kernel {type(self).__name__} has no streamfunction")
 
+    def parts_grads(self, off: Offsets, factor=None):
+        """Yield d(ee, en, nn)/d(log p) at the offsets `off` (times a scalar covariance `factor` if
+        given) for each learnable parameter p, in the order of `theta` (module docstring)."""
+        raise ValueError(f"no derivative rule for kernel {type(self).__name__}")
+
+    @property
+    def has_gradient(self) -> bool:
+        """Whether this class gives its own `parts_grads` and so do all its parts."""
+        return defines_own(self, "parts_grads") and all(c.has_gradient for c in self._flat_children())
+
     def cov(self, a, b) -> np.ndarray:
         kee, ken, knn = self.parts(a, b)
         out = np.empty(kee.shape + (2, 2))
@@ -238,6 +231,28 @@ class SquaredExponential(Kernel):
     def diag(self, a) -> np.ndarray:
         return np.broadcast_to(self.var_mps2 * np.eye(2), (len(_split(a)[0]), 2, 2)).copy()
 
+    def se_parts_grads(self, off: Offsets, factor=None):
+        """The derivative rule of blocks e (c0 + c1 prod / l^2): a subclass whose `combine_at` has
+        that form makes it its own (`parts_grads = SquaredExponential.se_parts_grads`)."""
+        names = self.learnable_names
+        if not names:
+            return
+        e, inv_l2 = self.se_at(off, factor)
+        parts = self.combine_at(off, e.copy(), inv_l2)   # a copy: `Standard` hands `e` back as a block
+        for name in names:
+            if name == "var_mps2":
+                yield parts
+            elif name == "length_m":
+                r = np.multiply(off.d2, inv_l2)
+                r -= 2.0
+                two_e = np.multiply(e, 2.0)
+                ee, en, nn = (np.multiply(p, r) for p in parts)
+                ee += two_e
+                nn += two_e
+                yield ee, en, nn
+            else:
+                raise ValueError(f"no derivative rule for parameter {name!r} of {type(self).__name__}")
+
 
 @dataclass(frozen=True)
 class Incompressible(SquaredExponential):
@@ -245,6 +260,8 @@ class Incompressible(SquaredExponential):
 
     def combine_at(self, off, e, inv_l2):
         return _one_minus(off.dn2, inv_l2, e), _times(off.dedn, inv_l2, e), _one_minus(off.de2, inv_l2, e)
+
+    parts_grads = SquaredExponential.se_parts_grads
 
     def stream_cov(self, a, b) -> np.ndarray:
         ue, un, e = self.scaled(a, b)
@@ -261,6 +278,8 @@ class CurlFree(SquaredExponential):
     def combine_at(self, off, e, inv_l2):
         return _one_minus(off.de2, inv_l2, e), _times(off.dedn, -inv_l2, e), _one_minus(off.dn2, inv_l2, e)
 
+    parts_grads = SquaredExponential.se_parts_grads
+
     def stream_cov(self, a, b) -> np.ndarray:
         # the potential is independent of the streamfunction: it adds nothing to psi's covariance
         return np.zeros((len(_split(a)[0]), len(_split(b)[0]), 2))
@@ -272,6 +291,8 @@ class Standard(SquaredExponential):
 
     def combine_at(self, off, e, inv_l2):
         return e, np.zeros_like(e), e.copy()
+
+    parts_grads = SquaredExponential.se_parts_grads
 
 
 @dataclass(frozen=True)
@@ -289,13 +310,12 @@ class Sum(Kernel):
         groups: dict = {}
         singles = []
         for term in self.terms:
-            key = _oscillation_key(term)
+            key = oscillation_group(term)
             if key is None:
                 singles.append((term, term.time_cache(off)))
             else:
                 groups.setdefault(key, []).append(term)
-        return singles, [(replace(terms[0].space, var_mps2=1.0), _oscillation_factor(terms, off))
-                         for terms in groups.values()]
+        return singles, [(_unit(terms[0].space), _oscillation_factor(terms, off)) for terms in groups.values()]
 
     def parts_at(self, off, cache, factor=None):
         singles, groups = cache
@@ -313,6 +333,29 @@ class Sum(Kernel):
                     x += y
         return out
 
+    def parts_grads(self, off, factor=None):
+        """The terms' derivatives in turn; an oscillating term whose one learnable parameter is its
+        amplitude has its own block as that derivative: the group's unit spatial block (one
+        exponential for the group) times s^2 cos(w dt), formed separably as
+        s^2 (cos w t_a cos w t_b + sin w t_a sin w t_b) (no cosine per entry)."""
+        unit: dict = {}
+        for term in self.terms:
+            key = oscillation_group(term)
+            if key is None or term.space.learnable_names != ("var_mps2",) or term.time.learnable_names:
+                yield from term.parts_grads(off, factor)
+                continue
+            if key not in unit:
+                env = gaussian_envelope(off.dt, term.time.tau_s)
+                if factor is not None:
+                    env *= factor
+                unit[key] = _unit(term.space).parts_at(off, None, env)
+            omega = 2.0 * math.pi / term.time.period_s
+            wa, wb = omega * off.ta, omega * off.tb
+            c = np.outer(np.cos(wa), np.cos(wb))
+            c += np.outer(np.sin(wa), np.sin(wb))
+            c *= term.space.var_mps2
+            yield tuple(p * c for p in unit[key])
+
     @property
     def horizon_s(self) -> float:
         return max(term.horizon_s for term in self.terms)
@@ -327,95 +370,20 @@ class Sum(Kernel):
         return Sum(self.terms + (other,))
 
 
-def Helmholtz(length_m: float = 35e3, var_mps2: float = 0.5,
-              curl_length_m: float = 35e3, curl_var_mps2: float = 0.05) -> Sum:
-    """Divergence-free plus curl-free parts, each with its own length scale and variance."""
-    return Sum((Incompressible(length_m, var_mps2, label="div_free"),
-                CurlFree(curl_length_m, curl_var_mps2, label="curl_free")))
+def Helmholtz(length_m: float = 35e3, var_mps2: float = 0.5, curl_length_m: float | None = None,
+              curl_var_mps2: float | None = None, fixed: tuple[str, ...] = ()) -> Sum:
+    """Divergence-free plus curl-free parts, each with its own length scale and variance (learned
+    apart); the curl-free part starts at the same length scale and CURL_VAR_RATIO of the variance
+    unless given. `fixed` holds those parameters of both parts out of learning."""
+    curl_length_m = length_m if curl_length_m is None else curl_length_m
+    curl_var_mps2 = CURL_VAR_RATIO * var_mps2 if curl_var_mps2 is None else curl_var_mps2
+    return Sum((Incompressible(length_m, var_mps2, label="div_free", fixed=fixed),
+                CurlFree(curl_length_m, curl_var_mps2, label="curl_free", fixed=fixed)))
 
 
-# ----- time -----
 def _dt(a, b) -> np.ndarray:
     ta, tb = _split(a)[1], _split(b)[1]
     return ta[:, None] - tb[None, :]
-
-
-def gaussian_envelope(dt: np.ndarray, tau_s: float) -> np.ndarray:
-    """exp(-dt^2 / 2 tau^2), exactly 0 beyond SE_CUTOFF tau (one new array)."""
-    r = dt * (1.0 / tau_s)
-    r *= r
-    far = r > SE_CUTOFF * SE_CUTOFF
-    r *= -0.5
-    np.exp(r, out=r)
-    r[far] = 0.0
-    return r
-
-
-@dataclass(frozen=True)
-class TimeSE(Parameterised):
-    """exp(-dt^2 / 2 tau^2): smooth evolution over the coherence time tau (inf: static)."""
-
-    tau_s: float = _tau(2 * 86400.0)
-
-    @property
-    def horizon_s(self) -> float:
-        return SE_CUTOFF * self.tau_s
-
-    def factor(self, dt: np.ndarray) -> np.ndarray:
-        return gaussian_envelope(dt, self.tau_s)
-
-
-@dataclass(frozen=True)
-class TimeMatern52(Parameterised):
-    """Matern-5/2 in time: (1 + sqrt5 r + 5 r^2 / 3) exp(-sqrt5 r), r = |dt| / tau; rougher than SE."""
-
-    tau_s: float = _tau(2 * 86400.0)
-
-    @property
-    def horizon_s(self) -> float:
-        return MATERN52_CUTOFF * self.tau_s / math.sqrt(5.0)
-
-    def factor(self, dt: np.ndarray) -> np.ndarray:
-        r = math.sqrt(5.0) * np.abs(dt) / self.tau_s
-        out = (1.0 + r + r * r / 3.0) * np.exp(-r)
-        out[r > MATERN52_CUTOFF] = 0.0
-        return out
-
-
-@dataclass(frozen=True)
-class TimeMatern12(Parameterised):
-    """Matern-1/2 (Ornstein-Uhlenbeck) in time: exp(-|dt| / tau). A Markov process: the current
-    of each dive is the last one's plus a random change, so with a long spatial scale the
-    forecast is an exponentially weighted mean of past dive currents (persistence's smooth kin)."""
-
-    tau_s: float = _tau(2 * 86400.0)
-
-    @property
-    def horizon_s(self) -> float:
-        return MATERN12_CUTOFF * self.tau_s
-
-    def factor(self, dt: np.ndarray) -> np.ndarray:
-        r = np.abs(dt) * (1.0 / self.tau_s)
-        far = r > MATERN12_CUTOFF
-        np.negative(r, out=r)
-        np.exp(r, out=r)
-        r[far] = 0.0
-        return r
-
-
-@dataclass(frozen=True)
-class Oscillation(Parameterised):
-    """cos(2 pi dt / period) exp(-dt^2 / 2 tau^2): a quasi-periodic term (tide, inertial)."""
-
-    period_s: float = TIDAL_PERIODS_S["M2"]
-    tau_s: float = _tau(10 * 86400.0)
-
-    @property
-    def horizon_s(self) -> float:
-        return SE_CUTOFF * self.tau_s
-
-    def factor(self, dt: np.ndarray) -> np.ndarray:
-        return np.cos((2.0 * math.pi / self.period_s) * dt) * gaussian_envelope(dt, self.tau_s)
 
 
 @dataclass(frozen=True)
@@ -423,7 +391,7 @@ class SpaceTime(Kernel):
     """A spatial kernel times a stationary covariance in time: k((x,t),(x',t')) = k_x(x,x') k_t(t-t')."""
 
     space: Kernel = field(default_factory=Incompressible)
-    time: Parameterised = field(default_factory=TimeSE)
+    time: TimeFactor = field(default_factory=TimeSE)
 
     @property
     def horizon_s(self) -> float:
@@ -446,13 +414,25 @@ class SpaceTime(Kernel):
     def stream_cov(self, a, b):
         return self.space.stream_cov(a, b) * self.time.factor(_dt(a, b))[..., None]
 
+    def parts_grads(self, off, factor=None):
+        f = self.time.factor(off.dt)
+        yield from self.space.parts_grads(off, f if factor is None else f * factor)
+        for df in self.time.log_grads(off.dt):
+            yield self.space.parts_at(off, self.space.time_cache(off), df if factor is None else df * factor)
 
-def _oscillation_key(term):
-    """Grouping key of an oscillating space-time term (None for any other term)."""
+
+def oscillation_group(term):
+    """Key of the group an oscillating space-time term is evaluated with (None for any other term):
+    terms with the same spatial kernel and envelope share their spatial block at unit variance."""
     if isinstance(term, SpaceTime) and isinstance(term.time, Oscillation) and \
             type(term.space) in (Incompressible, CurlFree, Standard):
         return type(term.space), term.space.length_m, term.time.tau_s
     return None
+
+
+def _unit(space: SquaredExponential) -> SquaredExponential:
+    """The spatial kernel at unit variance (a group's shared block)."""
+    return replace(space, var_mps2=1.0)
 
 
 def _oscillation_factor(terms, off: Offsets) -> np.ndarray:
@@ -468,12 +448,6 @@ def _oscillation_factor(terms, off: Offsets) -> np.ndarray:
     return r
 
 
-def inertial_period_s(latitude_deg: float) -> float:
-    """2 pi / f, f = 2 Omega sin|lat|: the period of inertial oscillations (inf at the equator)."""
-    s = abs(math.sin(math.radians(latitude_deg)))
-    return math.inf if s < 1e-9 else 2.0 * math.pi / (2.0 * OMEGA_EARTH_RADPS * s)
-
-
 KERNEL_NAMES = ("incompressible", "standard", "helmholtz")
 TIME_MODELS = ("static", "se", "matern52", "matern12")
 
@@ -487,8 +461,7 @@ def make_kernel(name: str, length_m: float = 35e3, var_mps2: float = 0.5, fixed:
     if name == "standard":
         return Standard(length_m, var_mps2, fixed=fixed)
     if name == "helmholtz":
-        return Sum((Incompressible(length_m, var_mps2, label="div_free", fixed=fixed),
-                    CurlFree(length_m, 0.1 * var_mps2, label="curl_free", fixed=fixed)))
+        return Helmholtz(length_m, var_mps2, fixed=fixed)
     raise ValueError(f"unknown kernel {name!r}: expected one of {KERNEL_NAMES}")
 
 

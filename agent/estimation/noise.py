@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.estimation.params import Parameterised, parameter
+from agent.estimation.params import Parameterised, defines_own, parameter
 
 NOISE_PRIOR_LOG_STD = 1.5  # noise scales are known to within a factor of a few (log-normal prior spread)
 FEATURES = ("duration_s", "distance_m", "surface_s", "forecast_std_m")
@@ -81,7 +81,7 @@ class DriftNoise(Parameterised):
 
     def has_log_grads(self) -> bool:
         """Whether `var_m2_log_grads` knows every learnable parameter (a subclass may change `var_m2`)."""
-        return type(self) is DriftNoise
+        return defines_own(self, "var_m2_log_grads")
 
     def var_m2_log_grads(self, features, drift_m) -> list:
         """d var_m2 / d log p for each learnable parameter p, in the order of `theta`."""

@@ -3,8 +3,9 @@
 Every learnable float field of a `Parameterised` dataclass carries its transform to the real
 line (`Positive`: a bounded log) and the spread of its weak prior there, in the field's
 metadata. `theta`, `with_theta`, `bounds`, `prior_log_std` and `hyperparameters()` walk the
-fields and the child objects generically, so containers know nothing of what they hold. A
-`label` prefixes hyperparameter names; `fixed` names fields held out of learning.
+fields and the child objects generically, so containers know nothing of what they hold, and
+`rewrite` rebuilds the tree with some nodes replaced. A `label` prefixes hyperparameter names;
+`fixed` names fields held out of learning.
 """
 
 from __future__ import annotations
@@ -37,6 +38,12 @@ class Positive:
 def parameter(default: float, lower: float, upper: float, prior_log_std: float):
     """A dataclass field that is a learnable positive parameter."""
     return field(default=default, metadata={"transform": Positive(lower, upper, prior_log_std)})
+
+
+def defines_own(obj, method: str) -> bool:
+    """Whether `obj`'s own class, not a parent, defines `method`: the rule for derivatives. A
+    subclass may change a formula, so it inherits no derivative rule until it is given one."""
+    return method in type(obj).__dict__
 
 
 _SPECS: dict = {}  # (class, fixed) -> (learnable fields, other field names, learnable names): fields() is slow
@@ -127,3 +134,13 @@ class Parameterised:
                     raise ValueError(f"hyperparameter {k!r} appears twice in {type(self).__name__}: label the terms")
                 out[k] = v
         return {f"{self.label}_{k}" if self.label else k: v for k, v in out.items()}
+
+    def rewrite(self, fn) -> "Parameterised":
+        """This tree with `fn` applied top-down: `fn(node)` returns a replacement for the node (its
+        subtree is then not visited) or None (the node stays, rebuilt from its rewritten children)."""
+        new = fn(self)
+        if new is not None:
+            return new
+        changes = {name: tuple(c.rewrite(fn) for c in v) if isinstance(v, tuple) else v.rewrite(fn)
+                   for name, v in self._children()}
+        return replace(self, **changes) if changes else self

@@ -25,10 +25,11 @@ from scipy.optimize import minimize
 
 from agent.estimation.gp import FunctionalGP
 from agent.estimation.noise import DriftNoise
-from agent.estimation.kernel_grads import has_grads
 from agent.estimation.kernels import (
-    KERNEL_NAMES, TIDAL_PERIODS_S, TIME_MODELS, Incompressible, Kernel, Oscillation, SpaceTime, Standard, Sum,
-    TimeMatern12, TimeMatern52, TimeSE, inertial_period_s, make_kernel,
+    KERNEL_NAMES, TIME_MODELS, Incompressible, Kernel, SpaceTime, SquaredExponential, Standard, Sum, make_kernel,
+)
+from agent.estimation.time_factors import (
+    TIDAL_PERIODS_S, Oscillation, TimeMatern12, TimeMatern52, TimeSE, inertial_period_s,
 )
 
 CONSTITUENTS = tuple(TIDAL_PERIODS_S) + ("inertial",)
@@ -105,38 +106,35 @@ def build_noise(opts) -> DriftNoise:
 
 
 def _with_length(kernel: Kernel, noise: DriftNoise, length_m: float) -> np.ndarray:
-    """theta of (kernel, noise) with every learnable `length_m` of the main term set to `length_m`."""
-    def set_length(k):
-        if isinstance(k, Sum) and k.terms and k.terms[0].label == STEADY_LABEL:   # steady and evolving alike
-            return Sum(tuple(set_length(t) for t in k.terms), label=k.label, fixed=k.fixed)
-        if isinstance(k, Sum):
-            return Sum((set_length(k.terms[0]), *k.terms[1:]), label=k.label, fixed=k.fixed)
-        if isinstance(k, SpaceTime):
-            return SpaceTime(set_length(k.space), k.time, label=k.label, fixed=k.fixed)
-        if hasattr(k, "length_m") and "length_m" not in k.fixed:
+    """theta of (kernel, noise) with every learnable `length_m` of the main term set to `length_m`:
+    a Sum's first term (not its constituents, nor a Helmholtz kernel's curl-free part), or each
+    term of a Sum that starts with the steady part (steady and evolving alike)."""
+    def main_length(k):
+        if isinstance(k, Sum) and k.terms and k.terms[0].label != STEADY_LABEL:
+            return replace(k, terms=(k.terms[0].rewrite(main_length), *k.terms[1:]))
+        if isinstance(k, SquaredExponential) and "length_m" not in k.fixed:
             return replace(k, length_m=float(length_m))
-        return k
-    return np.concatenate([set_length(kernel).theta, noise.theta])
+        return None
+    return np.concatenate([kernel.rewrite(main_length).theta, noise.theta])
 
 
 def _with_amplitudes(kernel: Kernel, noise: DriftNoise, var_mps2: float) -> np.ndarray | None:
     """theta of (kernel, noise) with every learnable oscillating term's variance set to
     `var_mps2` (None when the kernel has none)."""
-    if not isinstance(kernel, Sum):
+    changed = []
+
+    def amplitude(k):
+        if isinstance(k, SpaceTime) and isinstance(k.time, Oscillation) and "var_mps2" not in k.space.fixed:
+            changed.append(k)
+            return replace(k, space=replace(k.space, var_mps2=float(var_mps2)))
         return None
-    terms, changed = [], False
-    for t in kernel.terms:
-        if isinstance(t, SpaceTime) and isinstance(t.time, Oscillation) and "var_mps2" not in t.space.fixed:
-            t, changed = replace(t, space=replace(t.space, var_mps2=float(var_mps2))), True
-        terms.append(t)
-    if not changed:
-        return None
-    return np.concatenate([Sum(tuple(terms), label=kernel.label, fixed=kernel.fixed).theta, noise.theta])
+    started = kernel.rewrite(amplitude)
+    return np.concatenate([started.theta, noise.theta]) if changed else None
 
 
 def has_exact_gradient(kernel: Kernel, noise: DriftNoise) -> bool:
     """Whether every part of (kernel, noise) has a derivative rule (else: numerical differences)."""
-    return has_grads(kernel) and isinstance(noise, DriftNoise) and noise.has_log_grads()
+    return kernel.has_gradient and isinstance(noise, DriftNoise) and noise.has_log_grads()
 
 
 def log_posterior(gp: FunctionalGP, kernel0: Kernel, noise0: DriftNoise):
