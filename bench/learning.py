@@ -66,7 +66,7 @@ class Counted:
 
 
 def learn_once(options: dict, cycles, nudge_m: float, exact: bool) -> dict:
-    est = CurrentEstimator("incompressible", learn_every=0, **options)
+    est = CurrentEstimator(learn_every=0, **options)
     for k, c in enumerate(cycles):
         if k == NUDGED_CYCLE:
             c = Cycle(c.time_s, c.dr_en_m, c.fix_en_m + nudge_m, c.start_std_m, c.fix_std_m)
@@ -82,8 +82,8 @@ def learn_once(options: dict, cycles, nudge_m: float, exact: bool) -> dict:
     finally:
         prior.has_exact_gradient = saved
     gp = est.gp_
-    window = gp.subset(slice(max(0, gp.n_obs - est.learn_window), None))
-    f = prior.log_posterior(window, prior.build_kernel(est), prior.build_noise(est))
+    window = gp.subset(slice(max(0, gp.n_obs - est.config.learn_window), None))
+    f = prior.log_posterior(window, prior.build_kernel(est.config), prior.build_noise(est.config))
     objective = f(np.concatenate([gp.kernel.theta, gp.noise.theta]), with_grad=False)[0]
     return {"value_evals": n.value, "grad_evals": n.grad, "cpu_s": cpu_s, "length_m": hp["length_m"],
             "objective": float(objective)}

@@ -82,21 +82,21 @@ def make_estimator(name: str):
     if name == "ensemble":   # the agent's default: every candidate prior, combined by its forecasts
         return Ensemble(latitude_deg=LATITUDE_DEG)
     if name == "incompressible":
-        return CurrentEstimator("incompressible")
+        return CurrentEstimator()
     if name == "spacetime":
-        return CurrentEstimator("incompressible", **SPACETIME)
+        return CurrentEstimator(**SPACETIME)
     if name == "spacetime-steady":   # a permanent part beside the evolving one
-        return CurrentEstimator("incompressible", **SPACETIME, steady_var_mps2=0.5)
+        return CurrentEstimator(**SPACETIME, steady_var_mps2=0.5)
     if name == "standard":
-        return CurrentEstimator("standard")
+        return CurrentEstimator(kernel="standard")
     if name == "paper":
-        return CurrentEstimator("incompressible", mode="paper", learn_every=0)
+        return CurrentEstimator(mode="paper", learn_every=0)
     if name in ("dac", "persistence"):
         return DacEstimator()
     if name == "batch":
-        return CurrentEstimator("incompressible")
+        return CurrentEstimator()
     if name.startswith("fixed-"):
-        return CurrentEstimator("incompressible", length_m=float(name[6:]) * 1e3, fixed=("length_m",))
+        return CurrentEstimator(length_m=float(name[6:]) * 1e3, fixed=("length_m",))
     raise ValueError(f"unknown method {name!r}")
 
 

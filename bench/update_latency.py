@@ -75,7 +75,7 @@ def main(argv=None) -> int:
     flow = DoubleGyre(0.25, 100e3, 0.4, (15e3, -10e3))
     route = square_route(25e3)
     cycles = run_route(flow, np.roll(route, -1, axis=0), route[0], args.cycles, VehicleConfig(), seed=1)
-    est = CurrentEstimator("incompressible", n_segments=args.segments, learn_every=0, time_model=args.time_model,
+    est = CurrentEstimator(n_segments=args.segments, learn_every=0, time_model=args.time_model,
                            constituents=tuple(args.constituents), latitude_deg=43.0)
     marks = set(checkpoints(args.cycles))
     rows = []
@@ -111,7 +111,7 @@ def main(argv=None) -> int:
         f"update_cpu_{args.cycles}_over_cholesky_cpu_1000": round(cpu_k[args.cycles] / chol_cpu_ms, 3),
         "time_model": args.time_model, "constituents": list(args.constituents),
         "repeats": args.repeats, "relearn_repeats": args.relearn_repeats,
-        "segments": args.segments, "learn_window": est.learn_window, "store_nodes": est.store_nodes,
+        "segments": args.segments, "learn_window": est.config.learn_window, "store_nodes": est.config.store_nodes,
         "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
         "loadavg_start": [round(x, 2) for x in load_start], "loadavg_end": [round(x, 2) for x in load_end],
         "cpu_count": os.cpu_count(), "machine": platform.machine(), "python": platform.python_version(),

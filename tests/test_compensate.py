@@ -146,7 +146,7 @@ def _double_integral_var(var, length, speed, T):
 
 
 def test_joint_covariance_of_prior_gp_matches_double_integral():
-    est = CurrentEstimator("standard", length_m=4e3, var_mps2=0.04, learn_every=0)
+    est = CurrentEstimator(kernel="standard", length_m=4e3, var_mps2=0.04, learn_every=0)
     p0, g = np.array([0.0, 0.0]), np.array([0.0, 30e3])
     ap = compensate(est, p0, g, 1.0, 100.0)
     assert ap.cov_mode == "joint" and ap.converged
@@ -161,7 +161,7 @@ def test_joint_covariance_of_prior_gp_matches_double_integral():
 
 def test_joint_covariance_after_observing_the_same_integral():
     """Observing ∫w along the path with noise R leaves P R / (P + R) (per axis, standard kernel)."""
-    est = CurrentEstimator("standard", length_m=6e3, var_mps2=0.04, learn_every=0)
+    est = CurrentEstimator(kernel="standard", length_m=6e3, var_mps2=0.04, learn_every=0)
     p0, g, r = np.array([0.0, 0.0]), np.array([20e3, 0.0]), 100.0
     T = 20e3
     x, wq = np.polynomial.legendre.leggauss(48)

@@ -9,6 +9,7 @@ import json
 import numpy as np
 
 from agent.core.config import AgentConfig
+from agent.core.estimator_config import EstimatorConfig, PriorConfig
 from agent.tools.demo import score, truth_cycles
 from sim.config import make_flow
 from tests.support.harness import THINNED, Harness, recorded_run, sim_config
@@ -17,7 +18,7 @@ from tests.support.harness import THINNED, Harness, recorded_run, sim_config
 def test_a_tidal_run_is_scored_against_the_field_at_each_fix(tmp_path):
     sim = sim_config(cycles=3, tide_mps=0.3, tide_constituents=("M2",))
     config = AgentConfig(log_dir=None, learn_every=0, detector=THINNED,
-                         estimator={"time_model": "se", "constituents": ("M2",)})
+                         estimator=EstimatorConfig(prior=PriorConfig(time_model="se", constituents=("M2",))))
     h = recorded_run(sim, config, tmp_path / "run.mcap")
     truth = json.loads(json.dumps(h.ap.truth_document()))      # as the demo reads it from the file
     flow, g = make_flow(sim), truth["grid"]

@@ -11,6 +11,7 @@ from agent.estimation.ensemble import (
     MEMBERS, Ensemble, calibration, dma_weights, make_estimator, mahalanobis2, mixture, stacking_weights,
     student_log_density,
 )
+from agent.core.estimator_config import EstimatorConfig
 from agent.estimation.estimator import CurrentEstimator
 from sim.flows import DoubleGyre
 from sim.vehicle import VehicleConfig, run_route, square_route
@@ -104,7 +105,7 @@ def test_each_forecast_is_the_mixture_of_the_members_calibrated_forecasts_with_t
     the CurrentEstimators their options build; a member's density is the Student-t of its errors."""
     cycles = glider_dives(DoubleGyre(0.2, 60e3, 0.3, (5e3, -8e3)), 5)
     ens = Ensemble(members=("persistence", "static"), learn_every=0, forgetting=0.8, calibration_dof=4.0)
-    alone = {m: CurrentEstimator(**ens.member_options(m)) for m in ens.members}
+    alone = {m: CurrentEstimator(ens.member_config(m)) for m in ens.members}
     log_w, z2_sum, n = np.log(ens.prior_), np.zeros(2), 0
     for k, cycle in enumerate(cycles):
         w = np.exp(log_w - log_w.max())
@@ -167,12 +168,13 @@ def test_a_refused_cycle_leaves_the_ensemble_as_it_was():
 
 
 def test_make_estimator_builds_one_prior_or_the_ensemble_and_names_what_clashes():
-    assert isinstance(make_estimator({}), Ensemble)
-    assert isinstance(make_estimator({"members": ["static"], "combine": "stacking"}), Ensemble)
-    single = make_estimator({"time_model": "se"})
-    assert isinstance(single, CurrentEstimator) and single.time_model == "se"
+    assert isinstance(make_estimator(EstimatorConfig()), Ensemble)
+    assert isinstance(make_estimator(EstimatorConfig.from_options({"members": ["static"], "combine": "stacking"})),
+                      Ensemble)
+    single = make_estimator(EstimatorConfig.from_options({"time_model": "se"}))
+    assert isinstance(single, CurrentEstimator) and single.config.prior.time_model == "se"
     with pytest.raises(ValueError, match="'time_model'.*'members'"):
-        make_estimator({"time_model": "se", "members": ["static"]})
+        EstimatorConfig.from_options({"time_model": "se", "members": ["static"]})
     with pytest.raises(ValueError, match="unknown ensemble member 'oracle'"):
         Ensemble(members=("oracle",))
     with pytest.raises(ValueError, match="'length_m' shapes one prior"):

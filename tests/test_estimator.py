@@ -25,7 +25,7 @@ def test_uniform_current_recovered_from_one_straight_dive(kernel):
     # a prior length scale a few times the 20 km track: one integral cannot tell uniform from
     # varying along the track, so a shorter prior bends the ends (the mid-track value is still right)
     for length_m, segments in ((100e3, slice(None)), (35e3, slice(19, 21))):
-        est = CurrentEstimator(kernel, length_m=length_m, **TIGHT)
+        est = CurrentEstimator(kernel=kernel, length_m=length_m, **TIGHT)
         result = est.add_cycle(straight_dive(w))
         np.testing.assert_allclose(result.current_en_mps[segments], np.tile(w, (40, 1))[segments], atol=0.01)
         np.testing.assert_allclose(result.current_en_mps.mean(axis=0), w, atol=1e-3)
@@ -57,7 +57,7 @@ def test_e_step_reproduces_the_true_path_given_the_true_current():
 
 def test_em_converges_and_its_first_cycle_posterior_matches_the_stored_integral_observation():
     flow, cycles = gyre_cycles(1)
-    est = CurrentEstimator("incompressible", store_nodes=None, learn_every=0)
+    est = CurrentEstimator(store_nodes=None, learn_every=0)
     r = est.add_cycle(cycles[0].cycle)
     assert 1 < r.em_iterations < 30
     # The GP holding the drift as an integral observation predicts exactly the EM's W on its own
@@ -69,7 +69,7 @@ def test_em_converges_and_its_first_cycle_posterior_matches_the_stored_integral_
 
 def test_corrected_track_is_closer_to_truth_than_dead_reckoning():
     flow, cycles = gyre_cycles(6)
-    est = CurrentEstimator("incompressible")
+    est = CurrentEstimator()
     for sc in cycles:
         r = est.add_cycle(sc.cycle)
     t = sc.cycle.time_s
@@ -89,7 +89,7 @@ def field_error(est, flow, cycles):
 
 def test_field_error_falls_and_predicted_drift_improves_over_two_laps():
     flow, cycles = gyre_cycles(8)
-    est = CurrentEstimator("incompressible")
+    est = CurrentEstimator()
     errors, pred_miss = [], []
     for sc in cycles:
         r = est.add_cycle(sc.cycle)
@@ -104,7 +104,7 @@ def test_field_error_falls_and_predicted_drift_improves_over_two_laps():
 
 def test_refine_moves_early_trajectories_towards_truth():
     flow, cycles = gyre_cycles(6)
-    est = CurrentEstimator("incompressible", learn_every=0, length_m=50e3, var_mps2=0.05)
+    est = CurrentEstimator(learn_every=0, length_m=50e3, var_mps2=0.05)
     for sc in cycles:
         est.add_cycle(sc.cycle)
 
@@ -140,7 +140,7 @@ def test_quadrature_nodes_reproduce_the_midpoint_functional():
 
 
 def test_direct_current_measurements_constrain_the_field():
-    est = CurrentEstimator("incompressible", learn_every=0, length_m=20e3, var_mps2=0.1)
+    est = CurrentEstimator(learn_every=0, length_m=20e3, var_mps2=0.1)
     grid = np.stack(np.meshgrid(np.linspace(-30e3, 30e3, 7), np.linspace(-30e3, 30e3, 7)), -1).reshape(-1, 2)
     flow = DoubleGyre(0.25, 100e3, 0.3, (10e3, 5e3))
     est.add_current_measurements(grid, flow.velocity(grid), 0.005)
@@ -156,9 +156,8 @@ def test_learned_length_scale_recovers_the_truth_of_a_sampled_field():
     pts = rng.uniform(-40e3, 40e3, size=(150, 2))
     k = true.cov(pts, pts).transpose(0, 2, 1, 3).reshape(300, 300)
     sample = np.linalg.cholesky(k + 1e-10 * np.eye(300)) @ rng.standard_normal(300)
-    est = CurrentEstimator("incompressible", learn_every=0)
+    est = CurrentEstimator(learn_every=0, learn_window=1000)
     est.add_current_measurements(pts, sample.reshape(-1, 2), 0.01)
-    est.learn_window = 1000
     h = est.learn_hyperparameters()
     assert 9e3 < h["length_m"] < 16e3
     assert 0.02 < h["var_mps2"] < 0.08
@@ -184,7 +183,7 @@ def test_bad_cycles_raise_value_error_naming_the_problem(mutate, message):
 
 def test_paper_mode_keeps_pseudo_targets_and_dac_is_uniform():
     flow, cycles = gyre_cycles(2)
-    paper = CurrentEstimator("incompressible", mode="paper", learn_every=0)
+    paper = CurrentEstimator(mode="paper", learn_every=0)
     paper.add_cycle(cycles[0].cycle)
     assert paper.gp_.n_obs == 40  # one pseudo-target per segment
     dac = DacEstimator()
@@ -210,14 +209,14 @@ def assert_same(a, b):
 
 
 def test_constructor_only_stores_parameters_and_state_appears_on_first_use():
-    est = CurrentEstimator("helmholtz", length_m=20e3)
+    est = CurrentEstimator(kernel="helmholtz", length_m=20e3)
     assert "_state" not in vars(est)
     assert est.n_cycles_ == 0 and est.hyperparameters_["div_free_length_m"] == 20e3
 
 
 def test_copy_is_independent():
     _, cycles = gyre_cycles(3)
-    est = CurrentEstimator("incompressible")
+    est = CurrentEstimator()
     est.add_cycle(cycles[0].cycle)
     before = snapshot(est)
     twin = est.copy()
@@ -248,7 +247,7 @@ class FailingClock:
 
 def test_add_cycle_is_atomic_on_refusal_and_on_failure():
     _, cycles = gyre_cycles(3)
-    est = CurrentEstimator("incompressible", clock=FailingClock(fail_at=4))
+    est = CurrentEstimator(clock=FailingClock(fail_at=4))
     est.add_cycle(cycles[0].cycle)  # clock readings 1, 2
     before = snapshot(est)
     with pytest.raises(ValueError, match="m/s of current"):

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from agent.core.config import AgentConfig
+from agent.core.estimator_config import EstimatorConfig, PriorConfig
 from agent.core.geo import LocalFrame
 from agent.tools.fieldmap import FieldTimeError, parse_time, resolve_time, utc_text
 from sim.config import make_flow
@@ -23,7 +24,7 @@ HOUR = 3600.0
 SIM = sim_config(flow="uniform", flow_params=dict(east_mps=0.05, north_mps=0.0), tide_mps=0.3,
                  tide_constituents=("M2",), square_m=4000.0, cycles=6, surface_s=300.0)
 AGENT = AgentConfig(log_dir=None, learn_every=1, detector=THINNED,
-                    estimator={"time_model": "se", "constituents": ["M2"]})
+                    estimator=EstimatorConfig(prior=PriorConfig(time_model="se", constituents=("M2",))))
 GRID = (-0.03, 0.03, -0.03, 0.03, 5, 6)   # degrees about the simulator's origin, counts
 
 

@@ -14,6 +14,7 @@ import pytest
 from mcap.reader import make_reader
 
 from agent.core.config import AgentConfig
+from agent.core.estimator_config import EstimatorConfig, PriorConfig
 from agent.shell.replay import recorded_estimate, replay
 from tests.support.cli import error_lines, run_cli
 from tests.support.glider_files import (simulate_mission, write_ioos_profiles, write_seaglider_dive,
@@ -80,10 +81,10 @@ def test_a_glider_replay_forecasts_a_tidal_mission_better_than_persistence(tmp_p
     folder = tmp_path / "sg"
     write_seaglider_mission(folder, mission)
     combined = replay(folder, progress=False)
-    static = replay(folder, progress=False, config=AgentConfig(estimator={"time_model": "static"}))
+    static = replay(folder, progress=False, config=AgentConfig(estimator=EstimatorConfig(prior=PriorConfig())))
     weights = combined.estimator.weights_
     assert max(weights, key=weights.get) == "tidal", weights
-    assert static.estimator.time_model == "static" and not static.estimator.constituents
+    assert static.estimator.config.prior.time_model == "static" and not static.estimator.config.prior.constituents
     skill, static_skill = combined.core.forecast_skill(), static.core.forecast_skill()
     assert skill.n_dives == 11
     assert skill.driftnav_rms_m < 0.7 * skill.persistence_rms_m, (skill.line(), static_skill.line())

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from agent.core.config import AgentConfig
+from agent.core.estimator_config import EstimatorConfig
 from agent.estimation.estimator import CurrentEstimator
 from agent.estimation.time_factors import Oscillation
 from agent.recording.channels import TOPIC_CYCLE, cycle_from_record
@@ -28,7 +29,8 @@ def _inertial_periods(estimator) -> list[float]:
 
 
 def _run(estimator_options: dict, mcap_path=None) -> Harness:
-    cfg = AgentConfig(log_dir=None, learn_every=0, detector=THINNED, estimator=estimator_options)
+    cfg = AgentConfig(log_dir=None, learn_every=0, detector=THINNED,
+                      estimator=EstimatorConfig.from_options(estimator_options))
     if mcap_path is None:
         h = Harness(SIM, cfg)
         h.run()

@@ -39,7 +39,7 @@ def estimator(options, n=10):
 
 def check_gradient(est):
     gp = est.gp_
-    f = log_posterior(gp, build_kernel(est), build_noise(est))
+    f = log_posterior(gp, build_kernel(est.config), build_noise(est.config))
     x = np.concatenate([gp.kernel.theta, gp.noise.theta])
     value, grad = f(x)
     assert grad is not None and np.all(np.isfinite(grad))
@@ -64,7 +64,7 @@ def test_learned_hyperparameters_do_not_depend_on_rounding():
     # at the same hyperparameters (a forward-difference gradient sent it 2 % away)
     runs = []
     for nudge_m in (0.0, 1e-9):
-        est = CurrentEstimator("incompressible", learn_every=0)
+        est = CurrentEstimator(learn_every=0)
         for k, sc in enumerate(cycles(20)):
             c = sc.cycle
             if k == 5:
@@ -87,7 +87,7 @@ def test_kernels_without_a_derivative_rule_fall_back_to_differences():
     assert SpaceTime(Incompressible(), Oscillation()).has_gradient
     assert not SpaceTime(Incompressible(), MyTide()).has_gradient
     assert not Sum((SpaceTime(Mine(), TimeSE()),)).has_gradient
-    est = CurrentEstimator("incompressible", learn_every=0)
+    est = CurrentEstimator(learn_every=0)
     assert not has_exact_gradient(Mine(), est.gp_.noise)
 
     class MyNoise(DriftNoise):

@@ -31,8 +31,8 @@ def gyre_cycles(n=6, seed=4):
 def test_infinite_coherence_time_reproduces_the_static_estimator_exactly(time_model, learn_every):
     """tau = inf is the static estimator, with or without learning (tau stays infinite)."""
     _, cycles = gyre_cycles(4)
-    static = CurrentEstimator("incompressible", learn_every=learn_every)
-    timed = CurrentEstimator("incompressible", time_model=time_model, tau_s=math.inf, learn_every=learn_every)
+    static = CurrentEstimator(learn_every=learn_every)
+    timed = CurrentEstimator(time_model=time_model, tau_s=math.inf, learn_every=learn_every)
     probe = np.random.default_rng(0).uniform(-20e3, 20e3, size=(7, 2))
     for sc in cycles:
         a, b = static.add_cycle(sc.cycle), timed.add_cycle(sc.cycle)
@@ -46,7 +46,7 @@ def test_infinite_coherence_time_reproduces_the_static_estimator_exactly(time_mo
 
 def test_space_time_estimate_is_divergence_free_at_every_instant():
     _, cycles = gyre_cycles(4)
-    est = CurrentEstimator("incompressible", time_model="se", tau_s=12 * HOUR, constituents=("M2", "K1", "inertial"),
+    est = CurrentEstimator(time_model="se", tau_s=12 * HOUR, constituents=("M2", "K1", "inertial"),
                            latitude_deg=43.0, tide_var_mps2=0.01, learn_every=0)
     for sc in cycles:
         est.add_cycle(sc.cycle)
@@ -106,7 +106,7 @@ def test_functional_gp_in_space_time_matches_dense_conditioning():
 
 def test_forecast_uncertainty_grows_with_lead_time_as_the_time_kernel_says():
     tau = 10 * HOUR
-    est = CurrentEstimator("incompressible", time_model="se", tau_s=tau, length_m=50e3, var_mps2=0.04, learn_every=0)
+    est = CurrentEstimator(time_model="se", tau_s=tau, length_m=50e3, var_mps2=0.04, learn_every=0)
     pts = np.array([[0.0, 0.0]])
     est.add_current_measurements(pts, [[0.2, -0.1]], 1e-4, time_s=0.0)
     leads = np.array([0.0, 0.5, 1.0, 2.0, 4.0]) * tau
@@ -141,8 +141,8 @@ def test_oscillating_current_drift_integral_and_phase_forecast():
     and after a day of drifts the estimator forecasts the next dive's drift with the right phase."""
     amp, omega = 0.15, 2 * math.pi / (12.42 * HOUR)
     cycles = tidal_dives(amp, omega)
-    static = CurrentEstimator("incompressible", length_m=100e3, var_mps2=0.05, learn_every=0)
-    tidal = CurrentEstimator("incompressible", constituents=("M2",), length_m=100e3, var_mps2=1e-4,
+    static = CurrentEstimator(length_m=100e3, var_mps2=0.05, learn_every=0)
+    tidal = CurrentEstimator(constituents=("M2",), length_m=100e3, var_mps2=1e-4,
                              tide_var_mps2=0.02, learn_every=0)
     errs = {"static": [], "tidal": []}
     for i, c in enumerate(cycles):
@@ -160,7 +160,7 @@ def test_oscillating_current_drift_integral_and_phase_forecast():
 
 def test_absent_constituents_shrink_to_nothing():
     _, cycles = gyre_cycles(8)
-    est = CurrentEstimator("incompressible", constituents=("M2", "K1"), tide_var_mps2=1e-3, learn_every=0)
+    est = CurrentEstimator(constituents=("M2", "K1"), tide_var_mps2=1e-3, learn_every=0)
     for sc in cycles:
         est.add_cycle(sc.cycle)
     h = est.learn_hyperparameters()
@@ -175,7 +175,7 @@ def test_a_present_tide_is_found_within_five_dives_with_the_default_priors():
     of the tide's own drift scale."""
     amp, omega = 0.15, 2 * math.pi / (12.42 * HOUR)
     cycles = tidal_dives(amp, omega, steady_mps=(0.05, 0.02))
-    est = CurrentEstimator("incompressible", time_model="se", constituents=("M2", "S2", "K1", "O1", "inertial"),
+    est = CurrentEstimator(time_model="se", constituents=("M2", "S2", "K1", "O1", "inertial"),
                            latitude_deg=43.0)
     errors = []
     for i, c in enumerate(cycles):
@@ -214,8 +214,8 @@ def test_speed_scale_and_current_are_recovered_from_four_dives_in_four_direction
     route = np.array([[0.0, 10e3], [-10e3, 10e3], [0.0, 10e3], [0.0, 0.0]])
     sims = run_route(flow, route, start, 4, VehicleConfig(speed_mps=true_scale, gps_std_m=5.0), seed=7)
     cycles = [with_wrong_speed(sc.cycle, true_scale) for sc in sims]
-    est = CurrentEstimator("incompressible", learn_speed_scale=True, length_m=100e3, var_mps2=0.1, learn_every=0)
-    plain = CurrentEstimator("incompressible", length_m=100e3, var_mps2=0.1, learn_every=0)
+    est = CurrentEstimator(learn_speed_scale=True, length_m=100e3, var_mps2=0.1, learn_every=0)
+    plain = CurrentEstimator(length_m=100e3, var_mps2=0.1, learn_every=0)
     for c in cycles:
         est.add_cycle(c)
         plain.add_cycle(c)
@@ -240,7 +240,7 @@ def test_a_heading_bias_is_recovered_with_the_speed_scale():
     sims = run_route(flow, route, np.zeros(2), 4, VehicleConfig(speed_mps=true_scale, gps_std_m=5.0), seed=7)
     c, s_ = math.cos(-true_bias), math.sin(-true_bias)
     turn = np.array([[c, -s_], [s_, c]])
-    est = CurrentEstimator("incompressible", learn_speed_scale=True, length_m=100e3, var_mps2=0.1, learn_every=0)
+    est = CurrentEstimator(learn_speed_scale=True, length_m=100e3, var_mps2=0.1, learn_every=0)
     for sc in sims:
         slow = with_wrong_speed(sc.cycle, true_scale)
         dr = slow.dr_en_m[0] + (slow.dr_en_m - slow.dr_en_m[0]) @ turn.T   # DR course = true course - bias
@@ -271,9 +271,9 @@ def test_refine_in_space_time_brings_every_track_to_the_truth_in_a_tide():
             out.append(np.max(np.hypot(*(r.trajectory_en_m - truth).T)))
         return np.array(out)
 
-    timed = CurrentEstimator("incompressible", time_model="se", constituents=("M2",), tide_var_mps2=0.01,
+    timed = CurrentEstimator(time_model="se", constituents=("M2",), tide_var_mps2=0.01,
                              length_m=50e3, var_mps2=0.05, learn_every=0)
-    static = CurrentEstimator("incompressible", length_m=50e3, var_mps2=0.05, learn_every=0)
+    static = CurrentEstimator(length_m=50e3, var_mps2=0.05, learn_every=0)
     for sc in cycles:
         timed.add_cycle(sc.cycle)
         static.add_cycle(sc.cycle)
@@ -286,7 +286,7 @@ def test_refine_in_space_time_brings_every_track_to_the_truth_in_a_tide():
 
 def test_predict_drift_matches_the_cycle_forecast():
     _, cycles = gyre_cycles(4)
-    est = CurrentEstimator("incompressible", time_model="se", learn_every=0)
+    est = CurrentEstimator(time_model="se", learn_every=0)
     for sc in cycles[:3]:
         est.add_cycle(sc.cycle)
     c = cycles[3].cycle
@@ -300,13 +300,13 @@ def test_predict_drift_matches_the_cycle_forecast():
                                            ("helmholtz", {"div_free_length_m", "curl_free_var_mps2"})])
 def test_standard_and_helmholtz_get_the_same_time_factor(kernel, names):
     _, cycles = gyre_cycles(2)
-    est = CurrentEstimator(kernel, time_model="se", tau_s=6 * HOUR, learn_every=0)
+    est = CurrentEstimator(kernel=kernel, time_model="se", tau_s=6 * HOUR, learn_every=0)
     for sc in cycles:
         est.add_cycle(sc.cycle)
     assert names | {"tau_s"} <= set(est.hyperparameters_)
     p = np.array([[0.0, 0.0]])
     t = cycles[-1].cycle.surface_time_s
-    static = CurrentEstimator(kernel, learn_every=0)
+    static = CurrentEstimator(kernel=kernel, learn_every=0)
     prior = static.predict(p)[1][0]
     # far in the future the estimate returns to the prior (the same as a static estimator's prior)
     np.testing.assert_allclose(est.predict(p, t + 30 * 86400.0)[1][0], prior, rtol=1e-9)
@@ -374,8 +374,8 @@ def test_a_steady_part_beside_the_evolving_one():
     """With tau -> inf the steady and evolving parts (same length scale) are one static field of
     the summed variance; at finite tau the estimate stays divergence-free at every instant."""
     _, cycles = gyre_cycles(4)
-    static = CurrentEstimator("incompressible", var_mps2=0.3, learn_every=0)
-    both = CurrentEstimator("incompressible", time_model="se", tau_s=math.inf, var_mps2=0.2, steady_var_mps2=0.1,
+    static = CurrentEstimator(var_mps2=0.3, learn_every=0)
+    both = CurrentEstimator(time_model="se", tau_s=math.inf, var_mps2=0.2, steady_var_mps2=0.1,
                             learn_every=0)
     probe = np.random.default_rng(0).uniform(-20e3, 20e3, size=(7, 2))
     for sc in cycles:
@@ -384,7 +384,7 @@ def test_a_steady_part_beside_the_evolving_one():
     for t in (None, 1e7):
         for x, y in zip(static.predict(probe, t), both.predict(probe, t)):
             np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-14)
-    evolving = CurrentEstimator("incompressible", time_model="se", tau_s=6 * HOUR, steady_var_mps2=0.1, learn_every=0)
+    evolving = CurrentEstimator(time_model="se", tau_s=6 * HOUR, steady_var_mps2=0.1, learn_every=0)
     for sc in cycles:
         evolving.add_cycle(sc.cycle)
     assert {"steady_length_m", "steady_var_mps2", "length_m", "var_mps2", "tau_s"} <= set(evolving.hyperparameters_)
@@ -396,7 +396,7 @@ def test_a_steady_part_beside_the_evolving_one():
     # long after the data only the steady part is left: the estimate tends to the steady part's
     far = evolving.predict(grid, t_end + 30 * 86400.0)[0]
     assert np.sqrt(np.mean(far**2)) > 0.2 * np.sqrt(np.mean(evolving.predict(grid, t_end)[0] ** 2))
-    plain = CurrentEstimator("incompressible", time_model="se", tau_s=6 * HOUR, learn_every=0)
+    plain = CurrentEstimator(time_model="se", tau_s=6 * HOUR, learn_every=0)
     for sc in cycles:
         plain.add_cycle(sc.cycle)
     assert np.abs(plain.predict(grid, t_end + 30 * 86400.0)[0]).max() < 1e-12   # without it: nothing left

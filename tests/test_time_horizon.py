@@ -105,7 +105,7 @@ def test_the_estimator_with_a_short_coherence_time_matches_a_from_scratch_factor
     flow = DoubleGyre(0.3, 100e3, 0.7, (20e3, -15e3))
     route = square_route(25e3, (3e3, -2e3))
     cycles = run_route(flow, np.roll(route, -1, axis=0), route[0], 40, VehicleConfig(gps_std_m=10.0), seed=3)
-    est = CurrentEstimator("incompressible", time_model="se", tau_s=3 * HOUR, learn_every=0)
+    est = CurrentEstimator(time_model="se", tau_s=3 * HOUR, learn_every=0)
     for sc in cycles:
         est.add_cycle(sc.cycle)
     gp = est.gp_

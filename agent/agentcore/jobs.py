@@ -13,10 +13,11 @@ carries the error.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from agent.core.estimator_config import EstimatorConfig
 from agent.core.geo import LocalFrame
 from agent.estimation.compensate import compensate_plan
 from agent.estimation.ensemble import make_estimator
@@ -123,14 +124,13 @@ def plan_after_surfacing(request: PlanRequest, start_en_m, field_model, start_ti
 
 
 class EstimationWorker:
-    """Owns the estimator (`make_estimator` of the configuration's options: by default the
-    ensemble of candidate priors) and runs jobs on it (see the module docstring)."""
+    """Owns the estimator (`make_estimator` of the configuration: by default the ensemble of
+    candidate priors) and runs jobs on it (see the module docstring)."""
 
-    def __init__(self, estimator_kwargs: dict | None = None, learn_every: int = 1):
-        kwargs = dict(estimator_kwargs or {})
-        kwargs.setdefault("learn_every", 0)  # re-learning is its own job, scheduled by the core
-        self._kwargs = kwargs
-        self.estimator = make_estimator(kwargs)
+    def __init__(self, config: EstimatorConfig | None = None, learn_every: int = 1):
+        # re-learning is its own job, scheduled by the core
+        self.config = replace(config or EstimatorConfig(), learn_every=0)
+        self.estimator = make_estimator(self.config)
         self.learn_every = learn_every
         self._area: list[np.ndarray] = []
         self._cycles: list = []
@@ -139,11 +139,11 @@ class EstimationWorker:
         """The inertial term's latitude from the frame origin (the EKF origin or the first good
         fix) when the configuration gives none; settled before the first observation, since
         the prior's inertial period depends on it."""
-        if (not self.estimator.needs_latitude or self._kwargs.get("latitude_deg") is not None
+        if (not self.estimator.needs_latitude or self.config.latitude_deg is not None
                 or origin_lat_deg is None or self._area):
             return
-        self._kwargs["latitude_deg"] = float(origin_lat_deg)
-        self.estimator = make_estimator(self._kwargs)
+        self.config = replace(self.config, latitude_deg=float(origin_lat_deg))
+        self.estimator = make_estimator(self.config)
 
     def _hyperparameters(self) -> dict:
         """The estimate's hyperparameters; {} while its prior cannot be built (no latitude yet)."""
@@ -155,15 +155,15 @@ class EstimationWorker:
     @property
     def latitude_deg(self) -> float | None:
         """The latitude the inertial term uses (configured or adopted); None before either."""
-        return self._kwargs.get("latitude_deg")
+        return self.config.latitude_deg
 
     def _with_speed_scale(self):
         """The estimate, learning the speed scale from now on (rebuilt from the cycles so far):
         a dive dead-reckoned at a nominal speed has an unknown scale the drifts reveal. The
         user's explicit `learn_speed_scale` is left alone."""
-        if self.estimator.learn_speed_scale or "learn_speed_scale" in self._kwargs:
+        if self.estimator.learn_speed_scale or self.config.learn_speed_scale is not None:
             return self.estimator.copy()
-        rebuilt = make_estimator(self._kwargs | {"learn_speed_scale": True})
+        rebuilt = make_estimator(replace(self.config, learn_speed_scale=True))
         for cycle in self._cycles:
             rebuilt.add_cycle(cycle, learn=False)
         return rebuilt

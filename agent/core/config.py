@@ -1,7 +1,7 @@
 """What the agent can be told: one dataclass shared by the CLI, the drivers and the core.
 
-A TOML `--config` file sets the same names (top level) plus [estimator] (CurrentEstimator
-arguments) and [detector] (DetectorConfig fields); `agent.shell.config` reads and checks it.
+A TOML `--config` file sets the same names (top level) plus [estimator] (an EstimatorConfig,
+as one flat table) and [detector] (DetectorConfig fields); `agent.shell.config` reads and checks it.
 """
 
 from __future__ import annotations
@@ -9,6 +9,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from agent.core.estimator_config import EstimatorConfig
 
 
 @dataclass
@@ -31,11 +33,12 @@ class AgentConfig:
     resume: bool = True                  # rebuild from earlier recordings in log_dir first
     http_port: int | None = None         # the status page (agent.shell.web)
     foxglove_port: int | None = None     # the live Foxglove view (agent.shell.live_view)
-    estimator: dict = field(default_factory=dict)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     detector: dict = field(default_factory=dict)
 
     def metadata(self) -> dict:
         """JSON-able copy for a recording's metadata (the signing key's path left out)."""
         out = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
         out.pop("signing_key_file", None)
+        out["estimator"] = self.estimator.to_dict()   # its flat table, as TOML writes it
         return out

@@ -33,31 +33,14 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.special import gammaln
 
+from agent.core.estimator_config import (
+    CALIBRATION_DOF, FORGETTING, MEMBERS, PRIOR_DIVES, PRIOR_OPTIONS, EnsembleConfig, EstimatorConfig,
+)
 from agent.core.records import Cycle, CycleResult
 from agent.estimation.estimator import CurrentEstimator
 
-TIDES = ("M2", "S2", "K1", "O1", "inertial")
-_PERSISTENT = {"time_model": "matern12", "length_m": 300e3, "fixed": ("length_m",), "tau_s": 86400.0}
-# The candidate priors, by name: each a set of CurrentEstimator prior options.
-MEMBERS = {
-    "persistence": _PERSISTENT,
-    "static": {},
-    "spacetime": {"time_model": "se"},
-    "tidal": {"time_model": "se", "constituents": TIDES},
-    "tidal-persistence": _PERSISTENT | {"constituents": TIDES},
-}
-DEFAULT_MEMBERS = tuple(MEMBERS)
-# Prior weights: the persistence-like member as much as three others, so that before the dives
-# say otherwise the forecast stays near what a pilot would assume.
-PRIOR_WEIGHTS = {"persistence": 3.0, "static": 1.0, "spacetime": 1.0, "tidal": 1.0, "tidal-persistence": 1.0}
-FORGETTING = 0.8         # dynamic model averaging: the weights remember about 1 / (1 - 0.8) = 5 dives
-CALIBRATION_DOF = 4.0    # strength of the calibration prior (inverse-gamma, mean scale 1), in chi-square dof
-PRIOR_DIVES = 2.0        # strength of the stacking prior, in dives
-COMBINE_RULES = ("bma", "stacking")
-# Options that shape a member's prior: set per member, never for the whole ensemble.
-PRIOR_OPTIONS = ("time_model", "constituents", "length_m", "var_mps2", "tau_s", "tide_var_mps2",
-                 "tide_length_m", "tide_tau_s", "steady_var_mps2", "fixed", "length_starts_m")
-ENSEMBLE_OPTIONS = ("members", "combine", "prior_weights", "forgetting", "calibration_dof", "prior_dives")
+# The candidate priors (`MEMBERS`, each a PriorConfig) and the ensemble's defaults are part of
+# the configuration: agent.core.estimator_config.
 _STACK_ITER = 200
 _STACK_TOL = 1e-10
 
@@ -142,76 +125,44 @@ class _Fitted:
     results: tuple = ()
 
 
-def _positive(value, name: str) -> float:
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a positive number, got {value!r}")
-    return float(value)
-
-
 class Ensemble:
     """Forecast and field from a weighted combination of candidate priors (module docstring).
 
-    Parameters
-    ----------
-    members : names from `MEMBERS` (each a CurrentEstimator prior), at least one
-    combine : "bma" (default: dynamic model averaging with `forgetting`) or "stacking"
-    prior_weights : {name: weight} before any dive is scored (normalised); default PRIOR_WEIGHTS
-    forgetting : "bma"'s forgetting factor alpha in (0, 1] (1: plain Bayesian model averaging)
-    calibration_dof : strength of each member's calibration prior, in chi-square degrees of freedom
-    prior_dives : strength of the stacking prior, in dives
-    **options : CurrentEstimator options shared by every member (kernel, n_segments,
-        learn_every, latitude_deg, learn_speed_scale, noise scales, ...); not prior options
+    `config` (an `EstimatorConfig` without a prior) with its `ensemble` (an `EnsembleConfig`:
+    members, combine rule, prior weights, forgetting, calibration and stacking strengths; default
+    `EnsembleConfig()`) and the options shared by every member (kernel, n_segments, learn_every,
+    latitude_deg, learn_speed_scale, noise scales, ...); keyword `options` are its fields by name,
+    over `config` (`Ensemble(members=("persistence", "static"), learn_every=0)`). A prior option is
+    refused: each member sets its own.
     """
 
-    def __init__(self, members=DEFAULT_MEMBERS, combine: str = "bma", prior_weights: dict | None = None,
-                 forgetting: float = FORGETTING, calibration_dof: float = CALIBRATION_DOF,
-                 prior_dives: float = PRIOR_DIVES, **options):
-        members = tuple(members)
-        if not members:
-            raise ValueError("an ensemble needs at least one member")
-        unknown = [m for m in members if m not in MEMBERS]
-        if unknown:
-            raise ValueError(f"unknown ensemble member {unknown[0]!r}: expected any of {tuple(MEMBERS)}")
-        if len(set(members)) != len(members):
-            raise ValueError(f"ensemble members repeat: {members}")
-        if combine not in COMBINE_RULES:
-            raise ValueError(f"unknown combine rule {combine!r}: expected one of {COMBINE_RULES}")
-        shaping = sorted(set(options) & set(PRIOR_OPTIONS))
-        if shaping:
-            raise ValueError(f"{shaping[0]!r} shapes one prior: give it to a CurrentEstimator, not to an ensemble "
-                             f"(whose members set their own)")
-        weights = dict(PRIOR_WEIGHTS if prior_weights is None else prior_weights)
-        if any(m not in weights for m in members) or not all(weights[m] > 0 for m in members):
-            raise ValueError(f"prior_weights must give every member a positive weight, got {weights}")
-        if _positive(forgetting, "forgetting") > 1:
-            raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
-        if _positive(calibration_dof, "calibration_dof") <= 2:
-            raise ValueError(f"calibration_dof must exceed 2 (a t with finite variance), got {calibration_dof!r}")
-        self.members = members
-        self.combine = combine
-        self.prior_weights = weights
-        self.forgetting = float(forgetting)
-        self.calibration_dof = float(calibration_dof)
-        self.prior_dives = _positive(prior_dives, "prior_dives")
-        self.options = options
-        for name in members:   # every member's options must build (a bad option fails here, once)
-            CurrentEstimator(**self.member_options(name))
+    def __init__(self, config: EstimatorConfig | None = None, **options):
+        config = EstimatorConfig.from_options(options, config)
+        if config.prior is not None:
+            shaping = sorted(set(config.to_dict()) & set(PRIOR_OPTIONS))
+            raise ValueError(f"{shaping[0]!r} shapes one prior: give it to a CurrentEstimator, not to an "
+                             f"ensemble (whose members set their own)")
+        self.config = config if config.ensemble is not None else replace(config, ensemble=EnsembleConfig())
+        e = self.config.ensemble
+        self.members = tuple(e.members)
+        self.combine = e.combine
+        self.prior_weights = e.weights
+        self.forgetting = float(e.forgetting)
+        self.calibration_dof = float(e.calibration_dof)
+        self.prior_dives = float(e.prior_dives)
+        for name in self.members:   # every member's configuration must build (a bad option fails here, once)
+            CurrentEstimator(self.member_config(name))
 
-    def member_options(self, name: str) -> dict:
-        """The CurrentEstimator options of member `name`."""
-        return self.options | MEMBERS[name]
-
-    def with_options(self, **options) -> "Ensemble":
-        """A new, empty ensemble like this one with some shared options changed."""
-        return Ensemble(self.members, self.combine, self.prior_weights, self.forgetting, self.calibration_dof,
-                        self.prior_dives, **(self.options | options))
+    def member_config(self, name: str) -> EstimatorConfig:
+        """The CurrentEstimator configuration of member `name`: the shared options, its own prior."""
+        return replace(self.config, ensemble=None, prior=MEMBERS[name])
 
     # ----- fitted state -----
     def _fitted(self) -> _Fitted:
         state = self.__dict__.get("_state")
         if state is None:
             empty = np.empty((0, len(self.members)))
-            state = _Fitted(tuple(CurrentEstimator(**self.member_options(m)) for m in self.members), empty, empty)
+            state = _Fitted(tuple(CurrentEstimator(self.member_config(m)) for m in self.members), empty, empty)
             self._state = state
         return state
 
@@ -280,11 +231,11 @@ class Ensemble:
 
     @property
     def learn_speed_scale(self) -> bool:
-        return bool(self.options.get("learn_speed_scale", False))
+        return bool(self.config.learn_speed_scale)
 
     @property
     def needs_latitude(self) -> bool:
-        return any("inertial" in MEMBERS[m].get("constituents", ()) for m in self.members)
+        return any("inertial" in MEMBERS[m].constituents for m in self.members)
 
     @property
     def speed_scale_(self) -> float:
@@ -375,16 +326,8 @@ class Ensemble:
         return self._mix([m.predict_drift(track_time_s, track_en_m) for m in self._fitted().members])
 
 
-def make_estimator(options: dict | None = None):
-    """The estimator an `[estimator]` configuration describes: a single CurrentEstimator when it
-    shapes a prior itself (any of `PRIOR_OPTIONS`, e.g. `time_model`), else an `Ensemble` (its
-    `members`, `combine`, ... and the shared options)."""
-    options = dict(options or {})
-    shaping = sorted(set(options) & set(PRIOR_OPTIONS))
-    if not shaping:
-        return Ensemble(**options)
-    combining = sorted(set(options) & set(ENSEMBLE_OPTIONS))
-    if combining:
-        raise ValueError(f"estimator options {shaping[0]!r} (one prior) and {combining[0]!r} (an ensemble of "
-                         f"priors) do not go together: choose one")
-    return CurrentEstimator(**options)
+def make_estimator(config: EstimatorConfig | None = None):
+    """The estimator a configuration describes: one CurrentEstimator when it has a prior (any prior
+    option, e.g. `time_model`, in its `[estimator]` table), else the `Ensemble` of candidate priors."""
+    config = config or EstimatorConfig()
+    return Ensemble(config) if config.prior is None else CurrentEstimator(config)

@@ -26,12 +26,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from agent.core.estimator_config import EstimatorConfig, PriorConfig
 from agent.core.records import MAX_DRIFT_SPEED_MPS, Cycle, CycleResult
 from agent.estimation.em import Segments, em_cycle, quadrature_nodes, segment_cycle, segment_track, trajectory
 from agent.estimation.gp import DIRECT, DRIFT, FunctionalGP
 from agent.estimation.kernels import with_time
 from agent.estimation.noise import dive_features, still_ends
-from agent.estimation.prior import LENGTH_GRID_M, build_kernel, build_noise, learn, validate_prior_options
+from agent.estimation.prior import build_kernel, build_noise, learn, validate_prior_options
 
 
 def validate_cycle(cycle: Cycle, max_drift_speed_mps: float = MAX_DRIFT_SPEED_MPS) -> None:
@@ -82,90 +83,30 @@ class _Fitted:
 class CurrentEstimator:
     """Online ocean-current estimate from surfacing drifts (Lee et al. 2019 GP-EM).
 
-    Parameters
-    ----------
-    kernel : "incompressible" | "standard" | "helmholtz"
-    mode : "integral" | "paper"
-    time_model : "static" | "se" | "matern52" | "matern12" -- coherence of the field in time
-    constituents : any of "M2", "S2", "K1", "O1", "inertial" -- quasi-periodic terms
-    latitude_deg : needed for "inertial" (f = 2 Omega sin(lat)) by the first update; the agent
-        passes its frame origin's when none is configured
-    length_m, var_mps2 : initial kernel length scale and per-component variance (prior centre)
-    tau_s : initial coherence time of the time factor (prior centre)
-    tide_var_mps2 : initial variance of each oscillating term (prior centre: "absent")
-    tide_length_m, tide_tau_s : fixed spatial scale and coherence time of the oscillating terms
-    steady_var_mps2 : with a time model, the initial variance of a permanent part of the field
-        beside the evolving one (its own length scale and variance, learned); None: no such part
-    noise_rate_mps, noise_rel, noise_distance_rel, noise_surface_mps : initial drift-noise scales
-        (prior centres; see `noise.DriftNoise`)
-    n_segments : EM segments per dive
-    max_em_iter, em_tol_m : EM stopping rule
-    learn_every : re-learn hyperparameters after every k-th cycle (0 = never automatically)
-    learn_window : learn on at most this many most recent observations
-    fixed : spatial-kernel parameters held at their configured values ("length_m", "var_mps2")
-    length_starts_m : length scales scanned for the hyperparameter search's second start
-    store_nodes : Gauss-Legendre nodes kept per finished dive (None = keep all segments)
-    pseudo_std_mps : noise of the paper mode's pseudo-targets
-    learn_speed_scale : learn the through-water speed-scale error and heading bias from the drifts
-    speed_scale_std, heading_bias_std_rad : prior std of those two unknowns
-    clock : optional zero-argument callable (seconds) used to time `update_ms`; without one
-        `update_ms` is 0 (the core reads no clock; a driver that wants timings passes one)
+    `config` (an `EstimatorConfig`, whose fields document every option) with its `prior` (default:
+    `PriorConfig()`); keyword `options` are its fields by name, over `config`
+    (`CurrentEstimator(time_model="se", learn_every=0)`). `clock` is an optional zero-argument
+    callable (seconds) used to time `update_ms`; without one `update_ms` is 0 (the core reads no
+    clock; a driver that wants timings passes one).
     """
 
-    def __init__(self, kernel: str = "incompressible", mode: str = "integral", *, time_model: str = "static",
-                 constituents: tuple[str, ...] = (), latitude_deg: float | None = None,
-                 length_m: float = 35e3, var_mps2: float = 0.5, tau_s: float = 2 * 86400.0,
-                 tide_var_mps2: float = 1e-4, tide_length_m: float = 300e3, tide_tau_s: float = 10 * 86400.0,
-                 steady_var_mps2: float | None = None,
-                 noise_rate_mps: float = 1e-3, noise_rel: float = 0.03, noise_distance_rel: float = 0.01,
-                 noise_surface_mps: float = 0.05,
-                 n_segments: int = 40, max_em_iter: int = 30, em_tol_m: float = 1.0, learn_every: int = 1,
-                 learn_window: int = 60, fixed: tuple[str, ...] = (),
-                 length_starts_m: tuple[float, ...] = LENGTH_GRID_M,
-                 store_nodes: int | None = 8, pseudo_std_mps: float = 0.01,
-                 learn_speed_scale: bool = False, speed_scale_std: float = 0.3, heading_bias_std_rad: float = 0.1,
-                 max_drift_speed_mps: float = MAX_DRIFT_SPEED_MPS, clock=None):
-        if mode not in ("integral", "paper"):
-            raise ValueError(f"unknown mode {mode!r}: expected 'integral' or 'paper'")
-        self.kernel = kernel
-        self.mode = mode
-        self.time_model = time_model
-        self.constituents = tuple(constituents)
-        self.latitude_deg = latitude_deg
-        self.length_m = length_m
-        self.var_mps2 = var_mps2
-        self.tau_s = tau_s
-        self.tide_var_mps2 = tide_var_mps2
-        self.tide_length_m = tide_length_m
-        self.tide_tau_s = tide_tau_s
-        self.steady_var_mps2 = steady_var_mps2
-        self.noise_rate_mps = noise_rate_mps
-        self.noise_rel = noise_rel
-        self.noise_distance_rel = noise_distance_rel
-        self.noise_surface_mps = noise_surface_mps
-        self.n_segments = n_segments
-        self.max_em_iter = max_em_iter
-        self.em_tol_m = em_tol_m
-        self.learn_every = learn_every
-        self.learn_window = learn_window
-        self.fixed = tuple(fixed)
-        self.length_starts_m = tuple(length_starts_m)
-        self.store_nodes = store_nodes
-        self.pseudo_std_mps = pseudo_std_mps
-        self.learn_speed_scale = learn_speed_scale
-        self.speed_scale_std = speed_scale_std
-        self.heading_bias_std_rad = heading_bias_std_rad
-        self.max_drift_speed_mps = max_drift_speed_mps
+    def __init__(self, config: EstimatorConfig | None = None, *, clock=None, **options):
+        config = EstimatorConfig.from_options(options, config)
+        if config.ensemble is not None:
+            raise ValueError(f"{sorted(config.to_dict())}: an ensemble's options go to an Ensemble, not to one "
+                             f"CurrentEstimator")
+        self.config = config if config.prior is not None else replace(config, prior=PriorConfig())
         self.clock = clock
-        validate_prior_options(kernel, time_model, self.constituents, latitude_deg, steady_var_mps2)
+        validate_prior_options(self.config)
 
     # ----- fitted state -----
     def _fitted(self) -> _Fitted:
         state = self.__dict__.get("_state")
         if state is None:
-            kernel0 = build_kernel(self)
-            noise0 = build_noise(self)
-            linear = (self.speed_scale_std**2, self.heading_bias_std_rad**2) if self.learn_speed_scale else ()
+            kernel0 = build_kernel(self.config)
+            noise0 = build_noise(self.config)
+            c = self.config
+            linear = (c.speed_scale_std**2, c.heading_bias_std_rad**2) if self.learn_speed_scale else ()
             state = _Fitted(FunctionalGP(kernel0, noise0, linear), kernel0, noise0)
             self._state = state
         return state
@@ -181,12 +122,17 @@ class CurrentEstimator:
     @property
     def varies_in_time(self) -> bool:
         """Whether the prior lets the field change in time (forecasts then need their times)."""
-        return self.time_model != "static" or bool(self.constituents)
+        return self.config.prior.time_model != "static" or bool(self.config.prior.constituents)
 
     @property
     def needs_latitude(self) -> bool:
         """Whether the prior has an inertial term (its period needs the latitude)."""
-        return "inertial" in self.constituents
+        return "inertial" in self.config.prior.constituents
+
+    @property
+    def learn_speed_scale(self) -> bool:
+        """Whether the drifts carry the speed-scale error and heading bias as unknowns."""
+        return bool(self.config.learn_speed_scale)
 
     @property
     def gp_(self) -> FunctionalGP:
@@ -252,7 +198,7 @@ class CurrentEstimator:
 
     def _drift_noise_var(self, gp: FunctionalGP, cycle: Cycle, drift_m: float, features) -> float:
         gps_var = cycle.start_std_m**2 + cycle.fix_std_m**2
-        if self.mode == "paper":
+        if self.config.mode == "paper":
             return gps_var
         return float(gp.noise.var_m2(gps_var, features, drift_m))
 
@@ -263,12 +209,13 @@ class CurrentEstimator:
         `learn=None` follows `learn_every`; re-learning is not counted in `update_ms`.
         Atomic: on any exception the estimator is unchanged.
         """
-        validate_cycle(cycle, self.max_drift_speed_mps)
+        c = self.config
+        validate_cycle(cycle, c.max_drift_speed_mps)
         t0 = self.clock() if self.clock else 0.0
         state = self._fitted()
         gp = state.gp
-        seg = segment_cycle(cycle, self.n_segments)
-        forecast = em_cycle(gp, seg, None, max_iter=self.max_em_iter, tol_m=self.em_tol_m)
+        seg = segment_cycle(cycle, c.n_segments)
+        forecast = em_cycle(gp, seg, None, max_iter=c.max_em_iter, tol_m=c.em_tol_m)
         predicted = forecast.drift_mean_en_m if gp.n_obs else np.zeros(2)
         forecast_std = float(np.sqrt(0.5 * np.trace(forecast.drift_cov_m2)))
         features = dive_features(cycle.time_s, cycle.dr_en_m, seg.path_length_m, forecast_std)
@@ -276,11 +223,11 @@ class CurrentEstimator:
         predicted_cov = forecast.drift_cov_m2 + pred_var * np.eye(2)
         drift = cycle.drift_en_m
         noise_var = self._drift_noise_var(gp, cycle, float(np.hypot(*drift)), features)
-        fit = em_cycle(gp, seg, drift, noise_var, self.max_em_iter, self.em_tol_m, warm=forecast.last_eval)
+        fit = em_cycle(gp, seg, drift, noise_var, c.max_em_iter, c.em_tol_m, warm=forecast.last_eval)
         new_gp = gp.copy()
         dive = _Dive(seg, _ends(cycle), features)
-        if self.mode == "paper":
-            var = self.pseudo_std_mps**2
+        if c.mode == "paper":
+            var = c.pseudo_std_mps**2
             for p, w in zip(np.column_stack([fit.mid_en_m, seg.mid_time_s]), fit.current_en_mps):
                 new_gp.add(p[None], [1.0], w, kind=DIRECT, fixed_var_m2=(var, var))
         else:
@@ -297,7 +244,7 @@ class CurrentEstimator:
         result = replace(result, hyperparameters=candidate.hyperparameters_)
         candidate._state = replace(candidate._state, results=state.results + (result,))
         n = len(candidate._state.results)
-        if learn if learn is not None else (self.learn_every and n % self.learn_every == 0):
+        if learn if learn is not None else (c.learn_every and n % c.learn_every == 0):
             candidate.learn_hyperparameters()
         self._state = candidate._state
         return result
@@ -309,8 +256,9 @@ class CurrentEstimator:
         so a caller that keeps cycles to rebuild an estimate can keep these instead. The samples
         where the track's still ends meet its motion are kept too (the noise's surface time)."""
         t = cycle.time_s
-        boundary = np.linspace(t[0], t[-1], self.n_segments + 1)   # as `segment_track` cuts it
-        cuts = np.empty(2 * self.n_segments + 1)
+        m = self.config.n_segments
+        boundary = np.linspace(t[0], t[-1], m + 1)   # as `segment_track` cuts it
+        cuts = np.empty(2 * m + 1)
         cuts[0::2] = boundary
         cuts[1::2] = 0.5 * (boundary[:-1] + boundary[1:])
         h, k = still_ends(t, cycle.dr_en_m)
@@ -320,7 +268,7 @@ class CurrentEstimator:
         return replace(cycle, time_s=times, dr_en_m=dr)
 
     def _add_dive(self, gp: FunctionalGP, dive: _Dive, boundary, mid) -> None:
-        nodes, weights = quadrature_nodes(dive.seg, boundary, self.store_nodes, mid)
+        nodes, weights = quadrature_nodes(dive.seg, boundary, self.config.store_nodes, mid)
         cycle = dive.cycle
         gps_var = cycle.start_std_m**2 + cycle.fix_std_m**2
         gp.add(nodes, weights, cycle.drift_en_m, kind=DRIFT, fixed_var_m2=(gps_var, gps_var),
@@ -359,10 +307,10 @@ class CurrentEstimator:
         scales on the recent observations, from several starts. Atomic."""
         state = self._fitted()
         gp = state.gp
-        if gp.n_obs == 0 or self.mode == "paper":
+        if gp.n_obs == 0 or self.config.mode == "paper":
             return self.hyperparameters_
-        window = gp.subset(slice(max(0, gp.n_obs - self.learn_window), None))
-        found = learn(window, state.kernel0, state.noise0, self.length_starts_m, maxiter)
+        window = gp.subset(slice(max(0, gp.n_obs - self.config.learn_window), None))
+        found = learn(window, state.kernel0, state.noise0, self.config.prior.length_starts_m, maxiter)
         if found is not None:
             self._state = replace(state, gp=gp.with_hyperparameters(*found))
         return self.hyperparameters_
@@ -370,7 +318,7 @@ class CurrentEstimator:
     def refine(self, max_sweeps: int = 20, tol_m: float = 1.0) -> "CurrentEstimator":
         """Batch (non-Markov) EM: re-solve every dive's trajectory jointly with all drifts. Atomic."""
         state = self._fitted()
-        if self.mode != "integral" or not state.dives:
+        if self.config.mode != "integral" or not state.dives:
             return self
         currents = [r.current_en_mps for r in state.results]
         linear = state.gp.linear_posterior()[0]
@@ -432,8 +380,9 @@ class CurrentEstimator:
             raise ValueError(f"predict_drift needs >= 2 finite track samples at increasing times, got {len(t)} times, "
                              f"{len(dr)} positions")
         gp = self._fitted().gp
-        seg = segment_track(t, dr, self.n_segments)
-        res = em_cycle(gp, seg, None, max_iter=self.max_em_iter, tol_m=self.em_tol_m)
+        c = self.config
+        seg = segment_track(t, dr, c.n_segments)
+        res = em_cycle(gp, seg, None, max_iter=c.max_em_iter, tol_m=c.em_tol_m)
         mean = res.drift_mean_en_m if gp.n_obs else np.zeros(2)
         std = float(np.sqrt(0.5 * np.trace(res.drift_cov_m2)))
         var = float(gp.noise.var_m2(0.0, dive_features(t, dr, seg.path_length_m, std), float(np.hypot(*mean))))

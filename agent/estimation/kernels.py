@@ -47,6 +47,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from agent.core.estimator_config import KERNEL_NAMES
 from agent.estimation.params import Parameterised, defines_own, parameter
 from agent.estimation.time_factors import Oscillation, TimeFactor, TimeSE, gaussian_envelope
 
@@ -446,10 +447,6 @@ def _oscillation_factor(terms, off: Offsets) -> np.ndarray:
     r = gaussian_envelope(off.dt, terms[0].time.tau_s)
     r *= left @ right.T
     return r
-
-
-KERNEL_NAMES = ("incompressible", "standard", "helmholtz")
-TIME_MODELS = ("static", "se", "matern52", "matern12")
 
 
 def make_kernel(name: str, length_m: float = 35e3, var_mps2: float = 0.5, fixed: tuple[str, ...] = ()) -> Kernel:

@@ -23,18 +23,15 @@ from dataclasses import replace
 import numpy as np
 from scipy.optimize import minimize
 
+from agent.core.estimator_config import CONSTITUENTS, EstimatorConfig
 from agent.estimation.gp import FunctionalGP
 from agent.estimation.noise import DriftNoise
-from agent.estimation.kernels import (
-    KERNEL_NAMES, TIME_MODELS, Incompressible, Kernel, SpaceTime, SquaredExponential, Standard, Sum, make_kernel,
-)
+from agent.estimation.kernels import Incompressible, Kernel, SpaceTime, SquaredExponential, Standard, Sum, make_kernel
 from agent.estimation.time_factors import (
     TIDAL_PERIODS_S, Oscillation, TimeMatern12, TimeMatern52, TimeSE, inertial_period_s,
 )
 
-CONSTITUENTS = tuple(TIDAL_PERIODS_S) + ("inertial",)
-# Length scales scanned before optimising: log-spaced over the 10-250 km of ocean mesoscale fields.
-LENGTH_GRID_M = (15e3, 25e3, 40e3, 60e3, 100e3, 150e3, 250e3)
+assert set(CONSTITUENTS) == set(TIDAL_PERIODS_S) | {"inertial"}, "every configurable constituent has a period"
 # A start with every oscillating term present (5 cm/s): from the absent end, the optimiser
 # may not find a tide the drifts already show, since its amplitudes start at a flat prior
 # centre and the field's coherence time can absorb it.
@@ -47,22 +44,12 @@ TIME_FACTORS = {"se": TimeSE, "matern52": TimeMatern52, "matern12": TimeMatern12
 STEADY_LABEL = "steady"   # the permanent part's hyperparameters: steady_length_m, steady_var_mps2
 
 
-def validate_prior_options(kernel: str, time_model: str, constituents, latitude_deg, steady_var_mps2=None) -> None:
-    """Raise ValueError naming the first option the estimator cannot build a prior from."""
-    if steady_var_mps2 is not None and time_model == "static":
-        raise ValueError("steady_var_mps2 adds a permanent part to a time-varying field: it needs time_model "
-                         "'se', 'matern52' or 'matern12', not 'static'")
-    if steady_var_mps2 is not None and not (np.isfinite(steady_var_mps2) and steady_var_mps2 > 0):
-        raise ValueError(f"steady_var_mps2 must be a positive variance (m^2/s^2), got {steady_var_mps2!r}")
-    if kernel not in KERNEL_NAMES:
-        raise ValueError(f"unknown kernel {kernel!r}: expected one of {KERNEL_NAMES}")
-    if time_model not in TIME_MODELS:
-        raise ValueError(f"unknown time_model {time_model!r}: expected one of {TIME_MODELS}")
-    for c in constituents:
-        if c not in CONSTITUENTS:
-            raise ValueError(f"unknown constituent {c!r}: expected any of {CONSTITUENTS}")
-    if "inertial" in constituents and latitude_deg is not None and not np.isfinite(inertial_period_s(latitude_deg)):
-        raise ValueError(f"no inertial oscillation at latitude {latitude_deg} (f = 0 at the equator)")
+def validate_prior_options(config: EstimatorConfig) -> None:
+    """Raise ValueError for what the configuration cannot build a prior from beyond its own checks
+    (EstimatorConfig checks the names and combinations): an inertial term where f = 0."""
+    lat = config.latitude_deg
+    if "inertial" in config.prior.constituents and lat is not None and not np.isfinite(inertial_period_s(lat)):
+        raise ValueError(f"no inertial oscillation at latitude {lat} (f = 0 at the equator)")
 
 
 def period_s(constituent: str, latitude_deg: float | None) -> float:
@@ -76,33 +63,33 @@ def period_s(constituent: str, latitude_deg: float | None) -> float:
     return inertial_period_s(latitude_deg)
 
 
-def build_kernel(opts) -> Kernel:
-    """The prior kernel an estimator's options describe (`opts` has the estimator's attributes)."""
-    space = make_kernel(opts.kernel, opts.length_m, opts.var_mps2, opts.fixed)
-    if opts.time_model == "static":
+def build_kernel(config: EstimatorConfig) -> Kernel:
+    """The prior kernel a configuration with a prior describes."""
+    p = config.prior
+    space = make_kernel(config.kernel, p.length_m, p.var_mps2, p.fixed)
+    if p.time_model == "static":
         main = space
     else:
-        never = ("tau_s",) if math.isinf(opts.tau_s) else ()   # tau = inf is the static field, not a start
-        factor = TIME_FACTORS[opts.time_model](opts.tau_s, fixed=never)
+        never = ("tau_s",) if math.isinf(p.tau_s) else ()   # tau = inf is the static field, not a start
+        factor = TIME_FACTORS[p.time_model](p.tau_s, fixed=never)
         main = SpaceTime(space, factor)
-        steady_var = getattr(opts, "steady_var_mps2", None)
-        if steady_var is not None:
+        if p.steady_var_mps2 is not None:
             # a permanent part beside the evolving one: the data share the variance between them
-            steady = make_kernel(opts.kernel, opts.length_m, steady_var, opts.fixed)
+            steady = make_kernel(config.kernel, p.length_m, p.steady_var_mps2, p.fixed)
             main = Sum((replace(steady, label=STEADY_LABEL), main))
-    if not opts.constituents:
+    if not p.constituents:
         return main
-    family = Standard if opts.kernel == "standard" else Incompressible
-    terms = [SpaceTime(family(opts.tide_length_m, opts.tide_var_mps2, fixed=("length_m",)),
-                       Oscillation(period_s(c, opts.latitude_deg), opts.tide_tau_s, fixed=("tau_s",)), label=c)
-             for c in opts.constituents]
+    family = Standard if config.kernel == "standard" else Incompressible
+    terms = [SpaceTime(family(p.tide_length_m, p.tide_var_mps2, fixed=("length_m",)),
+                       Oscillation(period_s(c, config.latitude_deg), p.tide_tau_s, fixed=("tau_s",)), label=c)
+             for c in p.constituents]
     return Sum((main, *terms))
 
 
-def build_noise(opts) -> DriftNoise:
-    """The drift-noise prior an estimator's options describe (its scales are the prior centres)."""
-    return DriftNoise(opts.noise_rate_mps, opts.noise_rel, distance_rel=opts.noise_distance_rel,
-                      surface_mps=opts.noise_surface_mps)
+def build_noise(config: EstimatorConfig) -> DriftNoise:
+    """The drift-noise prior a configuration describes (its scales are the prior centres)."""
+    return DriftNoise(config.noise_rate_mps, config.noise_rel, distance_rel=config.noise_distance_rel,
+                      surface_mps=config.noise_surface_mps)
 
 
 def _with_length(kernel: Kernel, noise: DriftNoise, length_m: float) -> np.ndarray:

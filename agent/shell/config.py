@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import errno
-import inspect
 import ipaddress
-import math
 import os
 import re
 import socket
@@ -22,12 +20,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agent.core.config import AgentConfig
+from agent.core.estimator_config import EstimatorConfig
+from agent.core.estimator_config import rules as estimator_rules
 from agent.core.plans import waypoints
+from agent.core.rules import ConfigError, Rule, check_table
 from agent.detection import SPEED_SOURCES, DetectorConfig
 from agent.detection.config import NED_CONVENTIONS
-from agent.estimation.ensemble import COMBINE_RULES, MEMBERS, make_estimator
-from agent.estimation.estimator import CurrentEstimator
-from agent.estimation.kernels import TIME_MODELS
+from agent.estimation.ensemble import make_estimator
 from agent.shell.files import load_mission
 
 MAX_SPEED_MPS = 10.0          # through-water speed: no AUV or glider is faster (most < 3 m/s)
@@ -35,78 +34,6 @@ MAX_RADIUS_M = 100e3          # acceptance radius: beyond 100 km it is no longer
 MAX_GRID_POINTS = 1_000_000   # --grid: 1e6 points are ~100 MB of output; more is a typo
 MAX_SYSTEM_ID = 255           # MAVLink system ids 1..255 (0 is broadcast)
 MAX_PORT = 65535
-
-
-class ConfigError(ValueError):
-    """An input the agent refuses; the message is one line naming it and what was expected."""
-
-
-# ----------------------------------------------------------------------------- value rules
-@dataclass(frozen=True)
-class Rule:
-    """One key's type and range: kind is "number", "int", "bool", "str", "path", "table" or
-    "pairs" (a list of [number, number] rows)."""
-
-    kind: str
-    low: float | None = None          # inclusive unless low_open
-    high: float | None = None
-    low_open: bool = False
-    unit: str = ""
-    optional: bool = False            # None allowed (from the defaults; TOML cannot write it)
-    choices: tuple = ()
-
-    def expected(self) -> str:
-        if self.choices:
-            return "one of " + ", ".join(repr(c) for c in self.choices)
-        what = {"number": "a number", "int": "an integer", "bool": "true or false", "str": "a string",
-                "path": "a path (string)", "table": "a table",
-                "pairs": "a list of [number, number] rows", "list": "a list"}[self.kind]
-        if self.low is not None and self.high is not None:
-            what += f" in {'(' if self.low_open else '['}{self.low:g}, {self.high:g}]"
-        elif self.low is not None:
-            what += f" {'>' if self.low_open else '>='} {self.low:g}"
-        return what + (f" ({self.unit})" if self.unit else "")
-
-    def check(self, value, where: str):
-        """`value`, converted (int -> float for numbers, str -> Path), or ConfigError at `where`."""
-        if value is None and self.optional:
-            return None
-        bad = ConfigError(f"{where} = {value!r}: expected {self.expected()}")
-        if self.kind in ("number", "int"):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or \
-                    (self.kind == "int" and not isinstance(value, int)):
-                raise bad
-            if not math.isfinite(value) or (self.low is not None and (value <= self.low if self.low_open
-                                                                        else value < self.low)) \
-                    or (self.high is not None and value > self.high):
-                raise bad
-            return float(value) if self.kind == "number" else value
-        if self.kind == "bool":
-            if not isinstance(value, bool):
-                raise bad
-            return value
-        if self.kind in ("str", "path"):
-            if isinstance(value, Path) and self.kind == "path":
-                return value
-            if not isinstance(value, str) or not value or (self.choices and value not in self.choices):
-                raise bad
-            return Path(value) if self.kind == "path" else value
-        if self.kind == "table":
-            if not isinstance(value, dict):
-                raise bad
-            return value
-        if self.kind == "list":
-            if not isinstance(value, list) or (self.choices and not set(value) <= set(self.choices)):
-                raise bad
-            return tuple(value)
-        if self.kind == "pairs":
-            num = (int, float)
-            if not isinstance(value, list) or not value or not all(
-                    isinstance(r, list) and len(r) == 2 and all(isinstance(x, num) and not isinstance(x, bool)
-                                                               and math.isfinite(x) for x in r) for r in value):
-                raise bad
-            return [[float(x) for x in r] for r in value]
-        raise AssertionError(self.kind)
 
 
 POSITIVE = Rule("number", 0.0, low_open=True)
@@ -173,52 +100,20 @@ def _detector_rules() -> dict[str, Rule]:
     return rules
 
 
-def _estimator_rules() -> dict[str, Rule]:
-    rules = {}
-    for name, p in inspect.signature(CurrentEstimator.__init__).parameters.items():
-        if name != "self" and p.default is not inspect.Parameter.empty:
-            rules[name] = _rule_from_default(name, p.default)
-    rules.pop("clock", None)                      # the driver's, not a setting
-    rules["kernel"] = Rule("str", choices=("incompressible", "standard", "helmholtz"))
-    rules["time_model"] = Rule("str", choices=TIME_MODELS)
-    rules["constituents"] = Rule("list", choices=("M2", "S2", "K1", "O1", "inertial"))
-    rules["latitude_deg"] = Rule("number", -90.0, 90.0, unit="deg", optional=True)
-    rules["steady_var_mps2"] = Rule("number", 0.0, 4.0, low_open=True, unit="m²/s²", optional=True)
-    rules["fixed"] = Rule("list")
-    rules["length_starts_m"] = Rule("list")
-    rules["mode"] = Rule("str", choices=("integral", "paper"))
-    for name in ("n_segments", "max_em_iter", "learn_window"):
-        rules[name] = Rule("int", 1)
-    # an ensemble of candidate priors (the default when no prior option is named)
-    rules["members"] = Rule("list", choices=tuple(MEMBERS))
-    rules["combine"] = Rule("str", choices=COMBINE_RULES)
-    rules["prior_dives"] = Rule("number", 0.0, low_open=True)
-    rules["forgetting"] = Rule("number", 0.0, 1.0, low_open=True)
-    rules["calibration_dof"] = Rule("number", 2.0, low_open=True)
-    return rules
-
-
-def _check_table(data: dict, rules: dict[str, Rule], where: str) -> dict:
-    unknown = sorted(set(data) - set(rules))
-    if unknown:
-        raise ConfigError(f"{where}: unknown key {unknown[0]!r}; expected one of: {', '.join(sorted(rules))}")
-    sep = " " if where.endswith("]") else ": "
-    return {k: rules[k].check(v, f"{where}{sep}{k}") for k, v in data.items()}
-
-
 def validate_config(data: dict, source: str) -> dict:
     """`data` (AgentConfig keys) checked against TOP_LEVEL, [detector] and [estimator]; values
     converted (paths, floats). `source` names where it came from in errors."""
-    out = _check_table(data, TOP_LEVEL, source)
+    out = check_table(data, TOP_LEVEL, source)
     if "detector" in out:
-        out["detector"] = _check_table(out["detector"], _detector_rules(), f"{source} [detector]")
+        out["detector"] = check_table(out["detector"], _detector_rules(), f"{source} [detector]")
         try:
             DetectorConfig(**out["detector"])
         except ValueError as exc:
             raise ConfigError(f"{source} [detector]: {exc}") from None
     if "estimator" in out:
-        out["estimator"] = _check_table(out["estimator"], _estimator_rules(), f"{source} [estimator]")
+        table = check_table(out["estimator"], estimator_rules(), f"{source} [estimator]")
         try:
+            out["estimator"] = EstimatorConfig.from_options(table)
             make_estimator(out["estimator"])
         except (ValueError, TypeError) as exc:
             raise ConfigError(f"{source} [estimator]: {exc}") from None

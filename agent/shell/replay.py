@@ -27,6 +27,7 @@ from agent.agentcore import AgentCore, EstimationWorker, UpdateResult
 from agent.core.config import AgentConfig
 from agent.detection import Surfaced
 from agent.recording.gliders import FORMATS, GliderMission, detect_format, open_glider
+from agent.core.estimator_config import OPTION_NAMES, EstimatorConfig
 from agent.core.geo import LocalFrame
 from agent.recording import channels
 from agent.recording.readers import DecodeStats, decode, is_mcap, iter_mcap_json, iter_raw, mcap_metadata
@@ -58,7 +59,14 @@ def recorded_config(path) -> AgentConfig | None:
     unknown = sorted(set(data) - names)
     if unknown:
         log.warning("%s: recorded config keys %s unknown to this version, ignored", path, unknown)
-    return AgentConfig(**{k: v for k, v in data.items() if k in names})
+    data = {k: v for k, v in data.items() if k in names}
+    if "estimator" in data:   # its flat table, as TOML writes it (every version's recordings)
+        table = data["estimator"]
+        unknown = sorted(set(table) - set(OPTION_NAMES))
+        if unknown:
+            log.warning("%s: recorded [estimator] keys %s unknown to this version, ignored", path, unknown)
+        data["estimator"] = EstimatorConfig.from_options({k: v for k, v in table.items() if k not in unknown})
+    return AgentConfig(**data)
 
 
 @dataclass
