@@ -77,6 +77,6 @@ def test_a_plan_for_a_replaced_intent_is_dropped():
 
 def test_an_event_the_table_does_not_name_raises_naming_event_and_state():
     s = make()
-    with pytest.raises(S.SchedulerError, match="cannot handle CurrentSet while in state IDLE"):
+    with pytest.raises(S.SchedulerError, match="mission scheduler: event CurrentSet has no transition from state IDLE"):
         s.handle(CurrentSet(1), 0.0)
     assert np.isfinite(0.0)

@@ -13,7 +13,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agent.core.geo import LocalFrame
 from agent.core.records import Cycle
-from agent.detection.machine import TRANSITIONS, step
+from agent.core.machine import ANY, ProtocolError
+from agent.detection.machine import TABLE, TRANSITIONS
 from agent.detection import (
     CycleDropped,
     DetectorConfig,
@@ -410,8 +411,8 @@ def test_errors_name_the_input_and_state():
     det = SurfacingDetector()
     with pytest.raises(TypeError, match="WAITING"):
         det.handle(object())
-    with pytest.raises(DetectorError, match=r"'decided'.*WAITING"):
-        step(State.WAITING, Trigger.DECIDED)
+    with pytest.raises(DetectorError, match=r"surfacing detector: event 'decided' has no transition from state WAITING"):
+        TABLE.step(State.WAITING, Trigger.DECIDED)
     with pytest.raises(ValueError, match="max_hdop"):
         DetectorConfig(max_hdop=-1.0)
     with pytest.raises(ValueError, match="confirm_fixes"):
@@ -422,17 +423,19 @@ def test_errors_name_the_input_and_state():
 
 
 def test_the_transition_table_has_named_rows_and_refuses_the_rest():
-    """Every row is a named Transition; a (state, trigger) pair without a row raises, naming both."""
-    assert all(isinstance(row, Transition) and row.action for row in TRANSITIONS)
-    pairs = {(row.state, row.trigger) for row in TRANSITIONS}
+    """Every row is a named Transition to one state, run by a method of the detector; a (state,
+    trigger) pair without a row raises, naming both (a ProtocolError, as every machine's)."""
+    assert all(isinstance(row, Transition) and callable(getattr(SurfacingDetector, row.action))
+               and len(row.targets) == 1 and row.targets[0] in State for row in TRANSITIONS)
+    pairs = {(row.state, row.event) for row in TRANSITIONS}
     assert len(pairs) == len(TRANSITIONS)              # one row per pair: the table decides alone
     for state in State:
         for trigger in Trigger:
-            if (state, trigger) in pairs:
-                assert step(state, trigger).target in State
+            if (state, trigger) in pairs or (ANY, trigger) in pairs:
+                assert TABLE.step(state, trigger).targets[0] in State
             else:
-                with pytest.raises(DetectorError, match=f"'{trigger.value}'.*{state.name}"):
-                    step(state, trigger)
+                with pytest.raises(ProtocolError, match=f"'{trigger.value}'.*{state.name}"):
+                    TABLE.step(state, trigger)
 
 
 def test_describe_is_one_line():

@@ -1,4 +1,4 @@
-"""The detector's states and its one transition table (h11 style).
+"""The detector's states and its one transition table (h11 style; see agent.core.machine).
 
 Helpers compute facts (a fix is valid, the stream stopped, the vehicle is submerged) and
 name a trigger; this table alone says which state follows and which action runs. A trigger
@@ -13,10 +13,11 @@ with no row from the current state is a bug: `DetectorError` names both.
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+
+from agent.core.machine import ANY, ProtocolError, Table, Transition
 
 
-class DetectorError(RuntimeError):
+class DetectorError(ProtocolError):
     """A trigger with no transition from the current state (a bug in the detector)."""
 
 
@@ -41,34 +42,15 @@ class Trigger(enum.Enum):
     ORIGIN_CHANGED = "origin_changed"    # GPS_GLOBAL_ORIGIN moved
 
 
-@dataclass(frozen=True)
-class Transition:
-    """One row: in `state`, `trigger` leads to `target` and runs the detector's `action`."""
-
-    state: State
-    trigger: Trigger
-    target: State
-    action: str
-
-
-TRANSITIONS: tuple[Transition, ...] = (
-    Transition(State.WAITING, Trigger.FIX, State.SURFACE, "anchor"),
-    Transition(State.SURFACE, Trigger.FIX, State.SURFACE, "anchor"),
-    Transition(State.SURFACE, Trigger.SUBMERGED, State.DIVING, "start_dive"),
-    Transition(State.SURFACE, Trigger.FIXES_STOPPED, State.DIVING, "start_dive"),
-    Transition(State.DIVING, Trigger.FIX, State.CONFIRMING, "first_candidate"),
-    Transition(State.CONFIRMING, Trigger.FIX, State.CONFIRMING, "add_candidate"),
-    Transition(State.CONFIRMING, Trigger.DECIDED, State.SURFACE, "decide"),
-    *(Transition(s, Trigger.REBOOT, State.WAITING, "forget_boot") for s in State),
-    *(Transition(s, Trigger.ORIGIN_CHANGED, State.WAITING, "forget_dive") for s in State),
-)
-
-_INDEX = {(row.state, row.trigger): row for row in TRANSITIONS}
-
-
-def step(state: State, trigger: Trigger) -> Transition:
-    """The row for `trigger` in `state`; DetectorError if there is none."""
-    row = _INDEX.get((state, trigger))
-    if row is None:
-        raise DetectorError(f"trigger {trigger.value!r} has no transition from state {state.name}")
-    return row
+TABLE = Table("surfacing detector", (
+    Transition(State.WAITING, Trigger.FIX, (State.SURFACE,), "_do_anchor"),
+    Transition(State.SURFACE, Trigger.FIX, (State.SURFACE,), "_do_anchor"),
+    Transition(State.SURFACE, Trigger.SUBMERGED, (State.DIVING,), "_do_start_dive"),
+    Transition(State.SURFACE, Trigger.FIXES_STOPPED, (State.DIVING,), "_do_start_dive"),
+    Transition(State.DIVING, Trigger.FIX, (State.CONFIRMING,), "_do_first_candidate"),
+    Transition(State.CONFIRMING, Trigger.FIX, (State.CONFIRMING,), "_do_add_candidate"),
+    Transition(State.CONFIRMING, Trigger.DECIDED, (State.SURFACE,), "_do_decide"),
+    Transition(ANY, Trigger.REBOOT, (State.WAITING,), "_do_forget_boot"),
+    Transition(ANY, Trigger.ORIGIN_CHANGED, (State.WAITING,), "_do_forget_dive"),
+), error=DetectorError)
+TRANSITIONS = TABLE.rows

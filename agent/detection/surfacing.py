@@ -5,7 +5,11 @@ navigates by dead reckoning (DR). Each dive gives one `Cycle`: the DR track rest
 last fix before the dive, up to the first good fix after it; their difference is what the
 current did. Like h11 it does no I/O and reads no clock: pass every message to `handle(msg)`
 and act on the events it returns; at the end of a log call `finish()`. Every state change goes
-through the one table in `agent.detection.machine`.
+through the one table in `agent.detection.machine`. One handler per message type reads its
+fields and hands them to helpers that compute facts, each owning its own state (the clock, the
+EKF status and the streams' stamps in `agent.detection.inputs`, the frame in `origin`, depth,
+cadence, both dead reckonings); the detector keeps the dive: its start fix, the candidates at
+the surface, the DR source and what spoils a track.
 
 Rules
 -----
@@ -49,55 +53,48 @@ from __future__ import annotations
 import math
 from collections import Counter
 
-from agent.core.clock import BootClock
+from typing import ClassVar
+
 from agent.core.geo import LocalFrame
-from agent.detection.autopilot import AutopilotTrack
 from agent.detection.cadence import CLOCK, Cadence
-from agent.detection.config import DetectorConfig
-from agent.detection.cycles import DrTrack, duration_problem, hole_problem, make_cycle
-from agent.detection.deadreckoning import OwnDeadReckoning
+from agent.detection.config import DetectorConfig, servo_channel
 from agent.detection.depth import DepthWatch
+from agent.detection.drsource import DrSource
 from agent.detection.events import (
-    CycleDropped,
-    DiveStarted,
-    DrSourceChanged,
-    Event,
-    FixRejected,
-    FixRejections,
-    OriginSet,
-    Rebooted,
-    Surfaced,
+    CycleDropped, DiveStarted, Event, FixRejected, FixRejections, OriginSet, Rebooted, Surfaced,
 )
-from agent.detection.fixes import Fix, Problem, consistent
-from agent.detection.inputs import MessageInputs
-from agent.detection.machine import CONFIRMING, DIVING, SURFACE, WAITING, Trigger, step
-from agent.detection.origin import EkfOrigin
+from agent.detection.fixes import Fix, Problem, consistent, excess_m, position_problem, quality_problem
+from agent.detection.inputs import MAX_DEPTH_M, MAX_LOCAL_M, MAX_RANGE_M, EkfStatus, VehicleClock, finite, number
+from agent.detection.machine import CONFIRMING, DIVING, SURFACE, TABLE, WAITING, Trigger
+from agent.detection.origin import GLOBAL, LOCAL, Frames
 
 
-REBOOT_BACKSTEP_S = 1.0
-FREEZE_EPS_M = 1e-3
-MOVING_SPEED_MPS = 0.1
-EKF_POS_HORIZ_REL = 0x08
-EKF_POS_HORIZ_ABS = 0x10
-EKF_CONST_POS_MODE = 0x80
-
-
-class SurfacingDetector(MessageInputs):
+class SurfacingDetector:
     """Turns an autopilot's MAVLink stream into dive cycles; see the module docstring for rules."""
 
     def __init__(self, config: DetectorConfig | None = None) -> None:
         self.config = DetectorConfig() if config is None else config
         if not isinstance(self.config, DetectorConfig):
             raise TypeError(f"config must be a DetectorConfig, got {type(config).__name__}")
-        self.frame: LocalFrame | None = None
         self.state = WAITING
-        self._clock_s: float | None = None
-        self._work: LocalFrame | None = None       # frame the fixes are compared in until `frame` is set
-        self._first_fix: tuple[float, float] | None = None
-        self._autopilot: int | None = None
+        self._clock = VehicleClock(self.config.max_gap_s)
+        self._frames = Frames(self.config.ned_convention)
         self._reset_session()
 
     # ---------------------------------------------------------------- entry points
+    def handle(self, msg) -> list[Event]:
+        """Feed one decoded message; returns the events it caused (often none)."""
+        try:
+            kind = msg.get_type()
+        except AttributeError:
+            raise TypeError(f"handle() takes a decoded MAVLink message with get_type(); got "
+                            f"{type(msg).__name__} in state {self.state.name}") from None
+        handler = self._HANDLERS.get(kind)
+        events: list[Event] = []
+        if handler is not None:
+            handler(self, msg, events)
+        return events
+
     def finish(self) -> list[Event]:
         """The log ended: decide a surfacing still being confirmed with the fixes in hand."""
         events: list[Event] = []
@@ -106,46 +103,47 @@ class SurfacingDetector(MessageInputs):
         return events
 
     @property
+    def frame(self) -> LocalFrame | None:
+        """The agent's frame (ENU about the EKF origin, else the first fix); None until known."""
+        return self._frames.frame
+
+    @property
+    def ned_convention(self) -> str:
+        """How LOCAL_POSITION_NED is read: the setting, or what HEARTBEAT.autopilot says."""
+        return self._frames.convention
+
+    @property
     def dive_start_s(self) -> float | None:
         """Boot time of the open dive's start fix (its DR restart point); None when no dive is open."""
         if self.state in (DIVING, CONFIRMING) and self._anchor is not None:
             return self._anchor.time_s
         return None
 
-    # ---------------------------------------------------------------- the table
+    # ---------------------------------------------------------------- the table's actions
     def _fire(self, trigger: Trigger, events: list[Event], **facts) -> None:
-        row = step(self.state, trigger)
-        self.state = row.target
         self._reject_key = None
-        getattr(self, "_do_" + row.action)(events, **facts)
+        TABLE.fire(self, trigger, events, **facts)
 
     def _do_anchor(self, events: list[Event], fix: Fix) -> None:
         """Make `fix` the DR restart point."""
         self._anchor = fix
-        self._ap.restart(fix.time_s)
-        self._own.restart(fix.time_s)
-        self._taint = {}
-        self._cut_s = self._cut_rx_s = None
+        self._dr.restart(fix.time_s)
         self._depth.restart()
         self._candidates = []
         self._suspect = None
         self._confirm_rx_s = None
-        self._outage_check = False
 
     def _do_start_dive(self, events: list[Event], fixes_stopped: bool = False) -> None:
         if self.frame is None:
-            self._set_frame(*self._first_fix, "first_fix", events)
+            self._set_frame(*self._frames.first_fix, "first_fix", events)
         a = self._anchor
-        self._source = "autopilot" if self._autopilot_ready(a.time_s) else "own"
-        self._still = None
-        if fixes_stopped and self._submerged() is None:
-            self._own.moving_since_restart()
-        events.append(DiveStarted(a.time_s, a.en_m.copy(), self._source))
+        source = self._dr.start(a.time_s, fixes_stopped and self._submerged() is None)
+        events.append(DiveStarted(a.time_s, a.en_m.copy(), source))
 
     def _do_first_candidate(self, events: list[Event], fix: Fix) -> None:
-        self._set_cut(fix.time_s)
+        self._dr.set_cut(fix.time_s)
         self._candidates = [fix]
-        self._confirm_rx_s = self._clock_s
+        self._confirm_rx_s = self._clock.now_s
 
     def _do_add_candidate(self, events: list[Event], fix: Fix) -> None:
         self._candidates.append(fix)
@@ -157,12 +155,12 @@ class SurfacingDetector(MessageInputs):
             self._count(Problem("outlier", f"outlier first fix: {d:.0f} m from the others beyond surface drift "
                                            f"(> fix_consistency_m {c.fix_consistency_m:g})"), cands[i].time_s, events)
         fix = cands[keep[0]]
-        result = self._cycle(fix, events)
+        result = self._dr.cycle(self._anchor, fix, events)
         counts, self._rejections = dict(self._rejections), Counter()
         if counts:
             events.append(FixRejections(fix.time_s, counts))
         self._do_anchor(events, cands[keep[-1]])
-        self._last_valid_rx_s = self._clock_s
+        self._last_valid_rx_s = self._clock.now_s
         if isinstance(result, str):
             events.append(CycleDropped(fix.time_s, result))
             return
@@ -172,7 +170,7 @@ class SurfacingDetector(MessageInputs):
         except ValueError:
             events.append(CycleDropped(fix.time_s, "dead-reckoned position outside the local frame"))
             return
-        events.append(Surfaced(cycle, self._source, fix.lat_deg, fix.lon_deg, float(dr_lat[0]), float(dr_lon[0]),
+        events.append(Surfaced(cycle, self._dr.source, fix.lat_deg, fix.lon_deg, float(dr_lat[0]), float(dr_lon[0]),
                                fix.hdop, fix.satellites, speed_source, speed, counts))
 
     def _do_forget_boot(self, events: list[Event]) -> None:
@@ -180,55 +178,34 @@ class SurfacingDetector(MessageInputs):
 
     def _do_forget_dive(self, events: list[Event]) -> None:
         self._reset_segment()
-        self._stamps.pop("LOCAL_POSITION_NED", None)
-        self._ap.forget()
+        self._dr.forget_autopilot()
 
     # ---------------------------------------------------------------- bookkeeping
     def _reset_session(self) -> None:
-        """Forget everything tied to one boot of the autopilot (the frame stays)."""
-        self._unix = BootClock()
-        self._origin = EkfOrigin()
-        self._ekf_flags: int | None = None
-        self._ekf_rx_s: float | None = None
+        """Forget everything tied to one boot of the autopilot (the frame stays; the clock
+        restarts its Unix offset itself)."""
+        self._frames.forget_boot()
+        self._ekf = EkfStatus()
         self._depth = DepthWatch(self.config.surface_depth_m)
-        self._stamps: dict[str, tuple[float, object]] = {}
         self._last_fix_time_s: float | None = None
         self._cadence = Cadence(self.config.frozen_timeout_s)
-        self._own = OwnDeadReckoning()
-        self._ap = AutopilotTrack()
+        self._dr = DrSource(self.config, self._clock, self._cadence, self._depth, self._ekf, self._frames)
         self._rejections: Counter = Counter()
         self._reset_segment()
 
     def _reset_segment(self) -> None:
         """Forget the DR restart point and everything recorded since."""
         self._anchor: Fix | None = None
-        self._own.forget_track()
-        self._source: str | None = None
-        self._taint: dict[str, str] = {}
-        self._cut_s = self._cut_rx_s = None
+        self._dr.forget()
         self._depth.restart()
-        self._still: tuple[float, float, float] | None = None
         self._candidates: list[Fix] = []
         self._suspect: Fix | None = None
         self._confirm_rx_s: float | None = None
         self._last_valid_rx_s: float | None = None
         self._reject_key: str | None = None
-        self._outage_check = False
-
-    def _now(self) -> float:
-        return math.nan if self._clock_s is None else self._clock_s
 
     def _confirm_timeout(self) -> float:
         return max(self.config.confirm_timeout_s, (self.config.confirm_fixes + 0.5) * self._cadence.period_s("GPS_RAW_INT"))
-
-    def _set_cut(self, t: float) -> None:
-        if self._cut_s is None:
-            self._cut_s, self._cut_rx_s = t, self._clock_s
-
-    def _switch_own(self, reason: str, events: list[Event]) -> None:
-        if self._source != "own":
-            self._source = "own"
-            events.append(DrSourceChanged(self._now(), "own", reason))
 
     def _count(self, problem: Problem, t: float | None, events: list[Event]) -> None:
         """Count a rejected fix; report a reason once while it repeats."""
@@ -240,93 +217,71 @@ class SurfacingDetector(MessageInputs):
     # ---------------------------------------------------------------- frame and origin
     def _set_frame(self, lat: float, lon: float, source: str, events: list[Event]) -> None:
         """Fix the agent's frame; re-express the fixes held so far in it."""
-        self.frame = LocalFrame(lat, lon)
-        events.append(OriginSet(self.frame.lat0_deg, self.frame.lon0_deg, source))
+        frame = self._frames.fix_frame(lat, lon)
+        events.append(OriginSet(frame.lat0_deg, frame.lon0_deg, source))
 
         def moved(f: Fix | None) -> Fix | None:
             if f is None:
                 return None
-            return Fix(f.time_s, self.frame.to_en_m(f.lat_deg, f.lon_deg)[0], f.lat_deg, f.lon_deg, f.hdop, f.satellites)
+            return Fix(f.time_s, frame.to_en_m(f.lat_deg, f.lon_deg)[0], f.lat_deg, f.lon_deg, f.hdop, f.satellites)
         self._anchor, self._suspect = moved(self._anchor), moved(self._suspect)
         self._candidates = [moved(f) for f in self._candidates]
-        self._work = self.frame
-
-    def _ned(self):
-        return self._origin.ned(self.ned_convention)
 
     def _origin_known(self, source: str, events: list[Event]) -> None:
         if self.frame is None:
-            ned = self._ned()
+            ned = self._frames.ned()
             self._set_frame(ned.lat0_deg, ned.lon0_deg, source, events)
 
     def _pair(self, stream: str, ms: float, a: float, b: float, events: list[Event]) -> None:
-        if self._origin.key is not None:
-            return          # the origin is known: nothing left to infer
-        known = self.config.ned_convention != "auto" or self._autopilot is not None   # else wait for HEARTBEAT
-        if known and math.isfinite(ms) and self._origin.pair(stream, int(ms), a, b, self.ned_convention):
+        if self._frames.pair(stream, ms, a, b):
             self._origin_known("ekf_inferred", events)
 
     # ---------------------------------------------------------------- clock
     def _advance_clock(self, ms: float, events: list[Event]) -> float | None:
         """Take time_boot_ms `ms` as the clock; returns it in seconds (None if unusable)."""
-        if not (math.isfinite(ms) and 0 <= ms < 2**32):
+        step = self._clock.advance(ms)
+        if step is None:
             return None
-        t = ms / 1000.0
-        if self._clock_s is not None and t < self._clock_s - REBOOT_BACKSTEP_S:
-            events.append(Rebooted(t))
+        if step.rebooted:
+            events.append(Rebooted(step.time_s))
             self._fire(Trigger.REBOOT, events)
-            self._clock_s = t
-        if self._clock_s is not None and t - self._clock_s > self.config.max_gap_s:
-            self._outage(self._clock_s, t)
-        if self._clock_s is None or t > self._clock_s:
-            self._clock_s = t
-            self._cadence.note(CLOCK, t)
+        if step.outage is not None:
+            self._outage(*step.outage)
+        if step.moved:
+            self._cadence.note(CLOCK, step.time_s)
         self._tick(events)
-        return t
+        return step.time_s
 
     def _outage(self, t0: float, t1: float) -> None:
         """No clock message at all from t0 to t1 (> max_gap_s): the link or the agent was down.
         Timers restart at t1, depth is unknown until read again, the DR tracks are bridged."""
         self._cadence.outage(t0, t1)
-        for name in ("_last_valid_rx_s", "_confirm_rx_s", "_cut_rx_s", "_ekf_rx_s"):
+        for name in ("_last_valid_rx_s", "_confirm_rx_s"):
             if getattr(self, name) is not None:
                 setattr(self, name, t1)
-        if self._ap.rx_s is not None:
-            self._ap.rx_s = t1
+        self._ekf.outage(t1)
+        self._dr.outage(t1, self.state is DIVING)
         self._depth.forget_readings()
-        self._outage_check = self.state is DIVING
 
     def _tick(self, events: list[Event]) -> None:
-        now = self._clock_s
+        now = self._clock.now_s
         if (self.state is SURFACE and self._last_valid_rx_s is not None
                 and now - self._last_valid_rx_s > self._cadence.timeout_s("GPS_RAW_INT")):
             self._fire(Trigger.FIXES_STOPPED, events, fixes_stopped=True)
-        if self.state is DIVING and self._source == "autopilot":
-            lpn_timeout = self._cadence.timeout_s("LOCAL_POSITION_NED")
-            if self._ap.rx_s is None or now - self._ap.rx_s > lpn_timeout:
-                if self._ekf_aiding_fresh():
-                    self._ap.pause()
-                else:
-                    self._switch_own("LOCAL_POSITION_NED stopped", events)
-            elif self._cut_rx_s is not None and now - self._cut_rx_s > lpn_timeout:
-                self._switch_own("a 3-D fix came mid-dive; the autopilot may have reset to it", events)
+        self._dr.tick(self.state is DIVING, events)
         if (self.state is CONFIRMING and self._confirm_rx_s is not None
                 and now - self._confirm_rx_s >= self._confirm_timeout()):
             self._fire(Trigger.DECIDED, events)
 
     # ---------------------------------------------------------------- depth
     def _submerged(self) -> bool | None:
-        return self._depth.submerged(self._clock_s, self._cadence.timeout_s)
+        return self._depth.submerged(self._clock.now_s, self._cadence.timeout_s)
 
     def _note_depth(self, stream: str, t: float, depth_m: float) -> None:
         in_dive = self.state in (DIVING, CONFIRMING)
         under = self._depth.note(stream, t, depth_m, in_dive)
-        if in_dive and self._outage_check:
-            self._outage_check = False
-            if not under:
-                t0, t1 = self._cadence.outages[-1]
-                self._taint.setdefault("own", f"the vehicle came up while no message arrived (outage of "
-                                              f"{t1 - t0:.0f} s): no own DR for when it surfaced")
+        if in_dive:
+            self._dr.depth_noted(under)
 
     def _moving_now(self) -> bool:
         """Whether the own DR should integrate: submerged, or DIVING when depth is unknown."""
@@ -341,83 +296,156 @@ class SurfacingDetector(MessageInputs):
         if self.state is SURFACE:
             self._fire(Trigger.SUBMERGED, events)
 
-    # ---------------------------------------------------------------- DR sources
-    def _aided(self) -> bool:
-        f = self._ekf_flags
-        return f is None or (bool(f & (EKF_POS_HORIZ_ABS | EKF_POS_HORIZ_REL)) and not f & EKF_CONST_POS_MODE)
+    # ---------------------------------------------------------------- message handlers (one per type)
+    def _on_gps_raw_int(self, msg, events: list[Event]) -> None:
+        self._cadence.note("GPS_RAW_INT", self._clock.now_s)
+        if not number(msg, "fix_type") >= 3:
+            return
+        c = self.config
+        t = self._clock.gps_time(number(msg, "time_usec"))
+        lat, lon = number(msg, "lat"), number(msg, "lon")
+        problem = position_problem(t, lat, lon, self._last_fix_time_s)
+        if problem is None and self._submerged() is True:
+            problem = Problem("submerged", f"fix while submerged (depth {self._depth.deepest_m():.1f} m)")
+        elif problem is None:
+            problem = quality_problem(number(msg, "eph"), number(msg, "satellites_visible"), c.min_satellites, c.max_hdop)
+            if problem is not None and self.state is DIVING:
+                self._dr.set_cut(t)        # a 3-D fix: the autopilot may fuse it even if we do not
+        if problem is not None:
+            if problem.key != "repeat":
+                self._count(problem, t, events)
+            return
+        self._take_fix(t, lat / 1e7, lon / 1e7, number(msg, "eph") / 100.0, int(number(msg, "satellites_visible")), events)
 
-    def _ekf_aiding_fresh(self) -> bool:
-        """EKF_STATUS_REPORT came within its timeout and says horizontal position is aided."""
-        return (self._ekf_flags is not None and self._ekf_rx_s is not None and self._aided()
-                and self._clock_s - self._ekf_rx_s <= self._cadence.timeout_s("EKF_STATUS_REPORT"))
+    def _take_fix(self, t: float, lat: float, lon: float, hdop: float, sats: int, events: list[Event]) -> None:
+        en = self._frames.work_en_m(lat, lon)
+        if not (math.hypot(*en) <= MAX_RANGE_M):
+            self._count(Problem("far", f"fix {math.hypot(*en) / 1e3:.0f} km from the frame origin"), t, events)
+            return
+        fix = Fix(t, en, lat, lon, hdop, sats)
+        self._last_fix_time_s = t
+        if self.state is SURFACE and self._jumped(fix, events):
+            return
+        self._last_valid_rx_s = self._clock.now_s
+        self._reject_key = None
+        self._fire(Trigger.FIX, events, fix=fix)
+        if self.state is CONFIRMING and len(self._candidates) >= self.config.confirm_fixes:
+            self._fire(Trigger.DECIDED, events)
 
-    def _autopilot_ready(self, t0: float) -> bool:
-        return (self._ned() is not None and self._aided()
-                and self._ap.ready(t0, self._clock_s, self._cadence.timeout_s("LOCAL_POSITION_NED")))
-
-    def _stamp_ok(self, stream: str, t: float, value: object, track: str) -> bool:
-        """Accept a sample only with a time after the stream's previous one; flag the track if not."""
-        last = self._stamps.get(stream)
-        if last is not None and t <= last[0]:
-            if not (t == last[0] and value == last[1]) and self._anchor is not None:
-                self._taint.setdefault(track, f"non-increasing time stamps in {stream} "
-                                              f"({t:.3f} s after {last[0]:.3f} s)")
+    def _jumped(self, fix: Fix, events: list[Event]) -> bool:
+        """A fix at the surface far from the DR restart point is held back until a second one
+        agrees with it: a single glitch must not become the start of the next dive."""
+        c = self.config
+        d = excess_m(fix, self._anchor, c.surface_drift_mps)
+        if d <= c.fix_consistency_m or (self._suspect is not None and
+                                        excess_m(fix, self._suspect, c.surface_drift_mps) <= c.fix_consistency_m):
+            self._suspect = None
             return False
-        self._stamps[stream] = (t, value)
+        self._suspect = fix
+        dist, dt = math.hypot(*(fix.en_m - self._anchor.en_m)), fix.time_s - self._anchor.time_s
+        self._count(Problem("jump", f"fix {dist:.0f} m from the previous one {dt:.1f} s before at the surface; "
+                                    f"held until another agrees"), fix.time_s, events)
         return True
 
-    def _watch_autopilot(self, t: float, n: float, e: float, vn: float, ve: float, events: list[Event]) -> None:
-        """During an autopilot-DR dive, catch a frozen estimate: constant position while its own
-        velocity says moving (constant with zero velocity is holding station or rising)."""
-        after_cut = self._cut_s is not None and t >= self._cut_s
-        if self.state is not DIVING or self._source != "autopilot" or after_cut:
+    def _on_local_position_ned(self, msg, events: list[Event]) -> None:
+        ms = number(msg, "time_boot_ms")
+        t = self._advance_clock(ms, events)
+        if t is None:
             return
-        speed = math.hypot(ve, vn)
-        if speed <= MOVING_SPEED_MPS or self._still is None or \
-                math.hypot(e - self._still[1], n - self._still[2]) > FREEZE_EPS_M:
-            self._still = (t, e, n)
-        elif t - self._still[0] >= self._cadence.timeout_s("LOCAL_POSITION_NED"):
-            self._switch_own(f"LOCAL_POSITION_NED frozen for {t - self._still[0]:.1f} s "
-                             f"while reporting {speed:.2f} m/s", events)
+        self._cadence.note("LOCAL_POSITION_NED", self._clock.now_s)
+        x, y, z = number(msg, "x"), number(msg, "y"), number(msg, "z")
+        vx, vy = number(msg, "vx"), number(msg, "vy")
+        if math.isfinite(z) and abs(z) < MAX_DEPTH_M:
+            self._note_depth("LOCAL_POSITION_NED", t, z)
+        if finite(x, y) and abs(x) < MAX_LOCAL_M and abs(y) < MAX_LOCAL_M:
+            self._pair(LOCAL, ms, x, y, events)
+            self._dr.local_position(t, x, y, vx, vy, self.state is DIVING, events)
+        self._depth_transitions(events)
 
-    # ---------------------------------------------------------------- the cycle
-    def _cycle(self, fix: Fix, events: list[Event]):
-        """(Cycle, speed source, mean speed) ending at `fix`, or the reason it is dropped."""
-        a, ts = self._anchor, fix.time_s
-        short = duration_problem(a.time_s, ts, self.config)
-        if short is not None:
-            return short
-        if self._source == "autopilot":
-            track = self._track("autopilot", a, ts)
-            if not (isinstance(track, str) and self._ap.unresolved_pause(self._cut(a.time_s, ts))):
-                return track if isinstance(track, str) else self._with_speed(make_cycle(fix, track, self.config), track)
-            self._switch_own("LOCAL_POSITION_NED paused and did not come back before the surfacing", events)
-        track = self._track("own", a, ts)
-        return track if isinstance(track, str) else self._with_speed(make_cycle(fix, track, self.config), track)
+    def _on_global_position_int(self, msg, events: list[Event]) -> None:
+        ms = number(msg, "time_boot_ms")
+        t = self._advance_clock(ms, events)
+        self._cadence.note("GLOBAL_POSITION_INT", self._clock.now_s)
+        if t is None:
+            return
+        lat, lon = number(msg, "lat"), number(msg, "lon")
+        if finite(lat, lon) and not (lat == 0 and lon == 0) and abs(lat) <= 90e7 and abs(lon) <= 180e7:
+            self._pair(GLOBAL, ms, lat, lon, events)
+        rel = number(msg, "relative_alt")
+        if math.isfinite(rel) and abs(rel) < 1e8:
+            self._note_depth("GLOBAL_POSITION_INT", t, -rel / 1000.0)
+            self._depth_transitions(events)
 
-    @staticmethod
-    def _with_speed(cycle, track: DrTrack):
-        return cycle if isinstance(cycle, str) else (cycle, track.speed_source, track.speed_mps)
+    def _on_attitude(self, msg, events: list[Event]) -> None:
+        t = self._advance_clock(number(msg, "time_boot_ms"), events)
+        yaw = number(msg, "yaw")
+        if t is not None and math.isfinite(yaw):
+            self._dr.attitude(t, yaw, self._moving_now())
 
-    def _cut(self, t0: float, ts: float) -> float:
-        """Where the autopilot track ends: the surfacing fix, a 3-D fix before it, or the surface."""
-        return min(x for x in (ts, self._cut_s, self._depth.surfaced_s) if x is not None and x > t0)
+    def _on_vfr_hud(self, msg, events: list[Event]) -> None:
+        if self.config.throttle_input == "vfr_hud" and self._clock.now_s is not None:
+            self._dr.own.throttle_sample(self._clock.now_s, number(msg, "throttle"))
 
-    def _track(self, source: str, a: Fix, ts: float) -> DrTrack | str:
-        """The `source` DR track from the start fix `a` to ts with its holes checked, or why there is none."""
-        if source in self._taint:
-            return self._taint[source]
-        cut = self._cut(a.time_s, ts)
-        if source == "autopilot":
-            got = self._ap.track(a.time_s, a.en_m, ts, cut, self._ned(), self.frame)
-        else:
-            got = self._own.track(a.time_s, a.en_m, ts, self.config)
-        if isinstance(got, str):
-            return got
-        samples = got[2]
-        bridged = self._cadence.outage_s(samples[:-1], samples[1:])
-        if source == "autopilot":
-            bridged = bridged + self._ap.bridged_s(samples[:-1], samples[1:], cut)
-            got = (*got, "autopilot", math.nan)
-        hole = hole_problem(source, samples, bridged, self.config.max_gap_s)
-        return hole if hole is not None else DrTrack(got[0], got[1], got[3], got[4])
+    def _on_servo_output_raw(self, msg, events: list[Event]) -> None:
+        ch = servo_channel(self.config.throttle_input)
+        if ch is not None and self._clock.now_s is not None:
+            self._dr.own.throttle_sample(self._clock.now_s, number(msg, f"servo{ch}_raw"))
+
+    def _on_vision_position_delta(self, msg, events: list[Event]) -> None:
+        delta = getattr(msg, "position_delta", None)
+        try:
+            dx, dy = float(delta[0]), float(delta[1])
+        except (TypeError, ValueError, IndexError):
+            return
+        if self._clock.now_s is not None:
+            self._dr.own.dvl_delta(self._clock.now_s, dx, dy, number(msg, "time_delta_usec"))
+
+    def _on_vision_speed_estimate(self, msg, events: list[Event]) -> None:
+        if self._clock.now_s is not None:
+            self._dr.own.dvl_speed(self._clock.now_s, math.hypot(number(msg, "x"), number(msg, "y")))
+
+    def _on_heartbeat(self, msg, events: list[Event]) -> None:
+        self._frames.heartbeat(number(msg, "autopilot"), number(msg, "type"))
+
+    def _on_ekf_status_report(self, msg, events: list[Event]) -> None:
+        if not self._ekf.note(number(msg, "flags"), self._clock.now_s):
+            return
+        self._cadence.note("EKF_STATUS_REPORT", self._clock.now_s)
+        if self.state is DIVING and self._dr.source == "autopilot" and not self._ekf.aided:
+            self._dr.switch_own(f"EKF not aiding horizontal position (flags 0x{self._ekf.flags:x})", events)
+
+    def _on_gps_global_origin(self, msg, events: list[Event]) -> None:
+        lat, lon = number(msg, "latitude"), number(msg, "longitude")
+        if not (finite(lat, lon) and abs(lat) <= 90e7 and abs(lon) <= 180e7) or (lat == 0 and lon == 0):
+            return
+        verdict = self._frames.origin.told((int(lat), int(lon)))
+        if verdict == "changed":
+            if self.state in (DIVING, CONFIRMING):
+                events.append(CycleDropped(self._clock.now_or_nan, f"EKF origin changed to {lat / 1e7:.7f}, "
+                                                        f"{lon / 1e7:.7f} during the dive"))
+            self._fire(Trigger.ORIGIN_CHANGED, events)
+        if verdict != "same":
+            self._origin_known("ekf_origin", events)
+
+    def _on_system_time(self, msg, events: list[Event]) -> None:
+        ms = number(msg, "time_boot_ms")
+        t = self._advance_clock(ms, events)
+        unix = number(msg, "time_unix_usec")
+        if t is not None and math.isfinite(unix):
+            self._clock.set_unix(unix, ms)
+
+    _HANDLERS: ClassVar[dict] = {
+        "GPS_RAW_INT": _on_gps_raw_int,
+        "LOCAL_POSITION_NED": _on_local_position_ned,
+        "GLOBAL_POSITION_INT": _on_global_position_int,
+        "GPS_GLOBAL_ORIGIN": _on_gps_global_origin,
+        "SYSTEM_TIME": _on_system_time,
+        "ATTITUDE": _on_attitude,
+        "EKF_STATUS_REPORT": _on_ekf_status_report,
+        "VFR_HUD": _on_vfr_hud,
+        "SERVO_OUTPUT_RAW": _on_servo_output_raw,
+        "VISION_POSITION_DELTA": _on_vision_position_delta,
+        "VISION_SPEED_ESTIMATE": _on_vision_speed_estimate,
+        "HEARTBEAT": _on_heartbeat,
+    }
+

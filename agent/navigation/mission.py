@@ -18,8 +18,11 @@ Rules of this module:
 2. Only messages from the target system and addressed to us (own ids, 0 = broadcast) whose
    `mission_type` equals ours are considered; everything else is ignored silently, as are
    messages that mean nothing in the current state (a late duplicate, a stream).
-3. `_TRANSITIONS` is the whole protocol: (state, message type) -> handler. A handler either
-   moves the machine on (and resets the retry counter) or leaves it where it is.
+3. `TABLE` (agent.core.machine) is the whole protocol: (state, message type or command) -> the
+   states that may follow and the handler. A command is a row from IDLE (a command without a
+   row is refused as busy, rule 1); a message without a row means nothing in that state (rule
+   2). A handler either moves the machine on (and resets the retry counter) or leaves it where
+   it is; a timeout resends or fails (rule 4); a cancel ends the operation.
 4. Every message that expects an answer arms a deadline. When it passes, the message is
    resent; after `max_retries` resends without progress the operation fails (spec
    "Timeouts and Retries": 1500 ms default, 250 ms while waiting for mission items, 5 retries).
@@ -45,6 +48,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field, replace
 
+from agent.core.machine import ProtocolError, Table, Transition
 from agent.core.mavlink import mavlink
 from agent.core.plans import MissionItem, item_from_msg, item_to_msg
 
@@ -120,21 +124,35 @@ _OP_NAMES = {
     State.SET_CURRENT: "set_current",
 }
 
-# The protocol: (state, received message type) -> handler method name. Anything not listed
-# is ignored in that state.
-_TRANSITIONS: dict[tuple[State, str], str] = {
-    (State.UPLOAD, "MISSION_REQUEST_INT"): "_upload_on_request",
-    (State.UPLOAD, "MISSION_REQUEST"): "_upload_on_request",
-    (State.UPLOAD, "MISSION_ACK"): "_upload_on_ack",
-    (State.DOWNLOAD_COUNT, "MISSION_COUNT"): "_download_on_count",
-    (State.DOWNLOAD_COUNT, "MISSION_ACK"): "_on_nack",
-    (State.DOWNLOAD_ITEMS, "MISSION_ITEM_INT"): "_download_on_item",
-    (State.DOWNLOAD_ITEMS, "MISSION_ITEM"): "_download_on_item",
-    (State.DOWNLOAD_ITEMS, "MISSION_ACK"): "_on_nack",
-    (State.CLEAR, "MISSION_ACK"): "_clear_on_ack",
-    (State.SET_CURRENT, "MISSION_CURRENT"): "_set_current_on_current",
-    (State.SET_CURRENT, "COMMAND_ACK"): "_set_current_on_command_ack",
-}
+class MissionError(ProtocolError):
+    """A transition the mission client's table does not have (a bug of the client itself)."""
+
+
+_BUSY = tuple(_OP_NAMES)
+_TRANSFERS = (State.UPLOAD, State.DOWNLOAD_COUNT, State.DOWNLOAD_ITEMS)   # a cancel tells the vehicle
+# The protocol: (state, received message type or command) -> the states that may follow and the
+# handler. A message not listed is ignored in that state; a command not listed is refused (busy).
+TABLE = Table("mission client", (
+    Transition(State.IDLE, "start_upload", (State.UPLOAD,), "_begin_upload"),
+    Transition(State.IDLE, "start_download", (State.DOWNLOAD_COUNT,), "_begin_download"),
+    Transition(State.IDLE, "start_clear", (State.CLEAR,), "_begin_clear"),
+    Transition(State.IDLE, "start_set_current", (State.SET_CURRENT,), "_begin_set_current"),
+    Transition(State.UPLOAD, "MISSION_REQUEST_INT", (State.UPLOAD,), "_upload_on_request"),
+    Transition(State.UPLOAD, "MISSION_REQUEST", (State.UPLOAD,), "_upload_on_request"),
+    Transition(State.UPLOAD, "MISSION_ACK", (State.UPLOAD, State.IDLE), "_upload_on_ack"),
+    Transition(State.DOWNLOAD_COUNT, "MISSION_COUNT", (State.DOWNLOAD_ITEMS, State.IDLE), "_download_on_count"),
+    Transition(State.DOWNLOAD_COUNT, "MISSION_ACK", (State.DOWNLOAD_COUNT, State.IDLE), "_on_nack"),
+    Transition(State.DOWNLOAD_ITEMS, "MISSION_ITEM_INT", (State.DOWNLOAD_ITEMS, State.IDLE), "_download_on_item"),
+    Transition(State.DOWNLOAD_ITEMS, "MISSION_ITEM", (State.DOWNLOAD_ITEMS, State.IDLE), "_download_on_item"),
+    Transition(State.DOWNLOAD_ITEMS, "MISSION_ACK", (State.DOWNLOAD_ITEMS, State.IDLE), "_on_nack"),
+    Transition(State.CLEAR, "MISSION_ACK", (State.CLEAR, State.IDLE), "_clear_on_ack"),
+    Transition(State.SET_CURRENT, "MISSION_CURRENT", (State.SET_CURRENT, State.IDLE), "_set_current_on_current"),
+    Transition(State.SET_CURRENT, "COMMAND_ACK", (State.SET_CURRENT, State.IDLE), "_set_current_on_command_ack"),
+    *(Transition(s, "timeout", (s, State.IDLE), "_on_timeout") for s in _BUSY),
+    *(Transition(s, "cancel", (State.IDLE,), "_cancel_transfer" if s in _TRANSFERS else "_cancel_quietly")
+      for s in _BUSY),
+    Transition(State.IDLE, "cancel", (), "_no_operation"),
+), error=MissionError)
 
 # Messages carrying a mission_type field that must match ours.
 _TYPED = {"MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK", "MISSION_COUNT",
@@ -145,6 +163,7 @@ _TYPED = {"MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK", "MISSION_COUN
 class _Op:
     """Book-keeping of the running operation (reset for each new one)."""
 
+    name: str = ""                         # the operation ("upload", "download", ...) as events name it
     deadline_s: float = 0.0
     retries: int = 0
     items: list[MissionItem] = field(default_factory=list)   # upload: to send; download: got
@@ -188,10 +207,10 @@ class MissionClient:
             return []
         if kind == "MISSION_CURRENT":
             self.current_seq = int(msg.seq)
-        handler = _TRANSITIONS.get((self.state, kind))
-        if handler is None:
+        row = TABLE.row(self.state, kind)
+        if row is None:
             return []
-        return getattr(self, handler)(msg, now_s)
+        return TABLE.run(self, row, msg, now_s)
 
     def poll(self, now_s: float, heard_until_s: float | None = None) -> list:
         """Resend on a passed deadline, or fail after `max_retries` resends.
@@ -207,21 +226,7 @@ class MissionClient:
         heard_s = now_s if heard_until_s is None else min(now_s, heard_until_s)
         if self.state is State.IDLE or heard_s < self._op.deadline_s:
             return []
-        if self._op.retries >= self.max_retries:
-            waiting = {
-                State.UPLOAD: "MISSION_REQUEST/MISSION_ACK",
-                State.DOWNLOAD_COUNT: "MISSION_COUNT",
-                State.DOWNLOAD_ITEMS: f"MISSION_ITEM_INT seq {len(self._op.items)}",
-                State.CLEAR: "MISSION_ACK",
-                State.SET_CURRENT: f"MISSION_CURRENT seq {self._op.seq}",
-            }[self.state]
-            self._fail(f"timeout: no {waiting} after {self.max_retries} retries "
-                       f"in state {self.state.value}{self._op.note}")
-            return []
-        self._op.retries += 1
-        out = self._resend()
-        self._arm(now_s)
-        return out
+        return TABLE.fire(self, "timeout", now_s)
 
     @property
     def next_deadline_s(self) -> float | None:
@@ -241,36 +246,29 @@ class MissionClient:
 
     def start_upload(self, items: list[MissionItem], now_s: float) -> list:
         """Upload `items` (item 0 = home, `seq` equal to list index)."""
-        if self._refuse_if_busy("upload"):
+        row = self._command("start_upload", "upload")
+        if row is None:
             return []
         for k, it in enumerate(items):
             if it.seq != k:
                 raise ValueError(f"start_upload: items[{k}].seq is {it.seq}, expected {k}")
-        self._begin(State.UPLOAD, now_s)
-        self._op.items = list(items)
-        self._op.count = len(items)
-        return [self._count_msg()]
+        return TABLE.run(self, row, items, now_s)
 
     def start_download(self, now_s: float) -> list:
-        if self._refuse_if_busy("download"):
-            return []
-        self._begin(State.DOWNLOAD_COUNT, now_s)
-        return [self._request_list_msg()]
+        row = self._command("start_download", "download")
+        return [] if row is None else TABLE.run(self, row, now_s)
 
     def start_clear(self, now_s: float) -> list:
-        if self._refuse_if_busy("clear"):
-            return []
-        self._begin(State.CLEAR, now_s)
-        return [self._clear_msg()]
+        row = self._command("start_clear", "clear")
+        return [] if row is None else TABLE.run(self, row, now_s)
 
     def start_set_current(self, seq: int, now_s: float) -> list:
-        if self._refuse_if_busy("set_current"):
+        row = self._command("start_set_current", "set_current")
+        if row is None:
             return []
         if seq < 0:
             raise ValueError(f"start_set_current: seq {seq} is negative")
-        self._begin(State.SET_CURRENT, now_s)
-        self._op.seq = seq
-        return [self._set_current_msg()]
+        return TABLE.run(self, row, seq, now_s)
 
     def cancel(self, now_s: float) -> list:
         """Abandon the running operation (OperationFailed(op, 'cancelled')).
@@ -278,13 +276,38 @@ class MissionClient:
         Upload/download send MISSION_ACK MAV_MISSION_OPERATION_CANCELLED (spec "Canceling
         Operations"); the others have nothing to tell the vehicle.
         """
-        if self.state is State.IDLE:
-            return []
-        out = []
-        if self.state in (State.UPLOAD, State.DOWNLOAD_ITEMS, State.DOWNLOAD_COUNT):
-            out.append(self._ack_msg(mavlink.MAV_MISSION_OPERATION_CANCELLED))
+        return TABLE.fire(self, "cancel", now_s)
+
+    def _begin_upload(self, items: list[MissionItem], now_s: float) -> list:
+        self._begin("upload", now_s)
+        self._op.items = list(items)
+        self._op.count = len(items)
+        return [self._count_msg()]
+
+    def _begin_download(self, now_s: float) -> list:
+        self._begin("download", now_s)
+        return [self._request_list_msg()]
+
+    def _begin_clear(self, now_s: float) -> list:
+        self._begin("clear", now_s)
+        return [self._clear_msg()]
+
+    def _begin_set_current(self, seq: int, now_s: float) -> list:
+        self._begin("set_current", now_s)
+        self._op.seq = seq
+        return [self._set_current_msg()]
+
+    def _cancel_transfer(self, now_s: float) -> list:
+        out = [self._ack_msg(mavlink.MAV_MISSION_OPERATION_CANCELLED)]
         self._fail("cancelled")
         return out
+
+    def _cancel_quietly(self, now_s: float) -> list:
+        self._fail("cancelled")
+        return []
+
+    def _no_operation(self, now_s: float) -> list:
+        return []
 
     # ------------------------------------------------------------------ upload
 
@@ -379,16 +402,17 @@ class MissionClient:
             return False
         return True
 
-    def _refuse_if_busy(self, op: str) -> bool:
-        if self.state is State.IDLE:
-            return False
-        self._events.append(OperationFailed(
-            op, f"busy: {_OP_NAMES[self.state]} in progress (state {self.state.value})"))
-        return True
+    def _command(self, command: str, op: str):
+        """The table's row for a command; None (and OperationFailed "busy") while another runs."""
+        row = TABLE.row(self.state, command)
+        if row is None:
+            self._events.append(OperationFailed(
+                op, f"busy: {_OP_NAMES[self.state]} in progress (state {self.state.value})"))
+        return row
 
-    def _begin(self, state: State, now_s: float) -> None:
-        self.state = state
-        self._op = _Op()
+    def _begin(self, op: str, now_s: float) -> None:
+        """A new operation (the table has entered its first state)."""
+        self._op = _Op(op)
         self._arm(now_s)
 
     def _arm(self, now_s: float) -> None:
@@ -405,7 +429,25 @@ class MissionClient:
         self._op = _Op()
 
     def _fail(self, reason: str, result: int | None = None, transient: bool = True) -> None:
-        self._finish(OperationFailed(_OP_NAMES[self.state], reason, result, transient))
+        self._finish(OperationFailed(self._op.name, reason, result, transient))
+
+    def _on_timeout(self, now_s: float) -> list:
+        """A deadline passed: resend, or fail after `max_retries` resends."""
+        if self._op.retries >= self.max_retries:
+            waiting = {
+                State.UPLOAD: "MISSION_REQUEST/MISSION_ACK",
+                State.DOWNLOAD_COUNT: "MISSION_COUNT",
+                State.DOWNLOAD_ITEMS: f"MISSION_ITEM_INT seq {len(self._op.items)}",
+                State.CLEAR: "MISSION_ACK",
+                State.SET_CURRENT: f"MISSION_CURRENT seq {self._op.seq}",
+            }[self.state]
+            self._fail(f"timeout: no {waiting} after {self.max_retries} retries "
+                       f"in state {self.state.value}{self._op.note}")
+            return []
+        self._op.retries += 1
+        out = self._resend()
+        self._arm(now_s)
+        return out
 
     def _resend(self) -> list:
         if self.state is State.UPLOAD:

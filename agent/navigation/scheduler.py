@@ -9,10 +9,11 @@ operator's new plan. It does no I/O and reads no clock: feed it events with `han
 now_s)` and carry out the commands it returns (start or cancel a transfer through the
 `MissionClient`, log a line, record an upload, compensate the adopted plan again).
 
-State: the one transfer under way (`Op`). Every event goes through the one table
-`TRANSITIONS`, keyed by (op, event type); an event the table does not name for the current op
-is a bug of the caller and raises `SchedulerError` naming both. After every event, when no
-transfer runs, `_start_next` picks one in this order:
+State: the one transfer under way (`Op`). Every event goes through the one table `TABLE`
+(agent.core.machine), keyed by (op, event type), which also says which op follows; an event
+the table does not name for the current op is a bug of the caller and raises `SchedulerError`
+naming both. After every event, when no transfer runs, the table's `Next` row starts one
+(`_start_next`), in this order:
 
 1. the intended plan's upload (a `--mission` file), once;
 2. a download: while no plan is known (every `NO_PLAN_RETRY_S`), when `PlanWatch` saw a
@@ -33,6 +34,7 @@ import logging
 import math
 from dataclasses import dataclass
 
+from agent.core.machine import ANY, ProtocolError, Table, Transition
 from agent.core.plans import MissionItem, waypoints
 from agent.navigation.mission import CurrentSet, DownloadComplete, OperationFailed, UploadComplete
 from agent.navigation.plan_watch import ChangeSign, PlanWatch
@@ -43,8 +45,8 @@ FOREIGN_UPLOAD_WAIT_S = 2.0   # let another peer's upload finish before checking
 INTENT_RETRY_S = 10.0         # after a failed upload of the intended plan
 
 
-class SchedulerError(RuntimeError):
-    pass
+class SchedulerError(ProtocolError):
+    """An event the scheduler's table does not name for the transfer under way."""
 
 
 class Op(enum.Enum):
@@ -66,6 +68,11 @@ class Heard:
     """A message from the latched autopilot (for `PlanWatch`'s signs of a foreign change)."""
 
     msg: object
+
+
+@dataclass(frozen=True)
+class Next:
+    """No transfer runs (after any event): start the next one that is due (the scheduler's own)."""
 
 
 @dataclass(frozen=True)
@@ -162,14 +169,11 @@ class MissionScheduler:
 
     def handle(self, event, now_s: float) -> list:
         """The one entry point: apply `event`, then start the next transfer if none runs."""
-        handler = TRANSITIONS.get((self.op, type(event))) or TRANSITIONS.get((None, type(event)))
-        if handler is None:
-            raise SchedulerError(f"mission scheduler: cannot handle {type(event).__name__} while in "
-                                 f"state {self.op.name}")
+        row = TABLE.step(self.op, type(event))
         self._out = []
-        handler(self, event, now_s)
+        TABLE.run(self, row, event, now_s)
         if self.op is Op.IDLE:
-            self._start_next(now_s)
+            TABLE.fire(self, Next, Next(), now_s)
         out, self._out = self._out, []
         return out
 
@@ -217,19 +221,16 @@ class MissionScheduler:
 
     def _intent_uploaded(self, event: UploadComplete, now_s: float) -> None:
         self.watch.own_upload_finished(True)
-        self.op = Op.IDLE
         self._note(logging.INFO, f"intended mission uploaded ({event.count} items)")
 
     def _intent_failed(self, event: OperationFailed, now_s: float) -> None:
         self.watch.own_upload_finished(False)
-        self.op = Op.IDLE
         self._upload_intent = True
         self._check_due_s = max(self._check_due_s, now_s + INTENT_RETRY_S)
         self._note(logging.ERROR, f"intended mission upload failed: {event.reason}; trying again in "
                                   f"{INTENT_RETRY_S:.0f} s")
 
     def _downloaded(self, event: DownloadComplete, now_s: float) -> None:
-        self.op = Op.IDLE
         items = list(event.items)
         verdict = self.watch.classify(items)
         n = len(waypoints(items))
@@ -254,7 +255,6 @@ class MissionScheduler:
             self._download_due_s = now_s + NO_PLAN_RETRY_S
 
     def _download_failed(self, event: OperationFailed, now_s: float) -> None:
-        self.op = Op.IDLE
         self._note(logging.WARNING, f"mission download failed: {event.reason}; the agent keeps going")
         self._download_due_s = now_s + DOWNLOAD_RETRY_S
         self._check_due_s = max(self._check_due_s, now_s + DOWNLOAD_RETRY_S)
@@ -264,16 +264,13 @@ class MissionScheduler:
     def _plan_uploaded(self, event: UploadComplete, now_s: float) -> None:
         self.watch.own_upload_finished(True)
         self._job.uploaded = True
-        self.op = Op.SET_CURRENT
         self._out.append(StartSetCurrent(self._job.plan.next_seq))
 
     def _plan_upload_failed(self, event: OperationFailed, now_s: float) -> None:
         self.watch.own_upload_finished(False)
-        self.op = Op.IDLE
         self._attempt_failed(f"upload: {event.reason}", event.transient, now_s)
 
     def _current_set(self, event: CurrentSet, now_s: float) -> None:
-        self.op = Op.IDLE
         job = self._job
         self._job, self._next_job = self._next_job, None
         plan = job.plan
@@ -284,7 +281,6 @@ class MissionScheduler:
                                  f"#{plan.next_seq}" + (f" (attempt {job.failures + 1})" if job.failures else ""))
 
     def _set_current_failed(self, event: OperationFailed, now_s: float) -> None:
-        self.op = Op.IDLE
         self._attempt_failed(f"set_current: {event.reason}", event.transient, now_s)
 
     def _attempt_failed(self, reason: str, transient: bool, now_s: float) -> None:
@@ -307,7 +303,7 @@ class MissionScheduler:
                                     f"{self.upload_retries + 1}): {reason}; retrying in {delay:.0f} s")
 
     # ----------------------------------------------------------------- what next
-    def _start_next(self, now_s: float) -> None:
+    def _start_next(self, event: Next, now_s: float) -> None:
         if self._upload_intent and now_s >= self._check_due_s:
             self._upload_intent = False
             self.op = Op.INTENT_UPLOAD
@@ -331,18 +327,20 @@ class MissionScheduler:
                 self._out.append(StartUpload(list(job.plan.items)))
 
 
-# (op, event type) -> handler; op None = in any state. The whole policy is in this table.
-TRANSITIONS = {
-    (None, Tick): MissionScheduler._nothing,
-    (None, Heard): MissionScheduler._heard,
-    (None, Surfaced): MissionScheduler._surfaced,
-    (None, PlanReady): MissionScheduler._plan_ready,
-    (Op.INTENT_UPLOAD, UploadComplete): MissionScheduler._intent_uploaded,
-    (Op.INTENT_UPLOAD, OperationFailed): MissionScheduler._intent_failed,
-    (Op.DOWNLOAD, DownloadComplete): MissionScheduler._downloaded,
-    (Op.DOWNLOAD, OperationFailed): MissionScheduler._download_failed,
-    (Op.PLAN_UPLOAD, UploadComplete): MissionScheduler._plan_uploaded,
-    (Op.PLAN_UPLOAD, OperationFailed): MissionScheduler._plan_upload_failed,
-    (Op.SET_CURRENT, CurrentSet): MissionScheduler._current_set,
-    (Op.SET_CURRENT, OperationFailed): MissionScheduler._set_current_failed,
-}
+# (op, event type) -> the op that follows and the handler. The whole policy is in this table.
+_STARTS = (Op.IDLE, Op.INTENT_UPLOAD, Op.DOWNLOAD, Op.PLAN_UPLOAD, Op.SET_CURRENT)
+TABLE = Table("mission scheduler", (
+    Transition(ANY, Tick, (), "_nothing"),
+    Transition(ANY, Heard, (), "_heard"),
+    Transition(ANY, Surfaced, (), "_surfaced"),
+    Transition(ANY, PlanReady, (), "_plan_ready"),
+    Transition(Op.IDLE, Next, _STARTS, "_start_next"),   # whichever transfer is due, or none
+    Transition(Op.INTENT_UPLOAD, UploadComplete, (Op.IDLE,), "_intent_uploaded"),
+    Transition(Op.INTENT_UPLOAD, OperationFailed, (Op.IDLE,), "_intent_failed"),
+    Transition(Op.DOWNLOAD, DownloadComplete, (Op.IDLE,), "_downloaded"),
+    Transition(Op.DOWNLOAD, OperationFailed, (Op.IDLE,), "_download_failed"),
+    Transition(Op.PLAN_UPLOAD, UploadComplete, (Op.SET_CURRENT,), "_plan_uploaded"),
+    Transition(Op.PLAN_UPLOAD, OperationFailed, (Op.IDLE,), "_plan_upload_failed"),
+    Transition(Op.SET_CURRENT, CurrentSet, (Op.IDLE,), "_current_set"),
+    Transition(Op.SET_CURRENT, OperationFailed, (Op.IDLE,), "_set_current_failed"),
+), state_attr="op", error=SchedulerError)
