@@ -100,7 +100,7 @@ def timed(fn, *args, **kwargs):
 
 ENTRY_POINTS = [  # (label, file suffix, function): cumulative times of the replay's stages
     ("AgentCore.handle (all per-message work)", "agent/agentcore/core.py", "handle"),
-    ("  detector: SurfacingDetector.handle", "agent/detection/inputs.py", "handle"),
+    ("  detector: SurfacingDetector.handle", "agent/detection/surfacing.py", "handle"),
     ("  recorder: Recorder.raw + record", "agent/recording/recorder.py", ("raw", "record")),
     ("  estimation: EstimationWorker.run", "agent/agentcore/jobs.py", "run"),
     ("read + decode: agent.recording.readers.decode", "agent/recording/readers.py", "decode"),
