@@ -241,7 +241,6 @@ _GROUP_OF = {f.name: group for group, cls in (("", EstimatorConfig), ("prior", P
                                               ("ensemble", EnsembleConfig)) for f in _options(cls)}
 OPTION_NAMES = tuple(_GROUP_OF)   # every option of the flat table
 PRIOR_OPTIONS = tuple(f.name for f in _options(PriorConfig))
-ENSEMBLE_OPTIONS = tuple(f.name for f in _options(EnsembleConfig))
 assert all(f.default is not MISSING for cls in (EstimatorConfig, PriorConfig, EnsembleConfig) for f in _options(cls))
 
 

@@ -103,9 +103,8 @@ class CurrentEstimator:
     def _fitted(self) -> _Fitted:
         state = self.__dict__.get("_state")
         if state is None:
-            kernel0 = build_kernel(self.config)
-            noise0 = build_noise(self.config)
             c = self.config
+            kernel0, noise0 = build_kernel(c), build_noise(c)
             linear = (c.speed_scale_std**2, c.heading_bias_std_rad**2) if self.learn_speed_scale else ()
             state = _Fitted(FunctionalGP(kernel0, noise0, linear), kernel0, noise0)
             self._state = state
