@@ -29,7 +29,6 @@ from agent.core.records import Cycle
 from agent.estimation import prior
 from agent.estimation.estimator import CurrentEstimator
 from agent.estimation.gp import FunctionalGP
-from agent.estimation.noise import DriftNoise
 from bench.report import utc_stamp, write_json
 from sim.flows import DoubleGyre
 from sim.vehicle import VehicleConfig, run_route, square_route
@@ -65,7 +64,7 @@ class Counted:
 
 
 def learn_once(options: dict, cycles, nudge_m: float, exact: bool) -> dict:
-    est = CurrentEstimator("incompressible", learn_every=0, **options)
+    est = CurrentEstimator(learn_every=0, **options)
     for k, c in enumerate(cycles):
         if k == NUDGED_CYCLE:
             c = Cycle(c.time_s, c.dr_en_m, c.fix_en_m + nudge_m, c.start_std_m, c.fix_std_m)
@@ -81,8 +80,8 @@ def learn_once(options: dict, cycles, nudge_m: float, exact: bool) -> dict:
     finally:
         prior.has_exact_gradient = saved
     gp = est.gp_
-    window = gp.subset(slice(max(0, gp.n_obs - est.learn_window), None))
-    f = prior.log_posterior(window, prior.build_kernel(est), DriftNoise(est.noise_rate_mps, est.noise_rel))
+    window = gp.subset(slice(max(0, gp.n_obs - est.config.learn_window), None))
+    f = prior.log_posterior(window, prior.build_kernel(est.config), prior.build_noise(est.config))
     objective = f(np.concatenate([gp.kernel.theta, gp.noise.theta]), with_grad=False)[0]
     return {"value_evals": n.value, "grad_evals": n.grad, "cpu_s": cpu_s, "length_m": hp["length_m"],
             "objective": float(objective)}
