@@ -69,7 +69,10 @@ def test_state_matches_the_agents_summary(fed):
     assert [c["index"] for c in state["cycles"]] == [c["index"] for c in summary]
     for row, ref in zip(state["cycles"], summary):
         for key in channels.SUMMARY_CYCLE_KEYS:
-            assert row[key] == pytest.approx(ref[key]), key
+            got, want = row[key], ref[key]
+            if isinstance(want, list):      # the forecast's 2 x 2 covariance, row by row
+                got, want = [x for r in got for x in r], [x for r in want for x in r]
+            assert got == pytest.approx(want), key
         err = ((ref["drift_east_m"] - ref["predicted_drift_east_m"]) ** 2
                + (ref["drift_north_m"] - ref["predicted_drift_north_m"]) ** 2) ** 0.5
         assert row["forecast_error_m"] == pytest.approx(err)
