@@ -87,12 +87,22 @@ def test_plus_zero_is_the_default_and_an_iso_time_is_the_same_instant(fields, ti
 
 
 @pytest.mark.parametrize("value", ["+3x", "tomorrow", "3h", "2026-12-16T12:00:00", "+400d", "+h", "2026-13-01T00:00Z"])
-def test_bad_time_values_are_refused_with_one_line(tidal, value):
-    for cmd in (["field", tidal["mcap"], "--grid", tidal["grid"], "--json", tidal["tmp"] / "bad.json"],
-                ["plot", tidal["mcap"], "--png", tidal["tmp"] / "bad.png"]):
-        p = run_cli(*cmd, "--time", value)
-        lines = error_lines(p)
-        assert p.returncode == 2 and len(lines) == 1 and "--time" in lines[0] and "Traceback" not in p.stderr, p.stderr
+def test_bad_time_values_are_refused_with_one_line(value):
+    """The parser refuses each with one line naming it; `field` and `plot` both give that line
+    after "--time" (the next test, once per command: they parse --time before anything runs)."""
+    with pytest.raises(FieldTimeError) as refused:
+        parse_time(value)
+    assert repr(value) in str(refused.value) and "\n" not in str(refused.value)
+
+
+@pytest.mark.parametrize("command", ["field", "plot"])
+def test_a_bad_time_on_the_command_line_is_one_line_naming_time(tidal, command):
+    out = ["--grid", tidal["grid"], "--json", tidal["tmp"] / "bad.json"] if command == "field" else \
+        ["--png", tidal["tmp"] / "bad.png"]
+    p = run_cli(command, tidal["mcap"], *out, "--time", "+3x")
+    lines = error_lines(p)
+    assert p.returncode == 2 and len(lines) == 1 and "--time '+3x'" in lines[0] and "Traceback" not in p.stderr, \
+        p.stderr
 
 
 def test_a_time_far_from_the_data_is_refused_after_the_replay(tidal):

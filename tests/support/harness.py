@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 from pathlib import Path
 
@@ -144,20 +145,29 @@ def demo_recording(run_dir: Path, cycles: int = 6) -> dict:
     """The demo's mission (`python -m agent demo`: a 10 km square in the simulator's default
     double gyre, 600 s at the surface, seed 0) flown by the pure simulated autopilot against the
     agent's core and recorded as the live agent records it, with the configuration read from a
-    TOML file (`--config` for the replays of a .tlog, which names none) and the summary JSON the
-    agent writes. Deterministic: every call gives the same recording. Keys: mcap, truth_data
-    (the simulator's truth document, as its --truth JSON holds it), summary_data, log_dir,
-    config_toml."""
+    TOML file (`--config` for the replays of a .tlog, which names none), the summary JSON the
+    agent writes and the simulator's truth as its --truth JSON holds it. Made once in `run_dir`:
+    a later call, from this process or another one (parallel test workers), reads it back.
+    Keys: mcap, truth_data, summary_data, log_dir, config_toml."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    paths = {"mcap": run_dir / "run.mcap", "truth": run_dir / "truth.json", "summary": run_dir / "summary.json",
+             "toml": run_dir / "agent.toml"}
+    with open(run_dir / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)          # released when the file closes
+        if not paths["truth"].exists():
+            _record_demo(paths, run_dir, cycles)
+    return {"mcap": paths["mcap"], "truth_data": json.loads(paths["truth"].read_text()),
+            "summary_data": json.loads(paths["summary"].read_text()), "log_dir": run_dir,
+            "config_toml": paths["toml"]}
+
+
+def _record_demo(paths: dict, run_dir: Path, cycles: int) -> None:
     from agent.shell.config import load_config
     from agent.tools.demo import SQUARE_KM, SURFACE_S
 
-    run_dir.mkdir(parents=True, exist_ok=True)
-    toml = run_dir / "agent.toml"
-    toml.write_text("[detector]\n" + "".join(f"{k} = {v!r}\n" for k, v in THINNED.items()))
-    config = load_config(toml, log_dir=str(run_dir), summary_json=str(run_dir / "summary.json"))
+    paths["toml"].write_text("[detector]\n" + "".join(f"{k} = {v!r}\n" for k, v in THINNED.items()))
+    config = load_config(paths["toml"], log_dir=str(run_dir), summary_json=str(paths["summary"]))
     sim = SimConfig(speedup=1000.0, dt_s=2.0, max_wall_hz=100.0, square_m=SQUARE_KM * 1e3, surface_s=SURFACE_S,
                     cycles=cycles, seed=0, autostart="heartbeat")
-    h = recorded_run(sim, config, run_dir / "run.mcap")
-    return {"mcap": run_dir / "run.mcap", "truth_data": json.loads(json.dumps(h.ap.truth_document())),
-            "summary_data": json.loads((run_dir / "summary.json").read_text()), "log_dir": run_dir,
-            "config_toml": toml}
+    h = recorded_run(sim, config, paths["mcap"])
+    paths["truth"].write_text(json.dumps(h.ap.truth_document()))     # last: it marks the recording made
