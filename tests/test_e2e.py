@@ -26,6 +26,8 @@ SHORT_LEGS = ["--square-km", "3"]
 DEMO_SPEEDUP = 1000.0
 DEMO_WALL_HZ = 100.0   # the simulator's stream cap: a fix every 10 s of simulated time, as in the demo at 2000x
 DEMO_CYCLES = 5
+
+
 def matched(summary: dict, truth: dict) -> list[tuple[dict, dict]]:
     """(agent cycle, truth cycle) pairs, matched by the surfacing fix time (the same boot clock)."""
     pairs = []
