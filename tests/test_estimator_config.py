@@ -40,9 +40,12 @@ def test_a_toml_table_becomes_the_config_the_estimator_is_built_from():
     assert config == EstimatorConfig(prior=PriorConfig(time_model="se", constituents=("M2",), length_m=50e3))
     est = make_estimator(config)
     assert isinstance(est, CurrentEstimator) and est.config == config
-    ens = make_estimator(validate_config({"estimator": {"members": ["static", "tidal"]}}, "cfg")["estimator"])
+    ens = make_estimator(validate_config({"estimator": {"members": ["static", "tidal"], "latitude_deg": 43.0}},
+                                         "cfg")["estimator"])
     assert isinstance(ens, Ensemble) and ens.members == ("static", "tidal")
     assert ens.member_config("tidal").prior == MEMBERS["tidal"]
+    # without a latitude there is no inertial period: that member goes without the term
+    assert "inertial" not in Ensemble(members=("tidal",)).member_config("tidal").prior.constituents
     with pytest.raises(ConfigError, match="'time_model' .* and 'members'"):
         validate_config({"estimator": {"time_model": "se", "members": ["static"]}}, "cfg")
     with pytest.raises(ConfigError, match="equator"):
