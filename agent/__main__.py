@@ -117,6 +117,17 @@ def _parser() -> _Parser:
     pl.add_argument("--png", type=Path, required=True)
     pl.add_argument("--config", type=Path, help="TOML AgentConfig (default: the one the recording names)")
     pl.add_argument("--time", help=TIME_HELP)
+
+    rc = sub.add_parser("reprocess", help="replay an archive of missions in parallel on Dask into one xarray "
+                                          "Dataset (Zarr or CF NetCDF); exit 1 if any mission failed")
+    rc.add_argument("paths", nargs="+", type=Path, metavar="PATH",
+                    help="a mission (recording, glider log folder) or a folder of missions")
+    rc.add_argument("--out", type=Path, required=True, help="OUT.zarr (Zarr store) or OUT.nc (CF NetCDF)")
+    rc.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
+    rc.add_argument("--scheduler", help="address of an existing Dask scheduler (e.g. tcp://host:8786) instead")
+    rc.add_argument("--config", type=Path, help="TOML AgentConfig for every mission (default: each one's own)")
+    rc.add_argument("--attr", action="append", default=[], metavar="KEY=VALUE",
+                    help="a global attribute of the Dataset (ACDD: creator_name, institution, license, ...)")
     return ap
 
 
@@ -302,7 +313,24 @@ def _plot(args) -> int:
     return 0
 
 
-COMMANDS = {"run": _run, "demo": _demo, "replay": _replay, "field": _field, "plot": _plot}
+def _reprocess(args) -> int:
+    from agent.shell.config import ConfigError
+
+    _check_number(args.workers, "--workers", 1, 1024, integer=True)
+    attrs = {}
+    for item in args.attr:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--attr {item}: expected KEY=VALUE")
+        attrs[key.strip()] = value
+    from agent.shell.reprocess import reprocess
+
+    return reprocess(args.paths, args.out, workers=args.workers, scheduler=args.scheduler,
+                     config=_optional_config(args.config), attrs=attrs, verbose=args.verbose,
+                     history=f"driftnav reprocess {' '.join(map(str, args.paths))} --out {args.out}")
+
+
+COMMANDS = {"run": _run, "demo": _demo, "replay": _replay, "field": _field, "plot": _plot, "reprocess": _reprocess}
 
 
 def main(argv=None) -> int:

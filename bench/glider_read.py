@@ -1,7 +1,7 @@
 """Reading and replaying a Seaglider basestation 3 mission (NetCDF 4) of realistic size.
 
-A 24-dive mission is generated with the test suite's basestation writer
-(`tests.support.glider_files`): 3 h dives sampled every 5 s (2160 samples on each grid), every
+A 24-dive mission is generated with the simulator's basestation writer
+(`sim.gliderlogs`): 3 h dives sampled every 5 s (2160 samples on each grid), every
 file padded to ~570 variables in the proportions of a real basestation file, of which the reader
 needs about fifteen. Measured on this machine, process CPU time and wall time:
 
@@ -27,7 +27,7 @@ from pathlib import Path
 from agent.recording.gliders import open_glider
 from agent.shell.replay import replay
 from bench.report import utc_stamp, write_json
-from tests.support.glider_files import simulate_mission, write_seaglider_mission
+from sim.gliderlogs import simulate_mission, write_seaglider_mission
 
 GOAL_REPLAY_S = 10.0
 

@@ -15,9 +15,8 @@ from mcap.reader import make_reader
 
 from agent.core.config import AgentConfig
 from agent.shell.replay import recorded_estimate, replay
+from sim.gliderlogs import simulate_mission, write_ioos_profiles, write_seaglider_dive, write_seaglider_mission
 from tests.support.cli import error_lines, run_cli
-from tests.support.glider_files import (simulate_mission, write_ioos_profiles, write_seaglider_dive,
-                                        write_seaglider_mission)
 
 ROOT = Path(__file__).parents[1]
 

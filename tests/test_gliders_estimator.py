@@ -8,7 +8,7 @@ import pytest
 from agent.estimation.estimator import CurrentEstimator, validate_cycle
 from agent.recording.gliders import open_glider
 from agent.recording.skill import dive_forecasts, forecast_skill, glider_forecasts
-from tests.support.glider_files import simulate_mission, write_ioos_profiles, write_seaglider_mission
+from sim.gliderlogs import simulate_mission, write_ioos_profiles, write_seaglider_mission
 
 
 def test_seaglider_mission_through_the_estimator_and_skill_report(tmp_path):

@@ -13,7 +13,7 @@ pytest.importorskip("h5netcdf", reason="the NetCDF 4 test files are written with
 
 from agent.recording.gliders import NetCDF4Unreadable, detect_format, open_glider  # noqa: E402
 from agent.recording.gliders.ioos import read_ioos  # noqa: E402
-from tests.support.glider_files import simulate_mission, write_ioos_profiles  # noqa: E402
+from sim.gliderlogs import simulate_mission, write_ioos_profiles  # noqa: E402
 
 UTC = datetime.timezone.utc
 

@@ -9,8 +9,7 @@ import pytest
 
 from agent.core.geo import LocalFrame, meridional_radius_m
 from agent.recording.gliders import detect_format, open_glider
-from tests.support.glider_files import (SimDive, SimMission, simulate_mission, write_seaglider_dive,
-                                        write_seaglider_mission)
+from sim.gliderlogs import SimDive, SimMission, simulate_mission, write_seaglider_dive, write_seaglider_mission
 
 FIX_STD_M = 5.0
 # Drift error = fix noise at both ends: per component sigma*sqrt(2); 5 sigma bound on the norm.

@@ -11,7 +11,8 @@ import pytest
 from agent.recording.gliders import detect_format, open_glider
 from agent.recording.gliders.slocum import (EXTRA_HINT, SlocumSeries, grid_convergence_deg, grid_to_true_en,
                                             infer_current_correction, nmea_to_deg, read_slocum, slocum_mission)
-from tests.support.glider_files import simulate_mission, slocum_series, to_nmea
+from sim.gliderlogs import simulate_mission
+from tests.support.glider_files import slocum_series, to_nmea
 
 FIX_STD_M = 5.0
 DRIFT_TOL_M = 5.0 * FIX_STD_M * 2.0

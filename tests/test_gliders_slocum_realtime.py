@@ -11,7 +11,8 @@ import pytest
 
 from agent.recording.gliders import open_glider
 from agent.recording.gliders.slocum import SlocumSeries, segment_name, slocum_mission
-from tests.support.glider_files import simulate_mission, slocum_series, to_nmea
+from sim.gliderlogs import simulate_mission
+from tests.support.glider_files import slocum_series, to_nmea
 
 FIX_STD_M = 5.0
 DRIFT_TOL_M = 5.0 * FIX_STD_M * 2.0

@@ -19,6 +19,10 @@ from typing import Sequence
 
 import numpy as np
 
+# A forecast's 95 % region: within RADIUS_95 per-axis stds of its mean, sqrt(-2 ln 0.05) (a circular
+# 2-D Gaussian holds 95 % of its mass within 2.45 sigma).
+RADIUS_95 = 2.45
+
 
 @dataclass(frozen=True)
 class DiveForecast:
