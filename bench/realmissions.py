@@ -2,9 +2,9 @@
 
 Every mission folder under DIR (default: `../shared/real-missions` beside the repository) is
 replayed through the public replay path, `agent.shell.replay.replay`, which is what
-`python -m agent replay LOG [--cache-dir FOLDER/cac]` runs: LOG is the folder itself when it
-holds glider files, else its one subfolder that does; a `cac/` folder is the Slocum sensor-list
-cache. Per mission:
+`python -m agent replay LOG [--cache-dir FOLDER/cac]` runs, with LOG and the cache as
+`agent.shell.missions` (and `reprocess`) resolve a mission folder: the folder itself when it holds
+glider files, else its only subfolder besides `cac/`, the Slocum sensor-list cache. Per mission:
 
 - format, vehicle, the dives the reader found and the cycles the estimator took;
 - the RMS over the scored dives (every cycle but the first) of the next-dive drift forecast error
@@ -36,24 +36,15 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.recording.gliders import detect_format
+from agent.recording.skill import RADIUS_95 as COVERAGE_RADIUS
 from agent.recording.sniff import check_recording
+from agent.shell.missions import mission_input
 from agent.shell.replay import replay
 from bench.report import utc_stamp, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DIR = ROOT.parent / "shared" / "real-missions"
-COVERAGE_RADIUS = 2.45        # sqrt(-2 ln 0.05): P(|e| <= r sigma) = 0.95 for a circular 2-D Gaussian
-CACHE_FOLDER = "cac"
 GOALS = {"ratio_max": 1.0, "median_ratio_max": 0.85, "coverage_range": (0.85, 0.99)}
-
-
-def mission_log(folder: Path) -> Path | None:
-    """What `replay` is given for a mission folder: the folder, or its one subfolder of glider files."""
-    if detect_format(folder) is not None:
-        return folder
-    subs = [p for p in sorted(folder.iterdir()) if p.is_dir() and p.name != CACHE_FOLDER and detect_format(p)]
-    return subs[0] if len(subs) == 1 else None
 
 
 def score(rep) -> dict:
@@ -82,18 +73,17 @@ def score(rep) -> dict:
 
 
 def run_mission(folder: Path) -> dict:
-    log_path = mission_log(folder)
-    if log_path is None:
+    mission = mission_input(folder)
+    if mission is None:
         return {"mission": folder.name, "error": "no glider log in it (nor in one subfolder)"}
-    cache = folder / CACHE_FOLDER
     cpu, wall = time.process_time(), time.perf_counter()
     try:
-        check_recording(log_path)
-        rep = replay(log_path, cache_dir=cache if cache.is_dir() else None, progress=False)
+        check_recording(mission.log)
+        rep = replay(mission.log, cache_dir=mission.cache_dir, progress=False)
     except (ValueError, OSError, ImportError) as exc:
         return {"mission": folder.name, "error": " ".join(str(exc).split())}
-    out = {"mission": folder.name, "log": str(log_path.relative_to(folder.parent)),
-           "cache_dir": CACHE_FOLDER if cache.is_dir() else None, "format": rep.mission.format,
+    out = {"mission": folder.name, "log": str(mission.log.relative_to(folder.parent)),
+           "cache_dir": mission.cache_dir.name if mission.cache_dir else None, "format": rep.mission.format,
            "vehicle": rep.mission.vehicle, "dives_found": len(rep.mission.dives), "cycles": len(rep.cycles),
            "replay_wall_s": round(time.perf_counter() - wall, 2), "replay_cpu_s": round(time.process_time() - cpu, 2)}
     out |= score(rep)

@@ -22,7 +22,7 @@ import numpy as np
 
 from agent.recording.skill import RADIUS_95
 
-UNIX_EPOCH_UNITS = "seconds since 1970-01-01T00:00:00Z"
+UNIX_EPOCH_UNITS = "seconds since 1970-01-01T00:00:00+00:00"   # as xarray writes it
 # QC flag, after the QARTOD convention (1 pass, 2 not evaluated, 3 suspect, 4 fail).
 QC_PASS, QC_NOT_EVALUATED, QC_SUSPECT, QC_FAIL = 1, 2, 3, 4
 QC_MEANINGS = "pass not_evaluated suspect fail"
@@ -41,7 +41,9 @@ VARIABLES: dict[str, tuple[str | None, str, str | None, str]] = {
     "dive": (None, "the vehicle's own name for the dive (dive number, Slocum segment; else the cycle index)", None,
              _AUX),
     "log_format": (None, "format of the mission's log: seaglider, slocum, ioos or mavlink", None, _AUX),
-    "dive_start_time": (UNIX_EPOCH_UNITS, "start of the dive (the last fix before it)", None, _AUX),
+    "dive_start_time": (UNIX_EPOCH_UNITS, "start of the dive (the last fix before it): the reference time of the "
+                                          "dive's forecasts, made from the dives before it",
+                        "forecast_reference_time", _AUX),
     "drift_current_east": ("m s-1", "depth-averaged current east from the measured drift: (surfacing fix minus "
                                     "the dead-reckoned end of the dive) / dive duration", _VEL, _MEASURE),
     "drift_current_north": ("m s-1", "depth-averaged current north from the measured drift: (surfacing fix minus "

@@ -9,7 +9,7 @@ folder of missions: each of its subfolders and recording files that is one.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from agent.recording.gliders import detect_format
@@ -20,11 +20,13 @@ CACHE_FOLDER = "cac"
 
 @dataclass(frozen=True)
 class MissionInput:
-    """One mission: its name (the folder's or the file's), what replay reads, the Slocum cache."""
+    """One mission: its name, what replay reads, the Slocum cache, and the mission's own path
+    (the folder or file it was found as, named `name`)."""
 
     name: str
     log: Path
     cache_dir: Path | None = None
+    path: Path | None = None
 
 
 def _glider(path: Path) -> bool:
@@ -56,14 +58,14 @@ def mission_input(path) -> MissionInput | None:
     """The mission `path` is (a recording file, a glider file, a mission folder), else None."""
     path = Path(path)
     if path.is_file():
-        return MissionInput(path.stem, path) if _glider(path) or _is_recording(path) else None
+        return MissionInput(path.stem, path, path=path) if _glider(path) or _is_recording(path) else None
     if not path.is_dir():
         return None
     log = mission_log(path)
     if log is None:
         return None
     cache = path / CACHE_FOLDER
-    return MissionInput(path.name, log, cache if cache.is_dir() else None)
+    return MissionInput(path.name, log, cache if cache.is_dir() else None, path)
 
 
 def find_missions(paths) -> tuple[list[MissionInput], list[Path]]:
@@ -80,7 +82,7 @@ def find_missions(paths) -> tuple[list[MissionInput], list[Path]]:
             raise FileNotFoundError(f"{p}: no such file or directory")
         one = mission_input(p)
         if one is not None:
-            found.setdefault(p.resolve(), one)
+            found.setdefault(one.log.resolve(), one)
             continue
         entries = sorted(p.iterdir()) if p.is_dir() else []
         inside = [(q, m) for q in entries if (m := mission_input(q)) is not None]
@@ -88,9 +90,10 @@ def find_missions(paths) -> tuple[list[MissionInput], list[Path]]:
             raise ValueError(f"{p}: not a mission (a recording, a glider log or a folder of either) nor a folder "
                              f"of missions")
         skipped += [q for q in entries if q not in dict(inside)]
-        for q, m in inside:
-            found.setdefault(q.resolve(), m)
-    roots, missions = list(found), list(found.values())
+        for m in dict(inside).values():
+            found.setdefault(m.log.resolve(), m)
+    missions = list(found.values())
+    roots = [m.path.resolve() for m in missions]
     names = [m.name for m in missions]
     for depth in range(2, max(len(r.parts) for r in roots) + 1):
         repeated = {n for n in names if names.count(n) > 1}
@@ -98,4 +101,4 @@ def find_missions(paths) -> tuple[list[MissionInput], list[Path]]:
             break
         names = ["/".join(r.parts[-depth:-1] + (m.name,)) if n in repeated else n
                  for r, m, n in zip(roots, missions, names)]
-    return [MissionInput(n, m.log, m.cache_dir) for n, m in zip(names, missions)], skipped
+    return [replace(m, name=n) for n, m in zip(names, missions)], skipped
