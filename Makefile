@@ -36,6 +36,7 @@ bench: $(STAMP)
 	$(PY) -m bench.compensation --json bench/results/compensation.json
 	$(PY) -m bench.glider_read --json bench/results/glider_read.json
 	$(PY) -m bench.realmissions --json bench/results/realmissions.json
+	$(PY) -m bench.archive --json bench/results/archive.json
 
 clean:
 	rm -rf $(VENV) .pytest_cache
