@@ -181,11 +181,11 @@ def test_the_rov_recording_matches_the_simulators_truth(archive):
 def _failures(path) -> dict[str, list]:
     """{checker: [(priority, name, messages)]} of every check that did not fully pass, and no
     checker raised."""
-    CheckSuite.load_all_available_checkers()
-    suite = CheckSuite()
-    ds = suite.load_dataset(str(path))
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")       # the standard name table is the packaged one (offline)
+        warnings.simplefilter("ignore")       # the checker's deprecations; the packaged standard name table
+        CheckSuite.load_all_available_checkers()
+        suite = CheckSuite()
+        ds = suite.load_dataset(str(path))
         out = suite.run_all(ds, ["cf:1.8", "acdd:1.3"], skip_checks=[])
     found = {}
     for checker, (results, errors) in out.items():
@@ -252,3 +252,8 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
     assert run.returncode == 2 and "expected a name ending .zarr" in run.stderr
     run = run_cli("reprocess", tmp_path, "--out", tmp_path / "out.nc")
     assert run.returncode == 2 and "not a mission" in run.stderr
+    (tmp_path / "notes.zarr").mkdir()
+    (tmp_path / "notes.zarr" / "keep.txt").write_text("mine\n")
+    run = run_cli("reprocess", DATA / "sg005-demo", "--out", tmp_path / "notes.zarr")
+    assert run.returncode == 2 and "is not a Zarr store" in run.stderr
+    assert (tmp_path / "notes.zarr" / "keep.txt").read_text() == "mine\n"

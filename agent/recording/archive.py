@@ -146,7 +146,7 @@ DEFAULT_ATTRS = {
     "keywords": ("ocean currents, depth-averaged current, sea water velocity, underwater glider, AUV, dead "
                  "reckoning, GPS, Gaussian process, forecast skill"),
     "keywords_vocabulary": "none: free text",
-    "standard_name_vocabulary": "CF Standard Name Table v79",
+    "standard_name_vocabulary": "CF Standard Name Table v93",   # the names are checked against it
     "Conventions": "CF-1.8, ACDD-1.3",
     "featureType": "point",
     "cdm_data_type": "Point",

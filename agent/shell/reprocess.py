@@ -29,11 +29,13 @@ from agent.recording.archive import NUMBERS, SurfacingTable, archive_dataset
 from agent.recording.channels import model_weights
 from agent.recording.skill import dive_forecasts
 from agent.recording.sniff import check_recording
+from agent.shell.config import ConfigError, check_output_dir, check_output_path
 from agent.shell.missions import MissionInput
 from agent.shell.replay import Replayed, replay
 
 EXIT_OK, EXIT_FAILED = 0, 1
 OUTPUT_FORMATS = {".zarr": "zarr", ".nc": "netcdf"}
+ZARR_MARKERS = (".zgroup", ".zmetadata", "zarr.json")      # what a Zarr store (format 2 or 3) holds at its top
 ARCHIVE_EXTRA = "pip install 'driftnav[archive]'"
 SCHEDULER_TIMEOUT_S = 20.0
 
@@ -58,7 +60,7 @@ def method_text(estimator) -> str:
         return (f"{lead} Gaussian-process current; an ensemble of candidate priors ({', '.join(members)}) combined "
                 f"by {'dynamic model averaging' if estimator.combine == 'bma' else 'stacking'} of their calibrated "
                 f"one-dive-ahead forecasts")
-    return f"{lead} Gaussian-process current; one prior ({estimator.kernel_name}, time model {estimator.time_model})"
+    return f"{lead} Gaussian-process current; one prior (kernel {estimator.kernel}, time model {estimator.time_model})"
 
 
 def surfacing_table(rep: Replayed, name: str) -> SurfacingTable:
@@ -226,20 +228,18 @@ def run_missions(client, missions: list[MissionInput], config: AgentConfig | Non
 
 
 def check_output(out) -> tuple[Path, str]:
-    """(path, "zarr" | "netcdf") for `--out`, by its suffix; ValueError for anything else, and
-    for an existing folder that is not a Zarr store (writing would replace its contents)."""
+    """(path, "zarr" | "netcdf") for `--out`, by its suffix, in a writable place; ValueError for
+    anything else, and for an existing folder that is not a Zarr store (writing would replace
+    its contents)."""
     path = Path(out)
     kind = OUTPUT_FORMATS.get(path.suffix.lower())
     if kind is None:
-        raise ValueError(f"--out {path}: expected a name ending .zarr (Zarr store) or .nc (CF NetCDF)")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise ValueError(f"--out {path}: directory {parent} does not exist")
-    if kind == "zarr" and path.exists() and not (path.is_dir() and any(
-            (path / m).exists() for m in (".zgroup", ".zmetadata", "zarr.json"))):
-        raise ValueError(f"--out {path}: exists and is not a Zarr store; refusing to replace it")
-    if kind == "netcdf" and path.is_dir():
-        raise ValueError(f"--out {path}: is a directory, expected a file name")
+        raise ConfigError(f"--out {path}: expected a name ending .zarr (Zarr store) or .nc (CF NetCDF)")
+    if kind == "netcdf":
+        return check_output_path(path, "--out"), kind
+    check_output_dir(path, "--out")
+    if path.exists() and not (path.is_dir() and any((path / m).exists() for m in ZARR_MARKERS)):
+        raise ConfigError(f"--out {path}: exists and is not a Zarr store; refusing to replace it")
     return path, kind
 
 
@@ -253,8 +253,7 @@ def write_dataset(ds, path: Path, kind: str) -> None:
 
 
 def reprocess(paths, out, *, workers: int = 2, scheduler: str | None = None, config: AgentConfig | None = None,
-              attrs: dict | None = None, history: str = "", verbose: bool = False, echo: Callable = print,
-              now_unix_s: float | None = None) -> int:
+              attrs: dict | None = None, history: str = "", verbose: bool = False, echo: Callable = print) -> int:
     """The `reprocess` command: find the missions, run them on Dask with one line per mission as
     it finishes, write the Dataset. EXIT_OK when every mission was processed, EXIT_FAILED when
     any failed (each named with its reason; the Dataset holds the others, and is not written
@@ -286,21 +285,25 @@ def reprocess(paths, out, *, workers: int = 2, scheduler: str | None = None, con
             echo(f"    {line}")
 
     where = f"the cluster at {scheduler}" if scheduler else f"{workers} local worker process(es)"
-    echo(f"reprocessing {len(missions)} missions on {where}")
+    echo(f"reprocessing {_count(len(missions), 'mission')} on {where}")
     t0 = time.perf_counter()
     with dask_client(workers, scheduler) as client:
         results, failed = run_missions(client, missions, config, on_done=report)
-    created = time.time() if now_unix_s is None else now_unix_s
+    created = time.time()
     tables = [r.table for r in results]
     rows = sum(len(t) for t in tables)
     if rows:
         ds = archive_dataset(tables, created_unix_s=created, history=history, failed=failed, attrs=attrs)
         write_dataset(ds, path, kind)
-        echo(f"wrote {path}: {rows} surfacings of {sum(1 for t in tables if len(t))} missions in "
-             f"{time.perf_counter() - t0:.1f} s")
+        echo(f"wrote {path}: {_count(rows, 'surfacing')} of {_count(sum(1 for t in tables if len(t)), 'mission')} "
+             f"in {time.perf_counter() - t0:.1f} s")
     else:
         echo(f"no surfacing in any mission: {path} not written")
     if failed:
-        echo(f"{len(failed)} of {len(missions)} missions failed: {', '.join(failed)}")
+        echo(f"{len(failed)} of {_count(len(missions), 'mission')} failed: {', '.join(failed)}")
         return EXIT_FAILED
     return EXIT_OK if rows else EXIT_FAILED
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
