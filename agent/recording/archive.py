@@ -184,16 +184,11 @@ def archive_dataset(tables: list[SurfacingTable], *, created_unix_s: float, hist
     cols = {n: np.concatenate([np.asarray(t.columns[n], dtype=np.float64) for t in tables]) for n in NUMBERS}
     members = list(dict.fromkeys(m for t in tables for m in t.weights))
     accepted = np.concatenate([np.asarray(t.accepted, dtype=bool) for t in tables])
-    n = accepted.size
-    data: dict = {}
-    for name in STRINGS:
-        values = {"mission": [t.mission for t in tables for _ in range(len(t))],
-                  "vehicle": [t.vehicle for t in tables for _ in range(len(t))],
-                  "log_format": [t.log_format for t in tables for _ in range(len(t))],
-                  "dive": [d for t in tables for d in t.dives]}[name]
-        data[name] = np.array(values, dtype=object)
-    for name in NUMBERS:
-        data[name] = cols[name]
+    sizes = [len(t) for t in tables]
+    data: dict = {name: np.repeat(np.array([getattr(t, name) for t in tables], dtype=object), sizes)
+                  for name in ("mission", "vehicle", "log_format")}
+    data["dive"] = np.array([d for t in tables for d in t.dives], dtype=object)
+    data |= cols
     data["qc_flag"] = qc_flags(accepted, cols)
     order = np.argsort(cols["time"], kind="stable")      # one time axis for the collection
     data = {k: np.asarray(v)[order] for k, v in data.items()}

@@ -25,7 +25,7 @@ from typing import Callable
 import numpy as np
 
 from agent.core.config import AgentConfig
-from agent.recording.archive import NUMBERS, SurfacingTable, archive_dataset
+from agent.recording.archive import NUMBERS, PUBLISHER_ATTRS, SurfacingTable, archive_dataset
 from agent.recording.channels import model_weights
 from agent.recording.skill import dive_forecasts
 from agent.recording.sniff import check_recording
@@ -200,14 +200,15 @@ def dask_client(workers: int = 2, scheduler: str | None = None):
 
 def run_missions(client, missions: list[MissionInput], config: AgentConfig | None = None,
                  on_done: Callable | None = None) -> tuple[list[MissionResult], dict[str, str]]:
-    """Every mission as one task on `client`; `on_done(mission, result)` as each ends. Returns
-    the results of the missions that worked, in the order given, and {mission: reason} of
-    those that failed."""
+    """Every mission as one task on `client`, the largest logs first; `on_done(mission, result)`
+    as each ends. Returns the results of the missions that worked, in the order given, and
+    {mission: reason} of those that failed."""
     from dask.distributed import as_completed
 
     token = uuid.uuid4().hex[:8]
-    futures = {client.submit(process_mission, m, config, key=f"reprocess-{token}-{i}-{m.name}"): m
-               for i, m in enumerate(missions)}
+    largest_first = sorted(missions, key=_input_bytes, reverse=True)   # a long mission last would run alone
+    futures = {client.submit(process_mission, m, config, key=f"reprocess-{token}-{i}-{m.name}",
+                             priority=len(missions) - i): m for i, m in enumerate(largest_first)}
     done: dict[str, MissionResult] = {}
     failed: dict[str, str] = {}
     for fut in as_completed(futures):
@@ -225,6 +226,12 @@ def run_missions(client, missions: list[MissionInput], config: AgentConfig | Non
             on_done(m, res)
     return [done[m.name] for m in missions if m.name in done], {m.name: failed[m.name] for m in missions
                                                                 if m.name in failed}
+
+
+def _input_bytes(mission: MissionInput) -> int:
+    """The size of a mission's log (its files), a guess at how long it takes."""
+    log = mission.log
+    return log.stat().st_size if log.is_file() else sum(f.stat().st_size for f in log.iterdir() if f.is_file())
 
 
 def check_output(out) -> tuple[Path, str]:
@@ -284,6 +291,9 @@ def reprocess(paths, out, *, workers: int = 2, scheduler: str | None = None, con
         for line in res.warnings if verbose else ():
             echo(f"    {line}")
 
+    unsaid = [k for k in PUBLISHER_ATTRS if k not in (attrs or {})]
+    if unsaid:
+        echo(f"ACDD attributes only the publisher can give, not given (--attr KEY=VALUE): {', '.join(unsaid)}")
     where = f"the cluster at {scheduler}" if scheduler else f"{workers} local worker process(es)"
     echo(f"reprocessing {_count(len(missions), 'mission')} on {where}")
     t0 = time.perf_counter()
