@@ -4,8 +4,9 @@ Truth: each mission's own replay (`agent.shell.replay.replay`, its cycles and fo
 report), the simulator's ground truth (the glider simulator's fixes, times and true drifts; the
 MAVLink simulator's truth document), and the IOOS compliance checker for CF-1.8 and ACDD-1.3.
 The inputs are the two real missions of tests/data (Seaglider SG005, Slocum usf-bass), two
-simulated Seaglider missions, a simulated ROV recording (MCAP) and a Seaglider mission whose
-every fix the basestation flagged bad, which must fail alone.
+simulated Seaglider missions, one with a fix 60 km off (the estimator refuses that dive), a
+simulated ROV recording (MCAP) and a Seaglider mission whose every fix the basestation flagged
+bad, which must fail alone.
 """
 
 from __future__ import annotations
@@ -51,6 +52,9 @@ def archive(tmp_path_factory):
         sims[name] = simulate_mission(n_dives=4, **kw)
         write_seaglider_mission(folder / name, sims[name])
     write_seaglider_mission(folder / "flagged", simulate_mission(n_dives=3, seed=3), qc={"GPSE_qc": "4"})
+    jump = simulate_mission(n_dives=4, seed=7)
+    jump.dives[2].gps_meas_en_m[2] += (60e3, 0.0)        # a fix 60 km off: the estimator refuses that dive
+    write_seaglider_mission(folder / "jump", jump)
     (folder / "rov").mkdir()
     rov = recorded_run(sim_config(cycles=3), AgentConfig(log_dir=None, learn_every=0, detector=THINNED),
                        folder / "rov" / "run.mcap")
@@ -72,14 +76,15 @@ def test_each_mission_reported_as_it_finishes_and_the_failure_does_not_stop_the_
         assert run.returncode == 1, run.stderr
         lines = run.stdout.splitlines()
         done = [line for line in lines if line.startswith("[")]
-        assert len(done) == 6, run.stdout
+        assert len(done) == 7, run.stdout
         failed = [line for line in done if "FAILED" in line]
         assert len(failed) == 1 and "flagged:" in failed[0] and "GPSE_qc bad" in failed[0]
         for name in ("sim-a", "sim-b", "rov", "sg005-demo", "usf-bass-2016"):
             assert sum(bool(re.search(rf"\] {name}: \d+ cycles in [\d.]+ s", line)) for line in done) == 1, name
-        assert "1 of 6 missions failed: flagged" in run.stdout
+        assert sum("] jump: 3 cycles (1 refused) in " in line for line in done) == 1
+        assert "1 of 7 missions failed: flagged" in run.stdout
     ds = xr.open_dataset(archive["root"] / "a.nc")
-    assert set(ds.mission.values) == {"sim-a", "sim-b", "rov", "sg005-demo", "usf-bass-2016"}
+    assert set(ds.mission.values) == {"sim-a", "sim-b", "jump", "rov", "sg005-demo", "usf-bass-2016"}
     assert ds.attrs["failed_missions"].startswith("flagged: ")
 
 
@@ -176,6 +181,20 @@ def test_the_rov_recording_matches_the_simulators_truth(archive):
     assert np.all(np.hypot(*(drift - [c["true_drift_en_m"] for c in cycles]).T) < 20.0)
     assert m.vehicle.values[0].startswith("system 1 uid ") and (m.log_format.values == "mavlink").all()
     assert np.isnan(m.vehicle_current_east).all()
+
+
+def test_a_refused_dive_is_kept_flagged_fail_without_estimates(archive):
+    m = _mission(xr.open_dataset(archive["root"] / "a.nc"), "jump")
+    assert m.qc_flag.values.tolist()[2] == QC_FAIL and (np.delete(m.qc_flag.values, 2) != QC_FAIL).all()
+    refused = m.isel(surfacing=2)
+    for name in ("current_east", "forecast_current_east", "forecast_error", "persistence_error", "weight_static"):
+        assert np.isnan(refused[name]), name
+    T = float((refused.time - refused.dive_start_time) / np.timedelta64(1, "s"))
+    assert float(refused.drift_current_east) * T > 55e3          # the drift it was refused for
+    # the next dive is forecast, and scored against persistence, from the dives the estimator kept
+    after = m.isel(surfacing=3)
+    prev = m.isel(surfacing=1)
+    assert float(after.persistence_current_east) == pytest.approx(float(prev.drift_current_east))
 
 
 def _failures(path) -> dict[str, list]:
