@@ -5,9 +5,10 @@ The archive: `--missions` Seaglider missions written by the simulator (`sim.glid
 `--real` (default `../shared/real-missions` beside the repository), resolved as `reprocess`
 resolves them. Each run starts a LocalCluster of N single-threaded worker processes (the
 `reprocess` default), imports driftnav in every worker, then times `run_missions`: every mission
-one task, from submission to the last result (wall clock). Runs alternate 1, 2, 1, 2, ... so
-both see the same load; the machine is shared, so the load average is recorded per run and the
-best and the spread are reported. The two runs' Datasets must agree exactly (the same replay
+one task, from submission to the last result (wall clock), and the workers' CPU time over it
+(CPU / wall = the cores the run actually got). Runs alternate 1, 2, 1, 2, ... so both see the
+same load; the machine is shared, so the load average is recorded per run and the best and the
+spread are reported. The two runs' Datasets must agree exactly (the same replay
 on any worker).
 
 Goal (issue 23): two workers >= 1.7x the speed of one.
@@ -50,10 +51,13 @@ def timed_run(missions, workers: int) -> dict:
     t0 = time.perf_counter()
     with dask_client(workers) as client:
         client.run(__import__, "agent.shell.reprocess")            # every worker warm
+        cpu0 = sum(client.run(time.process_time).values())
         started = time.perf_counter()
         results, failed = run_missions(client, missions)
         wall = time.perf_counter() - started
+        cpu = sum(client.run(time.process_time).values()) - cpu0
     return {"workers": workers, "wall_s": round(wall, 2), "startup_s": round(started - t0, 2),
+            "worker_cpu_s": round(cpu, 2), "cores_used": round(cpu / wall, 2),
             "load_before": round(load, 2), "load_after": round(os.getloadavg()[0], 2),
             "cycles": sum(int(r.table.accepted.sum()) for r in results), "failed": failed,
             "task_s": round(sum(r.seconds for r in results), 2), "_results": results}
@@ -91,10 +95,10 @@ def main(argv=None) -> int:
     real = [m.name for m in missions if not m.name.startswith("sim-")]
     print(f"archive: {args.missions} simulated Seaglider missions x {args.dives} dives + {len(real)} real "
           f"({', '.join(real) or 'none'}): {len(missions)} missions, {runs[0]['cycles']} cycles")
-    print(f"{'run':>3} {'workers':>7} {'wall s':>7} {'tasks s':>8} {'startup s':>9} {'load':>11}")
+    print(f"{'run':>3} {'workers':>7} {'wall s':>7} {'CPU s':>7} {'cores used':>10} {'startup s':>9} {'load':>11}")
     for i, r in enumerate(runs):
-        print(f"{i + 1:3d} {r['workers']:7d} {r['wall_s']:7.1f} {r['task_s']:8.1f} {r['startup_s']:9.1f} "
-              f"{r['load_before']:5.1f}->{r['load_after']:<5.1f}")
+        print(f"{i + 1:3d} {r['workers']:7d} {r['wall_s']:7.1f} {r['worker_cpu_s']:7.1f} {r['cores_used']:10.2f} "
+              f"{r['startup_s']:9.1f} {r['load_before']:5.1f}->{r['load_after']:<5.1f}")
     print(f"best: 1 worker {best[1]:.1f} s, 2 workers {best[2]:.1f} s: speed-up {speedup:.2f}x "
           f"(goal >= {GOAL_SPEEDUP}x: {'met' if speedup >= GOAL_SPEEDUP else 'NOT met'}); per pair "
           f"{min(pairs):.2f}-{max(pairs):.2f}x; the same Dataset from every run: {'yes' if same else 'NO'}")
