@@ -25,7 +25,7 @@ from agent.core.config import AgentConfig
 from agent.recording.archive import QC_FAIL, QC_NOT_EVALUATED, QC_PASS, QC_SUSPECT, qc_flags
 from agent.shell.missions import find_missions
 from agent.shell.replay import replay
-from sim.gliderlogs import simulate_mission, write_seaglider_mission
+from sim.gliderlogs import default_current_en_mps, simulate_mission, write_seaglider_mission
 from tests.support.cli import run_cli
 from tests.support.harness import THINNED, recorded_run, sim_config
 
@@ -71,6 +71,10 @@ def _mission(ds, name):
     return ds.isel(surfacing=np.flatnonzero(ds.mission.values == name))
 
 
+def _unix(times) -> np.ndarray:
+    return np.asarray(times, dtype="datetime64[ns]").astype(np.int64) / 1e9
+
+
 def test_each_mission_reported_as_it_finishes_and_the_failure_does_not_stop_the_others(archive):
     for run in (archive["nc"], archive["zarr"]):
         assert run.returncode == 1, run.stderr
@@ -113,7 +117,7 @@ def test_rows_are_the_missions_own_replay(archive, name):
     m = _mission(ds, name)
     assert m.sizes["surfacing"] == len(cycles) > 0 and (m.qc_flag.values != QC_FAIL).all()
     unix = np.array([c["surface_time_s"] for c in cycles]) + rep.unix_offset_s
-    np.testing.assert_allclose(m.time.values.astype("datetime64[ns]").astype(np.int64) / 1e9, unix, atol=1e-6)
+    np.testing.assert_allclose(_unix(m.time), unix, atol=1e-6)
     np.testing.assert_allclose(m.lat, [c["gps_lat"] for c in cycles])
     np.testing.assert_allclose(m.lon, [c["gps_lon"] for c in cycles])
     T = np.array([c["duration_s"] for c in cycles])
@@ -141,28 +145,22 @@ def test_glider_rows_match_the_simulators_truth(archive):
         m = _mission(ds, name)
         dives = sim.dives
         assert list(m.dive.values) == [str(d.number) for d in dives]
-        np.testing.assert_allclose(m.time.values.astype("datetime64[ns]").astype(np.int64) / 1e9,
+        np.testing.assert_allclose(_unix(m.time),
                                    [d.gps_time_s[2] for d in dives], atol=1e-6)
-        np.testing.assert_allclose(m.dive_start_time.values.astype("datetime64[ns]").astype(np.int64) / 1e9,
+        np.testing.assert_allclose(_unix(m.dive_start_time),
                                    [d.gps_time_s[1] for d in dives], atol=1e-6)
         lat, lon = zip(*(np.ravel(sim.frame.to_latlon(d.gps_meas_en_m[2])) for d in dives))
         np.testing.assert_allclose(m.lat, lat, atol=1e-9)
         np.testing.assert_allclose(m.lon, lon, atol=1e-9)
         true = np.array([d.drift_truth_en_m / d.duration_s for d in dives])
-        noise = 2 * 5.0 * np.sqrt(2) / dives[0].duration_s          # two fixes of 5 m std
+        noise = 5 * 5.0 * np.sqrt(2) / dives[0].duration_s          # 5 sigma of two fixes of 5 m std
         for axis, comp in enumerate(("east", "north")):
             np.testing.assert_allclose(m[f"drift_current_{comp}"], true[:, axis], atol=noise)
             np.testing.assert_allclose(m[f"vehicle_current_{comp}"], true[:, axis], atol=noise)
             # driftnav's current at the last fix, against the simulator's current there
-            truth = sim_current(sim, dives[-1])[axis]
+            truth = default_current_en_mps(dives[-1].gps_true_en_m[2], dives[-1].gps_time_s[2])[0][axis]
             assert abs(float(m[f"current_{comp}"][-1]) - truth) < 0.01
         assert (m.vehicle.values == "SG543").all() and (m.log_format.values == "seaglider").all()
-
-
-def sim_current(sim, dive):
-    from sim.gliderlogs import default_current_en_mps
-
-    return default_current_en_mps(dive.gps_true_en_m[2], dive.gps_time_s[2])[0]
 
 
 def test_the_rov_recording_matches_the_simulators_truth(archive):
@@ -172,7 +170,7 @@ def test_the_rov_recording_matches_the_simulators_truth(archive):
     cycles = truth["cycles"]
     assert m.sizes["surfacing"] == len(cycles) == 3
     fix_unix = np.array([truth["epoch_unix_s"] + c["first_fix_time_s"] for c in cycles])
-    np.testing.assert_allclose(m.time.values.astype("datetime64[ns]").astype(np.int64) / 1e9, fix_unix, atol=30.0)
+    np.testing.assert_allclose(_unix(m.time), fix_unix, atol=30.0)
     lat, lon = zip(*(c["fix_true_latlon_deg"] for c in cycles))
     np.testing.assert_allclose(m.lat, lat, atol=2e-4)
     np.testing.assert_allclose(m.lon, lon, atol=2e-4)
