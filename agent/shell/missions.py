@@ -93,7 +93,7 @@ def find_missions(paths) -> tuple[list[MissionInput], list[Path]]:
         for m in dict(inside).values():
             found.setdefault(m.log.resolve(), m)
     missions = list(found.values())
-    roots = [m.path.resolve() for m in missions]
+    roots = [(m.path or m.log).resolve() for m in missions]
     names = [m.name for m in missions]
     for depth in range(2, max(len(r.parts) for r in roots) + 1):
         repeated = {n for n in names if names.count(n) > 1}
