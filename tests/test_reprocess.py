@@ -23,7 +23,10 @@ from dask.distributed import LocalCluster
 
 from agent.core.config import AgentConfig
 from agent.recording.archive import QC_FAIL, QC_NOT_EVALUATED, QC_PASS, QC_SUSPECT, qc_flags
+from agent.estimation.estimator import CurrentEstimator
+from agent.estimation.ensemble import make_estimator
 from agent.shell.missions import find_missions
+from agent.shell.reprocess import method_text
 from agent.shell.replay import replay
 from sim.gliderlogs import default_current_en_mps, simulate_mission, write_seaglider_mission
 from tests.support.cli import run_cli
@@ -243,6 +246,11 @@ def test_qc_flags_follow_the_forecast_region():
             "forecast_current_north_std": se, "forecast_error": np.array([24.4, 24.6, np.nan, 1.0, 1.0])}
     flags = qc_flags([True, True, True, False, True], cols)
     assert flags.tolist() == [QC_PASS, QC_SUSPECT, QC_NOT_EVALUATED, QC_FAIL, QC_PASS]
+
+
+def test_the_method_names_the_estimator():
+    assert "ensemble of candidate priors (persistence, static" in method_text(make_estimator())
+    assert "one prior (kernel incompressible, time model se)" in method_text(CurrentEstimator(time_model="se"))
 
 
 def test_missions_are_found_in_folders_and_named_apart(tmp_path):

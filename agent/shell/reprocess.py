@@ -60,7 +60,8 @@ def method_text(estimator) -> str:
         return (f"{lead} Gaussian-process current; an ensemble of candidate priors ({', '.join(members)}) combined "
                 f"by {'dynamic model averaging' if estimator.combine == 'bma' else 'stacking'} of their calibrated "
                 f"one-dive-ahead forecasts")
-    return f"{lead} Gaussian-process current; one prior (kernel {estimator.kernel}, time model {estimator.time_model})"
+    cfg = estimator.config
+    return f"{lead} Gaussian-process current; one prior (kernel {cfg.kernel}, time model {cfg.prior.time_model})"
 
 
 def surfacing_table(rep: Replayed, name: str) -> SurfacingTable:
@@ -191,8 +192,10 @@ def dask_client(workers: int = 2, scheduler: str | None = None):
     level = quiet.level
     quiet.setLevel(logging.WARNING)
     try:
+        # no dashboard; the scheduler's own HTTP routes on any free port (8787 may be another cluster's)
         with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                          silence_logs=logging.WARNING) as cluster, Client(cluster) as client:
+                          scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}, silence_logs=logging.WARNING
+                          ) as cluster, Client(cluster) as client:
             yield client
     finally:
         quiet.setLevel(level)
