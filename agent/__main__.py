@@ -1,4 +1,4 @@
-"""driftnav command line: run | demo | replay | field | plot.
+"""driftnav command line: run | demo | replay | field | plot | reprocess.
 
 Every input is checked before anything runs; a bad one ends the command with one line on
 stderr naming the input and what was expected, and exit code 2 (never a traceback).
@@ -31,8 +31,11 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _setup_logging(verbose: bool) -> None:
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr,
+    """driftnav's own lines from INFO (DEBUG with -v); other libraries' (matplotlib's font cache,
+    Dask, aiohttp) only from WARNING (INFO with -v)."""
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, stream=sys.stderr,
                         format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    logging.getLogger("driftnav").setLevel(logging.DEBUG if verbose else logging.INFO)
 
 
 NEGATIVE_VALUED = ("--grid", "--time")   # options whose value may start with '-'
@@ -54,84 +57,120 @@ def _join_negative_values(argv: list[str]) -> list[str]:
 
 TIME_HELP = ("when: a UTC time like 2026-12-16T12:00:00Z, 'now', or an offset from the latest surfacing like "
              "+3h, -30m, +2d (default: the latest surfacing)")
+LOG_HELP = ("an MCAP recording (with the later parts of its session), a directory holding one session, or a "
+            "MAVLink .tlog; glider logs: see --format")
+CONFIG_HELP = "TOML AgentConfig (default: the one the recording names, else the built-in defaults)"
+VERBOSE_HELP = "log debug lines too (default: info and above); accepted before or after the subcommand"
 
 
 def _parser() -> _Parser:
-    ap = _Parser(prog="python -m agent", description=__doc__)
-    ap.add_argument("-v", "--verbose", action="store_true")
-    sub = ap.add_subparsers(dest="cmd", required=True)
+    from agent.cli_entry import package_version
+    from agent.shell.config import CONNECT_HELP
+
+    ap = _Parser(prog="driftnav", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("-V", "--version", action="version", version=f"%(prog)s {package_version()}",
+                    help="print the installed driftnav version and exit")
+    ap.add_argument("-v", "--verbose", action="store_true", help=VERBOSE_HELP)
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
 
     run = sub.add_parser("run", help="run the agent on a live MAVLink link")
-    run.add_argument("--connect", required=True, help="udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
-                     "tcpin:HOST:PORT or serial:DEVICE[:BAUD], e.g. udpin:0.0.0.0:14550")
-    run.add_argument("--log-dir", type=Path, help="where MCAP recordings go (default logs/)")
-    run.add_argument("--config", type=Path, help="TOML file with AgentConfig keys, [estimator], [detector]")
-    run.add_argument("--passive", action="store_true", default=None, help="estimate and record, never upload")
-    run.add_argument("--mission", type=Path, dest="mission_file", help="intended plan (QGC WPL 110 or .plan)")
-    run.add_argument("--speed-mps", type=float, help="vehicle through-water speed (default: from its DR velocity)")
-    run.add_argument("--accept-radius-m", type=float)
+    run.add_argument("--connect", required=True, metavar="URL", help=f"the autopilot's link (required): {CONNECT_HELP}")
+    run.add_argument("--log-dir", type=Path, help="where MCAP recordings and the resume state go (default logs/)")
+    run.add_argument("--config", type=Path, help="TOML file with AgentConfig keys, [estimator], [detector] "
+                                                 "(default: none, the built-in defaults)")
+    run.add_argument("--passive", action="store_true", default=None,
+                     help="estimate and record, never upload (default: steer)")
+    run.add_argument("--mission", type=Path, dest="mission_file", metavar="FILE",
+                     help="intended plan, QGC WPL 110 or .plan (default: the plan read from the autopilot)")
+    run.add_argument("--speed-mps", type=float,
+                     help="the vehicle's through-water speed in m/s (default: a DVL water track, a "
+                          "throttle_speed_map, else a nominal speed whose scale is learned)")
+    run.add_argument("--accept-radius-m", type=float,
+                     help="distance at which a waypoint counts as reached, for planning (default 100)")
     run.add_argument("--target-system", type=int, help="autopilot system id (default: latched from its heartbeat)")
-    run.add_argument("--signing-key", dest="signing_key_file", help="MAVLink 2 signing key file (32 bytes or 64 hex)")
-    run.add_argument("--summary-json", type=Path)
-    run.add_argument("--http-port", type=int, help="serve the status page on this port (needs the web extra)")
-    run.add_argument("--foxglove-port", type=int, help="live Foxglove view on this port (needs the live extra)")
+    run.add_argument("--signing-key", dest="signing_key_file", metavar="FILE",
+                     help="MAVLink 2 signing key file, 32 bytes or 64 hex (default: unsigned)")
+    run.add_argument("--summary-json", type=Path, metavar="FILE",
+                     help="rewrite the summary JSON here at every surfacing (default: none)")
+    run.add_argument("--http-port", type=int, help="serve the status page on this TCP port (default: no page; "
+                                                   "needs the web extra)")
+    run.add_argument("--foxglove-port", type=int, help="live Foxglove view on this TCP port (default: none; "
+                                                       "needs the live extra)")
     run.add_argument("--no-resume", dest="resume", action="store_false", default=None,
-                     help="start fresh: do not rebuild the estimate from earlier recordings in --log-dir")
+                     help="start fresh: do not rebuild the estimate from earlier recordings in --log-dir "
+                          "(default: resume)")
 
     demo = sub.add_parser("demo", help="the simulator and the agent over UDP loopback, scored against truth")
-    demo.add_argument("--cycles", type=int, default=8)
-    demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--speedup", type=float, default=1000.0)
-    demo.add_argument("--log-dir", type=Path, default=Path("logs"))
-    demo.add_argument("--summary-json", type=Path)
-    demo.add_argument("--nav", choices=["dr", "ardusub"], default="dr")
-    demo.add_argument("--png", type=Path, help="Fig. 3 map of the run (default: next to the MCAP)")
-    demo.add_argument("--timeout-s", type=float, default=170.0)
-    demo.add_argument("--flow", help="the simulator's current (python -m sim --help lists them; default double-gyre); "
-                                     "with --flow or --tide-mps the agent runs the space-time model")
-    demo.add_argument("--tide-mps", type=float, help="add a tidal ellipse of this semi-major axis (M2)")
+    demo.add_argument("--cycles", type=int, default=8, help="surfacings to fly (default %(default)s)")
+    demo.add_argument("--seed", type=int, default=0, help="the simulator's random seed (default %(default)s)")
+    demo.add_argument("--speedup", type=float,
+                      help="simulated seconds per wall second (default: chosen from how far the agent lags, "
+                           "at most 1000; the demo says which)")
+    demo.add_argument("--log-dir", type=Path, default=Path("logs"),
+                      help="each run gets a demo-TIME folder here (default %(default)s)")
+    demo.add_argument("--summary-json", type=Path, metavar="FILE",
+                      help="copy the agent's summary JSON here (default: only in the run's folder)")
+    demo.add_argument("--nav", choices=["dr", "ardusub"], default="dr",
+                      help="the simulated autopilot's navigation: dr dead-reckons through the water, ardusub "
+                           "as a real ArduSub without a DVL (default %(default)s)")
+    demo.add_argument("--png", type=Path, metavar="FILE",
+                      help="Fig. 3 map of the run (default: map.png in the run's folder)")
+    demo.add_argument("--timeout-s", type=float,
+                      help="give up when the simulator has not finished after this many wall seconds "
+                           "(default: three times the run's nominal duration, at least 170)")
+    demo.add_argument("--flow", help="the simulator's current (python -m sim --help lists them; default "
+                                     "double-gyre); with --flow or --tide-mps the agent runs the space-time model")
+    demo.add_argument("--tide-mps", type=float,
+                      help="add a tidal ellipse of this M2 semi-major axis in m/s (default: none)")
 
-    log_help = ("an MCAP recording (with the later parts of its session), a directory holding one "
-                "session, or a MAVLink .tlog")
-    rp = sub.add_parser("replay", help="re-run the core on a recording (.mcap or .tlog); sends nothing")
-    rp.add_argument("log", type=Path, help=log_help)
-    rp.add_argument("--out", type=Path, help="write the replay's own MCAP here")
+    rp = sub.add_parser("replay", help="re-run the core on a recording (.mcap or .tlog) or glider logs; sends nothing")
+    rp.add_argument("log", type=Path, help=LOG_HELP)
+    rp.add_argument("--out", type=Path, metavar="FILE", help="write the replay's own MCAP here (default: none)")
     rp.add_argument("--format", choices=["mavlink", "seaglider", "slocum", "ioos"],
                     help="the log's format (default: recognised from its content)")
     rp.add_argument("--current-correction", choices=["on", "off", "auto"], default="auto",
-                    help="Slocum: did the glider's dead reckoning include its current estimate (auto: infer)")
-    rp.add_argument("--cache-dir", type=Path, help="Slocum: folder of the .cac sensor-list caches")
-    rp.add_argument("--summary-json", type=Path)
-    rp.add_argument("--config", type=Path, help="TOML AgentConfig (default: the one the recording names)")
+                    help="Slocum: did the glider's dead reckoning include its current estimate (default %(default)s: "
+                         "inferred)")
+    rp.add_argument("--cache-dir", type=Path, help="Slocum: folder of the .cac sensor-list caches (default: the logs' "
+                                                   "own folder if it holds any, else dbdreader's)")
+    rp.add_argument("--summary-json", type=Path, metavar="FILE", help="write the summary JSON here (default: none)")
+    rp.add_argument("--config", type=Path, help=CONFIG_HELP)
     rp.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                     help="progress line on stderr (default: when stderr is a terminal)")
 
     fd = sub.add_parser("field", help="export the final current estimate of a log at points or on a grid")
-    fd.add_argument("log", type=Path, help=log_help)
+    fd.add_argument("log", type=Path, help=LOG_HELP)
     where = fd.add_mutually_exclusive_group(required=True)
-    where.add_argument("--points", type=Path, help="CSV with a lat,lon header")
-    where.add_argument("--grid", help="LAT0,LAT1,LON0,LON1,NLAT,NLON (degrees, counts)")
-    fd.add_argument("--json", help="JSON output file, - for stdout (the default without --csv)")
-    fd.add_argument("--csv", help="CSV output file, - for stdout")
-    fd.add_argument("--config", type=Path, help="TOML AgentConfig (default: the one the recording names)")
+    where.add_argument("--points", type=Path, metavar="CSV",
+                       help="CSV with a lat,lon header (this or --grid is required)")
+    where.add_argument("--grid", metavar="LAT0,LAT1,LON0,LON1,NLAT,NLON",
+                       help="a regular grid: bounds in degrees, counts (this or --points is required)")
+    fd.add_argument("--json", metavar="FILE", help="JSON output file, - for stdout (default: stdout, without --csv)")
+    fd.add_argument("--csv", metavar="FILE", help="CSV output file, - for stdout (default: none)")
+    fd.add_argument("--config", type=Path, help=CONFIG_HELP)
     fd.add_argument("--time", help=TIME_HELP)
 
     pl = sub.add_parser("plot", help="the paper's Fig. 3 for a log")
-    pl.add_argument("log", type=Path, help=log_help)
-    pl.add_argument("--png", type=Path, required=True)
-    pl.add_argument("--config", type=Path, help="TOML AgentConfig (default: the one the recording names)")
+    pl.add_argument("log", type=Path, help=LOG_HELP)
+    pl.add_argument("--png", type=Path, required=True, metavar="FILE",
+                    help="the image to write (required): .png, or another format matplotlib writes (.pdf, .svg, ...)")
+    pl.add_argument("--config", type=Path, help=CONFIG_HELP)
     pl.add_argument("--time", help=TIME_HELP)
 
     rc = sub.add_parser("reprocess", help="replay an archive of missions in parallel on Dask into one xarray "
                                           "Dataset (Zarr or CF NetCDF); exit 1 if any mission failed")
     rc.add_argument("paths", nargs="+", type=Path, metavar="PATH",
                     help="a mission (recording, glider log folder) or a folder of missions")
-    rc.add_argument("--out", type=Path, required=True, help="OUT.zarr (Zarr store) or OUT.nc (CF NetCDF)")
-    rc.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
-    rc.add_argument("--scheduler", help="address of an existing Dask scheduler (e.g. tcp://host:8786) instead")
+    rc.add_argument("--out", type=Path, required=True, help="OUT.zarr (Zarr store) or OUT.nc (CF NetCDF) (required)")
+    rc.add_argument("--workers", type=int, default=2, help="local worker processes (default %(default)s)")
+    rc.add_argument("--scheduler", help="address of an existing Dask scheduler, e.g. tcp://host:8786 (default: a "
+                                        "local cluster of --workers)")
     rc.add_argument("--config", type=Path, help="TOML AgentConfig for every mission (default: each one's own)")
     rc.add_argument("--attr", action="append", default=[], metavar="KEY=VALUE",
-                    help="a global attribute of the Dataset (ACDD: creator_name, institution, license, ...)")
+                    help="a global attribute of the Dataset, repeatable (ACDD: creator_name, institution, license, "
+                         "...; default: none)")
+    for command in sub.choices.values():     # -v after the subcommand too; SUPPRESS keeps one given before it
+        command.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help=VERBOSE_HELP)
     return ap
 
 
@@ -198,13 +237,18 @@ def _run(args) -> int:
                              accept_radius_m=args.accept_radius_m, target_system=args.target_system,
                              signing_key_file=args.signing_key_file, summary_json=args.summary_json,
                              resume=args.resume, http_port=args.http_port, foxglove_port=args.foxglove_port)
-    for extra, module, port in (("web", "aiohttp", config.http_port), ("live", "foxglove", config.foxglove_port)):
-        if port is not None:
-            try:
-                __import__(module)
-            except ImportError:
-                raise cfg.ConfigError(f"port {port}: the {extra} extra is not installed: pip install "
-                                      f"'driftnav[{extra}]'") from None
+    for extra, module, key, option in (("web", "aiohttp", "http_port", "--http-port"),
+                                       ("live", "foxglove", "foxglove_port", "--foxglove-port")):
+        port = getattr(config, key)
+        if port is None:
+            continue
+        named = option if getattr(args, key) is not None else f"{key} in {args.config}"
+        try:
+            __import__(module)
+        except ImportError:
+            raise cfg.ConfigError(f"{named} {port}: the {extra} extra is not installed: pip install "
+                                  f"'driftnav[{extra}]'") from None
+        cfg.check_tcp_port_free(port, named)
     if config.mission_file is not None:
         cfg.check_mission(config.mission_file)
     if config.signing_key_file is not None:
@@ -219,7 +263,14 @@ def _run(args) -> int:
     cfg.check_endpoint_usable(ep, args.connect)
     from agent.shell.runtime import run_live
 
-    asyncio.run(run_live(config))
+    try:
+        run = asyncio.run(run_live(config))
+    except ConnectionError as exc:          # a tcp: peer that refused or dropped the connection
+        raise cfg.ConfigError(f"--connect {args.connect}: {exc.strerror or exc} (is the autopilot or its router "
+                              f"listening there?)") from None
+    if run.interrupted:
+        logging.getLogger("driftnav.cli").info("run stopped by Ctrl-C (SIGINT)")
+        return EXIT_INTERRUPTED
     return 0
 
 
@@ -227,13 +278,15 @@ def _demo(args) -> int:
     from agent.shell import config as cfg
 
     _check_number(args.cycles, "--cycles", 1, MAX_DEMO_CYCLES, integer=True)
-    _check_number(args.speedup, "--speedup", 1.0, MAX_SPEEDUP)
-    _check_number(args.timeout_s, "--timeout-s", 1.0, 7 * 24 * 3600.0)
+    if args.speedup is not None:
+        _check_number(args.speedup, "--speedup", 1.0, MAX_SPEEDUP)
+    if args.timeout_s is not None:
+        _check_number(args.timeout_s, "--timeout-s", 1.0, 7 * 24 * 3600.0)
     cfg.check_output_dir(args.log_dir, "--log-dir")
     for option, path in (("--png", args.png), ("--summary-json", args.summary_json)):
         if path is not None:
             cfg.check_output_path(path, option)
-    from agent.tools.demo import run_demo
+    from agent.tools.demo_live import run_demo
 
     return run_demo(args)
 
@@ -338,13 +391,15 @@ COMMANDS = {"run": _run, "demo": _demo, "replay": _replay, "field": _field, "plo
 
 
 def main(argv=None) -> int:
-    args = _parser().parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
-    _setup_logging(args.verbose)
+    """The command line; its exit code: 0, 1 (a demo or reprocess that failed), 2 (bad input),
+    130 (interrupted by Ctrl-C)."""
     log = logging.getLogger("driftnav.cli")
     try:
+        args = _parser().parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+        _setup_logging(args.verbose)
         return COMMANDS[args.cmd](args)
     except KeyboardInterrupt:
-        log.error("%s interrupted", args.cmd)
+        log.error("interrupted (Ctrl-C)")
         return EXIT_INTERRUPTED
     except (ValueError, OSError, ImportError) as exc:   # ConfigError, NotARecording, a missing extra ... name their input
         text = str(exc) if not isinstance(exc, OSError) or not exc.filename else \

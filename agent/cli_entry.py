@@ -1,34 +1,26 @@
-"""The `driftnav` console script: `python -m agent` plus `--version`.
-
-`driftnav --version` (or `-V`) prints the installed distribution's version and exits; every
-other argument list goes to `agent.__main__.main` unchanged, so the subcommands are the same.
-"""
+"""The `driftnav` console script (pyproject's [project.scripts]): `python -m agent` by another
+name, and the one place the version comes from: the installed distribution's metadata."""
 
 from __future__ import annotations
 
 import importlib.metadata
-import sys
 
 DISTRIBUTION = "driftnav"
-SOURCE_VERSION = "0.1.0"   # pyproject.toml's version, for a source tree that is not installed
 
 
 def package_version() -> str:
-    """The installed driftnav version, else the source tree's."""
+    """The installed driftnav version (`pip install -e .` installs it too); a source tree that
+    was never installed has none to tell."""
     try:
         return importlib.metadata.version(DISTRIBUTION)
     except importlib.metadata.PackageNotFoundError:
-        return SOURCE_VERSION
+        return "(not installed: pip install -e . gives it a version)"
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else list(argv)
-    if args[:1] in (["--version"], ["-V"]):
-        print(f"driftnav {package_version()}")
-        return 0
     from agent.__main__ import main as agent_main
 
-    return agent_main(args)
+    return agent_main(argv)
 
 
 if __name__ == "__main__":

@@ -64,7 +64,8 @@ assert set(TOP_LEVEL) == {f.name for f in dataclasses.fields(AgentConfig)}
 # The command-line option that sets each key (for error messages about overrides).
 OPTIONS = {"connect": "--connect", "log_dir": "--log-dir", "passive": "--passive", "mission_file": "--mission",
            "speed_mps": "--speed-mps", "accept_radius_m": "--accept-radius-m", "target_system": "--target-system",
-           "signing_key_file": "--signing-key", "summary_json": "--summary-json", "resume": "--no-resume"}
+           "signing_key_file": "--signing-key", "summary_json": "--summary-json", "resume": "--no-resume",
+           "http_port": "--http-port", "foxglove_port": "--foxglove-port"}
 
 
 def _unit_of(name: str) -> str:
@@ -150,8 +151,15 @@ def load_config(path: str | Path | None, **overrides) -> AgentConfig:
 
 
 # ----------------------------------------------------------------------------- connections
-URL_FORMS = ("udpin:HOST:PORT", "udpout:HOST:PORT", "udp:HOST:PORT", "tcp:HOST:PORT", "tcpin:HOST:PORT",
-             "serial:DEVICE[:BAUD]", "/dev/DEVICE[,BAUD]")
+# pymavlink's spelling (mavutil.mavlink_connection; a serial port is its device path, with the
+# baud after a comma as pymavlink's mavserial takes it), the one every help text and error uses.
+URL_FORMS = ("udpin:HOST:PORT", "udpout:HOST:PORT", "tcp:HOST:PORT", "tcpin:HOST:PORT", "/dev/DEVICE[,BAUD]")
+CONNECT_HELP = ("a pymavlink connection string: udpin:HOST:PORT (listen), udpout:HOST:PORT (send to), "
+                "tcp:HOST:PORT (connect to), tcpin:HOST:PORT (listen) or a serial port /dev/DEVICE[,BAUD] "
+                "(baud default 115200), e.g. udpin:0.0.0.0:14550 or /dev/ttyACM0,115200")
+DEFAULT_BAUD = 115200
+# Spellings other tools use, refused with the one to write instead (pymavlink's udp: listens).
+RESPELLED = {"udp": lambda rest: f"udpin:{rest}", "serial": lambda rest: ",".join(rest.rsplit(":", 1))}
 _HOST_LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
 BAUDS = (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 921600, 1000000,
          1500000, 2000000, 3000000)
@@ -165,7 +173,7 @@ class Endpoint:
     host: str = ""
     port: int = 0
     device: str = ""
-    baud: int = 115200
+    baud: int = DEFAULT_BAUD
 
     @property
     def listens(self) -> bool:
@@ -188,12 +196,11 @@ def parse_connect(url: str) -> Endpoint:
     """Endpoint of a --connect URL (forms in URL_FORMS), or ConfigError naming what is wrong."""
     if not isinstance(url, str) or not url:
         raise ConfigError(f"--connect {url!r}: expected one of {', '.join(URL_FORMS)}")
-    if url.startswith("/dev/") or url.startswith("serial:"):
-        body = url[len("serial:"):] if url.startswith("serial:") else url
-        device, sep, baud = body.partition("," if not url.startswith("serial:") else ":")
+    if url.startswith("/dev/"):
+        device, sep, baud = url.partition(",")
         if sep and not baud.isdigit():
             raise ConfigError(f"--connect {url}: baud {baud!r}: expected one of {', '.join(map(str, BAUDS))}")
-        rate = int(baud) if sep else 115200
+        rate = int(baud) if sep else DEFAULT_BAUD
         if rate not in BAUDS:
             raise ConfigError(f"--connect {url}: baud {rate}: expected one of {', '.join(map(str, BAUDS))}")
         try:
@@ -202,13 +209,15 @@ def parse_connect(url: str) -> Endpoint:
             raise ConfigError(f"--connect {url}: serial device {device} does not exist") from None
         if not stat.S_ISCHR(mode):
             raise ConfigError(f"--connect {url}: {device} is not a serial device (a recording? use "
-                              f"`python -m agent replay {device}`)")
+                              f"`driftnav replay {device}`)")
         return Endpoint("serial", device=device, baud=rate)
     kind, sep, rest = url.partition(":")
-    if not sep or kind not in ("udpin", "udpout", "udp", "tcp", "tcpin"):
+    if kind in RESPELLED:
+        raise ConfigError(f"--connect {url}: write it as pymavlink does, {RESPELLED[kind](rest)}")
+    if not sep or kind not in ("udpin", "udpout", "tcp", "tcpin"):
         if Path(url).is_file() or url.startswith("file:"):
             raise ConfigError(f"--connect {url}: a file is not a live link; replay a recording with "
-                              f"`python -m agent replay FILE`")
+                              f"`driftnav replay FILE`")
         raise ConfigError(f"--connect {url}: expected one of {', '.join(URL_FORMS)}")
     host, sep, port = rest.rpartition(":")
     if not sep or not host:
@@ -216,34 +225,41 @@ def parse_connect(url: str) -> Endpoint:
     if not re.fullmatch(r"\d{1,5}", port) or not 1 <= int(port) <= MAX_PORT:
         raise ConfigError(f"--connect {url}: port {port!r}: expected an integer in [1, {MAX_PORT}]")
     _check_host(host, url)
-    kind = "udpin" if kind == "udp" else kind               # pymavlink's udp: listens
     return Endpoint(kind, host, int(port), device=f"{kind}:{host}:{port}")
 
 
 def check_endpoint_usable(ep: Endpoint, url: str) -> None:
-    """Resolve a host name; for a listening URL, check the port is free on that address (a probe
-    bind without SO_REUSEADDR, so it also sees another listener that uses it)."""
+    """Resolve a host name; for a listening URL, check the port is free on that address."""
     if ep.kind == "serial":
         return
     try:
         addr = socket.getaddrinfo(ep.host, ep.port, socket.AF_INET)[0][4][0]
     except (socket.gaierror, UnicodeError) as exc:
         raise ConfigError(f"--connect {url}: cannot resolve host {ep.host!r}: {exc.strerror or exc}") from None
-    if not ep.listens:
-        return
-    kind = socket.SOCK_DGRAM if ep.kind == "udpin" else socket.SOCK_STREAM
+    if ep.listens:
+        _check_can_listen(socket.SOCK_DGRAM if ep.kind == "udpin" else socket.SOCK_STREAM, addr, ep.host, ep.port,
+                          f"--connect {url}", "another agent or router listening?")
+
+
+def check_tcp_port_free(port: int, option: str, host: str = "0.0.0.0") -> None:
+    """A TCP port the status page or the live view can listen on (all interfaces, as they do)."""
+    _check_can_listen(socket.SOCK_STREAM, host, host, port, f"{option} {port}", "another agent or server on it?")
+
+
+def _check_can_listen(kind: int, addr: str, host: str, port: int, what: str, hint: str) -> None:
+    """A probe bind without SO_REUSEADDR for UDP, so it also sees another listener that uses it;
+    TCP with it, so a socket in TIME_WAIT is not "in use"."""
     with socket.socket(socket.AF_INET, kind) as probe:
         if kind == socket.SOCK_STREAM:
-            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)   # TIME_WAIT is not "in use"
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            probe.bind((addr, ep.port))
+            probe.bind((addr, port))
         except OSError as exc:
             if exc.errno == errno.EADDRINUSE:
-                raise ConfigError(f"--connect {url}: port {ep.port} is already in use on {ep.host} "
-                                  f"(another agent or router listening?)") from None
+                raise ConfigError(f"{what}: port {port} is already in use on {host} ({hint})") from None
             if exc.errno == errno.EACCES:
-                raise ConfigError(f"--connect {url}: port {ep.port} needs privileges; use a port >= 1024") from None
-            raise ConfigError(f"--connect {url}: cannot listen on {ep.host}:{ep.port}: {exc.strerror}") from None
+                raise ConfigError(f"{what}: port {port} needs privileges; use a port >= 1024") from None
+            raise ConfigError(f"{what}: cannot listen on {host}:{port}: {exc.strerror}") from None
 
 
 # ----------------------------------------------------------------------------- files and grids

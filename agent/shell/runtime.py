@@ -151,15 +151,17 @@ class LiveRun:
     core: AgentCore
     worker: EstimationWorker
     recorder: Recorder | None
+    interrupted: bool = False    # stopped by SIGINT (Ctrl-C), not by SIGTERM or `stop`
 
 
 async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> LiveRun:
     """Run the agent on a live link until SIGINT/SIGTERM (or `stop` is set)."""
     loop = asyncio.get_running_loop()
     stop = stop or asyncio.Event()
+    signals: list[int] = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         try:
-            loop.add_signal_handler(sig, stop.set)
+            loop.add_signal_handler(sig, lambda sig=sig: (signals.append(sig), stop.set()))
         except (NotImplementedError, RuntimeError):
             pass
     key = load_signing_key(config.signing_key_file) if config.signing_key_file else None
@@ -221,4 +223,4 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
         close_recorder(recorder)
         if recorder is not None and recorder.paths:
             log.info("recording closed: %s", ", ".join(map(str, recorder.paths)))
-    return LiveRun(core, worker, recorder)
+    return LiveRun(core, worker, recorder, interrupted=signal.SIGINT in signals)

@@ -1,15 +1,25 @@
 """`python -m agent demo`: the bundled simulator and the agent as two processes over UDP loopback.
 
 The simulator flies a looped square in a double gyre and writes its ground truth; the agent
-detects every surfacing, learns the current and uploads compensated waypoints. Afterwards the
-demo replays the agent's own MCAP (the same core, deterministic) to score the estimate after
-every cycle against the truth, and compares each leg with the simulator's own flight of it
-straight at the target, without compensation, to show what compensation bought.
+detects every surfacing, learns the current and uploads compensated waypoints. The demo follows
+the run from their files and prints one row per cycle as it happens. Afterwards it replays the
+agent's own MCAP (the same core, deterministic) to score the estimate after every cycle against
+the truth, and compares each leg with the simulator's own flight of it straight at the target,
+without compensation, to show what compensation bought.
+
+Time compression: a plan steers the next leg only if it lands while the vehicle is at the
+surface, SURFACE_S of simulated time, which is SURFACE_S / speed-up of wall time, while the
+agent needs wall time that grows with the machine's load. So, unless `--speedup` is given, the
+demo starts at MAX_DEMO_SPEEDUP, measures how long the agent took to land its first plan, and
+when that is more than 1 / LAG_MARGIN of the surface window starts again at the speed-up whose
+window holds LAG_MARGIN times that lag (saying so), and so on at each new speed-up. The simulator's
+telemetry keeps one cadence in simulated time (SIM_CADENCE_S), so a slower run also sends fewer
+messages per wall second and loads the agent less.
 """
 
 from __future__ import annotations
 
-import json
+import logging
 import math
 import os
 import signal
@@ -17,6 +27,7 @@ import socket
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +38,29 @@ from agent.shell.replay import replay
 SQUARE_KM = 10.0
 SURFACE_S = 600.0
 TIME_AWARE_TOML = '[estimator]\ntime_model = "se"\nconstituents = ["M2", "S2", "K1", "O1", "inertial"]\n'
+MAX_DEMO_SPEEDUP = 1000.0  # the first try; faster, the simulator's physics step coarsens
+MIN_DEMO_SPEEDUP = 10.0    # the slowest the demo chooses: 8 cycles then take 2.5 h
+LAG_MARGIN = 2.0           # the surface window must hold twice the first plan's lag: later plans do more work
+SIM_CADENCE_S = 5.0        # simulated s between position fixes on the link: 200 Hz of telemetry at 1000x
+LEG_S = 12_000.0           # a generous simulated duration of one cycle (10 km leg at 1 m/s + surface)
+MIN_TIMEOUT_S = 170.0      # the default --timeout-s: three times the nominal wall duration, at least this
+
+
+def wall_hz(speedup: float) -> float:
+    """The simulator's stream cap that keeps SIM_CADENCE_S at `speedup`."""
+    return speedup / SIM_CADENCE_S
+
+
+def speedup_for_lag(lag_s: float) -> float:
+    """The speed-up whose surface window (SURFACE_S / speed-up of wall time) holds LAG_MARGIN x
+    `lag_s`, rounded down to two significant digits, within [MIN_DEMO_SPEEDUP, MAX_DEMO_SPEEDUP]."""
+    fastest = SURFACE_S / (LAG_MARGIN * max(lag_s, 1e-9))
+    step = 10.0 ** (math.floor(math.log10(fastest)) - 1)
+    return float(min(MAX_DEMO_SPEEDUP, max(MIN_DEMO_SPEEDUP, math.floor(fastest / step) * step)))
+
+
+def default_timeout_s(cycles: int, speedup: float) -> float:
+    return max(MIN_TIMEOUT_S, 3.0 * cycles * LEG_S / speedup)
 
 
 def free_udp_port() -> int:
@@ -139,9 +173,44 @@ def drift_error_m(cycle: dict, tc: dict) -> float:
     return math.hypot(cycle["drift_east_m"] - tc["true_drift_en_m"][0], cycle["drift_north_m"] - tc["true_drift_en_m"][1])
 
 
-def score(mcap_path: Path, truth: dict) -> dict:
-    """Per-cycle rows scored against the simulator's truth, from a replay of the agent's MCAP.
-    The uncompensated miss is the simulator's own: the same leg flown straight at the target."""
+def cycle_row(rec: dict, truth: dict) -> dict:
+    """What a person reads of one cycle (a summary or driftnav.Cycle record) against the truth:
+    the drift and its error, the forecast and its error, and the leg that ended at this
+    surfacing: its arrival miss, whether it flew a compensated aim, and the simulator's own
+    flight of it straight at the target (`uncompensated_miss_m`)."""
+    tc, _ = nearest_truth_cycle(rec["surface_time_s"], truth)
+    row = {"cycle": int(rec["index"]), "drift_m": math.hypot(rec["drift_east_m"], rec["drift_north_m"]),
+           "drift_error_m": drift_error_m(rec, tc) if tc else float("nan"),
+           "predicted_drift_m": math.hypot(rec["predicted_drift_east_m"], rec["predicted_drift_north_m"]),
+           "forecast_error_m": math.hypot(rec["drift_east_m"] - rec["predicted_drift_east_m"],
+                                          rec["drift_north_m"] - rec["predicted_drift_north_m"])}
+    route = np.array(truth["route_en_m"])     # the intended mission, seq 0 = home
+    seq = tc["seq"] if tc else 0
+    if 0 < seq < len(route) and "arrive_true_en_m" in tc:
+        target = route[seq]
+        row["compensated"] = bool(np.hypot(*(np.array(tc["aim_en_m"]) - target)) > 1.0)
+        row["miss_m"] = float(np.hypot(*(np.array(tc["arrive_true_en_m"]) - target)))
+        if "uncompensated_arrive_true_en_m" in tc:
+            row["uncompensated_miss_m"] = float(np.hypot(*(np.array(tc["uncompensated_arrive_true_en_m"]) - target)))
+    return row
+
+
+@contextmanager
+def quiet_logs(verbose: bool):
+    """The agent's INFO lines (the scoring replay's) hidden unless `verbose`."""
+    logger = logging.getLogger("driftnav")
+    level = logger.level
+    if not verbose:
+        logger.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
+def score(mcap_path: Path, truth: dict, verbose: bool = True) -> dict:
+    """Per-cycle rows (cycle_row, plus the normalized field error and the current at the
+    vehicle after that cycle) from a replay of the agent's MCAP, scored against the truth."""
     g = truth["grid"]
     idx = np.arange(0, len(g["east_m"]), 2)  # a 15x15 scoring grid: every other truth point
     lat = np.array(g["lat_deg"])[np.ix_(idx, idx)].ravel()
@@ -163,41 +232,29 @@ def score(mcap_path: Path, truth: dict) -> dict:
         mean = rep.estimator.predict(rep.frame.to_en_m(lat, lon))[0]
         errors.append(float(np.sqrt(np.mean(np.sum((mean - truth_w) ** 2, 1)) / np.mean(np.sum(truth_w**2, 1)))))
 
-    rep = replay(mcap_path, on_update=on_update, progress=False)
-    rows = []
+    with quiet_logs(verbose):
+        rep = replay(mcap_path, on_update=on_update, progress=False)
     ups = [u for u in rep.updates if u.result is not None]
-    route = np.array(truth["route_en_m"])     # the intended mission, seq 0 = home
-    for k, (up, rec) in enumerate(zip(ups, rep.cycles)):
-        tc, _ = nearest_truth_cycle(rec["surface_time_s"], truth)
-        row = {"cycle": k + 1, "drift_m": math.hypot(rec["drift_east_m"], rec["drift_north_m"]),
-               "drift_error_m": drift_error_m(rec, tc),
-               "predicted_drift_m": math.hypot(rec["predicted_drift_east_m"], rec["predicted_drift_north_m"]),
-               "forecast_error_m": math.hypot(rec["drift_east_m"] - rec["predicted_drift_east_m"],
-                                              rec["drift_north_m"] - rec["predicted_drift_north_m"]),
-               "field_error": errors[k] if k < len(errors) else float("nan"),
-               "current_east_mps": float(up.current_mean[0]), "current_north_mps": float(up.current_mean[1])}
-        seq = tc["seq"]
-        if 0 < seq < len(route):
-            target = route[seq]
-            aim = np.array(tc["aim_en_m"])
-            row["compensated"] = bool(np.hypot(*(aim - target)) > 1.0)
-            row["miss_m"] = float(np.hypot(*(np.array(tc["arrive_true_en_m"]) - target)))
-            if "uncompensated_arrive_true_en_m" in tc:
-                row["uncompensated_miss_m"] = float(np.hypot(*(np.array(tc["uncompensated_arrive_true_en_m"]) - target)))
-        rows.append(row)
+    rows = [cycle_row(rec, truth) | {"field_error": errors[k] if k < len(errors) else float("nan"),
+                                     "current_east_mps": float(up.current_mean[0]),
+                                     "current_north_mps": float(up.current_mean[1])}
+            for k, (up, rec) in enumerate(zip(ups, rep.cycles))]
     return {"rows": rows, "hyperparameters": rep.estimator.hyperparameters_, "replay_cycles": rep.cycles}
 
 
-def print_rows(rows, file=sys.stdout) -> None:
-    print(f"{'cycle':>5} {'drift m':>9} {'vs truth':>9} {'forecast':>9} {'fc err':>8} {'field err':>9} "
-          f"{'current E,N m/s':>17} {'miss m':>8} {'uncomp m':>9}", file=file)
-    for r in rows:
-        miss = f"{r['miss_m']:8.0f}" if "miss_m" in r else f"{'-':>8}"
-        unc = f"{r['uncompensated_miss_m']:9.0f}" if "uncompensated_miss_m" in r else f"{'-':>9}"
-        mark = "*" if r.get("compensated") else " "
-        print(f"{r['cycle']:>5} {r['drift_m']:9.0f} {r['drift_error_m']:9.1f} {r['predicted_drift_m']:9.0f} "
-              f"{r['forecast_error_m']:8.0f} {r['field_error']:9.3f} {r['current_east_mps']:+8.3f},"
-              f"{r['current_north_mps']:+.3f} {miss}{mark}{unc}", file=file)
+ROW_HEADER = (f"{'cycle':>5} {'drift m':>9} {'vs truth':>9} {'forecast':>9} {'fc err':>8} {'miss m':>8} "
+              f"{'uncomp m':>9}")
+ROW_LEGEND = ("cycles counted from 0; per cycle: the measured drift and its error vs truth, the drift forecast "
+              "before the fix and its error,\nthe arrival miss of the leg that ended there (* = flown at a "
+              "compensated aim) and the same leg flown straight at its target")
+
+
+def row_line(r: dict) -> str:
+    miss = f"{r['miss_m']:8.0f}" if "miss_m" in r else f"{'-':>8}"
+    unc = f"{r['uncompensated_miss_m']:9.0f}" if "uncompensated_miss_m" in r else f"{'-':>9}"
+    mark = "*" if r.get("compensated") else " "
+    return (f"{r['cycle']:>5} {r['drift_m']:9.0f} {r['drift_error_m']:9.1f} {r['predicted_drift_m']:9.0f} "
+            f"{r['forecast_error_m']:8.0f} {miss}{mark}{unc}")
 
 
 def verdict_failures(truth: dict, live_cycles: list[dict], replay_cycles: list[dict], rows: list[dict],
@@ -213,88 +270,20 @@ def verdict_failures(truth: dict, live_cycles: list[dict], replay_cycles: list[d
         reasons.append(f"the agent detected {len(live_cycles)} of {expected} surfacings")
     if expected >= 2 and not any(r.get("compensated") for r in rows):
         reasons.append("no leg flew a compensated aim")
+    else:
+        late = [r["cycle"] for r in rows[1:] if r.get("compensated") is False]
+        if late:
+            reasons.append(f"the legs ending at cycle {', '.join(map(str, late))} flew uncompensated (their "
+                           f"plans landed after the dive began)")
     if not live_cycles or not replay_cycles:
         reasons.append("the replay check had nothing to compare (" +
                        ("no live cycles" if not live_cycles else "the replay found no cycles") + ")")
-    elif _comparable(live_cycles) != _comparable(replay_cycles):
+    elif comparable(live_cycles) != comparable(replay_cycles):
         reasons.append("the replay of the MCAP does not reproduce the live cycles")
     return reasons
 
 
-def _comparable(cycles: list[dict]) -> list[dict]:
+def comparable(cycles: list[dict]) -> list[dict]:
     """The summary's fields of each cycle but what is measured on the host (update_ms): the live
     summary holds just those, a replay's records more."""
     return [{k: c.get(k) for k in SUMMARY_CYCLE_KEYS if k != "update_ms"} for c in cycles]
-
-
-def run_demo(args) -> int:
-    """The demo; exit 0 only when every surfacing was seen, a compensated leg flew and the
-    replay reproduced the live cycles; else 1 and one line giving the reasons."""
-    t0 = time.monotonic()
-    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
-    run_dir = Path(args.log_dir) / f"demo-{stamp}"
-    print(f"driftnav demo: simulator + agent over UDP loopback, {args.cycles} cycles at {args.speedup:g}x "
-          f"(a {SQUARE_KM:g} km square in a double gyre, nav {args.nav}); logs in {run_dir}", flush=True)
-    extra_sim = []
-    if getattr(args, "flow", None):
-        extra_sim += ["--flow", args.flow]
-    if getattr(args, "tide_mps", None):
-        extra_sim += ["--tide-mps", f"{args.tide_mps:g}"]
-    # another ocean than the steady default gyre: the time-aware model (the inertial term at the
-    # frame origin's latitude)
-    agent_toml = TIME_AWARE_TOML if extra_sim else ""
-    agent, sim, paths = start_processes(run_dir, cycles=args.cycles, seed=args.seed, speedup=args.speedup, nav=args.nav,
-                                        extra_sim=extra_sim, agent_toml=agent_toml)
-    sim_finished = True
-    try:
-        sim_finished = sim.wait(timeout=args.timeout_s) == 0
-    except subprocess.TimeoutExpired:
-        print(f"simulator did not finish within {args.timeout_s:.0f} s; stopping", file=sys.stderr)
-        sim.kill()
-        sim_finished = False
-    rc = stop_agent(agent, port=paths["port"])
-    if rc != 0:
-        print(f"agent exited with {rc}; see {paths['agent_log']}", file=sys.stderr)
-    mcaps = sorted(run_dir.glob("driftnav-*.mcap"))
-    if not mcaps or not paths["truth"].exists():
-        print(f"demo FAILED: no recording or truth in {run_dir}; see {paths['agent_log']} and {paths['sim_log']}",
-              file=sys.stderr)
-        return 1
-    truth = json.loads(paths["truth"].read_text())
-    result = score(mcaps[0], truth)
-    rows = result["rows"]
-    print("per cycle: measured drift, its error vs truth, the drift forecast before the fix and its error, "
-          "normalized field error, current at the vehicle,\narrival miss of that leg (* = "
-          "compensated aim) and the same leg flown at the target without compensation")
-    print_rows(rows)
-    live = json.loads(paths["summary"].read_text())["cycles"] if paths["summary"].exists() else []
-    comp = [r for r in rows if r.get("compensated")]
-    if comp:
-        m_c = float(np.median([r["miss_m"] for r in comp]))
-        m_u = float(np.median([r["uncompensated_miss_m"] for r in comp]))
-        print(f"verdict: compensated legs missed their targets by {m_c:.0f} m (median of {len(comp)}), "
-              f"uncompensated they would have missed by {m_u:.0f} m ({m_c / m_u:.2f}x)")
-    else:
-        print("verdict: no compensated leg flew")
-    if live and result["replay_cycles"]:
-        same = _comparable(live) == _comparable(result["replay_cycles"])
-        print(f"replay of the MCAP reproduces the {len(live)} live cycles exactly: {'yes' if same else 'NO'}")
-    else:
-        print("replay of the MCAP: nothing to compare (no cycles)")
-    png = args.png or run_dir / "map.png"
-    try:
-        from agent.tools.fieldmap import plot_log
-
-        plot_log(mcaps[0], png)
-        print(f"map (paper Fig. 3): {png}")
-    except Exception as exc:  # the plot is a bonus; the run stands without it
-        print(f"map not drawn: {exc}", file=sys.stderr)
-    print(f"MCAP: {mcaps[0]}   truth: {paths['truth']}   summary: {paths['summary']}")
-    summary_path = args.summary_json
-    if summary_path and paths["summary"].exists():
-        Path(summary_path).write_text(paths["summary"].read_text())
-    print(f"done in {time.monotonic() - t0:.0f} s")
-    reasons = verdict_failures(truth, live, result["replay_cycles"], rows, sim_finished)
-    if reasons:
-        print(f"demo FAILED: {'; '.join(reasons)}", file=sys.stderr)
-    return 1 if reasons else 0
