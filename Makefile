@@ -1,20 +1,29 @@
 # Set-up is part of every target: a fresh machine needs only `make test` or `make demo`.
+# Afterwards the command is .venv/bin/driftnav (the same program as `python -m agent`).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+DEMO_STAMP := $(VENV)/.installed-demo
 
 .PHONY: test demo bench clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
 
+# Two install stamps: the demo needs only the package and matplotlib (its map); the tests need
+# every extra and the real peers. The test set is a superset, so it also stamps the demo's.
+$(DEMO_STAMP): $(PY) pyproject.toml
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[plot]'
+	touch $(DEMO_STAMP)
+
 $(STAMP): $(PY) pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test,plot,web,live]'
 	# MAVProxy as a router only: its full dependency set pulls ~1.3 GB of GUI libraries.
 	$(PY) -m pip install --quiet --no-deps mavproxy
-	touch $(STAMP)
+	touch $(STAMP) $(DEMO_STAMP)
 
 # Two workers, a test module to each at a time (its module fixtures made once): the end-to-end
 # tests spend most of their time waiting for the simulator's clock, the other worker's tests use
@@ -25,8 +34,8 @@ test: $(STAMP)
 # e.g. make demo DEMO_ARGS="--tide-mps 0.2" (a tidal ocean), DEMO_ARGS="--flow unsteady-double-gyre"
 DEMO_ARGS ?=
 
-demo: $(STAMP)
-	$(PY) -m agent demo --log-dir logs $(DEMO_ARGS)
+demo: $(DEMO_STAMP)
+	$(VENV)/bin/driftnav demo --log-dir logs $(DEMO_ARGS)
 
 bench: $(STAMP)
 	$(PY) -m bench.montecarlo --json bench/results/montecarlo.json --png bench/results/montecarlo.png

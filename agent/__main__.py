@@ -274,6 +274,16 @@ def _run(args) -> int:
     return 0
 
 
+def _check_image_name(path) -> None:
+    from agent.shell.config import ConfigError
+    from agent.tools.fieldmap import check_image_name
+
+    try:
+        check_image_name(path)
+    except ValueError as exc:
+        raise ConfigError(f"--png {exc}") from None
+
+
 def _demo(args) -> int:
     from agent.shell import config as cfg
 
@@ -286,6 +296,8 @@ def _demo(args) -> int:
     for option, path in (("--png", args.png), ("--summary-json", args.summary_json)):
         if path is not None:
             cfg.check_output_path(path, option)
+    if args.png is not None:
+        _check_image_name(args.png)
     from agent.tools.demo_live import run_demo
 
     return run_demo(args)
@@ -364,6 +376,7 @@ def _plot(args) -> int:
     when = _field_time(args.time)
     if cfg.check_output_path(args.png, "--png") is None:
         raise cfg.ConfigError("--png -: expected a file name")
+    _check_image_name(args.png)
     from agent.tools.fieldmap import plot_log
 
     print(f"wrote {_resolving(plot_log, args.log, args.png, config=_optional_config(args.config), when=when)}")

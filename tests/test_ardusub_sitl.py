@@ -188,10 +188,10 @@ def check_vehicle_holds_last_upload(run: dict, upload: dict) -> None:
 
 
 def check_session(run: dict) -> None:
-    """What both runs must show: a clean stop, every surfacing a cycle, accepted uploads, an
+    """What both runs must show: a clean stop by Ctrl-C (exit 130), every surfacing a cycle, accepted uploads, an
     exact replay, and a SITL current that is the one the truth assumes."""
     text = run["agent_log_text"]
-    assert run["agent_rc"] == 0, f"the agent exited with {run['agent_rc']}: {text[-2000:]}"
+    assert run["agent_rc"] == 130, f"the agent exited with {run['agent_rc']}, not 130 (Ctrl-C): {text[-2000:]}"
     assert f"autopilot is system {run['pilot'].target} (MAV_TYPE_SUBMARINE)" in text, \
         f"the agent never latched: {text[-2000:]}"
     assert np.allclose(sitl_current(run), dives.CURRENT_EN_MPS, atol=SITL_CURRENT_TOLERANCE_MPS), \

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import os
+import shutil
 import struct
 import subprocess
 import sys
@@ -126,3 +128,77 @@ def test_field_errors_are_reported_not_raised(sim_recording, tmp_path):
     p = cli("field", sim_recording["mcap"], "--grid", "1,2,3", "--json", tmp_path / "o.json")
     _, err = p.communicate(timeout=60)
     assert p.returncode == 2 and "LAT0,LAT1,LON0,LON1,NLAT,NLON" in err
+
+
+@pytest.fixture(scope="module")
+def drawn(sim_recording, tmp_path_factory):
+    """The map of the shared recording under a long file name, at +3 h (the longest title),
+    drawn and laid out as it is saved."""
+    from agent.tools.fieldmap import draw_log, parse_time
+
+    long_name = tmp_path_factory.mktemp("plot") / ("driftnav-" + "a-very-long-mission-name-" * 5 + "part0.mcap")
+    shutil.copy(sim_recording["mcap"], long_name)
+    fig = draw_log(long_name, when=parse_time("+3h"))
+    fig.canvas.draw()
+    yield fig
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+
+
+def _box(artist, fig):
+    return artist.get_window_extent(fig.canvas.get_renderer())
+
+
+def test_plot_title_key_and_labels_do_not_overlap(drawn, sim_recording):
+    from matplotlib.quiver import QuiverKey
+
+    fig = drawn
+    ax = fig.axes[0]
+    page = fig.bbox
+    title = _box(ax.title, fig)
+    key = next(a for a in ax.get_children() if isinstance(a, QuiverKey))
+    key_box = _box(key.text, fig)
+    legend = _box(fig.legends[0], fig)
+    axes = ax.get_window_extent()
+    for name, box in (("title", title), ("key", key_box), ("legend", legend)):
+        assert page.x0 <= box.x0 and box.x1 <= page.x1 and page.y0 <= box.y0 and box.y1 <= page.y1, (name, box)
+    assert not key_box.overlaps(title) and not key_box.overlaps(legend) and not key_box.overlaps(axes)
+    assert not legend.overlaps(axes) and not title.overlaps(axes)
+    # one label per place: fixes at a shared corner read "1, 5", never "15"; numbered as the summary
+    labels = [t for t in ax.texts if t.get_gid() == "cycle-label"]
+    boxes = [_box(t, fig) for t in labels]
+    assert not any(a.overlaps(b) for i, a in enumerate(boxes) for b in boxes[i + 1:])
+    numbers = sorted(int(n) for t in labels for n in t.get_text().split(", "))
+    assert numbers == [c["index"] for c in sim_recording["summary_data"]["cycles"]] == list(range(6))
+    assert any(", " in t.get_text() for t in labels)     # the looped square comes back to its corners
+
+
+def test_field_far_from_every_dive_says_so(sim_recording, tmp_path, caplog):
+    """Near the dives the answer is a measurement and nothing is said; 2000 km away the
+    estimate is the prior's, and a warning says how many points are that far."""
+    from agent.__main__ import main
+
+    origin = sim_recording["truth_data"]["origin"]
+    lat, lon = origin["lat_deg"], origin["lon_deg"]
+    near = f"{lat - 0.05},{lat + 0.05},{lon - 0.05},{lon + 0.05},2,2"
+    far = f"{lat + 18},{lat + 18.1},{lon},{lon + 0.1},2,3"
+    with caplog.at_level(logging.WARNING):
+        assert main(["field", str(sim_recording["mcap"]), "--grid", near, "--json", str(tmp_path / "near.json")]) == 0
+        assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+        assert main(["field", str(sim_recording["mcap"]), "--grid", far, "--json", str(tmp_path / "far.json")]) == 0
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warned) == 1 and warned[0].startswith("6 of 6 points are more than 105 km from every dive"), warned
+    assert "prior" in warned[0]
+    assert len(json.loads((tmp_path / "far.json").read_text())["points"]) == 6
+
+
+def test_plot_refuses_an_unknown_image_format_before_drawing(sim_recording, tmp_path, caplog):
+    from agent.__main__ import main
+
+    assert main(["plot", str(sim_recording["mcap"]), "--png", str(tmp_path / "map.jpgg")]) == 2
+    line = caplog.records[-1].getMessage()
+    assert "--png" in line and "map.jpgg" in line and ".jpgg is not an image format" in line and ".png" in line
+    assert main(["plot", str(sim_recording["mcap"]), "--png", str(tmp_path / "map")]) == 2
+    assert "no file name ending" in caplog.records[-1].getMessage()
+    assert list(tmp_path.iterdir()) == []

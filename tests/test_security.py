@@ -55,8 +55,9 @@ def popen(cmd, out: Path, **kw) -> subprocess.Popen:
 
 
 def stop(proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
+    """SIGTERM, as a service manager stops the agent: exit 0 when it stopped cleanly."""
     if proc.poll() is None:
-        proc.send_signal(2)
+        proc.terminate()
         try:
             return proc.wait(timeout_s)
         except subprocess.TimeoutExpired:

@@ -136,11 +136,12 @@ def wait_agent_caught_up(port: int, quiet_s: float = DRAIN_QUIET_S, max_s: float
 
 
 def stop_agent(agent: subprocess.Popen, timeout_s: float = 30.0, port: int | None = None) -> int:
-    """SIGINT the agent (after it caught up with `port`'s queue, when given) and wait for it."""
+    """SIGTERM the agent, as a service manager stops it (after it caught up with `port`'s queue,
+    when given), and wait for it: 0 when it stopped cleanly (Ctrl-C would make it 130)."""
     if port is not None and agent.poll() is None:
         wait_agent_caught_up(port)
     if agent.poll() is None:
-        agent.send_signal(signal.SIGINT)
+        agent.send_signal(signal.SIGTERM)
         try:
             return agent.wait(timeout_s)
         except subprocess.TimeoutExpired:

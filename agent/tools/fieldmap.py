@@ -13,17 +13,22 @@ import csv
 import datetime as _dt
 import io
 import json
+import logging
 import math
 import re
+import textwrap
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from agent.core.estimator_config import PriorConfig
 from agent.recording.channels import TOPIC_UPLOAD
 from agent.recording.readers import is_mcap, iter_mcap_json
 from agent.recording.sessions import session_files
 from agent.shell.replay import recorded_estimate
+
+log = logging.getLogger("driftnav.field")
 
 
 def parse_grid(spec: str) -> tuple[np.ndarray, np.ndarray]:
@@ -143,6 +148,21 @@ def field_at(replayed, lat: np.ndarray, lon: np.ndarray, time_s: float | None = 
              "std_east_mps": float(s[0]), "std_north_mps": float(s[1])} for a, b, m, s in zip(lat, lon, mean, std)]
 
 
+# Beyond about three of the prior's length scales from every dive the estimate is the prior's
+# (mean 0, its std): an answer there is no measurement, and `field` says so.
+FAR_FROM_DATA_M = 3 * PriorConfig().length_m
+
+
+def distance_to_data_m(replayed, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
+    """Each (lat, lon)'s distance (m) to the nearest point the estimate was learned from: every
+    cycle's dead-reckoned track and its surfacing fix."""
+    from scipy.spatial import cKDTree
+
+    data = np.vstack([np.vstack([u.surfaced.cycle.dr_en_m, u.surfaced.cycle.fix_en_m])
+                      for u in replayed.updates if u.result is not None])
+    return cKDTree(data).query(replayed.frame.to_en_m(lat, lon))[0]
+
+
 def export_field(log_path, lat, lon, json_path=None, csv_path=None, config=None, when: FieldTime | None = None,
                  now_unix_s: float | None = None) -> dict:
     """field_at() of the final estimate in a log at the time `when` (default: the latest
@@ -154,6 +174,11 @@ def export_field(log_path, lat, lon, json_path=None, csv_path=None, config=None,
     offset = rep.unix_offset_s
     out = {"time_s": t, "time_utc": utc_text(None if offset is None else t + offset),
            "points": field_at(rep, lat, lon, t)}
+    far = distance_to_data_m(rep, lat, lon)
+    if np.any(far > FAR_FROM_DATA_M):
+        log.warning("%d of %d points are more than %.0f km from every dive (the farthest %.0f km): there the "
+                    "estimate is the prior's (mean 0), not a measurement", int(np.sum(far > FAR_FROM_DATA_M)),
+                    far.size, FAR_FROM_DATA_M / 1e3, far.max() / 1e3)
     points = out["points"]
     if json_path:
         Path(json_path).write_text(json.dumps(out, indent=1, allow_nan=False))
@@ -165,7 +190,29 @@ def export_field(log_path, lat, lon, json_path=None, csv_path=None, config=None,
     return out
 
 
-LEGEND_BAND = 0.1            # fraction of the figure height kept under the axes for the legend
+def image_formats() -> list[str]:
+    """The file name endings matplotlib writes (its Agg canvas: png, pdf, svg, jpg, ...)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    return sorted(FigureCanvasAgg.get_supported_filetypes())
+
+
+def check_image_name(path) -> str:
+    """The format of an image file name, or ValueError naming what it should end in: matplotlib
+    would find out only when it saves, after all the work."""
+    suffix = Path(path).suffix.lower().lstrip(".")
+    formats = image_formats()
+    if suffix not in formats:
+        raise ValueError(f"{path}: {'no file name ending' if not suffix else f'.{suffix} is not an image format'}; "
+                         f"expected a name ending in {', '.join('.' + f for f in formats)}")
+    return suffix
+
+
+LEGEND_BAND = 0.12           # fraction of the figure height kept under the axes for the legend and the key
+FIG_SIZE_IN = (8, 7)
+FIG_DPI = 110
+TITLE_CHARS = 75            # a title line at 9 pt fits over the axes
+LABEL_PT = 14.0             # fixes closer than this on the page share one cycle label
 METRES_PER_DEG_LON_EQUATOR = 111_320.0
 
 
@@ -188,11 +235,34 @@ def _scale_bar(ax, lat0_deg: float) -> None:
 
 
 def plot_log(log_path, png_path, config=None, when: FieldTime | None = None, now_unix_s: float | None = None) -> Path:
-    """Fig. 3 of the paper for a log: tracks, fixes and drifts, current arrows with uncertainty,
-    intended vs compensated waypoints, on lat/lon axes; a scale bar, an arrow-scale key, the
-    start marked, cycle numbers at the fixes, and the legend under the axes. The current is
-    the estimate at `when` (as for `export_field`; default: the latest surfacing), named in
-    the title."""
+    """draw_log() saved as an image (its format from the name: check_image_name)."""
+    import matplotlib.pyplot as plt
+
+    fig = draw_log(log_path, config=config, when=when, now_unix_s=now_unix_s)
+    fig.savefig(png_path, dpi=FIG_DPI)
+    plt.close(fig)
+    return Path(png_path)
+
+
+def _label_clusters(points_pt: np.ndarray, within_pt: float) -> list[list[int]]:
+    """Indices of points grouped so that each group's first point is within `within_pt` of the
+    rest (greedy, in order): labels that would print over each other become one."""
+    groups: list[list[int]] = []
+    for k, p in enumerate(points_pt):
+        home = next((g for g in groups if np.hypot(*(points_pt[g[0]] - p)) < within_pt), None)
+        if home is None:
+            groups.append([k])
+        else:
+            home.append(k)
+    return groups
+
+
+def draw_log(log_path, config=None, when: FieldTime | None = None, now_unix_s: float | None = None):
+    """Fig. 3 of the paper for a log, as a matplotlib Figure: tracks, fixes and drifts, current
+    arrows with uncertainty, intended vs compensated waypoints, on lat/lon axes; a scale bar,
+    the start marked, cycle numbers (from 0, as everywhere) at the fixes, one label for fixes
+    that share a place; the legend and the arrow key under the axes, the title above them. The
+    current is the estimate at `when` (as for `export_field`; default: the latest surfacing)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -213,7 +283,7 @@ def plot_log(log_path, png_path, config=None, when: FieldTime | None = None, now
     glat, glon = frame.to_latlon(grid)
     std = np.sqrt(0.5 * (cov[:, 0, 0] + cov[:, 1, 1]))
 
-    fig, ax = plt.subplots(figsize=(8, 7))
+    fig, ax = plt.subplots(figsize=FIG_SIZE_IN)
     sh = ax.pcolormesh(glon.reshape(ge.shape), glat.reshape(ge.shape), std.reshape(ge.shape), cmap="Greys",
                        shading="auto", alpha=0.6)
     fig.colorbar(sh, ax=ax, label="current std (m/s)", shrink=0.8)
@@ -221,9 +291,7 @@ def plot_log(log_path, png_path, config=None, when: FieldTime | None = None, now
     arrows = ax.quiver(glon.reshape(ge.shape)[q, q], glat.reshape(ge.shape)[q, q],
                        mean[:, 0].reshape(ge.shape)[q, q], mean[:, 1].reshape(ge.shape)[q, q],
                        color="tab:blue", alpha=0.8, label="estimated current")
-    speed_key = _nice(float(np.max(np.hypot(mean[:, 0], mean[:, 1]))) or 0.1)
-    ax.quiverkey(arrows, 0.9, 1.025, speed_key, f"{speed_key:g} m/s", labelpos="E", coordinates="axes",
-                 fontproperties={"size": 8})
+    fixes = []
     for k, u in enumerate(ups):
         c, r = u.surfaced.cycle, u.result
         dlat, dlon = frame.to_latlon(c.dr_en_m)
@@ -233,8 +301,7 @@ def plot_log(log_path, png_path, config=None, when: FieldTime | None = None, now
         ax.plot(tlon, tlat, "-", color="tab:green", lw=1.5, label="corrected (EM)" if k == 0 else None)
         ax.plot(flon, flat, "-", color="tab:red", lw=1, label="drift" if k == 0 else None)
         ax.plot(flon[1:], flat[1:], "o", color="tab:red", ms=4, label="GPS fix" if k == 0 else None)
-        ax.annotate(str(r.index), (flon[1], flat[1]), xytext=(4, 4), textcoords="offset points", fontsize=8,
-                    color="tab:red", fontweight="bold")
+        fixes.append((r.index, float(flon[1]), float(flat[1])))
     slat, slon = frame.to_latlon(ups[0].surfaced.cycle.dr_en_m[:1])
     ax.plot(slon, slat, "s", color="tab:green", ms=9, mec="k", label="start", zorder=5)
     uploads = [rec for f in session_files(log_path) if is_mcap(f) for _, rec in iter_mcap_json(f, TOPIC_UPLOAD)]
@@ -250,13 +317,24 @@ def plot_log(log_path, png_path, config=None, when: FieldTime | None = None, now
     ax.set_xlabel("longitude (deg)")
     ax.set_ylabel("latitude (deg)")
     utc = utc_text(None if rep.unix_offset_s is None else t + rep.unix_offset_s)
-    ax.set_title(f"{Path(log_path).name}: {len(ups)} cycles, numbered at their fix; current at "
-                 f"{utc or f't = {t:.0f} s'} ({(t - latest) / 3600:+.1f} h from the last fix)", fontsize=9, loc="left")
+    about = (f"{len(ups)} cycles, numbered from 0 at their fix; current at {utc or f't = {t:.0f} s'} "
+             f"({(t - latest) / 3600:+.1f} h from the last fix)")
+    ax.set_title("\n".join(textwrap.wrap(Path(log_path).name, TITLE_CHARS) + textwrap.wrap(about, TITLE_CHARS)),
+                 fontsize=9, loc="left")
     ax.set_aspect(1 / np.cos(np.radians(frame.lat0_deg)))
-    # the legend below the axes, never over the data
-    fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=4, fontsize=8, frameon=False)
+    # the legend and the arrows' key below the axes, never over the data or the title
+    fig.legend(*ax.get_legend_handles_labels(), loc="lower left", bbox_to_anchor=(0.01, 0.0), ncol=3, fontsize=8,
+               frameon=False)
+    speed_key = _nice(float(np.max(np.hypot(mean[:, 0], mean[:, 1]))) or 0.1)
+    ax.quiverkey(arrows, 0.84, 0.05, speed_key, f"{speed_key:g} m/s", labelpos="E", coordinates="figure",
+                 fontproperties={"size": 8})
     fig.tight_layout(rect=(0, LEGEND_BAND, 1, 1))
-    fig.savefig(png_path, dpi=110)
-    plt.close(fig)
-    return Path(png_path)
-
+    fig.canvas.draw()              # places the axes (their aspect) so that data map to the page
+    # cycle numbers last, once the axes have their place: fixes closer than a label share one
+    to_pt = 72.0 / fig.dpi
+    at_pt = ax.transData.transform([(lon, lat) for _, lon, lat in fixes]) * to_pt
+    for group in _label_clusters(at_pt, LABEL_PT):
+        _, lon, lat = fixes[group[0]]
+        ax.annotate(", ".join(str(fixes[k][0]) for k in group), (lon, lat), xytext=(4, 4), textcoords="offset points",
+                    fontsize=8, color="tab:red", fontweight="bold", gid="cycle-label")
+    return fig
