@@ -1,5 +1,5 @@
 """The command line refuses bad input with one line naming the input and what was expected,
-exit code 2 and no traceback; `-` means stdout; Ctrl-C during a replay leaves no traceback.
+exit code 2 and no traceback; `-` means stdout; Ctrl-C exits 130 without a traceback.
 
 Every case runs `python -m agent` in a subprocess, as a user would.
 """
@@ -11,6 +11,7 @@ import os
 import signal
 import socket
 import time
+from pathlib import Path
 
 import pytest
 
@@ -43,8 +44,10 @@ def _file(tmp_path, name: str, text: str):
     ("udpout:256.1.1.1:14550", ("256.1.1.1", "IPv4")),
     ("udpout:bad_host!:14550", ("bad_host!", "host name")),
     ("tcp:127.0.0.1", ("tcp:HOST:PORT",)),
-    ("serial:/dev/does-not-exist:57600", ("/dev/does-not-exist", "does not exist")),
-    ("serial:/dev/null:1234", ("baud 1234",)),
+    ("/dev/does-not-exist,57600", ("/dev/does-not-exist", "does not exist")),
+    ("/dev/null,1234", ("baud 1234",)),
+    ("serial:/dev/ttyUSB0:57600", ("as pymavlink does, /dev/ttyUSB0,57600",)),
+    ("udp:0.0.0.0:14550", ("as pymavlink does, udpin:0.0.0.0:14550",)),
 ])
 def test_connect_urls_are_checked_before_pymavlink(url, needles):
     refused(run_cli("run", "--connect", url), "--connect", *needles)
@@ -55,6 +58,22 @@ def test_a_port_in_use_is_named():
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
         refused(run_cli("run", "--connect", f"udpin:127.0.0.1:{port}"), f"port {port}", "in use")
+
+
+def test_a_busy_status_page_port_is_named():
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("0.0.0.0", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        refused(run_cli(*RUN, "--http-port", port), f"--http-port {port}", "in use")
+
+
+def test_a_refused_tcp_connection_names_the_url():
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]      # bound, never listening: a connection is refused
+        refused(run_cli("run", "--connect", f"tcp:127.0.0.1:{port}", timeout=180),
+                f"--connect tcp:127.0.0.1:{port}", "refused")
 
 
 def test_a_recorded_file_is_not_a_live_link(tmp_path):
@@ -207,6 +226,56 @@ def test_ctrl_c_during_replay_leaves_no_traceback(tmp_path):
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-3000:]
     assert proc.returncode == 130, (proc.returncode, err[-2000:])
     assert "interrupted" in err
+
+
+def _read_until(stream, needle: str, timeout_s: float) -> str:
+    """What `stream` printed up to the line holding `needle` ('' if it ended or time ran out)."""
+    seen, deadline = "", time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = stream.readline()
+        if not line:
+            return ""
+        seen += line
+        if needle in line:
+            return seen
+    return ""
+
+
+def _interrupt(proc, stream, needle: str, timeout_s: float = 120.0) -> str:
+    """Ctrl-C once `needle` is printed; the rest of stderr, after checking exit 130, no traceback."""
+    try:
+        assert _read_until(stream, needle, timeout_s), f"never printed {needle!r}: {proc.stderr.read()[-2000:]}"
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, (proc.returncode, err[-2000:])
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-3000:]
+    return err
+
+
+def test_ctrl_c_stops_run_with_130(tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = start_cli("run", "--connect", f"udpin:127.0.0.1:{port}", "--log-dir", tmp_path)
+    err = _interrupt(proc, proc.stderr, "agent running on")
+    assert "stopped by Ctrl-C" in err and "recording closed" in err
+
+
+def test_ctrl_c_stops_demo_with_130_and_its_processes(tmp_path):
+    proc = start_cli("demo", "--log-dir", tmp_path, "--cycles", "1")
+    _interrupt(proc, proc.stdout, "time compression")
+    mine = [d for d in Path("/proc").iterdir() if d.name.isdigit() and str(tmp_path).encode() in _cmdline(d)]
+    assert not mine, [_cmdline(d) for d in mine]         # the simulator and the agent are gone too
+
+
+def _cmdline(proc_dir) -> bytes:
+    try:
+        return (proc_dir / "cmdline").read_bytes()
+    except OSError:
+        return b""
 
 
 # ----- "-" means stdout (needs a recording with cycles: the shared one)

@@ -11,7 +11,7 @@ import numpy as np
 
 from agent.core.config import AgentConfig
 from agent.core.estimator_config import EstimatorConfig, PriorConfig
-from agent.tools.demo import score, truth_cycles
+from agent.tools.demo import cycle_row, score, truth_cycles
 from sim.config import make_flow
 from tests.support.harness import THINNED, Harness, recorded_run, sim_config
 
@@ -55,6 +55,10 @@ def test_the_demo_mission_learns_the_field_and_steers_better(sim_recording):
     in the true current (the simulator's own flight of it)."""
     rows = score(sim_recording["mcap"], sim_recording["truth_data"])["rows"]
     assert len(rows) == len(truth_cycles(sim_recording["truth_data"])) == 6
+    # the rows the demo prints as the run goes, from the agent's summary, are the scored ones
+    live = [cycle_row(rec, sim_recording["truth_data"]) for rec in sim_recording["summary_data"]["cycles"]]
+    assert live == [{k: r[k] for k in live_row} for r, live_row in zip(rows, live)]
+    assert [r["cycle"] for r in rows] == [c["index"] for c in sim_recording["summary_data"]["cycles"]]
     field = np.array([r["field_error"] for r in rows])
     assert field[-1] < 0.5 * field[0] and field[-1] < 0.1, field
     assert np.all(field[3:] < field[0]), field

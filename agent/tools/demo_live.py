@@ -25,19 +25,22 @@ PLAN_LANDED = "waypoints uploaded"
 PLAN_GIVEN_UP = re.compile(r"compensated plan of t=.* (abandoned|superseded)")
 
 
-def _read_json(path: Path, mtimes: dict) -> dict | None:
-    """`path` parsed if it changed since the last call (None otherwise, or while it is absent)."""
+def _read_json(path: Path, seen: dict) -> dict | None:
+    """`path` parsed if it changed since the last call (None otherwise, or while it is absent).
+    Both writers replace the file whole (a new inode each time), so two writes within one tick
+    of the file system's clock still differ."""
     try:
-        mtime = path.stat().st_mtime_ns
+        st = path.stat()
     except OSError:
         return None
-    if mtimes.get(path) == mtime:
+    stamp = (st.st_ino, st.st_mtime_ns, st.st_size)
+    if seen.get(path) == stamp:
         return None
     try:
         doc = json.loads(path.read_text())
-    except (OSError, ValueError):        # written atomically, but a reader may still lose a race
+    except (OSError, ValueError):        # replaced whole, but a reader may still lose a race
         return None
-    mtimes[path] = mtime
+    seen[path] = stamp
     return doc
 
 
