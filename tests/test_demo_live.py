@@ -14,8 +14,8 @@ import os
 
 import pytest
 
-from agent.tools.demo import (LAG_MARGIN, MAX_DEMO_SPEEDUP, MIN_DEMO_SPEEDUP, SURFACE_S, cycle_row, row_line,
-                              speedup_for_lag)
+from agent.tools.demo import (LAG_MARGIN, MAX_DEMO_SPEEDUP, MAX_STEP_DOWN, MIN_DEMO_SPEEDUP, SURFACE_S, cycle_row,
+                              next_speedup, row_line, speedup_for_lag)
 from agent.tools.demo_live import FIRST_PLAN_WAIT_S, RunWatch
 
 
@@ -32,6 +32,19 @@ def test_the_chosen_speedup_gives_the_plan_its_margin(lag_s):
         assert fastest <= 1.1 * MIN_DEMO_SPEEDUP
     else:
         assert SURFACE_S / s >= LAG_MARGIN * lag_s and s >= 0.9 * fastest
+
+
+@pytest.mark.parametrize("lag_s", [0.05, 0.85, 2.6, 22.8, 600.0])
+@pytest.mark.parametrize("speedup", [1000.0, 250.0, 40.0, MIN_DEMO_SPEEDUP])
+def test_each_new_try_is_slower_by_a_bounded_step(lag_s, speedup):
+    """A lag measured while the agent was behind on 1000x telemetry overstates the lag at a
+    lower speed-up: the next try is never faster, at most MAX_STEP_DOWN slower, and no slower
+    than the lag asks."""
+    nxt = next_speedup(lag_s, speedup)
+    assert MIN_DEMO_SPEEDUP <= nxt <= speedup
+    assert nxt >= min(speedup, speedup_for_lag(lag_s)) and (nxt >= speedup / MAX_STEP_DOWN or nxt == MIN_DEMO_SPEEDUP)
+    if speedup_for_lag(lag_s) >= speedup:
+        assert nxt == speedup                              # the plan landed in time: keep the speed-up
 
 
 def _replace_json(path, doc) -> None:

@@ -17,14 +17,14 @@ import numpy as np
 import pytest
 
 from agent.shell.replay import replay
-from agent.tools.demo import drift_error_m, nearest_truth_cycle, score, truth_cycles, verdict_failures
+from agent.tools.demo import drift_error_m, nearest_truth_cycle, score, truth_cycles, verdict_failures, wall_hz
 from tests.support.demo import finished_run
 
 pytestmark = pytest.mark.slow
 
 SHORT_LEGS = ["--square-km", "3"]
 DEMO_SPEEDUP = 1000.0
-DEMO_WALL_HZ = 100.0   # the simulator's stream cap: a fix every 10 s of simulated time, as in the demo at 2000x
+DEMO_WALL_HZ = wall_hz(DEMO_SPEEDUP)   # the simulator's stream cap: the demo's telemetry cadence in simulated time
 DEMO_CYCLES = 5
 
 

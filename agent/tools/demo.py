@@ -12,9 +12,11 @@ surface, SURFACE_S of simulated time, which is SURFACE_S / speed-up of wall time
 agent needs wall time that grows with the machine's load. So, unless `--speedup` is given, the
 demo starts at MAX_DEMO_SPEEDUP, measures how long the agent took to land its first plan, and
 when that is more than 1 / LAG_MARGIN of the surface window starts again at the speed-up whose
-window holds LAG_MARGIN times that lag (saying so), and so on at each new speed-up. The simulator's
-telemetry keeps one cadence in simulated time (SIM_CADENCE_S), so a slower run also sends fewer
-messages per wall second and loads the agent less.
+window holds LAG_MARGIN times that lag (saying so), and so on at each new speed-up. The
+simulator's telemetry keeps one cadence in simulated time (SIM_CADENCE_S), so a slower run also
+sends fewer messages per wall second and loads the agent less: a lag measured while the agent
+was behind on its telemetry overstates the lag at a lower speed-up, so each new try is at most
+MAX_STEP_DOWN times slower than the last, and measured again.
 """
 
 from __future__ import annotations
@@ -41,7 +43,8 @@ TIME_AWARE_TOML = '[estimator]\ntime_model = "se"\nconstituents = ["M2", "S2", "
 MAX_DEMO_SPEEDUP = 1000.0  # the first try; faster, the simulator's physics step coarsens
 MIN_DEMO_SPEEDUP = 10.0    # the slowest the demo chooses: 8 cycles then take 2.5 h
 LAG_MARGIN = 2.0           # the surface window must hold twice the first plan's lag: later plans do more work
-SIM_CADENCE_S = 5.0        # simulated s between position fixes on the link: 200 Hz of telemetry at 1000x
+MAX_STEP_DOWN = 4.0        # each new try at most this many times slower than the last
+SIM_CADENCE_S = 10.0       # simulated s between position fixes on the link: 100 Hz of telemetry at 1000x
 LEG_S = 12_000.0           # a generous simulated duration of one cycle (10 km leg at 1 m/s + surface)
 MIN_TIMEOUT_S = 170.0      # the default --timeout-s: three times the nominal wall duration, at least this
 
@@ -57,6 +60,12 @@ def speedup_for_lag(lag_s: float) -> float:
     fastest = SURFACE_S / (LAG_MARGIN * max(lag_s, 1e-9))
     step = 10.0 ** (math.floor(math.log10(fastest)) - 1)
     return float(min(MAX_DEMO_SPEEDUP, max(MIN_DEMO_SPEEDUP, math.floor(fastest / step) * step)))
+
+
+def next_speedup(lag_s: float, speedup: float) -> float:
+    """The speed-up to try after the first plan landed `lag_s` after its surfacing at `speedup`:
+    speedup_for_lag, but at most MAX_STEP_DOWN times slower (never faster than `speedup`)."""
+    return min(speedup, max(speedup_for_lag(lag_s), MIN_DEMO_SPEEDUP, speedup / MAX_STEP_DOWN))
 
 
 def default_timeout_s(cycles: int, speedup: float) -> float:

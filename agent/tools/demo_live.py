@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from agent.tools.demo import (LAG_MARGIN, MAX_DEMO_SPEEDUP, ROW_HEADER, ROW_LEGEND, SQUARE_KM, SURFACE_S,
-                              TIME_AWARE_TOML, comparable, cycle_row, default_timeout_s, row_line, score,
-                              speedup_for_lag, start_processes, stop_agent, truth_cycles, verdict_failures, wall_hz)
+                              TIME_AWARE_TOML, comparable, cycle_row, default_timeout_s, next_speedup,
+                              row_line, score, start_processes, stop_agent, truth_cycles, verdict_failures, wall_hz)
 
 FIRST_PLAN_WAIT_S = 30.0   # how long the demo waits for the first plan before judging the agent too slow
 POLL_S = 0.05
@@ -133,7 +133,7 @@ def fly(run_dir: Path, speedup: float, args, *, adaptive: bool, extra_sim: list,
             if at.first_lag_s is None and watch.truth is not None:
                 at.first_lag_s = watch.plan_lag_s(0, now)
                 if at.first_lag_s is not None:
-                    target = speedup_for_lag(at.first_lag_s)
+                    target = next_speedup(at.first_lag_s, speedup)
                     if adaptive and target < speedup:
                         at.slower = target
                         return at
@@ -196,7 +196,7 @@ def run_demo(args) -> int:
             break
         print(f"the agent landed its first plan {at.first_lag_s:.2f} s after the surfacing; the {window:.2f} s "
               f"the vehicle stays up at {speedup:g}x are less than {LAG_MARGIN:g} times that: starting again at "
-              f"{at.slower:g}x", flush=True)
+              f"{at.slower:g}x and measuring again", flush=True)
         speedup = at.slower
     return _report(at, args, verbose, t0)
 
