@@ -107,6 +107,7 @@ class Attempt:
     first_lag_s: float | None = None
     slower: float | None = None       # set when the agent lagged too far: the speed-up to try next
     lags_s: list = field(default_factory=list)
+    rows_shown: int = 0
 
 
 def fly(run_dir: Path, speedup: float, args, *, adaptive: bool, extra_sim: list, agent_toml: str,
@@ -121,6 +122,14 @@ def fly(run_dir: Path, speedup: float, args, *, adaptive: bool, extra_sim: list,
     watch = RunWatch(paths)
     timeout_s = args.timeout_s or default_timeout_s(args.cycles, speedup)
     held: list[dict] = []                  # rows waiting for the verdict on the first plan
+
+    def show(rows: list[dict]) -> None:
+        if rows and not at.rows_shown:
+            print(ROW_HEADER, file=out, flush=True)
+        for row in rows:
+            print(row_line(row), file=out, flush=True)
+        at.rows_shown += len(rows)
+
     t0 = time.monotonic()
     try:
         while True:
@@ -138,8 +147,7 @@ def fly(run_dir: Path, speedup: float, args, *, adaptive: bool, extra_sim: list,
                         at.slower = target
                         return at
             if at.first_lag_s is not None or finished or not adaptive:
-                for row in held:
-                    print(row_line(row), file=out, flush=True)
+                show(held)
                 held = []
             if finished:
                 at.sim_finished = sim.returncode == 0
@@ -149,10 +157,10 @@ def fly(run_dir: Path, speedup: float, args, *, adaptive: bool, extra_sim: list,
                 break
             time.sleep(POLL_S)
         at.agent_rc = stop_agent(agent, port=paths["port"])
-        for rec in watch.poll(time.monotonic()):        # what the agent reported while it caught up
-            row = cycle_row(rec, watch.truth or {"cycles": [], "route_en_m": []})
-            at.rows.append(row)
-            print(row_line(row), file=out, flush=True)
+        late = [cycle_row(rec, watch.truth or {"cycles": [], "route_en_m": []})
+                for rec in watch.poll(time.monotonic())]   # what the agent reported while it caught up
+        at.rows += late
+        show(held + late)
         at.lags_s = [lag for k in sorted(watch.fix_wall_s)
                      if (lag := watch.plan_lag_s(k, math.inf)) is not None and math.isfinite(lag)]
         return at
@@ -189,7 +197,7 @@ def run_demo(args) -> int:
         how = "the fastest tried first" if adaptive and speedup == MAX_DEMO_SPEEDUP else \
             "chosen from the agent's lag" if adaptive else "as given"
         print(f"time compression {speedup:g}x ({how}): the vehicle stays {window:.2f} s at the surface, "
-              f"telemetry at {wall_hz(speedup):g} Hz\n{ROW_HEADER}", flush=True)
+              f"telemetry at {wall_hz(speedup):g} Hz", flush=True)
         at = fly(base / f"x{speedup:g}", speedup, args, adaptive=adaptive, extra_sim=extra_sim,
                  agent_toml=agent_toml)
         if at.slower is None:
