@@ -165,6 +165,9 @@ def test_plot_title_key_and_labels_do_not_overlap(drawn, sim_recording):
         assert page.x0 <= box.x0 and box.x1 <= page.x1 and page.y0 <= box.y0 and box.y1 <= page.y1, (name, box)
     assert not key_box.overlaps(title) and not key_box.overlaps(legend) and not key_box.overlaps(axes)
     assert not legend.overlaps(axes) and not title.overlaps(axes)
+    ticks = [_box(t, fig) for t in ax.get_xticklabels() if t.get_visible() and t.get_text()]
+    gaps_pt = [(b.x0 - a.x1) * 72 / fig.dpi for a, b in zip(ticks, ticks[1:])]
+    assert len(ticks) >= 2 and min(gaps_pt) >= 4.0, gaps_pt      # the longitudes read apart, not run together
     # one label per place: fixes at a shared corner read "1, 5", never "15"; numbered as the summary
     labels = [t for t in ax.texts if t.get_gid() == "cycle-label"]
     boxes = [_box(t, fig) for t in labels]

@@ -314,6 +314,10 @@ def draw_log(log_path, config=None, when: FieldTime | None = None, now_unix_s: f
         ax.plot([a["target_lon"], a["aim_lon"]], [a["target_lat"], a["aim_lat"]], ":", color="m", lw=1)
         ax.plot(a["aim_lon"], a["aim_lat"], "m^", ms=7, label="compensated aim (flown)" if k == 0 else None)
     _scale_bar(ax, frame.lat0_deg)
+    from matplotlib.ticker import MaxNLocator
+
+    for axis in (ax.xaxis, ax.yaxis):       # five-decimal degrees: a few ticks, or their labels run together
+        axis.set_major_locator(MaxNLocator(nbins=5))
     ax.set_xlabel("longitude (deg)")
     ax.set_ylabel("latitude (deg)")
     utc = utc_text(None if rep.unix_offset_s is None else t + rep.unix_offset_s)
