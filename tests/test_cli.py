@@ -255,6 +255,18 @@ def _interrupt(proc, stream, needle: str, timeout_s: float = 120.0) -> str:
     return err
 
 
+@pytest.mark.parametrize("command", [("plot", "--png", "map.png"), ("field", "--grid", "0,1,0,1,2,2")])
+def test_ctrl_c_during_the_replay_of_field_and_plot_exits_130(tmp_path, command):
+    """A partial estimate is no answer: Ctrl-C while `field` or `plot` replays a log ends them."""
+    tlog = tmp_path / "long.tlog"
+    write_tlog(tlog, 6000)
+    name, *rest = command
+    proc = start_cli(name, tlog, *[str(tmp_path / r) if r.endswith(".png") else r for r in rest],
+                     "--config", _file(tmp_path, "a.toml", ""))
+    err = _interrupt(proc, proc.stderr, "replaying it")
+    assert "interrupted (Ctrl-C)" in err and not list(tmp_path.glob("*.png"))
+
+
 def test_ctrl_c_stops_run_with_130(tmp_path):
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))

@@ -205,3 +205,11 @@ def test_plot_refuses_an_unknown_image_format_before_drawing(sim_recording, tmp_
     assert main(["plot", str(sim_recording["mcap"]), "--png", str(tmp_path / "map")]) == 2
     assert "no file name ending" in caplog.records[-1].getMessage()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_plot_of_a_glider_mission_read_directly(tmp_path):
+    """A glider log has no uploads to draw: its map comes straight from its dives."""
+    from agent.tools.fieldmap import plot_log
+
+    png = plot_log(ROOT / "tests" / "data" / "sg005-demo", tmp_path / "sg005.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

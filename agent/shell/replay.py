@@ -311,7 +311,11 @@ def recorded_estimate(log_path, config: AgentConfig | None = None) -> Replayed:
     records = [rec for f in mcaps for _, rec in iter_mcap_json(f, channels.TOPIC_CYCLE)] if mcaps else []
     origin = mcap_metadata(mcaps[0]).get(channels.ORIGIN_METADATA_NAME) if mcaps else None
     if not records or origin is None or not all("track" in r and "speed_source" in r for r in records):
-        return replay(log_path, progress=False, config=config)
+        log.info("%s: no estimate recorded in it (a glider log, a .tlog or an older MCAP): replaying it", log_path)
+        rep = replay(log_path, progress=False, config=config)
+        if rep.interrupted:          # a partial estimate is no answer for `field` or `plot`: Ctrl-C ends them
+            raise KeyboardInterrupt
+        return rep
     if config is None:
         config = recorded_config(mcaps[0]) or AgentConfig()
     clock = [0]

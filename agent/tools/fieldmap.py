@@ -304,7 +304,8 @@ def draw_log(log_path, config=None, when: FieldTime | None = None, now_unix_s: f
         fixes.append((r.index, float(flon[1]), float(flat[1])))
     slat, slon = frame.to_latlon(ups[0].surfaced.cycle.dr_en_m[:1])
     ax.plot(slon, slat, "s", color="tab:green", ms=9, mec="k", label="start", zorder=5)
-    uploads = [rec for f in session_files(log_path) if is_mcap(f) for _, rec in iter_mcap_json(f, TOPIC_UPLOAD)]
+    uploads = [] if rep.mission is not None else \
+        [rec for f in session_files(log_path) if is_mcap(f) for _, rec in iter_mcap_json(f, TOPIC_UPLOAD)]  # a glider log has none
     targets = {(a["target_lat"], a["target_lon"]) for rec in uploads for a in rec["aims"]}
     if targets:
         tlat, tlon = zip(*sorted(targets))
