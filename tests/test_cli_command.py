@@ -6,6 +6,7 @@ connection strings are spelled one way everywhere."""
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import re
 import shutil
@@ -87,6 +88,18 @@ def test_verbose_anywhere(argv):
     args = _parser().parse_args(argv)
     assert args.verbose is True
     assert _parser().parse_args([a for a in argv if a not in ("-v", "--verbose")]).verbose is False
+
+
+LEVELS = ("from agent.__main__ import _setup_logging; import logging, sys; _setup_logging(sys.argv[1] == 'v'); "
+          "print(*(logging.getLogger(n).getEffectiveLevel() for n in ('driftnav.core', 'matplotlib.font_manager')))")
+
+
+def test_other_libraries_speak_from_warning_unless_verbose():
+    """driftnav's own lines from INFO (DEBUG with -v); matplotlib's font-cache INFO and other
+    libraries' only with -v. A process's logging, so in a process of its own."""
+    quiet, verbose = run_cli("q", python_code=LEVELS), run_cli("v", python_code=LEVELS)
+    assert quiet.stdout.split() == [str(logging.INFO), str(logging.WARNING)], quiet.stderr
+    assert verbose.stdout.split() == [str(logging.DEBUG), str(logging.INFO)], verbose.stderr
 
 
 def _connection_strings(text: str) -> list[str]:

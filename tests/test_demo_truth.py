@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import json
+import logging
 
 import numpy as np
 
@@ -48,12 +49,15 @@ def test_a_steady_run_has_one_grid():
     assert truth["steady"] and all("grid_at_fix" not in c for c in truth["cycles"])
 
 
-def test_the_demo_mission_learns_the_field_and_steers_better(sim_recording):
+def test_the_demo_mission_learns_the_field_and_steers_better(sim_recording, caplog):
     """The demo's mission in one process, where every plan lands while the vehicle is at the
     surface: the estimate converges on the simulator's field, every leg after the first flies
     a compensated aim, and each lands closer than the same leg flown straight at its target
     in the true current (the simulator's own flight of it)."""
-    rows = score(sim_recording["mcap"], sim_recording["truth_data"])["rows"]
+    with caplog.at_level(logging.DEBUG):
+        rows = score(sim_recording["mcap"], sim_recording["truth_data"], verbose=False)["rows"]
+    # the demo's scoring replay says nothing unless asked (-v): no line of its log below a warning
+    assert not [r for r in caplog.records if r.levelno < logging.WARNING], caplog.records[:3]
     assert len(rows) == len(truth_cycles(sim_recording["truth_data"])) == 6
     # the rows the demo prints as the run goes, from the agent's summary, are the scored ones
     live = [cycle_row(rec, sim_recording["truth_data"]) for rec in sim_recording["summary_data"]["cycles"]]
