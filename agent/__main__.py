@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import csv
+import json
 import logging
 import re
 import sys
+import time
 from pathlib import Path
 
 from agent.core.blas import one_blas_thread
@@ -172,8 +175,6 @@ def _field_time(spec):
 
 def _resolving(call, *args, **kwargs):
     """`call` with the wall clock for `--time now`; a time the recording cannot place names --time."""
-    import time
-
     from agent.shell.config import ConfigError
     from agent.tools.fieldmap import FieldTimeError
 
@@ -261,9 +262,6 @@ def _replay(args) -> int:
 
 
 def _field(args) -> int:
-    import csv
-    import json
-
     from agent.recording.sniff import check_recording
     from agent.shell import config as cfg
 

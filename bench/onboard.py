@@ -68,19 +68,18 @@ def cholesky_ms(n: int = CHOLESKY_N, repeats: int = CHOLESKY_REPEATS) -> float:
 
 async def run_agent(log_path: Path, out_dir: Path) -> dict:
     from agent.agentcore import AgentCore, EstimationWorker, LearnResult, UpdateResult
-    from agent.recording.readers import decode, iter_raw
-    from agent.recording.sessions import session_files
+    from agent.core.config import AgentConfig
+    from agent.recording.reader import open_recording
     from agent.shell.driver import ActionRunner, timed_run
-    from agent.shell.replay import recorded_config
-    from agent.shell.runtime import AgentConfig, ThreadSubmit, close_recorder, open_recorder
-    from agent.shell.sinks import Fanout
+    from agent.shell.runtime import ThreadSubmit
+    from agent.shell.sinks import Fanout, close_recorder, open_recorder
     from agent.shell.web import StatusSink
 
     import dataclasses
 
     loop = asyncio.get_running_loop()
-    files = session_files(log_path)
-    config = recorded_config(files[0]) or AgentConfig()
+    recording = open_recording(log_path)
+    config = recording.config or AgentConfig()
     config = dataclasses.replace(config, passive=True, log_dir=out_dir, summary_json=None, mission_file=None,
                                  connect=None, resume=False)
     recorder = open_recorder(config)
@@ -135,7 +134,7 @@ async def run_agent(log_path: Path, out_dir: Path) -> dict:
     n = 0
     t0, c0 = time.perf_counter(), time.process_time()
     batch = 0
-    for raw, msg in decode(iter_raw(files)):
+    for raw, msg in recording:      # as a live link hears them: on the host's clock
         runner.run(core.handle(msg, raw.packet, time.monotonic_ns()))
         n += 1
         batch += 1

@@ -23,7 +23,7 @@ one_blas_thread()   # before the simulator's modules load numpy
 from agent.core.mavlink import signing_key  # noqa: E402
 from sim.autopilot import Autopilot  # noqa: E402
 from sim.config import DEFAULT_ORIGIN, SimConfig, load_config_mission  # noqa: E402
-from sim.flows import flow_names  # noqa: E402
+from sim.flow_catalog import flow_names  # noqa: E402
 from sim.navframe import AUTOPILOTS  # noqa: E402
 from sim.unsteady import TIDAL_PERIODS_S  # noqa: E402
 from sim.wire import Faults, Transport  # noqa: E402

@@ -12,7 +12,7 @@ from pathlib import Path
 from dataclasses import dataclass, field, replace
 
 from agent.core.plans import parse_mission
-from sim.flows import flow_from_name
+from sim.flow_catalog import flow_from_name
 from sim.unsteady import TIDAL_PERIODS_S, with_tide
 from sim.navframe import AUTOPILOTS
 

@@ -11,7 +11,8 @@ Every flow is a small frozen dataclass with
   - `velocity_at(east_m, north_m, time_s=0.0) -> (east_mps, north_mps)`: the same field on two
     Python floats, for integrators that step one point at a time (no numpy overhead per call),
   - `steady`: True when time is ignored (uniform, double gyre, eddy); time is simulated
-    seconds since the start. Time-varying flows live in `sim.unsteady`.
+    seconds since the start. Time-varying flows live in `sim.unsteady`; every flow by name in
+    `sim.flow_catalog`.
 """
 
 from __future__ import annotations
@@ -198,31 +199,9 @@ def _random(seed: int = 0, length_m: float = 100e3) -> DoubleGyre:
     return random_double_gyre(np.random.default_rng(seed), length_m=length_m)
 
 
-
 STEADY_FLOWS = {
     "uniform": UniformFlow,
     "double-gyre": DoubleGyre,
     "eddy": GaussianEddy,
     "random": _random,
 }
-
-
-def flow_names() -> list[str]:
-    """Every name `flow_from_name` knows, steady ones first."""
-    from sim.unsteady import UNSTEADY_FLOWS
-    return [*STEADY_FLOWS, *UNSTEADY_FLOWS]
-
-
-def flow_from_name(name: str, **params):
-    """Build a flow for a CLI: a steady one ("uniform", "double-gyre", "eddy", "random", which
-    takes `seed`) or a time-varying one from `sim.unsteady` ("unsteady-double-gyre",
-    "inertial", "drifting-eddy")."""
-    from sim.unsteady import UNSTEADY_FLOWS
-    flows = {**STEADY_FLOWS, **UNSTEADY_FLOWS}
-    key = str(name).strip().lower().replace("_", "-")
-    if key not in flows:
-        raise ValueError(f"unknown flow {name!r}; choose one of {sorted(flows)}")
-    try:
-        return flows[key](**params)
-    except TypeError as exc:
-        raise TypeError(f"flow {key!r}: bad parameters {sorted(params)}: {exc}") from None

@@ -117,3 +117,130 @@ def test_no_module_is_a_novel(path):
 def test_mavlink2_is_chosen_in_one_place():
     setters = [rel(p) for p in files("agent", "sim") if 'setdefault("MAVLINK20"' in p.read_text()]
     assert setters == ["agent/core/mavlink.py"], setters
+
+
+# ---------------------------------------------------------------------------------- import cycles
+PROJECT = ("agent", "sim", "bench", "tests")
+# Imports inside functions in the product and the simulator, and why each waits: an optional
+# extra (not installed everywhere) or start-up cost (a command checks its arguments before it
+# loads numpy, scipy and the modules of the other commands). Matched by module prefix. The
+# benches and tests import inside their runs on purpose and are not held to this.
+LAZY_IMPORTS = {
+    "agent/__main__.py": ({"agent.shell", "agent.tools", "agent.recording.sniff", "numpy"},
+                          "start-up: each command loads what it needs after checking its arguments"),
+    "agent/cli_entry.py": ({"agent.__main__"}, "start-up: `driftnav --version` loads nothing else"),
+    "agent/recording/archive.py": ({"xarray"}, "the archive extra"),
+    "agent/recording/gliders/netcdf.py": ({"h5py", "scipy.io"}, "h5py: the netcdf4 extra; scipy.io: start-up"),
+    "agent/recording/gliders/slocum.py": ({"dbdreader"}, "the slocum extra"),
+    "agent/recording/gliders/units.py": ({"cftime"}, "start-up: only NetCDF times need it"),
+    "agent/shell/live_view.py": ({"foxglove"}, "the live extra"),
+    "agent/shell/reprocess.py": ({"dask", "xarray"}, "the archive extra"),
+    "agent/shell/web.py": ({"aiohttp", "agent.cli_entry"}, "aiohttp: the web extra; the version string"),
+    "agent/tools/fieldmap.py": ({"matplotlib", "mpl_toolkits"}, "the plot extra"),
+    "sim/gliderlogs.py": ({"h5netcdf", "scipy.io"}, "h5netcdf: a test extra; scipy.io: start-up"),
+}
+LAZY_IMPORTS["agent/__main__.py"][0].add("matplotlib")      # `plot` says so before it replays anything
+# A lazy import that still closes a cycle, until the status page's version string comes from the
+# package metadata: web -> cli_entry -> __main__ -> shell.runtime -> web.
+PENDING_CYCLE_EDGES = {("agent.shell.web", "agent.cli_entry")}
+
+
+def module_name(path: Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_statements(path: Path) -> list[tuple[str, tuple[str, ...], bool]]:
+    """(module, names, lazy) of every import statement in `path`, relative ones resolved:
+    module-level ones run when the module loads (`lazy` False; an `if TYPE_CHECKING:` block never
+    runs), those inside a function when it is called (`lazy` True). `names`: what a `from`
+    import takes from the module (its submodules among them)."""
+    name = module_name(path)
+    package = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+    out: list[tuple[str, tuple[str, ...], bool]] = []
+
+    def visit(node, lazy: bool) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, ast.If) and "TYPE_CHECKING" in ast.unparse(child.test):
+                continue
+            if isinstance(child, ast.Import):
+                out.extend((a.name, (), lazy) for a in child.names)
+            elif isinstance(child, ast.ImportFrom):
+                base = ".".join(package[:len(package) - child.level + 1] + [child.module or ""]).strip(".") \
+                    if child.level else child.module
+                out.append((base, tuple(a.name for a in child.names), lazy))
+            visit(child, lazy or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)))
+
+    visit(ast.parse(path.read_text()), False)
+    return out
+
+
+def import_graph() -> dict[str, set[tuple[str, bool]]]:
+    """Each project module -> (project module it imports, lazily), a submodule named by a `from`
+    import counted as itself."""
+    paths = {module_name(p): p for p in files(*PROJECT)}
+    graph = {}
+    for name, p in paths.items():
+        edges = set()
+        for module, names, lazy in import_statements(p):
+            subs = {f"{module}.{n}" for n in names} & paths.keys()
+            edges |= {(m, lazy) for m in subs or {module} & paths.keys() if m != name}
+        graph[name] = edges
+    return graph
+
+
+def cycles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(edges.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for v in sorted(edges):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_no_import_cycle_among_module_level_imports():
+    graph = import_graph()
+    loops = cycles({m: {t for t, lazy in targets if not lazy} for m, targets in graph.items()})
+    assert not loops, f"module-level imports run in circles: {loops}"
+
+
+def test_lazy_imports_close_no_cycle_either():
+    graph = import_graph()
+    loops = cycles({m: {t for t, _ in targets if (m, t) not in PENDING_CYCLE_EDGES} for m, targets in graph.items()})
+    assert not loops, f"imports (function-level ones counted) run in circles: {loops}"
+
+
+def test_lazy_imports_are_counted_and_each_has_its_reason():
+    lazy = {rel(p): [m for m, _, is_lazy in import_statements(p) if is_lazy] for p in files("agent", "sim")}
+    lazy = {path: mods for path, mods in lazy.items() if mods}
+    unexplained = {path: sorted({m for m in mods if not any(under(m, w) for w in LAZY_IMPORTS.get(path, ((), ""))[0])})
+                   for path, mods in lazy.items()}
+    unexplained = {path: mods for path, mods in unexplained.items() if mods}
+    print(f"\nfunction-level imports: {sum(map(len, lazy.values()))} in {len(lazy)} modules")
+    for path, mods in sorted(lazy.items()):
+        print(f"  {path}: {len(mods)} ({', '.join(sorted(set(mods)))}): {LAZY_IMPORTS.get(path, ((), '?'))[1]}")
+    assert not unexplained, (f"imports inside functions without a reason (an optional extra or start-up cost) in "
+                             f"LAZY_IMPORTS: {unexplained}; import them at the top of the module")

@@ -14,7 +14,7 @@ from agent.estimation.ensemble import Ensemble, make_estimator
 from agent.estimation.estimator import CurrentEstimator
 from agent.recording.recorder import Recorder
 from agent.shell.config import ConfigError, validate_config
-from agent.shell.replay import recorded_config
+from agent.recording.reader import recorded_config
 
 
 def test_every_option_is_checked_by_the_rule_its_field_carries():

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from sim.flow_catalog import flow_from_name
 from sim.flows import (
     DoubleGyre,
     GaussianEddy,
     UniformFlow,
-    flow_from_name,
     random_double_gyre,
 )
 

@@ -11,7 +11,8 @@ import pytest
 
 from sim.__main__ import build_parser, config_from_args
 from sim.config import SimConfig, make_flow
-from sim.flows import DoubleGyre, GaussianEddy, UniformFlow, flow_from_name
+from sim.flow_catalog import flow_from_name
+from sim.flows import DoubleGyre, GaussianEddy, UniformFlow
 from sim.unsteady import (TIDAL_PERIODS_S, DriftingEddy, InertialOscillation, TidalEllipse,
                           UnsteadyDoubleGyre, WithTide, with_tide)
 from sim.vehicle import Vehicle, VehicleConfig

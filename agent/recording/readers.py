@@ -28,7 +28,7 @@ import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator, NamedTuple
+from typing import Iterable, Iterator
 
 import lz4.frame
 import zstandard
@@ -39,10 +39,11 @@ from mcap.records import Channel, Chunk, Message, Metadata
 
 from agent.core.mavlink import frame_length
 from agent.recording.recorder import RAW_TOPICS
+from agent.recording.records import Packet, RawPacket
+from agent.recording.well_known import MCAP_MAGIC, MessageEncoding
 
 logger = logging.getLogger("driftnav.recording.readers")
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEAD = struct.Struct("<BQ")
 _CHUNK_TIMES = struct.Struct("<QQ")
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
@@ -52,17 +53,6 @@ _log_time = operator.itemgetter(0)
 _TLOG_MAX_GAP_US = 3 * 24 * 3600 * 10**6  # pymavlink's own resync window: 3 days
 _MAX_RESYNC_WARNINGS = 5
 _MAGIC = re.compile(b"[\xfd\xfe]")
-
-
-class RawPacket(NamedTuple):
-    """One MAVLink packet as it crossed the link, with host (log) and autopilot (publish) time.
-
-    A named tuple: one is made for every packet a replay reads (a frozen dataclass costs 2-3x more)."""
-
-    direction: str
-    packet: bytes
-    log_time_ns: int
-    publish_time_ns: int
 
 
 # ---------------------------------------------------------------------------------- MCAP
@@ -263,7 +253,7 @@ def iter_mcap_raw(path, *, directions: Iterable[str] = ("in",)) -> Iterator[RawP
 def iter_mcap_json(path, topic: str) -> Iterator[tuple[int, dict]]:
     """(log_time_ns, decoded object) of a JSON channel, in log-time order."""
     for channel, log_time, _, data in _iter_mcap(path, {topic}):
-        if channel.message_encoding != "json":
+        if channel.message_encoding != MessageEncoding.JSON:
             raise ValueError(f"{path}: topic {topic!r} is {channel.message_encoding!r}, not json")
         yield log_time, json.loads(data)
 
@@ -405,8 +395,9 @@ def _one_frame(p: bytes) -> bool:
 
 
 def decode(packets: Iterable[RawPacket], dialect: str = "ardupilotmega",
-           stats: DecodeStats | None = None) -> Iterator[tuple[RawPacket, Any]]:
-    """(packet, pymavlink message) for each packet that decodes; bad ones are counted in `stats`.
+           stats: DecodeStats | None = None) -> Iterator[Packet]:
+    """A `Packet` (raw packet, pymavlink message) for each packet that decodes; bad ones are
+    counted in `stats`.
 
     A packet that is exactly one frame (every packet our recorder or a .tlog holds) goes
     straight to pymavlink's `decode` (CRC and length checked there), skipping its byte-wise
@@ -439,7 +430,7 @@ def decode(packets: Iterable[RawPacket], dialect: str = "ardupilotmega",
             if kind.startswith("UNKNOWN_"):
                 stats.unknown += 1
             stats.messages += 1
-            yield raw, msg
+            yield Packet(raw, msg)
     if stats.bad_crc or stats.bad_data:
         logger.warning("decode: %d of %d packets rejected (%d bad CRC, %d malformed)",
                        stats.bad_crc + stats.bad_data, stats.packets, stats.bad_crc, stats.bad_data)
@@ -449,14 +440,3 @@ def is_mcap(path) -> bool:
     with open(path, "rb") as f:
         return f.read(8) == MCAP_MAGIC
 
-
-def iter_raw(paths: Iterable, *, directions: Iterable[str] = ("in",)) -> Iterator[RawPacket]:
-    """Raw packets of several recordings (MCAP or .tlog, told apart by content), one after another."""
-    directions = tuple(directions)
-    for path in paths:
-        if is_mcap(path):
-            yield from iter_mcap_raw(path, directions=directions)
-        elif directions == ("in",):
-            yield from iter_tlog(path)
-        else:
-            raise ValueError(f"{path}: a .tlog has no direction; only 'in' can be read from it")

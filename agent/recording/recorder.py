@@ -41,11 +41,12 @@ from typing import Any, Callable
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from agent.recording import foxglove
+from agent.recording.well_known import MessageEncoding, SchemaEncoding
 
 # "shed": received packets the live agent was too busy to process (recorded, never replayed, so
 # a replay sees exactly what the live core saw)
 RAW_TOPICS = {"in": "/mavlink/in", "out": "/mavlink/out", "shed": "/mavlink/in/shed"}
-RAW_ENCODING = "mavlink2"
+RAW_ENCODING = MessageEncoding.MAVLINK2
 RAW_METADATA = {"dialect": "ardupilotmega"}
 METADATA_NAME = "driftnav"
 SESSION_METADATA_NAME = "driftnav.session"
@@ -179,7 +180,7 @@ class Recorder:
             if not self._accepting():
                 return
             text, bad = foxglove.dumps_strict(obj)
-            self._topics.setdefault(topic, ("json", schema_name))
+            self._topics.setdefault(topic, (MessageEncoding.JSON, schema_name))
             self._write(topic, text.encode(), publish_time_ns)
             if bad:
                 self.nonfinite_replaced += len(bad)
@@ -306,7 +307,7 @@ class Recorder:
         else:
             sid = self._file_schema_ids.get(schema_name)
             if sid is None:
-                sid = self._writer.register_schema(schema_name, "jsonschema",
+                sid = self._writer.register_schema(schema_name, SchemaEncoding.JSONSCHEMA,
                                                    self._schemas[schema_name].encode())
                 self._file_schema_ids[schema_name] = sid
             metadata = {}

@@ -11,6 +11,7 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
+from agent.recording.exceptions import SessionError
 from agent.recording.readers import is_mcap, mcap_metadata
 from agent.recording.recorder import SESSION_METADATA_NAME
 
@@ -55,7 +56,7 @@ def session_files(path) -> list[Path]:
     - a .tlog (or any non-MCAP file): itself;
     - an MCAP part: it and the later parts of its session found next to it (by the
       "driftnav.session" id and part number), so the first part gives the whole session;
-    - a directory: the one session its `*.mcap` files hold (ValueError naming the sessions if
+    - a directory: the one session its `*.mcap` files hold (SessionError naming the sessions if
       there are several; pass one of their files instead).
     A session the agent resumed after a crash (agent.shell.resume) names the sessions it rebuilt
     from in its "driftnav.resume" record; given its first part (or the directory), their
@@ -75,12 +76,12 @@ def session_files(path) -> list[Path]:
                 resumed[sid] = chain
     if path.is_dir():
         if not sessions:
-            raise ValueError(f"{path}: no MCAP recordings in this directory")
+            raise SessionError(f"{path}: no MCAP recordings in this directory")
         inside = {s for chain in resumed.values() for s in chain}
         heads = [sid for sid in sessions if sid not in inside]
         if len(heads) != 1:
             firsts = ", ".join(min(sessions[sid])[1].name for sid in heads)
-            raise ValueError(f"{path}: holds {len(heads)} recording sessions (first files: {firsts}); "
+            raise SessionError(f"{path}: holds {len(heads)} recording sessions (first files: {firsts}); "
                              f"pass one file to replay its session")
         sid, first = heads[0], None
     else:

@@ -3,12 +3,14 @@ with what it is, instead of replaying nothing.
 
 `describe(path)` names the content ("an MCAP file with channels /mavlink/in, ...", "a MAVLink
 telemetry log", "an empty file", "text starting 'hello'", "binary data (PNG image)");
-`check_recording(path)` raises `NotARecording` unless the file (or a directory's MCAP files)
-holds received MAVLink this project can replay: an MCAP with a `/mavlink/in` channel, or a
-MAVLink telemetry log (.tlog: [8-byte big-endian Unix µs][MAVLink packet] records, the format
-pymavlink, MAVProxy and QGroundControl write). Only the head of a file is read, except for an
-MCAP, whose channel records are read up to the first MAVLink one (or the whole file, for one
-that has none).
+`check_recording(path)` is the one place that decides what a path is (`agent.recording.reader`
+opens it by that): a glider log (`agent.recording.gliders.detect_format`), or received MAVLink
+this project can replay -- an MCAP with a `/mavlink/in` channel (or recorded cycles), a
+directory of such MCAP files, or a MAVLink telemetry log (.tlog: [8-byte big-endian Unix µs]
+[MAVLink packet] records, the format pymavlink, MAVProxy and QGroundControl write) -- and
+raises `NotARecording` for anything else. Only the head of a file is read, except for an MCAP,
+whose channel records are read up to the first MAVLink one (or the whole file, for one that
+has none).
 """
 
 from __future__ import annotations
@@ -23,10 +25,11 @@ from mcap.stream_reader import StreamReader
 
 from agent.core.mavlink import frame_length, mavlink
 from agent.recording.channels import TOPIC_CYCLE
-from agent.recording.gliders import FORMATS, detect_format
+from agent.recording.exceptions import NotARecording, UnknownFormat
+from agent.recording.gliders import detect_format
 from agent.recording.recorder import RAW_TOPICS
+from agent.recording.well_known import GLIDER_FORMATS, MCAP_MAGIC, Format
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 HEAD_BYTES = 64 * 1024
 MIN_MAVLINK_FRAMES = 3         # consecutive CRC-valid frames at the start: random bytes never have 3
 OUR_PREFIXES = ("/mavlink/", "/driftnav/")
@@ -38,10 +41,6 @@ _MAGICS = ((b"\x89PNG", "PNG image"), (b"\x1f\x8b", "gzip data"), (b"PK\x03\x04"
            (b"%PDF", "PDF document"), (b"\x7fELF", "ELF executable"), (b"\x28\xb5\x2f\xfd", "zstd data"),
            (b"BZh", "bzip2 data"), (b"SQLite format 3", "SQLite database"), (b"\xff\xd8\xff", "JPEG image"),
            (b"#ROSBAG", "ROS 1 bag"), (b"\x04\x22\x4d\x18", "lz4 data"))
-
-
-class NotARecording(ValueError):
-    """The path holds nothing to replay; the message says what it holds."""
 
 
 def _mcap_topics(path: Path) -> list[str]:
@@ -159,18 +158,20 @@ def describe(path) -> str:
     return f"binary data ({path.stat().st_size} bytes starting {head[:8].hex(' ')})"
 
 
-def check_recording(path, *, format: str | None = None) -> Path:
-    """`path` if it is something replay can read (see the module docstring); else
+def check_recording(path, *, format: str | None = None) -> str:
+    """The `Format` of what `path` holds if replay can read it (see the module docstring); else
     NotARecording (or FileNotFoundError) with one line saying what it is instead. A glider
-    `format` named by the user is not second-guessed (its reader checks the files); "mavlink"
-    skips the glider formats."""
+    `format` named by the user is not second-guessed (its reader checks the files);
+    `Format.MAVLINK` skips the glider formats; any other name is an UnknownFormat."""
     path = Path(path)
+    if format not in (None, Format.MAVLINK, *GLIDER_FORMATS):
+        raise UnknownFormat(f"format {format!r}: expected {Format.MAVLINK!r} or one of {GLIDER_FORMATS}")
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file or directory")
-    if format in FORMATS:
-        return path
-    if format != "mavlink" and detect_format(path) is not None:      # a glider mission (Seaglider, Slocum, IOOS)
-        return path
+    if format in GLIDER_FORMATS:
+        return format
+    if format is None and (glider := detect_format(path)) is not None:   # a glider mission
+        return glider
     if path.is_dir():
         mcaps = sorted(path.glob("*.mcap"))
         if not mcaps:
@@ -178,19 +179,19 @@ def check_recording(path, *, format: str | None = None) -> Path:
             hint = "".join(f"; {sub} holds {kind} files: replay that" for sub, kind in inside[:1])
             raise NotARecording(f"{path}: a directory without MCAP recordings or glider logs{hint}")
         for f in mcaps:
-            check_recording(f)
-        return path
+            check_recording(f, format=Format.MAVLINK)
+        return Format.MCAP
     with open(path, "rb") as f:
         head = f.read(HEAD_BYTES)
     if head.startswith(MCAP_MAGIC):
         topics = _mcap_topics(path)
         if RAW_TOPICS["in"] in topics or TOPIC_CYCLE in topics:   # raw MAVLink, or recorded cycles
-            return path
+            return Format.MCAP
         ours = [t for t in topics if t.startswith(OUR_PREFIXES)]
         holds = _topic_list(topics) if topics else "no channels"
         if ours:
             raise NotARecording(f"{path}: MCAP without received MAVLink ({RAW_TOPICS['in']}): it holds {holds}")
         raise NotARecording(f"{path}: MCAP without driftnav/MAVLink channels: it holds {holds}")
     if _is_mavlink(head, stamped=True):
-        return path
+        return Format.TLOG
     raise NotARecording(f"{path}: not MCAP or MAVLink: {describe(path)}")

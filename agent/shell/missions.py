@@ -13,7 +13,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from agent.recording.gliders import detect_format
-from agent.recording.sniff import NotARecording, check_recording
+from agent.recording.exceptions import NotARecording
+from agent.recording.sniff import check_recording
 
 CACHE_FOLDER = "cac"
 

@@ -30,7 +30,7 @@ from agent.recording.channels import model_weights
 from agent.recording.skill import dive_forecasts
 from agent.recording.sniff import check_recording
 from agent.shell.config import ConfigError, check_output_dir, check_output_path
-from agent.shell.missions import MissionInput
+from agent.shell.missions import MissionInput, find_missions
 from agent.shell.replay import Replayed, replay
 
 EXIT_OK, EXIT_FAILED = 0, 1
@@ -268,8 +268,6 @@ def reprocess(paths, out, *, workers: int = 2, scheduler: str | None = None, con
     it finishes, write the Dataset. EXIT_OK when every mission was processed, EXIT_FAILED when
     any failed (each named with its reason; the Dataset holds the others, and is not written
     when no mission gave a surfacing). Bad input raises ValueError/OSError naming it."""
-    from agent.shell.missions import find_missions
-
     path, kind = check_output(out)
     missions, skipped = find_missions(paths)
     if skipped:

@@ -22,16 +22,16 @@ Which recordings belong (`plan_resume`, the rule):
    mission killed several times is rebuilt whole.
 
 How (`rebuild`): the chain's received packets (`/mavlink/in`, authenticated ones only: with
-signing on, the link never lets others reach the recorder) go through the agent's own
-`on_message`, passive (nothing sent, no mission client), estimation inline and in order,
-nothing recorded again -- exactly what replay does, into the live Agent object itself. So the
-cycles, the hyperparameters, the latched autopilot, MISSION_CURRENT, the time mapping and the
-detector's state come out as replay gives them, and an open dive (its DR restart point is the
-last fix before the kill) carries on into the live stream. The intended plan is the chain's
-latest complete mission download (MISSION_COUNT and items from the autopilot to us: what the
-autopilot holds now is our compensated plan, not the intent); with `--mission`, the intent is
-not uploaded again when the chain shows an accepted upload. Uploads come back from the chain's
-`/driftnav/upload` records.
+signing on, the link never lets others reach the recorder) go through the live core itself by
+the feed loop replay uses (`agent.shell.feed`), passive (nothing sent, no mission client),
+estimation inline and in order, nothing recorded again. So the cycles, the hyperparameters,
+the latched autopilot, MISSION_CURRENT, the time mapping and the detector's state come out as
+replay gives them, and an open dive (its DR restart point is the last fix before the kill)
+carries on into the live stream. The intended plan is the chain's latest complete mission
+download (MISSION_COUNT and items from the autopilot to us: what the autopilot holds now is
+our compensated plan, not the intent), read from both directions' packets by
+`agent.navigation.transcript`; with `--mission`, the intent is not uploaded again when the
+chain shows an accepted upload. Uploads come back from the chain's `/driftnav/upload` records.
 
 Live (`Resumer`): the link starts at once; while the rebuild runs in a thread, live packets
 are recorded on arrival and queued; when it is done they go through the agent in order and
@@ -50,13 +50,13 @@ from pathlib import Path
 
 from agent.agentcore import AgentCore
 from agent.core.identity import AutopilotIdentity
-from agent.core.mavlink import COMPANION_COMPONENT
-from agent.core.plans import item_from_msg, waypoints
-from agent.navigation.plan_watch import PlanWatch
+from agent.core.plans import waypoints
+from agent.navigation.transcript import MissionTranscript
 from agent.recording import channels
-from agent.recording.readers import DecodeStats, decode, iter_mcap_json, iter_mcap_raw, iter_raw
+from agent.recording.reader import open_recording
 from agent.recording.sessions import RESUME_METADATA_NAME, Session, find_sessions
 from agent.shell.driver import ActionRunner
+from agent.shell.feed import feed
 
 log = logging.getLogger("driftnav.shell.resume")
 
@@ -116,7 +116,7 @@ def session_identity(session: Session) -> AutopilotIdentity:
     """The autopilot a session heard: its first autopilot HEARTBEAT, that autopilot's
     AUTOPILOT_VERSION and any sign of a simulator, from the first `_IDENTITY_SCAN_PACKETS`."""
     ident = AutopilotIdentity()
-    for k, (_, msg) in enumerate(decode(iter_mcap_raw(session.files[0]))):
+    for k, (_, msg) in enumerate(open_recording([session.files[0]])):
         ident.observe(msg)
         if k >= _IDENTITY_SCAN_PACKETS or (ident.uid is not None and k >= _SIM_SCAN_PACKETS):
             break
@@ -158,65 +158,6 @@ def plan_resume(log_dir, *, now_s: float, identity: AutopilotIdentity, exclude_s
 
 
 # ----------------------------------------------------------------------------- rebuilding
-class MissionObserver:
-    """The intended plan and the uploads, as the recorded mission traffic tells them.
-
-    Mirrors the agent's own reasoning with its `PlanWatch`: our uploads (MISSION_COUNT and
-    items we sent, on /mavlink/out) and the autopilot's answers to them; every complete
-    download (MISSION_COUNT and items the autopilot sent us) is classified like the live agent
-    does -- "first" or "operator" make it the intent, "own" (one of our compensated plans read
-    back) does not.
-    """
-
-    def __init__(self) -> None:
-        self.plan: list | None = None
-        self.upload_accepted = False
-        self.watch = None
-        self._down: tuple[int, dict] | None = None
-        self._up: tuple[int, dict] | None = None
-
-    def handle(self, msg, autopilot: int | None, direction: str) -> None:
-        kind = msg.get_type()
-        if kind not in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_ACK") or autopilot is None \
-                or getattr(msg, "mission_type", 0) != 0:
-            return
-        if self.watch is None:
-            self.watch = PlanWatch(autopilot, autopilot, COMPANION_COMPONENT)
-        if direction == "out":
-            if msg.get_srcComponent() != COMPANION_COMPONENT or msg.target_system != autopilot:
-                return
-            if kind == "MISSION_COUNT":
-                self._up = (int(msg.count), {})
-            elif kind != "MISSION_ACK" and self._up is not None:
-                self._up = self._complete(self._up, msg, self.watch.own_upload_started)
-            return
-        if msg.get_srcSystem() != autopilot or msg.target_component not in (0, COMPANION_COMPONENT):
-            return
-        if kind == "MISSION_COUNT":
-            self._down = (int(msg.count), {})
-        elif kind == "MISSION_ACK":
-            accepted = msg.type == 0
-            self.upload_accepted |= accepted
-            self.watch.own_upload_finished(accepted)
-        elif self._down is not None:
-            self._down = self._complete(self._down, msg, self._downloaded)
-
-    @staticmethod
-    def _complete(state, msg, done):
-        count, items = state
-        if 0 <= msg.seq < count:
-            items[int(msg.seq)] = item_from_msg(msg)
-        if len(items) < count:
-            return state
-        done([items[i] for i in range(count)])
-        return None
-
-    def _downloaded(self, items: list) -> None:
-        verdict = self.watch.classify(items)
-        if verdict in ("first", "operator") and waypoints(items):
-            self.plan = items
-
-
 class _Prefix(logging.Filter):
     """Prefix "resume: " to log lines of one thread (the rebuild's)."""
 
@@ -230,40 +171,41 @@ class _Prefix(logging.Filter):
         return True
 
 
-
-
 def rebuild(core: AgentCore, runner: ActionRunner, files, should_stop=lambda: False) -> ResumeReport:
     """Feed `files`' received packets through `core` (not steering) with `runner` (inline
     estimation, no sending, nothing re-recorded but the origin metadata), then hand the core
-    what the recordings say of the plan. Stops early, keeping what it rebuilt, when
-    `should_stop()` turns true."""
+    what the recordings say of the plan (`MissionTranscript`, from both directions' packets).
+    Stops early, keeping what it rebuilt, when `should_stop()` turns true."""
     report = ResumeReport(files=[Path(f) for f in files])
     t0 = time.monotonic()
-    observer = MissionObserver()
-    stats = DecodeStats()
+    transcript = MissionTranscript()
     prefix = _Prefix(threading.get_ident())
     loggers = [logging.getLogger(n) for n in _PREFIXED_LOGGERS]
     for lg in loggers:
         lg.addFilter(prefix)
     uploads: list[dict] = []
+
+    def heard(packet) -> bool:
+        transcript.handle(packet.msg, core.target_system, packet.raw.direction)
+        if packet.raw.direction != "in":
+            return False
+        report.packets += 1
+        if not report.packets & 1023 and should_stop():
+            report.error = "the agent is stopping"
+            return True
+        return False
+
     try:
-        for raw, msg in decode(iter_raw(report.files, directions=("in", "out")), stats=stats):
-            if raw.direction == "in":
-                runner.run(core.handle(msg, raw.packet, raw.log_time_ns))
-                report.packets += 1
-            observer.handle(msg, core.target_system, raw.direction)
-            if not report.packets & 1023 and should_stop():
-                report.error = "the agent is stopping"
-                break
-        for path in report.files:
-            uploads += [rec for _, rec in iter_mcap_json(path, channels.TOPIC_UPLOAD)]
+        recording = open_recording(report.files, directions=("in", "out"))
+        feed(core, runner, recording, on_packet=heard, finish=False)   # the dive in progress carries on live
+        uploads = recording.records(channels.TOPIC_UPLOAD)
     except Exception as exc:  # a damaged recording must not stop the agent from going live
         report.error = f"{type(exc).__name__}: {exc}"
         log.error("reading the previous recordings failed: %s; keeping what was rebuilt", report.error)
     finally:
         for lg in loggers:
             lg.removeFilter(prefix)
-    core.adopt_recorded(intended=observer.plan, intent_uploaded=observer.upload_accepted, uploads=uploads)
+    core.adopt_recorded(intended=transcript.plan, intent_uploaded=transcript.upload_accepted, uploads=uploads)
     report.cycles, report.surfacings = len(core.cycles), core.surfacings
     report.hyperparameters = dict(core.hyperparameters)
     report.detector_state = core.detector.state.name

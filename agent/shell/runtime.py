@@ -14,7 +14,6 @@ from __future__ import annotations
 import asyncio
 import ctypes
 import ctypes.util
-import json
 import logging
 import signal
 import time
@@ -25,12 +24,14 @@ from pathlib import Path
 from agent.agentcore import AgentCore, EstimationWorker
 from agent.core.config import AgentConfig
 from agent.recording import channels
-from agent.recording.recorder import Recorder, RecorderLogHandler
+from agent.recording.recorder import Recorder
 from agent.shell.driver import ActionRunner, timed_run
 from agent.shell.files import load_mission
-from agent.shell.sinks import one_sink
 from agent.shell.link import Link, load_signing_key
+from agent.shell.live_view import LiveView
 from agent.shell.resume import Resumer
+from agent.shell.sinks import close_recorder, one_sink, open_recorder
+from agent.shell.web import StatusServer, StatusSink
 
 log = logging.getLogger("driftnav.shell.runtime")
 
@@ -38,37 +39,6 @@ POLL_INTERVAL_S = 0.02
 DRAIN_TIMEOUT_S = 30.0
 LINK_DRAIN_S = 20.0         # at shutdown, handle what already arrived (the socket and what was read
                             # ahead of handling: a busy agent may hold seconds of it) before closing
-
-
-def open_recorder(config: AgentConfig, path=None, clock_ns=None) -> Recorder | None:
-    """The run's recorder (None without a log directory or path), with the core's schemas and
-    the operator's log lines on /log."""
-    if config.log_dir is None and path is None:
-        return None
-    kwargs = {"time_ns": clock_ns} if clock_ns is not None else {}
-    rec = Recorder(config.log_dir or Path(path).parent, metadata={"config": json.dumps(config.metadata(), default=str),
-                                                                    "version": "driftnav 0.1.0"},
-                   rotate_bytes=int(config.rotate_mb * 2**20), path=path, **kwargs)
-    for name, schema in channels.SCHEMAS.items():
-        rec.register_schema(name, schema)
-    handler = RecorderLogHandler(rec)
-    handler.setLevel(logging.INFO)
-    logger = logging.getLogger("driftnav")
-    if logger.getEffectiveLevel() > logging.INFO:
-        logger.setLevel(logging.INFO)     # the recording keeps the operator's lines whatever the console shows
-    logger.addHandler(handler)
-    return rec
-
-
-def close_recorder(recorder: Recorder | None) -> None:
-    """Close it and take its log handler off the "driftnav" logger."""
-    if recorder is None:
-        return
-    recorder.close()
-    logger = logging.getLogger("driftnav")
-    for h in list(logger.handlers):
-        if getattr(h, "recorder", None) is recorder:
-            logger.removeHandler(h)
 
 
 def _malloc_trim():
@@ -126,8 +96,6 @@ async def _open_views(config: AgentConfig):
     """(status sink, its HTTP server, live Foxglove view), each None unless its port is set."""
     status = server = live = None
     if config.http_port is not None:
-        from agent.shell.web import StatusServer, StatusSink
-
         status = StatusSink()
         for name, schema in channels.SCHEMAS.items():
             status.register_schema(name, schema)
@@ -135,8 +103,6 @@ async def _open_views(config: AgentConfig):
         await server.start()
         log.info("status page on http://0.0.0.0:%d/", server.port)
     if config.foxglove_port is not None:
-        from agent.shell.live_view import LiveView
-
         live = LiveView(port=config.foxglove_port)
         for name, schema in channels.SCHEMAS.items():
             live.register_schema(name, schema)

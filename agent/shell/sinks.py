@@ -1,4 +1,8 @@
-"""Fan-out of what the agent records, and feeding a recording back into sinks.
+"""What the agent records to: the run's recorder, a fan-out to several sinks, and feeding a
+recording back into sinks.
+
+`open_recorder` makes the run's MCAP recorder (live and replay alike: the core's schemas, the
+operator's log lines on /log, the configuration in its metadata) and `close_recorder` ends it.
 
 A sink is anything with the recorder's four calls: `register_schema(name, schema)`,
 `record(topic, schema_name, obj, publish_time_ns)`, `raw(direction, packet, publish_time_ns)`
@@ -17,7 +21,45 @@ import json
 import logging
 from pathlib import Path
 
+from mcap.reader import make_reader
+
+from agent.core.config import AgentConfig
+from agent.recording import channels
+from agent.recording.recorder import RAW_TOPICS, Recorder, RecorderLogHandler
+from agent.recording.well_known import MessageEncoding
+
 log = logging.getLogger("driftnav.sinks")
+
+
+def open_recorder(config: AgentConfig, path=None, clock_ns=None) -> Recorder | None:
+    """The run's recorder (None without a log directory or path), with the core's schemas and
+    the operator's log lines on /log."""
+    if config.log_dir is None and path is None:
+        return None
+    kwargs = {"time_ns": clock_ns} if clock_ns is not None else {}
+    rec = Recorder(config.log_dir or Path(path).parent, metadata={"config": json.dumps(config.metadata(), default=str),
+                                                                    "version": "driftnav 0.1.0"},
+                   rotate_bytes=int(config.rotate_mb * 2**20), path=path, **kwargs)
+    for name, schema in channels.SCHEMAS.items():
+        rec.register_schema(name, schema)
+    handler = RecorderLogHandler(rec)
+    handler.setLevel(logging.INFO)
+    logger = logging.getLogger("driftnav")
+    if logger.getEffectiveLevel() > logging.INFO:
+        logger.setLevel(logging.INFO)     # the recording keeps the operator's lines whatever the console shows
+    logger.addHandler(handler)
+    return rec
+
+
+def close_recorder(recorder: Recorder | None) -> None:
+    """Close it and take its log handler off the "driftnav" logger."""
+    if recorder is None:
+        return
+    recorder.close()
+    logger = logging.getLogger("driftnav")
+    for h in list(logger.handlers):
+        if getattr(h, "recorder", None) is recorder:
+            logger.removeHandler(h)
 
 
 class Fanout:
@@ -72,14 +114,12 @@ def one_sink(*sinks):
     return None if not present else present[0] if len(present) == 1 else Fanout(*present)
 
 
-RAW_DIRECTIONS = {"/mavlink/in": "in", "/mavlink/out": "out"}
+RAW_DIRECTIONS = {RAW_TOPICS[d]: d for d in ("in", "out")}
 
 
 def feed_recording(path, sink, *, raw: bool = True) -> int:
     """Play an MCAP recording into `sink` as the agent recorded it (schemas, JSON records with
     their publish times, and with `raw` the MAVLink packets); returns the messages fed."""
-    from mcap.reader import make_reader
-
     n = 0
     seen: set[str] = set()
     with open(Path(path), "rb") as f:
@@ -89,7 +129,7 @@ def feed_recording(path, sink, *, raw: bool = True) -> int:
                     sink.raw(RAW_DIRECTIONS[channel.topic], message.data, message.publish_time)
                     n += 1
                 continue
-            if channel.message_encoding != "json" or schema is None:
+            if channel.message_encoding != MessageEncoding.JSON or schema is None:
                 continue
             if schema.name not in seen:
                 seen.add(schema.name)

@@ -23,6 +23,7 @@ import numpy as np
 
 from agent.recording.channels import SUMMARY_CYCLE_KEYS
 from agent.shell.replay import replay
+from agent.tools.fieldmap import plot_log
 
 SQUARE_KM = 10.0
 SURFACE_S = 600.0
@@ -283,8 +284,6 @@ def run_demo(args) -> int:
         print("replay of the MCAP: nothing to compare (no cycles)")
     png = args.png or run_dir / "map.png"
     try:
-        from agent.tools.fieldmap import plot_log
-
         plot_log(mcaps[0], png)
         print(f"map (paper Fig. 3): {png}")
     except Exception as exc:  # the plot is a bonus; the run stands without it

@@ -1,9 +1,10 @@
 """Current maps for planners, and the paper's Fig. 3 for a log.
 
-Both rebuild the final estimate by replaying the log's raw MAVLink through the core
-(deterministic, so it is the estimate the agent had), then evaluate it where asked and when
-asked: `--time` is a UTC instant (`2026-12-16T12:00:00Z`), `now`, or an offset from the latest
-surfacing (`+3h`, `-30m`, `+2d`, `+90s`). A static model gives the same field at every time; the
+Both rebuild the final estimate through the core (`agent.shell.replay.recorded_estimate`: from
+the cycles the recording holds, else by replaying the log; deterministic, so it is the estimate
+the agent had), then evaluate it where asked and when asked: `--time` is a UTC instant
+(`2026-12-16T12:00:00Z`), `now`, or an offset from the latest surfacing (`+3h`, `-30m`, `+2d`,
+`+90s`). A static model gives the same field at every time; the
 space-time model's field evolves, and its uncertainty grows away from the data.
 """
 
@@ -21,8 +22,6 @@ from pathlib import Path
 import numpy as np
 
 from agent.recording.channels import TOPIC_UPLOAD
-from agent.recording.readers import is_mcap, iter_mcap_json
-from agent.recording.sessions import session_files
 from agent.shell.replay import recorded_estimate
 
 
@@ -237,7 +236,7 @@ def plot_log(log_path, png_path, config=None, when: FieldTime | None = None, now
                     color="tab:red", fontweight="bold")
     slat, slon = frame.to_latlon(ups[0].surfaced.cycle.dr_en_m[:1])
     ax.plot(slon, slat, "s", color="tab:green", ms=9, mec="k", label="start", zorder=5)
-    uploads = [rec for f in session_files(log_path) if is_mcap(f) for _, rec in iter_mcap_json(f, TOPIC_UPLOAD)]
+    uploads = rep.recording.records(TOPIC_UPLOAD)
     targets = {(a["target_lat"], a["target_lon"]) for rec in uploads for a in rec["aims"]}
     if targets:
         tlat, tlon = zip(*sorted(targets))

@@ -128,7 +128,7 @@ def recorded_run(sim: SimConfig, config: AgentConfig, mcap_path) -> Harness:
     """`Harness(sim, config).run()` with the agent's recorder writing `mcap_path` (the live
     wiring's recording, on the harness's clock counted from the simulator's epoch: a host's Unix
     clock, as a .tlog written from the recording needs)."""
-    from agent.shell.runtime import close_recorder, open_recorder
+    from agent.shell.sinks import close_recorder, open_recorder
 
     box: list[Harness] = []
     rec = open_recorder(config, path=mcap_path,

@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections import Counter
 from pathlib import Path
 
+from agent.recording.exceptions import NotARecording, UnknownFormat
 from agent.recording.gliders.ioos import is_ioos, read_ioos
 from agent.recording.gliders.mission import FORMATS, CurrentMeasurements, GliderDive, GliderMission
 from agent.recording.gliders.netcdf import NetCDF4Unreadable, unreadable_netcdf4
@@ -71,10 +72,10 @@ def open_glider(path, *, format: str | None = None, current_correction: str = "a
     """
     fmt = format or detect_format(path)
     if fmt is None:
-        raise ValueError(f"{path}: not a recognised glider log (expected Seaglider NetCDF, Slocum "
-                         f"dbd/sbd, or IOOS NetCDF profiles; force one with format=...)")
+        raise NotARecording(f"{path}: not a recognised glider log (expected Seaglider NetCDF, Slocum "
+                            f"dbd/sbd, or IOOS NetCDF profiles; force one with format=...)")
     if fmt not in FORMATS:
-        raise ValueError(f"format {fmt!r}: expected one of {FORMATS}")
+        raise UnknownFormat(f"format {fmt!r}: expected one of {FORMATS}")
     if current_correction not in CORRECTION_MODES:
         raise ValueError(f"current_correction {current_correction!r}: expected one of {CORRECTION_MODES}")
     if fmt == "seaglider":

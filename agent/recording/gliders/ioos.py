@@ -51,6 +51,11 @@ def _profile(f) -> tuple[np.ndarray, str | None]:
     return np.column_stack([np.broadcast_to(c, (n,)) for c in cols]), vehicle
 
 
+# The IOOS archive gives no error for its depth-averaged currents; a glider's DAC comes from its
+# flight model and two fixes, good to a few cm/s (Seaglider basestations report 1-3 cm/s).
+DAC_STD_MPS = 0.03
+
+
 def read_ioos(path) -> GliderMission:
     """All depth-averaged currents under `path` (a profile file, a folder of them, or a list)."""
     files = netcdf_files(path, is_ioos)

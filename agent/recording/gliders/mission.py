@@ -12,8 +12,7 @@ import numpy as np
 
 from agent.core.geo import LocalFrame
 from agent.core.records import Cycle
-
-FORMATS = ("seaglider", "slocum", "ioos")
+from agent.recording.well_known import GLIDER_FORMATS as FORMATS
 
 
 def displaced_en_m(frame: LocalFrame, start_latlon_deg, local_en_m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

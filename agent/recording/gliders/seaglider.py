@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 from agent.core.geo import LocalFrame
 from agent.core.records import Cycle
+from agent.recording.exceptions import NoDives
 from agent.recording.gliders.mission import GliderDive, GliderMission, displaced_en_m
 from agent.recording.gliders.netcdf import netcdf_files, open_netcdf, variable_names
 from agent.recording.gliders.units import si_factor, unit_text, unix_time_s
@@ -254,7 +255,7 @@ def read_seaglider(path) -> GliderMission:
             notes=(f"track: {source}",)))
         previous_dac = dac
     if not out:
-        raise ValueError(f"{path}: no dive found in {len(files)} Seaglider files: " + "; ".join(notes))
+        raise NoDives(f"{path}: no dive found in {len(files)} Seaglider files: " + "; ".join(notes))
     vehicle = dives[0].attr("platform_id") or (f"SG{int(dives[0].attr('glider')):03d}" if dives[0].attr("glider") is not None else "seaglider")
     notes.insert(0, "through-water track: " + "; ".join(sorted(sources)) + ", from GPS2; drift = GPS - its end")
     notes.insert(1, "onboard forecast for dive k = basestation depth-averaged current of dive k-1")

@@ -39,6 +39,7 @@ import numpy as np
 
 from agent.core.geo import LocalFrame
 from agent.core.records import Cycle
+from agent.recording.exceptions import NoDives
 from agent.recording.gliders.mission import GliderDive, GliderMission, displaced_en_m
 from agent.recording.gliders.slocum_geo import (grid_convergence_deg, grid_to_true_en, nmea_ok, nmea_to_deg,
                                                 utm_central_meridian_deg, UTM_ZONE_WIDTH_DEG)
@@ -310,18 +311,18 @@ def _correction_in_force(mode: str, s: SlocumSeries, t_down: float) -> bool | No
     return None if flag is None else bool(flag)
 
 
-def _no_dive(s: SlocumSeries, fixes, late: int, invalid: int, depths: _Depths, notes) -> ValueError:
+def _no_dive(s: SlocumSeries, fixes, late: int, invalid: int, depths: _Depths, notes) -> NoDives:
     depth = (f"{depths.time_s.size} {depths.what.split()[0]} samples ({int(depths.under.sum())} underwater, "
              f"{len(depths.runs())} underwater stretches)")
     files = f"{s.files} file{'s' * (s.files != 1)}" if s.files else "the log"
-    return ValueError(f"{s.vehicle}: no dive found in {files}: {len(fixes)} surface GPS fixes "
-                      f"({late} stamped underwater and {invalid} marked invalid by m_gps_status dropped), {depth}"
-                      + ("; " + "; ".join(notes) if notes else ""))
+    return NoDives(f"{s.vehicle}: no dive found in {files}: {len(fixes)} surface GPS fixes "
+                   f"({late} stamped underwater and {invalid} marked invalid by m_gps_status dropped), {depth}"
+                   + ("; " + "; ".join(notes) if notes else ""))
 
 
 def slocum_mission(s: SlocumSeries, *, current_correction: str = "auto") -> GliderMission:
     """Dives of a Slocum log given as parameter series (what `read_slocum` gets from dbdreader).
-    ValueError, saying what the log holds, when it has no dive."""
+    NoDives, saying what the log holds, when it has no dive."""
     if current_correction not in CORRECTION_MODES:
         raise ValueError(f"current_correction {current_correction!r}: expected one of {CORRECTION_MODES}")
     fixes, invalid = _fixes(s)

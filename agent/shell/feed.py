@@ -1,0 +1,55 @@
+"""The feed loop: what a recording holds, through one `AgentCore`, on the recording's clock.
+
+Replay, the estimate behind `field` and `plot`, and resume's rebuild all drive a core this one
+way. Each item `agent.recording.reader.open_recording` yields goes to the core's entry point for
+it at the item's time -- a received packet to `handle`, a frame to `set_frame`, a surfacing to
+`handle_surfacing` (a glider's dive or a recorded cycle: the estimation path without the
+detector), measurements to `handle_measurements` -- and the actions it returns to the caller's
+`ActionRunner`, whose clock is the recording's own (`Recording.clock_ns`) wherever the driver
+wants the recording's time on what it writes. At the end of the log, `finish` decides a
+surfacing still being confirmed, unless the stream goes on live (resume).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable
+
+from agent.agentcore import AgentCore
+from agent.detection import Surfaced
+from agent.recording.reader import Recording
+from agent.recording.records import Frame, Measurements, Packet, Surfacing
+from agent.shell.driver import ActionRunner
+
+
+def surfaced(item: Surfacing) -> Surfaced:
+    """The detector's event for a surfacing a log gives (no HDOP or satellite count to say)."""
+    ev = Surfaced(item.cycle, item.dr_source, *item.fix_latlon_deg, *item.dr_latlon_deg, math.nan, -1)
+    return ev if item.speed_source is None else dataclasses.replace(ev, speed_source=item.speed_source)
+
+
+def feed(core: AgentCore, runner: ActionRunner, recording: Recording, *,
+         on_packet: Callable[[Packet], object] | None = None, finish: bool = True) -> None:
+    """Drive `core` with every item of `recording` (see the module docstring), its actions run by
+    `runner`. `on_packet(packet)` sees every packet after the core has (a sent one only there);
+    a true answer ends the feed at once. `finish`: end with the end of the log (replay)."""
+    handle, run = core.handle, runner.run
+    for item in recording:
+        kind = type(item)
+        if kind is Packet:
+            raw = item.raw
+            if raw.direction == "in":
+                run(handle(item.msg, raw.packet, raw.log_time_ns))
+            if on_packet is not None and on_packet(item):
+                return
+        elif kind is Surfacing:
+            run(core.handle_surfacing(surfaced(item), item.time_ns, item.onboard_current_en_mps, dive=item.dive))
+        elif kind is Frame:
+            run(core.set_frame(item.frame))
+        elif kind is Measurements:
+            run(core.handle_measurements(item.time_s, item.en_m, item.current_en_mps, item.std_mps, item.time_ns))
+        else:
+            raise TypeError(f"feed: {type(item).__name__} is no item of a recording")
+    if finish:
+        run(core.finish(recording.clock_ns()))
