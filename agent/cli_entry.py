@@ -6,19 +6,9 @@ other argument list goes to `agent.__main__.main` unchanged, so the subcommands 
 
 from __future__ import annotations
 
-import importlib.metadata
 import sys
 
-DISTRIBUTION = "driftnav"
-SOURCE_VERSION = "0.1.0"   # pyproject.toml's version, for a source tree that is not installed
-
-
-def package_version() -> str:
-    """The installed driftnav version, else the source tree's."""
-    try:
-        return importlib.metadata.version(DISTRIBUTION)
-    except importlib.metadata.PackageNotFoundError:
-        return SOURCE_VERSION
+from agent.version import package_version
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -135,14 +136,11 @@ LAZY_IMPORTS = {
     "agent/recording/gliders/units.py": ({"cftime"}, "start-up: only NetCDF times need it"),
     "agent/shell/live_view.py": ({"foxglove"}, "the live extra"),
     "agent/shell/reprocess.py": ({"dask", "xarray"}, "the archive extra"),
-    "agent/shell/web.py": ({"aiohttp", "agent.cli_entry"}, "aiohttp: the web extra; the version string"),
+    "agent/shell/web.py": ({"aiohttp"}, "the web extra"),
     "agent/tools/fieldmap.py": ({"matplotlib", "mpl_toolkits"}, "the plot extra"),
     "sim/gliderlogs.py": ({"h5netcdf", "scipy.io"}, "h5netcdf: a test extra; scipy.io: start-up"),
 }
 LAZY_IMPORTS["agent/__main__.py"][0].add("matplotlib")      # `plot` says so before it replays anything
-# A lazy import that still closes a cycle, until the status page's version string comes from the
-# package metadata: web -> cli_entry -> __main__ -> shell.runtime -> web.
-PENDING_CYCLE_EDGES = {("agent.shell.web", "agent.cli_entry")}
 
 
 def module_name(path: Path) -> str:
@@ -229,7 +227,7 @@ def test_no_import_cycle_among_module_level_imports():
 
 def test_lazy_imports_close_no_cycle_either():
     graph = import_graph()
-    loops = cycles({m: {t for t, _ in targets if (m, t) not in PENDING_CYCLE_EDGES} for m, targets in graph.items()})
+    loops = cycles({m: {t for t, _ in targets} for m, targets in graph.items()})
     assert not loops, f"imports (function-level ones counted) run in circles: {loops}"
 
 
@@ -244,3 +242,11 @@ def test_lazy_imports_are_counted_and_each_has_its_reason():
         print(f"  {path}: {len(mods)} ({', '.join(sorted(set(mods)))}): {LAZY_IMPORTS.get(path, ((), '?'))[1]}")
     assert not unexplained, (f"imports inside functions without a reason (an optional extra or start-up cost) in "
                              f"LAZY_IMPORTS: {unexplained}; import them at the top of the module")
+
+
+def test_the_version_is_written_once():
+    """pyproject.toml holds it; the code reads it from the package metadata (agent.version)."""
+    version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    copies = [rel(p) for p in files("agent", "sim", "bench") if f'"{version}"' in p.read_text()
+              or f"driftnav {version}" in p.read_text()]
+    assert not copies, f"version {version} written again in {copies}"

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from agent.cli_entry import main, package_version
+from agent.cli_entry import main
+from agent.version import package_version
 
 ROOT = Path(__file__).resolve().parents[1]
 SUBCOMMANDS = ("run", "demo", "replay", "field", "plot")
@@ -21,7 +22,9 @@ SUBCOMMANDS = ("run", "demo", "replay", "field", "plot")
 
 def test_version_flag_and_pass_through(capsys):
     assert main(["--version"]) == 0
-    assert capsys.readouterr().out.strip() == f"driftnav {package_version()}"
+    version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    assert package_version() == version
+    assert capsys.readouterr().out.strip() == f"driftnav {version}"
     with pytest.raises(SystemExit) as e:
         main(["--help"])
     assert e.value.code == 0

@@ -42,6 +42,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from agent.recording import foxglove
 from agent.recording.well_known import MessageEncoding, SchemaEncoding
+from agent.version import package_version
 
 # "shed": received packets the live agent was too busy to process (recorded, never replayed, so
 # a replay sees exactly what the live core saw)
@@ -79,8 +80,8 @@ class _File:
 
 def versions() -> dict[str, str]:
     """Versions of Python and of the packages that decide what a recording holds."""
-    out = {"python": platform.python_version()}
-    for dist in ("driftnav", "numpy", "scipy", "pymavlink", "mcap"):
+    out = {"python": platform.python_version(), "driftnav": package_version()}
+    for dist in ("numpy", "scipy", "pymavlink", "mcap"):
         try:
             out[dist] = importlib.metadata.version(dist)
         except importlib.metadata.PackageNotFoundError:

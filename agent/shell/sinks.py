@@ -27,6 +27,7 @@ from agent.core.config import AgentConfig
 from agent.recording import channels
 from agent.recording.recorder import RAW_TOPICS, Recorder, RecorderLogHandler
 from agent.recording.well_known import MessageEncoding
+from agent.version import package_version
 
 log = logging.getLogger("driftnav.sinks")
 
@@ -38,7 +39,7 @@ def open_recorder(config: AgentConfig, path=None, clock_ns=None) -> Recorder | N
         return None
     kwargs = {"time_ns": clock_ns} if clock_ns is not None else {}
     rec = Recorder(config.log_dir or Path(path).parent, metadata={"config": json.dumps(config.metadata(), default=str),
-                                                                    "version": "driftnav 0.1.0"},
+                                                                    "version": f"driftnav {package_version()}"},
                    rotate_bytes=int(config.rotate_mb * 2**20), path=path, **kwargs)
     for name, schema in channels.SCHEMAS.items():
         rec.register_schema(name, schema)

@@ -29,6 +29,7 @@ from typing import Any
 
 from agent.core.mavlink import MAGIC_V1, MAGIC_V2, mavlink
 from agent.recording import channels, foxglove
+from agent.version import package_version
 
 log = logging.getLogger("driftnav.web")
 
@@ -270,8 +271,6 @@ def make_app(status: StatusSink, *, version: str | None = None):
     from aiohttp import web
 
     if version is None:
-        from agent.cli_entry import package_version
-
         version = package_version()
     index = _page_file("index.html").replace(b"{{REFRESH_MS}}", str(int(REFRESH_S * 1000)).encode())
     files = {name: (_page_file(name), ctype) for name, ctype in _PAGE_FILES.items()}
