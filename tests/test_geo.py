@@ -11,11 +11,7 @@ from agent.core.geo import (
     Px4Ned,
     TangentNed,
     autopilot_ned,
-    en_to_ned,
-    from_degE7,
     infer_autopilot_origin,
-    ned_to_en,
-    to_degE7,
     wrap_lon_deg,
 )
 
@@ -157,27 +153,6 @@ def test_scalar_and_array_shapes():
         LocalFrame(float("nan"), 0.0)
 
 
-def test_ned_en_swap():
-    ned = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
-    assert np.array_equal(ned_to_en(ned), [[2.0, 1.0], [5.0, 4.0]])
-    assert np.array_equal(ned_to_en([7.0, 8.0]), [[8.0, 7.0]])
-    assert np.array_equal(en_to_ned([[2.0, 1.0]], 3.0), [[1.0, 2.0, 3.0]])
-    assert np.array_equal(ned_to_en(en_to_ned([[2.0, 1.0], [5.0, 4.0]])), [[2.0, 1.0], [5.0, 4.0]])
-
-
-def test_degE7():
-    assert from_degE7(-338765432) == -33.8765432
-    assert from_degE7(1800000000) == 180.0
-    assert to_degE7(-33.8765432) == -338765432
-    assert to_degE7(151.20000006) == 1512000001 and to_degE7(151.20000004) == 1512000000
-    assert to_degE7(0.00000006) == 1 and to_degE7(-0.00000006) == -1
-    assert isinstance(to_degE7(12.3), int) and isinstance(from_degE7(123), float)
-    vals = np.array([-1800000000, -1, 0, 1, 123456789, 1799999999])
-    assert np.array_equal(to_degE7(from_degE7(vals)), vals)
-    with pytest.raises(ValueError):
-        to_degE7(float("nan"))
-
-
 # ---------------------------------------------------------------- autopilot conventions
 def test_ardupilot_ne_worked_by_hand():
     """Location::get_distance_NE from (-32.0, 115.0) to (-31.991, 115.01), by hand:
@@ -197,7 +172,7 @@ def test_ardupilot_differs_from_the_tangent_plane_as_expected():
     """30 km east of the origin on its parallel at 32 S: ArduPilot says due east; the tangent
     plane puts the point x^2 tan(lat) / 2N poleward (~44 m); north scales differ by ~0.4 %."""
     lat0, lon0 = -32.0, 151.0
-    ned = ArduPilotNed(to_degE7(lat0), to_degE7(lon0))
+    ned = ArduPilotNed(round(lat0 * 1e7), round(lon0 * 1e7))
     lat, lon = ned.to_latlon([0.0], [30_000.0])
     assert lat[0] == pytest.approx(lat0, abs=1e-12)
     en = LocalFrame(lat0, lon0).to_en_m(lat, lon)[0]

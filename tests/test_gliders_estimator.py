@@ -7,7 +7,7 @@ import pytest
 
 from agent.estimation.estimator import CurrentEstimator, validate_cycle
 from agent.recording.gliders import open_glider
-from agent.recording.skill import dive_forecasts, forecast_skill, glider_forecasts
+from agent.recording.skill import dive_forecasts, forecast_skill
 from sim.gliderlogs import simulate_mission, write_ioos_profiles, write_seaglider_mission
 
 
@@ -29,8 +29,6 @@ def test_seaglider_mission_through_the_estimator_and_skill_report(tmp_path):
     # A near-steady current learned from the earlier dives: forecasts within 10 % of a ~1.4 km drift.
     assert rep.driftnav_rms_m < 0.1 * mean_drift_m
     assert rep.line().startswith("next-dive drift forecast RMS: driftnav ")
-    same = forecast_skill(glider_forecasts(m.dives, [None] + predicted[1:]))
-    assert same.to_dict() == rep.to_dict()
 
 
 def test_ioos_measurements_feed_the_estimator(tmp_path):

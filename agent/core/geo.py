@@ -115,36 +115,6 @@ def wrap_lon_deg(lon_deg):
     return (np.asarray(lon_deg, dtype=np.float64) + 180.0) % 360.0 - 180.0
 
 
-def ned_to_en(ned) -> np.ndarray:
-    """(N, 2) east/north from MAVLink NED rows (x = north, y = east, optional z = down)."""
-    a = np.atleast_2d(np.asarray(ned, dtype=np.float64))
-    if a.shape[-1] not in (2, 3):
-        raise ValueError(f"ned_to_en: rows must have 2 or 3 columns, got shape {a.shape}")
-    return a[:, [1, 0]].copy()
-
-
-def en_to_ned(en_m, down_m=0.0) -> np.ndarray:
-    """(N, 3) MAVLink north/east/down from east/north rows and a depth (down > 0 underwater)."""
-    en = np.asarray(en_m, dtype=np.float64).reshape(-1, 2)
-    down = np.broadcast_to(np.asarray(down_m, dtype=np.float64), (en.shape[0],))
-    return np.column_stack([en[:, 1], en[:, 0], down])
-
-
-def from_degE7(value):
-    """Degrees from MAVLink's integer 1e-7 degrees (float for a scalar, array for arrays)."""
-    a = np.asarray(value, dtype=np.float64) / 1e7
-    return float(a) if a.ndim == 0 else a
-
-
-def to_degE7(deg):
-    """MAVLink's integer 1e-7 degrees, rounded to nearest (int for a scalar)."""
-    a = np.asarray(deg, dtype=np.float64)
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"to_degE7: non-finite degrees {deg!r}")
-    r = np.rint(a * 1e7).astype(np.int64)
-    return int(r) if r.ndim == 0 else r
-
-
 # ---------------------------------------------------------------- autopilot conventions
 # ArduPilot, libraries/AP_Common/Location.cpp and AP_Math/definitions.h: metres per 1e-7 deg
 # of latitude on a sphere of radius 6378100 m (RADIUS_OF_EARTH).

@@ -206,11 +206,6 @@ class Ensemble:
         return dict(zip(self.members, self._now()[1].tolist()))
 
     @property
-    def log_scores_(self) -> dict[str, float]:
-        """Each member's summed one-step log predictive density (nats) over the scored dives."""
-        return dict(zip(self.members, self._fitted().log_densities.sum(axis=0).tolist()))
-
-    @property
     def members_(self) -> dict[str, CurrentEstimator]:
         return dict(zip(self.members, self._fitted().members))
 

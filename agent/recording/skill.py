@@ -70,16 +70,6 @@ def dive_forecasts(dives: Sequence[int | str], durations_s, measured_drift_en_m,
     return out
 
 
-def glider_forecasts(dives, predicted_drift_en_m) -> list[DiveForecast]:
-    """DiveForecasts for glider dives (objects with `dive`, `duration_s`, `drift_en_m` and
-    `onboard_forecast_en_mps`, e.g. `GliderDive`) and the estimator's per-dive predicted drift
-    (None, or the estimator's zeros, for the first dive: it had nothing to forecast from)."""
-    dives = list(dives)
-    predicted = [None if k == 0 else p for k, p in enumerate(predicted_drift_en_m)]
-    return dive_forecasts([d.dive for d in dives], [d.duration_s for d in dives], [d.drift_en_m for d in dives],
-                          predicted, [d.onboard_forecast_en_mps for d in dives])
-
-
 def _rms(x: list[float]) -> float | None:
     return float(np.sqrt(np.mean(np.square(x)))) if x else None
 
