@@ -250,3 +250,30 @@ def test_the_version_is_written_once():
     copies = [rel(p) for p in files("agent", "sim", "bench") if f'"{version}"' in p.read_text()
               or f"driftnav {version}" in p.read_text()]
     assert not copies, f"version {version} written again in {copies}"
+
+
+# The parts of the product, lowest first (docs/architecture.md draws them): a module imports
+# modules of its own part or of a part on a lower line, never one beside or above it.
+LAYERS = (("agent.core", "agent.version"),
+          ("agent.detection", "agent.estimation", "agent.navigation", "agent.recording", "sim"),
+          ("agent.agentcore",),
+          ("agent.shell",),
+          ("agent.tools",),
+          ("agent.__main__",),
+          ("agent.cli_entry",))
+
+
+def test_each_part_imports_only_its_own_and_the_parts_below():
+    def part(module: str) -> tuple[int, str] | None:
+        return next(((k, p) for k, parts in enumerate(LAYERS) for p in parts if under(module, p)), None)
+
+    bad = []
+    for module, targets in import_graph().items():
+        here = part(module)
+        if here is None:
+            continue
+        for target, _ in targets:
+            there = part(target)
+            if there is not None and there[1] != here[1] and there[0] >= here[0]:
+                bad.append(f"{module} -> {target}")
+    assert not bad, f"imports beside or above their part: {sorted(bad)}"
