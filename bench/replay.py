@@ -36,7 +36,8 @@ from pathlib import Path
 from mcap.reader import make_reader
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.recording.readers import DecodeStats, decode, iter_mcap_raw
+from agent.recording.reader import open_recording
+from agent.recording.readers import DecodeStats
 from agent.recording.recorder import Recorder, versions
 from agent.shell.replay import replay
 from bench.report import utc_stamp, write_json
@@ -86,8 +87,8 @@ def pure_decode(path: Path) -> int:
 
 
 def our_decode(path: Path) -> int:
-    """Our reader and decoder alone (what replay feeds the agent)."""
-    return sum(1 for _ in decode(iter_mcap_raw(path)))
+    """Our reader and decoder alone (`open_recording`: what replay feeds the agent)."""
+    return sum(1 for _ in open_recording(path))
 
 
 def timed(fn, *args, **kwargs):

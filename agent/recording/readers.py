@@ -1,4 +1,6 @@
-"""Readers for recorded MAVLink: driftnav MCAP files and MAVLink telemetry logs (.tlog).
+"""The framing under `agent.recording.reader`: recorded MAVLink packets out of driftnav MCAP
+files and MAVLink telemetry logs (.tlog), and their decoding. Open a recording with
+`open_recording`; this module is its file-level part.
 
 MCAP: a recorder killed with SIGKILL leaves a file without summary and footer, maybe with a
 half-written record at the end. mcap's own readers either need the footer (SeekingReader) or
