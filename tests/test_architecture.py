@@ -127,8 +127,9 @@ PROJECT = ("agent", "sim", "bench", "tests")
 # loads numpy, scipy and the modules of the other commands). Matched by module prefix. The
 # benches and tests import inside their runs on purpose and are not held to this.
 LAZY_IMPORTS = {
-    "agent/__main__.py": ({"agent.shell", "agent.tools", "agent.recording.sniff", "numpy"},
-                          "start-up: each command loads what it needs after checking its arguments"),
+    "agent/__main__.py": ({"agent.shell", "agent.tools", "agent.recording.sniff", "numpy", "matplotlib"},
+                          "start-up: each command loads what it needs after checking its arguments "
+                          "(`plot` checks matplotlib before it replays anything)"),
     "agent/cli_entry.py": ({"agent.__main__"}, "start-up: `driftnav --version` loads nothing else"),
     "agent/recording/archive.py": ({"xarray"}, "the archive extra"),
     "agent/recording/gliders/netcdf.py": ({"h5py", "scipy.io"}, "h5py: the netcdf4 extra; scipy.io: start-up"),
@@ -140,7 +141,6 @@ LAZY_IMPORTS = {
     "agent/tools/fieldmap.py": ({"matplotlib", "mpl_toolkits"}, "the plot extra"),
     "sim/gliderlogs.py": ({"h5netcdf", "scipy.io"}, "h5netcdf: a test extra; scipy.io: start-up"),
 }
-LAZY_IMPORTS["agent/__main__.py"][0].add("matplotlib")      # `plot` says so before it replays anything
 
 
 def module_name(path: Path) -> str:
@@ -242,6 +242,8 @@ def test_lazy_imports_are_counted_and_each_has_its_reason():
         print(f"  {path}: {len(mods)} ({', '.join(sorted(set(mods)))}): {LAZY_IMPORTS.get(path, ((), '?'))[1]}")
     assert not unexplained, (f"imports inside functions without a reason (an optional extra or start-up cost) in "
                              f"LAZY_IMPORTS: {unexplained}; import them at the top of the module")
+    stale = sorted(set(LAZY_IMPORTS) - set(lazy))
+    assert not stale, f"LAZY_IMPORTS lists modules without imports inside functions: {stale}"
 
 
 def test_the_version_is_written_once():
