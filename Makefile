@@ -10,7 +10,6 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 
 $(STAMP): $(PY) pyproject.toml
-	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test,plot,web,live]'
 	# MAVProxy as a router only: its full dependency set pulls ~1.3 GB of GUI libraries.
 	$(PY) -m pip install --quiet --no-deps mavproxy

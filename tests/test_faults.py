@@ -382,7 +382,7 @@ def test_near_duplicate_dives_and_a_50_km_drift_never_give_nan(tmp_path, caplog)
 
 
 def test_hundreds_of_cycles_and_estimator_failures_keep_the_last_good_estimate(caplog, monkeypatch):
-    agent = _abuse_agent(None, learn_every=75)
+    agent = _abuse_agent(None, learn_every=150)          # one learning, on the last 60 of 150 dives
     w = np.array([0.2, -0.1])
     rng = np.random.default_rng(3)
     for k in range(150):
@@ -407,7 +407,7 @@ def test_hundreds_of_cycles_and_estimator_failures_keep_the_last_good_estimate(c
         return self.hyperparameters_
 
     monkeypatch.setattr(type(agent.worker.estimator), "learn_hyperparameters", nan_learn)
-    agent.runner.deliver(agent.worker.run(LearnJob(75)))
+    agent.runner.deliver(agent.worker.run(LearnJob(150)))
     monkeypatch.undo()
     assert "re-learning the hyperparameters failed" in log_text(caplog)
     np.testing.assert_allclose(agent.worker.estimator.predict(np.zeros((1, 2)))[0], good, rtol=1e-6)

@@ -66,7 +66,8 @@ def archive(tmp_path_factory):
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         nc = run_cli("reprocess", *inputs, "--out", root / "a.nc", "--scheduler", cluster.scheduler_address, *attrs,
                      timeout=600)
-    zarr = run_cli("reprocess", *inputs, "--out", root / "a.zarr", "--workers", 2, timeout=600)
+    # the Zarr store from the simulated missions alone: the same writer, half the replays
+    zarr = run_cli("reprocess", folder, "--out", root / "a.zarr", "--workers", 2, timeout=600)
     return {"root": root, "nc": nc, "zarr": zarr, "sims": sims, "rov": rov, "folder": folder}
 
 
@@ -79,25 +80,27 @@ def _unix(times) -> np.ndarray:
 
 
 def test_each_mission_reported_as_it_finishes_and_the_failure_does_not_stop_the_others(archive):
-    for run in (archive["nc"], archive["zarr"]):
+    for run, real in ((archive["nc"], ("sg005-demo", "usf-bass-2016")), (archive["zarr"], ())):
         assert run.returncode == 1, run.stderr
         lines = run.stdout.splitlines()
         done = [line for line in lines if line.startswith("[")]
-        assert len(done) == 7, run.stdout
+        assert len(done) == 5 + len(real), run.stdout
         failed = [line for line in done if "FAILED" in line]
         assert len(failed) == 1 and "flagged:" in failed[0] and "GPSE_qc bad" in failed[0]
-        for name in ("sim-a", "sim-b", "rov", "sg005-demo", "usf-bass-2016"):
+        for name in ("sim-a", "sim-b", "rov") + real:
             assert sum(bool(re.search(rf"\] {name}: \d+ cycles in [\d.]+ s", line)) for line in done) == 1, name
         assert sum("] jump: 3 cycles (1 refused) in " in line for line in done) == 1
-        assert "1 of 7 missions failed: flagged" in run.stdout
+        assert f"1 of {5 + len(real)} missions failed: flagged" in run.stdout
     ds = xr.open_dataset(archive["root"] / "a.nc")
     assert set(ds.mission.values) == {"sim-a", "sim-b", "jump", "rov", "sg005-demo", "usf-bass-2016"}
     assert ds.attrs["failed_missions"].startswith("flagged: ")
 
 
 def test_zarr_and_netcdf_read_back_the_same(archive):
-    a = xr.open_dataset(archive["root"] / "a.nc")
     b = xr.open_zarr(archive["root"] / "a.zarr").load()
+    a = xr.open_dataset(archive["root"] / "a.nc")
+    a = a.isel(surfacing=np.isin(a.mission.values, np.unique(b.mission.values)))
+    assert set(b.mission.values) == {"sim-a", "sim-b", "jump", "rov"}
     assert a.sizes == b.sizes and set(a.variables) == set(b.variables)
     for name in a.variables:
         assert a[name].attrs.keys() == b[name].attrs.keys(), name

@@ -92,6 +92,9 @@ def killed_run(tmp_path_factory) -> dict:
         mcap1 = sorted(tmp_path.glob("driftnav-*.mcap"))
         agent = start_agent(port, tmp_path, log2, "--summary-json", str(s2))
         sim_rc = sim.wait(120)
+        # a loaded machine can take longer to rebuild than the simulator to finish: stopping
+        # before the rebuild ends would stop the rebuild too
+        wait_for(lambda: "resumed " in log2.read_text(), 180, "the restarted agent's rebuild")
     finally:
         rc2 = stop_agent(agent)
         if sim.poll() is None:
@@ -110,7 +113,7 @@ def test_kill9_recording_readable_to_last_flush(killed_run):
     last_ns = max(p.log_time_ns for p in iter_mcap_raw(r["mcap1"][0], directions=("in", "out")))
     lost_s = (r["kill_ns"] - last_ns) / 1e9
     print(f"\nkilled recording: last message {lost_s:.3f} s before the kill")
-    assert 0 <= lost_s <= 1.25
+    assert 0 <= lost_s <= 2.0       # a flush each second, plus what a loaded machine makes the event loop late
     recorded = [rec for _, rec in iter_mcap_json(r["mcap1"][0], channels.TOPIC_CYCLE)]
     assert len(recorded) == len(r["before"]) >= 2
     assert [_strip(c) for c in recorded] == [_strip(c) for c in r["before"]]

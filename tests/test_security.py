@@ -176,7 +176,9 @@ def run_mission(tmp_path: Path, *, cycles: int, agent_extra=(), sim_extra=(), in
 
 def test_signed_link_works_and_spoofers_change_nothing(tmp_path):
     key = write_key(tmp_path / "link.key")
-    r = run_mission(tmp_path, cycles=2, agent_extra=("--signing-key", key), sim_extra=("--signing-key", key),
+    # three surfacings at 1000x: two plans to land while the spoofers flood the agent's link
+    r = run_mission(tmp_path, cycles=3, agent_extra=("--signing-key", key),
+                    sim_extra=("--signing-key", key, "--speedup", "1000"),
                     injectors=[{"sysid": 1},                                        # unsigned, the autopilot's id
                                {"sysid": 1, "key": bytes(32), "timestamp": 2**47}])  # wrong key, far future
     assert r["sim_rc"] == 0 and r["agent_rc"] == 0, r["log"][-3000:]

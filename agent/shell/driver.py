@@ -73,6 +73,9 @@ class ActionRunner:
                 if self.recorder is not None:
                     self.recorder.rotate(a.reason)
             elif kind is A.SummaryChanged:
+                flush = getattr(self.recorder, "flush", None)  # views have none
+                if flush is not None:
+                    flush()  # the recording holds at least what the summary says, even after a kill -9
                 self.write_summary()
             else:
                 raise TypeError(f"unknown action {kind.__name__}")
