@@ -9,10 +9,11 @@ STAMP := $(VENV)/.installed
 $(PY):
 	$(PYTHON) -m venv $(VENV)
 
+# --no-compile: bytecode only for the modules a run imports, when it imports them (a third of the install's CPU).
 $(STAMP): $(PY) pyproject.toml
-	$(PY) -m pip install --quiet -e '.[test,plot,web,live]'
+	$(PY) -m pip install --quiet --no-compile -e '.[test,plot,web,live]'
 	# MAVProxy as a router only: its full dependency set pulls ~1.3 GB of GUI libraries.
-	$(PY) -m pip install --quiet --no-deps mavproxy
+	$(PY) -m pip install --quiet --no-compile --no-deps mavproxy
 	touch $(STAMP)
 
 # Two workers, a test module to each at a time (its module fixtures made once): the end-to-end
