@@ -13,16 +13,15 @@ $(PY):
 
 # Two install stamps: the demo needs only the package and matplotlib (its map); the tests need
 # every extra and the real peers. The test set is a superset, so it also stamps the demo's.
+# --no-compile: bytecode only for the modules a run imports, when it imports them (a third of the install's CPU).
 $(DEMO_STAMP): $(PY) pyproject.toml
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[plot]'
+	$(PY) -m pip install --quiet --no-compile -e '.[plot]'
 	touch $(DEMO_STAMP)
 
 $(STAMP): $(PY) pyproject.toml
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,plot,web,live]'
+	$(PY) -m pip install --quiet --no-compile -e '.[test,plot,web,live]'
 	# MAVProxy as a router only: its full dependency set pulls ~1.3 GB of GUI libraries.
-	$(PY) -m pip install --quiet --no-deps mavproxy
+	$(PY) -m pip install --quiet --no-compile --no-deps mavproxy
 	touch $(STAMP) $(DEMO_STAMP)
 
 # Two workers, a test module to each at a time (its module fixtures made once): the end-to-end

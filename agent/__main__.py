@@ -8,12 +8,16 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import csv
+import json
 import logging
 import re
 import sys
+import time
 from pathlib import Path
 
 from agent.core.blas import one_blas_thread
+from agent.version import package_version
 
 one_blas_thread()   # before any subcommand loads numpy
 
@@ -64,7 +68,6 @@ VERBOSE_HELP = "log debug lines too (default: info and above); accepted before o
 
 
 def _parser() -> _Parser:
-    from agent.cli_entry import package_version
     from agent.shell.config import CONNECT_HELP
 
     ap = _Parser(prog="driftnav", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -211,8 +214,6 @@ def _field_time(spec):
 
 def _resolving(call, *args, **kwargs):
     """`call` with the wall clock for `--time now`; a time the recording cannot place names --time."""
-    import time
-
     from agent.shell.config import ConfigError
     from agent.tools.fieldmap import FieldTimeError
 
@@ -326,9 +327,6 @@ def _replay(args) -> int:
 
 
 def _field(args) -> int:
-    import csv
-    import json
-
     from agent.recording.sniff import check_recording
     from agent.shell import config as cfg
 

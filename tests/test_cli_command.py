@@ -19,7 +19,8 @@ from pathlib import Path
 import pytest
 
 from agent.__main__ import _parser
-from agent.cli_entry import main, package_version
+from agent.cli_entry import main
+from agent.version import package_version
 from tests.support.cli import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,7 +32,9 @@ def test_version_flag_and_pass_through(capsys):
     with pytest.raises(SystemExit) as e:
         main(["--version"])
     assert e.value.code == 0
-    assert capsys.readouterr().out.strip() == f"driftnav {package_version()}"
+    version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    assert package_version() == version
+    assert capsys.readouterr().out.strip() == f"driftnav {version}"
     with pytest.raises(SystemExit) as e:
         main(["--help"])
     assert e.value.code == 0
@@ -44,7 +47,6 @@ def test_python_m_agent_is_driftnav():
     """The program's name and version, as a process: `python -m agent` says driftnav."""
     out = run_cli("--version")
     assert out.returncode == 0 and out.stdout.strip() == f"driftnav {package_version()}", out.stderr
-    assert package_version() == tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
     out = run_cli("replay", "--help")
     assert out.returncode == 0 and out.stdout.startswith("usage: driftnav replay "), out.stdout
 

@@ -17,6 +17,7 @@ import numpy as np
 from agent.tools.demo import (LAG_MARGIN, MAX_DEMO_SPEEDUP, ROW_HEADER, ROW_LEGEND, SQUARE_KM, SURFACE_S,
                               TIME_AWARE_TOML, comparable, cycle_row, default_timeout_s, next_speedup,
                               row_line, score, start_processes, stop_agent, truth_cycles, verdict_failures, wall_hz)
+from agent.tools.fieldmap import plot_log
 
 FIRST_PLAN_WAIT_S = 30.0   # how long the demo waits for the first plan before judging the agent too slow
 POLL_S = 0.05
@@ -249,8 +250,6 @@ def _report(at: Attempt, args, verbose: bool, t0: float) -> int:
         print("replay of the MCAP: nothing to compare (no cycles)")
     png = args.png or run_dir / "map.png"
     try:
-        from agent.tools.fieldmap import plot_log
-
         plot_log(mcaps[0], png)
         print(f"map (paper Fig. 3): {png}")
     except Exception as exc:  # the plot is a bonus; the run stands without it
