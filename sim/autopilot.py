@@ -21,7 +21,8 @@ Rules
 - Message times: `time_boot_ms` is simulated boot time; GPS `time_usec` is Unix time
   (`epoch_unix_s` + simulated time) once the receiver has had a fix since boot, else boot time.
 - Telemetry rates are sim-time rates (`STREAM_DEFAULT_HZ`, changed by SET_MESSAGE_INTERVAL /
-  REQUEST_DATA_STREAM). At high speedup a stream is thinned so its wall rate stays at most
+  REQUEST_DATA_STREAM). `speedup` starts at the configured one; a PARAM_SET of SIM_SPEEDUP (as
+  on ArduPilot SITL) changes the pace while running. At high speedup a stream is thinned so its wall rate stays at most
   `max_wall_hz` (position, GPS and attitude streams) or half that (the rest): its sim-time
   interval is max(requested, speedup / cap). At 1000x with the default cap of 200 Hz the agent
   sees a DR sample every 5 s of sim time. Events (STATUSTEXT, MISSION_ITEM_REACHED, the fix at
@@ -108,6 +109,7 @@ class Autopilot(TelemetryEncoders, CommandHandlers):
 
     def __init__(self, config: SimConfig):
         self.config = config
+        self.speedup = float(config.speedup)     # SIM_SPEEDUP may change it while running
         items = config.mission_items
         self.frame = TruthFrame(config.origin_lat_deg, config.origin_lon_deg)
         self.nav = nav_frame(config.autopilot, config.origin_lat_deg, config.origin_lon_deg)
@@ -170,7 +172,7 @@ class Autopilot(TelemetryEncoders, CommandHandlers):
         """Run whole physics steps up to target_s (at most max_steps); return due messages."""
         self._clock_s = max(self._clock_s, target_s)
         if wall_s is None:
-            wall_s = self.time_s / self.config.speedup
+            wall_s = self.time_s / self.speedup
         self._last_wall_s = wall_s
         out, self._pending = self._pending, []
         out += self.server.poll(wall_s)
@@ -247,7 +249,7 @@ class Autopilot(TelemetryEncoders, CommandHandlers):
         if iv is None:
             return None
         cap = self.config.max_wall_hz if name in FAST_STREAMS else 0.5 * self.config.max_wall_hz
-        return max(iv, self.config.speedup / cap)
+        return max(iv, self.speedup / cap)
 
     def _telemetry(self) -> list:
         out = []

@@ -18,8 +18,10 @@ from sim.telemetry import DATA_STREAMS, STREAM_DEFAULT_HZ, statustext
 
 CM_PER_M = 100.0
 MIN_INTERVAL_S = 1e-3
-PARAM_LIMITS = {"WPNAV_RADIUS": (1.0, 1e7), "WPNAV_SPEED": (1.0, MAX_SPEED_MPS * CM_PER_M)}
-READ_ONLY_PARAMS = ("SYSID_THISMAV", "SIM_SPEEDUP")
+MAX_SPEEDUP = 10_000.0
+PARAM_LIMITS = {"WPNAV_RADIUS": (1.0, 1e7), "WPNAV_SPEED": (1.0, MAX_SPEED_MPS * CM_PER_M),
+                "SIM_SPEEDUP": (1.0, MAX_SPEEDUP)}
+READ_ONLY_PARAMS = ("SYSID_THISMAV",)
 
 log = logging.getLogger("sim")
 
@@ -86,6 +88,9 @@ class CommandHandlers:
             self.runner.set_accept_radius(value / 100.0)
         elif name == "WPNAV_SPEED":
             self.runner.set_speed(value / 100.0)
+        elif name == "SIM_SPEEDUP":     # as ArduPilot SITL's: the pace changes at once, the physics not
+            self.speedup = float(value)
+            log.info("t=%9.1f s  SIM_SPEEDUP %g", self.time_s, value)
         return True
 
     # ------------------------------------------------------------------ receiving
@@ -210,6 +215,8 @@ class CommandHandlers:
         A = mavlink
         if msg_id == A.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return self._autopilot_version()
+        if msg_id == A.MAVLINK_MSG_ID_SIMSTATE:
+            return self._simstate()
         names = {getattr(A, "MAVLINK_MSG_ID_" + n): n for n in STREAM_DEFAULT_HZ}
         name = names.get(msg_id)
         return None if name is None else self._build(name)

@@ -1,7 +1,7 @@
 """The simulator's socket loop: pace simulated time against the wall clock, serve the links.
 
-`run(autopilot, transport)` advances the autopilot to `speedup` x the wall time elapsed, in
-bounded bursts when it falls behind, sends what falls due, answers what arrives, brings the
+`run(autopilot, transport)` advances the autopilot to `speedup` x the wall time elapsed (a
+changed `speedup`, SIM_SPEEDUP, paces from the moment of the change on), in bounded bursts when it falls behind, sends what falls due, answers what arrives, brings the
 link down and up for `silence_at_s` windows, and writes the truth JSON whenever a cycle event
 made it stale. The only module of the simulator that reads a clock or waits on sockets.
 """
@@ -32,7 +32,7 @@ def write_truth(ap, path) -> None:
 
 def run(ap, transport, truth_path=None, should_stop=lambda: False) -> str:
     """Serve `transport` until a stop condition; paces sim time at `speedup` x wall time."""
-    speed = float(ap.config.speedup)
+    speed = float(ap.speedup)
     wall0 = time.monotonic()
     sim0 = ap.time_s
     fds = transport.filenos()
@@ -41,6 +41,8 @@ def run(ap, transport, truth_path=None, should_stop=lambda: False) -> str:
         write_truth(ap, truth_path)
     while not ap.finished and not should_stop():
         now = time.monotonic()
+        if ap.speedup != speed:
+            sim0, wall0, speed = sim0 + (now - wall0) * speed, now, float(ap.speedup)
         target = sim0 + (now - wall0) * speed
         out = ap.advance_to(target, wall_s=now, max_steps=MAX_STEPS_PER_LOOP)
         silent = ap.in_silence()

@@ -271,5 +271,13 @@ class TelemetryEncoders:
         sw = (major << 24) | (minor << 16) | (patch << 8) | mavlink.FIRMWARE_VERSION_TYPE_OFFICIAL
         custom = list(b"d1f7na5e")
         return mavlink.MAVLink_autopilot_version_message(
-            CAPABILITIES, sw, 0, 0, 0, custom, [0] * 8, [0] * 8, 0x1209, 0x5741,
+            CAPABILITIES, sw, 0, 0, 0, custom, [0] * 8, [0] * 8, 0, 0,   # no USB ids, as ArduPilot SITL
             0x00D1F7_0000_0001 + int(self.config.seed) % 1000, [0] * 18)
+
+    def _simstate(self):
+        """SIMSTATE, ArduPilot SITL's ground truth (attitude, true position): what a simulator
+        answers when asked for it (agent.core.identity), never streamed."""
+        r = self.runner
+        lat, lon = self._truth_e7(r.vehicle.true_en_m)
+        yaw = math.atan2(math.sin(r.heading_rad), math.cos(r.heading_rad))
+        return mavlink.MAVLink_simstate_message(0.0, 0.0, yaw, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, lat, lon)

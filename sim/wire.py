@@ -2,7 +2,12 @@
 
 `Transport` owns one pymavlink connection per endpoint URL (the `--connect` one first, then
 every `--out`). It sends every message to every endpoint and receives from all of them; the
-autopilot answers on all links, as a router would, and peers filter by target ids.
+autopilot answers on all links, and peers filter by target ids. What one peer sends to another
+(the agent's STATUSTEXT to a ground station, a ground station's to the agent) is forwarded as
+ArduPilot's MAVLink_routing does it: each link learns the (system, component) pairs heard on
+it; a HEARTBEAT goes on to every other link but those its sender was heard on; a message with
+no target, or target system 0, to every other link a system was heard on; an addressed one to
+the links its target was heard on (and not at all when it is for the autopilot alone).
 
 Faults (all off by default), drawn from their own random stream so they never change the
 simulation's truth: `loss` drops a packet (either direction), `duplicate` sends an outgoing
@@ -69,6 +74,9 @@ class Transport:
         self.received = 0
         self.rejected = 0  # bad CRC, bad or missing signature
         self.silent = False
+        self.own_ids = (int(source_system), int(source_component))
+        self.routes: list[set[tuple[int, int]]] = [set() for _ in self.conns]   # per endpoint: ids heard
+        self.forwarded = 0
         self._held: list[list[list]] = [[] for _ in self.conns]  # per endpoint: [packets to wait, buf]
 
     def _chance(self, p: float) -> bool:
@@ -121,10 +129,32 @@ class Transport:
             except OSError:
                 pass  # peer not there (yet): UDP semantics, drop
 
+    def _route(self, k: int, msg) -> None:
+        """Forward `msg`, received on endpoint `k`, to the other endpoints (module docstring)."""
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if src == self.own_ids or src[0] == 0:
+            return
+        self.routes[k].add(src)
+        if len(self.conns) < 2:
+            return
+        if msg.get_type() == "HEARTBEAT":
+            to = [j for j in range(len(self.conns)) if j != k and src not in self.routes[j]]
+        else:
+            ts, tc = getattr(msg, "target_system", 0), getattr(msg, "target_component", 0)
+            own_sys, own_comp = self.own_ids
+            if ts == own_sys and tc == own_comp:
+                return                    # for the autopilot alone
+            to = [j for j in range(len(self.conns)) if j != k and any(
+                ts == 0 or (s == ts and (tc == 0 or c == tc or ts != own_sys)) for s, c in self.routes[j])]
+        buf = bytes(msg.get_msgbuf())
+        for j in to:
+            self._write(self.conns[j], buf, 1)
+            self.forwarded += 1
+
     def receive(self) -> list:
-        """Every message waiting on every endpoint (non-blocking)."""
+        """Every message waiting on every endpoint (non-blocking), each forwarded on as a router would."""
         out = []
-        for conn in self.conns:
+        for k, conn in enumerate(self.conns):
             for _ in range(1000):
                 try:
                     data = conn.recv(_UDP_MAX)
@@ -146,6 +176,7 @@ class Transport:
                     if self.silent or self._chance(self.faults.loss):
                         continue
                     self.received += 1
+                    self._route(k, msg)
                     out.append(msg)
         return out
 

@@ -1,10 +1,12 @@
-"""AgentCore's latch and its one-off requests, through the public core API."""
+"""AgentCore's latch, its one-off requests, the facts it owns (identity, clock, acceptance radius),
+through the public core API."""
 
 from __future__ import annotations
 
+import pytest
+
 from agent.agentcore import AddMetadata, AgentCore, Log, Record, RecordRaw, Send, Submit
 from agent.core.config import AgentConfig
-from agent.core.identity import AutopilotIdentity
 from agent.core.mavlink import mavlink
 from agent.recording import channels
 from tests.support.detector_stream import Sim
@@ -27,34 +29,88 @@ def _requests(actions) -> list[tuple]:
             and a.msg.command == mavlink.MAV_CMD_REQUEST_MESSAGE]
 
 
-def test_passive_core_asks_the_latched_autopilot_for_origin_and_identity_until_answered():
+def _param_requests(actions) -> list[str]:
+    return [a.msg.param_id if isinstance(a.msg.param_id, str) else a.msg.param_id.decode()
+            for a in actions if isinstance(a, Send) and a.msg.get_type() == "PARAM_REQUEST_READ"]
+
+
+def test_passive_core_asks_the_latched_autopilot_until_answered():
+    """Once latched: the EKF origin, the board (AUTOPILOT_VERSION), the simulator probe (SIMSTATE)
+    and ArduPilot's waypoint radius, each until answered; then nothing more."""
     core = AgentCore(AgentConfig(passive=True))
     assert _requests(core.poll(0)) == []                      # nobody heard: nobody to ask
     core.handle(*_heartbeat(3, 1), 0)
     assert core.target_system == 3 and core.mission is None   # passive: no mission client
-    asked = _requests(core.poll(1_000_000_000))
-    assert sorted(asked) == [(3, 1, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN),
-                             (3, 1, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)]
+    first = core.poll(1_000_000_000)
+    assert sorted(_requests(first)) == [(3, 1, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN),
+                                        (3, 1, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION),
+                                        (3, 1, mavlink.MAVLINK_MSG_ID_SIMSTATE)]
+    assert _param_requests(first) == ["WPNAV_RADIUS"]
+    assert core.accept_radius().source == "configured" and core.accept_radius().radius_m == 100.0
     origin = mavlink.MAVLink_gps_global_origin_message(-338000000, 1514000000, 0, 0)
     version = mavlink.MAVLink_autopilot_version_message(0, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1234, 0x5678,
                                                         0xABCD, [0] * 18)
-    core.handle(*_packet(origin, 3), 2_000_000_000)
-    core.handle(*_packet(version, 3), 2_000_000_000)
-    assert _requests(core.poll(10_000_000_000)) == []
+    simstate = mavlink.MAVLink_simstate_message(*[0.0] * 9, 0, 0)
+    radius = mavlink.MAVLink_param_value_message(b"WPNAV_RADIUS", 200.0, mavlink.MAV_PARAM_TYPE_REAL32, 10, 1)
+    for m in (origin, version, simstate):
+        core.handle(*_packet(m, 3), 2_000_000_000)
+    logs = [a.text for a in core.handle(*_packet(radius, 3), 2_000_000_000) if isinstance(a, Log)]
+    assert core.accept_radius().radius_m == pytest.approx(2.0) and core.accept_radius().source == "WPNAV_RADIUS"
+    assert any("WPNAV_RADIUS" in t and "2 m" in t for t in logs), logs
+    later = core.poll(10_000_000_000)
+    assert _requests(later) == [] and _param_requests(later) == []
 
 
-def test_one_latch_shared_whoever_hears_first():
-    """The link latches the run's identity before the core sees the HEARTBEAT: the core still
-    follows that autopilot and still records who it is."""
-    shared = AutopilotIdentity(wanted_system=None)
+@pytest.mark.parametrize("order", ["simstate first", "version first"])
+def test_simulated_is_decided_by_one_rule_whatever_the_order(order):
+    """ArduSub SITL sends SIMSTATE and AUTOPILOT_VERSION in either order: the identity is settled
+    only once both had their chance, and then says simulated either way; a real autopilot (no
+    SIMSTATE) is settled when the probe's wait is over, and is not."""
+    version = _packet(mavlink.MAVLink_autopilot_version_message(0, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
+                                                                0, list(b"4b6e0f0c2d1a5f0e33")), 1)
+    simstate = _packet(mavlink.MAVLink_simstate_message(*[0.0] * 9, 0, 0), 1)
+    answers = [simstate, version] if order == "simstate first" else [version, simstate]
+    sitl, real = AgentCore(AgentConfig(passive=True)), AgentCore(AgentConfig(passive=True))
+    for core in (sitl, real):
+        core.handle(*_heartbeat(1), 0)
+        core.poll(0)                                           # the requests go out at t = 0
+        assert not core.identity_settled(100_000_000)
+    sitl.handle(*answers[0], 100_000_000)
+    assert not sitl.identity_settled(100_000_000)              # one of the two answers is not enough
+    sitl.handle(*answers[1], 200_000_000)
+    real.handle(*version, 200_000_000)
+    assert sitl.identity_settled(200_000_000) and sitl.identity.simulated
+    assert not real.identity_settled(200_000_000)              # its probe may still be answered
+    assert real.identity_settled(10_000_000_000) and not real.identity.simulated
+
+
+def test_a_driver_holding_packets_hands_them_to_the_core_which_latches_once():
+    """While the resumer holds packets the core reads the autopilot's identity from them; handled
+    later, the same HEARTBEAT latches nothing again and the identity is recorded once."""
+    core = AgentCore(AgentConfig(passive=True))
     hb = _heartbeat(5)
-    assert shared.observe(hb[0])                              # the link got there first
-    core = AgentCore(AgentConfig(passive=True), identity=shared)
+    said = core.observe_autopilot(hb[0])
+    assert core.target_system == 5 and [a.text for a in said] == \
+        ["autopilot is system 5 (MAV_TYPE_SUBMARINE); companion speaks as 5/191"]
     out = core.handle(*hb, 0)
-    assert core.target_system == 5
+    assert not [a for a in out if isinstance(a, Log) and "autopilot is system" in a.text]
     meta = [a for a in out if isinstance(a, AddMetadata)]
     assert len(meta) == 1 and meta[0].data["system_id"] == 5
     assert not [a for a in core.handle(*hb, 1) if isinstance(a, AddMetadata)]   # once, until news
+
+
+def test_the_core_owns_the_vehicle_clock_and_a_reboot_resets_it():
+    """SYSTEM_TIME gives the core's Unix offset; a reboot (the boot clock steps back) forgets it, so
+    the new boot's first SYSTEM_TIME is a new offset, not a jump of the Unix time."""
+    core = AgentCore(AgentConfig(passive=True))
+    core.handle(*_heartbeat(1), 0)
+    unix0 = 1_700_000_000_000_000
+    core.handle(*_packet(mavlink.MAVLink_system_time_message(unix0 + 500_000_000, 500_000), 1), 0)
+    assert core.unix_offset_s == pytest.approx(unix0 / 1e6)
+    out = core.handle(*_packet(mavlink.MAVLink_system_time_message(unix0 + 520_000_000, 20_000), 1), 1)
+    texts = [a.text for a in out if isinstance(a, Log)]
+    assert any("rebooted" in t for t in texts) and not any("jumped" in t for t in texts), texts
+    assert core.unix_offset_s == pytest.approx(unix0 / 1e6 + 500.0)
 
 
 def test_wanted_system_is_the_only_one_latched():

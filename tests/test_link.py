@@ -13,6 +13,7 @@ import time
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from agent.core.identity import AutopilotIdentity
 from agent.shell.link import BATCH_MESSAGES, COMPANION_COMPONENT, Link, check_signature, load_signing_key
 from agent.shell.shedding import NEVER_SHED, LoadShedder, shed_class
 from tests.support.sockets import bound_udp, drain, free_udp_port
@@ -98,12 +99,19 @@ def test_signing_key_files(tmp_path):
 
 
 def _run_link(target_system, key, script) -> tuple[list, Link]:
-    """Start a udpin Link, run `script(send_to_link)` (a list of (delay_s, socket, bytes)), collect."""
+    """Start a udpin Link, run `script(send_to_link)` (a list of (delay_s, socket, bytes)), collect.
+    Without a target system the link reads the latch of an identity that observes what the link
+    delivers (as the core does in the agent)."""
     port = free_udp_port()
     got = []
+    ident = AutopilotIdentity(wanted_system=target_system)
+
+    def on_message(m, p, t):
+        ident.observe(m)
+        got.append(m)
 
     async def main():
-        link = Link(f"udpin:127.0.0.1:{port}", lambda m, p, t: got.append(m), target_system=target_system,
+        link = Link(f"udpin:127.0.0.1:{port}", on_message, target_system=lambda: ident.target_system,
                     signing_key=key, heartbeat_s=0.05)
         await link.start()
         for delay, sock, buf in script:

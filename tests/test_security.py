@@ -220,7 +220,8 @@ def test_target_system_foreign_traffic_ignored_never_forwarded(tmp_path):
     assert {m.target_system for m in outbound if hasattr(m, "target_system")} <= {0, 1}
     assert {m.get_type() for m in outbound} <= {"HEARTBEAT", "COMMAND_LONG", "MISSION_COUNT", "MISSION_ITEM_INT",
                                                 "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT", "MISSION_ACK",
-                                                "MISSION_SET_CURRENT"}
+                                                "MISSION_SET_CURRENT", "PARAM_REQUEST_READ",   # the acceptance radius
+                                                "STATUSTEXT", "NAMED_VALUE_FLOAT"}   # the ground station's report
     cycles = r["summary"]["cycles"]
     assert len(cycles) >= 1
     assert_cycles_true(cycles, r["truth_doc"])

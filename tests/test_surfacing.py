@@ -199,6 +199,21 @@ def test_reboot_mid_dive_then_next_dive_fine():
     assert ev.dr_source == "autopilot"
 
 
+def test_a_dive_under_way_when_the_detector_starts_is_dropped_with_its_reason():
+    """Started while the vehicle is already under water (ArduSub SITL, an agent started mid-dive):
+    that dive has no fix before it, so it is no cycle; it is dropped, saying so, at its surfacing
+    fix, and the next dive is a cycle as usual. Started at the surface, nothing is dropped."""
+    dives = ((100.0, 400.0), (500.0, 700.0))
+    late = Sim(dives=dives, start_s=200.0, end_s=760.0)
+    _, events = run(late.messages())
+    (dropped,) = of(events, CycleDropped)
+    assert near(dropped.time_s, 400.0) and "already under way when the agent started" in dropped.reason
+    (ev,) = of(events, Surfaced)
+    check_cycle(late, ev, 499.8, 700.0)
+    _, fresh = run(Sim(dives=dives, start_s=450.0, end_s=760.0).messages())
+    assert not of(fresh, CycleDropped) and len(of(fresh, Surfaced)) == 1
+
+
 def test_late_origin_lpn_missing_at_first():
     """No EKF origin (so no LOCAL_POSITION_NED) for the first dive; it arrives 1.5 km away later."""
     origin = (-33.8, 151.3)

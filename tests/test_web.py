@@ -78,7 +78,6 @@ def test_state_matches_the_agents_summary(fed):
         assert row["forecast_error_m"] == pytest.approx(err)
     ap = state["autopilot"]
     assert ap["type"] == "MAV_TYPE_SUBMARINE" and ap["autopilot"] == "MAV_AUTOPILOT_ARDUPILOTMEGA"
-    assert state["link"]["packets_in"] > 1000
     layers = state["map"]
     assert {f["properties"]["kind"] for f in layers["field"]} == {"current", "uncertainty"}
     assert {f["properties"]["cycle"] for f in layers["tracks"]} == {c["index"] for c in summary}

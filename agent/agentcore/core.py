@@ -13,14 +13,19 @@ the driver's time `t_ns` as an argument (the core reads no clock):
 
 The road of one message: it is recorded raw (unless the driver keeps no recording, see
 `recording`); dropped if it is a duplicate or arrived late (`SequenceFilter`); the first
-autopilot HEARTBEAT latches the target in the run's `AutopilotIdentity` (from the given
+autopilot HEARTBEAT latches the target in the core's `AutopilotIdentity` (from the given
 system, if one was given); anything not from it is ignored. From the target it feeds the
 mission scheduler (signs of a foreign plan change), the mission client (transfer replies),
-telemetry records (one handler per message type), and the surfacing detector. A `Surfaced`
-event submits an `UpdateJob` (GP-EM update, field and the compensated plan) and a
-`LearnJob`; their results become cycle, estimate, field and track records, and the
-compensated plan goes to the `MissionScheduler`, whose commands the core carries out on the
-`MissionClient` (whose replies are `Send` actions).
+telemetry records (one handler per message type), the answers to the core's own requests
+(`agent.agentcore.queries`), and the surfacing detector. A `Surfaced` event submits an
+`UpdateJob` (GP-EM update, field and the compensated plan) and a `LearnJob`; their results
+become cycle, estimate, field and track records and the ground station's report
+(`agent.agentcore.gcs`), and the compensated plan goes to the `MissionScheduler`, whose
+commands the core carries out on the `MissionClient` (whose replies are `Send` actions).
+
+One owner per fact: the core owns the autopilot's identity (drivers read `identity` and
+`target_system`; a driver holding packets back hands them to `observe_autopilot`) and its
+clock offset (the `BootClock` from SYSTEM_TIME, handed to the detector, which only reads it).
 
 The core steers (creates a mission client at the autopilot's HEARTBEAT) only when built with
 `steering=True` (the default unless the config is passive). Resume rebuilds a core with
@@ -36,8 +41,10 @@ from typing import ClassVar
 import numpy as np
 
 from agent.agentcore.actions import AddMetadata, Log, Record, RecordRaw, Rotate, Send, Submit, SummaryChanged
+from agent.agentcore.gcs import GroundStationReport
 from agent.agentcore.jobs import (LearnJob, LearnResult, MeasureJob, MeasureResult, PlanRequest, ReplanJob,
                                   ReplanResult, UpdateJob, UpdateResult)
+from agent.agentcore.queries import AutopilotQueries
 from agent.agentcore.telemetry import SequenceFilter, TelemetryRecords, system_time
 from agent.core.clock import BootClock
 from agent.core.config import AgentConfig
@@ -52,12 +59,6 @@ from agent.navigation.plan_watch import PlanWatch
 from agent.recording import channels, foxglove
 from agent.recording.skill import SkillReport, dive_forecasts, forecast_skill
 
-# Ask for GPS_GLOBAL_ORIGIN this often until it comes: one command, a few times a second, only
-# until the first dive can use the autopilot's dead reckoning (its broadcast may be lost).
-ORIGIN_REQUEST_S = 0.25
-# Ask for AUTOPILOT_VERSION (the board's unique id: which vehicle this is) this often, a few times.
-IDENTITY_REQUEST_S = 1.0
-IDENTITY_REQUESTS = 10
 AUTOPILOT_METADATA_NAME = "driftnav.autopilot"
 LOG_LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING}
 
@@ -70,7 +71,7 @@ class AgentCore:
     """Messages and results in, actions out (see the module docstring)."""
 
     def __init__(self, config: AgentConfig, *, intended: list | None = None, steering: bool | None = None,
-                 identity: AutopilotIdentity | None = None, recording: bool = True):
+                 recording: bool = True):
         self.config = config
         # False when the driver keeps no recording: then the per-packet record actions (RecordRaw,
         # the GPS and dead-reckoning LocationFix records), which it would drop, are never built
@@ -78,17 +79,18 @@ class AgentCore:
         detector = dict(config.detector)
         if config.speed_mps is not None:
             detector.setdefault("speed_mps", config.speed_mps)   # --speed-mps is the dead reckoning's speed too
-        self.detector = SurfacingDetector(DetectorConfig(**detector))
+        self._clock = BootClock()
+        self.detector = SurfacingDetector(DetectorConfig(**detector), clock=self._clock)
         self.steering = (not config.passive) if steering is None else bool(steering)
         self.mission: MissionClient | None = None
         self.scheduler: sched.MissionScheduler | None = None
         self._intended = intended
         self._upload_intent = intended is not None
         self._seq = SequenceFilter()
-        self._clock = BootClock()
         self._telemetry = TelemetryRecords()
-        self._origin_seen = False          # GPS_GLOBAL_ORIGIN since the autopilot's last boot
-        self._origin_due_s = 0.0
+        self._queries = AutopilotQueries()
+        self._gcs = GroundStationReport(enabled=not config.quiet_gcs)
+        self._radius_told: str | None = None   # the acceptance radius last logged
         self._last_surfaced: Surfaced | None = None
         self.mission_current = 0
         self.cycles: list[dict] = []
@@ -99,11 +101,8 @@ class AgentCore:
         self.failures = 0                  # messages the core could not digest
         self.dive_start_s: float | None = None
         self._frame = None
-        # shared with the link and the resumer when live: whoever hears the autopilot first latches it
-        self.identity = identity if identity is not None else AutopilotIdentity(wanted_system=config.target_system)
+        self.identity = AutopilotIdentity(wanted_system=config.target_system)
         self._identity_recorded = 0        # the identity revision last written (0: nothing learnt yet)
-        self._identity_asked = 0
-        self._identity_due_s = 0.0
         self._onboard: dict[int, np.ndarray] = {}     # cycle index -> the vehicle's own current forecast
         self._dive_names: dict[int, int | str] = {}   # cycle index -> the vehicle's own name for the dive
 
@@ -111,7 +110,17 @@ class AgentCore:
     @property
     def target_system(self) -> int | None:
         """The autopilot's system id: the one given, else the latched one."""
-        return self.config.target_system if self.config.target_system is not None else self.identity.system_id
+        return self.identity.target_system
+
+    def identity_settled(self, t_ns: int) -> bool:
+        """Whether the autopilot's identity is complete enough to decide on (which recording to
+        resume): latched, the simulator probe answered or given its time, AUTOPILOT_VERSION heard
+        or waited for (`agent.agentcore.queries`)."""
+        return self._queries.settled(t_ns / 1e9, self.identity)
+
+    def accept_radius(self):
+        """The acceptance radius plans use (`AcceptRadius`: the autopilot's, else the configured)."""
+        return self._queries.accept_radius(self.config.accept_radius_m)
 
     @property
     def frame(self):
@@ -177,9 +186,23 @@ class AgentCore:
         self.uploads.extend(uploads)
 
     def go_live(self) -> None:
-        """After a rebuild: steer unless passive, and forget sequence counts (they moved on meanwhile)."""
+        """After a rebuild: steer unless passive, and forget sequence counts (they moved on
+        meanwhile) and the last ground-station report's time (taken on the rebuild's clock)."""
         self.steering = not self.config.passive
         self._seq.reset()
+        self._gcs.reset()
+
+    def observe_autopilot(self, msg) -> list:
+        """What `msg` tells of the autopilot's identity (the core's: `handle` calls this too, and a
+        driver holding packets back hands them here meanwhile); a log line when it latches."""
+        ident = self.identity
+        was_known = ident.known
+        if not ident.observe(msg) or was_known:
+            return []
+        kind = mavlink.enums["MAV_TYPE"].get(ident.vehicle_type)
+        return [Log(logging.INFO, f"autopilot is system {ident.system_id} "
+                                  f"({kind.name if kind is not None else ident.vehicle_type}); companion speaks as "
+                                  f"{ident.system_id}/{COMPANION_COMPONENT}")]
 
     # ----------------------------------------------------------------- entry points
     def handle(self, msg, raw: bytes, t_ns: int) -> list:
@@ -265,31 +288,14 @@ class AgentCore:
         raise TypeError(f"AgentCore.on_result: unknown result {type(result).__name__}")
 
     def _requests(self, now: float) -> list:
-        """Ask the latched autopilot for what it tells only once: GPS_GLOBAL_ORIGIN until it is here
-        (the detector uses LOCAL_POSITION_NED only relative to a known EKF origin, and the
-        autopilot's one broadcast may be lost), AUTOPILOT_VERSION (which board this is) a few times."""
-        ident = self.identity
-        if ident.component_id is None:
-            return []
-        out: list = []
-        if not self._origin_seen and now >= self._origin_due_s:
-            self._origin_due_s = now + ORIGIN_REQUEST_S
-            out.append(Send(mavlink.MAVLink_command_long_message(
-                ident.system_id, ident.component_id, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
-                mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0)))
-        if ident.uid is None and self._identity_asked < IDENTITY_REQUESTS and now >= self._identity_due_s:
-            self._identity_asked += 1
-            self._identity_due_s = now + IDENTITY_REQUEST_S
-            out.append(Send(mavlink.MAVLink_command_long_message(
-                ident.system_id, ident.component_id, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
-                mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)))
-        return out
+        """What the latched autopilot is asked for until it answers (`agent.agentcore.queries`)."""
+        return [Send(m) for m in self._queries.due(now, self.identity)]
 
     # ----------------------------------------------------------------- input
     def _handle(self, msg, now: float, publish_ns: int | None, out: list) -> None:
         """One message past the sequence filter: its actions appended to `out`."""
         ident = self.identity
-        ident.observe(msg)
+        out += self.observe_autopilot(msg)
         target = self.target_system
         if target is None or msg.get_srcSystem() != target or msg.get_srcComponent() == COMPANION_COMPONENT:
             return  # only our autopilot steers the agent; never our own echoes
@@ -306,13 +312,17 @@ class AgentCore:
         telemetry = self._TELEMETRY.get(kind)
         if telemetry is not None:
             telemetry(self, msg, publish_ns, out)
+        if self._queries.heard(msg, ident):
+            out.append(Log(logging.INFO, self.accept_radius().describe(self.config.accept_radius_m)))
         try:
             events = self.detector.handle(msg)
         except Exception as exc:  # a detector bug must not stop the agent
             out.append(Log(logging.ERROR, f"surfacing detector failed on {kind}: {exc!r}"))
-            return
+            events = []
         for ev in events:
             out += self._detector_event(ev, now)
+        if kind == "SYSTEM_TIME":   # after the detector: a reboot it saw in this message resets the clock first
+            out += system_time(self._clock, msg)
 
     def _start_mission(self, component: int) -> None:
         self.mission = MissionClient(self.target_system, component, own_system=self.target_system,
@@ -322,16 +332,10 @@ class AgentCore:
                                                 upload_retries=self.config.upload_retries,
                                                 upload_retry_s=self.config.upload_retry_s)
 
-    # what the core itself reads of the telemetry, by message type: the clock, the mission's
-    # progress, the EKF origin, and the fixes and positions recorded as LocationFix
-    def _system_time_in(self, msg, publish_ns: int | None, out: list) -> None:
-        out += system_time(self._clock, msg)
-
+    # what the core itself reads of the telemetry, by message type: the mission's progress, and
+    # the fixes and positions recorded as LocationFix
     def _mission_current_in(self, msg, publish_ns: int | None, out: list) -> None:
         self.mission_current = int(msg.seq)
-
-    def _origin_in(self, msg, publish_ns: int | None, out: list) -> None:
-        self._origin_seen = True
 
     def _gps_in(self, msg, publish_ns: int | None, out: list) -> None:
         if self.recording:
@@ -342,8 +346,7 @@ class AgentCore:
             self._telemetry.dr_position(msg, publish_ns, out)
 
     _TELEMETRY: ClassVar[dict] = {
-        "SYSTEM_TIME": _system_time_in, "MISSION_CURRENT": _mission_current_in, "GPS_GLOBAL_ORIGIN": _origin_in,
-        "GPS_RAW_INT": _gps_in, "GLOBAL_POSITION_INT": _dr_in,
+        "MISSION_CURRENT": _mission_current_in, "GPS_RAW_INT": _gps_in, "GLOBAL_POSITION_INT": _dr_in,
     }
 
     def _detector_event(self, ev, now: float) -> list:
@@ -355,10 +358,13 @@ class AgentCore:
             out += self._on_surfaced(ev, now)
         elif isinstance(ev, CycleDropped):
             self.dive_start_s = None
+            self.dropped.append(ev.describe())
+            out.append(SummaryChanged())
         elif isinstance(ev, OriginSet):
             out.append(AddMetadata(channels.ORIGIN_METADATA_NAME, channels.origin_metadata(self.frame)))
         elif isinstance(ev, Rebooted):
-            self._origin_seen = False
+            self._queries.rebooted()
+            self._clock.reset()       # the new boot's SYSTEM_TIME gives the new offset
             self.dive_start_s = None
         return out
 
@@ -367,15 +373,21 @@ class AgentCore:
         intended = self.intended
         if not self.steering or not intended or self.frame is None:
             return None
-        return PlanRequest(intended, self.mission_current, self.frame, self.speed_mps(),
-                           self.config.accept_radius_m, self.intent_version, self.config.max_shift_legs)
+        radius = self.accept_radius()
+        return PlanRequest(intended, self.mission_current, self.frame, self.speed_mps(), radius.radius_m,
+                           self.intent_version, self.config.max_shift_legs, radius.item_overrides)
 
     def _on_surfaced(self, ev: Surfaced, now: float) -> list:
         index = self.surfacings
         self.surfacings += 1
         self._last_surfaced = ev
         out = self._schedule(sched.Surfaced(), now)   # verify the vehicle's plan before steering it
-        out.append(Submit(UpdateJob(index, ev, self._plan_request(), self._origin_lat_deg())))
+        plan = self._plan_request()
+        told = self.accept_radius().describe(self.config.accept_radius_m)
+        if plan is not None and told != self._radius_told:
+            self._radius_told = told
+            out.append(Log(logging.INFO, f"planning with the {told}"))
+        out.append(Submit(UpdateJob(index, ev, plan, self._origin_lat_deg())))
         out.append(Submit(LearnJob(index + 1)))
         return out
 
@@ -432,6 +444,8 @@ class AgentCore:
                     channels.tracks_geojson(frame, cycle, up.result))),
             ]
         out.append(SummaryChanged())
+        out += [Send(m) for m in self._gcs.messages(now, cycle.surface_time_s, up.current_mean, up.current_cov,
+                                                    up.plan)]
         if up.plan_error:
             out.append(Log(logging.ERROR, f"compensation after cycle {rec['index']} failed: {up.plan_error}; no "
                                           f"upload this time"))
@@ -492,21 +506,10 @@ class AgentCore:
         return [Submit(ReplanJob(request, ev.cycle.fix_en_m, ev.cycle.surface_time_s))]
 
     def _upload_record(self, o: sched.UploadOutcome) -> list:
-        frame = self.frame
-        aims = []
-        for s, a in zip(o.plan.moved_seqs, o.plan.aims):
-            tlat, tlon = frame.to_latlon(a.target_en_m)
-            alat, alon = frame.to_latlon(a.aim_en_m)
-            aims.append({"seq": s, "target_lat": _first(tlat), "target_lon": _first(tlon),
-                         "aim_lat": _first(alat), "aim_lon": _first(alon),
-                         "predicted_drift_east_m": float(a.predicted_drift_en_m[0]),
-                         "predicted_drift_north_m": float(a.predicted_drift_en_m[1]),
-                         "arrival_std_east_m": _first(np.ravel(a.arrival_std_m)[0]),
-                         "arrival_std_north_m": _first(np.ravel(a.arrival_std_m)[1]),
-                         "duration_s": float(a.duration_s), "limit": a.limit})
-        rec = {"time_s": float(o.time_s), "ok": o.ok, "count": len(o.plan.items), "next_seq": o.plan.next_seq,
-               "reason": o.reason, "attempt": int(o.attempt), "gave_up": bool(o.gave_up), "aims": aims}
+        rec = channels.upload_record(self.frame, o.plan, float(o.time_s), o.ok, o.reason, int(o.attempt),
+                                     bool(o.gave_up))
         self.uploads.append(rec)
+        aims = rec["aims"]
         intended = [(it.lat_deg, it.lon_deg) for it in waypoints(self.intended or [])]
         return [Record(channels.TOPIC_UPLOAD, "driftnav.Upload", rec),
                 Record(channels.TOPIC_INTENDED, foxglove.GEOJSON, foxglove.geojson(

@@ -33,9 +33,16 @@ class PlanRequest:
     current_seq: int
     frame: LocalFrame
     speed_mps: float
-    accept_radius_m: float
+    accept_radius_m: float     # the autopilot's (or the configured) acceptance radius
     version: int               # the intent version it compensates (the scheduler drops stale plans)
     max_shift_legs: float | None = None
+    item_radius: bool = False  # a waypoint's positive param2 is its own acceptance radius (PX4)
+
+    def radii_m(self, seqs) -> list[float]:
+        """The acceptance radius of each waypoint `seqs` names."""
+        by_seq = {it.seq: it for it in self.intended}
+        return [float(by_seq[s].param2) if self.item_radius and by_seq[s].param2 > 0 else self.accept_radius_m
+                for s in seqs]
 
 
 @dataclass(frozen=True)
@@ -118,8 +125,17 @@ def plan_after_surfacing(request: PlanRequest, start_en_m, field_model, start_ti
     targets = remaining_targets(request.intended, request.current_seq, request.frame)
     if targets is None:
         return None
-    aims = compensate_plan(field_model, np.asarray(start_en_m, float), targets.targets_en_m, request.speed_mps,
-                           request.accept_radius_m, max_shift_legs=request.max_shift_legs, start_time_s=start_time_s)
+    radii = request.radii_m(targets.seqs)
+    start = np.asarray(start_en_m, float)
+    if len(set(radii)) == 1:
+        aims = compensate_plan(field_model, start, targets.targets_en_m, request.speed_mps, radii[0],
+                               max_shift_legs=request.max_shift_legs, start_time_s=start_time_s)
+    else:   # waypoints with radii of their own: leg by leg, each from the previous one's arrival
+        aims, t = [], start_time_s
+        for target, radius in zip(targets.targets_en_m, radii):
+            aims += compensate_plan(field_model, start, target[None], request.speed_mps, radius,
+                                    max_shift_legs=request.max_shift_legs, start_time_s=t)
+            start, t = aims[-1].predicted_arrival_en_m, None if t is None else t + aims[-1].duration_s
     return steering_plan(request.intended, targets, aims, request.frame)
 
 

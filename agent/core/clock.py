@@ -25,6 +25,10 @@ class BootClock:
         self.offset_ns = offset
         return moved
 
+    def reset(self) -> None:
+        """Forget the offset (the autopilot rebooted: its next SYSTEM_TIME gives the new one)."""
+        self.offset_ns = None
+
     def unix_ns(self, time_boot_ms: float) -> int | None:
         """A boot time as Unix ns (None without the offset, or before 1970)."""
         if self.offset_ns is None:

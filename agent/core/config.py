@@ -20,7 +20,7 @@ class AgentConfig:
     passive: bool = False
     mission_file: Path | None = None
     speed_mps: float | None = None        # through-water speed for steering; else the detector's/learned one
-    accept_radius_m: float = 100.0
+    accept_radius_m: float = 100.0        # until the autopilot's own (WPNAV_RADIUS, NAV_ACC_RAD) is heard
     max_shift_legs: float = 2.0          # a compensated waypoint moves at most this many leg lengths
     target_system: int | None = None
     signing_key_file: str | None = None
@@ -33,6 +33,7 @@ class AgentConfig:
     resume: bool = True                  # rebuild from earlier recordings in log_dir first
     http_port: int | None = None         # the status page (agent.shell.web)
     foxglove_port: int | None = None     # the live Foxglove view (agent.shell.live_view)
+    quiet_gcs: bool = False              # no STATUSTEXT / NAMED_VALUE_FLOAT for the ground station
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     detector: dict = field(default_factory=dict)
 

@@ -2,20 +2,25 @@
 
 The system id alone says little (ArduSub's default is 1 on every vehicle). An autopilot's
 AUTOPILOT_VERSION carries the board's unique id (`uid`, and `uid2` on newer firmware), its
-firmware and vendor/product ids. A simulator shows itself by SIMSTATE / SIM_STATE (ArduPilot
-SITL's ground truth, never sent by a real vehicle) or by a simulator's vendor id.
+firmware and vendor/product ids.
+
+Simulated or not, one rule: an autopilot is simulated when it sends a simulator's ground-truth
+message (SIMSTATE, SIM_STATE, HIL_STATE, HIL_STATE_QUATERNION), which no real vehicle sends.
+ArduPilot knows SIMSTATE only in SITL builds (its REQUEST_MESSAGE map has it only with
+AP_SIM_ENABLED), so the agent asks every autopilot for one (`SIMULATOR_PROBE_ID`) and decides
+only once the answer had time to come: whether SIMSTATE arrives before or after
+AUTOPILOT_VERSION does not matter. Board ids decide nothing: ArduPilot SITL reports none, and
+the USB id 0x1209:0x5741 is that of real ArduPilot boards.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from agent.core.mavlink import is_autopilot_heartbeat
+from agent.core.mavlink import is_autopilot_heartbeat, mavlink
 
 SIMULATOR_MESSAGES = frozenset({"SIMSTATE", "SIM_STATE", "HIL_STATE", "HIL_STATE_QUATERNION"})
-# USB vendor:product ids of simulators (pid.codes' open-source vendor 0x1209 with the product
-# our bundled simulator reports)
-SIMULATOR_BOARDS = frozenset({(0x1209, 0x5741)})
+SIMULATOR_PROBE_ID = mavlink.MAVLINK_MSG_ID_SIMSTATE   # asked for once latched: a simulator answers it
 TELLING_MESSAGES = SIMULATOR_MESSAGES | {"AUTOPILOT_VERSION"}   # what `observe` reads once latched
 
 
@@ -23,9 +28,8 @@ TELLING_MESSAGES = SIMULATOR_MESSAGES | {"AUTOPILOT_VERSION"}   # what `observe`
 class AutopilotIdentity:
     """What is known of one autopilot; `observe` every message of a stream to fill it in.
 
-    This is the one place the agent latches its autopilot: the first autopilot HEARTBEAT (from
-    `wanted_system` when one is given) fixes `system_id`. The link, the resumer and the core
-    share one instance per run, whichever of them sees a message first.
+    The first autopilot HEARTBEAT (from `wanted_system` when one is given) fixes `system_id`.
+    In a run the core owns the one instance: drivers read it, only the core observes.
     """
 
     wanted_system: int | None = None      # the operator's --target-system, if any
@@ -35,7 +39,7 @@ class AutopilotIdentity:
     vehicle_type: int | None = None       # MAV_TYPE
     uid: str | None = None                # AUTOPILOT_VERSION uid (+ uid2), hex
     board: tuple[int, int] | None = None  # (vendor_id, product_id)
-    simulated: bool = False
+    simulated: bool = False               # a simulator's message was heard (the module's rule)
     revision: int = 0                     # counts what `observe` learnt: a cheap "anything new?"
 
     def observe(self, msg) -> bool:
@@ -57,7 +61,6 @@ class AutopilotIdentity:
                 uid2 = bytes(getattr(msg, "uid2", b"") or b"")
                 self.uid = f"{int(msg.uid):016x}" + (uid2.hex() if any(uid2) else "")
                 self.board = (int(msg.vendor_id), int(msg.product_id))
-                self.simulated |= self.board in SIMULATOR_BOARDS
             else:
                 return False
         self.revision += 1
@@ -66,6 +69,11 @@ class AutopilotIdentity:
     @property
     def known(self) -> bool:
         return self.system_id is not None
+
+    @property
+    def target_system(self) -> int | None:
+        """The system the agent works with: the wanted one, else the latched one."""
+        return self.wanted_system if self.wanted_system is not None else self.system_id
 
     def same_vehicle(self, other: "AutopilotIdentity") -> tuple[bool, str]:
         """(same?, why) -- the recording `other` may be resumed into a run of `self` only when same."""

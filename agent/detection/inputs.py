@@ -7,7 +7,8 @@ and hand them to these helpers, which compute facts; the detector's transition t
 what follows:
 
 - `VehicleClock`: the autopilot's boot time from time_boot_ms, its reboots and the outages of
-  the link, and GPS time stamps mapped onto it (through SYSTEM_TIME's Unix offset);
+  the link, and GPS time stamps mapped onto it through the Unix offset of a `BootClock` (the
+  one AgentCore owns and hands over; a detector on its own keeps one);
 - `EkfStatus`: whether EKF_STATUS_REPORT says the horizontal position is aided, and how fresh;
 - `StreamStamps`: each stream's last sample, so that a sample must come later than the last.
 
@@ -57,36 +58,33 @@ class ClockStep:
 
 
 class VehicleClock:
-    """The autopilot's boot clock in seconds (rule 1 of `agent.detection.surfacing`)."""
+    """The autopilot's boot clock in seconds (rule 1 of `agent.detection.surfacing`); GPS stamps
+    are mapped with `unix`, which this class only reads."""
 
-    def __init__(self, max_gap_s: float) -> None:
+    def __init__(self, max_gap_s: float, unix: BootClock) -> None:
         self.max_gap_s = max_gap_s
         self.now_s: float | None = None
-        self._unix = BootClock()
+        self._unix = unix
 
     @property
     def now_or_nan(self) -> float:
         return math.nan if self.now_s is None else self.now_s
 
     def advance(self, ms: float) -> ClockStep | None:
-        """Take time_boot_ms `ms` as the clock (None if unusable). After a reboot the clock, and
-        its Unix offset (a new boot's SYSTEM_TIME), start again."""
+        """Take time_boot_ms `ms` as the clock (None if unusable). After a reboot the clock starts
+        again (and the Unix offset's owner starts it again too: a new boot's SYSTEM_TIME)."""
         if not (math.isfinite(ms) and 0 <= ms < 2**32):
             return None
         t = ms / 1000.0
         now = self.now_s
         if now is not None and t < now - REBOOT_BACKSTEP_S:
-            self.now_s, self._unix = t, BootClock()
+            self.now_s = t
             return ClockStep(t, rebooted=True)
         outage = (now, t) if now is not None and t - now > self.max_gap_s else None
         moved = now is None or t > now
         if moved:
             self.now_s = t
         return ClockStep(t, outage=outage, moved=moved)
-
-    def set_unix(self, time_unix_usec: float, ms: float) -> None:
-        """One SYSTEM_TIME: the offset that maps GPS (Unix) stamps onto the boot clock."""
-        self._unix.set(time_unix_usec, ms)
 
     def gps_time(self, time_usec: float) -> float | None:
         """A GPS stamp on the boot clock: Unix time (above 1e15) through the SYSTEM_TIME offset, else

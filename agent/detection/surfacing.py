@@ -16,8 +16,10 @@ Rules
 1. Clock: seconds of the autopilot's boot time, from `time_boot_ms` (LOCAL_POSITION_NED,
    GLOBAL_POSITION_INT, ATTITUDE, SYSTEM_TIME). Only these advance the clock and run the
    timeouts; GPS stamps can be stale. A GPS `time_usec` above 1e15 is Unix time, mapped with
-   the latest SYSTEM_TIME; without a mapping, or more than `max_gap_s` from the clock, the fix
-   takes the clock's time. A boot time more than 1 s behind the clock is a reboot.
+   the Unix offset of the `BootClock` given (AgentCore owns it and keeps it from SYSTEM_TIME;
+   a detector given none keeps its own); without a mapping, or more than `max_gap_s` from the
+   clock, the fix takes the clock's time. A boot time more than 1 s behind the clock is a
+   reboot (`Rebooted`: the offset's owner forgets it).
 2. Frame: `frame` (ENU about its origin) is the EKF origin: GPS_GLOBAL_ORIGIN, or inferred from
    a GLOBAL_POSITION_INT / LOCAL_POSITION_NED pair of one time_boot_ms by inverting the
    autopilot's convention. Until then it is held (fixes are compared in a provisional frame);
@@ -40,7 +42,8 @@ Rules
    own for the whole dive (`DrSourceChanged`) when the EKF stops aiding, the stream stops with
    no fresh aided EKF status, freezes (constant position while its velocity says moving), a
    3-D fix came with no surfacing after it, or it paused and never came back.
-7. Cycle: dropped (`CycleDropped`, reason named) for non-increasing stamps in the DR stream, a
+7. Cycle: dropped (`CycleDropped`, reason named) for a dive already under way when the
+   detector started (submerged before its first fix), non-increasing stamps in the DR stream, a
    dive shorter than `min_dive_s`, a hole in the DR track longer than `max_gap_s` (outages of
    the boot clock and aided pauses are bridged), own DR across an outage in which the vehicle
    came up, or a drift faster than `max_drift_speed_mps`.
@@ -55,6 +58,7 @@ from collections import Counter
 
 from typing import ClassVar
 
+from agent.core.clock import BootClock
 from agent.core.geo import LocalFrame
 from agent.detection.cadence import CLOCK, Cadence
 from agent.detection.config import DetectorConfig, servo_channel
@@ -72,12 +76,16 @@ from agent.detection.origin import GLOBAL, LOCAL, Frames
 class SurfacingDetector:
     """Turns an autopilot's MAVLink stream into dive cycles; see the module docstring for rules."""
 
-    def __init__(self, config: DetectorConfig | None = None) -> None:
+    def __init__(self, config: DetectorConfig | None = None, clock: BootClock | None = None) -> None:
         self.config = DetectorConfig() if config is None else config
         if not isinstance(self.config, DetectorConfig):
             raise TypeError(f"config must be a DetectorConfig, got {type(config).__name__}")
         self.state = WAITING
-        self._clock = VehicleClock(self.config.max_gap_s)
+        # the autopilot's Unix offset: read here; kept here only when nobody hands one over
+        self._own_unix = BootClock() if clock is None else None
+        self._clock = VehicleClock(self.config.max_gap_s, clock if clock is not None else self._own_unix)
+        self._fixed = False              # any fix taken since the detector started
+        self._under_at_start = False     # submerged before that first fix: a dive already under way
         self._frames = Frames(self.config.ned_convention)
         self._reset_session()
 
@@ -182,8 +190,8 @@ class SurfacingDetector:
 
     # ---------------------------------------------------------------- bookkeeping
     def _reset_session(self) -> None:
-        """Forget everything tied to one boot of the autopilot (the frame stays; the clock
-        restarts its Unix offset itself)."""
+        """Forget everything tied to one boot of the autopilot (the frame stays; the Unix offset
+        is forgotten by its owner)."""
         self._frames.forget_boot()
         self._ekf = EkfStatus()
         self._depth = DepthWatch(self.config.surface_depth_m)
@@ -243,6 +251,8 @@ class SurfacingDetector:
         if step is None:
             return None
         if step.rebooted:
+            if self._own_unix is not None:
+                self._own_unix.reset()
             events.append(Rebooted(step.time_s))
             self._fire(Trigger.REBOOT, events)
         if step.outage is not None:
@@ -289,6 +299,8 @@ class SurfacingDetector:
         return sub is True or (sub is None and self.state is DIVING)
 
     def _depth_transitions(self, events: list[Event]) -> None:
+        if self.state is WAITING and not self._fixed and self._submerged() is True:
+            self._under_at_start = True
         if (self.state is not CONFIRMING and self.state is not SURFACE) or self._submerged() is not True:
             return
         if self.state is CONFIRMING:
@@ -328,6 +340,11 @@ class SurfacingDetector:
             return
         self._last_valid_rx_s = self._clock.now_s
         self._reject_key = None
+        if self._under_at_start:
+            self._under_at_start = False
+            events.append(CycleDropped(t, "the dive was already under way when the agent started (no fix before "
+                                          "it to dead-reckon from); the next dive starts at this fix"))
+        self._fixed = True
         self._fire(Trigger.FIX, events, fix=fix)
         if self.state is CONFIRMING and len(self._candidates) >= self.config.confirm_fixes:
             self._fire(Trigger.DECIDED, events)
@@ -431,8 +448,8 @@ class SurfacingDetector:
         ms = number(msg, "time_boot_ms")
         t = self._advance_clock(ms, events)
         unix = number(msg, "time_unix_usec")
-        if t is not None and math.isfinite(unix):
-            self._clock.set_unix(unix, ms)
+        if self._own_unix is not None and t is not None and math.isfinite(unix):
+            self._own_unix.set(unix, ms)
 
     _HANDLERS: ClassVar[dict] = {
         "GPS_RAW_INT": _on_gps_raw_int,

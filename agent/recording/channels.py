@@ -110,6 +110,28 @@ def cycle_record(index: int, surfaced, result, hyperparameters: dict, unix_offse
     }
 
 
+def upload_record(frame: LocalFrame, plan, time_s: float, ok: bool, reason: str, attempt: int,
+                  gave_up: bool) -> dict:
+    """driftnav.Upload of one upload attempt of a compensated `plan` (a SteeringPlan)."""
+    aims = []
+    for s, a in zip(plan.moved_seqs, plan.aims):
+        tlat, tlon = frame.to_latlon(a.target_en_m)
+        alat, alon = frame.to_latlon(a.aim_en_m)
+        std = np.ravel(a.arrival_std_m)
+        aims.append({"seq": s, "target_lat": _first(tlat), "target_lon": _first(tlon),
+                     "aim_lat": _first(alat), "aim_lon": _first(alon),
+                     "predicted_drift_east_m": float(a.predicted_drift_en_m[0]),
+                     "predicted_drift_north_m": float(a.predicted_drift_en_m[1]),
+                     "arrival_std_east_m": float(std[0]), "arrival_std_north_m": float(std[1]),
+                     "duration_s": float(a.duration_s), "limit": a.limit})
+    return {"time_s": time_s, "ok": ok, "count": len(plan.items), "next_seq": plan.next_seq, "reason": reason,
+            "attempt": attempt, "gave_up": gave_up, "aims": aims}
+
+
+def _first(a) -> float:
+    return float(np.ravel(a)[0])
+
+
 def model_weights(hyperparameters: dict) -> dict:
     """{member: weight} of an ensemble's hyperparameters (`weight_<member>`); {} for one prior."""
     return {k[len(WEIGHT_PREFIX):]: float(v) for k, v in hyperparameters.items() if k.startswith(WEIGHT_PREFIX)}

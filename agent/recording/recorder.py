@@ -367,12 +367,15 @@ class Recorder:
 
 
 class RecorderLogHandler(logging.Handler):
-    """A logging handler that records each log record as a foxglove.Log message on `topic`."""
+    """A logging handler that records each log record as a foxglove.Log message on `topic` of
+    `recorder` (any sink), stamped by `time_ns` (default: the recorder's own clock)."""
 
-    def __init__(self, recorder: Recorder, topic: str = "/log", level: int = logging.NOTSET) -> None:
+    def __init__(self, recorder: Recorder, topic: str = "/log", level: int = logging.NOTSET,
+                 time_ns: Callable[[], int] | None = None) -> None:
         super().__init__(level)
         self.recorder = recorder
         self.topic = topic
+        self._time_ns = time_ns if time_ns is not None else recorder.time_ns
         self._local = threading.local()
 
     def handle(self, record: logging.LogRecord):
@@ -389,7 +392,7 @@ class RecorderLogHandler(logging.Handler):
         self._local.busy = True
         try:
             # the recorder's clock, not the host's: a replay stamps its lines with the log's time
-            msg = foxglove.log(self.recorder.time_ns(), foxglove.LogLevel.from_logging(record.levelno),
+            msg = foxglove.log(self._time_ns(), foxglove.LogLevel.from_logging(record.levelno),
                                self.format(record), record.name, record.pathname or "",
                                max(0, record.lineno or 0))
             self.recorder.record(self.topic, foxglove.LOG, msg)

@@ -5,10 +5,12 @@ bounded batch (at most `BATCH_MESSAGES` messages or `BATCH_S` seconds) and retur
 so timers, heartbeats, estimation results, uploads and recorder flushes get their turn even
 under a backlog. The link also speaks for the companion computer: HEARTBEAT at 1 Hz as
 MAV_TYPE_ONBOARD_CONTROLLER / MAV_AUTOPILOT_INVALID from component 191 with the autopilot's
-system id (latched from its first HEARTBEAT, or `target_system`), and the stream requests the
-agent needs. Until an autopilot is heard it says "waiting for an autopilot on URL" (once, then
-every `WAITING_REPEAT_S`); when a heard autopilot falls quiet for `quiet_s` it reopens the
-connection.
+system id, and the stream requests the agent needs. Which autopilot that is, the link does not
+decide: it reads `target_system` (the core's latch, a callable, or a fixed id) and reports what
+it heard (`report()`: its state, when the last packet and the autopilot's last HEARTBEAT
+arrived, the counts). Until an autopilot is heard it says "waiting for an autopilot on URL"
+(once, then every `WAITING_REPEAT_S`); when a heard autopilot falls quiet for `quiet_s` it
+reopens the connection.
 
 Keeping up (see `LinkStats`, `Link.stats()`)
 - Event-loop lag: how late a `LAG_PROBE_S` sleep wakes up. Processing lag: for UDP, how long
@@ -53,7 +55,6 @@ from typing import Callable
 
 from pymavlink import mavutil
 
-from agent.core.identity import AutopilotIdentity
 from agent.core.mavlink import COMPANION_COMPONENT, mavlink, signing_key
 from agent.shell.config import parse_connect
 from agent.shell.shedding import BEHIND_S, URGENT, LinkStats, LoadShedder, StreamThrottle
@@ -70,6 +71,7 @@ READ_EVERY = 32          # while handling what was read ahead, read again after 
 LAG_PROBE_S = 0.1        # the event-loop lag probe's sleep
 BEHIND_WARN_S = 60.0     # at most one "falling behind" warning per this long
 WAITING_REPEAT_S = 600.0  # "still waiting for an autopilot" this rarely
+QUIET_AFTER_S = 3.0       # no packet for this long (three heartbeat periods): the link is "quiet"
 AUTOPILOT_COMPONENT = 1   # MAV_COMP_ID_AUTOPILOT1: whose streams the agent sets
 
 # message id -> interval (µs) the agent asks the autopilot for
@@ -132,21 +134,19 @@ class Link:
     packet, for the recorder; `on_message(msg, packet, host_time_ns)` every accepted message
     that was not shed (all of them when `on_raw` is None: shedding needs a recorder to keep
     what the agent skips). `on_sent(msg, packet, host_time_ns)` gets every message this link
-    sent. `host_time_ns` is the arrival time (Unix ns: the kernel's for UDP).
+    sent. `host_time_ns` is the arrival time (Unix ns: the kernel's for UDP). `target_system`:
+    the autopilot's system id, or a callable giving it (None until someone latched one).
     """
 
     def __init__(self, url: str, on_message: Callable, on_sent: Callable | None = None, *,
-                 on_raw: Callable | None = None, target_system: int | None = None,
+                 on_raw: Callable | None = None, target_system: int | Callable[[], int | None] | None = None,
                  signing_key: bytes | None = None, quiet_s: float = 10.0, heartbeat_s: float = 1.0,
-                 shedder: LoadShedder | None = None, throttle: StreamThrottle | None = None,
-                 identity: AutopilotIdentity | None = None):
+                 shedder: LoadShedder | None = None, throttle: StreamThrottle | None = None):
         self.url = url
         self.on_message = on_message
         self.on_sent = on_sent
         self.on_raw = on_raw
-        # the run's one autopilot latch (shared with the core: pass its `identity`, which knows
-        # any wanted system), filled here when heard first
-        self.identity = identity if identity is not None else AutopilotIdentity(wanted_system=target_system)
+        self._target = target_system if callable(target_system) else (lambda: target_system)
         self.signing_key = signing_key
         self.quiet_s = quiet_s
         self.heartbeat_s = heartbeat_s
@@ -161,6 +161,10 @@ class Link:
         self.last_rx_s = time.monotonic()
         self.received = 0
         self.delivered = 0
+        self.sent = 0
+        self.last_rx_ns: int | None = None        # host arrival (Unix ns) of the newest accepted packet
+        self.last_heartbeat_ns: int | None = None  # ... and of the autopilot's newest HEARTBEAT
+        self._closed = False
         self.rejected = 0               # unsigned or wrongly signed packets dropped
         self.reconnects = 0
         self.batches = 0
@@ -218,6 +222,7 @@ class Link:
                        asyncio.create_task(self._lag_probe())]
 
     async def close(self) -> None:
+        self._closed = True
         for t in self._tasks:
             t.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
@@ -316,21 +321,18 @@ class Link:
             self._heard = True
             if self._waiting_logged_s > -math.inf:
                 log.info("link: heard from %d/%d on %s", msg.get_srcSystem(), msg.get_srcComponent(), self.url)
-        # until latched: the HEARTBEAT that latches (the core and the resumer observe the rest)
-        first = not self._streams_requested and self.identity.observe(msg) and msg.get_type() == "HEARTBEAT"
-        if first:
-            conn.mav.srcSystem = self.target_system
-            log.info("autopilot is system %d (%s); companion speaks as %d/%d", self.target_system,
-                     mavlink.enums["MAV_TYPE"][msg.type].name, self.target_system, COMPANION_COMPONENT)
         if msg.get_srcSystem() == conn.mav.srcSystem and msg.get_srcComponent() == COMPANION_COMPONENT:
             return  # our own packets echoed back by a router
-        if self._udp_server and self.latched and msg.get_srcSystem() == self.target_system:
+        target = self.target_system
+        from_target = target is not None and msg.get_srcSystem() == target
+        if self._udp_server and from_target:
             self._trust_sender(conn)
-        if first:
-            self._request_streams()
+        self.last_rx_ns = rx_ns
+        if from_target and msg.get_type() == "HEARTBEAT":
+            self.last_heartbeat_ns = rx_ns
         self._proc_lag_s = (now_ns - rx_ns) / 1e9
         self._newest_rx_ns = rx_ns
-        if msg.get_srcSystem() == self.target_system and msg.get_srcComponent() == AUTOPILOT_COMPONENT:
+        if from_target and msg.get_srcComponent() == AUTOPILOT_COMPONENT:
             boot_ms = getattr(msg, "time_boot_ms", None)
             self._vehicle_s = boot_ms / 1e3 if isinstance(boot_ms, int) else self._vehicle_s
             if self._vehicle_s is not None:
@@ -348,12 +350,35 @@ class Link:
         if not shed:
             self.delivered += 1
             self.on_message(msg, packet, rx_ns)
+        if not self._streams_requested and conn is self.conn:
+            target = self.target_system     # latched by whoever read this message, maybe this one
+            if target is not None and msg.get_srcSystem() == target:
+                if self._udp_server and not from_target:
+                    self._trust_sender(conn)
+                conn.mav.srcSystem = target
+                self._request_streams()
 
     @property
     def target_system(self) -> int | None:
-        """The autopilot's system id: latched, or the one given."""
-        ident = self.identity
-        return ident.system_id if ident.system_id is not None else ident.wanted_system
+        """The autopilot's system id, as the one who latches it says (None until then)."""
+        return self._target()
+
+    def report(self) -> dict:
+        """What the link heard, for the status page (JSON values): `state` waiting (nothing heard
+        since it opened), up, quiet (nothing for QUIET_AFTER_S), reconnecting (quiet for `quiet_s`:
+        reopened, waiting for the autopilot again) or down (closed); the host's arrival time (Unix
+        ns) of the last packet and of the autopilot's last HEARTBEAT; packet counts; the lag."""
+        if self._closed or self.conn is None:
+            state = "down"
+        elif not self._heard:
+            state = "reconnecting" if self.reconnects else "waiting"
+        else:
+            quiet = time.monotonic() - self.last_rx_s > min(QUIET_AFTER_S, self.quiet_s)   # read, maybe not handled
+            state = "quiet" if quiet else "up"
+        newest = self._read_rx_ns if self._udp and self._read_rx_ns is not None else self.last_rx_ns
+        return {"state": state, "last_packet_ns": newest, "last_heartbeat_ns": self.last_heartbeat_ns,
+                "packets_in": self.received, "packets_out": self.sent, "rejected": self.rejected,
+                "reconnects": self.reconnects, "lag_s": round(max(self._proc_lag_s, self._loop_lag_s), 3)}
 
     @property
     def latched(self) -> bool:
@@ -436,6 +461,7 @@ class Link:
         except OSError as exc:
             log.warning("send %s failed: %s", msg.get_type(), exc)
             return
+        self.sent += 1
         if self.on_sent is not None:
             self.on_sent(msg, bytes(msg.get_msgbuf()), time.time_ns())
 

@@ -10,9 +10,10 @@ Which recordings belong (`plan_resume`, the rule):
 1. The MCAP files of the log directory, grouped into sessions by their "driftnav.session"
    record (one session per agent run, its parts in order); the session being written now
    is left out, and so are files without that record (not the agent's).
-2. Nothing is resumed before the live autopilot has been heard: its HEARTBEAT (system id,
-   autopilot, vehicle type) and, asked for at once, its AUTOPILOT_VERSION (the board's unique
-   id). The newest session written within `max_pause_s` (default 6 h) whose autopilot is the
+2. Nothing is resumed before the live autopilot's identity is settled (the core's
+   `identity_settled`): its HEARTBEAT (system id, autopilot, vehicle type), its answer to the
+   simulator probe (agent.core.identity) and, asked for at once, its AUTOPILOT_VERSION (the
+   board's unique id). The newest session written within `max_pause_s` (default 6 h) whose autopilot is the
    same (`AutopilotIdentity.same_vehicle`: system id, autopilot and vehicle type, board uid
    when both have one, and never a simulator's recording into a real run or the reverse) is
    resumed; one log line names the newer ones left out and why. Otherwise the agent starts
@@ -63,7 +64,6 @@ log = logging.getLogger("driftnav.shell.resume")
 MAX_PAUSE_S = 6 * 3600.0
 _IDENTITY_SCAN_PACKETS = 20_000
 _SIM_SCAN_PACKETS = 2_000      # once the uid is known, look this far for a simulator's messages
-IDENTITY_WAIT_S = 3.0          # after the autopilot's HEARTBEAT, wait this long for its AUTOPILOT_VERSION
 QUEUE_LIMIT = 200_000          # packets held while deciding (all are recorded on arrival anyway)
 _PREFIXED_LOGGERS = ("driftnav.core", "driftnav.shell", "driftnav.recording")
 
@@ -281,23 +281,22 @@ class Resumer:
 
     `run_live` builds the core with steering off, passes `on_message` to the Link, calls
     `start()` once the link is up and `poll()` regularly. Without a log directory to resume
-    from, the core goes live at once; otherwise packets are recorded and held until the
-    autopilot is known (its HEARTBEAT and, for up to IDENTITY_WAIT_S, its AUTOPILOT_VERSION),
+    from, the core goes live at once; otherwise packets are recorded and held (the core reads
+    the autopilot's identity from them meanwhile) until the core says the identity is settled,
     then the matching recording (if any) is rebuilt in a thread and the held packets follow.
+    The rebuilt records go to `views` (the status page), so it shows the whole mission.
     """
 
     def __init__(self, core: AgentCore, runner: ActionRunner, stop: asyncio.Event | None = None, *,
-                 now_s: float | None = None, identity_wait_s: float = IDENTITY_WAIT_S):
+                 now_s: float | None = None, views=None):
         self.core = core
         self.runner = runner
         self.stop = stop
         self.live = False
         self.report: ResumeReport | None = None
         self.plan: ResumePlan | None = None
-        self.identity = core.identity           # the run's one latch, shared with the core and the link
+        self.views = views
         self._now_s = now_s
-        self._wait_s = identity_wait_s
-        self._decide_at: float | None = None
         self._deciding = False
         self._queue: deque = deque()
         config = core.config
@@ -314,13 +313,11 @@ class Resumer:
         self._queue.append((msg, packet))
         if self._deciding:
             return
-        self.identity.observe(msg)
-        if self._decide_at is None and self.identity.known:
-            # the autopilot is heard: wait a little for its AUTOPILOT_VERSION (the core asks for it)
-            self._decide_at = time.monotonic() + self._wait_s
-            self.runner.run(self.core.poll(time.monotonic_ns()))
-        if self.identity.uid is not None:
-            self._decide()
+        known = self.core.identity.known
+        self.runner.run(self.core.observe_autopilot(msg))
+        if not known and self.core.identity.known:
+            self.runner.run(self.core.poll(time.monotonic_ns()))    # ask it who it is at once
+        self.poll()
 
     def start(self) -> None:
         """Go live at once when there is nothing to resume from; else wait for the autopilot."""
@@ -331,26 +328,28 @@ class Resumer:
                      self.core.config.log_dir)
 
     def poll(self) -> None:
-        """While waiting: the core's requests (only those: it steers nothing before it is live)."""
+        """While waiting: the core's requests (only those: it steers nothing before it is live),
+        and the decision once the identity is settled."""
         if self.live or self._deciding:
             return
-        if self._decide_at is not None and time.monotonic() >= self._decide_at:
+        now_ns = time.monotonic_ns()
+        if self.core.identity_settled(now_ns):
             self._decide()
         else:
-            self.runner.run(self.core.poll(time.monotonic_ns()))
+            self.runner.run(self.core.poll(now_ns))
 
     def _decide(self) -> None:
         self._deciding = True
         config, rec = self.core.config, self.runner.recorder
         try:
             self.plan = plan_resume(config.log_dir, now_s=time.time() if self._now_s is None else self._now_s,
-                                    identity=self.identity, exclude_session=getattr(rec, "session_id", None))
+                                    identity=self.core.identity, exclude_session=getattr(rec, "session_id", None))
         except Exception as exc:  # never let a bad directory stop the agent
             log.error("resume: cannot read %s: %s; starting fresh", config.log_dir, exc)
             self.plan = None
         if self.plan is None:
             log.info("resume: no recording of this autopilot (%s) to resume; starting fresh",
-                     ", ".join(f"{k} {v}" for k, v in self.identity.to_metadata().items()))
+                     ", ".join(f"{k} {v}" for k, v in self.core.identity.to_metadata().items()))
             self._go_live()
             return
         if rec is not None:
@@ -359,8 +358,7 @@ class Resumer:
         log.info("resuming from %d earlier session(s) in %s (%s): %s", len(self.plan.sessions),
                  config.log_dir, self.plan.reason, ", ".join(f.name for f in self.plan.files))
         rebuilder = ActionRunner(self.core, self.runner.worker, clock_ns=time.monotonic_ns,
-                                 recorder=_MetadataOnly(rec) if rec is not None else None,
-                                 min_log_level=logging.WARNING)
+                                 recorder=_Rebuilt(rec, self.views), min_log_level=logging.WARNING)
         loop = asyncio.get_running_loop()
         should_stop = (lambda: self.stop.is_set()) if self.stop is not None else (lambda: False)
         fut = loop.run_in_executor(None, rebuild, self.core, rebuilder, self.plan.files, should_stop)
@@ -388,21 +386,24 @@ class Resumer:
             self.live = True
 
 
-class _MetadataOnly:
-    """The live recorder as a rebuild sees it: metadata (the frame origin) passes, the rest was
-    recorded by the earlier run."""
+class _Rebuilt:
+    """Where a rebuild's actions go: metadata (the frame origin) to the live recorder, records
+    to the views (the status page shows the whole mission); the packets and records themselves
+    the earlier run recorded."""
 
-    def __init__(self, recorder) -> None:
-        self._recorder = recorder
+    def __init__(self, recorder, views) -> None:
+        self._recorder, self._views = recorder, views
 
     def add_metadata(self, name: str, data: dict) -> None:
-        self._recorder.add_metadata(name, data)
+        if self._recorder is not None:
+            self._recorder.add_metadata(name, data)
 
     def raw(self, *args) -> None:
         pass
 
-    def record(self, *args) -> None:
-        pass
+    def record(self, topic: str, schema_name: str, obj: dict, publish_time_ns: int | None = None) -> None:
+        if self._views is not None:
+            self._views.record(topic, schema_name, obj, publish_time_ns)
 
     def rotate(self, reason: str) -> None:
         pass

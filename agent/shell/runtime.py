@@ -35,6 +35,7 @@ from agent.shell.resume import Resumer
 log = logging.getLogger("driftnav.shell.runtime")
 
 POLL_INTERVAL_S = 0.02
+STATUS_INTERVAL_S = 0.5     # how often the status page gets the link's and the vehicle's state
 DRAIN_TIMEOUT_S = 30.0
 LINK_DRAIN_S = 20.0         # at shutdown, handle what already arrived (the socket and what was read
                             # ahead of handling: a busy agent may hold seconds of it) before closing
@@ -65,9 +66,20 @@ def close_recorder(recorder: Recorder | None) -> None:
     if recorder is None:
         return
     recorder.close()
+    detach_log(recorder)
+
+
+def attach_log(sink, time_ns=time.time_ns) -> None:
+    """The operator's log lines (INFO and up) on `sink`'s /log too (the views: status page, live view)."""
+    handler = RecorderLogHandler(sink, time_ns=time_ns)
+    handler.setLevel(logging.INFO)
+    logging.getLogger("driftnav").addHandler(handler)
+
+
+def detach_log(sink) -> None:
     logger = logging.getLogger("driftnav")
     for h in list(logger.handlers):
-        if getattr(h, "recorder", None) is recorder:
+        if getattr(h, "recorder", None) is sink:
             logger.removeHandler(h)
 
 
@@ -146,20 +158,38 @@ async def _open_views(config: AgentConfig):
 
 @dataclass
 class LiveRun:
-    """What a finished live run leaves: the core and the estimate."""
+    """What a finished live run leaves: the core, the estimate, and the signal that stopped it."""
 
     core: AgentCore
     worker: EstimationWorker
     recorder: Recorder | None
+    signal: int | None = None
+
+
+def vehicle_state(core: AgentCore) -> dict:
+    """What the status page shows of the vehicle and the estimate beyond the records: the
+    detector's phase, the open dive's start (autopilot boot s), the current hyperparameters and
+    the acceptance radius the plans use."""
+    radius = core.accept_radius()
+    return {"phase": core.detector.state.name.lower(), "dive_start_s": core.dive_start_s,
+            "surfacings": core.surfacings, "hyperparameters": dict(core.hyperparameters),
+            "accept_radius_m": radius.radius_m, "accept_radius_source": radius.source,
+            "dropped": list(core.dropped[-5:])}
 
 
 async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> LiveRun:
     """Run the agent on a live link until SIGINT/SIGTERM (or `stop` is set)."""
     loop = asyncio.get_running_loop()
     stop = stop or asyncio.Event()
+    stopped_by: list[int] = []
+
+    def on_signal(sig: int) -> None:
+        stopped_by.append(sig)
+        stop.set()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
         try:
-            loop.add_signal_handler(sig, stop.set)
+            loop.add_signal_handler(sig, on_signal, sig)
         except (NotImplementedError, RuntimeError):
             pass
     key = load_signing_key(config.signing_key_file) if config.signing_key_file else None
@@ -167,6 +197,9 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
     recorder = open_recorder(config)
     status, server, live = await _open_views(config)
     out = one_sink(recorder, status, live)   # the views are fed with or without a recording
+    views = one_sink(status, live)
+    if views is not None:
+        attach_log(views)                     # the recorder has its own /log handler
     worker = EstimationWorker(config.estimator, config.learn_every)
     core = AgentCore(config, intended=intended, steering=False)
     link: Link | None = None
@@ -177,23 +210,29 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
 
     runner = ActionRunner(core, worker, clock_ns=time.monotonic_ns, send=send, recorder=out,
                           summary_json=config.summary_json, submit=ThreadSubmit(loop, worker))
-    resumer = Resumer(core, runner, stop)
+    resumer = Resumer(core, runner, stop, views=status)
 
     def on_sent(msg, packet: bytes, host_time_ns: int) -> None:
-        if recorder is not None:
-            recorder.raw("out", packet)
+        if out is not None:
+            out.raw("out", packet)
 
     def on_raw(packet: bytes, host_time_ns: int, msg, shed: bool) -> None:
         if shed and recorder is not None:      # the rest is recorded by the core (or the resumer)
             recorder.raw("shed", packet, core.publish_ns(msg))
 
     link = Link(config.connect, resumer.on_message, on_sent, on_raw=on_raw if recorder is not None else None,
-                identity=core.identity, signing_key=key, quiet_s=config.link_quiet_s)
+                target_system=lambda: core.target_system, signing_key=key, quiet_s=config.link_quiet_s)
     await link.start()
     resumer.start()
-    if status is not None:
-        status.set_link({"state": "up", "connect": config.connect, "target_system": config.target_system,
-                         "signed": key is not None, "passive": config.passive})
+
+    def tell_status() -> None:
+        if status is not None:
+            status.set_link(link.report() | {"connect": config.connect, "target_system": core.target_system,
+                                             "signed": key is not None, "passive": config.passive})
+            status.set_vehicle(vehicle_state(core))
+
+    tell_status()
+    told_s = time.monotonic()
     log.info("agent running on %s (%s), recording to %s", config.connect, "passive" if config.passive else "steering",
              recorder.path if recorder is not None and recorder.ok else "nowhere (see the recorder's error above)")
     try:
@@ -205,6 +244,9 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
                 resumer.poll()
             if recorder is not None:
                 recorder.maybe_flush()
+            if time.monotonic() - told_s >= STATUS_INTERVAL_S:
+                told_s = time.monotonic()
+                tell_status()
             try:
                 await asyncio.wait_for(stop.wait(), POLL_INTERVAL_S)
             except asyncio.TimeoutError:
@@ -214,11 +256,14 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
         await runner.submit.drain()
         runner.write_summary()
         await link.close()
+        tell_status()
         if server is not None:
             await server.close()
+        if views is not None:
+            detach_log(views)
         if live is not None:
             live.close()
         close_recorder(recorder)
         if recorder is not None and recorder.paths:
             log.info("recording closed: %s", ", ".join(map(str, recorder.paths)))
-    return LiveRun(core, worker, recorder)
+    return LiveRun(core, worker, recorder, stopped_by[0] if stopped_by else None)

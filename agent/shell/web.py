@@ -1,10 +1,12 @@
 """The status page: a recording sink that keeps a small picture of the run, and its HTTP server.
 
 `StatusSink` takes the same calls as the recorder (`register_schema`, `record`, `raw`, `close`)
-plus `set_link(state)`, and keeps a bounded state in memory: the link and the autopilot, the
-last cycles (the summary's per-cycle fields and the forecast error), the last tracks, GPS
-fixes, current fields, estimate, waypoints, uploads and warnings. Nothing grows with the length
-of the run. It is safe to call from the event loop and the estimation thread at once.
+plus `set_link(report)` and `set_vehicle(state)` from the live driver, and keeps a bounded state
+in memory: the link and the autopilot, the vehicle (phase, position, last fix), the last cycles
+(the summary's per-cycle fields and the forecast error), the last tracks, GPS fixes, current
+fields, estimate, waypoints, uploads and warnings. Nothing grows with the length of the run. It
+is safe to call from the event loop and the estimation thread at once. Ages are in host time
+(`clock_ns`, Unix ns): the time a thing reached the agent, never the vehicle's clock.
 
 `StatusServer` serves it with aiohttp (the optional extra `web`):
 - `/` the page (agent/shell/static: HTML, JS, CSS; no resource from the internet), which
@@ -25,7 +27,8 @@ import json
 import logging
 import math
 import threading
-from typing import Any
+import time
+from typing import Any, Callable
 
 from agent.core.mavlink import MAGIC_V1, MAGIC_V2, mavlink
 from agent.recording import channels, foxglove
@@ -115,14 +118,15 @@ class _Lazy:
 class StatusSink:
     """A recording sink holding the bounded state the status page shows (see the module doc)."""
 
-    def __init__(self, *, name: str = "driftnav") -> None:
+    def __init__(self, *, name: str = "driftnav", clock_ns: Callable[[], int] = time.time_ns) -> None:
         self.name = name
+        self.clock_ns = clock_ns
         self._lock = threading.Lock()
         self._schemas: dict[str, Any] = {}
         self._link: dict = {"state": "unknown"}
+        self._vehicle: dict = {}
         self._autopilot: dict | None = None
-        self._counts = {"in": 0, "out": 0}
-        self._last_in_ns: int | None = None
+        self._last_fix: dict | None = None
         self._cycles: collections.deque = collections.deque(maxlen=MAX_CYCLES)
         self._update_ms: dict[int, float] = {}      # cycle index -> its update job's time (from /driftnav/timing)
         self._tracks: collections.deque = collections.deque(maxlen=MAX_TRACKS)
@@ -144,12 +148,10 @@ class StatusSink:
             self._schemas[name] = schema
 
     def raw(self, direction: str, packet: bytes, publish_time_ns: int | None = None) -> None:
+        if direction != "in":
+            return
+        hb = parse_heartbeat(packet)
         with self._lock:
-            self._counts[direction] = self._counts.get(direction, 0) + 1
-            if direction != "in":
-                return
-            self._last_in_ns = publish_time_ns
-            hb = parse_heartbeat(packet)
             if (hb is None or hb["autopilot"] == mavlink.MAV_AUTOPILOT_INVALID
                     or hb["type"] in _NON_AUTOPILOT_TYPES):
                 return
@@ -158,7 +160,7 @@ class StatusSink:
                 "type": _enum_name("MAV_TYPE", hb["type"]), "autopilot": _enum_name("MAV_AUTOPILOT", hb["autopilot"]),
                 "armed": bool(hb["base_mode"] & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
                 "system_status": _enum_name("MAV_STATE", hb["system_status"]),
-                "custom_mode": hb["custom_mode"], "time_ns": publish_time_ns}
+                "custom_mode": hb["custom_mode"], "heard_ns": self.clock_ns()}
 
     def record(self, topic: str, schema_name: str, obj: dict, publish_time_ns: int | None = None) -> None:
         with self._lock:
@@ -174,7 +176,7 @@ class StatusSink:
             elif topic == channels.TOPIC_GPS:
                 self._add_fix(obj, publish_time_ns)
             elif topic == channels.TOPIC_DR:
-                self._position = {"lat": obj.get("latitude"), "lon": obj.get("longitude"), "time_ns": publish_time_ns}
+                self._position = {"lat": obj.get("latitude"), "lon": obj.get("longitude"), "heard_ns": self.clock_ns()}
             elif topic == channels.TOPIC_ESTIMATE:
                 self._estimate = dict(obj)
             elif topic == channels.TOPIC_FIELD:
@@ -187,31 +189,51 @@ class StatusSink:
             elif topic == channels.TOPIC_UPLOAD:
                 self._uploads.append({k: obj.get(k) for k in ("time_s", "ok", "count", "next_seq", "reason")})
             elif topic == channels.TOPIC_LOG and obj.get("level", 0) >= foxglove.LogLevel.WARNING:
+                stamp = obj.get("timestamp") or {}
                 self._log.append({"level": foxglove.LogLevel(obj["level"]).name, "message": obj.get("message", ""),
-                                  "time_ns": publish_time_ns})
+                                  "time_ns": int(stamp.get("sec", 0)) * 10**9 + int(stamp.get("nsec", 0))})
 
     def close(self) -> None:
         self.closed = True
 
-    # ----- the runtime's extra -----
-    def set_link(self, state: dict) -> None:
-        """The link's state as the runtime sees it, e.g. `{"state": "up", "connect": "udpin:...",
-        "target_system": 1, "signed": False}`; shown as given (JSON values only)."""
+    # ----- the live driver's extras -----
+    def set_link(self, report: dict) -> None:
+        """The link's report (`Link.report()`: state, host times of the last packet and HEARTBEAT,
+        counts) with the connection, target system, signing; shown as given (JSON values)."""
         with self._lock:
-            self._link = dict(state)
+            self._link = dict(report)
+
+    def set_vehicle(self, state: dict) -> None:
+        """What the core knows beyond its records (`runtime.vehicle_state`: the detector's phase,
+        the open dive, the current hyperparameters, the acceptance radius)."""
+        with self._lock:
+            self._vehicle = dict(state)
 
     # ----- what the server serves -----
     def state(self) -> dict:
-        """The page's JSON: link, autopilot, cycles, map layers and the rest (see the module doc)."""
+        """The page's JSON: link, autopilot, vehicle, cycles, map layers and the rest (see the
+        module doc); `*_age_s` are host seconds since the thing arrived, `now_ns` the host's time."""
+        now = self.clock_ns()
+        age = lambda ns: None if ns is None else round((now - ns) / 1e9, 1)   # noqa: E731
         with self._lock:
             field = self._fields[-1][1].get() if self._fields else None
+            link = dict(self._link)
+            link["last_packet_age_s"] = age(link.get("last_packet_ns"))
+            link["heartbeat_age_s"] = age(link.get("last_heartbeat_ns"))
+            autopilot = None if self._autopilot is None else \
+                dict(self._autopilot, heartbeat_age_s=age(self._autopilot["heard_ns"]))
+            vehicle = dict(self._vehicle)
+            vehicle["position"] = self._position
+            vehicle["last_fix"] = None if self._last_fix is None else \
+                dict(self._last_fix, age_s=age(self._last_fix["heard_ns"]))
             return {
                 "name": self.name,
-                "link": dict(self._link, packets_in=self._counts.get("in", 0),
-                             packets_out=self._counts.get("out", 0), last_in_ns=self._last_in_ns),
-                "autopilot": self._autopilot,
+                "now_ns": now,
+                "link": link,
+                "autopilot": autopilot,
+                "vehicle": vehicle,
                 "cycles": list(self._cycles),
-                "hyperparameters": self._hyperparameters,
+                "hyperparameters": dict(self._vehicle.get("hyperparameters") or self._hyperparameters),
                 "estimate": self._estimate,
                 "position": self._position,
                 "uploads": list(self._uploads),
@@ -236,6 +258,7 @@ class StatusSink:
     # ----- internals (lock held) -----
     def _add_fix(self, obj: dict, publish_time_ns: int | None) -> None:
         fix = {"lat": obj.get("latitude"), "lon": obj.get("longitude"), "time_ns": publish_time_ns}
+        self._last_fix = {"lat": fix["lat"], "lon": fix["lon"], "heard_ns": self.clock_ns()}
         if self._fixes and publish_time_ns is not None and self._fixes[-1]["time_ns"] is not None:
             if publish_time_ns - self._fixes[-1]["time_ns"] < FIX_MIN_SPACING_S * 1e9:
                 return
