@@ -75,6 +75,8 @@ def _parser() -> _Parser:
     run.add_argument("--summary-json", type=Path)
     run.add_argument("--http-port", type=int, help="serve the status page on this port (needs the web extra)")
     run.add_argument("--foxglove-port", type=int, help="live Foxglove view on this port (needs the live extra)")
+    run.add_argument("--quiet-gcs", action="store_true", default=None,
+                     help="send the ground station no STATUSTEXT / NAMED_VALUE_FLOAT report of the estimate")
     run.add_argument("--no-resume", dest="resume", action="store_false", default=None,
                      help="start fresh: do not rebuild the estimate from earlier recordings in --log-dir")
 
@@ -197,7 +199,8 @@ def _run(args) -> int:
                              mission_file=args.mission_file, speed_mps=args.speed_mps,
                              accept_radius_m=args.accept_radius_m, target_system=args.target_system,
                              signing_key_file=args.signing_key_file, summary_json=args.summary_json,
-                             resume=args.resume, http_port=args.http_port, foxglove_port=args.foxglove_port)
+                             resume=args.resume, http_port=args.http_port, foxglove_port=args.foxglove_port,
+                             quiet_gcs=args.quiet_gcs)
     for extra, module, port in (("web", "aiohttp", config.http_port), ("live", "foxglove", config.foxglove_port)):
         if port is not None:
             try:

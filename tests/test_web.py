@@ -8,12 +8,7 @@ import contextlib
 import json
 import math
 import re
-import shutil
-import signal
-import subprocess
-import sys
 import threading
-import time
 import urllib.error
 import urllib.request
 
@@ -26,10 +21,9 @@ from agent.recording import channels, foxglove  # noqa: E402
 from agent.shell import web  # noqa: E402
 from agent.shell.sinks import Fanout, feed_recording, one_sink  # noqa: E402
 from agent.shell.web import StatusServer, StatusSink, parse_heartbeat  # noqa: E402
+from tests.support.browser import CHROMIUM, chromium, open_page, read_page  # noqa: E402
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 PHONE_WIDTH_PX = 390
-PAGE_WAIT_S = 120.0   # how long the browser may take on a busy machine before the test gives up
 
 
 @contextlib.contextmanager
@@ -187,154 +181,59 @@ def test_http_api():
 
 # ----------------------------------------------------------------------------- the browser
 
-class DevTools:
-    """A minimal Chrome DevTools protocol client over the `websockets` package (sync API)."""
-
-    def __init__(self, ws) -> None:
-        self.ws = ws
-        self.next_id = 0
-        self.events: list[dict] = []
-
-    def call(self, method: str, **params):
-        self.next_id += 1
-        my_id = self.next_id
-        self.ws.send(json.dumps({"id": my_id, "method": method, "params": params}))
-        while True:
-            msg = json.loads(self.ws.recv(timeout=60))
-            if msg.get("id") == my_id:
-                if "error" in msg:
-                    raise RuntimeError(f"{method}: {msg['error']}")
-                return msg.get("result", {})
-            self.events.append(msg)
-
-    def evaluate(self, expression: str):
-        r = self.call("Runtime.evaluate", expression=expression, returnByValue=True)
-        return r["result"].get("value")
-
-    def errors(self) -> list[str]:
-        out = []
-        for e in self.events:
-            p = e.get("params", {})
-            if e.get("method") == "Runtime.exceptionThrown":
-                out.append(json.dumps(p["exceptionDetails"])[:300])
-            elif e.get("method") == "Runtime.consoleAPICalled" and p.get("type") in ("error", "assert"):
-                out.append(json.dumps(p.get("args"))[:300])
-            elif e.get("method") == "Log.entryAdded" and p["entry"]["level"] == "error":
-                out.append(p["entry"].get("text", "") + " " + p["entry"].get("url", ""))
-        return out
-
-
-@contextlib.contextmanager
-def chromium(tmp_path):
-    args = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-            "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-extensions",
-            f"--user-data-dir={tmp_path / 'profile'}", "--remote-debugging-port=0",
-            "about:blank"]
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + PAGE_WAIT_S
-        port = None
-        while port is None and time.monotonic() < deadline:
-            line = proc.stderr.readline()
-            if not line and proc.poll() is not None:
-                break
-            m = re.search(r"DevTools listening on ws://127\.0\.0\.1:(\d+)/", line)
-            port = int(m.group(1)) if m else None
-        assert port is not None, f"chromium did not start its DevTools server (exit {proc.poll()})"
-        threading.Thread(target=proc.stderr.read, daemon=True).start()   # keep its pipe drained
-        pages = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=30).read())
-        page = next(p for p in pages if p["type"] == "page")
-        from websockets.sync.client import connect
-
-        with connect(page["webSocketDebuggerUrl"], max_size=None, open_timeout=30) as ws:
-            yield DevTools(ws)
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 @pytest.mark.slow
 @pytest.mark.skipif(CHROMIUM is None, reason="no chromium on this machine (.ci/run installs Debian's)")
 def test_page_renders_the_run_in_a_real_browser(fed, tmp_path):
+    """A recorded run on a phone-wide page: every cycle, the map's layers, the estimate in a
+    person's units (against the state's own numbers), internals folded away, nothing cut off."""
     pytest.importorskip("websockets", reason="the DevTools client needs the websockets package")
     status, run = fed
     status.set_link({"state": "up", "connect": "udpin:0.0.0.0:14550"})
-    n_cycles = len(run["summary_data"]["cycles"])
+    summary = run["summary_data"]["cycles"]
+    state = status.state()
     with serving(status) as base, chromium(tmp_path) as tools:
-        for domain in ("Runtime", "Log", "Page"):
-            tools.call(f"{domain}.enable")
-        tools.call("Emulation.setDeviceMetricsOverride", width=PHONE_WIDTH_PX, height=844,
-                   deviceScaleFactor=1, mobile=True)
-        tools.call("Page.navigate", url=base + "/")
-        deadline = time.monotonic() + PAGE_WAIT_S
-        view = None
-        while time.monotonic() < deadline:
-            view = tools.evaluate("window.driftnavView && JSON.stringify(window.driftnavView)")
-            if view and json.loads(view)["updates"] >= 2:
-                break
-            time.sleep(0.25)
-        assert view, "the page never ran its script"
-        view = json.loads(view)
-        assert view["updates"] >= 2, f"the page did not refresh itself: {view}"   # it polls api/state
-        assert view["lastError"] is None and view["cycles"] == n_cycles and view["drawn"] > 0, view
-        rows = tools.evaluate("document.querySelectorAll('#cycles tbody tr').length")
-        assert rows == n_cycles, (rows, view)
-        labels = tools.evaluate("[...document.querySelectorAll('#map .cycle-label')].map(e => e.textContent)")
-        assert sorted(map(int, labels)) == [c["index"] for c in run["summary_data"]["cycles"]], labels
-        n_arrows = sum(f["properties"]["kind"] == "current" for f in status.state()["map"]["field"])
+        open_page(tools, base + "/", PHONE_WIDTH_PX)
+        page = read_page(tools)
+        view = page["view"]
+        assert view["lastError"] is None and view["cycles"] == len(summary) and view["drawn"] > 0, view
+        assert len(page["rows"]) == len(summary)
+        assert [int(r[0]) for r in page["rows"]] == [c["index"] for c in reversed(summary)]
+        assert sorted(map(int, page["cycle_labels"])) == [c["index"] for c in summary]
+        n_arrows = sum(f["properties"]["kind"] == "current" for f in state["map"]["field"])
         assert tools.evaluate("document.querySelectorAll('#layer-current path').length") == n_arrows
         assert tools.evaluate("document.querySelectorAll('#layer-uncertainty path').length") == n_arrows
         assert tools.evaluate("document.querySelectorAll('#layer-waypoints > *').length") > 0
-        link = tools.evaluate("document.getElementById('link').textContent")
-        assert link.startswith("stateup"), link
-        assert "SUBMARINE" in tools.evaluate("document.getElementById('autopilot').textContent")
-        # readable on a phone: a mobile browser widens the layout to fit content; it must not need to
-        assert tools.evaluate("[document.documentElement.scrollWidth, window.innerWidth]") == [PHONE_WIDTH_PX] * 2
+        assert page["link"]["state"] == "up" and page["link_class"] == "up"
+        assert page["autopilot"]["type"] == "MAV_TYPE_SUBMARINE"
+        check_estimate_panel(page, state)
+        peak_cms = 100 * max(f["properties"]["speed_mps"] for f in state["map"]["field"]
+                             if f["properties"]["kind"] == "current")
+        assert page["speed_scale"] == f"0{peak_cms:.1f} cm/s", page["speed_scale"]
+        assert page["vehicle_marker"] == 1 and "last fix" in page["map_caption"]
+        # readable on a phone: a mobile browser widens the layout to fit content; it must not need
+        # to, and the cycles table fits its card without scrolling
+        w = page["widths"]
+        assert w["page"] == w["window"] == PHONE_WIDTH_PX and w["table"] <= w["table_box"], w
+        assert all(len(r) == 5 for r in page["rows"]), page["rows"][:2]   # the narrow layout's columns
         tools.evaluate("1")   # flush events that arrived meanwhile
         assert tools.errors() == [], tools.errors()
 
 
-def test_the_agent_serves_its_status_page_while_it_runs(tmp_path):
-    """`run --http-port`: the live agent, fed by a real simulator, answers /api/state with its
-    link and, after the first surfacing, the cycle it measured."""
-    from agent.tools.demo import free_udp_port
-
-    port, http = free_udp_port(), free_udp_port()
-    agent = subprocess.Popen([sys.executable, "-m", "agent", "run", "--connect", f"udpin:127.0.0.1:{port}",
-                              "--log-dir", str(tmp_path), "--http-port", str(http), "--no-resume"],
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    sim = None
-    try:
-        deadline = time.monotonic() + 60
-        state = None
-        while time.monotonic() < deadline and state is None:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{http}/api/state", timeout=2) as r:
-                    state = json.loads(r.read())
-            except (urllib.error.URLError, ConnectionError):
-                time.sleep(0.3)
-        assert state is not None, "the status page never answered"
-        assert state["link"]["connect"] == f"udpin:127.0.0.1:{port}" and state["cycles"] == []
-        sim = subprocess.Popen([sys.executable, "-m", "sim", "--connect", f"udpout:127.0.0.1:{port}", "--speedup",
-                                "1000", "--cycles", "2", "--square-km", "2", "--surface-s", "300", "--autostart",
-                                "heartbeat"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.monotonic() + 180
-        while time.monotonic() < deadline and not state["cycles"]:
-            time.sleep(1.0)
-            with urllib.request.urlopen(f"http://127.0.0.1:{http}/api/state", timeout=5) as r:
-                state = json.loads(r.read())
-        assert state["cycles"], "no cycle reached the status page"
-        c = state["cycles"][0]
-        assert c["index"] == 0 and math.isfinite(c["drift_east_m"]) and math.isfinite(c["forecast_error_m"])
-    finally:
-        for p in (sim, agent):
-            if p is not None and p.poll() is None:
-                p.send_signal(signal.SIGINT)
-                try:
-                    p.wait(30)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+def check_estimate_panel(page: dict, state: dict) -> None:
+    """The estimate card in a person's units, against the numbers of `state` (api/state)."""
+    e, hp, weights = state["estimate"], state["hyperparameters"], state["weights"]
+    shown = page["estimate"]
+    speed = math.hypot(e["east_mps"], e["north_mps"])
+    toward = math.degrees(math.atan2(e["east_mps"], e["north_mps"])) % 360
+    m = re.fullmatch(r"([\d.]+) cm/s toward (\d{3})°", shown["current"])
+    assert m, shown
+    assert float(m.group(1)) == pytest.approx(100 * speed, abs=0.051)
+    assert min(abs(int(m.group(2)) - toward), 360 - abs(int(m.group(2)) - toward)) <= 0.51
+    sd = math.sqrt((e["std_east_mps"] ** 2 + e["std_north_mps"] ** 2) / 2)
+    assert shown["± (1σ)"] == f"{100 * sd:.1f} cm/s"
+    assert shown["length scale"] == f"{hp['length_m'] / 1000:.1f} km"
+    assert weights and set(weights) == {k[len("weight_"):] for k in hp if k.startswith("weight_")}
+    for member, w in weights.items():
+        assert f"{member} {100 * w:.0f} %" in shown["models"], (member, shown["models"])
+    assert not any(k in shown for k in hp), shown                     # no raw internals on the card
+    assert set(page["internals"]) == set(hp) and not page["internals_open"] and not page["internals_shown"]

@@ -187,7 +187,8 @@ class StatusSink:
             elif topic in (channels.TOPIC_INTENDED, channels.TOPIC_COMPENSATED, channels.TOPIC_WAYPOINTS):
                 self._waypoints(topic, _geo(obj))
             elif topic == channels.TOPIC_UPLOAD:
-                self._uploads.append({k: obj.get(k) for k in ("time_s", "ok", "count", "next_seq", "reason")})
+                self._uploads.append({k: obj.get(k) for k in ("time_s", "ok", "count", "next_seq", "reason")}
+                                     | {"heard_ns": self.clock_ns()})
             elif topic == channels.TOPIC_LOG and obj.get("level", 0) >= foxglove.LogLevel.WARNING:
                 stamp = obj.get("timestamp") or {}
                 self._log.append({"level": foxglove.LogLevel(obj["level"]).name, "message": obj.get("message", ""),
@@ -217,13 +218,15 @@ class StatusSink:
         age = lambda ns: None if ns is None else round((now - ns) / 1e9, 1)   # noqa: E731
         with self._lock:
             field = self._fields[-1][1].get() if self._fields else None
+            hyper = dict(self._vehicle.get("hyperparameters") or self._hyperparameters)
             link = dict(self._link)
             link["last_packet_age_s"] = age(link.get("last_packet_ns"))
             link["heartbeat_age_s"] = age(link.get("last_heartbeat_ns"))
             autopilot = None if self._autopilot is None else \
                 dict(self._autopilot, heartbeat_age_s=age(self._autopilot["heard_ns"]))
             vehicle = dict(self._vehicle)
-            vehicle["position"] = self._position
+            vehicle["position"] = None if self._position is None else \
+                dict(self._position, age_s=age(self._position["heard_ns"]))
             vehicle["last_fix"] = None if self._last_fix is None else \
                 dict(self._last_fix, age_s=age(self._last_fix["heard_ns"]))
             return {
@@ -233,14 +236,16 @@ class StatusSink:
                 "autopilot": autopilot,
                 "vehicle": vehicle,
                 "cycles": list(self._cycles),
-                "hyperparameters": dict(self._vehicle.get("hyperparameters") or self._hyperparameters),
+                "hyperparameters": hyper,
+                "weights": channels.model_weights(hyper),
                 "estimate": self._estimate,
                 "position": self._position,
                 "uploads": list(self._uploads),
                 "log": list(self._log),
                 "map": {"tracks": [f for lazy in self._tracks for f in (lazy.get() or {}).get("features", [])],
                         "fixes": list(self._fixes), "field": (field or {}).get("features", []),
-                        "intended": list(self._intended), "compensated": list(self._compensated)},
+                        "intended": list(self._intended), "compensated": list(self._compensated),
+                        "speed_colors": list(channels.SPEED_COLORS)},
             }
 
     def field(self, time_ns: int | None = None) -> dict | None:

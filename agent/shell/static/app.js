@@ -10,7 +10,6 @@
 
   const fmt = (x, d = 1) => (x === null || x === undefined || Number.isNaN(x)) ? "–" : Number(x).toFixed(d);
   const utc = (s) => (s === null || s === undefined) ? "–" : new Date(s * 1000).toISOString().slice(5, 19).replace("T", " ");
-  const ageS = (ns) => (ns === null || ns === undefined) ? null : Date.now() / 1000 - ns / 1e9;
 
   function el(name, attrs, parent) {
     const e = document.createElementNS(SVG, name);
@@ -104,14 +103,15 @@
     el("text", { x: W - 22, y: H - 26, "font-size": 20, "text-anchor": "end" }, g).textContent = `${v} m/s`;
   }
 
-  function drawMap(m) {
+  function drawMap(m, vehicle) {
     const svg = document.getElementById("map");
     svg.replaceChildren();
     const fixes = m.fixes.filter((f) => f.lat !== null && f.lon !== null)
       .map((f) => ({ type: "Feature", geometry: { type: "Point", coordinates: [f.lon, f.lat] },
         properties: { kind: "fix", style: { color: "#d62728", fillColor: "#d62728" } } }));
+    const pos = vehicle.position && vehicle.position.lat !== null ? vehicle.position : null;
     const layers = [m.field, m.tracks, m.intended, m.compensated, fixes];
-    const pts = [];
+    const pts = pos ? [[pos.lon, pos.lat]] : [];
     for (const layer of layers) for (const f of layer) coordsOf(f.geometry, pts);
     const p = projection(pts);
     if (!p) {
@@ -134,53 +134,134 @@
     for (const f of fixes) n += drawFeature(groups.fixes, p, f, { r: 2.5 });
     for (const f of m.intended) n += drawFeature(groups.waypoints, p, f, { r: 7 });
     for (const f of m.compensated) n += drawFeature(groups.waypoints, p, f, { r: 7, diamond: true });
+    if (pos) {
+      const [x, y] = p([pos.lon, pos.lat]), g = el("g", { id: "vehicle-marker" }, groups.labels);
+      el("circle", { cx: x, cy: y, r: 9, fill: "#ff6f00", stroke: "#000", "stroke-width": 2 }, g);
+      n += 1;
+    }
+    const fix = vehicle.last_fix, phase = vehicle.phase ? (PHASES[vehicle.phase] || vehicle.phase) : null;
+    const caption = [phase, fix ? `last fix ${ago(fix.age_s)}` : "no fix yet"].filter(Boolean).join(" · ");
+    el("rect", { x: 8, y: 8, width: 16 + 11 * caption.length, height: 34, fill: "#fff", "fill-opacity": 0.8, rx: 4 }, svg);
+    el("text", { x: 16, y: 32, "font-size": 20, id: "map-caption" }, svg).textContent = caption;
     drawScale(svg, p, m.field);
     view.drawn = n;
   }
 
-  function render(s) {
-    const l = s.link || {}, age = ageS(l.last_in_ns);
+  // a person's units: speeds in cm/s, lengths in m or km, ages in s / min / h (host time)
+  const cms = (mps, d = 1) => (mps === null || mps === undefined) ? "–" : `${fmt(mps * 100, d)} cm/s`;
+  const km = (m) => (m === null || m === undefined) ? "–" : (m >= 1000 ? `${fmt(m / 1000, 1)} km` : `${fmt(m, 0)} m`);
+  const ago = (s) => (s === null || s === undefined) ? "–" :
+    (s < 120 ? `${fmt(s, 0)} s ago` : (s < 7200 ? `${fmt(s / 60, 0)} min ago` : `${fmt(s / 3600, 1)} h ago`));
+  const toward = (e, n) => `${String(Math.round(((Math.atan2(e, n) * 180 / Math.PI) + 360) % 360)).padStart(3, "0")}°`;
+  const PHASES = { waiting: "waiting for the first fix", surface: "at the surface", diving: "diving",
+    confirming: "surfacing (confirming the fix)" };
+  const LINK_CLASS = { up: "up", quiet: "quiet", reconnecting: "reconnecting", waiting: "waiting", down: "down" };
+
+  function renderLink(s) {
+    const l = s.link || {};
     fillDl("link", [
-      ["state", l.state || "unknown", l.state === "up" ? "up" : (l.state === "down" ? "down" : "")],
+      ["state", l.state || "unknown", LINK_CLASS[l.state] || ""],
       ["connect", l.connect || "–"],
-      ["packets in / out", `${l.packets_in || 0} / ${l.packets_out || 0}`],
-      ["last packet", age === null ? "–" : `${fmt(age, 0)} s ago`],
-      ...Object.entries(l).filter(([k]) => !["state", "connect", "packets_in", "packets_out", "last_in_ns"].includes(k))
-        .map(([k, v]) => [k.replace(/_/g, " "), typeof v === "object" ? JSON.stringify(v) : String(v)]),
+      ["last packet", ago(l.last_packet_age_s)],
+      ["heartbeat", ago(l.heartbeat_age_s)],
+      ["target system", l.target_system ?? "not latched"],
+      ["packets in / out", `${l.packets_in ?? 0} / ${l.packets_out ?? 0}`],
+      ["reconnects", String(l.reconnects ?? 0)],
+      ["mode", l.passive ? "passive (never uploads)" : "steering"],
+      ["signed", l.signed ? "yes" : "no"],
+      ["lag", l.lag_s === undefined ? "–" : `${fmt(l.lag_s, 1)} s`],
     ]);
     const a = s.autopilot;
     fillDl("autopilot", a ? [
       ["system", `${a.system}/${a.component}`], ["type", a.type], ["autopilot", a.autopilot],
-      ["armed", a.armed ? "yes" : "no"], ["status", a.system_status],
-      ["heartbeat", a.time_ns ? `${fmt(ageS(a.time_ns), 0)} s ago` : "–"],
+      ["armed", a.armed ? "yes" : "no"], ["status", a.system_status], ["heartbeat", ago(a.heartbeat_age_s)],
     ] : [["seen", "not yet"]]);
-    const e = s.estimate;
-    fillDl("estimate", [["cycles", String(s.cycles.length ? s.cycles[s.cycles.length - 1].index + 1 : 0)],
-      ...(e ? [["here", `${fmt(e.east_mps, 3)} E, ${fmt(e.north_mps, 3)} N m/s`],
-        ["speed", `${fmt(e.speed_mps, 3)} ± ${fmt(Math.hypot(e.std_east_mps, e.std_north_mps), 3)} m/s`]] : []),
-      ...Object.entries(s.hyperparameters || {}).map(([k, v]) => [k.replace(/_/g, " "), Number(v).toPrecision(3)])]);
+  }
+
+  function renderVehicle(s) {
+    const v = s.vehicle || {}, fix = v.last_fix, pos = v.position;
+    const where = (p) => p && p.lat !== null ? `${fmt(p.lat, 5)}, ${fmt(p.lon, 5)}` : "–";
+    fillDl("vehicle", [
+      ["state", v.phase ? (PHASES[v.phase] || v.phase) : "not heard yet"],
+      ["position", where(pos)],
+      ["last GPS fix", fix ? `${ago(fix.age_s)} at ${where(fix)}` : "none yet"],
+      ["surfacings", String(v.surfacings ?? 0)],
+      ["acceptance radius", v.accept_radius_m === undefined ? "–" :
+        `${fmt(v.accept_radius_m, 0)} m (${v.accept_radius_source === "configured" ? "configured" :
+          "from the autopilot's " + v.accept_radius_source})`],
+      ...(v.dropped && v.dropped.length ? [["last dropped", v.dropped[v.dropped.length - 1]]] : []),
+    ]);
+  }
+
+  function renderEstimate(s) {
+    const e = s.estimate, hp = s.hyperparameters || {}, w = s.weights || {};
+    const rows = [["cycles", String(s.cycles.length ? s.cycles[s.cycles.length - 1].index + 1 : 0)]];
+    if (e) {
+      const sd = Math.sqrt((e.std_east_mps ** 2 + e.std_north_mps ** 2) / 2);
+      rows.push(["current", `${cms(Math.hypot(e.east_mps, e.north_mps))} toward ${toward(e.east_mps, e.north_mps)}`],
+        ["± (1σ)", cms(sd)], ["east / north", `${cms(e.east_mps)} / ${cms(e.north_mps)}`]);
+    }
+    if (hp.length_m !== undefined) rows.push(["length scale", km(hp.length_m)]);
+    if (hp.tau_s !== undefined) rows.push(["time scale", `${fmt(hp.tau_s / 3600, 1)} h`]);
+    const models = Object.entries(w).sort((x, y) => y[1] - x[1]);
+    if (models.length) rows.push(["models", models.map(([m, x]) => `${m} ${fmt(100 * x, 0)} %`).join(", ")]);
+    fillDl("estimate", rows);
+    fillDl("internals", Object.entries(hp).map(([k, v]) => [k, Number(v).toPrecision(4)]));
+  }
+
+  function renderCycles(s) {
     const body = document.querySelector("#cycles tbody");
     body.replaceChildren();
+    const wide = new Set([5, 6, 7]);
     for (const c of s.cycles.slice().reverse()) {
       const tr = document.createElement("tr");
-      for (const v of [c.index, utc(c.surface_time_s), fmt(c.duration_s / 60, 1), fmt(c.drift_m, 0),
-        fmt(c.forecast_error_m, 0), fmt(c.predicted_drift_std_m, 0), c.em_iterations, fmt(c.update_ms, 1)]) {
-        const td = document.createElement("td"); td.textContent = String(v); tr.appendChild(td);
-      }
+      [c.index, utc(c.surface_time_s), fmt(c.duration_s / 60, 1), fmt(c.drift_m, 0), fmt(c.forecast_error_m, 0),
+        fmt(c.predicted_drift_std_m, 0), c.em_iterations, fmt(c.update_ms, 1)].forEach((v, i) => {
+        const td = document.createElement("td"); td.textContent = String(v);
+        if (wide.has(i)) td.className = "wide";
+        tr.appendChild(td);
+      });
       body.appendChild(tr);
     }
     view.cycles = s.cycles.length;
+  }
+
+  function renderEvents(s) {
     const ev = document.getElementById("events");
     ev.replaceChildren();
-    const items = [...s.uploads.map((u) => ({ t: u.time_s, cls: u.ok ? "" : "WARNING",
+    const hms = (ns) => (ns ? new Date(ns / 1e6).toISOString().slice(11, 19) : "–");
+    const items = [...s.uploads.map((u) => ({ t: u.heard_ns, cls: u.ok ? "" : "WARNING",
       text: `upload ${u.ok ? "ok" : "failed"}: ${u.count} waypoints${u.reason ? ` (${u.reason})` : ""}` })),
-      ...s.log.map((x) => ({ t: x.time_ns / 1e9, cls: x.level, text: `${x.level}: ${x.message}` }))]
+      ...s.log.map((x) => ({ t: x.time_ns, cls: x.level, text: `${x.level}: ${x.message}` }))]
       .sort((x, y) => (y.t || 0) - (x.t || 0)).slice(0, 30);
     for (const it of items) {
-      const li = document.createElement("li"); li.className = it.cls; li.textContent = `${utc(it.t)}  ${it.text}`;
+      const li = document.createElement("li"); li.className = it.cls; li.textContent = `${hms(it.t)}  ${it.text}`;
       ev.appendChild(li);
     }
-    drawMap(s.map);
+    if (!items.length) { const li = document.createElement("li"); li.className = "muted"; li.textContent = "none yet"; ev.appendChild(li); }
+  }
+
+  function renderSpeedScale(m) {
+    const box = document.getElementById("speed-scale");
+    const arrows = m.field.filter((f) => f.properties && f.properties.kind === "current");
+    box.replaceChildren();
+    if (!arrows.length || !m.speed_colors) return;
+    const peak = Math.max(...arrows.map((f) => f.properties.speed_mps));
+    const bar = document.createElement("span"); bar.className = "bar";
+    bar.style.background = `linear-gradient(to right, ${m.speed_colors.join(", ")})`;
+    const lo = document.createElement("span"); lo.textContent = "0";
+    const hi = document.createElement("span"); hi.className = "peak"; hi.textContent = cms(peak);
+    box.append(lo, bar, hi);
+  }
+
+  function render(s) {
+    renderLink(s);
+    renderVehicle(s);
+    renderEstimate(s);
+    renderCycles(s);
+    renderEvents(s);
+    drawMap(s.map, s.vehicle || {});
+    renderSpeedScale(s.map);
   }
 
   async function refresh() {
