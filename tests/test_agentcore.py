@@ -157,3 +157,27 @@ def test_a_core_keeping_no_recording_builds_no_records_and_decides_the_same():
     jobs = [[type(a.job).__name__ for a in out if isinstance(a, Submit)] for out in (rest, bare_out)]
     assert jobs[0] == jobs[1] == ["UpdateJob", "LearnJob"]       # the one surfacing, found by both
     assert kept.surfacings == bare.surfacings == 1
+
+
+def test_ground_station_report_reads_as_a_pilot_would_and_is_rate_limited():
+    """A current of (0.15, 0.15) m/s is 0.21 m/s toward 045°; the next dive's drift in km; each line
+    within STATUSTEXT's 50 characters, each name within NAMED_VALUE_FLOAT's 10; a second surfacing
+    within MIN_INTERVAL_S says nothing, and a quiet report never speaks."""
+    import numpy as np
+
+    from agent.agentcore.gcs import MIN_INTERVAL_S, NAME_CHARS, STATUSTEXT_CHARS, GroundStationReport, headlines
+
+    lines = headlines([0.15, 0.15], [0.03, 0.03], drift_en_m=[1000.0, -1000.0], drift_std_m=300.0)
+    assert lines == ["driftnav: current 0.21 m/s to 045 +-0.03", "driftnav: next dive drift 1.4 km +-300 m"]
+    report = GroundStationReport()
+    cov = np.diag([0.03**2, 0.04**2])
+    first = report.messages(100.0, 5000.25, [0.1, -0.1], cov)
+    texts = [m.text for m in first if m.get_type() == "STATUSTEXT"]
+    named = {m.name: m.value for m in first if m.get_type() == "NAMED_VALUE_FLOAT"}
+    assert texts == ["driftnav: current 0.14 m/s to 135 +-0.04"] and all(len(t) <= STATUSTEXT_CHARS for t in texts)
+    assert named == {"DN_CUR_E": 0.1, "DN_CUR_N": -0.1, "DN_CUR_SD": pytest.approx(((0.03**2 + 0.04**2) / 2) ** 0.5)}
+    assert all(len(n) <= NAME_CHARS for n in named)
+    assert {m.time_boot_ms for m in first if m.get_type() == "NAMED_VALUE_FLOAT"} == {5000250}
+    assert report.messages(100.0 + MIN_INTERVAL_S / 2, 6000.0, [0.1, -0.1], cov) == []
+    assert report.messages(100.0 + MIN_INTERVAL_S, 7000.0, [0.1, -0.1], cov)
+    assert GroundStationReport(enabled=False).messages(0.0, 1.0, [0.1, 0.1], cov) == []

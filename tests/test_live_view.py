@@ -103,3 +103,20 @@ def test_unknown_schema_is_refused():
             view.raw("sideways", b"\xfd", None)
     finally:
         view.close()
+
+
+def test_only_the_sdk_subprotocol_is_spoken():
+    """docs/onboard.md: a client offering only the older `foxglove.websocket.v1` is refused at the
+    handshake, one offering both gets `foxglove.sdk.v1`."""
+    from websockets.exceptions import InvalidHandshake
+
+    view = LiveView("127.0.0.1", 0)
+    try:
+        with pytest.raises(InvalidHandshake):
+            with connect(f"ws://127.0.0.1:{view.port}", subprotocols=["foxglove.websocket.v1"], open_timeout=30):
+                pass
+        with connect(f"ws://127.0.0.1:{view.port}", subprotocols=["foxglove.websocket.v1", SUBPROTOCOL],
+                     open_timeout=30) as ws:
+            assert ws.subprotocol == SUBPROTOCOL
+    finally:
+        view.close()
