@@ -144,12 +144,16 @@ def operator_run(tmp_path_factory) -> dict:
         agent = _start(agent_args + ["--summary-json", tmp / "s1.json"] + fox_args, tmp / "agent1.log")
         out["before"] = wait_for(lambda: (s := api_state(http)) and s["link"]["state"] != "unknown" and s, 60,
                                  "the status page")
+        if tools is not None:              # loaded before the simulator starts: later reads wait one redraw
+            open_page(tools, f"http://127.0.0.1:{http}/", PHONE_WIDTH_PX, min_updates=1)
+            out["pages"]["before"] = (read_page(tools), api_state(http))
         gcs = GroundStation(gcs_port)
         sim = _start(sim_args + ["--cycles", CYCLES, "--truth", tmp / "truth.json"], tmp / "sim1.log")
         # the first cycle: the simulator has legs to go, the page is read while it still runs
-        out["running"] = wait_for(lambda: (s := api_state(http)) and s["cycles"] and s, 180, "the first cycle")
+        out["running"] = wait_for(lambda: (s := api_state(http)) and s["cycles"] and s["link"]["state"] == "up" and s,
+                                  180, "the first cycle")
         if tools is not None:
-            open_page(tools, f"http://127.0.0.1:{http}/", PHONE_WIDTH_PX, min_updates=1)
+            wait_updates(tools, 2)         # the second redraw asked for the state after the cycle
             out["pages"]["running"] = (read_page(tools), api_state(http))
             out["page_errors"] = tools.errors()
         out["sim_rc"] = sim.wait(180)
@@ -231,6 +235,16 @@ def test_warnings_reach_the_state(operator_run):
 
 def test_the_acceptance_radius_is_the_autopilots_and_the_log_says_so(operator_run):
     assert f"acceptance radius {SIM_RADIUS_M:g} m from the autopilot's WPNAV_RADIUS" in operator_run["log1"]
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no chromium on this machine (.ci/run installs Debian's)")
+def test_the_page_says_waiting_before_any_packet(operator_run):
+    if not operator_run["browse"]:
+        pytest.skip("the DevTools client needs the websockets package")
+    page, _ = operator_run["pages"]["before"]
+    assert page["link"]["state"] == "waiting" and page["link_class"] == "waiting"
+    assert page["link"]["target system"] == "not latched" and page["link"]["last packet"] == "–"
+    assert page["link"]["packets in / out"].startswith("0 / ") and page["rows"] == []
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="no chromium on this machine (.ci/run installs Debian's)")

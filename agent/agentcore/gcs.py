@@ -3,7 +3,7 @@
 After each surfacing the agent broadcasts (no target, so ArduPilot's router forwards them to
 every link it has heard a system on, its ground stations' included):
 - STATUSTEXT, severity INFO: "driftnav: current 0.21 m/s to 045 +-0.03" and, when a
-  compensated plan was made, "driftnav: next dive drift 1.4 km +-0.3". QGroundControl lists
+  compensated plan was made, "driftnav: next dive drift 1.4 km +-300 m". QGroundControl lists
   them in its messages, MAVProxy prints them. MAVLink's STATUSTEXT.text is char[50] (longer
   text needs chunks, which not every ground station joins), so each line fits in 50 ASCII
   characters and stands on its own.
