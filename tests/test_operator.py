@@ -35,7 +35,7 @@ from tests.support.cli import cli_env  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PHONE_WIDTH_PX = 390
-CYCLES = 4
+MAX_CYCLES = 40              # the first simulator is stopped by the test long before (a bound on a stuck test)
 SIM_RADIUS_M = 30.0           # the simulator's WPNAV_RADIUS; the agent's configured fallback is 100 m
 QUIET_S = 4.0                 # the agent's link_quiet_s: "reconnecting" after this long without a packet
 SIM_ARGS = ("--speedup", "1000", "--square-km", "2", "--surface-s", "300", "--autostart", "heartbeat",
@@ -148,15 +148,16 @@ def operator_run(tmp_path_factory) -> dict:
             open_page(tools, f"http://127.0.0.1:{http}/", PHONE_WIDTH_PX, min_updates=1)
             out["pages"]["before"] = (read_page(tools), api_state(http))
         gcs = GroundStation(gcs_port)
-        sim = _start(sim_args + ["--cycles", CYCLES, "--truth", tmp / "truth.json"], tmp / "sim1.log")
-        # the first cycle: the simulator has legs to go, the page is read while it still runs
+        sim = _start(sim_args + ["--cycles", MAX_CYCLES], tmp / "sim1.log")
+        # the first cycle; the simulator runs on until the page is read and the ground station heard it
         out["running"] = wait_for(lambda: (s := api_state(http)) and s["cycles"] and s["link"]["state"] == "up" and s,
                                   180, "the first cycle")
         if tools is not None:
             wait_updates(tools, 2)         # the second redraw asked for the state after the cycle
             out["pages"]["running"] = (read_page(tools), api_state(http))
             out["page_errors"] = tools.errors()
-        out["sim_rc"] = sim.wait(180)
+        wait_for(lambda: any(m.get_type() == "STATUSTEXT" for m in gcs.got), 120, "the ground station's headline")
+        _stop(sim)
         out["stopped"] = wait_for(lambda: (s := api_state(http)) and s["link"]["state"] == "reconnecting" and s,
                                   60, "the link to say reconnecting")
         if tools is not None:
