@@ -347,3 +347,35 @@ def test_drain_reads_everything_already_queued():
         return done
 
     assert asyncio.run(main()) is True and len(got) == n
+
+
+def test_a_stalled_agent_with_packets_waiting_is_behind_not_quiet():
+    """The agent's loop stalls past `quiet_s` (a busy computer) while the autopilot keeps sending:
+    its packets wait on the socket, so the link says up, not quiet, and does not reconnect; once
+    the autopilot really falls silent the link says so."""
+    port = free_udp_port()
+    tx = sender(sysid=1)
+
+    async def main():
+        link = Link(f"udpin:127.0.0.1:{port}", lambda m, p, t: None, target_system=1, quiet_s=0.5)
+        await link.start()
+        out = bound_udp()
+        out.sendto(heartbeat().pack(tx), ("127.0.0.1", port))
+        for _ in range(6000):
+            if link.received:
+                break
+            await asyncio.sleep(0.01)
+        time.sleep(1.0)                  # the loop stalls, reading nothing ...
+        out.sendto(heartbeat().pack(tx), ("127.0.0.1", port))   # ... while the autopilot speaks
+        stalled = link.report()
+        for _ in range(6000):            # then silence, until the link says it
+            if link.report()["state"] == "reconnecting":
+                break
+            await asyncio.sleep(0.01)
+        silent = link.report()
+        await link.close()
+        return stalled, silent
+
+    stalled, silent = asyncio.run(main())
+    assert stalled["state"] == "up" and stalled["reconnects"] == 0 and stalled["packets_in"] == 1, stalled
+    assert silent["state"] == "reconnecting" and silent["reconnects"] == 1 and silent["packets_in"] == 2, silent

@@ -54,6 +54,23 @@ def wait_for(predicate, timeout_s: float, what: str, poll_s: float = 0.2):
     raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
 
 
+def wait_state(port: int, predicate, timeout_s: float, what: str) -> dict:
+    """The first /api/state that satisfies `predicate`; on timeout the last one's link and cycles."""
+    seen: list = [None]
+
+    def ok():
+        s = api_state(port)
+        seen[0] = s if s is not None else seen[0]
+        return s if s is not None and predicate(s) else None
+
+    try:
+        return wait_for(ok, timeout_s, what)
+    except AssertionError as exc:
+        last = seen[0] or {}
+        raise AssertionError(f"{exc}; last state: link {last.get('link')}, {len(last.get('cycles') or [])} "
+                             "cycles") from None
+
+
 def api_state(port: int) -> dict | None:
     try:
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/state", timeout=5) as r:
@@ -142,24 +159,23 @@ def operator_run(tmp_path_factory) -> dict:
     tools = tools_cm.__enter__() if tools_cm is not None else None
     try:
         agent = _start(agent_args + ["--summary-json", tmp / "s1.json"] + fox_args, tmp / "agent1.log")
-        out["before"] = wait_for(lambda: (s := api_state(http)) and s["link"]["state"] != "unknown" and s, 60,
-                                 "the status page")
+        out["before"] = wait_state(http, lambda s: s["link"]["state"] != "unknown", 60, "the status page")
         if tools is not None:              # loaded before the simulator starts: later reads wait one redraw
             open_page(tools, f"http://127.0.0.1:{http}/", PHONE_WIDTH_PX, min_updates=1)
             out["pages"]["before"] = (read_page(tools), api_state(http))
         gcs = GroundStation(gcs_port)
         sim = _start(sim_args + ["--cycles", MAX_CYCLES], tmp / "sim1.log")
         # the first cycle; the simulator runs on until the page is read and the ground station heard it
-        out["running"] = wait_for(lambda: (s := api_state(http)) and s["cycles"] and s["link"]["state"] == "up" and s,
-                                  180, "the first cycle")
+        out["running"] = wait_state(http, lambda s: s["cycles"] and s["link"]["state"] == "up", 180,
+                                    "the first cycle")
         if tools is not None:
             wait_updates(tools, 2)         # the second redraw asked for the state after the cycle
             out["pages"]["running"] = (read_page(tools), api_state(http))
             out["page_errors"] = tools.errors()
         wait_for(lambda: any(m.get_type() == "STATUSTEXT" for m in gcs.got), 120, "the ground station's headline")
         _stop(sim)
-        out["stopped"] = wait_for(lambda: (s := api_state(http)) and s["link"]["state"] == "reconnecting" and s,
-                                  60, "the link to say reconnecting")
+        out["stopped"] = wait_state(http, lambda s: s["link"]["state"] == "reconnecting", 60,
+                                    "the link to say reconnecting")
         if tools is not None:
             wait_updates(tools, 2)
             out["pages"]["stopped"] = (read_page(tools), api_state(http))
@@ -171,10 +187,10 @@ def operator_run(tmp_path_factory) -> dict:
         out["mcap1"] = sorted(tmp.glob("driftnav-*.mcap"))
         # the restart: resumes the mission (same simulated vehicle), tells the ground station nothing
         agent = _start(agent_args + ["--summary-json", tmp / "s2.json", "--quiet-gcs"], tmp / "agent2.log")
-        wait_for(lambda: api_state(http), 60, "the restarted status page")
+        wait_state(http, lambda s: True, 60, "the restarted status page")
         sim = _start(sim_args + ["--cycles", 1], tmp / "sim2.log")
         n1 = len(out["summary1"]["cycles"])
-        out["resumed"] = wait_for(lambda: (s := api_state(http)) and len(s["cycles"]) > n1 and s, 180,
+        out["resumed"] = wait_state(http, lambda s: len(s["cycles"]) > n1, 180,
                                   "the resumed mission and a new cycle")
         if tools is not None:
             wait_updates(tools, 2)
@@ -219,10 +235,14 @@ def test_state_follows_the_link(operator_run):
     assert before["state"] == "waiting" and before["target_system"] is None and before["packets_in"] == 0
     assert running["state"] == "up" and running["target_system"] == 1
     assert running["packets_in"] > 100 and running["packets_out"] > 10
-    assert 0 <= running["last_packet_age_s"] < 3 and 0 <= running["heartbeat_age_s"] < 3
-    assert stopped["last_packet_age_s"] >= QUIET_S and stopped["heartbeat_age_s"] >= QUIET_S
+    # ages in host seconds: since the link heard the packet, not the vehicle's clock against the host's;
+    # what was newest when the simulator ran arrived no later than what is newest after it stopped
+    between_s = (r["stopped"]["now_ns"] - r["running"]["now_ns"]) / 1e9
+    for age in ("last_packet_age_s", "heartbeat_age_s"):
+        assert 0 <= running[age] < 60, running
+        assert QUIET_S <= stopped[age] <= running[age] + between_s + 0.2, (age, running, stopped, between_s)
     assert stopped["packets_out"] > running["packets_out"] and stopped["reconnects"] >= 1
-    assert r["running"]["autopilot"]["heartbeat_age_s"] < 3
+    assert r["running"]["autopilot"]["heartbeat_age_s"] == running["heartbeat_age_s"]   # one owner: the link
     vehicle = r["running"]["vehicle"]
     assert vehicle["accept_radius_m"] == pytest.approx(SIM_RADIUS_M) and vehicle["accept_radius_source"] == "WPNAV_RADIUS"
     assert vehicle["phase"] in ("diving", "surface", "confirming") and vehicle["position"]["lat"] is not None
@@ -257,8 +277,8 @@ def test_the_page_shows_the_running_vehicle(operator_run):
     assert page["link"]["target system"] == "1"
     n_in, n_out = (int(x) for x in page["link"]["packets in / out"].split(" / "))
     assert n_in > 100 and n_out > 10
-    assert re.fullmatch(r"\d+ s ago", page["link"]["heartbeat"]) and int(page["link"]["heartbeat"].split()[0]) < 5
-    assert re.fullmatch(r"\d+ s ago", page["autopilot"]["heartbeat"])
+    for card in ("link", "autopilot"):         # host seconds since it arrived (test_state_follows_the_link)
+        assert re.fullmatch(r"\d+ s ago", page[card]["heartbeat"]) and int(page[card]["heartbeat"].split()[0]) < 60
     assert page["vehicle"]["acceptance radius"] == f"{SIM_RADIUS_M:.0f} m (from the autopilot's WPNAV_RADIUS)"
     assert page["vehicle"]["state"] in ("diving", "at the surface", "surfacing (confirming the fix)")
     assert page["vehicle_marker"] == 1 and re.search(r"last fix \d+ s ago", page["map_caption"])

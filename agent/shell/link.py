@@ -300,8 +300,17 @@ class Link:
                 self._ahead.append((msg, self._read_rx_ns, conn.rx_addr if not conn.mav.buf_len() else None))
                 if msg.get_type() != "BAD_DATA" and (self.signing_key is None or getattr(msg, "_signed", False)):
                     self.last_rx_s = time.monotonic()
+                    self._note_heartbeat(msg, self._read_rx_ns)   # arrived now, handled maybe much later
             if time.monotonic() > t_end:
                 return
+
+    def _note_heartbeat(self, msg, rx_ns: int | None) -> None:
+        """The autopilot's HEARTBEAT arrived at `rx_ns` (host Unix ns): its age is the link's
+        news, whether or not the agent has handled it yet."""
+        if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() != COMPANION_COMPONENT and \
+                self.target_system is not None and msg.get_srcSystem() == self.target_system:
+            rx_ns = time.time_ns() if rx_ns is None else rx_ns
+            self.last_heartbeat_ns = max(rx_ns, self.last_heartbeat_ns or rx_ns)
 
     def _accept(self, conn, msg) -> None:
         if msg.get_type() == "BAD_DATA":
@@ -328,8 +337,7 @@ class Link:
         if self._udp_server and from_target:
             self._trust_sender(conn)
         self.last_rx_ns = rx_ns
-        if from_target and msg.get_type() == "HEARTBEAT":
-            self.last_heartbeat_ns = rx_ns
+        self._note_heartbeat(msg, rx_ns)
         self._proc_lag_s = (now_ns - rx_ns) / 1e9
         self._newest_rx_ns = rx_ns
         if from_target and msg.get_srcComponent() == AUTOPILOT_COMPONENT:
@@ -373,12 +381,19 @@ class Link:
         elif not self._heard:
             state = "reconnecting" if self.reconnects else "waiting"
         else:
-            quiet = time.monotonic() - self.last_rx_s > min(QUIET_AFTER_S, self.quiet_s)   # read, maybe not handled
+            quiet = self._quiet_for_s() > min(QUIET_AFTER_S, self.quiet_s)
             state = "quiet" if quiet else "up"
         newest = self._read_rx_ns if self._udp and self._read_rx_ns is not None else self.last_rx_ns
         return {"state": state, "last_packet_ns": newest, "last_heartbeat_ns": self.last_heartbeat_ns,
                 "packets_in": self.received, "packets_out": self.sent, "rejected": self.rejected,
                 "reconnects": self.reconnects, "lag_s": round(max(self._proc_lag_s, self._loop_lag_s), 3)}
+
+    def _quiet_for_s(self) -> float:
+        """How long nothing has arrived (read, maybe not handled yet); 0 while packets wait unread:
+        then the agent is behind (a busy computer, a stalled loop), not the link quiet."""
+        if self.conn is not None and (_queued_bytes(self.conn) or self.conn.mav.buf_len()):
+            return 0.0
+        return time.monotonic() - self.last_rx_s
 
     @property
     def latched(self) -> bool:
@@ -482,7 +497,7 @@ class Link:
     async def _watchdog(self) -> None:
         while True:
             await asyncio.sleep(min(1.0, self.quiet_s / 2))
-            quiet = time.monotonic() - self.last_rx_s
+            quiet = self._quiet_for_s()
             if quiet <= self.quiet_s:
                 continue
             now = time.monotonic()

@@ -160,7 +160,7 @@ class StatusSink:
                 "type": _enum_name("MAV_TYPE", hb["type"]), "autopilot": _enum_name("MAV_AUTOPILOT", hb["autopilot"]),
                 "armed": bool(hb["base_mode"] & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
                 "system_status": _enum_name("MAV_STATE", hb["system_status"]),
-                "custom_mode": hb["custom_mode"], "heard_ns": self.clock_ns()}
+                "custom_mode": hb["custom_mode"]}
 
     def record(self, topic: str, schema_name: str, obj: dict, publish_time_ns: int | None = None) -> None:
         with self._lock:
@@ -222,8 +222,9 @@ class StatusSink:
             link = dict(self._link)
             link["last_packet_age_s"] = age(link.get("last_packet_ns"))
             link["heartbeat_age_s"] = age(link.get("last_heartbeat_ns"))
+            # what the autopilot's last handled HEARTBEAT said; its age is the link's (arrival, not handling)
             autopilot = None if self._autopilot is None else \
-                dict(self._autopilot, heartbeat_age_s=age(self._autopilot["heard_ns"]))
+                dict(self._autopilot, heartbeat_age_s=link["heartbeat_age_s"])
             vehicle = dict(self._vehicle)
             vehicle["position"] = None if self._position is None else \
                 dict(self._position, age_s=age(self._position["heard_ns"]))
