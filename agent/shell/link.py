@@ -10,7 +10,8 @@ decide: it reads `target_system` (the core's latch, a callable, or a fixed id) a
 it heard (`report()`: its state, when the last packet and the autopilot's last HEARTBEAT
 arrived, the counts). Until an autopilot is heard it says "waiting for an autopilot on URL"
 (once, then every `WAITING_REPEAT_S`); when a heard autopilot falls quiet for `quiet_s` it
-reopens the connection.
+reopens the connection. Quiet means nothing arrived: packets waiting unread while the agent is
+busy are a lag, not a silence, and a HEARTBEAT's age runs from its arrival, not its handling.
 
 Keeping up (see `LinkStats`, `Link.stats()`)
 - Event-loop lag: how late a `LAG_PROBE_S` sleep wakes up. Processing lag: for UDP, how long
