@@ -244,7 +244,8 @@ def test_state_follows_the_link(operator_run):
     assert stopped["packets_out"] > running["packets_out"] and stopped["reconnects"] >= 1
     assert r["running"]["autopilot"]["heartbeat_age_s"] == running["heartbeat_age_s"]   # one owner: the link
     vehicle = r["running"]["vehicle"]
-    assert vehicle["accept_radius_m"] == pytest.approx(SIM_RADIUS_M) and vehicle["accept_radius_source"] == "WPNAV_RADIUS"
+    assert vehicle["accept_radius_m"] == pytest.approx(SIM_RADIUS_M)
+    assert vehicle["accept_radius_source"] == "WPNAV_RADIUS"
     assert vehicle["phase"] in ("diving", "surface", "confirming") and vehicle["position"]["lat"] is not None
 
 

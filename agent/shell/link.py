@@ -10,8 +10,7 @@ decide: it reads `target_system` (the core's latch, a callable, or a fixed id) a
 it heard (`report()`: its state, when the last packet and the autopilot's last HEARTBEAT
 arrived, the counts). Until an autopilot is heard it says "waiting for an autopilot on URL"
 (once, then every `WAITING_REPEAT_S`); when a heard autopilot falls quiet for `quiet_s` it
-reopens the connection. Quiet means nothing arrived: packets waiting unread while the agent is
-busy are a lag, not a silence, and a HEARTBEAT's age runs from its arrival, not its handling.
+reopens the connection (quiet: nothing arrived; packets waiting unread are a lag, not silence).
 
 Keeping up (see `LinkStats`, `Link.stats()`)
 - Event-loop lag: how late a `LAG_PROBE_S` sleep wakes up. Processing lag: for UDP, how long
@@ -306,12 +305,10 @@ class Link:
                 return
 
     def _note_heartbeat(self, msg, rx_ns: int | None) -> None:
-        """The autopilot's HEARTBEAT arrived at `rx_ns` (host Unix ns): its age is the link's
-        news, whether or not the agent has handled it yet."""
+        """The autopilot's HEARTBEAT arrived at `rx_ns` (host Unix ns), handled yet or not."""
         if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() != COMPANION_COMPONENT and \
                 self.target_system is not None and msg.get_srcSystem() == self.target_system:
-            rx_ns = time.time_ns() if rx_ns is None else rx_ns
-            self.last_heartbeat_ns = max(rx_ns, self.last_heartbeat_ns or rx_ns)
+            self.last_heartbeat_ns = max(time.time_ns() if rx_ns is None else rx_ns, self.last_heartbeat_ns or 0)
 
     def _accept(self, conn, msg) -> None:
         if msg.get_type() == "BAD_DATA":
@@ -390,8 +387,7 @@ class Link:
                 "reconnects": self.reconnects, "lag_s": round(max(self._proc_lag_s, self._loop_lag_s), 3)}
 
     def _quiet_for_s(self) -> float:
-        """How long nothing has arrived (read, maybe not handled yet); 0 while packets wait unread:
-        then the agent is behind (a busy computer, a stalled loop), not the link quiet."""
+        """How long nothing arrived; 0 while packets wait unread (the agent is behind, not the link quiet)."""
         if self.conn is not None and (_queued_bytes(self.conn) or self.conn.mav.buf_len()):
             return 0.0
         return time.monotonic() - self.last_rx_s
