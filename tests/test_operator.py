@@ -28,10 +28,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from agent.agentcore.gcs import NAME_CHARS, STATUSTEXT_CHARS  # noqa: E402
 from agent.recording import channels  # noqa: E402
-from agent.recording.readers import iter_mcap_json  # noqa: E402
-from agent.tools.demo import free_udp_port  # noqa: E402
+from agent.recording.reader import open_recording  # noqa: E402
 from tests.support.browser import CHROMIUM, chromium, open_page, read_page, wait_updates  # noqa: E402
 from tests.support.cli import cli_env  # noqa: E402
+from tests.support.sockets import free_udp_port  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PHONE_WIDTH_PX = 390
@@ -160,7 +160,7 @@ def operator_run(tmp_path_factory) -> dict:
     try:
         agent = _start(agent_args + ["--summary-json", tmp / "s1.json"] + fox_args, tmp / "agent1.log")
         out["before"] = wait_state(http, lambda s: s["link"]["state"] != "unknown", 60, "the status page")
-        if tools is not None:              # loaded before the simulator starts: later reads wait one redraw
+        if tools is not None:              # loaded before the simulator starts; each later read waits for redraws
             open_page(tools, f"http://127.0.0.1:{http}/", PHONE_WIDTH_PX, min_updates=1)
             out["pages"]["before"] = (read_page(tools), api_state(http))
         gcs = GroundStation(gcs_port)
@@ -223,7 +223,7 @@ def _array_length(cls, field: str) -> int:
 
 
 def _estimates(mcaps) -> list[dict]:
-    return [rec for path in mcaps for _, rec in iter_mcap_json(path, channels.TOPIC_ESTIMATE)]
+    return open_recording(list(mcaps)).records(channels.TOPIC_ESTIMATE)
 
 
 # ------------------------------------------------------------------------------ the page
