@@ -22,11 +22,12 @@ Rules
   (`epoch_unix_s` + simulated time) once the receiver has had a fix since boot, else boot time.
 - Telemetry rates are sim-time rates (`STREAM_DEFAULT_HZ`, changed by SET_MESSAGE_INTERVAL /
   REQUEST_DATA_STREAM). `speedup` starts at the configured one; a PARAM_SET of SIM_SPEEDUP (as
-  on ArduPilot SITL) changes the pace while running. At high speedup a stream is thinned so its wall rate stays at most
-  `max_wall_hz` (position, GPS and attitude streams) or half that (the rest): its sim-time
-  interval is max(requested, speedup / cap). At 1000x with the default cap of 200 Hz the agent
-  sees a DR sample every 5 s of sim time. Events (STATUSTEXT, MISSION_ITEM_REACHED, the fix at
-  surfacing and the last DR sample before it) and replies are never thinned.
+  on ArduPilot SITL) changes the pace while running. At high speedup a stream is thinned so its
+  wall rate stays at most `max_wall_hz` (position, GPS and attitude streams) or half that (the
+  rest): its sim-time interval is max(requested, speedup / cap). At 1000x with the default cap
+  of 200 Hz the agent sees a DR sample every 5 s of sim time. Events (STATUSTEXT,
+  MISSION_ITEM_REACHED, the fix at surfacing and the last DR sample before it) and replies are
+  never thinned.
 """
 
 from __future__ import annotations

@@ -1,9 +1,9 @@
 """The simulator's socket loop: pace simulated time against the wall clock, serve the links.
 
 `run(autopilot, transport)` advances the autopilot to `speedup` x the wall time elapsed (a
-changed `speedup`, SIM_SPEEDUP, paces from the moment of the change on), in bounded bursts when it falls behind, sends what falls due, answers what arrives, brings the
-link down and up for `silence_at_s` windows, and writes the truth JSON whenever a cycle event
-made it stale. The only module of the simulator that reads a clock or waits on sockets.
+changed `speedup`, SIM_SPEEDUP, paces from the moment of the change on), in bounded bursts
+when it falls behind, sends what falls due, answers what arrives, brings the link down and up
+for `silence_at_s` windows, and writes the truth JSON whenever a cycle event made it stale. The only module of the simulator that reads a clock or waits on sockets.
 """
 
 from __future__ import annotations
