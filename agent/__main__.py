@@ -12,6 +12,7 @@ import csv
 import json
 import logging
 import re
+import signal
 import sys
 import time
 from pathlib import Path
@@ -99,6 +100,9 @@ def _parser() -> _Parser:
                                                    "needs the web extra)")
     run.add_argument("--foxglove-port", type=int, help="live Foxglove view on this TCP port (default: none; "
                                                        "needs the live extra)")
+    run.add_argument("--quiet-gcs", action="store_true", default=None,
+                     help="send the ground station no STATUSTEXT / NAMED_VALUE_FLOAT report of the estimate "
+                          "(default: a report after every surfacing)")
     run.add_argument("--no-resume", dest="resume", action="store_false", default=None,
                      help="start fresh: do not rebuild the estimate from earlier recordings in --log-dir "
                           "(default: resume)")
@@ -237,7 +241,8 @@ def _run(args) -> int:
                              mission_file=args.mission_file, speed_mps=args.speed_mps,
                              accept_radius_m=args.accept_radius_m, target_system=args.target_system,
                              signing_key_file=args.signing_key_file, summary_json=args.summary_json,
-                             resume=args.resume, http_port=args.http_port, foxglove_port=args.foxglove_port)
+                             resume=args.resume, http_port=args.http_port, foxglove_port=args.foxglove_port,
+                             quiet_gcs=args.quiet_gcs)
     for extra, module, key, option in (("web", "aiohttp", "http_port", "--http-port"),
                                        ("live", "foxglove", "foxglove_port", "--foxglove-port")):
         port = getattr(config, key)
@@ -269,7 +274,7 @@ def _run(args) -> int:
     except ConnectionError as exc:          # a tcp: peer that refused or dropped the connection
         raise cfg.ConfigError(f"--connect {args.connect}: {exc.strerror or exc} (is the autopilot or its router "
                               f"listening there?)") from None
-    if run.interrupted:
+    if run.signal == signal.SIGINT:
         logging.getLogger("driftnav.cli").info("run stopped by Ctrl-C (SIGINT)")
         return EXIT_INTERRUPTED
     return 0
@@ -323,7 +328,7 @@ def _replay(args) -> int:
           + (" (interrupted: the summary is marked partial)" if rep.interrupted else ""))
     if rep.cycles:
         print(rep.core.forecast_skill().line())
-    return 130 if rep.interrupted else 0
+    return EXIT_INTERRUPTED if rep.interrupted else 0
 
 
 def _field(args) -> int:

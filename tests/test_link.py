@@ -13,6 +13,7 @@ import time
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from agent.core.identity import AutopilotIdentity
 from agent.shell.link import BATCH_MESSAGES, COMPANION_COMPONENT, Link, check_signature, load_signing_key
 from agent.shell.shedding import NEVER_SHED, LoadShedder, shed_class
 from tests.support.sockets import bound_udp, drain, free_udp_port
@@ -98,12 +99,19 @@ def test_signing_key_files(tmp_path):
 
 
 def _run_link(target_system, key, script) -> tuple[list, Link]:
-    """Start a udpin Link, run `script(send_to_link)` (a list of (delay_s, socket, bytes)), collect."""
+    """Start a udpin Link, run `script(send_to_link)` (a list of (delay_s, socket, bytes)), collect.
+    Without a target system the link reads the latch of an identity that observes what the link
+    delivers (as the core does in the agent)."""
     port = free_udp_port()
     got = []
+    ident = AutopilotIdentity(wanted_system=target_system)
+
+    def on_message(m, p, t):
+        ident.observe(m)
+        got.append(m)
 
     async def main():
-        link = Link(f"udpin:127.0.0.1:{port}", lambda m, p, t: got.append(m), target_system=target_system,
+        link = Link(f"udpin:127.0.0.1:{port}", on_message, target_system=lambda: ident.target_system,
                     signing_key=key, heartbeat_s=0.05)
         await link.start()
         for delay, sock, buf in script:
@@ -339,3 +347,35 @@ def test_drain_reads_everything_already_queued():
         return done
 
     assert asyncio.run(main()) is True and len(got) == n
+
+
+def test_a_stalled_agent_with_packets_waiting_is_behind_not_quiet():
+    """The agent's loop stalls past `quiet_s` (a busy computer) while the autopilot keeps sending:
+    its packets wait on the socket, so the link says up, not quiet, and does not reconnect; once
+    the autopilot really falls silent the link says so."""
+    port = free_udp_port()
+    tx = sender(sysid=1)
+
+    async def main():
+        link = Link(f"udpin:127.0.0.1:{port}", lambda m, p, t: None, target_system=1, quiet_s=0.5)
+        await link.start()
+        out = bound_udp()
+        out.sendto(heartbeat().pack(tx), ("127.0.0.1", port))
+        for _ in range(6000):
+            if link.received:
+                break
+            await asyncio.sleep(0.01)
+        time.sleep(1.0)                  # the loop stalls, reading nothing ...
+        out.sendto(heartbeat().pack(tx), ("127.0.0.1", port))   # ... while the autopilot speaks
+        stalled = link.report()
+        for _ in range(6000):            # then silence, until the link says it
+            if link.report()["state"] == "reconnecting":
+                break
+            await asyncio.sleep(0.01)
+        silent = link.report()
+        await link.close()
+        return stalled, silent
+
+    stalled, silent = asyncio.run(main())
+    assert stalled["state"] == "up" and stalled["reconnects"] == 0 and stalled["packets_in"] == 1, stalled
+    assert silent["state"] == "reconnecting" and silent["reconnects"] == 1 and silent["packets_in"] == 2, silent

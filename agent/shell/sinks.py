@@ -2,7 +2,8 @@
 recording back into sinks.
 
 `open_recorder` makes the run's MCAP recorder (live and replay alike: the core's schemas, the
-operator's log lines on /log, the configuration in its metadata) and `close_recorder` ends it.
+operator's log lines on /log, the configuration in its metadata) and `close_recorder` ends it;
+`attach_log` puts the operator's log lines on another sink's /log too (the live views).
 
 A sink is anything with the recorder's four calls: `register_schema(name, schema)`,
 `record(topic, schema_name, obj, publish_time_ns)`, `raw(direction, packet, publish_time_ns)`
@@ -20,6 +21,7 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
+import time
 
 from mcap.reader import make_reader
 
@@ -57,9 +59,21 @@ def close_recorder(recorder: Recorder | None) -> None:
     if recorder is None:
         return
     recorder.close()
+    detach_log(recorder)
+
+
+def attach_log(sink, time_ns=time.time_ns) -> None:
+    """The operator's log lines (INFO and up) on `sink`'s /log too (the views: status page, live view)."""
+    handler = RecorderLogHandler(sink, time_ns=time_ns)
+    handler.setLevel(logging.INFO)
+    logging.getLogger("driftnav").addHandler(handler)
+
+
+def detach_log(sink) -> None:
+    """Take `sink`'s log handler off the "driftnav" logger."""
     logger = logging.getLogger("driftnav")
     for h in list(logger.handlers):
-        if getattr(h, "recorder", None) is recorder:
+        if getattr(h, "recorder", None) is sink:
             logger.removeHandler(h)
 
 
