@@ -70,8 +70,13 @@ def test_a_run_is_followed_from_its_files(sim_recording, tmp_path):
     assert watch.poll(10.2) == []                                  # each cycle once
     with open(paths["agent_log"], "a") as log:
         log.write("10:00:00 INFO    driftnav.core: waypoints uploaded: 3 moved (#2 1395 m), heading for #2\n")
+        log.write("10:00:00 WARNING driftnav.shell.link: link: falling behind on udpin:127.0.0.1:5: handling "
+                  "packets 1.0 s after they arrived\n")
         log.write("10:00:00 INFO    driftnav.core: waypoints upl")           # a line still being written
     assert watch.poll(10.5) == [] and watch.plan_lag_s(0, 10.5) == pytest.approx(0.5)
+    # the agent's warnings, to relay as they happen; its info lines are not among them
+    assert watch.problems == ["warning: link: falling behind on udpin:127.0.0.1:5: handling packets 1.0 s after "
+                              "they arrived"]
     # two writes in quick succession (one tick of the file clock): both seen
     assert upto(2, 11.0) == summary["cycles"][1:2]
     assert upto(3, 11.0) == summary["cycles"][2:3]
@@ -83,6 +88,7 @@ def test_a_run_is_followed_from_its_files(sim_recording, tmp_path):
                   "3 attempts\n")
     watch.poll(12.0)
     assert watch.plan_lag_s(1, 12.0) == pytest.approx(1.0) and len(watch.plans_wall_s) == 3
+    assert watch.problems[-1] == "error: compensated plan of t=9243.4 s abandoned after 3 attempts"
     rest = upto(len(summary["cycles"]), 13.0)
     assert [c["index"] for c in watch.cycles] == list(range(len(summary["cycles"]))) == \
         [c["index"] for c in summary["cycles"][:3] + rest]

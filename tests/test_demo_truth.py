@@ -56,8 +56,9 @@ def test_the_demo_mission_learns_the_field_and_steers_better(sim_recording, capl
     in the true current (the simulator's own flight of it)."""
     with caplog.at_level(logging.DEBUG):
         rows = score(sim_recording["mcap"], sim_recording["truth_data"], verbose=False)["rows"]
-    # the demo's scoring replay says nothing unless asked (-v): no line of its log below a warning
-    assert not [r for r in caplog.records if r.levelno < logging.WARNING], caplog.records[:3]
+    # the demo's scoring replay says nothing unless asked (-v), not even the warnings the live
+    # agent gave (the demo relays those from its log as they happen)
+    assert not [r for r in caplog.records if r.levelno < logging.ERROR], caplog.records[:3]
     assert len(rows) == len(truth_cycles(sim_recording["truth_data"])) == 6
     # the rows the demo prints as the run goes, from the agent's summary, are the scored ones
     live = [cycle_row(rec, sim_recording["truth_data"]) for rec in sim_recording["summary_data"]["cycles"]]

@@ -207,11 +207,12 @@ def cycle_row(rec: dict, truth: dict) -> dict:
 
 @contextmanager
 def quiet_logs(verbose: bool):
-    """The agent's INFO lines (the scoring replay's) hidden unless `verbose`."""
+    """The scoring replay's lines hidden unless `verbose`, its warnings too: they repeat the
+    live agent's, which the demo showed as they happened."""
     logger = logging.getLogger("driftnav")
     level = logger.level
     if not verbose:
-        logger.setLevel(logging.WARNING)
+        logger.setLevel(logging.ERROR)
     try:
         yield
     finally:

@@ -24,6 +24,8 @@ POLL_S = 0.05
 # The agent's log lines when a compensated plan has landed or was given up (agent/navigation/scheduler.py).
 PLAN_LANDED = "waypoints uploaded"
 PLAN_GIVEN_UP = re.compile(r"compensated plan of t=.* (abandoned|superseded)")
+# A warning or an error in the agent's log (agent.__main__'s format: time, level, logger, message).
+LOG_PROBLEM = re.compile(r"^\S+ (WARNING|ERROR|CRITICAL) +(\S+): (.*)$")
 
 
 def _read_json(path: Path, seen: dict) -> dict | None:
@@ -55,6 +57,7 @@ class RunWatch:
     cycles: list = field(default_factory=list)         # the agent's summary cycles
     fix_wall_s: dict = field(default_factory=dict)     # truth cycle index -> when its fix was first seen
     plans_wall_s: list = field(default_factory=list)   # when each landed (or given-up) plan was logged
+    problems: list = field(default_factory=list)       # the agent's warnings and errors not yet shown
     _mtimes: dict = field(default_factory=dict)
     _log_at: int = 0
 
@@ -76,6 +79,8 @@ class RunWatch:
         for line in whole.decode("utf-8", "replace").splitlines():
             if PLAN_LANDED in line or PLAN_GIVEN_UP.search(line):
                 self.plans_wall_s.append(now_s)
+            if (m := LOG_PROBLEM.match(line)) is not None:
+                self.problems.append(f"{m.group(1).lower()}: {m.group(3)}")
         summary = _read_json(self.paths["summary"], self._mtimes)
         new = []
         if summary is not None and len(summary["cycles"]) > len(self.cycles):
@@ -125,6 +130,9 @@ def fly(run_dir: Path, speedup: float, args, *, adaptive: bool, extra_sim: list,
     held: list[dict] = []                  # rows waiting for the verdict on the first plan
 
     def show(rows: list[dict]) -> None:
+        for line in watch.problems:             # the agent's own warnings, as they happen
+            print(f"  agent {line}", file=out, flush=True)
+        watch.problems.clear()
         if rows and not at.rows_shown:
             print(ROW_HEADER, file=out, flush=True)
         for row in rows:
@@ -146,6 +154,7 @@ def fly(run_dir: Path, speedup: float, args, *, adaptive: bool, extra_sim: list,
                     target = next_speedup(at.first_lag_s, speedup)
                     if adaptive and target < speedup:
                         at.slower = target
+                        show([])                # what the agent warned of meanwhile (falling behind ...)
                         return at
             if at.first_lag_s is not None or finished or not adaptive:
                 show(held)
