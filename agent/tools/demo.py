@@ -69,6 +69,8 @@ def next_speedup(lag_s: float, speedup: float) -> float:
 
 
 def default_timeout_s(cycles: int, speedup: float) -> float:
+    """Wall seconds to wait for the simulator: three times the run's nominal duration, at least
+    MIN_TIMEOUT_S (a busy machine slows the simulator's pacing too)."""
     return max(MIN_TIMEOUT_S, 3.0 * cycles * LEG_S / speedup)
 
 

@@ -19,24 +19,20 @@ from pathlib import Path
 
 import pytest
 
-from agent.tools.demo import start_processes, stop_agent, truth_cycles
-
-SIM_WALL_MARGIN = 3.0      # wall timeout: this many times the run's nominal wall duration ...
-SIM_MIN_TIMEOUT_S = 150.0  # ... and never less
-LEG_S = 12_000.0           # a generous simulated duration of one cycle (10 km leg at 1 m/s + surface)
+from agent.tools.demo import default_timeout_s, start_processes, stop_agent, truth_cycles
 
 
 def run_demo_processes(run_dir: Path, *, cycles: int, nav: str = "dr", speedup: float = 2000.0, seed: int = 0,
                        extra_sim=(), extra_agent=(), timeout_s: float | None = None,
                        max_wall_hz: float | None = None) -> dict:
     """Run the simulator to completion against a live agent; returns the run's files, parsed.
-    `sim_rc` is None when the simulator did not finish within `timeout_s` (default: from the
-    cycles and speed-up, with SIM_WALL_MARGIN). `max_wall_hz`: the simulator's stream cap
+    `sim_rc` is None when the simulator did not finish within `timeout_s` (default: the demo's,
+    from the cycles and speed-up). `max_wall_hz`: the simulator's stream cap
     (default: its own)."""
     if max_wall_hz is not None:
         extra_sim = [*extra_sim, "--max-wall-hz", f"{max_wall_hz:g}"]
     if timeout_s is None:
-        timeout_s = max(SIM_MIN_TIMEOUT_S, SIM_WALL_MARGIN * cycles * LEG_S / speedup)
+        timeout_s = default_timeout_s(cycles, speedup)
     agent, sim, paths = start_processes(run_dir, cycles=cycles, seed=seed, speedup=speedup, nav=nav,
                                         extra_sim=list(extra_sim), extra_agent=list(extra_agent))
     try:
