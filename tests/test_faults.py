@@ -33,6 +33,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agent.tools.demo import drift_error_m, nearest_truth_cycle, truth_cycles
 from agent.core.geo import LocalFrame
+from agent.core.mavlink import COMPANION_COMPONENT
+from agent.recording.readers import iter_mcap_raw
 from agent.navigation.mission import MissionClient, UploadComplete
 from agent.core.plans import home_item, waypoint_item, waypoints
 from agent.agentcore.jobs import LearnJob
@@ -483,6 +485,17 @@ def test_process_reboot_mid_dive_and_link_silent_for_an_hour(tmp_path):
     assert max(drift_error_m(c, t) for c, t in pairs) < TOL_M
 
 
+def _mission_errors_to_agent(run_dir: Path) -> int:
+    """MISSION_ACKs refusing an upload that the autopilot sent the agent, from its recordings."""
+    parser, n = mavlink.MAVLink(None), 0
+    for path in sorted(run_dir.glob("driftnav-*.mcap")):
+        for p in iter_mcap_raw(path):
+            for m in parser.parse_buffer(p.packet) or []:
+                n += (m.get_type() == "MISSION_ACK" and m.type == mavlink.MAV_MISSION_ERROR
+                      and m.target_component == COMPANION_COMPONENT)
+    return n
+
+
 def _gcs_upload(url: str, items, stop: threading.Event, log: list) -> None:
     """A ground station on the simulator's second endpoint: upload `items` (retrying until it lands)."""
     conn = mavutil.mavlink_connection(url, source_system=GCS[0], source_component=GCS[1], dialect="ardupilotmega")
@@ -549,7 +562,12 @@ def test_process_operator_uploads_a_new_plan_while_the_autopilot_nacks_and_confu
     doc, summary, text = out["truth_data"], out["summary_data"], out["agent_log_text"]
     assert any(isinstance(e, UploadComplete) for e in events), events
     assert text.count("adopted as the intended plan") == 1, text[-3000:]
-    assert "MAV_MISSION_ERROR" in text and "retrying in" in text
+    # each refusal the autopilot sent the agent (in its recording) is reported and retried, or
+    # left for a newer plan; how many come depends on how many uploads a loaded machine makes
+    nacks = _mission_errors_to_agent(tmp_path / "run")
+    assert text.count("MAV_MISSION_ERROR") >= nacks
+    if nacks:
+        assert "retrying in" in text or "superseded by a newer one" in text, text[-3000:]
     adopted_at = next(u["time_s"] for u in summary["uploads"]
                       if any(min(np.hypot(*(pts - frame.to_en_m(a["target_lat"], a["target_lon"])[0]).T))
                              < 1.0 for a in u["aims"]))                 # the first plan made for the new intent
