@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DEMO_STAMP := $(VENV)/.installed-demo
 
-.PHONY: test demo bench clean
+.PHONY: test test-slow demo bench clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -24,11 +24,14 @@ $(STAMP): $(PY) pyproject.toml
 	$(PY) -m pip install --quiet --no-compile --no-deps mavproxy
 	touch $(STAMP) $(DEMO_STAMP)
 
-# Two workers, a test module to each at a time (its module fixtures made once): the end-to-end
-# tests spend most of their time waiting for the simulator's clock, the other worker's tests use
-# the cores meanwhile.
+# Two workers, a test module to each at a time (its module fixtures made once). `make test` is
+# every test but the slow tier: end-to-end runs of real processes (simulator, agent, browser,
+# pip), which spend most of their time waiting for the simulator's clock. CI runs both.
 test: $(STAMP)
-	$(PY) -m pytest -n 2 --dist loadscope
+	$(PY) -m pytest -n 2 --dist loadscope -m "not slow"
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -n 2 --dist loadscope -m slow
 
 # e.g. make demo DEMO_ARGS="--tide-mps 0.2" (a tidal ocean), DEMO_ARGS="--flow unsteady-double-gyre"
 DEMO_ARGS ?=

@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 
 pytest.importorskip("aiohttp", reason="the status page needs the 'web' extra (aiohttp)")
+pytestmark = pytest.mark.slow        # a real simulator, agent and browser
 
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402

@@ -95,12 +95,16 @@ def start_processes(run_dir: Path, *, cycles: int, seed: int, speedup: float, na
                               "--log-dir", str(run_dir), "--summary-json", str(paths["summary"]), "--config", str(config),
                               *extra_agent],
                              stdout=open(paths["agent_log"], "w"), stderr=subprocess.STDOUT, env=env)
-    time.sleep(0.5)
-    sim = subprocess.Popen([sys.executable, "-m", "sim", "--connect", f"udpout:127.0.0.1:{port}",
-                            "--speedup", str(speedup), "--cycles", str(cycles), "--seed", str(seed),
-                            "--truth", str(paths["truth"]), "--square-km", str(square_km),
-                            "--surface-s", str(SURFACE_S), "--autostart", "heartbeat", "--nav", nav, *extra_sim],
-                           stdout=open(paths["sim_log"], "w"), stderr=subprocess.STDOUT, env=env)
+    try:
+        time.sleep(0.5)
+        sim = subprocess.Popen([sys.executable, "-m", "sim", "--connect", f"udpout:127.0.0.1:{port}",
+                                "--speedup", str(speedup), "--cycles", str(cycles), "--seed", str(seed),
+                                "--truth", str(paths["truth"]), "--square-km", str(square_km),
+                                "--surface-s", str(SURFACE_S), "--autostart", "heartbeat", "--nav", nav, *extra_sim],
+                               stdout=open(paths["sim_log"], "w"), stderr=subprocess.STDOUT, env=env)
+    except BaseException:       # Ctrl-C while starting: no agent left behind
+        stop_agent(agent)
+        raise
     return agent, sim, paths
 
 
