@@ -21,6 +21,8 @@ class Cycle:
     `dr_en_m[0]` is where dead reckoning was restarted (the last accepted GPS fix before the
     dive); `dr_en_m[-1]` is the dead-reckoned position at `time_s[-1]`, the time of the
     surfacing fix `fix_en_m`. The drift `fix - dr[-1]` is what the current did to the vehicle.
+    `vehicle` names whose dive it is when an estimate holds several vehicles' dives ("": the
+    vehicle the agent runs on); each vehicle has its own noise, speed scale and heading bias.
     """
 
     time_s: np.ndarray
@@ -28,6 +30,7 @@ class Cycle:
     fix_en_m: np.ndarray
     start_std_m: float = 10.0
     fix_std_m: float = 10.0
+    vehicle: str = ""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "time_s", np.asarray(self.time_s, dtype=np.float64).reshape(-1))

@@ -127,21 +127,30 @@ def _moments(gp: FunctionalGP, seg: Segments, mid: np.ndarray, a: np.ndarray):
 
 def em_cycle(gp: FunctionalGP, seg: Segments, drift_en_m: np.ndarray | None = None,
              noise_var_m2: float = 0.0, max_iter: int = 30, tol_m: float = 1.0,
-             warm: tuple | None = None) -> EmResult:
+             warm: tuple | None = None, design: np.ndarray | None = None, pair: int | None = 0) -> EmResult:
     """Run GP-EM on one dive against the GP's current observations (the Markov assumption).
 
     `warm` is another run's `last_eval` on the same GP (the forecast's, for the fit): its
-    moments are reused for the first M-step instead of being recomputed.
+    moments are reused for the first M-step instead of being recomputed. With several
+    vehicles' linear unknowns, `design` is the dive's (2, P) F (its vehicle's pair of columns
+    filled, default: `seg.design`) and `pair` the first of those columns (None: the dive's
+    vehicle has none), whose speed-scale error and heading bias move its track.
     """
     m, p = len(seg.dt_s), gp.n_linear
-    a = np.hstack([np.kron(seg.dt_s[None, :], np.eye(2)), seg.design if p else np.zeros((2, 0))])
+    f = (seg.design if design is None else design) if p else np.zeros((2, 0))
+    a = np.hstack([np.kron(seg.dt_s[None, :], np.eye(2)), f])
     u = np.zeros(2 * m + p)
+    own = slice(2 * m, 2 * m) if pair is None or not p else slice(2 * m + pair, 2 * m + pair + 2)
+
+    def track(x):
+        return trajectory(seg, x[:2 * m].reshape(m, 2), x[own])
+
     iterations = 0
     for iterations in range(1, max_iter + 1):
         if warm is not None and iterations == 1:
             u, moments = warm
         else:
-            moments = _moments(gp, seg, trajectory(seg, u[:2 * m].reshape(m, 2), u[2 * m:])[1], a)
+            moments = _moments(gp, seg, track(u)[1], a)
         last_eval = (u, moments)
         mu, sigma_at, a_sigma_at = moments
         if drift_en_m is None:
@@ -149,14 +158,12 @@ def em_cycle(gp: FunctionalGP, seg: Segments, drift_en_m: np.ndarray | None = No
         else:
             s = a_sigma_at + noise_var_m2 * np.eye(2)
             u_new = mu + sigma_at @ np.linalg.solve(s, np.asarray(drift_en_m) - a @ mu)
-        old = trajectory(seg, u[:2 * m].reshape(m, 2), u[2 * m:])[0]
-        new = trajectory(seg, u_new[:2 * m].reshape(m, 2), u_new[2 * m:])[0]
-        moved = float(np.max(np.hypot(*(new - old).T)))
+        moved = float(np.max(np.hypot(*(track(u_new)[0] - track(u)[0]).T)))
         u = u_new
         if moved < tol_m:
             break
     w, lin = u[:2 * m].reshape(m, 2), u[2 * m:]
-    boundary, mid = trajectory(seg, w, lin)
+    boundary, mid = track(u)
     return EmResult(w, boundary, mid, iterations, a @ mu, 0.5 * (a_sigma_at + a_sigma_at.T), lin, last_eval)
 
 

@@ -327,9 +327,17 @@ class Ensemble:
         return np.tensordot(self._now()[0], [m.streamfunction(points_en_m, time_s)
                                              for m in self._fitted().members], axes=1)
 
-    def predict_drift(self, track_time_s, track_en_m) -> tuple[np.ndarray, np.ndarray]:
-        """Mixture of the members' calibrated drift forecasts of a planned dive."""
-        return self._mix([m.predict_drift(track_time_s, track_en_m) for m in self._fitted().members])
+    def predict_drift(self, track_time_s, track_en_m, vehicle: str = "") -> tuple[np.ndarray, np.ndarray]:
+        """Mixture of the members' calibrated drift forecasts of a planned dive (of `vehicle`)."""
+        return self._mix([m.predict_drift(track_time_s, track_en_m, vehicle) for m in self._fitted().members])
+
+    def vehicle_errors(self, vehicle: str) -> dict[str, float]:
+        """The leading member's learned speed scale and heading bias of a vehicle."""
+        return self.leader_.vehicle_errors(vehicle)
+
+    @property
+    def vehicles_(self) -> tuple[str, ...]:
+        return self._fitted().members[0].vehicles_
 
 
 def make_estimator(config: EstimatorConfig | None = None):

@@ -33,6 +33,7 @@ from agent.estimation.gp import DIRECT, DRIFT, FunctionalGP
 from agent.estimation.kernels import with_time
 from agent.estimation.noise import dive_features, still_ends
 from agent.estimation.prior import build_kernel, build_noise, learn, validate_prior_options
+from agent.estimation.vehicles import Vehicles
 
 
 def validate_cycle(cycle: Cycle, max_drift_speed_mps: float = MAX_DRIFT_SPEED_MPS) -> None:
@@ -60,6 +61,10 @@ class _Dive:
     cycle: Cycle           # its ends only (`_ends`): the track lives on resampled in `seg`
     features: np.ndarray   # what its drift's error grows with (noise.FEATURES), forecast std at solve time
 
+    @property
+    def vehicle(self) -> str:
+        return self.cycle.vehicle
+
 
 def _ends(cycle: Cycle) -> Cycle:
     """The cycle with only the first and last track samples: the same drift, duration and fix
@@ -78,6 +83,7 @@ class _Fitted:
     dives: tuple = ()
     direct: tuple = ()  # (points (N, 3), currents, std) batches
     latest_time_s: float | None = None
+    vehicles: Vehicles = Vehicles()   # whose dives: each vehicle's linear unknowns and noise part
 
 
 class CurrentEstimator:
@@ -105,10 +111,21 @@ class CurrentEstimator:
         if state is None:
             c = self.config
             kernel0, noise0 = build_kernel(c), build_noise(c)
-            linear = (c.speed_scale_std**2, c.heading_bias_std_rad**2) if self.learn_speed_scale else ()
-            state = _Fitted(FunctionalGP(kernel0, noise0, linear), kernel0, noise0)
+            linear = self._linear_var() if self.learn_speed_scale else ()
+            state = _Fitted(FunctionalGP(kernel0, noise0, linear), kernel0, noise0,
+                            vehicles=Vehicles(linear=("",) if linear else ()))
             self._state = state
         return state
+
+    def _linear_var(self) -> tuple[float, float]:
+        """Prior variances of one vehicle's speed-scale error and heading bias."""
+        return self.config.speed_scale_std**2, self.config.heading_bias_std_rad**2
+
+    def _admit(self, state: _Fitted, vehicle: str) -> _Fitted:
+        """The state with `vehicle`'s unknowns and noise part in it (agent.estimation.vehicles)."""
+        vehicles, gp, noise0 = state.vehicles.admit(vehicle, state.gp, state.noise0, self.learn_speed_scale,
+                                                    self._linear_var())
+        return state if vehicles is state.vehicles else replace(state, vehicles=vehicles, gp=gp, noise0=noise0)
 
     def copy(self) -> "CurrentEstimator":
         """An independent estimator: updating the copy never changes this one (and vice versa)."""
@@ -169,18 +186,31 @@ class CurrentEstimator:
     def heading_bias_std_rad_(self) -> float:
         return self._scale_and_bias()[1][1]
 
-    def _scale_and_bias(self) -> tuple[tuple[float, float], tuple[float, float]]:
-        """((scale, bias), their stds). The linear unknowns (a, b) move a dive's end by
+    def _scale_and_bias(self, vehicle: str = "") -> tuple[tuple[float, float], tuple[float, float]]:
+        """((scale, bias), their stds) of a vehicle. The linear unknowns (a, b) move a dive's end by
         (1 + a) d + b R90 d = s R(beta) d: exactly a scale s = |(1 + a, b)| and a turn
         beta = atan2(b, 1 + a), whatever their size; the stds are propagated to first order."""
-        if not self.learn_speed_scale:
+        k = self._fitted().vehicles.pair(vehicle)
+        if k is None:
             return (1.0, 0.0), (0.0, 0.0)
         mean, cov = self._linear()
-        c, b = 1.0 + float(mean[0]), float(mean[1])
+        c, b = 1.0 + float(mean[k]), float(mean[k + 1])
         scale = math.hypot(c, b)
         jac = np.array([[c / scale, b / scale], [-b / scale**2, c / scale**2]])
-        var = np.diag(jac @ cov[:2, :2] @ jac.T)
+        var = np.diag(jac @ cov[k:k + 2, k:k + 2] @ jac.T)
         return (scale, math.atan2(b, c)), (float(np.sqrt(var[0])), float(np.sqrt(var[1])))
+
+    @property
+    def vehicles_(self) -> tuple[str, ...]:
+        """The other vehicles whose dives the estimate holds, in the order they arrived."""
+        v = self._fitted().vehicles
+        return tuple(dict.fromkeys(x for x in v.linear + v.noise if x))
+
+    def vehicle_errors(self, vehicle: str) -> dict[str, float]:
+        """A vehicle's learned speed scale and heading bias (rad) with their stds."""
+        (scale, bias), (scale_std, bias_std) = self._scale_and_bias(vehicle)
+        return {"speed_scale": scale, "speed_scale_std": scale_std, "heading_bias_rad": bias,
+                "heading_bias_std_rad": bias_std}
 
     def _linear(self):
         return self._fitted().gp.linear_posterior()
@@ -193,6 +223,8 @@ class CurrentEstimator:
         if self.learn_speed_scale:
             out |= {"speed_scale": self.speed_scale_, "speed_scale_std": self.speed_scale_std_,
                     "heading_bias_rad": self.heading_bias_rad_, "heading_bias_std_rad": self.heading_bias_std_rad_}
+        for vehicle in self.vehicles_:
+            out |= {f"{k}_{vehicle}": v for k, v in self.vehicle_errors(vehicle).items()}
         return out
 
     def _drift_noise_var(self, gp: FunctionalGP, cycle: Cycle, drift_m: float, features) -> float:
@@ -211,18 +243,20 @@ class CurrentEstimator:
         c = self.config
         validate_cycle(cycle, c.max_drift_speed_mps)
         t0 = self.clock() if self.clock else 0.0
-        state = self._fitted()
-        gp = state.gp
+        state = self._admit(self._fitted(), cycle.vehicle)
+        gp, vehicles = state.gp, state.vehicles
         seg = segment_cycle(cycle, c.n_segments)
-        forecast = em_cycle(gp, seg, None, max_iter=c.max_em_iter, tol_m=c.em_tol_m)
+        own = dict(design=vehicles.design(seg.design, cycle.vehicle), pair=vehicles.pair(cycle.vehicle))
+        forecast = em_cycle(gp, seg, None, max_iter=c.max_em_iter, tol_m=c.em_tol_m, **own)
         predicted = forecast.drift_mean_en_m if gp.n_obs else np.zeros(2)
         forecast_std = float(np.sqrt(0.5 * np.trace(forecast.drift_cov_m2)))
         features = dive_features(cycle.time_s, cycle.dr_en_m, seg.path_length_m, forecast_std)
-        pred_var = self._drift_noise_var(gp, cycle, float(np.hypot(*predicted)), features)
+        noise_features = vehicles.features(features, cycle.vehicle)
+        pred_var = self._drift_noise_var(gp, cycle, float(np.hypot(*predicted)), noise_features)
         predicted_cov = forecast.drift_cov_m2 + pred_var * np.eye(2)
         drift = cycle.drift_en_m
-        noise_var = self._drift_noise_var(gp, cycle, float(np.hypot(*drift)), features)
-        fit = em_cycle(gp, seg, drift, noise_var, c.max_em_iter, c.em_tol_m, warm=forecast.last_eval)
+        noise_var = self._drift_noise_var(gp, cycle, float(np.hypot(*drift)), noise_features)
+        fit = em_cycle(gp, seg, drift, noise_var, c.max_em_iter, c.em_tol_m, warm=forecast.last_eval, **own)
         new_gp = gp.copy()
         dive = _Dive(seg, _ends(cycle), features)
         if c.mode == "paper":
@@ -230,7 +264,7 @@ class CurrentEstimator:
             for p, w in zip(np.column_stack([fit.mid_en_m, seg.mid_time_s]), fit.current_en_mps):
                 new_gp.add(p[None], [1.0], w, kind=DIRECT, fixed_var_m2=(var, var))
         else:
-            self._add_dive(new_gp, dive, fit.boundary_en_m, fit.mid_en_m)
+            self._add_dive(new_gp, vehicles, dive, fit.boundary_en_m, fit.mid_en_m)
         update_ms = 1e3 * (self.clock() - t0) if self.clock else 0.0
         candidate = self.copy()
         result = CycleResult(
@@ -266,13 +300,13 @@ class CurrentEstimator:
         dr = np.column_stack([np.interp(times, t, cycle.dr_en_m[:, 0]), np.interp(times, t, cycle.dr_en_m[:, 1])])
         return replace(cycle, time_s=times, dr_en_m=dr)
 
-    def _add_dive(self, gp: FunctionalGP, dive: _Dive, boundary, mid) -> None:
+    def _add_dive(self, gp: FunctionalGP, vehicles: Vehicles, dive: _Dive, boundary, mid) -> None:
         nodes, weights = quadrature_nodes(dive.seg, boundary, self.config.store_nodes, mid)
         cycle = dive.cycle
         gps_var = cycle.start_std_m**2 + cycle.fix_std_m**2
         gp.add(nodes, weights, cycle.drift_en_m, kind=DRIFT, fixed_var_m2=(gps_var, gps_var),
-               features=dive.features,
-               design=dive.seg.design if gp.n_linear else None)
+               features=vehicles.features(dive.features, dive.vehicle),
+               design=vehicles.design(dive.seg.design, dive.vehicle) if gp.n_linear else None)
 
     @staticmethod
     def _add_direct(gp: FunctionalGP, points, currents, std) -> None:
@@ -321,15 +355,17 @@ class CurrentEstimator:
             return self
         currents = [r.current_en_mps for r in state.results]
         linear = state.gp.linear_posterior()[0]
+        own = self._own_linear(state.vehicles)
         for _ in range(max_sweeps):
             gp = self._rebuild(state, currents, linear)
             moved = 0.0
             new_currents = []
             for dive, w_old in zip(state.dives, currents):
-                _, mid = trajectory(dive.seg, w_old, linear)
+                _, mid = trajectory(dive.seg, w_old, own(linear, dive))
                 w = gp.mean_and_cross(np.column_stack([mid, dive.seg.mid_time_s]))[0].reshape(-1, 2)
                 new_linear = gp.linear_posterior()[0]
-                step = trajectory(dive.seg, w, new_linear)[0] - trajectory(dive.seg, w_old, linear)[0]
+                step = trajectory(dive.seg, w, own(new_linear, dive))[0] - trajectory(dive.seg, w_old,
+                                                                                     own(linear, dive))[0]
                 moved = max(moved, float(np.max(np.hypot(*step.T))))
                 new_currents.append(w)
             currents, linear = new_currents, gp.linear_posterior()[0]
@@ -338,15 +374,24 @@ class CurrentEstimator:
         gp = self._rebuild(state, currents, linear)
         results = list(state.results)
         for i, (dive, w) in enumerate(zip(state.dives, currents)):
-            boundary, mid = trajectory(dive.seg, w, linear)
+            boundary, mid = trajectory(dive.seg, w, own(linear, dive))
             results[i] = replace(results[i], current_en_mps=w, trajectory_en_m=boundary, segment_en_m=mid)
         self._state = replace(state, gp=gp, results=tuple(results))
         return self
 
+    @staticmethod
+    def _own_linear(vehicles: Vehicles):
+        """f(linear unknowns, dive) -> the dive's own vehicle's pair of them (empty if it has none)."""
+        def own(linear, dive):
+            k = vehicles.pair(dive.vehicle)
+            return linear[:0] if k is None else linear[k:k + 2]
+        return own
+
     def _rebuild(self, state: _Fitted, currents, linear) -> FunctionalGP:
         gp = FunctionalGP(state.gp.kernel, state.gp.noise, state.gp.linear_var)
+        own = self._own_linear(state.vehicles)
         for dive, w in zip(state.dives, currents):
-            self._add_dive(gp, dive, *trajectory(dive.seg, w, linear))
+            self._add_dive(gp, state.vehicles, dive, *trajectory(dive.seg, w, own(linear, dive)))
         for direct in state.direct:
             self._add_direct(gp, *direct)
         return gp
@@ -365,26 +410,30 @@ class CurrentEstimator:
         """Posterior mean streamfunction (m^2/s) for kernels that define one, at `time_s`."""
         return self._fitted().gp.stream_mean(self._at(points_en_m, time_s))
 
-    def predict_drift(self, track_time_s, track_en_m) -> tuple[np.ndarray, np.ndarray]:
+    def predict_drift(self, track_time_s, track_en_m, vehicle: str = "") -> tuple[np.ndarray, np.ndarray]:
         """Forecast drift (fix minus DR end) of a planned dive: mean (2,) m and covariance (2, 2) m^2.
 
         `track_en_m` is the planned dead-reckoned track at `track_time_s` (future times, from
         the dive's start). The current is integrated along the predicted true path at the
         predicted times (EM without a fix); the speed-scale and heading-bias estimates are
         included when learned. The covariance is the field's and those unknowns' posterior
-        plus the dead-reckoning/model noise of a dive that long (no GPS term)."""
+        plus the dead-reckoning/model noise of a dive that long (no GPS term). `vehicle`: whose
+        dive (its own errors and noise; "" the agent's vehicle)."""
         t = np.asarray(track_time_s, dtype=np.float64).reshape(-1)
         dr = np.asarray(track_en_m, dtype=np.float64).reshape(-1, 2)
         if len(t) < 2 or len(t) != len(dr) or np.any(np.diff(t) <= 0) or not np.all(np.isfinite(dr)):
             raise ValueError(f"predict_drift needs >= 2 finite track samples at increasing times, got {len(t)} times, "
                              f"{len(dr)} positions")
-        gp = self._fitted().gp
+        state = self._admit(self._fitted(), vehicle)   # a vehicle not seen yet: its prior errors
+        gp, vehicles = state.gp, state.vehicles
         c = self.config
         seg = segment_track(t, dr, c.n_segments)
-        res = em_cycle(gp, seg, None, max_iter=c.max_em_iter, tol_m=c.em_tol_m)
+        res = em_cycle(gp, seg, None, max_iter=c.max_em_iter, tol_m=c.em_tol_m,
+                       design=vehicles.design(seg.design, vehicle), pair=vehicles.pair(vehicle))
         mean = res.drift_mean_en_m if gp.n_obs else np.zeros(2)
         std = float(np.sqrt(0.5 * np.trace(res.drift_cov_m2)))
-        var = float(gp.noise.var_m2(0.0, dive_features(t, dr, seg.path_length_m, std), float(np.hypot(*mean))))
+        features = vehicles.features(dive_features(t, dr, seg.path_length_m, std), vehicle)
+        var = float(gp.noise.var_m2(0.0, features, float(np.hypot(*mean))))
         return mean, res.drift_cov_m2 + var * np.eye(2)
 
 

@@ -27,7 +27,7 @@ from scipy import sparse
 from scipy.linalg import cho_solve, solve_triangular
 
 from agent.estimation.kernels import Kernel, Offsets, with_time
-from agent.estimation.noise import N_FEATURES, DriftNoise
+from agent.estimation.noise import DriftNoise
 
 DRIFT, DIRECT = 0, 1
 # Kernel entries evaluated at once: 256 kB temporaries stay in cache (and out of the allocator's
@@ -91,7 +91,7 @@ class FunctionalGP:
         self._values = np.empty((0, 2))
         self._kind = np.empty(0, dtype=int)
         self._fixed_var = np.empty((0, 2))  # GPS variance for drifts, std^2 for direct ones
-        self._features = np.empty((0, N_FEATURES))   # what each drift's error grows with (noise.FEATURES)
+        self._features = np.empty((0, noise.n_features))   # what each drift's error grows with (noise.FEATURES)
         self._design = np.empty((0, 2, p))  # F_i per observation
         self._kept = _Kept()
         self._chol = np.empty((0, 0))
@@ -343,8 +343,8 @@ class FunctionalGP:
             raise ValueError("observation has non-finite nodes, weights, value or design")
         start = np.zeros(1, dtype=np.intp)
         k_new = self._functional_gram(nodes, weights, start, nodes, weights, start, self.kernel)
-        feats = np.zeros((1, N_FEATURES)) if features is None else \
-            np.asarray(features, dtype=np.float64).reshape(1, N_FEATURES)
+        width = self.noise.n_features
+        feats = np.zeros((1, width)) if features is None else np.asarray(features, dtype=np.float64).reshape(1, width)
         r = self._noise_var(np.array([kind]), fixed, feats, value, self.noise)
         k_new = k_new + np.diag(r.reshape(-1))
         if self.n_linear:
@@ -396,6 +396,24 @@ class FunctionalGP:
             out._chol = cholesky(out.gram())
             out._z = out._forward(out._values.reshape(-1))
             out._alpha = solve_triangular(out._chol.T, out._z, lower=False, check_finite=False)
+        return out
+
+    def extended(self, noise=None, linear_var=()) -> "FunctionalGP":
+        """A copy holding a new vehicle: `linear_var` appends linear unknowns (every stored design
+        gets zero columns for them) and `noise` replaces the noise model by one that gives every
+        stored observation the same variance (its feature rows padded with zeros: the first
+        noise part). Neither changes the Gram matrix, so the factor is kept as it is."""
+        out = self.copy()
+        extra = np.asarray(linear_var, dtype=np.float64).reshape(-1)
+        if len(extra):
+            out.linear_var = np.concatenate([self.linear_var, extra])
+            out._design = np.concatenate([self._design, np.zeros((self.n_obs, 2, len(extra)))], axis=2)
+        if noise is not None:
+            pad = noise.n_features - self._features.shape[1]
+            if pad < 0:
+                raise ValueError(f"noise model reads {noise.n_features} features, the observations carry more")
+            out.noise = noise
+            out._features = np.hstack([self._features, np.zeros((self.n_obs, pad))])
         return out
 
     # ----- inference -----

@@ -65,6 +65,11 @@ class DriftNoise(Parameterised):
     distance_rel: float = parameter(0.01, 1e-5, 0.2, NOISE_PRIOR_LOG_STD)
     surface_mps: float = parameter(0.05, 1e-4, 1.0, NOISE_PRIOR_LOG_STD)
 
+    @property
+    def n_features(self) -> int:
+        """Width of the feature rows this model reads (`FEATURES`)."""
+        return N_FEATURES
+
     def _terms(self, features, drift_m) -> dict:
         f = np.asarray(features, dtype=np.float64)
         return {"rate_mps": self.rate_mps * f[..., 0], "rel": self.rel * np.asarray(drift_m, dtype=np.float64),
@@ -87,3 +92,44 @@ class DriftNoise(Parameterised):
         """d var_m2 / d log p for each learnable parameter p, in the order of `theta`."""
         terms = self._terms(features, drift_m)
         return [2.0 * terms[name] ** 2 for name in self.learnable_names]
+
+
+@dataclass(frozen=True)
+class FleetNoise(Parameterised):
+    """One `DriftNoise` per vehicle, for an estimate that holds several vehicles' dives: their
+    flight models, compasses and GPS waits differ, so each learns its own scales. A drift's
+    feature row is its `FEATURES` followed by the index of its vehicle's part; each part is
+    labelled with its vehicle's name (hyperparameters `<vehicle>_rate_mps`, ...)."""
+
+    parts: tuple[DriftNoise, ...] = ()
+
+    @property
+    def n_features(self) -> int:
+        return N_FEATURES + 1
+
+    def _split(self, features, drift_m):
+        f = np.asarray(features, dtype=np.float64)
+        base, owner = f[..., :N_FEATURES], f[..., N_FEATURES].astype(int)
+        return base, owner, np.broadcast_to(np.asarray(drift_m, dtype=np.float64), owner.shape)
+
+    def extra_var_m2(self, features, drift_m) -> np.ndarray:
+        """Per-axis variance beyond the GPS error, each drift by its own vehicle's part."""
+        base, owner, drift = self._split(features, drift_m)
+        out = np.zeros(owner.shape)
+        for k, part in enumerate(self.parts):
+            mine = owner == k
+            if np.any(mine):
+                out[mine] = part.extra_var_m2(base[mine], drift[mine])
+        return out[()] if out.ndim == 0 else out
+
+    def var_m2(self, gps_var_m2, features, drift_m):
+        return gps_var_m2 + self.extra_var_m2(features, drift_m)
+
+    def has_log_grads(self) -> bool:
+        return defines_own(self, "var_m2_log_grads") and all(p.has_log_grads() for p in self.parts)
+
+    def var_m2_log_grads(self, features, drift_m) -> list:
+        """Each part's derivatives in turn (its `theta` order), zero for other vehicles' drifts."""
+        base, owner, drift = self._split(features, drift_m)
+        return [np.where(owner == k, g, 0.0) for k, part in enumerate(self.parts)
+                for g in part.var_m2_log_grads(base, drift)]

@@ -25,7 +25,7 @@ from scipy.optimize import minimize
 
 from agent.core.estimator_config import CONSTITUENTS, EstimatorConfig
 from agent.estimation.gp import FunctionalGP
-from agent.estimation.noise import DriftNoise
+from agent.estimation.noise import DriftNoise, FleetNoise
 from agent.estimation.kernels import Incompressible, Kernel, SpaceTime, SquaredExponential, Standard, Sum, make_kernel
 from agent.estimation.time_factors import (
     TIDAL_PERIODS_S, Oscillation, TimeMatern12, TimeMatern52, TimeSE, inertial_period_s,
@@ -121,7 +121,7 @@ def _with_amplitudes(kernel: Kernel, noise: DriftNoise, var_mps2: float) -> np.n
 
 def has_exact_gradient(kernel: Kernel, noise: DriftNoise) -> bool:
     """Whether every part of (kernel, noise) has a derivative rule (else: numerical differences)."""
-    return kernel.has_gradient and isinstance(noise, DriftNoise) and noise.has_log_grads()
+    return kernel.has_gradient and isinstance(noise, (DriftNoise, FleetNoise)) and noise.has_log_grads()
 
 
 def log_posterior(gp: FunctionalGP, kernel0: Kernel, noise0: DriftNoise):
