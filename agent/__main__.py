@@ -117,6 +117,10 @@ def _parser() -> _Parser:
     pl.add_argument("--png", type=Path, required=True)
     pl.add_argument("--config", type=Path, help="TOML AgentConfig (default: the one the recording names)")
     pl.add_argument("--time", help=TIME_HELP)
+
+    from agent.cli_fuse import add_parser as add_fuse
+
+    add_fuse(sub, TIME_HELP)
     return ap
 
 
@@ -259,18 +263,9 @@ def _field(args) -> int:
     json_path = cfg.check_output_path(args.json, "--json") if args.json else None
     csv_path = cfg.check_output_path(args.csv, "--csv") if args.csv else None
     to_stdout = "json" if args.json == "-" or not (args.json or args.csv) else "csv" if args.csv == "-" else None
-    from agent.tools.fieldmap import export_field, parse_grid, parse_points_csv
+    from agent.tools.fieldmap import export_field
 
-    if args.grid:
-        cfg.parse_grid_spec(args.grid)
-        lat, lon = parse_grid(args.grid)
-    else:
-        cfg.check_readable_file(args.points, "--points")
-        try:
-            lat, lon = parse_points_csv(args.points.read_text(encoding="utf-8"))
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise cfg.ConfigError(f"--points {args.points}: {exc}") from None
-        _check_points(lat, lon, args.points)
+    lat, lon = _field_points(args)
     out = _resolving(export_field, args.log, lat, lon, json_path, csv_path, config=_optional_config(args.config),
                      when=when)
     points = out["points"]
@@ -281,6 +276,30 @@ def _field(args) -> int:
         w.writeheader()
         w.writerows(points)
     return 0
+
+
+def _field_points(args):
+    """(lat, lon) of `--grid` or `--points`, each checked (ConfigError naming the option)."""
+    from agent.shell import config as cfg
+    from agent.tools.fieldmap import parse_grid, parse_points_csv
+
+    if args.grid:
+        cfg.parse_grid_spec(args.grid)
+        return parse_grid(args.grid)
+    cfg.check_readable_file(args.points, "--points")
+    try:
+        lat, lon = parse_points_csv(args.points.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise cfg.ConfigError(f"--points {args.points}: {exc}") from None
+    _check_points(lat, lon, args.points)
+    return lat, lon
+
+
+def _fuse(args) -> int:
+    from agent.cli_fuse import run
+
+    return run(args, field_points=_field_points, field_time=_field_time, resolving=_resolving,
+               optional_config=_optional_config)
 
 
 def _plot(args) -> int:
@@ -302,7 +321,7 @@ def _plot(args) -> int:
     return 0
 
 
-COMMANDS = {"run": _run, "demo": _demo, "replay": _replay, "field": _field, "plot": _plot}
+COMMANDS = {"run": _run, "demo": _demo, "replay": _replay, "field": _field, "plot": _plot, "fuse": _fuse}
 
 
 def main(argv=None) -> int:

@@ -201,7 +201,7 @@ def _passive_run(config: AgentConfig, clock: list, *, recorder=None, summary_jso
 def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | None = None,
            on_update: Callable | None = None, progress: bool | None = None,
            stats: DecodeStats | None = None, format: str | None = None, current_correction: str = "auto",
-           cache_dir=None) -> Replayed:
+           cache_dir=None, min_log_level: int = logging.NOTSET) -> Replayed:
     """Run a log through a core that does not steer, as fast as possible.
 
     `config`: default, the recording's own (recorded_config), else AgentConfig(); either way
@@ -212,7 +212,8 @@ def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | 
     dive) writes none. `on_update(replayed, update_result)` after each estimate update.
     `progress`: the progress line (default: when stderr is a terminal). `stats`: decode counts.
     `format`: "mavlink" or a glider format (`agent.recording.gliders.FORMATS`); default: from
-    the content. `current_correction`, `cache_dir`: for Slocum logs.
+    the content. `current_correction`, `cache_dir`: for Slocum logs. `min_log_level`: the core's
+    log lines below it are not logged.
     """
     log_path = Path(log_path)
     glider = format if format in FORMATS else None if format == "mavlink" else detect_format(log_path)
@@ -222,7 +223,8 @@ def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | 
     config = _passive_config(config)
     clock = [0]
     recorder = open_recorder(config, path=Path(out_path), clock_ns=lambda: clock[0]) if out_path else None
-    rep, runner = _passive_run(config, clock, recorder=recorder, summary_json=summary_json, on_update=on_update)
+    rep, runner = _passive_run(config, clock, recorder=recorder, summary_json=summary_json, on_update=on_update,
+                               min_log_level=min_log_level)
     core = rep.core
     runner.in_progress = True        # summaries written before the end say partial
     completed = False

@@ -149,7 +149,13 @@ def export_field(log_path, lat, lon, json_path=None, csv_path=None, config=None,
     surfacing), written as `{"time_s", "time_utc", "points": [...]}` JSON and/or CSV (the
     points). `time_s` is on the estimator's clock, `time_utc` is None when the recording has
     no Unix time. `config`: as for `replay` (default: the recording's own)."""
-    rep = recorded_estimate(log_path, config=config)
+    return write_field(recorded_estimate(log_path, config=config), lat, lon, json_path, csv_path, when, now_unix_s)
+
+
+def write_field(rep, lat, lon, json_path=None, csv_path=None, when: FieldTime | None = None,
+                now_unix_s: float | None = None) -> dict:
+    """`export_field` of an estimate in hand: anything with `frame`, `cycles`, `estimator` and
+    `unix_offset_s` (a replay's, or a fusion's on the Unix clock)."""
     t = resolve_time(when, latest_time_s(rep), rep.unix_offset_s, now_unix_s)
     offset = rep.unix_offset_s
     out = {"time_s": t, "time_utc": utc_text(None if offset is None else t + offset),
