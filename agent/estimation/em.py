@@ -22,9 +22,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.estimation.gp import FunctionalGP
-from agent.estimation.kernels import as_matrix
-
 R90 = np.array([[0.0, -1.0], [1.0, 0.0]])  # rotation by +90 degrees (east -> north)
 
 
@@ -108,27 +105,11 @@ class EmResult:
     last_eval: tuple             # (U whose track was evaluated, its GP moments): warm start
 
 
-def _moments(gp: FunctionalGP, seg: Segments, mid: np.ndarray, a: np.ndarray):
-    """GP posterior of U = [W; theta] at a trajectory guess: mu (2M+P,), Sigma A^T, A Sigma A^T."""
-    pts = np.column_stack([mid, seg.mid_time_s])
-    p = gp.n_linear
-    first = 0 if p else gp.first_correlated(seg.mid_time_s)   # the linear unknowns touch every drift
-    mu, kpo = gp.mean_and_cross(pts, first)
-    m2 = 2 * len(mid)
-    k_uu_at = np.empty((m2 + p, 2))
-    k_uu_at[:m2] = as_matrix(gp.kernel.cov(pts, pts)) @ a[:, :m2].T
-    if p:
-        k_uu_at[m2:] = gp.linear_var[:, None] * a[:, m2:].T
-        kpo = np.vstack([kpo, gp.linear_cross()])
-        mu = np.concatenate([mu, gp.linear_posterior()[0]])
-    sigma_at = k_uu_at - kpo @ gp.solve(kpo.T @ a.T, first) if gp.n_obs > first else k_uu_at
-    return mu, sigma_at, a @ sigma_at
-
-
-def em_cycle(gp: FunctionalGP, seg: Segments, drift_en_m: np.ndarray | None = None,
+def em_cycle(gp, seg: Segments, drift_en_m: np.ndarray | None = None,
              noise_var_m2: float = 0.0, max_iter: int = 30, tol_m: float = 1.0,
              warm: tuple | None = None, design: np.ndarray | None = None, pair: int | None = 0) -> EmResult:
-    """Run GP-EM on one dive against the GP's current observations (the Markov assumption).
+    """Run GP-EM on one dive against the GP's current observations (the Markov assumption); `gp`
+    is exact (`gp.FunctionalGP`) or scalable (`scalable.ScalableGP`): its `moments` give the M-step.
 
     `warm` is another run's `last_eval` on the same GP (the forecast's, for the fit): its
     moments are reused for the first M-step instead of being recomputed. With several
@@ -150,7 +131,7 @@ def em_cycle(gp: FunctionalGP, seg: Segments, drift_en_m: np.ndarray | None = No
         if warm is not None and iterations == 1:
             u, moments = warm
         else:
-            moments = _moments(gp, seg, track(u)[1], a)
+            moments = gp.moments(np.column_stack([track(u)[1], seg.mid_time_s]), a)
         last_eval = (u, moments)
         mu, sigma_at, a_sigma_at = moments
         if drift_en_m is None:
