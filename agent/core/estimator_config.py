@@ -38,6 +38,9 @@ COMBINE_RULES = ("bma", "stacking")
 FORGETTING = 0.8         # dynamic model averaging: the weights remember about 1 / (1 - 0.8) = 5 dives
 CALIBRATION_DOF = 4.0    # strength of the calibration prior (inverse-gamma, mean scale 1), in chi-square dof
 PRIOR_DIVES = 2.0        # strength of the stacking prior, in dives
+# Observations from which an estimate switches to the scalable form (docs/estimation.md, "Cost
+# that does not grow": where its update became cheaper than the exact one's, bench.update_latency).
+SCALABLE_FROM = 200
 
 _POSITIVE_M = Rule("number", 0.0, low_open=True, unit="m")
 _POSITIVE_S = Rule("number", 0.0, low_open=True, unit="s")
@@ -166,7 +169,8 @@ class EstimatorConfig:
     the through-water speed-scale error and heading bias (None: not said, off unless the agent
     turns it on for dives dead-reckoned at a nominal speed); speed_scale_std,
     heading_bias_std_rad : their prior stds; max_drift_speed_mps : the fastest current a drift
-    may imply."""
+    may imply; scalable_from : from this many observations on, the estimate takes the form whose
+    cost per dive does not grow (agent.estimation.scalable; 0: never)."""
 
     kernel: str = option("incompressible", Rule("str", choices=KERNEL_NAMES))
     mode: str = option("integral", Rule("str", choices=MODES))
@@ -186,6 +190,7 @@ class EstimatorConfig:
     speed_scale_std: float = option(0.3, _SHARE)
     heading_bias_std_rad: float = option(0.1, _SHARE)
     max_drift_speed_mps: float = option(MAX_DRIFT_SPEED_MPS, _POSITIVE_MPS)
+    scalable_from: int = option(SCALABLE_FROM, Rule("int", 0))
     prior: PriorConfig | None = None          # one prior; None: the ensemble's members
     ensemble: EnsembleConfig | None = None    # the ensemble's options (None: the defaults); only without a prior
 

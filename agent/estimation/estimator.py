@@ -30,9 +30,11 @@ from agent.core.estimator_config import EstimatorConfig, PriorConfig
 from agent.core.records import MAX_DRIFT_SPEED_MPS, Cycle, CycleResult
 from agent.estimation.em import Segments, em_cycle, quadrature_nodes, segment_cycle, segment_track, trajectory
 from agent.estimation.gp import DIRECT, DRIFT, FunctionalGP
+from agent.estimation.observations import Observations
 from agent.estimation.kernels import with_time
 from agent.estimation.noise import dive_features, still_ends
 from agent.estimation.prior import build_kernel, build_noise, learn, validate_prior_options
+from agent.estimation.scalable import ScalableGP
 from agent.estimation.vehicles import Vehicles
 
 
@@ -265,6 +267,7 @@ class CurrentEstimator:
                 new_gp.add(p[None], [1.0], w, kind=DIRECT, fixed_var_m2=(var, var))
         else:
             self._add_dive(new_gp, vehicles, dive, fit.boundary_en_m, fit.mid_en_m)
+            new_gp = self._scaled(new_gp)
         update_ms = 1e3 * (self.clock() - t0) if self.clock else 0.0
         candidate = self.copy()
         result = CycleResult(
@@ -300,6 +303,13 @@ class CurrentEstimator:
         dr = np.column_stack([np.interp(times, t, cycle.dr_en_m[:, 0]), np.interp(times, t, cycle.dr_en_m[:, 1])])
         return replace(cycle, time_s=times, dr_en_m=dr)
 
+    def _scaled(self, gp):
+        """`gp` in the scalable form once it holds `scalable_from` observations (integral mode)."""
+        c = self.config
+        if isinstance(gp, FunctionalGP) and c.mode == "integral" and c.scalable_from and gp.n_obs >= c.scalable_from:
+            return ScalableGP.from_observations(gp)
+        return gp
+
     def _add_dive(self, gp: FunctionalGP, vehicles: Vehicles, dive: _Dive, boundary, mid) -> None:
         nodes, weights = quadrature_nodes(dive.seg, boundary, self.config.store_nodes, mid)
         cycle = dive.cycle
@@ -332,6 +342,7 @@ class CurrentEstimator:
             raise ValueError(f"current measurement times must be finite, got {time_s!r}")
         gp = state.gp.copy()
         self._add_direct(gp, pts, currents, std)
+        gp = self._scaled(gp)
         latest = float(pts[:, 2].max()) if state.latest_time_s is None else max(state.latest_time_s, float(pts[:, 2].max()))
         self._state = replace(state, gp=gp, direct=state.direct + ((pts, currents, std),), latest_time_s=latest)
 
@@ -387,14 +398,15 @@ class CurrentEstimator:
             return linear[:0] if k is None else linear[k:k + 2]
         return own
 
-    def _rebuild(self, state: _Fitted, currents, linear) -> FunctionalGP:
-        gp = FunctionalGP(state.gp.kernel, state.gp.noise, state.gp.linear_var)
+    def _rebuild(self, state: _Fitted, currents, linear):
+        scalable = isinstance(state.gp, ScalableGP)   # its observations are stored first, factorised once
+        gp = (Observations if scalable else FunctionalGP)(state.gp.kernel, state.gp.noise, state.gp.linear_var)
         own = self._own_linear(state.vehicles)
         for dive, w in zip(state.dives, currents):
             self._add_dive(gp, state.vehicles, dive, *trajectory(dive.seg, w, own(linear, dive)))
         for direct in state.direct:
             self._add_direct(gp, *direct)
-        return gp
+        return ScalableGP.from_observations(gp) if scalable else gp
 
     # ----- queries -----
     def _at(self, points_en_m, time_s) -> np.ndarray:

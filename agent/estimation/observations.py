@@ -328,6 +328,14 @@ class Observations:
         feats = np.zeros((1, width)) if features is None else np.asarray(features, dtype=np.float64).reshape(1, width)
         return nodes, weights, value, kind, fixed, feats, f_new
 
+    def add(self, nodes, weights, value, *, kind: int = DRIFT, fixed_var_m2=(0.0, 0.0),
+            features=None, design=None) -> None:
+        """Append one observation, conditioning nothing (a GP's `add` also extends its factor):
+        `nodes` (M, 2) east/north or (M, 3) with times; `features` what a drift's error grows
+        with (`noise.dive_features`; zeros when omitted); `design` the (2, P) matrix F of the
+        linear unknowns (zeros when omitted). ValueError naming what is wrong."""
+        self._store(*self._prepare(nodes, weights, value, kind, fixed_var_m2, features, design))
+
     def _store(self, nodes, weights, value, kind, fixed, feats, f_new) -> None:
         """Append a `_prepare`d observation (attributes rebound to new arrays, never written in place)."""
         self._starts_arr = np.append(self._starts_arr, self.n_nodes).astype(np.intp)
