@@ -73,6 +73,8 @@ def _parser() -> _Parser:
     run.add_argument("--foxglove-port", type=int, help="live Foxglove view on this port (needs the live extra)")
     run.add_argument("--no-resume", dest="resume", action="store_false", default=None,
                      help="start fresh: do not rebuild the estimate from earlier recordings in --log-dir")
+    run.add_argument("--fleet", type=Path, dest="fleet_dir",
+                     help="folder of other vehicles' recordings (one entry each), read again as they grow")
 
     demo = sub.add_parser("demo", help="the simulator and the agent over UDP loopback, scored against truth")
     demo.add_argument("--cycles", type=int, default=8)
@@ -186,7 +188,8 @@ def _run(args) -> int:
                              mission_file=args.mission_file, speed_mps=args.speed_mps,
                              accept_radius_m=args.accept_radius_m, target_system=args.target_system,
                              signing_key_file=args.signing_key_file, summary_json=args.summary_json,
-                             resume=args.resume, http_port=args.http_port, foxglove_port=args.foxglove_port)
+                             resume=args.resume, http_port=args.http_port, foxglove_port=args.foxglove_port,
+                             fleet_dir=args.fleet_dir)
     for extra, module, port in (("web", "aiohttp", config.http_port), ("live", "foxglove", config.foxglove_port)):
         if port is not None:
             try:
@@ -203,6 +206,8 @@ def _run(args) -> int:
         load_signing_key(config.signing_key_file)       # ValueError/PermissionError naming the file
     if config.log_dir is not None:
         cfg.check_output_dir(config.log_dir, "--log-dir")
+    if config.fleet_dir is not None and not Path(config.fleet_dir).is_dir():
+        raise cfg.ConfigError(f"--fleet {config.fleet_dir}: expected a folder of other vehicles' recordings")
     if config.summary_json is not None and cfg.check_output_path(config.summary_json, "--summary-json") is None:
         raise cfg.ConfigError("--summary-json -: expected a file name (the summary is rewritten during the run)")
     cfg.check_endpoint_usable(ep, args.connect)

@@ -49,10 +49,11 @@ def run(args, *, field_points, field_time, resolving, optional_config) -> int:
     lat = lon = None
     if exporting:
         lat, lon = field_points(args)
-    from agent.tools.fuse import fuse_missions, mission_log, table, write_summary
+    from agent.recording.sniff import mission_input
+    from agent.tools.fuse import fuse_missions, table, write_summary
 
     for mission in args.missions:
-        mission_log(mission)    # each one readable, before any is replayed
+        mission_input(mission)    # each one readable, before any is replayed
     estimate = fuse_missions(args.missions, optional_config(args.config))
     print(table(estimate))
     write_summary(estimate, args.json)

@@ -36,6 +36,7 @@ from typing import ClassVar
 import numpy as np
 
 from agent.agentcore.actions import AddMetadata, Log, Record, RecordRaw, Rotate, Send, Submit, SummaryChanged
+from agent.agentcore.fleet import FleetIntake
 from agent.agentcore.jobs import (LearnJob, LearnResult, MeasureJob, MeasureResult, PlanRequest, ReplanJob,
                                   ReplanResult, UpdateJob, UpdateResult)
 from agent.agentcore.telemetry import SequenceFilter, TelemetryRecords, system_time
@@ -106,6 +107,7 @@ class AgentCore:
         self._identity_due_s = 0.0
         self._onboard: dict[int, np.ndarray] = {}     # cycle index -> the vehicle's own current forecast
         self._dive_names: dict[int, int | str] = {}   # cycle index -> the vehicle's own name for the dive
+        self._fleet = FleetIntake()                  # other vehicles' dives (agentcore.fleet)
 
     # ----------------------------------------------------------------- public state
     @property
@@ -164,7 +166,8 @@ class AgentCore:
 
     def summary(self, *, partial: bool = False) -> dict:
         return channels.summary(self.cycles, self.hyperparameters, uploads=self.uploads, dropped=self.dropped,
-                                partial=partial, forecast=self.forecast_skill().to_dict() if self.cycles else None)
+                                partial=partial, forecast=self.forecast_skill().to_dict() if self.cycles else None,
+                                fleet=self._fleet.dives)
 
     # ----------------------------------------------------------------- resume
     def adopt_recorded(self, *, intended: list | None, intent_uploaded: bool, uploads: list[dict]) -> None:
@@ -221,9 +224,14 @@ class AgentCore:
         """Direct, time-stamped current measurements (e.g. a glider archive's depth-averaged
         currents): into the estimate, no drift integral."""
         return [Submit(MeasureJob(np.asarray(time_s, float), np.asarray(points_en_m, float),
-                                  np.asarray(currents_en_mps, float), float(std_mps), self._origin_lat_deg()))]
+                                  np.asarray(currents_en_mps, float), float(std_mps), self.origin_lat_deg()))]
 
-    def _origin_lat_deg(self) -> float | None:
+    def handle_fleet_dive(self, dive, t_ns: int) -> list:
+        """Another vehicle's dive (an `agent.core.fleet.FleetDive`) into the estimate: the surfacings'
+        estimation path, never one of this vehicle's cycles (`agent.agentcore.fleet`)."""
+        return self._fleet.take(dive, self)
+
+    def origin_lat_deg(self) -> float | None:
         """The frame origin's latitude (EKF origin, else the first good fix), None before one."""
         frame = self.frame
         return None if frame is None else float(frame.lat0_deg)
@@ -239,7 +247,7 @@ class AgentCore:
         """Timers at `t_ns`. `heard_until_ns` (same clock): everything that arrived before it has
         been handled; mission deadlines pass by it (see `MissionClient.poll`)."""
         now = t_ns / 1e9
-        out = self._requests(now)
+        out = self._requests(now) + self._fleet.flush(self)
         if self.mission is None:
             return out
         heard = None if heard_until_ns is None else heard_until_ns / 1e9
@@ -375,7 +383,7 @@ class AgentCore:
         self.surfacings += 1
         self._last_surfaced = ev
         out = self._schedule(sched.Surfaced(), now)   # verify the vehicle's plan before steering it
-        out.append(Submit(UpdateJob(index, ev, self._plan_request(), self._origin_lat_deg())))
+        out.append(Submit(UpdateJob(index, ev, self._plan_request(), self.origin_lat_deg())))
         out.append(Submit(LearnJob(index + 1)))
         return out
 
@@ -395,6 +403,8 @@ class AgentCore:
                 self._timing("learn", len(self.cycles), elapsed_ms)]
 
     def _on_update(self, up: UpdateResult, now: float, elapsed_ms: float | None) -> list:
+        if up.fleet:
+            return self._fleet.on_update(up, self.frame)
         if up.result is None:
             self.dropped.append(up.error)
             return [Log(logging.WARNING, f"estimator refused cycle {up.index}: {up.error}; keeping the last good "
@@ -492,20 +502,8 @@ class AgentCore:
         return [Submit(ReplanJob(request, ev.cycle.fix_en_m, ev.cycle.surface_time_s))]
 
     def _upload_record(self, o: sched.UploadOutcome) -> list:
-        frame = self.frame
-        aims = []
-        for s, a in zip(o.plan.moved_seqs, o.plan.aims):
-            tlat, tlon = frame.to_latlon(a.target_en_m)
-            alat, alon = frame.to_latlon(a.aim_en_m)
-            aims.append({"seq": s, "target_lat": _first(tlat), "target_lon": _first(tlon),
-                         "aim_lat": _first(alat), "aim_lon": _first(alon),
-                         "predicted_drift_east_m": float(a.predicted_drift_en_m[0]),
-                         "predicted_drift_north_m": float(a.predicted_drift_en_m[1]),
-                         "arrival_std_east_m": _first(np.ravel(a.arrival_std_m)[0]),
-                         "arrival_std_north_m": _first(np.ravel(a.arrival_std_m)[1]),
-                         "duration_s": float(a.duration_s), "limit": a.limit})
-        rec = {"time_s": float(o.time_s), "ok": o.ok, "count": len(o.plan.items), "next_seq": o.plan.next_seq,
-               "reason": o.reason, "attempt": int(o.attempt), "gave_up": bool(o.gave_up), "aims": aims}
+        rec = channels.upload_record(self.frame, o)
+        aims = rec["aims"]
         self.uploads.append(rec)
         intended = [(it.lat_deg, it.lon_deg) for it in waypoints(self.intended or [])]
         return [Record(channels.TOPIC_UPLOAD, "driftnav.Upload", rec),

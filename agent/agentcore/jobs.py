@@ -44,6 +44,7 @@ class UpdateJob:
     surfaced: object           # the detector's Surfaced event
     plan: PlanRequest | None
     origin_lat_deg: float | None = None   # the frame origin's latitude (the inertial term's default)
+    fleet: bool = False        # another vehicle's dive (agentcore.fleet): not one of this vehicle's cycles
 
 
 @dataclass(frozen=True)
@@ -92,6 +93,7 @@ class UpdateResult:
     plan: SteeringPlan | None = None
     plan_error: str = ""
     plan_version: int = 0
+    fleet: bool = False
 
 
 @dataclass
@@ -200,11 +202,14 @@ class EstimationWorker:
                 raise FloatingPointError(f"non-finite {', '.join(bad)}")
         except Exception as exc:  # refused (ValueError) or failed: the estimate stays as it was
             error = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
-            return UpdateResult(job.index, job.surfaced, error=error, hyperparameters=self._hyperparameters())
-        self.estimator, self._area = candidate, area
+            return UpdateResult(job.index, job.surfaced, error=error, hyperparameters=self._hyperparameters(),
+                                fleet=job.fleet)
+        self.estimator = candidate
+        if not job.fleet:   # the field map follows this vehicle's own dives
+            self._area = area
         self._cycles.append(candidate.compact_cycle(cycle))   # enough for a rebuild, bit for bit
         up = UpdateResult(job.index, job.surfaced, result, "", dict(candidate.hyperparameters_), mean[0], cov[0],
-                          grid, gmean, gcov)
+                          grid, gmean, gcov, fleet=job.fleet)
         if job.plan is not None:
             up.plan, up.plan_error = self._plan(job.plan, cycle.fix_en_m, cycle.surface_time_s)
             up.plan_version = job.plan.version

@@ -33,6 +33,8 @@ class AgentConfig:
     resume: bool = True                  # rebuild from earlier recordings in log_dir first
     http_port: int | None = None         # the status page (agent.shell.web)
     foxglove_port: int | None = None     # the live Foxglove view (agent.shell.live_view)
+    fleet_dir: Path | None = None        # other vehicles' recordings, read as they grow (agent.shell.fleet)
+    fleet_poll_s: float = 60.0           # ... looked at again this often (wall s)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     detector: dict = field(default_factory=dict)
 

@@ -25,6 +25,7 @@ TOPIC_LOG = "/log"                     # foxglove.Log
 TOPIC_CYCLE = "/driftnav/cycle"        # driftnav.Cycle
 TOPIC_ESTIMATE = "/driftnav/estimate"  # driftnav.Estimate
 TOPIC_UPLOAD = "/driftnav/upload"      # driftnav.Upload
+TOPIC_FLEET = "/driftnav/fleet"        # driftnav.FleetDive, another vehicle's dive taken into the estimate
 
 _NUM = {"type": "number"}
 _INT = {"type": "integer"}
@@ -68,6 +69,10 @@ UPLOAD_SCHEMA = _object("driftnav.Upload", {
         ["seq", "target_lat", "target_lon", "aim_lat", "aim_lon", "predicted_drift_east_m",
          "predicted_drift_north_m", "arrival_std_east_m", "arrival_std_north_m", "duration_s"])},
 }, ["time_s", "ok", "count", "next_seq", "reason", "aims"])
+_ARRAY = {"type": "array", "items": _NUM}
+FLEET_SCHEMA = _object("driftnav.FleetDive", {
+    "vehicle": _STR, "unix_s": _ARRAY, "dr_lat_deg": _ARRAY, "dr_lon_deg": _ARRAY, "fix_lat_deg": _NUM,
+    "fix_lon_deg": _NUM, "start_std_m": _NUM, "fix_std_m": _NUM})
 # What the host measured (durations of estimation jobs): the one channel whose content differs
 # between two replays of one log, so it has a topic of its own ending in /timing.
 TIMING_SCHEMA_NAME = "driftnav.Timing"
@@ -81,7 +86,7 @@ SUMMARY_CYCLE_KEYS = ("index", "dive_time_s", "surface_time_s", "duration_s", "g
 WEIGHT_PREFIX = "weight_"   # hyperparameters named so are an ensemble's model weights
 ORIGIN_METADATA_NAME = "driftnav.origin"
 SCHEMAS = {"driftnav.Cycle": CYCLE_SCHEMA, "driftnav.Estimate": ESTIMATE_SCHEMA, "driftnav.Upload": UPLOAD_SCHEMA,
-           TIMING_SCHEMA_NAME: TIMING_SCHEMA}
+           TIMING_SCHEMA_NAME: TIMING_SCHEMA, "driftnav.FleetDive": FLEET_SCHEMA}
 
 
 def cycle_record(index: int, surfaced, result, hyperparameters: dict, unix_offset_s: float | None = None) -> dict:
@@ -110,6 +115,27 @@ def cycle_record(index: int, surfaced, result, hyperparameters: dict, unix_offse
     }
 
 
+def upload_record(frame: LocalFrame, outcome) -> dict:
+    """driftnav.Upload of one upload attempt (a scheduler's UploadOutcome), its aims in lat/lon."""
+    aims = []
+    for seq, a in zip(outcome.plan.moved_seqs, outcome.plan.aims):
+        (tlat, tlon), (alat, alon) = frame.to_latlon(a.target_en_m), frame.to_latlon(a.aim_en_m)
+        std = np.ravel(a.arrival_std_m)
+        aims.append({"seq": seq, "target_lat": _first(tlat), "target_lon": _first(tlon),
+                     "aim_lat": _first(alat), "aim_lon": _first(alon),
+                     "predicted_drift_east_m": float(a.predicted_drift_en_m[0]),
+                     "predicted_drift_north_m": float(a.predicted_drift_en_m[1]),
+                     "arrival_std_east_m": float(std[0]), "arrival_std_north_m": float(std[1]),
+                     "duration_s": float(a.duration_s), "limit": a.limit})
+    plan = outcome.plan
+    return {"time_s": float(outcome.time_s), "ok": outcome.ok, "count": len(plan.items), "next_seq": plan.next_seq,
+            "reason": outcome.reason, "attempt": int(outcome.attempt), "gave_up": bool(outcome.gave_up), "aims": aims}
+
+
+def _first(a) -> float:
+    return float(np.ravel(a)[0])
+
+
 def model_weights(hyperparameters: dict) -> dict:
     """{member: weight} of an ensemble's hyperparameters (`weight_<member>`); {} for one prior."""
     return {k[len(WEIGHT_PREFIX):]: float(v) for k, v in hyperparameters.items() if k.startswith(WEIGHT_PREFIX)}
@@ -132,15 +158,18 @@ def cycle_from_record(track: dict) -> Cycle:
 
 
 def summary(cycles: list[dict], hyperparameters: dict, *, uploads: list[dict] = (), dropped: list[str] = (),
-            partial: bool = False, forecast: dict | None = None) -> dict:
+            partial: bool = False, forecast: dict | None = None, fleet: list[dict] = ()) -> dict:
     """The summary JSON of `run`, `replay` and `demo --summary-json`, one format for all:
-    `{"cycles", "hyperparameters", "uploads", "dropped", "partial"}` (+ `forecast` when known),
-    each cycle with exactly SUMMARY_CYCLE_KEYS. `partial`: the run was interrupted."""
+    `{"cycles", "hyperparameters", "uploads", "dropped", "partial"}` (+ `forecast` when known, +
+    `fleet`: the other vehicles' dives taken in, when there were any), each cycle with exactly
+    SUMMARY_CYCLE_KEYS. `partial`: the run was interrupted."""
     out = {"cycles": [{k: c[k] for k in SUMMARY_CYCLE_KEYS} for c in cycles],
            "hyperparameters": {k: float(v) for k, v in hyperparameters.items()},
            "uploads": list(uploads), "dropped": list(dropped), "partial": bool(partial)}
     if forecast is not None:
         out["forecast"] = forecast
+    if fleet:
+        out["fleet"] = list(fleet)
     return out
 
 

@@ -194,3 +194,22 @@ def check_recording(path, *, format: str | None = None) -> Path:
     if _is_mavlink(head, stamped=True):
         return path
     raise NotARecording(f"{path}: not MCAP or MAVLink: {describe(path)}")
+
+
+CACHE_FOLDER = "cac"   # a Slocum mission folder's sensor-list cache
+
+
+def mission_input(path) -> tuple[Path, Path | None, str | None]:
+    """(what replay reads, the Slocum cache folder if any, the glider format or None for MAVLink)
+    of a mission as a user names it: a recording or glider folder, or a mission folder holding one
+    glider subfolder beside a `cac/` cache; `check_recording`'s errors otherwise."""
+    path = Path(path)
+    if path.is_dir() and detect_format(path) is None:
+        inside = [p for p in sorted(path.iterdir()) if p.is_dir() and p.name != CACHE_FOLDER and detect_format(p)]
+        if len(inside) == 1:
+            path = inside[0]
+    check_recording(path)
+    kind = detect_format(path)
+    cache = next((c for c in (path / CACHE_FOLDER, path.parent / CACHE_FOLDER) if c.is_dir()), None) \
+        if kind == "slocum" else None
+    return path, cache, kind

@@ -56,6 +56,8 @@ TOP_LEVEL = {
     "resume": Rule("bool"),
     "http_port": Rule("int", 1, MAX_PORT, optional=True),
     "foxglove_port": Rule("int", 1, MAX_PORT, optional=True),
+    "fleet_dir": Rule("path", optional=True),
+    "fleet_poll_s": Rule("number", 0.0, low_open=True, unit="s"),
     "estimator": Rule("table"),
     "detector": Rule("table"),
 }
@@ -64,7 +66,8 @@ assert set(TOP_LEVEL) == {f.name for f in dataclasses.fields(AgentConfig)}
 # The command-line option that sets each key (for error messages about overrides).
 OPTIONS = {"connect": "--connect", "log_dir": "--log-dir", "passive": "--passive", "mission_file": "--mission",
            "speed_mps": "--speed-mps", "accept_radius_m": "--accept-radius-m", "target_system": "--target-system",
-           "signing_key_file": "--signing-key", "summary_json": "--summary-json", "resume": "--no-resume"}
+           "signing_key_file": "--signing-key", "summary_json": "--summary-json", "resume": "--no-resume",
+           "fleet_dir": "--fleet"}
 
 
 def _unit_of(name: str) -> str:

@@ -28,6 +28,7 @@ from agent.core.config import AgentConfig
 from agent.detection import Surfaced
 from agent.recording.gliders import FORMATS, GliderMission, detect_format, open_glider
 from agent.core.estimator_config import OPTION_NAMES, EstimatorConfig
+from agent.core.fleet import FleetDive
 from agent.core.geo import LocalFrame
 from agent.recording import channels
 from agent.recording.readers import DecodeStats, decode, is_mcap, iter_mcap_json, iter_raw, mcap_metadata
@@ -263,18 +264,31 @@ def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | 
     return rep
 
 
+def fleet_dives(files) -> list[tuple[int, FleetDive]]:
+    """(log time, dive) of the other vehicles' dives a recording's core took in (`/driftnav/fleet`)."""
+    return [(t, FleetDive.from_dict(rec)) for f in files if is_mcap(f) for t, rec in iter_mcap_json(f, channels.TOPIC_FLEET)]
+
+
 def _feed_mavlink(files, core: AgentCore, runner: ActionRunner, clock: list, rep: Replayed, bar, stats) -> None:
-    """A MAVLink recording's received packets through the core, in log-time order, then its end."""
+    """A MAVLink recording's received packets through the core, in log-time order, then its end;
+    the other vehicles' dives it took in go in where it took them (after the packets before)."""
     if len(files) > 1:
         log.info("replaying %d parts of one session: %s", len(files), ", ".join(f.name for f in files))
+    fleet = sorted(fleet_dives(files), key=lambda x: x[0])
+    k = 0
     for raw, msg in decode(iter_raw(files), stats=stats):
         clock[0] = t = raw.log_time_ns
+        while k < len(fleet) and fleet[k][0] < t:
+            runner.run(core.handle_fleet_dive(fleet[k][1], fleet[k][0]))
+            k += 1
         runner.run(core.handle(msg, raw.packet, t))
         rep.messages += 1
         if bar is not None:
             bar.message(msg)
             if not rep.messages & 1023:
                 bar.update(rep.messages, rep)
+    for t, dive in fleet[k:]:
+        runner.run(core.handle_fleet_dive(dive, t))
     runner.run(core.finish(clock[0]))
 
 
@@ -306,13 +320,15 @@ def _feed_glider(mission: GliderMission, core: AgentCore, runner: ActionRunner, 
 def recorded_estimate(log_path, config: AgentConfig | None = None) -> Replayed:
     """The estimate a recording ended with, rebuilt from the cycles it holds (`/driftnav/cycle`
     with their tracks and speed sources, in the frame of its "driftnav.origin") without decoding
-    its MAVLink again; a recording without such cycles (a .tlog, an older MCAP) is replayed instead."""
+    its MAVLink again; a recording without such cycles (a .tlog, an older MCAP), or one whose
+    estimate also took in other vehicles' dives (they need its clock), is replayed instead."""
     log_path = Path(log_path)
     files = [] if detect_format(log_path) else session_files(log_path)
     mcaps = [f for f in files if is_mcap(f)]
     records = [rec for f in mcaps for _, rec in iter_mcap_json(f, channels.TOPIC_CYCLE)] if mcaps else []
     origin = mcap_metadata(mcaps[0]).get(channels.ORIGIN_METADATA_NAME) if mcaps else None
-    if not records or origin is None or not all("track" in r and "speed_source" in r for r in records):
+    if not records or origin is None or not all("track" in r and "speed_source" in r for r in records) or \
+            fleet_dives(mcaps):
         return replay(log_path, progress=False, config=config)
     if config is None:
         config = recorded_config(mcaps[0]) or AgentConfig()

@@ -189,6 +189,16 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
 
     link = Link(config.connect, resumer.on_message, on_sent, on_raw=on_raw if recorder is not None else None,
                 identity=core.identity, signing_key=key, quiet_s=config.link_quiet_s)
+    fleet = None
+    if config.fleet_dir is not None:   # other vehicles' dives (agent.shell.fleet), once the core is live
+        from agent.shell.fleet import FleetFeed, FleetWatch
+
+        def take_fleet(dives) -> None:
+            for d in dives:
+                runner.run(core.handle_fleet_dive(d, time.monotonic_ns()))
+
+        fleet = FleetFeed(FleetWatch(config.fleet_dir, exclude=(config.log_dir,)), config.fleet_poll_s, take_fleet)
+        log.info("fleet: reading other vehicles' dives from %s every %.0f s", config.fleet_dir, config.fleet_poll_s)
     await link.start()
     resumer.start()
     if status is not None:
@@ -201,6 +211,8 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
             if resumer.live:
                 now_ns = time.monotonic_ns()
                 runner.run(core.poll(now_ns, now_ns - int(link.input_lag_s() * 1e9)))
+                if fleet is not None:
+                    fleet.tick(loop, now_ns / 1e9)
             else:
                 resumer.poll()
             if recorder is not None:

@@ -24,14 +24,12 @@ import numpy as np
 from agent.core.config import AgentConfig
 from agent.core.fleet import FleetDive
 from agent.core.geo import LocalFrame
-from agent.recording.gliders import detect_format
 from agent.recording.sessions import session_files
-from agent.recording.sniff import check_recording
+from agent.recording.sniff import mission_input
 from agent.shell.replay import recorded_config, replay
 from agent.tools.fusion import Fusion, fuse
 
 log = logging.getLogger("driftnav.tools.fuse")
-CACHE_FOLDER = "cac"   # a Slocum mission folder's sensor-list cache
 FAR_M = 300e3          # a tangent plane is good to ~1e-5 within 50 km (agent.core.geo); beyond this, warn
 
 
@@ -51,21 +49,6 @@ class Mission:
         return [FleetDive.from_cycle(c, self.frame, self.unix_offset_s, self.vehicle) for c in self.cycles]
 
 
-def mission_log(path: Path) -> tuple[Path, Path | None, str | None]:
-    """(what replay reads, the Slocum cache folder if any, the glider format or None for MAVLink)
-    of a MISSION argument; ValueError (NotARecording) or FileNotFoundError naming it otherwise."""
-    path = Path(path)
-    if path.is_dir() and detect_format(path) is None:
-        inside = [p for p in sorted(path.iterdir()) if p.is_dir() and p.name != CACHE_FOLDER and detect_format(p)]
-        if len(inside) == 1:
-            path = inside[0]
-    check_recording(path)
-    kind = detect_format(path)
-    cache = next((c for c in (path / CACHE_FOLDER, path.parent / CACHE_FOLDER) if c.is_dir()), None) \
-        if kind == "slocum" else None
-    return path, cache, kind
-
-
 def _vehicle_name(path: Path, rep, taken: set) -> str:
     """The mission's vehicle (a glider log's own name, else the recording's name), made unique."""
     mission = rep.mission
@@ -79,7 +62,7 @@ def _vehicle_name(path: Path, rep, taken: set) -> str:
 
 def read_mission(path, config: AgentConfig, taken: set) -> Mission:
     """Replay one MISSION with the fusion's estimator (`config.estimator`) and its own detector."""
-    log_path, cache, kind = mission_log(Path(path))
+    log_path, cache, kind = mission_input(Path(path))
     own = None if kind else recorded_config(session_files(log_path)[0])
     run_config = dataclasses.replace(own or AgentConfig(), estimator=config.estimator, learn_every=config.learn_every)
     rep = replay(log_path, config=run_config, progress=False, cache_dir=cache, min_log_level=logging.WARNING)
