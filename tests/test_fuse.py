@@ -9,7 +9,7 @@ from agent.core.fleet import FleetDive
 from agent.core.geo import LocalFrame
 from agent.core.records import Cycle
 from tests.support.cli import error_lines, run_cli
-from tests.support.glider_files import simulate_mission, write_seaglider_mission
+from sim.gliderlogs import simulate_mission, write_seaglider_mission
 
 ORIGIN = (47.6, -125.2)
 TRUTH = LocalFrame(*ORIGIN)   # the true current is defined in this frame

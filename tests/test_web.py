@@ -1,4 +1,4 @@
-"""Status page: the sink's state against the agent's own summary of a real simulated run, the
+"""Status page: the sink's state against the agent's own summary of a simulated run, the
 HTTP API, and the page itself loaded in headless Chromium (Chrome DevTools protocol)."""
 
 from __future__ import annotations
@@ -56,10 +56,10 @@ def get_json(url: str):
 
 
 @pytest.fixture(scope="module")
-def fed(demo_run):
+def fed(sim_recording):
     status = StatusSink()
-    assert feed_recording(demo_run["mcap"], status) > 0
-    return status, demo_run
+    assert feed_recording(sim_recording["mcap"], status) > 0
+    return status, sim_recording
 
 
 def test_state_matches_the_agents_summary(fed):
@@ -69,7 +69,10 @@ def test_state_matches_the_agents_summary(fed):
     assert [c["index"] for c in state["cycles"]] == [c["index"] for c in summary]
     for row, ref in zip(state["cycles"], summary):
         for key in channels.SUMMARY_CYCLE_KEYS:
-            assert row[key] == pytest.approx(ref[key]), key
+            got, want = row[key], ref[key]
+            if isinstance(want, list):      # the forecast's 2 x 2 covariance, row by row
+                got, want = [x for r in got for x in r], [x for r in want for x in r]
+            assert got == pytest.approx(want), key
         err = ((ref["drift_east_m"] - ref["predicted_drift_east_m"]) ** 2
                + (ref["drift_north_m"] - ref["predicted_drift_north_m"]) ** 2) ** 0.5
         assert row["forecast_error_m"] == pytest.approx(err)

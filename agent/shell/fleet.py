@@ -27,7 +27,7 @@ from agent.core.geo import LocalFrame
 from agent.recording import channels
 from agent.recording.gliders import open_glider
 from agent.recording.readers import is_mcap, iter_mcap_json, mcap_metadata
-from agent.recording.sniff import mission_input
+from agent.shell.missions import require_mission
 
 log = logging.getLogger("driftnav.shell.fleet")
 
@@ -70,8 +70,8 @@ def entry_dives(entry: Path) -> list[FleetDive]:
     vehicle = entry.stem if entry.is_file() else entry.name
     if entry.is_dir() and any(entry.rglob("*.mcap")) or entry.is_file() and is_mcap(entry):
         return recording_dives(entry, vehicle)
-    path, cache, kind = mission_input(entry)
-    mission = open_glider(path, format=kind, cache_dir=cache)
+    one = require_mission(entry)
+    mission = open_glider(one.log, cache_dir=one.cache_dir)
     return [FleetDive.from_cycle(d.cycle, mission.frame, 0.0, vehicle) for d in mission.dives]
 
 

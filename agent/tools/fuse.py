@@ -25,7 +25,8 @@ from agent.core.config import AgentConfig
 from agent.core.fleet import FleetDive
 from agent.core.geo import LocalFrame
 from agent.recording.sessions import session_files
-from agent.recording.sniff import mission_input
+from agent.recording.gliders import detect_format
+from agent.shell.missions import require_mission
 from agent.shell.replay import recorded_config, replay
 from agent.tools.fusion import Fusion, fuse
 
@@ -62,7 +63,9 @@ def _vehicle_name(path: Path, rep, taken: set) -> str:
 
 def read_mission(path, config: AgentConfig, taken: set) -> Mission:
     """Replay one MISSION with the fusion's estimator (`config.estimator`) and its own detector."""
-    log_path, cache, kind = mission_input(Path(path))
+    mission = require_mission(path)
+    log_path, cache = mission.log, mission.cache_dir
+    kind = detect_format(log_path)
     own = None if kind else recorded_config(session_files(log_path)[0])
     run_config = dataclasses.replace(own or AgentConfig(), estimator=config.estimator, learn_every=config.learn_every)
     rep = replay(log_path, config=run_config, progress=False, cache_dir=cache, min_log_level=logging.WARNING)
