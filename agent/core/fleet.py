@@ -18,6 +18,9 @@ from agent.core.geo import LocalFrame
 from agent.core.records import Cycle
 
 
+SAME_TIME_S = 1e-3   # track samples closer than this are one time on the Unix clock (its float64 step: ~0.2 us)
+
+
 @dataclass(frozen=True)
 class FleetDive:
     """One dive of `vehicle`: its dead-reckoned track at Unix times, and the fix that ended it."""
@@ -48,10 +51,18 @@ class FleetDive:
 
     @classmethod
     def from_cycle(cls, cycle: Cycle, frame: LocalFrame, unix_offset_s: float, vehicle: str) -> "FleetDive":
-        """A cycle of a mission whose frame is `frame` and whose clock is Unix minus `unix_offset_s`."""
-        lat, lon = frame.to_latlon(cycle.dr_en_m)
+        """A cycle of a mission whose frame is `frame` and whose clock is Unix minus `unix_offset_s`.
+        Track samples less than `SAME_TIME_S` after the one kept before them are dropped (the fix
+        is always kept): on the Unix clock float64 no longer tells them apart."""
+        t = np.asarray(cycle.time_s, dtype=np.float64)
+        keep = np.ones(len(t), dtype=bool)
+        last = t[0]
+        for i in range(1, len(t) - 1):
+            keep[i] = t[i] - last >= SAME_TIME_S and t[-1] - t[i] >= SAME_TIME_S
+            last = t[i] if keep[i] else last
+        lat, lon = frame.to_latlon(cycle.dr_en_m[keep])
         fix_lat, fix_lon = frame.to_latlon(cycle.fix_en_m)
-        return cls(vehicle, cycle.time_s + unix_offset_s, lat, lon, float(np.ravel(fix_lat)[0]),
+        return cls(vehicle, t[keep] + unix_offset_s, lat, lon, float(np.ravel(fix_lat)[0]),
                    float(np.ravel(fix_lon)[0]), float(cycle.start_std_m), float(cycle.fix_std_m))
 
     def to_cycle(self, frame: LocalFrame, unix_offset_s: float = 0.0) -> Cycle:
