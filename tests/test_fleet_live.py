@@ -1,8 +1,10 @@
 """The live agent's fleet feed: other vehicles' recordings in a folder, their dives in this estimate."""
 
+import asyncio
 import logging
 import os
 import shutil
+import threading
 
 import numpy as np
 import pytest
@@ -11,7 +13,7 @@ from agent.core.config import AgentConfig
 from agent.core.geo import LocalFrame
 from agent.recording import channels
 from agent.recording.readers import iter_mcap_json, mcap_metadata
-from agent.shell.fleet import FleetWatch
+from agent.shell.fleet import FleetFeed, FleetWatch
 from agent.shell.replay import replay
 from agent.shell.runtime import close_recorder, open_recorder
 from sim.gliderlogs import simulate_mission, write_seaglider_mission
@@ -101,3 +103,37 @@ def test_a_fleet_members_estimate_takes_the_other_vehicles_dives_and_its_replay_
     pts = np.array([[0.0, 0.0], [1500.0, -800.0], [5e3, 5e3]])
     np.testing.assert_allclose(again.estimator.predict(pts)[0], est.predict(pts)[0], rtol=1e-9, atol=1e-12)
     assert again.core.summary()["fleet"] == rows
+
+
+def test_the_feed_polls_on_a_worker_thread_and_hands_the_dives_to_the_loop(fleet_folder):
+    """`FleetFeed.tick`: at most one poll at a time, none before `poll_s` has passed since the last."""
+    got: list = []
+
+    async def drive():
+        loop = asyncio.get_running_loop()
+        feed = FleetFeed(FleetWatch(fleet_folder), 60.0, lambda dives: got.append((threading.get_ident(), dives)))
+        feed.tick(loop, 0.0)
+        feed.tick(loop, 1.0)            # busy, and not due: no second poll
+        for _ in range(500):
+            await asyncio.sleep(0.01)
+            if got:
+                break
+        feed.tick(loop, 30.0)           # not due
+        await asyncio.sleep(0.1)
+        return threading.get_ident()
+
+    loop_thread = asyncio.run(drive())
+    assert len(got) == 1 and got[0][0] == loop_thread
+    assert {d.vehicle for d in got[0][1]} == {"alpha", "sg541"}
+
+
+def test_run_refuses_a_fleet_that_is_no_folder(tmp_path, caplog):
+    from agent.__main__ import main
+
+    (tmp_path / "one.mcap").write_bytes(b"")
+    for bad in (tmp_path / "missing", tmp_path / "one.mcap"):
+        caplog.clear()
+        with caplog.at_level(logging.ERROR):
+            assert main(["run", "--connect", "udpin:127.0.0.1:14550", "--fleet", str(bad)]) == 2
+        assert [r.getMessage() for r in caplog.records] == [f"--fleet {bad}: expected a folder of other vehicles' "
+                                                             f"recordings"]
