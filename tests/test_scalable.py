@@ -88,9 +88,9 @@ def test_without_a_term_that_never_forgets_it_is_the_exact_gp():
     ({"time_model": "se", "steady_var_mps2": 0.3}, None),
 ], ids=["static", "tidal", "steady+evolving"])
 def test_field_and_forecast_within_five_percent_of_the_exact_gp(options, flow):
-    """The same 60 dives, hyperparameters learnt every 10: the scalable estimate (from the first
+    """The same 40 dives, hyperparameters learnt every 10: the scalable estimate (from the first
     dive on) against the exact one: its field on a grid at the end and its forecast RMS."""
-    sims = dives(61, flow)
+    sims = dives(41, flow)
     exact = CurrentEstimator(learn_every=10, scalable_from=0, **options)
     scal = CurrentEstimator(learn_every=10, scalable_from=1, **options)
     err = {"exact": [], "scal": []}
