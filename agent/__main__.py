@@ -8,11 +8,15 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import csv
+import json
 import logging
 import re
 import sys
+import time
 from pathlib import Path
 
+from agent import cli_fuse
 from agent.core.blas import one_blas_thread
 
 one_blas_thread()   # before any subcommand loads numpy
@@ -75,6 +79,8 @@ def _parser() -> _Parser:
     run.add_argument("--summary-json", type=Path)
     run.add_argument("--http-port", type=int, help="serve the status page on this port (needs the web extra)")
     run.add_argument("--foxglove-port", type=int, help="live Foxglove view on this port (needs the live extra)")
+    run.add_argument("--quiet-gcs", action="store_true", default=None,
+                     help="send the ground station no STATUSTEXT / NAMED_VALUE_FLOAT report of the estimate")
     run.add_argument("--no-resume", dest="resume", action="store_false", default=None,
                      help="start fresh: do not rebuild the estimate from earlier recordings in --log-dir")
     run.add_argument("--fleet", type=Path, dest="fleet_dir",
@@ -135,9 +141,7 @@ def _parser() -> _Parser:
     rc.add_argument("--attr", action="append", default=[], metavar="KEY=VALUE",
                     help="a global attribute of the Dataset (ACDD: creator_name, institution, license, ...)")
 
-    from agent.cli_fuse import add_parser as add_fuse
-
-    add_fuse(sub, TIME_HELP)
+    cli_fuse.add_parser(sub, TIME_HELP)
     return ap
 
 
@@ -178,8 +182,6 @@ def _field_time(spec):
 
 def _resolving(call, *args, **kwargs):
     """`call` with the wall clock for `--time now`; a time the recording cannot place names --time."""
-    import time
-
     from agent.shell.config import ConfigError
     from agent.tools.fieldmap import FieldTimeError
 
@@ -204,7 +206,7 @@ def _run(args) -> int:
                              accept_radius_m=args.accept_radius_m, target_system=args.target_system,
                              signing_key_file=args.signing_key_file, summary_json=args.summary_json,
                              resume=args.resume, http_port=args.http_port, foxglove_port=args.foxglove_port,
-                             fleet_dir=args.fleet_dir)
+                             fleet_dir=args.fleet_dir, quiet_gcs=args.quiet_gcs)
     for extra, module, port in (("web", "aiohttp", config.http_port), ("live", "foxglove", config.foxglove_port)):
         if port is not None:
             try:
@@ -270,9 +272,6 @@ def _replay(args) -> int:
 
 
 def _field(args) -> int:
-    import csv
-    import json
-
     from agent.recording.sniff import check_recording
     from agent.shell import config as cfg
 
@@ -316,9 +315,7 @@ def _field_points(args):
 
 
 def _fuse(args) -> int:
-    from agent.cli_fuse import run
-
-    return run(args, field_points=_field_points, field_time=_field_time, resolving=_resolving,
+    return cli_fuse.run(args, field_points=_field_points, field_time=_field_time, resolving=_resolving,
                optional_config=_optional_config)
 
 

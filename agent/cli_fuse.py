@@ -9,6 +9,9 @@ Kept apart from `agent.cli_entry` (which only registers it) so that the command 
 
 from __future__ import annotations
 
+import csv
+import json
+import sys
 from pathlib import Path
 
 
@@ -29,9 +32,6 @@ def add_parser(sub, time_help: str) -> None:
 
 def run(args, *, field_points, field_time, resolving, optional_config) -> int:
     """The command, with the field export's input checks shared with `field` (passed in)."""
-    import json
-    import sys
-
     from agent.shell import config as cfg
 
     for mission in args.missions:
@@ -65,8 +65,6 @@ def run(args, *, field_points, field_time, resolving, optional_config) -> int:
         csv_path = None if args.field_csv in (None, "-") else args.field_csv
         out = resolving(write_field, estimate, lat, lon, json_path, csv_path, when)
         if to_stdout and args.field_csv == "-":
-            import csv
-
             w = csv.DictWriter(sys.stdout, fieldnames=list(out["points"][0]))
             w.writeheader()
             w.writerows(out["points"])

@@ -176,7 +176,9 @@ def run_mission(tmp_path: Path, *, cycles: int, agent_extra=(), sim_extra=(), in
 
 def test_signed_link_works_and_spoofers_change_nothing(tmp_path):
     key = write_key(tmp_path / "link.key")
-    r = run_mission(tmp_path, cycles=2, agent_extra=("--signing-key", key), sim_extra=("--signing-key", key),
+    # three surfacings at 1000x: two plans to land while the spoofers flood the agent's link
+    r = run_mission(tmp_path, cycles=3, agent_extra=("--signing-key", key),
+                    sim_extra=("--signing-key", key, "--speedup", "1000"),
                     injectors=[{"sysid": 1},                                        # unsigned, the autopilot's id
                                {"sysid": 1, "key": bytes(32), "timestamp": 2**47}])  # wrong key, far future
     assert r["sim_rc"] == 0 and r["agent_rc"] == 0, r["log"][-3000:]
@@ -220,7 +222,8 @@ def test_target_system_foreign_traffic_ignored_never_forwarded(tmp_path):
     assert {m.target_system for m in outbound if hasattr(m, "target_system")} <= {0, 1}
     assert {m.get_type() for m in outbound} <= {"HEARTBEAT", "COMMAND_LONG", "MISSION_COUNT", "MISSION_ITEM_INT",
                                                 "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT", "MISSION_ACK",
-                                                "MISSION_SET_CURRENT"}
+                                                "MISSION_SET_CURRENT", "PARAM_REQUEST_READ",   # the acceptance radius
+                                                "STATUSTEXT", "NAMED_VALUE_FLOAT"}   # the ground station's report
     cycles = r["summary"]["cycles"]
     assert len(cycles) >= 1
     assert_cycles_true(cycles, r["truth_doc"])

@@ -115,21 +115,30 @@ def cycle_record(index: int, surfaced, result, hyperparameters: dict, unix_offse
     }
 
 
-def upload_record(frame: LocalFrame, outcome) -> dict:
-    """driftnav.Upload of one upload attempt (a scheduler's UploadOutcome), its aims in lat/lon."""
+def upload_record(frame: LocalFrame, plan, time_s: float, ok: bool, reason: str, attempt: int,
+                  gave_up: bool) -> dict:
+    """driftnav.Upload of one upload attempt of a compensated `plan` (a SteeringPlan)."""
     aims = []
-    for seq, a in zip(outcome.plan.moved_seqs, outcome.plan.aims):
-        (tlat, tlon), (alat, alon) = frame.to_latlon(a.target_en_m), frame.to_latlon(a.aim_en_m)
+    for s, a in zip(plan.moved_seqs, plan.aims):
+        tlat, tlon = frame.to_latlon(a.target_en_m)
+        alat, alon = frame.to_latlon(a.aim_en_m)
         std = np.ravel(a.arrival_std_m)
-        aims.append({"seq": seq, "target_lat": _first(tlat), "target_lon": _first(tlon),
+        aims.append({"seq": s, "target_lat": _first(tlat), "target_lon": _first(tlon),
                      "aim_lat": _first(alat), "aim_lon": _first(alon),
                      "predicted_drift_east_m": float(a.predicted_drift_en_m[0]),
                      "predicted_drift_north_m": float(a.predicted_drift_en_m[1]),
                      "arrival_std_east_m": float(std[0]), "arrival_std_north_m": float(std[1]),
                      "duration_s": float(a.duration_s), "limit": a.limit})
-    plan = outcome.plan
-    return {"time_s": float(outcome.time_s), "ok": outcome.ok, "count": len(plan.items), "next_seq": plan.next_seq,
-            "reason": outcome.reason, "attempt": int(outcome.attempt), "gave_up": bool(outcome.gave_up), "aims": aims}
+    return {"time_s": time_s, "ok": ok, "count": len(plan.items), "next_seq": plan.next_seq, "reason": reason,
+            "attempt": attempt, "gave_up": gave_up, "aims": aims}
+
+
+def estimate_record(index: int, frame: LocalFrame, cycle: Cycle, mean_mps, std_mps) -> dict:
+    """driftnav.Estimate after cycle `index`: the current (and its sigma) at the cycle's fix."""
+    lat, lon = frame.to_latlon(cycle.fix_en_m)
+    return {"cycles": index + 1, "time_s": cycle.surface_time_s, "lat": _first(lat), "lon": _first(lon),
+            "east_mps": float(mean_mps[0]), "north_mps": float(mean_mps[1]), "std_east_mps": float(std_mps[0]),
+            "std_north_mps": float(std_mps[1]), "speed_mps": float(math.hypot(*mean_mps))}
 
 
 def _first(a) -> float:

@@ -41,11 +41,13 @@ from typing import Any, Callable
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from agent.recording import foxglove
+from agent.recording.well_known import MessageEncoding, SchemaEncoding
+from agent.version import package_version
 
 # "shed": received packets the live agent was too busy to process (recorded, never replayed, so
 # a replay sees exactly what the live core saw)
 RAW_TOPICS = {"in": "/mavlink/in", "out": "/mavlink/out", "shed": "/mavlink/in/shed"}
-RAW_ENCODING = "mavlink2"
+RAW_ENCODING = MessageEncoding.MAVLINK2
 RAW_METADATA = {"dialect": "ardupilotmega"}
 METADATA_NAME = "driftnav"
 SESSION_METADATA_NAME = "driftnav.session"
@@ -78,8 +80,8 @@ class _File:
 
 def versions() -> dict[str, str]:
     """Versions of Python and of the packages that decide what a recording holds."""
-    out = {"python": platform.python_version()}
-    for dist in ("driftnav", "numpy", "scipy", "pymavlink", "mcap"):
+    out = {"python": platform.python_version(), "driftnav": package_version()}
+    for dist in ("numpy", "scipy", "pymavlink", "mcap"):
         try:
             out[dist] = importlib.metadata.version(dist)
         except importlib.metadata.PackageNotFoundError:
@@ -179,7 +181,7 @@ class Recorder:
             if not self._accepting():
                 return
             text, bad = foxglove.dumps_strict(obj)
-            self._topics.setdefault(topic, ("json", schema_name))
+            self._topics.setdefault(topic, (MessageEncoding.JSON, schema_name))
             self._write(topic, text.encode(), publish_time_ns)
             if bad:
                 self.nonfinite_replaced += len(bad)
@@ -306,7 +308,7 @@ class Recorder:
         else:
             sid = self._file_schema_ids.get(schema_name)
             if sid is None:
-                sid = self._writer.register_schema(schema_name, "jsonschema",
+                sid = self._writer.register_schema(schema_name, SchemaEncoding.JSONSCHEMA,
                                                    self._schemas[schema_name].encode())
                 self._file_schema_ids[schema_name] = sid
             metadata = {}
@@ -367,12 +369,15 @@ class Recorder:
 
 
 class RecorderLogHandler(logging.Handler):
-    """A logging handler that records each log record as a foxglove.Log message on `topic`."""
+    """A logging handler that records each log record as a foxglove.Log message on `topic` of
+    `recorder` (any sink), stamped by `time_ns` (default: the recorder's own clock)."""
 
-    def __init__(self, recorder: Recorder, topic: str = "/log", level: int = logging.NOTSET) -> None:
+    def __init__(self, recorder: Recorder, topic: str = "/log", level: int = logging.NOTSET,
+                 time_ns: Callable[[], int] | None = None) -> None:
         super().__init__(level)
         self.recorder = recorder
         self.topic = topic
+        self._time_ns = time_ns if time_ns is not None else recorder.time_ns
         self._local = threading.local()
 
     def handle(self, record: logging.LogRecord):
@@ -389,7 +394,7 @@ class RecorderLogHandler(logging.Handler):
         self._local.busy = True
         try:
             # the recorder's clock, not the host's: a replay stamps its lines with the log's time
-            msg = foxglove.log(self.recorder.time_ns(), foxglove.LogLevel.from_logging(record.levelno),
+            msg = foxglove.log(self._time_ns(), foxglove.LogLevel.from_logging(record.levelno),
                                self.format(record), record.name, record.pathname or "",
                                max(0, record.lineno or 0))
             self.recorder.record(self.topic, foxglove.LOG, msg)

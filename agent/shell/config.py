@@ -58,6 +58,7 @@ TOP_LEVEL = {
     "foxglove_port": Rule("int", 1, MAX_PORT, optional=True),
     "fleet_dir": Rule("path", optional=True),
     "fleet_poll_s": Rule("number", 0.0, low_open=True, unit="s"),
+    "quiet_gcs": Rule("bool"),
     "estimator": Rule("table"),
     "detector": Rule("table"),
 }
@@ -67,6 +68,7 @@ assert set(TOP_LEVEL) == {f.name for f in dataclasses.fields(AgentConfig)}
 OPTIONS = {"connect": "--connect", "log_dir": "--log-dir", "passive": "--passive", "mission_file": "--mission",
            "speed_mps": "--speed-mps", "accept_radius_m": "--accept-radius-m", "target_system": "--target-system",
            "signing_key_file": "--signing-key", "summary_json": "--summary-json", "resume": "--no-resume",
+           "http_port": "--http-port", "foxglove_port": "--foxglove-port", "quiet_gcs": "--quiet-gcs",
            "fleet_dir": "--fleet"}
 
 

@@ -12,7 +12,7 @@ A driftnav recording's dives are its `/driftnav/cycle` records (the track, its f
 `driftnav.origin` metadata and `surface_unix_s`): read without decoding its MAVLink, and only
 the vehicle's own (the dives it took from its fleet are on `/driftnav/fleet`, not shared on).
 A recording still being written is read up to its last complete chunk. A glider folder's dives
-are its reader's (`agent.recording.gliders.open_glider`), on Unix time. An entry that cannot be
+are the surfacings its reader yields (`agent.recording.reader.open_recording`), on Unix time. An entry that cannot be
 read is reported once (per version of its files) and tried again when it changes.
 """
 
@@ -25,8 +25,9 @@ from pathlib import Path
 from agent.core.fleet import FleetDive
 from agent.core.geo import LocalFrame
 from agent.recording import channels
-from agent.recording.gliders import open_glider
-from agent.recording.readers import is_mcap, iter_mcap_json, mcap_metadata
+from agent.recording.reader import GliderLog, open_recording
+from agent.recording.readers import is_mcap, mcap_metadata
+from agent.recording.records import Frame, Surfacing
 from agent.shell.missions import require_mission
 
 log = logging.getLogger("driftnav.shell.fleet")
@@ -56,7 +57,7 @@ def recording_dives(entry: Path, vehicle: str) -> list[FleetDive]:
         if origin is None:
             continue
         frame = LocalFrame(float(origin["lat_deg"]), float(origin["lon_deg"]))
-        for _, rec in iter_mcap_json(f, channels.TOPIC_CYCLE):
+        for rec in open_recording([f]).records(channels.TOPIC_CYCLE):
             unix = rec.get("surface_unix_s")
             if unix is None or "track" not in rec:
                 continue     # no Unix time: its dives cannot be put on another vehicle's clock
@@ -71,8 +72,17 @@ def entry_dives(entry: Path) -> list[FleetDive]:
     if entry.is_dir() and any(entry.rglob("*.mcap")) or entry.is_file() and is_mcap(entry):
         return recording_dives(entry, vehicle)
     one = require_mission(entry)
-    mission = open_glider(one.log, cache_dir=one.cache_dir)
-    return [FleetDive.from_cycle(d.cycle, mission.frame, 0.0, vehicle) for d in mission.dives]
+    recording = open_recording(one.log, cache_dir=one.cache_dir)
+    if not isinstance(recording, GliderLog):
+        raise ValueError(f"{entry}: a {recording.format} log; a fleet entry is a driftnav recording (MCAP) "
+                         f"or a glider log")
+    frame, out = None, []
+    for item in recording:
+        if isinstance(item, Frame):
+            frame = item.frame
+        elif isinstance(item, Surfacing):
+            out.append(FleetDive.from_cycle(item.cycle, frame, recording.unix_offset_s, vehicle))
+    return out
 
 
 class FleetWatch:

@@ -10,9 +10,10 @@ Which recordings belong (`plan_resume`, the rule):
 1. The MCAP files of the log directory, grouped into sessions by their "driftnav.session"
    record (one session per agent run, its parts in order); the session being written now
    is left out, and so are files without that record (not the agent's).
-2. Nothing is resumed before the live autopilot has been heard: its HEARTBEAT (system id,
-   autopilot, vehicle type) and, asked for at once, its AUTOPILOT_VERSION (the board's unique
-   id). The newest session written within `max_pause_s` (default 6 h) whose autopilot is the
+2. Nothing is resumed before the live autopilot's identity is settled (the core's
+   `identity_settled`): its HEARTBEAT (system id, autopilot, vehicle type), its answer to the
+   simulator probe (agent.core.identity) and, asked for at once, its AUTOPILOT_VERSION (the
+   board's unique id). The newest session written within `max_pause_s` (default 6 h) whose autopilot is the
    same (`AutopilotIdentity.same_vehicle`: system id, autopilot and vehicle type, board uid
    when both have one, and never a simulator's recording into a real run or the reverse) is
    resumed; one log line names the newer ones left out and why. Otherwise the agent starts
@@ -22,16 +23,16 @@ Which recordings belong (`plan_resume`, the rule):
    mission killed several times is rebuilt whole.
 
 How (`rebuild`): the chain's received packets (`/mavlink/in`, authenticated ones only: with
-signing on, the link never lets others reach the recorder) go through the agent's own
-`on_message`, passive (nothing sent, no mission client), estimation inline and in order,
-nothing recorded again -- exactly what replay does, into the live Agent object itself. So the
-cycles, the hyperparameters, the latched autopilot, MISSION_CURRENT, the time mapping and the
-detector's state come out as replay gives them, and an open dive (its DR restart point is the
-last fix before the kill) carries on into the live stream. The intended plan is the chain's
-latest complete mission download (MISSION_COUNT and items from the autopilot to us: what the
-autopilot holds now is our compensated plan, not the intent); with `--mission`, the intent is
-not uploaded again when the chain shows an accepted upload. Uploads come back from the chain's
-`/driftnav/upload` records.
+signing on, the link never lets others reach the recorder) go through the live core itself by
+the feed loop replay uses (`agent.shell.feed`), passive (nothing sent, no mission client),
+estimation inline and in order, nothing recorded again. So the cycles, the hyperparameters,
+the latched autopilot, MISSION_CURRENT, the time mapping and the detector's state come out as
+replay gives them, and an open dive (its DR restart point is the last fix before the kill)
+carries on into the live stream. The intended plan is the chain's latest complete mission
+download (MISSION_COUNT and items from the autopilot to us: what the autopilot holds now is
+our compensated plan, not the intent), read from both directions' packets by
+`agent.navigation.transcript`; with `--mission`, the intent is not uploaded again when the
+chain shows an accepted upload. Uploads come back from the chain's `/driftnav/upload` records.
 
 Live (`Resumer`): the link starts at once; while the rebuild runs in a thread, live packets
 are recorded on arrival and queued; when it is done they go through the agent in order and
@@ -50,20 +51,19 @@ from pathlib import Path
 
 from agent.agentcore import AgentCore
 from agent.core.identity import AutopilotIdentity
-from agent.core.mavlink import COMPANION_COMPONENT
-from agent.core.plans import item_from_msg, waypoints
-from agent.navigation.plan_watch import PlanWatch
+from agent.core.plans import waypoints
+from agent.navigation.transcript import MissionTranscript
 from agent.recording import channels
-from agent.recording.readers import DecodeStats, decode, iter_mcap_json, iter_mcap_raw, iter_raw
+from agent.recording.reader import open_recording
 from agent.recording.sessions import RESUME_METADATA_NAME, Session, find_sessions
 from agent.shell.driver import ActionRunner
+from agent.shell.feed import feed
 
 log = logging.getLogger("driftnav.shell.resume")
 
 MAX_PAUSE_S = 6 * 3600.0
 _IDENTITY_SCAN_PACKETS = 20_000
 _SIM_SCAN_PACKETS = 2_000      # once the uid is known, look this far for a simulator's messages
-IDENTITY_WAIT_S = 3.0          # after the autopilot's HEARTBEAT, wait this long for its AUTOPILOT_VERSION
 QUEUE_LIMIT = 200_000          # packets held while deciding (all are recorded on arrival anyway)
 _PREFIXED_LOGGERS = ("driftnav.core", "driftnav.shell", "driftnav.recording")
 
@@ -116,7 +116,7 @@ def session_identity(session: Session) -> AutopilotIdentity:
     """The autopilot a session heard: its first autopilot HEARTBEAT, that autopilot's
     AUTOPILOT_VERSION and any sign of a simulator, from the first `_IDENTITY_SCAN_PACKETS`."""
     ident = AutopilotIdentity()
-    for k, (_, msg) in enumerate(decode(iter_mcap_raw(session.files[0]))):
+    for k, (_, msg) in enumerate(open_recording([session.files[0]])):
         ident.observe(msg)
         if k >= _IDENTITY_SCAN_PACKETS or (ident.uid is not None and k >= _SIM_SCAN_PACKETS):
             break
@@ -158,65 +158,6 @@ def plan_resume(log_dir, *, now_s: float, identity: AutopilotIdentity, exclude_s
 
 
 # ----------------------------------------------------------------------------- rebuilding
-class MissionObserver:
-    """The intended plan and the uploads, as the recorded mission traffic tells them.
-
-    Mirrors the agent's own reasoning with its `PlanWatch`: our uploads (MISSION_COUNT and
-    items we sent, on /mavlink/out) and the autopilot's answers to them; every complete
-    download (MISSION_COUNT and items the autopilot sent us) is classified like the live agent
-    does -- "first" or "operator" make it the intent, "own" (one of our compensated plans read
-    back) does not.
-    """
-
-    def __init__(self) -> None:
-        self.plan: list | None = None
-        self.upload_accepted = False
-        self.watch = None
-        self._down: tuple[int, dict] | None = None
-        self._up: tuple[int, dict] | None = None
-
-    def handle(self, msg, autopilot: int | None, direction: str) -> None:
-        kind = msg.get_type()
-        if kind not in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_ACK") or autopilot is None \
-                or getattr(msg, "mission_type", 0) != 0:
-            return
-        if self.watch is None:
-            self.watch = PlanWatch(autopilot, autopilot, COMPANION_COMPONENT)
-        if direction == "out":
-            if msg.get_srcComponent() != COMPANION_COMPONENT or msg.target_system != autopilot:
-                return
-            if kind == "MISSION_COUNT":
-                self._up = (int(msg.count), {})
-            elif kind != "MISSION_ACK" and self._up is not None:
-                self._up = self._complete(self._up, msg, self.watch.own_upload_started)
-            return
-        if msg.get_srcSystem() != autopilot or msg.target_component not in (0, COMPANION_COMPONENT):
-            return
-        if kind == "MISSION_COUNT":
-            self._down = (int(msg.count), {})
-        elif kind == "MISSION_ACK":
-            accepted = msg.type == 0
-            self.upload_accepted |= accepted
-            self.watch.own_upload_finished(accepted)
-        elif self._down is not None:
-            self._down = self._complete(self._down, msg, self._downloaded)
-
-    @staticmethod
-    def _complete(state, msg, done):
-        count, items = state
-        if 0 <= msg.seq < count:
-            items[int(msg.seq)] = item_from_msg(msg)
-        if len(items) < count:
-            return state
-        done([items[i] for i in range(count)])
-        return None
-
-    def _downloaded(self, items: list) -> None:
-        verdict = self.watch.classify(items)
-        if verdict in ("first", "operator") and waypoints(items):
-            self.plan = items
-
-
 class _Prefix(logging.Filter):
     """Prefix "resume: " to log lines of one thread (the rebuild's)."""
 
@@ -230,40 +171,41 @@ class _Prefix(logging.Filter):
         return True
 
 
-
-
 def rebuild(core: AgentCore, runner: ActionRunner, files, should_stop=lambda: False) -> ResumeReport:
     """Feed `files`' received packets through `core` (not steering) with `runner` (inline
     estimation, no sending, nothing re-recorded but the origin metadata), then hand the core
-    what the recordings say of the plan. Stops early, keeping what it rebuilt, when
-    `should_stop()` turns true."""
+    what the recordings say of the plan (`MissionTranscript`, from both directions' packets).
+    Stops early, keeping what it rebuilt, when `should_stop()` turns true."""
     report = ResumeReport(files=[Path(f) for f in files])
     t0 = time.monotonic()
-    observer = MissionObserver()
-    stats = DecodeStats()
+    transcript = MissionTranscript()
     prefix = _Prefix(threading.get_ident())
     loggers = [logging.getLogger(n) for n in _PREFIXED_LOGGERS]
     for lg in loggers:
         lg.addFilter(prefix)
     uploads: list[dict] = []
+
+    def heard(packet) -> bool:
+        transcript.handle(packet.msg, core.target_system, packet.raw.direction)
+        if packet.raw.direction != "in":
+            return False
+        report.packets += 1
+        if not report.packets & 1023 and should_stop():
+            report.error = "the agent is stopping"
+            return True
+        return False
+
     try:
-        for raw, msg in decode(iter_raw(report.files, directions=("in", "out")), stats=stats):
-            if raw.direction == "in":
-                runner.run(core.handle(msg, raw.packet, raw.log_time_ns))
-                report.packets += 1
-            observer.handle(msg, core.target_system, raw.direction)
-            if not report.packets & 1023 and should_stop():
-                report.error = "the agent is stopping"
-                break
-        for path in report.files:
-            uploads += [rec for _, rec in iter_mcap_json(path, channels.TOPIC_UPLOAD)]
+        recording = open_recording(report.files, directions=("in", "out"))
+        feed(core, runner, recording, on_packet=heard, finish=False)   # the dive in progress carries on live
+        uploads = recording.records(channels.TOPIC_UPLOAD)
     except Exception as exc:  # a damaged recording must not stop the agent from going live
         report.error = f"{type(exc).__name__}: {exc}"
         log.error("reading the previous recordings failed: %s; keeping what was rebuilt", report.error)
     finally:
         for lg in loggers:
             lg.removeFilter(prefix)
-    core.adopt_recorded(intended=observer.plan, intent_uploaded=observer.upload_accepted, uploads=uploads)
+    core.adopt_recorded(intended=transcript.plan, intent_uploaded=transcript.upload_accepted, uploads=uploads)
     report.cycles, report.surfacings = len(core.cycles), core.surfacings
     report.hyperparameters = dict(core.hyperparameters)
     report.detector_state = core.detector.state.name
@@ -281,23 +223,22 @@ class Resumer:
 
     `run_live` builds the core with steering off, passes `on_message` to the Link, calls
     `start()` once the link is up and `poll()` regularly. Without a log directory to resume
-    from, the core goes live at once; otherwise packets are recorded and held until the
-    autopilot is known (its HEARTBEAT and, for up to IDENTITY_WAIT_S, its AUTOPILOT_VERSION),
+    from, the core goes live at once; otherwise packets are recorded and held (the core reads
+    the autopilot's identity from them meanwhile) until the core says the identity is settled,
     then the matching recording (if any) is rebuilt in a thread and the held packets follow.
+    The rebuilt records go to `views` (the status page), so it shows the whole mission.
     """
 
     def __init__(self, core: AgentCore, runner: ActionRunner, stop: asyncio.Event | None = None, *,
-                 now_s: float | None = None, identity_wait_s: float = IDENTITY_WAIT_S):
+                 now_s: float | None = None, views=None):
         self.core = core
         self.runner = runner
         self.stop = stop
         self.live = False
         self.report: ResumeReport | None = None
         self.plan: ResumePlan | None = None
-        self.identity = core.identity           # the run's one latch, shared with the core and the link
+        self.views = views
         self._now_s = now_s
-        self._wait_s = identity_wait_s
-        self._decide_at: float | None = None
         self._deciding = False
         self._queue: deque = deque()
         config = core.config
@@ -314,13 +255,11 @@ class Resumer:
         self._queue.append((msg, packet))
         if self._deciding:
             return
-        self.identity.observe(msg)
-        if self._decide_at is None and self.identity.known:
-            # the autopilot is heard: wait a little for its AUTOPILOT_VERSION (the core asks for it)
-            self._decide_at = time.monotonic() + self._wait_s
-            self.runner.run(self.core.poll(time.monotonic_ns()))
-        if self.identity.uid is not None:
-            self._decide()
+        known = self.core.identity.known
+        self.runner.run(self.core.observe_autopilot(msg))
+        if not known and self.core.identity.known:
+            self.runner.run(self.core.poll(time.monotonic_ns()))    # ask it who it is at once
+        self.poll()
 
     def start(self) -> None:
         """Go live at once when there is nothing to resume from; else wait for the autopilot."""
@@ -331,26 +270,28 @@ class Resumer:
                      self.core.config.log_dir)
 
     def poll(self) -> None:
-        """While waiting: the core's requests (only those: it steers nothing before it is live)."""
+        """While waiting: the core's requests (only those: it steers nothing before it is live),
+        and the decision once the identity is settled."""
         if self.live or self._deciding:
             return
-        if self._decide_at is not None and time.monotonic() >= self._decide_at:
+        now_ns = time.monotonic_ns()
+        if self.core.identity_settled(now_ns):
             self._decide()
         else:
-            self.runner.run(self.core.poll(time.monotonic_ns()))
+            self.runner.run(self.core.poll(now_ns))
 
     def _decide(self) -> None:
         self._deciding = True
         config, rec = self.core.config, self.runner.recorder
         try:
             self.plan = plan_resume(config.log_dir, now_s=time.time() if self._now_s is None else self._now_s,
-                                    identity=self.identity, exclude_session=getattr(rec, "session_id", None))
+                                    identity=self.core.identity, exclude_session=getattr(rec, "session_id", None))
         except Exception as exc:  # never let a bad directory stop the agent
             log.error("resume: cannot read %s: %s; starting fresh", config.log_dir, exc)
             self.plan = None
         if self.plan is None:
             log.info("resume: no recording of this autopilot (%s) to resume; starting fresh",
-                     ", ".join(f"{k} {v}" for k, v in self.identity.to_metadata().items()))
+                     ", ".join(f"{k} {v}" for k, v in self.core.identity.to_metadata().items()))
             self._go_live()
             return
         if rec is not None:
@@ -359,8 +300,7 @@ class Resumer:
         log.info("resuming from %d earlier session(s) in %s (%s): %s", len(self.plan.sessions),
                  config.log_dir, self.plan.reason, ", ".join(f.name for f in self.plan.files))
         rebuilder = ActionRunner(self.core, self.runner.worker, clock_ns=time.monotonic_ns,
-                                 recorder=_MetadataOnly(rec) if rec is not None else None,
-                                 min_log_level=logging.WARNING)
+                                 recorder=_Rebuilt(rec, self.views), min_log_level=logging.WARNING)
         loop = asyncio.get_running_loop()
         should_stop = (lambda: self.stop.is_set()) if self.stop is not None else (lambda: False)
         fut = loop.run_in_executor(None, rebuild, self.core, rebuilder, self.plan.files, should_stop)
@@ -388,21 +328,24 @@ class Resumer:
             self.live = True
 
 
-class _MetadataOnly:
-    """The live recorder as a rebuild sees it: metadata (the frame origin) passes, the rest was
-    recorded by the earlier run."""
+class _Rebuilt:
+    """Where a rebuild's actions go: metadata (the frame origin) to the live recorder, records
+    to the views (the status page shows the whole mission); the packets and records themselves
+    the earlier run recorded."""
 
-    def __init__(self, recorder) -> None:
-        self._recorder = recorder
+    def __init__(self, recorder, views) -> None:
+        self._recorder, self._views = recorder, views
 
     def add_metadata(self, name: str, data: dict) -> None:
-        self._recorder.add_metadata(name, data)
+        if self._recorder is not None:
+            self._recorder.add_metadata(name, data)
 
     def raw(self, *args) -> None:
         pass
 
-    def record(self, *args) -> None:
-        pass
+    def record(self, topic: str, schema_name: str, obj: dict, publish_time_ns: int | None = None) -> None:
+        if self._views is not None:
+            self._views.record(topic, schema_name, obj, publish_time_ns)
 
     def rotate(self, reason: str) -> None:
         pass

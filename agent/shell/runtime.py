@@ -14,7 +14,6 @@ from __future__ import annotations
 import asyncio
 import ctypes
 import ctypes.util
-import json
 import logging
 import signal
 import time
@@ -25,50 +24,23 @@ from pathlib import Path
 from agent.agentcore import AgentCore, EstimationWorker
 from agent.core.config import AgentConfig
 from agent.recording import channels
-from agent.recording.recorder import Recorder, RecorderLogHandler
+from agent.recording.recorder import Recorder
 from agent.shell.driver import ActionRunner, timed_run
 from agent.shell.files import load_mission
-from agent.shell.sinks import one_sink
+from agent.shell.fleet import FleetFeed, FleetWatch
 from agent.shell.link import Link, load_signing_key
+from agent.shell.live_view import LiveView
 from agent.shell.resume import Resumer
+from agent.shell.sinks import attach_log, close_recorder, detach_log, one_sink, open_recorder
+from agent.shell.web import StatusServer, StatusSink
 
 log = logging.getLogger("driftnav.shell.runtime")
 
 POLL_INTERVAL_S = 0.02
+STATUS_INTERVAL_S = 0.5     # how often the status page gets the link's and the vehicle's state
 DRAIN_TIMEOUT_S = 30.0
 LINK_DRAIN_S = 20.0         # at shutdown, handle what already arrived (the socket and what was read
                             # ahead of handling: a busy agent may hold seconds of it) before closing
-
-
-def open_recorder(config: AgentConfig, path=None, clock_ns=None) -> Recorder | None:
-    """The run's recorder (None without a log directory or path), with the core's schemas and
-    the operator's log lines on /log."""
-    if config.log_dir is None and path is None:
-        return None
-    kwargs = {"time_ns": clock_ns} if clock_ns is not None else {}
-    rec = Recorder(config.log_dir or Path(path).parent, metadata={"config": json.dumps(config.metadata(), default=str),
-                                                                    "version": "driftnav 0.1.0"},
-                   rotate_bytes=int(config.rotate_mb * 2**20), path=path, **kwargs)
-    for name, schema in channels.SCHEMAS.items():
-        rec.register_schema(name, schema)
-    handler = RecorderLogHandler(rec)
-    handler.setLevel(logging.INFO)
-    logger = logging.getLogger("driftnav")
-    if logger.getEffectiveLevel() > logging.INFO:
-        logger.setLevel(logging.INFO)     # the recording keeps the operator's lines whatever the console shows
-    logger.addHandler(handler)
-    return rec
-
-
-def close_recorder(recorder: Recorder | None) -> None:
-    """Close it and take its log handler off the "driftnav" logger."""
-    if recorder is None:
-        return
-    recorder.close()
-    logger = logging.getLogger("driftnav")
-    for h in list(logger.handlers):
-        if getattr(h, "recorder", None) is recorder:
-            logger.removeHandler(h)
 
 
 def _malloc_trim():
@@ -126,8 +98,6 @@ async def _open_views(config: AgentConfig):
     """(status sink, its HTTP server, live Foxglove view), each None unless its port is set."""
     status = server = live = None
     if config.http_port is not None:
-        from agent.shell.web import StatusServer, StatusSink
-
         status = StatusSink()
         for name, schema in channels.SCHEMAS.items():
             status.register_schema(name, schema)
@@ -135,8 +105,6 @@ async def _open_views(config: AgentConfig):
         await server.start()
         log.info("status page on http://0.0.0.0:%d/", server.port)
     if config.foxglove_port is not None:
-        from agent.shell.live_view import LiveView
-
         live = LiveView(port=config.foxglove_port)
         for name, schema in channels.SCHEMAS.items():
             live.register_schema(name, schema)
@@ -146,20 +114,38 @@ async def _open_views(config: AgentConfig):
 
 @dataclass
 class LiveRun:
-    """What a finished live run leaves: the core and the estimate."""
+    """What a finished live run leaves: the core, the estimate, and the signal that stopped it."""
 
     core: AgentCore
     worker: EstimationWorker
     recorder: Recorder | None
+    signal: int | None = None
+
+
+def vehicle_state(core: AgentCore) -> dict:
+    """What the status page shows of the vehicle and the estimate beyond the records: the
+    detector's phase, the open dive's start (autopilot boot s), the current hyperparameters and
+    the acceptance radius the plans use."""
+    radius = core.accept_radius()
+    return {"phase": core.detector.state.name.lower(), "dive_start_s": core.dive_start_s,
+            "surfacings": core.surfacings, "hyperparameters": dict(core.hyperparameters),
+            "accept_radius_m": radius.radius_m, "accept_radius_source": radius.source,
+            "dropped": list(core.dropped[-5:])}
 
 
 async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> LiveRun:
     """Run the agent on a live link until SIGINT/SIGTERM (or `stop` is set)."""
     loop = asyncio.get_running_loop()
     stop = stop or asyncio.Event()
+    stopped_by: list[int] = []
+
+    def on_signal(sig: int) -> None:
+        stopped_by.append(sig)
+        stop.set()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
         try:
-            loop.add_signal_handler(sig, stop.set)
+            loop.add_signal_handler(sig, on_signal, sig)
         except (NotImplementedError, RuntimeError):
             pass
     key = load_signing_key(config.signing_key_file) if config.signing_key_file else None
@@ -167,6 +153,9 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
     recorder = open_recorder(config)
     status, server, live = await _open_views(config)
     out = one_sink(recorder, status, live)   # the views are fed with or without a recording
+    views = one_sink(status, live)
+    if views is not None:
+        attach_log(views)                     # the recorder has its own /log handler
     worker = EstimationWorker(config.estimator, config.learn_every)
     core = AgentCore(config, intended=intended, steering=False)
     link: Link | None = None
@@ -177,22 +166,20 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
 
     runner = ActionRunner(core, worker, clock_ns=time.monotonic_ns, send=send, recorder=out,
                           summary_json=config.summary_json, submit=ThreadSubmit(loop, worker))
-    resumer = Resumer(core, runner, stop)
+    resumer = Resumer(core, runner, stop, views=status)
 
     def on_sent(msg, packet: bytes, host_time_ns: int) -> None:
-        if recorder is not None:
-            recorder.raw("out", packet)
+        if out is not None:
+            out.raw("out", packet)
 
     def on_raw(packet: bytes, host_time_ns: int, msg, shed: bool) -> None:
         if shed and recorder is not None:      # the rest is recorded by the core (or the resumer)
             recorder.raw("shed", packet, core.publish_ns(msg))
 
     link = Link(config.connect, resumer.on_message, on_sent, on_raw=on_raw if recorder is not None else None,
-                identity=core.identity, signing_key=key, quiet_s=config.link_quiet_s)
+                target_system=lambda: core.target_system, signing_key=key, quiet_s=config.link_quiet_s)
     fleet = None
     if config.fleet_dir is not None:   # other vehicles' dives (agent.shell.fleet), once the core is live
-        from agent.shell.fleet import FleetFeed, FleetWatch
-
         def take_fleet(dives) -> None:
             for d in dives:
                 runner.run(core.handle_fleet_dive(d, time.monotonic_ns()))
@@ -201,9 +188,15 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
         log.info("fleet: reading other vehicles' dives from %s every %.0f s", config.fleet_dir, config.fleet_poll_s)
     await link.start()
     resumer.start()
-    if status is not None:
-        status.set_link({"state": "up", "connect": config.connect, "target_system": config.target_system,
-                         "signed": key is not None, "passive": config.passive})
+
+    def tell_status() -> None:
+        if status is not None:
+            status.set_link(link.report() | {"connect": config.connect, "target_system": core.target_system,
+                                             "signed": key is not None, "passive": config.passive})
+            status.set_vehicle(vehicle_state(core))
+
+    tell_status()
+    told_s = time.monotonic()
     log.info("agent running on %s (%s), recording to %s", config.connect, "passive" if config.passive else "steering",
              recorder.path if recorder is not None and recorder.ok else "nowhere (see the recorder's error above)")
     try:
@@ -217,6 +210,9 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
                 resumer.poll()
             if recorder is not None:
                 recorder.maybe_flush()
+            if time.monotonic() - told_s >= STATUS_INTERVAL_S:
+                told_s = time.monotonic()
+                tell_status()
             try:
                 await asyncio.wait_for(stop.wait(), POLL_INTERVAL_S)
             except asyncio.TimeoutError:
@@ -226,11 +222,14 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
         await runner.submit.drain()
         runner.write_summary()
         await link.close()
+        tell_status()
         if server is not None:
             await server.close()
+        if views is not None:
+            detach_log(views)
         if live is not None:
             live.close()
         close_recorder(recorder)
         if recorder is not None and recorder.paths:
             log.info("recording closed: %s", ", ".join(map(str, recorder.paths)))
-    return LiveRun(core, worker, recorder)
+    return LiveRun(core, worker, recorder, stopped_by[0] if stopped_by else None)

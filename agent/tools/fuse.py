@@ -2,9 +2,10 @@
 
 Every MISSION -- an MCAP recording (or a folder holding one session), a glider folder (Seaglider
 or Slocum files; a mission folder with one such subfolder and a `cac/` sensor-list cache), an
-IOOS file -- is read through the public replay path (`agent.shell.replay.replay`), with the
-recording's own detector settings and the fusion's estimator, so the replay's estimate is that
-vehicle's estimate alone and its forecasts are the "alone" ones. Each mission's cycles, in its
+IOOS file -- is read through `agent.recording.reader.open_recording` and the public replay path
+(`agent.shell.replay.replay`), with the recording's own detector settings and the fusion's
+estimator, so the replay's estimate is that vehicle's estimate alone and its forecasts are the
+"alone" ones. Each mission's cycles, in its
 own frame and on its own clock, go through lat/lon and Unix time (`agent.core.fleet`) into one
 frame (origin: the mean of the missions' origins) on the Unix clock, named by their vehicle, and
 `agent.tools.fusion.fuse` learns one field from them all, each vehicle with its own speed scale,
@@ -24,10 +25,9 @@ import numpy as np
 from agent.core.config import AgentConfig
 from agent.core.fleet import FleetDive
 from agent.core.geo import LocalFrame
-from agent.recording.sessions import session_files
-from agent.recording.gliders import detect_format
+from agent.recording.reader import open_recording
 from agent.shell.missions import require_mission
-from agent.shell.replay import recorded_config, replay
+from agent.shell.replay import replay
 from agent.tools.fusion import Fusion, fuse
 
 log = logging.getLogger("driftnav.tools.fuse")
@@ -65,9 +65,9 @@ def read_mission(path, config: AgentConfig, taken: set) -> Mission:
     """Replay one MISSION with the fusion's estimator (`config.estimator`) and its own detector."""
     mission = require_mission(path)
     log_path, cache = mission.log, mission.cache_dir
-    kind = detect_format(log_path)
-    own = None if kind else recorded_config(session_files(log_path)[0])
-    run_config = dataclasses.replace(own or AgentConfig(), estimator=config.estimator, learn_every=config.learn_every)
+    recording = open_recording(log_path, cache_dir=cache)
+    run_config = dataclasses.replace(recording.config or AgentConfig(), estimator=config.estimator,
+                                     learn_every=config.learn_every)
     rep = replay(log_path, config=run_config, progress=False, cache_dir=cache, min_log_level=logging.WARNING)
     accepted = [u for u in rep.updates if u.result is not None]
     if not accepted or rep.frame is None:
@@ -77,8 +77,8 @@ def read_mission(path, config: AgentConfig, taken: set) -> Mission:
                          f"cannot be put on one clock with the other missions'")
     vehicle = _vehicle_name(Path(path), rep, taken)
     alone = [None if k == 0 else np.asarray(u.result.predicted_drift_en_m, float) for k, u in enumerate(accepted)]
-    log.info("%s: %s, %d cycles (vehicle %s)", path, kind or "mavlink", len(accepted), vehicle)
-    return Mission(Path(path), vehicle, kind or "mavlink", rep.frame, float(rep.unix_offset_s),
+    log.info("%s: %s, %d cycles (vehicle %s)", path, recording.format, len(accepted), vehicle)
+    return Mission(Path(path), vehicle, recording.format, rep.frame, float(rep.unix_offset_s),
                    [u.surfaced.cycle for u in accepted], alone)
 
 
