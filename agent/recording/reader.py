@@ -42,9 +42,10 @@ from agent.core.geo import LocalFrame
 from agent.recording import channels
 from agent.recording.gliders import GliderMission, open_glider
 from agent.recording.gliders.ioos import DAC_STD_MPS
-from agent.recording.readers import DecodeStats, decode, iter_mcap_json, iter_mcap_raw, iter_tlog, mcap_metadata
+from agent.recording.readers import (DecodeStats, decode, iter_mcap_json, iter_mcap_raw, iter_mcap_records, iter_tlog,
+                                     mcap_metadata)
 from agent.recording.recorder import METADATA_NAME, RAW_TOPICS
-from agent.recording.records import FleetSurfacing, Frame, Item, Measurements, Packet, Surfacing
+from agent.recording.records import FleetSurfacing, Frame, Item, Measurements, Packet, RawPacket, Surfacing
 from agent.recording.sessions import session_files
 from agent.recording.sniff import check_recording
 from agent.recording.well_known import GLIDER_FORMATS, Format
@@ -133,30 +134,31 @@ class MavlinkLog(Recording):
             raise ValueError(f"{self.files[0]}: a .tlog has no direction; only 'in' can be read from it")
         self.stats = stats if stats is not None else DecodeStats()
 
-    def _raw(self):
+    def _raw(self, fleet: list):
+        """The packets; the other vehicles' dives the core took in (read in the same pass) go to `fleet`."""
         for path in self.files:
-            yield from iter_mcap_raw(path, directions=self.directions) if self.format == Format.MCAP else \
-                iter_tlog(path)
-
-    def fleet(self) -> list[FleetSurfacing]:
-        """The other vehicles' dives the recording's core took in, in log-time order."""
-        if self.format != Format.MCAP:
-            return []
-        return sorted((FleetSurfacing(t, FleetDive.from_dict(rec)) for f in self.files
-                       for t, rec in iter_mcap_json(f, channels.TOPIC_FLEET)), key=lambda d: d.time_ns)
+            if self.format != Format.MCAP:
+                yield from iter_tlog(path)
+                continue
+            for x in iter_mcap_raw(path, directions=self.directions, json_topics=(channels.TOPIC_FLEET,)):
+                if isinstance(x, RawPacket):
+                    yield x
+                else:
+                    fleet.append(FleetSurfacing(x[1], FleetDive.from_dict(x[2])))
 
     def __iter__(self) -> Iterator[Packet | FleetSurfacing]:
-        fleet, k = self.fleet(), 0
-        for packet in decode(self._raw(), stats=self.stats):
-            t = packet.raw.log_time_ns
-            while k < len(fleet) and fleet[k].time_ns < t:   # taken in after the packets before it
-                yield fleet[k]
-                k += 1
-            self._clock_ns = t
+        fleet: list[FleetSurfacing] = []
+
+        def taken_in():       # what was read before the packet decode yields next, in the recorded order
+            for item in fleet:
+                self._clock_ns = max(self._clock_ns, item.time_ns)
+                yield item
+            fleet.clear()
+        for packet in decode(self._raw(fleet), stats=self.stats):
+            yield from taken_in()
+            self._clock_ns = packet.raw.log_time_ns
             yield packet
-        for item in fleet[k:]:
-            self._clock_ns = item.time_ns
-            yield item
+        yield from taken_in()
 
     def message_count(self) -> int | None:
         """Received packets in the MCAP files' summaries (None for a .tlog or a file without one)."""
@@ -191,11 +193,12 @@ class RecordedCycles(Recording):
         """The cycles of an MCAP session when every one was recorded whole (its track and speed
         source) and so was the frame's origin, and no other vehicle's dive was taken in; else None
         (a replay must decode the packets)."""
-        records = [rec for f in files for _, rec in iter_mcap_json(f, channels.TOPIC_CYCLE)]
+        found = [(topic, rec) for f in files
+                 for topic, _, rec in iter_mcap_records(f, (channels.TOPIC_CYCLE, channels.TOPIC_FLEET))]
+        records = [rec for topic, rec in found if topic == channels.TOPIC_CYCLE]
         origin = mcap_metadata(files[0]).get(channels.ORIGIN_METADATA_NAME)
-        if not records or origin is None or not all("track" in r and "speed_source" in r for r in records):
-            return None
-        if any(True for f in files for _ in iter_mcap_json(f, channels.TOPIC_FLEET)):
+        if not records or origin is None or len(records) < len(found) or \
+                not all("track" in r and "speed_source" in r for r in records):
             return None
         return cls(files, records, origin)
 

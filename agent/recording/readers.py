@@ -241,23 +241,35 @@ def _iter_mcap(path, topics: set[str] | None) -> Iterator[tuple[Channel, int, in
             logger.warning("%s: %d messages on channels never declared, skipped", path, unknown_channel)
 
 
-def iter_mcap_raw(path, *, directions: Iterable[str] = ("in",)) -> Iterator[RawPacket]:
-    """MAVLink packets recorded on `/mavlink/<direction>` in log-time order (default: received)."""
+def iter_mcap_raw(path, *, directions: Iterable[str] = ("in",),
+                  json_topics: Iterable[str] = ()) -> Iterator[RawPacket | tuple[str, int, dict]]:
+    """MAVLink packets recorded on `/mavlink/<direction>` in log-time order (default: received),
+    and, read in the same pass, the records of `json_topics` as (topic, log_time_ns, object)."""
     wanted = {}
     for d in directions:
         if d not in RAW_TOPICS:
             raise ValueError(f"direction must be one of {sorted(RAW_TOPICS)}, got {d!r}")
         wanted[RAW_TOPICS[d]] = d
-    for channel, log_time, publish_time, data in _iter_mcap(path, set(wanted)):
-        yield RawPacket(wanted[channel.topic], data, log_time, publish_time)
+    records = set(json_topics)
+    for channel, log_time, publish_time, data in _iter_mcap(path, set(wanted) | records):
+        if channel.topic in records:
+            yield channel.topic, log_time, json.loads(data)
+        else:
+            yield RawPacket(wanted[channel.topic], data, log_time, publish_time)
+
+
+def iter_mcap_records(path, topics: Iterable[str]) -> Iterator[tuple[str, int, dict]]:
+    """(topic, log_time_ns, decoded object) of JSON channels, in log-time order (one pass)."""
+    for channel, log_time, _, data in _iter_mcap(path, set(topics)):
+        if channel.message_encoding != MessageEncoding.JSON:
+            raise ValueError(f"{path}: topic {channel.topic!r} is {channel.message_encoding!r}, not json")
+        yield channel.topic, log_time, json.loads(data)
 
 
 def iter_mcap_json(path, topic: str) -> Iterator[tuple[int, dict]]:
     """(log_time_ns, decoded object) of a JSON channel, in log-time order."""
-    for channel, log_time, _, data in _iter_mcap(path, {topic}):
-        if channel.message_encoding != MessageEncoding.JSON:
-            raise ValueError(f"{path}: topic {topic!r} is {channel.message_encoding!r}, not json")
-        yield log_time, json.loads(data)
+    for _, log_time, obj in iter_mcap_records(path, (topic,)):
+        yield log_time, obj
 
 
 def mcap_metadata(path) -> dict[str, dict[str, str]]:
