@@ -4,7 +4,7 @@
         [--grid LAT0,LAT1,LON0,LON1,NLAT,NLON | --points POINTS.csv] [--field-json F.json] [--field-csv F.csv]
         [--time T]
 
-Kept apart from `agent.cli_entry` (which only registers it) so that the command is one module.
+Kept apart from `agent.__main__` (which only registers it) so that the command is one module.
 """
 
 from __future__ import annotations
@@ -20,13 +20,18 @@ def add_parser(sub, time_help: str) -> None:
                                      "vehicle's next-dive forecasts fused, alone and by persistence")
     fu.add_argument("missions", nargs="+", type=Path, metavar="MISSION",
                     help="MCAP recordings, glider folders (Seaglider, Slocum with a cac/ subfolder) or IOOS files")
-    fu.add_argument("--json", type=Path, help="write the fusion's summary here (per-vehicle forecast RMS, errors)")
-    fu.add_argument("--config", type=Path, help="TOML AgentConfig: its [estimator] is the fusion's estimator")
+    fu.add_argument("--json", type=Path, metavar="FILE",
+                    help="write the fusion's summary here: per-vehicle forecast RMS, errors (default: none)")
+    fu.add_argument("--config", type=Path,
+                    help="TOML AgentConfig: its [estimator] is the fusion's estimator (default: the defaults)")
     where = fu.add_mutually_exclusive_group()
-    where.add_argument("--points", type=Path, help="export the fused field at these points: CSV with a lat,lon header")
-    where.add_argument("--grid", help="export the fused field on LAT0,LAT1,LON0,LON1,NLAT,NLON (degrees, counts)")
-    fu.add_argument("--field-json", help="the field export's JSON file, - for stdout (as `field --json`)")
-    fu.add_argument("--field-csv", help="the field export's CSV file, - for stdout")
+    where.add_argument("--points", type=Path, metavar="CSV",
+                       help="export the fused field at these points: CSV with a lat,lon header (default: no export)")
+    where.add_argument("--grid", metavar="LAT0,LAT1,LON0,LON1,NLAT,NLON",
+                       help="export the fused field on a regular grid: bounds in degrees, counts (default: no export)")
+    fu.add_argument("--field-json", metavar="FILE",
+                    help="the field export's JSON file, - for stdout (default: stdout, without --field-csv)")
+    fu.add_argument("--field-csv", metavar="FILE", help="the field export's CSV file, - for stdout (default: none)")
     fu.add_argument("--time", help=time_help)
 
 

@@ -130,7 +130,6 @@ LAZY_IMPORTS = {
     "agent/__main__.py": ({"agent.shell", "agent.tools", "agent.recording.sniff", "numpy", "matplotlib"},
                           "start-up: each command loads what it needs after checking its arguments "
                           "(`plot` checks matplotlib before it replays anything)"),
-    "agent/cli_entry.py": ({"agent.__main__"}, "start-up: `driftnav --version` loads nothing else"),
     "agent/cli_fuse.py": ({"agent.shell", "agent.tools"}, "start-up: `fuse` checks its arguments before it "
                           "loads the replay"),
     "agent/recording/archive.py": ({"xarray"}, "the archive extra"),

@@ -225,10 +225,16 @@ def recorded_estimate(log_path, config: AgentConfig | None = None) -> Replayed:
     """The estimate a recording ended with, rebuilt from the cycles it holds (`/driftnav/cycle`
     with their tracks and speed sources, in the frame of its "driftnav.origin") without decoding
     its MAVLink again; a recording without such cycles (a .tlog, an older MCAP, a glider log, one
-    whose estimate also took in other vehicles' dives: they need its clock) is replayed instead."""
+    whose estimate also took in other vehicles' dives: they need its clock) is replayed instead,
+    and Ctrl-C during that replay ends the caller (a partial estimate is no answer for `field` or
+    `plot`)."""
     recording = open_recording(log_path, cycles=True)
     if not isinstance(recording, RecordedCycles):
-        return _replay(recording, Path(log_path), progress=False, config=config)
+        log.info("%s: no estimate recorded in it (a glider log, a .tlog or an older MCAP): replaying it", log_path)
+        rep = _replay(recording, Path(log_path), progress=False, config=config)
+        if rep.interrupted:
+            raise KeyboardInterrupt
+        return rep
     rep, runner = _passive_run(config or recording.config or AgentConfig(), recording, min_log_level=logging.WARNING)
     feed(rep.core, runner, recording)
     return rep
