@@ -67,6 +67,11 @@ class Replayed:
         return self.core.cycles
 
     @property
+    def learned_cycles(self) -> list:
+        """The `Cycle`s the estimate took in (the updates it accepted), in its frame."""
+        return [u.surfaced.cycle for u in self.updates if u.result is not None]
+
+    @property
     def surfacings(self) -> int:
         return self.core.surfacings
 

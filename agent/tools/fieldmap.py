@@ -156,8 +156,7 @@ FAR_FROM_DATA_M = 3 * PriorConfig().length_m
 def distance_to_data_m(replayed, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
     """Each (lat, lon)'s distance (m) to the nearest point the estimate was learned from: every
     cycle's dead-reckoned track and its surfacing fix."""
-    data = np.vstack([np.vstack([u.surfaced.cycle.dr_en_m, u.surfaced.cycle.fix_en_m])
-                      for u in replayed.updates if u.result is not None])
+    data = np.vstack([np.vstack([c.dr_en_m, c.fix_en_m]) for c in replayed.learned_cycles])
     return cKDTree(data).query(replayed.frame.to_en_m(lat, lon))[0]
 
 

@@ -105,6 +105,11 @@ class FusedEstimate:
     def cycles(self) -> list:
         return self.fusion.cycles
 
+    @property
+    def learned_cycles(self) -> list:
+        """Every vehicle's cycles the fused estimate took in, in the fused frame."""
+        return self.fusion.cycles
+
     def summary(self) -> dict:
         t = [c.surface_time_s for c in self.cycles]
         return {"frame": {"lat0_deg": self.frame.lat0_deg, "lon0_deg": self.frame.lon0_deg},
