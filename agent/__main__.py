@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+from agent import cli_fuse
 from agent.core.blas import one_blas_thread
 from agent.version import package_version
 
@@ -106,6 +107,9 @@ def _parser() -> _Parser:
     run.add_argument("--no-resume", dest="resume", action="store_false", default=None,
                      help="start fresh: do not rebuild the estimate from earlier recordings in --log-dir "
                           "(default: resume)")
+    run.add_argument("--fleet", type=Path, dest="fleet_dir",
+                     help="folder of other vehicles' recordings (one entry each), read again as they grow "
+                          "(default: none)")
 
     demo = sub.add_parser("demo", help="the simulator and the agent over UDP loopback, scored against truth")
     demo.add_argument("--cycles", type=int, default=8, help="surfacings to fly (default %(default)s)")
@@ -176,6 +180,7 @@ def _parser() -> _Parser:
     rc.add_argument("--attr", action="append", default=[], metavar="KEY=VALUE",
                     help="a global attribute of the Dataset, repeatable (ACDD: creator_name, institution, license, "
                          "...; default: none)")
+    cli_fuse.add_parser(sub, TIME_HELP)
     for command in sub.choices.values():     # -v after the subcommand too; SUPPRESS keeps one given before it
         command.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help=VERBOSE_HELP)
     return ap
@@ -242,7 +247,7 @@ def _run(args) -> int:
                              accept_radius_m=args.accept_radius_m, target_system=args.target_system,
                              signing_key_file=args.signing_key_file, summary_json=args.summary_json,
                              resume=args.resume, http_port=args.http_port, foxglove_port=args.foxglove_port,
-                             quiet_gcs=args.quiet_gcs)
+                             fleet_dir=args.fleet_dir, quiet_gcs=args.quiet_gcs)
     for extra, module, key, option in (("web", "aiohttp", "http_port", "--http-port"),
                                        ("live", "foxglove", "foxglove_port", "--foxglove-port")):
         port = getattr(config, key)
@@ -264,6 +269,8 @@ def _run(args) -> int:
         load_signing_key(config.signing_key_file)       # ValueError/PermissionError naming the file
     if config.log_dir is not None:
         cfg.check_output_dir(config.log_dir, "--log-dir")
+    if config.fleet_dir is not None and not Path(config.fleet_dir).is_dir():
+        raise cfg.ConfigError(f"--fleet {config.fleet_dir}: expected a folder of other vehicles' recordings")
     if config.summary_json is not None and cfg.check_output_path(config.summary_json, "--summary-json") is None:
         raise cfg.ConfigError("--summary-json -: expected a file name (the summary is rewritten during the run)")
     cfg.check_endpoint_usable(ep, args.connect)
@@ -342,18 +349,9 @@ def _field(args) -> int:
     json_path = cfg.check_output_path(args.json, "--json") if args.json else None
     csv_path = cfg.check_output_path(args.csv, "--csv") if args.csv else None
     to_stdout = "json" if args.json == "-" or not (args.json or args.csv) else "csv" if args.csv == "-" else None
-    from agent.tools.fieldmap import export_field, parse_grid, parse_points_csv
+    from agent.tools.fieldmap import export_field
 
-    if args.grid:
-        cfg.parse_grid_spec(args.grid)
-        lat, lon = parse_grid(args.grid)
-    else:
-        cfg.check_readable_file(args.points, "--points")
-        try:
-            lat, lon = parse_points_csv(args.points.read_text(encoding="utf-8"))
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise cfg.ConfigError(f"--points {args.points}: {exc}") from None
-        _check_points(lat, lon, args.points)
+    lat, lon = _field_points(args)
     out = _resolving(export_field, args.log, lat, lon, json_path, csv_path, config=_optional_config(args.config),
                      when=when)
     points = out["points"]
@@ -364,6 +362,28 @@ def _field(args) -> int:
         w.writeheader()
         w.writerows(points)
     return 0
+
+
+def _field_points(args):
+    """(lat, lon) of `--grid` or `--points`, each checked (ConfigError naming the option)."""
+    from agent.shell import config as cfg
+    from agent.tools.fieldmap import parse_grid, parse_points_csv
+
+    if args.grid:
+        cfg.parse_grid_spec(args.grid)
+        return parse_grid(args.grid)
+    cfg.check_readable_file(args.points, "--points")
+    try:
+        lat, lon = parse_points_csv(args.points.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise cfg.ConfigError(f"--points {args.points}: {exc}") from None
+    _check_points(lat, lon, args.points)
+    return lat, lon
+
+
+def _fuse(args) -> int:
+    return cli_fuse.run(args, field_points=_field_points, field_time=_field_time, resolving=_resolving,
+               optional_config=_optional_config)
 
 
 def _plot(args) -> int:
@@ -403,7 +423,8 @@ def _reprocess(args) -> int:
                      history=f"driftnav reprocess {' '.join(map(str, args.paths))} --out {args.out}")
 
 
-COMMANDS = {"run": _run, "demo": _demo, "replay": _replay, "field": _field, "plot": _plot, "reprocess": _reprocess}
+COMMANDS = {"run": _run, "demo": _demo, "replay": _replay, "field": _field, "plot": _plot, "reprocess": _reprocess,
+            "fuse": _fuse}
 
 
 def main(argv=None) -> int:

@@ -130,6 +130,8 @@ LAZY_IMPORTS = {
     "agent/__main__.py": ({"agent.shell", "agent.tools", "agent.recording.sniff", "numpy", "matplotlib"},
                           "start-up: each command loads what it needs after checking its arguments "
                           "(`plot` checks matplotlib before it replays anything)"),
+    "agent/cli_fuse.py": ({"agent.shell", "agent.tools"}, "start-up: `fuse` checks its arguments before it "
+                          "loads the replay"),
     "agent/recording/archive.py": ({"xarray"}, "the archive extra"),
     "agent/recording/gliders/netcdf.py": ({"h5py", "scipy.io"}, "h5py: the netcdf4 extra; scipy.io: start-up"),
     "agent/recording/gliders/slocum.py": ({"dbdreader"}, "the slocum extra"),

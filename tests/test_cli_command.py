@@ -25,7 +25,7 @@ from tests.support.cli import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 SUBCOMMANDS = ("run", "demo", "replay", "field", "plot")
-ALL_SUBCOMMANDS = (*SUBCOMMANDS, "reprocess")
+ALL_SUBCOMMANDS = (*SUBCOMMANDS, "reprocess", "fuse")
 
 
 def test_version_flag_and_pass_through(capsys):

@@ -41,6 +41,7 @@ from typing import ClassVar
 import numpy as np
 
 from agent.agentcore.actions import AddMetadata, Log, Record, RecordRaw, Rotate, Send, Submit, SummaryChanged
+from agent.agentcore.fleet import FleetIntake
 from agent.agentcore.gcs import GroundStationReport
 from agent.agentcore.jobs import (LearnJob, LearnResult, MeasureJob, MeasureResult, PlanRequest, ReplanJob,
                                   ReplanResult, UpdateJob, UpdateResult)
@@ -61,10 +62,6 @@ from agent.recording.skill import SkillReport, dive_forecasts, forecast_skill
 
 AUTOPILOT_METADATA_NAME = "driftnav.autopilot"
 LOG_LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING}
-
-
-def _first(a) -> float:
-    return float(np.ravel(a)[0])
 
 
 class AgentCore:
@@ -105,6 +102,7 @@ class AgentCore:
         self._identity_recorded = 0        # the identity revision last written (0: nothing learnt yet)
         self._onboard: dict[int, np.ndarray] = {}     # cycle index -> the vehicle's own current forecast
         self._dive_names: dict[int, int | str] = {}   # cycle index -> the vehicle's own name for the dive
+        self._fleet = FleetIntake()                  # other vehicles' dives (agentcore.fleet)
 
     # ----------------------------------------------------------------- public state
     @property
@@ -173,7 +171,8 @@ class AgentCore:
 
     def summary(self, *, partial: bool = False) -> dict:
         return channels.summary(self.cycles, self.hyperparameters, uploads=self.uploads, dropped=self.dropped,
-                                partial=partial, forecast=self.forecast_skill().to_dict() if self.cycles else None)
+                                partial=partial, forecast=self.forecast_skill().to_dict() if self.cycles else None,
+                                fleet=self._fleet.dives)
 
     # ----------------------------------------------------------------- resume
     def adopt_recorded(self, *, intended: list | None, intent_uploaded: bool, uploads: list[dict]) -> None:
@@ -244,9 +243,13 @@ class AgentCore:
         """Direct, time-stamped current measurements (e.g. a glider archive's depth-averaged
         currents): into the estimate, no drift integral."""
         return [Submit(MeasureJob(np.asarray(time_s, float), np.asarray(points_en_m, float),
-                                  np.asarray(currents_en_mps, float), float(std_mps), self._origin_lat_deg()))]
+                                  np.asarray(currents_en_mps, float), float(std_mps), self.origin_lat_deg()))]
 
-    def _origin_lat_deg(self) -> float | None:
+    def handle_fleet_dive(self, dive, t_ns: int) -> list:
+        """Another vehicle's dive (a FleetDive) into the estimate, never a cycle (agentcore.fleet)."""
+        return self._fleet.take(dive, self)
+
+    def origin_lat_deg(self) -> float | None:
         """The frame origin's latitude (EKF origin, else the first good fix), None before one."""
         frame = self.frame
         return None if frame is None else float(frame.lat0_deg)
@@ -262,7 +265,7 @@ class AgentCore:
         """Timers at `t_ns`. `heard_until_ns` (same clock): everything that arrived before it has
         been handled; mission deadlines pass by it (see `MissionClient.poll`)."""
         now = t_ns / 1e9
-        out = self._requests(now)
+        out = self._requests(now) + self._fleet.flush(self)
         if self.mission is None:
             return out
         heard = None if heard_until_ns is None else heard_until_ns / 1e9
@@ -274,7 +277,8 @@ class AgentCore:
     def on_result(self, result, t_ns: int, elapsed_ms: float | None = None) -> list:
         now = t_ns / 1e9
         if isinstance(result, UpdateResult):
-            return self._on_update(result, now, elapsed_ms)
+            return self._fleet.on_update(result, self.frame) if result.fleet else \
+                self._on_update(result, now, elapsed_ms)
         if isinstance(result, LearnResult):
             return self._on_learned(result, elapsed_ms)
         if isinstance(result, MeasureResult):
@@ -387,7 +391,7 @@ class AgentCore:
         if plan is not None and told != self._radius_told:
             self._radius_told = told
             out.append(Log(logging.INFO, f"planning with the {told}"))
-        out.append(Submit(UpdateJob(index, ev, plan, self._origin_lat_deg())))
+        out.append(Submit(UpdateJob(index, ev, plan, self.origin_lat_deg())))
         out.append(Submit(LearnJob(index + 1)))
         return out
 
@@ -430,14 +434,10 @@ class AgentCore:
                                        f"{up.result.em_iterations} it{models}")]
         out.append(self._timing("update", rec["index"], elapsed_ms, update_ms=float(up.result.update_ms)))
         if frame is not None:
-            lat, lon = frame.to_latlon(cycle.fix_en_m)
             out += [
                 Record(channels.TOPIC_CYCLE, "driftnav.Cycle", rec),
-                Record(channels.TOPIC_ESTIMATE, "driftnav.Estimate", {
-                    "cycles": rec["index"] + 1, "time_s": cycle.surface_time_s, "lat": _first(lat), "lon": _first(lon),
-                    "east_mps": float(up.current_mean[0]), "north_mps": float(up.current_mean[1]),
-                    "std_east_mps": float(std[0]), "std_north_mps": float(std[1]),
-                    "speed_mps": float(math.hypot(*up.current_mean))}),
+                Record(channels.TOPIC_ESTIMATE, "driftnav.Estimate",
+                       channels.estimate_record(rec["index"], frame, cycle, up.current_mean, std)),
                 Record(channels.TOPIC_FIELD, foxglove.GEOJSON, foxglove.geojson(
                     channels.field_geojson(frame, up.grid_en_m, up.grid_mean, up.grid_cov))),
                 Record(channels.TOPIC_TRACKS, foxglove.GEOJSON, foxglove.geojson(

@@ -25,6 +25,7 @@ TOPIC_LOG = "/log"                     # foxglove.Log
 TOPIC_CYCLE = "/driftnav/cycle"        # driftnav.Cycle
 TOPIC_ESTIMATE = "/driftnav/estimate"  # driftnav.Estimate
 TOPIC_UPLOAD = "/driftnav/upload"      # driftnav.Upload
+TOPIC_FLEET = "/driftnav/fleet"        # driftnav.FleetDive, another vehicle's dive taken into the estimate
 
 _NUM = {"type": "number"}
 _INT = {"type": "integer"}
@@ -68,6 +69,10 @@ UPLOAD_SCHEMA = _object("driftnav.Upload", {
         ["seq", "target_lat", "target_lon", "aim_lat", "aim_lon", "predicted_drift_east_m",
          "predicted_drift_north_m", "arrival_std_east_m", "arrival_std_north_m", "duration_s"])},
 }, ["time_s", "ok", "count", "next_seq", "reason", "aims"])
+_ARRAY = {"type": "array", "items": _NUM}
+FLEET_SCHEMA = _object("driftnav.FleetDive", {
+    "vehicle": _STR, "unix_s": _ARRAY, "dr_lat_deg": _ARRAY, "dr_lon_deg": _ARRAY, "fix_lat_deg": _NUM,
+    "fix_lon_deg": _NUM, "start_std_m": _NUM, "fix_std_m": _NUM})
 # What the host measured (durations of estimation jobs): the one channel whose content differs
 # between two replays of one log, so it has a topic of its own ending in /timing.
 TIMING_SCHEMA_NAME = "driftnav.Timing"
@@ -81,7 +86,7 @@ SUMMARY_CYCLE_KEYS = ("index", "dive_time_s", "surface_time_s", "duration_s", "g
 WEIGHT_PREFIX = "weight_"   # hyperparameters named so are an ensemble's model weights
 ORIGIN_METADATA_NAME = "driftnav.origin"
 SCHEMAS = {"driftnav.Cycle": CYCLE_SCHEMA, "driftnav.Estimate": ESTIMATE_SCHEMA, "driftnav.Upload": UPLOAD_SCHEMA,
-           TIMING_SCHEMA_NAME: TIMING_SCHEMA}
+           TIMING_SCHEMA_NAME: TIMING_SCHEMA, "driftnav.FleetDive": FLEET_SCHEMA}
 
 
 def cycle_record(index: int, surfaced, result, hyperparameters: dict, unix_offset_s: float | None = None) -> dict:
@@ -128,6 +133,14 @@ def upload_record(frame: LocalFrame, plan, time_s: float, ok: bool, reason: str,
             "attempt": attempt, "gave_up": gave_up, "aims": aims}
 
 
+def estimate_record(index: int, frame: LocalFrame, cycle: Cycle, mean_mps, std_mps) -> dict:
+    """driftnav.Estimate after cycle `index`: the current (and its sigma) at the cycle's fix."""
+    lat, lon = frame.to_latlon(cycle.fix_en_m)
+    return {"cycles": index + 1, "time_s": cycle.surface_time_s, "lat": _first(lat), "lon": _first(lon),
+            "east_mps": float(mean_mps[0]), "north_mps": float(mean_mps[1]), "std_east_mps": float(std_mps[0]),
+            "std_north_mps": float(std_mps[1]), "speed_mps": float(math.hypot(*mean_mps))}
+
+
 def _first(a) -> float:
     return float(np.ravel(a)[0])
 
@@ -154,15 +167,18 @@ def cycle_from_record(track: dict) -> Cycle:
 
 
 def summary(cycles: list[dict], hyperparameters: dict, *, uploads: list[dict] = (), dropped: list[str] = (),
-            partial: bool = False, forecast: dict | None = None) -> dict:
+            partial: bool = False, forecast: dict | None = None, fleet: list[dict] = ()) -> dict:
     """The summary JSON of `run`, `replay` and `demo --summary-json`, one format for all:
-    `{"cycles", "hyperparameters", "uploads", "dropped", "partial"}` (+ `forecast` when known),
-    each cycle with exactly SUMMARY_CYCLE_KEYS. `partial`: the run was interrupted."""
+    `{"cycles", "hyperparameters", "uploads", "dropped", "partial"}` (+ `forecast` when known, +
+    `fleet`: the other vehicles' dives taken in, when there were any), each cycle with exactly
+    SUMMARY_CYCLE_KEYS. `partial`: the run was interrupted."""
     out = {"cycles": [{k: c[k] for k in SUMMARY_CYCLE_KEYS} for c in cycles],
            "hyperparameters": {k: float(v) for k, v in hyperparameters.items()},
            "uploads": list(uploads), "dropped": list(dropped), "partial": bool(partial)}
     if forecast is not None:
         out["forecast"] = forecast
+    if fleet:
+        out["fleet"] = list(fleet)
     return out
 
 

@@ -6,6 +6,7 @@ item that has no time of its own).
 - `Frame`: the local frame the items after it are in (a log without MAVLink states its own).
 - `Surfacing`: a dive that ended in a surfacing fix, as a log gives it (no detector).
 - `Measurements`: direct, time-stamped current measurements.
+- `FleetSurfacing`: another vehicle's dive, where the recording's core took it in.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from agent.core.fleet import FleetDive
 from agent.core.geo import LocalFrame
 from agent.core.records import Cycle
 
@@ -77,4 +79,12 @@ class Measurements:
     std_mps: float
 
 
-Item = Packet | Frame | Surfacing | Measurements
+@dataclass(frozen=True)
+class FleetSurfacing:
+    """Another vehicle's dive (`/driftnav/fleet`) at the time the recording's core took it in."""
+
+    time_ns: int
+    dive: FleetDive
+
+
+Item = Packet | Frame | Surfacing | Measurements | FleetSurfacing

@@ -4,9 +4,10 @@ Replay, the estimate behind `field` and `plot`, and resume's rebuild all drive a
 way. Each item `agent.recording.reader.open_recording` yields goes to the core's entry point for
 it at the item's time -- a received packet to `handle`, a frame to `set_frame`, a surfacing to
 `handle_surfacing` (a glider's dive or a recorded cycle: the estimation path without the
-detector), measurements to `handle_measurements` -- and the actions it returns to the caller's
-`ActionRunner`, whose clock is the recording's own (`Recording.clock_ns`) wherever the driver
-wants the recording's time on what it writes. At the end of the log, `finish` decides a
+detector), measurements to `handle_measurements`, another vehicle's dive to
+`handle_fleet_dive` -- and the actions it returns to the caller's `ActionRunner`, whose clock
+is the recording's own (`Recording.clock_ns`) wherever the driver wants the recording's time
+on what it writes. At the end of the log, `finish` decides a
 surfacing still being confirmed, unless the stream goes on live (resume).
 """
 
@@ -19,7 +20,7 @@ from typing import Callable
 from agent.agentcore import AgentCore
 from agent.detection import Surfaced
 from agent.recording.reader import Recording
-from agent.recording.records import Frame, Measurements, Packet, Surfacing
+from agent.recording.records import FleetSurfacing, Frame, Measurements, Packet, Surfacing
 from agent.shell.driver import ActionRunner
 
 
@@ -49,6 +50,8 @@ def feed(core: AgentCore, runner: ActionRunner, recording: Recording, *,
             run(core.set_frame(item.frame))
         elif kind is Measurements:
             run(core.handle_measurements(item.time_s, item.en_m, item.current_en_mps, item.std_mps, item.time_ns))
+        elif kind is FleetSurfacing:
+            run(core.handle_fleet_dive(item.dive, item.time_ns))
         else:
             raise TypeError(f"feed: {type(item).__name__} is no item of a recording")
     if finish:

@@ -69,6 +69,16 @@ def mission_input(path) -> MissionInput | None:
     return MissionInput(path.name, log, cache if cache.is_dir() else None, path)
 
 
+def require_mission(path) -> MissionInput:
+    """`mission_input(path)`, or the error naming `path` and what it is not (FileNotFoundError,
+    NotARecording) when it is no one mission."""
+    one = mission_input(path)
+    if one is None:
+        check_recording(Path(path))     # raises, naming what the path holds
+        raise NotARecording(f"{path}: not one mission (a recording, a glider log or a folder of either)")
+    return one
+
+
 def find_missions(paths) -> tuple[list[MissionInput], list[Path]]:
     """(every mission under `paths`, the entries of folders of missions that are none).
 

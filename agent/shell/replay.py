@@ -67,6 +67,11 @@ class Replayed:
         return self.core.cycles
 
     @property
+    def learned_cycles(self) -> list:
+        """The `Cycle`s the estimate took in (the updates it accepted), in its frame."""
+        return [u.surfaced.cycle for u in self.updates if u.result is not None]
+
+    @property
     def surfacings(self) -> int:
         return self.core.surfacings
 
@@ -156,7 +161,7 @@ def _passive_run(config: AgentConfig, recording: Recording, *, recorder=None, su
 def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | None = None,
            on_update: Callable | None = None, progress: bool | None = None,
            stats: DecodeStats | None = None, format: str | None = None, current_correction: str = "auto",
-           cache_dir=None) -> Replayed:
+           cache_dir=None, min_log_level: int = logging.NOTSET) -> Replayed:
     """Run a log through a core that does not steer, as fast as possible.
 
     `config`: default, the recording's own (its metadata), else AgentConfig(); either way
@@ -167,21 +172,23 @@ def replay(log_path, *, out_path=None, summary_json=None, config: AgentConfig | 
     dive) writes none. `on_update(replayed, update_result)` after each estimate update.
     `progress`: the progress line (default: when stderr is a terminal). `stats`: decode counts.
     `format`: "mavlink" or a glider format (`agent.recording.well_known`); default: from the
-    content. `current_correction`, `cache_dir`: for Slocum logs.
+    content. `current_correction`, `cache_dir`: for Slocum logs. `min_log_level`: the core's log
+    lines below it are not logged.
     """
     recording = open_recording(log_path, format=format, stats=stats, current_correction=current_correction,
                                cache_dir=cache_dir)
     return _replay(recording, Path(log_path), out_path=out_path, summary_json=summary_json, config=config,
-                   on_update=on_update, progress=progress)
+                   on_update=on_update, progress=progress, min_log_level=min_log_level)
 
 
 def _replay(recording: Recording, log_path: Path, *, out_path=None, summary_json=None,
             config: AgentConfig | None = None, on_update: Callable | None = None,
-            progress: bool | None = None) -> Replayed:
+            progress: bool | None = None, min_log_level: int = logging.NOTSET) -> Replayed:
     glider = isinstance(recording, GliderLog)
     config = _passive_config(config or recording.config or AgentConfig())
     recorder = open_recorder(config, path=Path(out_path), clock_ns=recording.clock_ns) if out_path else None
-    rep, runner = _passive_run(config, recording, recorder=recorder, summary_json=summary_json, on_update=on_update)
+    rep, runner = _passive_run(config, recording, recorder=recorder, summary_json=summary_json, on_update=on_update,
+                               min_log_level=min_log_level)
     runner.in_progress = True        # summaries written before the end say partial
     completed = False
     show = not glider and (sys.stderr.isatty() if progress is None else progress)
@@ -222,9 +229,10 @@ def _replay(recording: Recording, log_path: Path, *, out_path=None, summary_json
 def recorded_estimate(log_path, config: AgentConfig | None = None) -> Replayed:
     """The estimate a recording ended with, rebuilt from the cycles it holds (`/driftnav/cycle`
     with their tracks and speed sources, in the frame of its "driftnav.origin") without decoding
-    its MAVLink again; a recording without such cycles (a .tlog, an older MCAP, a glider log) is
-    replayed instead, and Ctrl-C during that replay ends the caller (a partial estimate is no
-    answer for `field` or `plot`)."""
+    its MAVLink again; a recording without such cycles (a .tlog, an older MCAP, a glider log, one
+    whose estimate also took in other vehicles' dives: they need its clock) is replayed instead,
+    and Ctrl-C during that replay ends the caller (a partial estimate is no answer for `field` or
+    `plot`)."""
     recording = open_recording(log_path, cycles=True)
     if not isinstance(recording, RecordedCycles):
         log.info("%s: no estimate recorded in it (a glider log, a .tlog or an older MCAP): replaying it", log_path)
