@@ -13,20 +13,21 @@ $(PY):
 
 # Two install stamps: the demo needs only the package and matplotlib (its map); the tests need
 # every extra and the real peers. The test set is a superset, so it also stamps the demo's.
-# --no-compile: bytecode only for the modules a run imports, when it imports them (a third of the install's CPU).
 $(DEMO_STAMP): $(PY) pyproject.toml
-	$(PY) -m pip install --quiet --no-compile -e '.[plot]'
+	$(PY) -m pip install --quiet -e '.[plot]'
 	touch $(DEMO_STAMP)
 
+# The tests' packages are byte-compiled once, on both cores (pip compiles one file at a time).
 $(STAMP): $(PY) pyproject.toml
 	$(PY) -m pip install --quiet --no-compile -e '.[test,plot,web,live]'
 	# MAVProxy as a router only: its full dependency set pulls ~1.3 GB of GUI libraries.
 	$(PY) -m pip install --quiet --no-compile --no-deps mavproxy
+	$(PY) -m compileall -q -j 0 $(VENV)/lib > /dev/null
 	touch $(STAMP) $(DEMO_STAMP)
 
 # Two workers, a test module to each at a time (its module fixtures made once). `make test` is
 # every test but the slow tier: end-to-end runs of real processes (simulator, agent, browser,
-# pip), which spend most of their time waiting for the simulator's clock. CI runs both.
+# pip, Dask workers), which spend most of their time waiting for the simulator's clock. CI runs both.
 test: $(STAMP)
 	$(PY) -m pytest -n 2 --dist loadscope -m "not slow"
 

@@ -32,6 +32,8 @@ from sim.gliderlogs import default_current_en_mps, simulate_mission, write_seagl
 from tests.support.cli import run_cli
 from tests.support.harness import THINNED, recorded_run, sim_config
 
+pytestmark = pytest.mark.slow        # a Dask cluster of worker processes, the CLI as a process
+
 DATA = Path(__file__).parent / "data"
 REAL = {"sg005-demo": (DATA / "sg005-demo", None),
         "usf-bass-2016": (DATA / "usf-bass-2016" / "binary", DATA / "usf-bass-2016" / "cac")}
