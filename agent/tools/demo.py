@@ -28,6 +28,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -91,21 +92,43 @@ def start_processes(run_dir: Path, *, cycles: int, seed: int, speedup: float, na
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     config = run_dir / "agent.toml"
     config.write_text(agent_toml)   # by default empty: the agent must find its speed source without a config
-    agent = subprocess.Popen([sys.executable, "-m", "agent", "run", "--connect", f"udpin:127.0.0.1:{port}",
-                              "--log-dir", str(run_dir), "--summary-json", str(paths["summary"]), "--config", str(config),
-                              *extra_agent],
-                             stdout=open(paths["agent_log"], "w"), stderr=subprocess.STDOUT, env=env)
-    try:
-        time.sleep(0.5)
-        sim = subprocess.Popen([sys.executable, "-m", "sim", "--connect", f"udpout:127.0.0.1:{port}",
-                                "--speedup", str(speedup), "--cycles", str(cycles), "--seed", str(seed),
-                                "--truth", str(paths["truth"]), "--square-km", str(square_km),
-                                "--surface-s", str(SURFACE_S), "--autostart", "heartbeat", "--nav", nav, *extra_sim],
-                               stdout=open(paths["sim_log"], "w"), stderr=subprocess.STDOUT, env=env)
-    except BaseException:       # Ctrl-C while starting: no agent left behind
+    with _interrupt_deferred() as interrupted:  # a Ctrl-C inside Popen would orphan its child
+        agent = subprocess.Popen([sys.executable, "-m", "agent", "run", "--connect", f"udpin:127.0.0.1:{port}",
+                                  "--log-dir", str(run_dir), "--summary-json", str(paths["summary"]),
+                                  "--config", str(config), *extra_agent],
+                                 stdout=open(paths["agent_log"], "w"), stderr=subprocess.STDOUT, env=env)
+        try:
+            time.sleep(0.5)
+            sim = subprocess.Popen([sys.executable, "-m", "sim", "--connect", f"udpout:127.0.0.1:{port}",
+                                    "--speedup", str(speedup), "--cycles", str(cycles), "--seed", str(seed),
+                                    "--truth", str(paths["truth"]), "--square-km", str(square_km),
+                                    "--surface-s", str(SURFACE_S), "--autostart", "heartbeat", "--nav", nav,
+                                    *extra_sim],
+                                   stdout=open(paths["sim_log"], "w"), stderr=subprocess.STDOUT, env=env)
+        except BaseException:
+            stop_agent(agent)
+            raise
+    if interrupted:
+        sim.kill()
+        sim.wait()
         stop_agent(agent)
-        raise
+        raise KeyboardInterrupt
     return agent, sim, paths
+
+
+@contextmanager
+def _interrupt_deferred():
+    """SIGINT held back (noted in the list yielded) while starting processes, in the main thread;
+    the children start with the default SIGINT action (exec resets a caught signal's handler)."""
+    interrupted: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield interrupted
+        return
+    previous = signal.signal(signal.SIGINT, lambda signum, _frame: interrupted.append(signum))
+    try:
+        yield interrupted
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 DRAIN_QUIET_S = 0.5       # the agent's socket must stay empty this long before it is stopped
