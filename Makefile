@@ -27,7 +27,7 @@ $(STAMP): $(PY) pyproject.toml
 
 # Two workers, a test module to each at a time (its module fixtures made once). `make test` is
 # every test but the slow tier: end-to-end runs of real processes (simulator, agent, browser,
-# pip, Dask workers), which spend most of their time waiting for the simulator's clock. CI runs both.
+# pip, Dask workers) and the hundreds-of-cycles stress run. CI runs both.
 test: $(STAMP)
 	$(PY) -m pytest -n 2 --dist loadscope -m "not slow"
 

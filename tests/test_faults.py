@@ -383,6 +383,7 @@ def test_near_duplicate_dives_and_a_50_km_drift_never_give_nan(tmp_path, caplog)
         assert all(math.isfinite(v) for v in c.values() if isinstance(v, float))
 
 
+@pytest.mark.slow
 def test_hundreds_of_cycles_and_estimator_failures_keep_the_last_good_estimate(caplog, monkeypatch):
     agent = _abuse_agent(None, learn_every=150)          # one learning, on the last 60 of 150 dives
     w = np.array([0.2, -0.1])

@@ -93,6 +93,7 @@ def test_a_glider_replay_forecasts_a_tidal_mission_better_than_persistence(tmp_p
 DATA = ROOT / "tests" / "data"
 
 
+@pytest.mark.slow
 def test_the_real_missions_in_tests_data_replay_as_a_user_types_it(tmp_path):
     """`python -m agent replay tests/data/...` on the two real missions: every dive a cycle, the
     forecast report names the gliders' own dives."""
