@@ -228,6 +228,16 @@ def _estimates(mcaps) -> list[dict]:
 
 
 # ------------------------------------------------------------------------------ the page
+@pytest.fixture
+def pages(operator_run) -> dict:
+    """The pages the shared run read in the browser, by phase; skips where there is no browser."""
+    if CHROMIUM is None:
+        pytest.skip("no chromium on this machine (.ci/run installs Debian's)")
+    if not operator_run["browse"]:
+        pytest.skip("the DevTools client needs the websockets package")
+    return operator_run["pages"]
+
+
 def test_state_follows_the_link(operator_run):
     """Before any packet: waiting, no target; while the simulator runs: up, the latched system,
     packets both ways, fresh ages in host seconds; after it stopped: reconnecting, ages growing."""
@@ -260,21 +270,15 @@ def test_the_acceptance_radius_is_the_autopilots_and_the_log_says_so(operator_ru
     assert f"acceptance radius {SIM_RADIUS_M:g} m from the autopilot's WPNAV_RADIUS" in operator_run["log1"]
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="no chromium on this machine (.ci/run installs Debian's)")
-def test_the_page_says_waiting_before_any_packet(operator_run):
-    if not operator_run["browse"]:
-        pytest.skip("the DevTools client needs the websockets package")
-    page, _ = operator_run["pages"]["before"]
+def test_the_page_says_waiting_before_any_packet(operator_run, pages):
+    page, _ = pages["before"]
     assert page["link"]["state"] == "waiting" and page["link_class"] == "waiting"
     assert page["link"]["target system"] == "not latched" and page["link"]["last packet"] == "–"
     assert page["link"]["packets in / out"].startswith("0 / ") and page["rows"] == []
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="no chromium on this machine (.ci/run installs Debian's)")
-def test_the_page_shows_the_running_vehicle(operator_run):
-    if not operator_run["browse"]:
-        pytest.skip("the DevTools client needs the websockets package")
-    page, state = operator_run["pages"]["running"]
+def test_the_page_shows_the_running_vehicle(operator_run, pages):
+    page, state = pages["running"]
     assert page["link"]["state"] == "up" and page["link_class"] == "up"
     assert page["link"]["target system"] == "1"
     n_in, n_out = (int(x) for x in page["link"]["packets in / out"].split(" / "))
@@ -290,22 +294,16 @@ def test_the_page_shows_the_running_vehicle(operator_run):
     assert operator_run["page_errors"] == [], operator_run["page_errors"]
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="no chromium on this machine (.ci/run installs Debian's)")
-def test_the_page_says_the_link_went_quiet(operator_run):
-    if not operator_run["browse"]:
-        pytest.skip("the DevTools client needs the websockets package")
-    page, _ = operator_run["pages"]["stopped"]
+def test_the_page_says_the_link_went_quiet(operator_run, pages):
+    page, _ = pages["stopped"]
     assert page["link"]["state"] == "reconnecting" and page["link_class"] == "reconnecting"
     assert int(page["link"]["last packet"].split()[0]) >= QUIET_S
     assert any("WARNING: link quiet" in e for e in page["events"]), page["events"]
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="no chromium on this machine (.ci/run installs Debian's)")
-def test_the_page_shows_the_whole_resumed_mission(operator_run):
-    if not operator_run["browse"]:
-        pytest.skip("the DevTools client needs the websockets package")
+def test_the_page_shows_the_whole_resumed_mission(operator_run, pages):
     r = operator_run
-    page, state = r["pages"]["resumed"]
+    page, state = pages["resumed"]
     first = [c["index"] for c in r["summary1"]["cycles"]]
     shown = sorted(int(row[0]) for row in page["rows"])
     assert shown[:len(first)] == first and len(shown) > len(first), (shown, first)
