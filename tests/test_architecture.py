@@ -136,6 +136,8 @@ LAZY_IMPORTS = {
     "agent/recording/gliders/netcdf.py": ({"h5py", "scipy.io"}, "h5py: the netcdf4 extra; scipy.io: start-up"),
     "agent/recording/gliders/slocum.py": ({"dbdreader"}, "the slocum extra"),
     "agent/recording/gliders/units.py": ({"cftime"}, "start-up: only NetCDF times need it"),
+    "agent/shell/config.py": ({"agent.estimation"}, "start-up: only an [estimator] table needs the estimator "
+                              "(scipy) to check it; every command reads the configuration first"),
     "agent/shell/live_view.py": ({"foxglove"}, "the live extra"),
     "agent/shell/reprocess.py": ({"dask", "xarray"}, "the archive extra"),
     "agent/shell/web.py": ({"aiohttp"}, "the web extra"),

@@ -26,7 +26,6 @@ from agent.core.plans import waypoints
 from agent.core.rules import ConfigError, Rule, check_table
 from agent.detection import SPEED_SOURCES, DetectorConfig
 from agent.detection.config import NED_CONVENTIONS
-from agent.estimation.ensemble import make_estimator
 from agent.shell.files import load_mission
 
 MAX_SPEED_MPS = 10.0          # through-water speed: no AUV or glider is faster (most < 3 m/s)
@@ -119,6 +118,7 @@ def validate_config(data: dict, source: str) -> dict:
         table = check_table(out["estimator"], estimator_rules(), f"{source} [estimator]")
         try:
             out["estimator"] = EstimatorConfig.from_options(table)
+            from agent.estimation.ensemble import make_estimator
             make_estimator(out["estimator"])
         except (ValueError, TypeError) as exc:
             raise ConfigError(f"{source} [estimator]: {exc}") from None
