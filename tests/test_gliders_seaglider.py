@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -186,8 +187,9 @@ def test_only_the_needed_variables_are_read_and_the_result_is_the_same(tmp_path,
     pytest.importorskip("h5netcdf", reason="NetCDF 4 test files are written with h5netcdf")
     from agent.recording.gliders import netcdf
 
-    write_seaglider_mission(tmp_path / "plain", mission, netcdf4=True)
-    write_seaglider_mission(tmp_path / "full", mission, netcdf4=True, variables_total=570)
+    two = dataclasses.replace(mission, dives=mission.dives[:2])       # 570 variables are slow to write
+    write_seaglider_mission(tmp_path / "plain", two, netcdf4=True)
+    write_seaglider_mission(tmp_path / "full", two, netcdf4=True, variables_total=570)
     read = []
     original = netcdf.NetCDFFile.read
     monkeypatch.setattr(netcdf.NetCDFFile, "read", lambda self, name: read.append(name) or original(self, name))
