@@ -68,6 +68,7 @@ def cholesky_ms(n: int = CHOLESKY_N, repeats: int = CHOLESKY_REPEATS) -> float:
 
 async def run_agent(log_path: Path, out_dir: Path) -> dict:
     from agent.agentcore import AgentCore, EstimationWorker, LearnResult, UpdateResult
+    from agent.agentcore.inputs import Telemetry, Tick
     from agent.core.config import AgentConfig
     from agent.recording.reader import open_recording
     from agent.shell.driver import ActionRunner, timed_run
@@ -135,12 +136,12 @@ async def run_agent(log_path: Path, out_dir: Path) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
     batch = 0
     for raw, msg in recording:      # as a live link hears them: on the host's clock
-        runner.run(core.handle(msg, raw.packet, time.monotonic_ns()))
+        runner.run(core.handle(Telemetry(msg, raw.packet), time.monotonic_ns()))
         n += 1
         batch += 1
         if batch >= BATCH:
             batch = 0
-            runner.run(core.poll(time.monotonic_ns()))
+            runner.run(core.handle(Tick(), time.monotonic_ns()))
             await asyncio.sleep(BUSY_GAP_S if threaded.pending else 0)
     await threaded.drain(timeout_s=600.0)
     stop.set()

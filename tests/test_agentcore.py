@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 
 from agent.agentcore import AddMetadata, AgentCore, Log, Record, RecordRaw, Send, Submit
+from agent.agentcore.inputs import AutopilotSeen, Telemetry, Tick
 from agent.core.config import AgentConfig
 from agent.core.mavlink import mavlink
 from agent.recording import channels
@@ -38,10 +39,10 @@ def test_passive_core_asks_the_latched_autopilot_until_answered():
     """Once latched: the EKF origin, the board (AUTOPILOT_VERSION), the simulator probe (SIMSTATE)
     and ArduPilot's waypoint radius, each until answered; then nothing more."""
     core = AgentCore(AgentConfig(passive=True))
-    assert _requests(core.poll(0)) == []                      # nobody heard: nobody to ask
-    core.handle(*_heartbeat(3, 1), 0)
-    assert core.target_system == 3 and core.mission is None   # passive: no mission client
-    first = core.poll(1_000_000_000)
+    assert _requests(core.handle(Tick(), 0)) == []                      # nobody heard: nobody to ask
+    core.handle(Telemetry(*_heartbeat(3, 1)), 0)
+    assert core.target_system == 3 and core.scheduler is None   # passive: no mission client
+    first = core.handle(Tick(), 1_000_000_000)
     assert sorted(_requests(first)) == [(3, 1, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN),
                                         (3, 1, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION),
                                         (3, 1, mavlink.MAVLINK_MSG_ID_SIMSTATE)]
@@ -53,11 +54,11 @@ def test_passive_core_asks_the_latched_autopilot_until_answered():
     simstate = mavlink.MAVLink_simstate_message(*[0.0] * 9, 0, 0)
     radius = mavlink.MAVLink_param_value_message(b"WPNAV_RADIUS", 200.0, mavlink.MAV_PARAM_TYPE_REAL32, 10, 1)
     for m in (origin, version, simstate):
-        core.handle(*_packet(m, 3), 2_000_000_000)
-    logs = [a.text for a in core.handle(*_packet(radius, 3), 2_000_000_000) if isinstance(a, Log)]
+        core.handle(Telemetry(*_packet(m, 3)), 2_000_000_000)
+    logs = [a.text for a in core.handle(Telemetry(*_packet(radius, 3)), 2_000_000_000) if isinstance(a, Log)]
     assert core.accept_radius().radius_m == pytest.approx(2.0) and core.accept_radius().source == "WPNAV_RADIUS"
     assert any("WPNAV_RADIUS" in t and "2 m" in t for t in logs), logs
-    later = core.poll(10_000_000_000)
+    later = core.handle(Tick(), 10_000_000_000)
     assert _requests(later) == [] and _param_requests(later) == []
 
 
@@ -72,13 +73,13 @@ def test_simulated_is_decided_by_one_rule_whatever_the_order(order):
     answers = [simstate, version] if order == "simstate first" else [version, simstate]
     sitl, real = AgentCore(AgentConfig(passive=True)), AgentCore(AgentConfig(passive=True))
     for core in (sitl, real):
-        core.handle(*_heartbeat(1), 0)
-        core.poll(0)                                           # the requests go out at t = 0
+        core.handle(Telemetry(*_heartbeat(1)), 0)
+        core.handle(Tick(), 0)                                           # the requests go out at t = 0
         assert not core.identity_settled(100_000_000)
-    sitl.handle(*answers[0], 100_000_000)
+    sitl.handle(Telemetry(*answers[0]), 100_000_000)
     assert not sitl.identity_settled(100_000_000)              # one of the two answers is not enough
-    sitl.handle(*answers[1], 200_000_000)
-    real.handle(*version, 200_000_000)
+    sitl.handle(Telemetry(*answers[1]), 200_000_000)
+    real.handle(Telemetry(*version), 200_000_000)
     assert sitl.identity_settled(200_000_000) and sitl.identity.simulated
     assert not real.identity_settled(200_000_000)              # its probe may still be answered
     assert real.identity_settled(10_000_000_000) and not real.identity.simulated
@@ -87,27 +88,27 @@ def test_simulated_is_decided_by_one_rule_whatever_the_order(order):
 def test_a_driver_holding_packets_hands_them_to_the_core_which_latches_once():
     """While the resumer holds packets the core reads the autopilot's identity from them; handled
     later, the same HEARTBEAT latches nothing again and the identity is recorded once."""
-    core = AgentCore(AgentConfig(passive=True))
+    core = AgentCore(AgentConfig(passive=True), steering=False)
     hb = _heartbeat(5)
-    said = core.observe_autopilot(hb[0])
+    said = core.handle(AutopilotSeen(hb[0]), 0)
     assert core.target_system == 5 and [a.text for a in said] == \
         ["autopilot is system 5 (MAV_TYPE_SUBMARINE); companion speaks as 5/191"]
-    out = core.handle(*hb, 0)
+    out = core.handle(Telemetry(*hb), 0)
     assert not [a for a in out if isinstance(a, Log) and "autopilot is system" in a.text]
     meta = [a for a in out if isinstance(a, AddMetadata)]
     assert len(meta) == 1 and meta[0].data["system_id"] == 5
-    assert not [a for a in core.handle(*hb, 1) if isinstance(a, AddMetadata)]   # once, until news
+    assert not [a for a in core.handle(Telemetry(*hb), 1) if isinstance(a, AddMetadata)]   # once, until news
 
 
 def test_the_core_owns_the_vehicle_clock_and_a_reboot_resets_it():
     """SYSTEM_TIME gives the core's Unix offset; a reboot (the boot clock steps back) forgets it, so
     the new boot's first SYSTEM_TIME is a new offset, not a jump of the Unix time."""
     core = AgentCore(AgentConfig(passive=True))
-    core.handle(*_heartbeat(1), 0)
+    core.handle(Telemetry(*_heartbeat(1)), 0)
     unix0 = 1_700_000_000_000_000
-    core.handle(*_packet(mavlink.MAVLink_system_time_message(unix0 + 500_000_000, 500_000), 1), 0)
+    core.handle(Telemetry(*_packet(mavlink.MAVLink_system_time_message(unix0 + 500_000_000, 500_000), 1)), 0)
     assert core.unix_offset_s == pytest.approx(unix0 / 1e6)
-    out = core.handle(*_packet(mavlink.MAVLink_system_time_message(unix0 + 520_000_000, 20_000), 1), 1)
+    out = core.handle(Telemetry(*_packet(mavlink.MAVLink_system_time_message(unix0 + 520_000_000, 20_000), 1)), 1)
     texts = [a.text for a in out if isinstance(a, Log)]
     assert any("rebooted" in t for t in texts) and not any("jumped" in t for t in texts), texts
     assert core.unix_offset_s == pytest.approx(unix0 / 1e6 + 500.0)
@@ -115,15 +116,15 @@ def test_the_core_owns_the_vehicle_clock_and_a_reboot_resets_it():
 
 def test_wanted_system_is_the_only_one_latched():
     core = AgentCore(AgentConfig(passive=True, target_system=2))
-    core.handle(*_heartbeat(7), 0)
+    core.handle(Telemetry(*_heartbeat(7)), 0)
     assert core.identity.system_id is None and core.target_system == 2
-    assert _requests(core.poll(1_000_000_000)) == []          # no HEARTBEAT from 2 yet: no component to ask
-    core.handle(*_heartbeat(2, 1), 0)
+    assert _requests(core.handle(Tick(), 1_000_000_000)) == []          # no HEARTBEAT from 2 yet: no component to ask
+    core.handle(Telemetry(*_heartbeat(2, 1)), 0)
     assert core.identity.system_id == 2
-    assert {t[:2] for t in _requests(core.poll(2_000_000_000))} == {(2, 1)}
+    assert {t[:2] for t in _requests(core.handle(Tick(), 2_000_000_000))} == {(2, 1)}
     # a GCS heartbeat never latches (it is not an autopilot)
     other = AgentCore(AgentConfig(passive=True))
-    other.handle(*_heartbeat(9, 190, autopilot=mavlink.MAV_AUTOPILOT_INVALID), 0)
+    other.handle(Telemetry(*_heartbeat(9, 190, autopilot=mavlink.MAV_AUTOPILOT_INVALID)), 0)
     assert other.target_system is None
 
 
@@ -145,8 +146,8 @@ def test_a_core_keeping_no_recording_builds_no_records_and_decides_the_same():
     kept, bare = AgentCore(AgentConfig(passive=True)), AgentCore(AgentConfig(passive=True), recording=False)
     kept_out, bare_out = [], []
     for i, (msg, buf) in enumerate(packets):
-        kept_out += kept.handle(msg, buf, i * 10_000_000)
-        bare_out += bare.handle(msg, buf, i * 10_000_000)
+        kept_out += kept.handle(Telemetry(msg, buf), i * 10_000_000)
+        bare_out += bare.handle(Telemetry(msg, buf), i * 10_000_000)
     records = (Record, RecordRaw)
     assert not [a for a in bare_out if isinstance(a, records)]
     assert sum(isinstance(a, RecordRaw) for a in kept_out) == len(packets)

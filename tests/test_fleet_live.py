@@ -9,6 +9,7 @@ import threading
 import numpy as np
 import pytest
 
+from agent.agentcore.inputs import FleetDiveReceived
 from agent.core.config import AgentConfig
 from agent.core.geo import LocalFrame
 from agent.recording import channels
@@ -81,7 +82,7 @@ def test_a_fleet_members_estimate_takes_the_other_vehicles_dives_and_its_replay_
         box.append(Harness(sim, config, recorder=rec))
         h = box[0]
         for d in dives:
-            h.bed.runner.run(h.agent.handle_fleet_dive(d, 0))
+            h.bed.runner.run(h.agent.handle(FleetDiveReceived(d), 0))
         assert h.agent.summary().get("fleet") is None     # no frame, no Unix time yet: they wait
         h.run()
     finally:

@@ -23,7 +23,7 @@ def test_every_row_is_run_by_a_method_of_its_machine(table, machine, error):
 
 
 def test_an_event_without_a_row_names_machine_event_and_state():
-    s = MissionScheduler(PlanWatch(1, 1, 191))
+    s = MissionScheduler(MissionClient(1), PlanWatch(1, 1, 191))
     s.handle(Tick(), 0.0)                          # nothing known: it starts a download
     assert s.op is Op.DOWNLOAD
     with pytest.raises(SchedulerError) as info:

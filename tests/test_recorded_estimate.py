@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from agent.agentcore.inputs import FrameGiven
 from agent.core.config import AgentConfig
 from agent.core.geo import LocalFrame
 from agent.core.records import Cycle
@@ -46,9 +47,9 @@ def test_rebuilt_estimate_learns_the_speed_scale_of_nominal_speed_dives(tmp_path
     rec = Recorder(tmp_path, metadata={}, time_ns=lambda: now[0])
     for name, schema in channels.SCHEMAS.items():
         rec.register_schema(name, schema)
-    bed = AgentBed(AgentConfig(log_dir=None, passive=True), recorder=rec, clock=lambda: now[0] / 1e9)
+    bed = AgentBed(AgentConfig(log_dir=None, passive=True), recorder=rec, clock=lambda: now[0] / 1e9, steering=False)
     frame = LocalFrame(44.0, -30.0)
-    bed.runner.run(bed.core.set_frame(frame))
+    bed.runner.run(bed.core.handle(FrameGiven(frame), 0))
     events = _dives(frame)
     for ev in events:
         now[0] = int(ev.cycle.surface_time_s * 1e9)

@@ -2,7 +2,7 @@
 
 A driver hands the core each dive another vehicle flew (`agent.core.fleet.FleetDive`: Unix
 times and lat/lon, read from that vehicle's recordings or a shore feed by `agent.shell.fleet`)
-through `AgentCore.handle_fleet_dive`. `FleetIntake` decides what becomes of it: a dive seen
+as a `FleetDiveReceived` input. `FleetIntake` decides what becomes of it: a dive seen
 before is dropped; one that comes before this vehicle knows its frame and its Unix time waits;
 otherwise it is put into this vehicle's frame and onto its clock and goes the estimation path
 of a surfacing (an `UpdateJob`, run in order with the vehicle's own) as a cycle named by its
@@ -20,7 +20,7 @@ from agent.agentcore.actions import Log, Record, Submit, SummaryChanged
 from agent.agentcore.jobs import UpdateJob, UpdateResult
 from agent.core.fleet import FleetDive
 from agent.detection import Surfaced
-from agent.recording import channels, foxglove
+from agent.recording import presenter
 
 FLEET_SOURCE = "fleet"   # a fleet dive's dr_source and speed_source
 
@@ -54,7 +54,7 @@ class FleetIntake:
             ev = Surfaced(cycle, FLEET_SOURCE, d.fix_lat_deg, d.fix_lon_deg, float(dr_lat[0]), float(dr_lon[0]),
                           math.nan, -1, speed_source=FLEET_SOURCE)
             if core.recording:
-                out.append(Record(channels.TOPIC_FLEET, "driftnav.FleetDive", d.to_dict()))
+                out.append(Record(*presenter.fleet_dive(d)))
             out.append(Submit(UpdateJob(-1, ev, None, core.origin_lat_deg(), fleet=True)))
         self._pending = []
         return out
@@ -72,6 +72,5 @@ class FleetIntake:
                                        f"{math.hypot(*cycle.drift_en_m):.0f} m over {cycle.duration_s / 3600:.1f} h "
                                        f"({len(self.dives)} fleet dives so far)")]
         if frame is not None and up.grid_en_m is not None:
-            out.append(Record(channels.TOPIC_FIELD, foxglove.GEOJSON, foxglove.geojson(
-                channels.field_geojson(frame, up.grid_en_m, up.grid_mean, up.grid_cov))))
+            out.append(Record(*presenter.field(frame, up.grid_en_m, up.grid_mean, up.grid_cov)))
         return out + [SummaryChanged()]

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 from agent.agentcore.actions import Log, Record
 from agent.core.clock import BootClock
-from agent.recording import channels, foxglove
+from agent.recording import presenter
 
 UNIX_TIME_JUMP_NS = 1_000_000_000   # a SYSTEM_TIME offset that moves more than this is a jump
 DR_RECORD_INTERVAL_S = 1.0          # /dr/position at most this often (GLOBAL_POSITION_INT streams faster)
@@ -86,9 +86,8 @@ class TelemetryRecords:
         if msg.fix_type >= 3 and (msg.lat, msg.lon) != (0, 0):
             hdop = msg.eph / 100.0 if msg.eph != 65535 else float("nan")
             std = GPS_STD_PER_HDOP_M * hdop if math.isfinite(hdop) else None
-            out.append(Record(channels.TOPIC_GPS, foxglove.LOCATION_FIX, foxglove.location_fix(
-                self._stamp(msg, publish_ns), msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1e3, "gps", std, std),
-                publish_ns))
+            out.append(Record(*presenter.gps_fix(self._stamp(msg, publish_ns), msg.lat / 1e7, msg.lon / 1e7,
+                                                 msg.alt / 1e3, std, publish_ns)))
 
     def dr_position(self, msg, publish_ns: int | None, out: list) -> None:
         """A GLOBAL_POSITION_INT: the autopilot's position record appended to `out`, at most
@@ -97,6 +96,5 @@ class TelemetryRecords:
             t = msg.time_boot_ms / 1e3
             if abs(t - self.last_dr_s) >= DR_RECORD_INTERVAL_S:
                 self.last_dr_s = t
-                out.append(Record(channels.TOPIC_DR, foxglove.LOCATION_FIX, foxglove.location_fix(
-                    self._stamp(msg, publish_ns), msg.lat / 1e7, msg.lon / 1e7, msg.relative_alt / 1e3,
-                    "dead_reckoning", None, None), publish_ns))
+                out.append(Record(*presenter.dr_position(self._stamp(msg, publish_ns), msg.lat / 1e7, msg.lon / 1e7,
+                                                         msg.relative_alt / 1e3, publish_ns)))

@@ -6,8 +6,11 @@ The agent shares the vehicle's one mission with the operator. Everything that de
 the agent does with it lives here: the intended plan, verifying the vehicle's plan before
 steering it, the compensated plan waiting to land, retries with back-off, and adopting an
 operator's new plan. It does no I/O and reads no clock: feed it events with `handle(event,
-now_s)` and carry out the commands it returns (start or cancel a transfer through the
-`MissionClient`, log a line, record an upload, compensate the adopted plan again).
+now_s)`. It drives its `MissionClient` itself: it starts and cancels the transfers, hands the
+client every message heard (`Heard`) and the time (`Tick`), and takes the client's outcomes
+(`UploadComplete`, `OperationFailed` ...) as events of its own table. What it returns is what
+its owner carries out, in order: `Transmit` (a message for the autopilot), `Note` (a log
+line), `UploadOutcome` (an upload record), `IntentChanged` (compensate the adopted plan again).
 
 State: the one transfer under way (`Op`). Every event goes through the one table `TABLE`
 (agent.core.machine), keyed by (op, event type), which also says which op follows; an event
@@ -36,7 +39,7 @@ from dataclasses import dataclass
 
 from agent.core.machine import ANY, ProtocolError, Table, Transition
 from agent.core.plans import MissionItem, waypoints
-from agent.navigation.mission import CurrentSet, DownloadComplete, OperationFailed, UploadComplete
+from agent.navigation.mission import CurrentSet, DownloadComplete, MissionClient, OperationFailed, UploadComplete
 from agent.navigation.plan_watch import ChangeSign, PlanWatch
 
 DOWNLOAD_RETRY_S = 1.0        # after a failed download (the client's own 5 retries already spent)
@@ -60,12 +63,16 @@ class Op(enum.Enum):
 # ----------------------------------------------------------------------------- events in
 @dataclass(frozen=True)
 class Tick:
-    """Time passed (timers: retries, checks, fetching a plan)."""
+    """Time passed (timers: retries, checks, fetching a plan; the client's deadlines, which pass
+    by `heard_until_s`, see `MissionClient.poll`)."""
+
+    heard_until_s: float | None = None
 
 
 @dataclass(frozen=True)
 class Heard:
-    """A message from the latched autopilot (for `PlanWatch`'s signs of a foreign change)."""
+    """A message from the latched autopilot: `PlanWatch`'s signs of a foreign change, then the
+    mission client's transfer replies."""
 
     msg: object
 
@@ -91,23 +98,10 @@ class PlanReady:
 
 # ----------------------------------------------------------------------------- commands out
 @dataclass(frozen=True)
-class StartUpload:
-    items: list
+class Transmit:
+    """Send this message (the mission client's) to the autopilot."""
 
-
-@dataclass(frozen=True)
-class StartDownload:
-    pass
-
-
-@dataclass(frozen=True)
-class StartSetCurrent:
-    seq: int
-
-
-@dataclass(frozen=True)
-class CancelTransfer:
-    pass
+    msg: object
 
 
 @dataclass(frozen=True)
@@ -147,8 +141,9 @@ class _PlanJob:
 class MissionScheduler:
     """The plan policy for one autopilot (see the module docstring)."""
 
-    def __init__(self, watch: PlanWatch, *, intended: list[MissionItem] | None = None,
+    def __init__(self, client: MissionClient, watch: PlanWatch, *, intended: list[MissionItem] | None = None,
                  upload_intent: bool = False, upload_retries: int = 3, upload_retry_s: float = 2.0):
+        self.client = client
         self.watch = watch
         self.intended = intended
         self.intent_version = 0
@@ -168,14 +163,34 @@ class MissionScheduler:
         return self.op is not Op.IDLE
 
     def handle(self, event, now_s: float) -> list:
-        """The one entry point: apply `event`, then start the next transfer if none runs."""
+        """The one entry point: apply `event`, start the next transfer if none runs, and take the
+        client's outcomes in turn. Time passing polls the client first; a message heard goes to
+        the client after the plan watch saw it."""
+        kind = type(event)
+        out = self._carry(self.client.poll(now_s, event.heard_until_s), now_s) if kind is Tick else []
+        out += self._step(event, now_s)
+        if kind is Heard:
+            out += self._carry(self.client.handle(event.msg, now_s), now_s)
+        return out
+
+    def _step(self, event, now_s: float) -> list:
         row = TABLE.step(self.op, type(event))
         self._out = []
         TABLE.run(self, row, event, now_s)
         if self.op is Op.IDLE:
             TABLE.fire(self, Next, Next(), now_s)
         out, self._out = self._out, []
+        return self._carry([], now_s, out)
+
+    def _carry(self, msgs: list, now_s: float, out: list | None = None) -> list:
+        """`out` and the client's messages `msgs`, then what its outcomes lead to (each an event)."""
+        out = (out or []) + [Transmit(m) for m in msgs]
+        for ev in self.client.take_events():
+            out += self._step(ev, now_s)
         return out
+
+    def _transmit(self, msgs: list) -> None:
+        self._out += [Transmit(m) for m in msgs]
 
     # ----------------------------------------------------------------- handlers
     def _note(self, level: int, text: str) -> None:
@@ -198,7 +213,7 @@ class MissionScheduler:
             self._check_due_s = max(self._check_due_s, now_s + FOREIGN_UPLOAD_WAIT_S)
         elif sign.kind == "foreign_ack" and self.watch.uploading is not None and self.busy:
             self._note(logging.WARNING, "mission: another peer's upload landed during ours; cancelling ours")
-            self._out.append(CancelTransfer())
+            self._transmit(self.client.cancel(now_s))
 
     def _surfaced(self, event: Surfaced, now_s: float) -> None:
         self.watch.request("surfacing")
@@ -264,7 +279,7 @@ class MissionScheduler:
     def _plan_uploaded(self, event: UploadComplete, now_s: float) -> None:
         self.watch.own_upload_finished(True)
         self._job.uploaded = True
-        self._out.append(StartSetCurrent(self._job.plan.next_seq))
+        self._transmit(self.client.start_set_current(self._job.plan.next_seq, now_s))
 
     def _plan_upload_failed(self, event: OperationFailed, now_s: float) -> None:
         self.watch.own_upload_finished(False)
@@ -308,23 +323,23 @@ class MissionScheduler:
             self._upload_intent = False
             self.op = Op.INTENT_UPLOAD
             self.watch.own_upload_started(self.intended)
-            self._out.append(StartUpload(list(self.intended)))
+            self._transmit(self.client.start_upload(list(self.intended), now_s))
             return
         job = self._job
         verify = job is not None and not job.uploaded and not self._verified
         if (self.intended is None and now_s >= self._download_due_s) or \
                 ((self.watch.check is not None or verify) and now_s >= self._check_due_s):
             self.op = Op.DOWNLOAD
-            self._out.append(StartDownload())
+            self._transmit(self.client.start_download(now_s))
             return
         if job is not None and now_s >= job.due_s and (job.uploaded or self._verified):
             if job.uploaded:
                 self.op = Op.SET_CURRENT
-                self._out.append(StartSetCurrent(job.plan.next_seq))
+                self._transmit(self.client.start_set_current(job.plan.next_seq, now_s))
             else:
                 self.op = Op.PLAN_UPLOAD
                 self.watch.own_upload_started(job.plan.items)
-                self._out.append(StartUpload(list(job.plan.items)))
+                self._transmit(self.client.start_upload(list(job.plan.items), now_s))
 
 
 # (op, event type) -> the op that follows and the handler. The whole policy is in this table.

@@ -1,6 +1,8 @@
 """Carrying out the core's actions: the one place live, resume and replay share.
 
-A driver feeds `AgentCore` and hands every list of actions it gets back to `ActionRunner.run`.
+A driver feeds `AgentCore.handle` its typed inputs (`agent.agentcore.inputs`) and hands every
+list of actions it gets back to `ActionRunner.run`; an estimation job's result goes back in as
+`EstimationDone`.
 What differs between drivers is only what the runner is given: a `send` (live) or none, a
 recorder or none, and how estimation jobs run (`run_inline` here, or on a worker thread).
 """
@@ -13,6 +15,7 @@ from typing import Callable
 
 from agent.agentcore import actions as A
 from agent.agentcore import AgentCore, EstimationWorker
+from agent.agentcore.inputs import EstimationDone
 from agent.shell.files import write_json_atomic
 
 core_log = logging.getLogger("driftnav.core")
@@ -86,7 +89,7 @@ class ActionRunner:
     def deliver(self, result, elapsed_ms: float | None = None) -> None:
         if self.on_result is not None:
             self.on_result(result)
-        self.run(self.core.on_result(result, self.clock_ns(), elapsed_ms))
+        self.run(self.core.handle(EstimationDone(result, elapsed_ms), self.clock_ns()))
 
     def write_summary(self, *, partial: bool | None = None) -> None:
         """The summary JSON now; `partial` defaults to whether a replay is still under way."""

@@ -1,13 +1,13 @@
 """The feed loop: what a recording holds, through one `AgentCore`, on the recording's clock.
 
 Replay, the estimate behind `field` and `plot`, and resume's rebuild all drive a core this one
-way. Each item `agent.recording.reader.open_recording` yields goes to the core's entry point for
-it at the item's time -- a received packet to `handle`, a frame to `set_frame`, a surfacing to
-`handle_surfacing` (a glider's dive or a recorded cycle: the estimation path without the
-detector), measurements to `handle_measurements`, another vehicle's dive to
-`handle_fleet_dive` -- and the actions it returns to the caller's `ActionRunner`, whose clock
-is the recording's own (`Recording.clock_ns`) wherever the driver wants the recording's time
-on what it writes. At the end of the log, `finish` decides a
+way. Each item `agent.recording.reader.open_recording` yields becomes the core's input for it
+(`agent.agentcore.inputs`), handed in at the item's time -- a received packet as `Telemetry`,
+a frame as `FrameGiven`, a surfacing as `LoggedSurfacing` (a glider's dive or a recorded cycle:
+the estimation path without the detector), measurements as `RecordedMeasurements`, another
+vehicle's dive as `FleetDiveReceived` -- and the actions it returns go to the caller's
+`ActionRunner`, whose clock is the recording's own (`Recording.clock_ns`) wherever the driver
+wants the recording's time on what it writes. At the end of the log, `EndOfLog` decides a
 surfacing still being confirmed, unless the stream goes on live (resume).
 """
 
@@ -18,6 +18,8 @@ import math
 from typing import Callable
 
 from agent.agentcore import AgentCore
+from agent.agentcore.inputs import (EndOfLog, FleetDiveReceived, FrameGiven, LoggedSurfacing, RecordedMeasurements,
+                                    Telemetry)
 from agent.detection import Surfaced
 from agent.recording.reader import Recording
 from agent.recording.records import FleetSurfacing, Frame, Measurements, Packet, Surfacing
@@ -41,18 +43,18 @@ def feed(core: AgentCore, runner: ActionRunner, recording: Recording, *,
         if kind is Packet:
             raw = item.raw
             if raw.direction == "in":
-                run(handle(item.msg, raw.packet, raw.log_time_ns))
+                run(handle(Telemetry(item.msg, raw.packet), raw.log_time_ns))
             if on_packet is not None and on_packet(item):
                 return
         elif kind is Surfacing:
-            run(core.handle_surfacing(surfaced(item), item.time_ns, item.onboard_current_en_mps, dive=item.dive))
+            run(handle(LoggedSurfacing(surfaced(item), item.onboard_current_en_mps, item.dive), item.time_ns))
         elif kind is Frame:
-            run(core.set_frame(item.frame))
+            run(handle(FrameGiven(item.frame), recording.clock_ns()))
         elif kind is Measurements:
-            run(core.handle_measurements(item.time_s, item.en_m, item.current_en_mps, item.std_mps, item.time_ns))
+            run(handle(RecordedMeasurements(item.time_s, item.en_m, item.current_en_mps, item.std_mps), item.time_ns))
         elif kind is FleetSurfacing:
-            run(core.handle_fleet_dive(item.dive, item.time_ns))
+            run(handle(FleetDiveReceived(item.dive), item.time_ns))
         else:
             raise TypeError(f"feed: {type(item).__name__} is no item of a recording")
     if finish:
-        run(core.finish(recording.clock_ns()))
+        run(handle(EndOfLog(), recording.clock_ns()))

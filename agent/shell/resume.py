@@ -50,6 +50,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agent.agentcore import AgentCore
+from agent.agentcore.inputs import AutopilotSeen, GoLive, RecordedPlan, Telemetry, Tick
 from agent.core.identity import AutopilotIdentity
 from agent.core.plans import waypoints
 from agent.navigation.transcript import MissionTranscript
@@ -205,7 +206,7 @@ def rebuild(core: AgentCore, runner: ActionRunner, files, should_stop=lambda: Fa
     finally:
         for lg in loggers:
             lg.removeFilter(prefix)
-    core.adopt_recorded(intended=transcript.plan, intent_uploaded=transcript.upload_accepted, uploads=uploads)
+    runner.run(core.handle(RecordedPlan(transcript.plan, transcript.upload_accepted, uploads), runner.clock_ns()))
     report.cycles, report.surfacings = len(core.cycles), core.surfacings
     report.hyperparameters = dict(core.hyperparameters)
     report.detector_state = core.detector.state.name
@@ -246,7 +247,7 @@ class Resumer:
 
     def on_message(self, msg, packet: bytes, host_time_ns: int) -> None:
         if self.live:
-            self.runner.run(self.core.handle(msg, packet, time.monotonic_ns()))
+            self.runner.run(self.core.handle(Telemetry(msg, packet), time.monotonic_ns()))
             return
         if self.runner.recorder is not None:
             self.runner.recorder.raw("in", packet, None)   # recorded on arrival, handled after the decision
@@ -256,9 +257,9 @@ class Resumer:
         if self._deciding:
             return
         known = self.core.identity.known
-        self.runner.run(self.core.observe_autopilot(msg))
+        self.runner.run(self.core.handle(AutopilotSeen(msg), time.monotonic_ns()))
         if not known and self.core.identity.known:
-            self.runner.run(self.core.poll(time.monotonic_ns()))    # ask it who it is at once
+            self.runner.run(self.core.handle(Tick(), time.monotonic_ns()))    # ask it who it is at once
         self.poll()
 
     def start(self) -> None:
@@ -278,7 +279,7 @@ class Resumer:
         if self.core.identity_settled(now_ns):
             self._decide()
         else:
-            self.runner.run(self.core.poll(now_ns))
+            self.runner.run(self.core.handle(Tick(), now_ns))
 
     def _decide(self) -> None:
         self._deciding = True
@@ -317,12 +318,12 @@ class Resumer:
         self._go_live()
 
     def _go_live(self) -> None:
-        self.core.go_live()
+        self.runner.run(self.core.handle(GoLive(), time.monotonic_ns()))
         self.runner.record_raw_in = False      # the held packets were recorded on arrival
         try:
             while self._queue:
                 msg, packet = self._queue.popleft()
-                self.runner.run(self.core.handle(msg, packet, time.monotonic_ns()))
+                self.runner.run(self.core.handle(Telemetry(msg, packet), time.monotonic_ns()))
         finally:
             self.runner.record_raw_in = True
             self.live = True

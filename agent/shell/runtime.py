@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agent.agentcore import AgentCore, EstimationWorker
+from agent.agentcore.inputs import FleetDiveReceived, Tick
 from agent.core.config import AgentConfig
 from agent.recording import channels
 from agent.recording.recorder import Recorder
@@ -182,7 +183,7 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
     if config.fleet_dir is not None:   # other vehicles' dives (agent.shell.fleet), once the core is live
         def take_fleet(dives) -> None:
             for d in dives:
-                runner.run(core.handle_fleet_dive(d, time.monotonic_ns()))
+                runner.run(core.handle(FleetDiveReceived(d), time.monotonic_ns()))
 
         fleet = FleetFeed(FleetWatch(config.fleet_dir, exclude=(config.log_dir,)), config.fleet_poll_s, take_fleet)
         log.info("fleet: reading other vehicles' dives from %s every %.0f s", config.fleet_dir, config.fleet_poll_s)
@@ -203,7 +204,7 @@ async def run_live(config: AgentConfig, stop: asyncio.Event | None = None) -> Li
         while not stop.is_set():
             if resumer.live:
                 now_ns = time.monotonic_ns()
-                runner.run(core.poll(now_ns, now_ns - int(link.input_lag_s() * 1e9)))
+                runner.run(core.handle(Tick(now_ns - int(link.input_lag_s() * 1e9)), now_ns))
                 if fleet is not None:
                     fleet.tick(loop, now_ns / 1e9)
             else:

@@ -5,12 +5,14 @@ from __future__ import annotations
 from typing import Callable
 
 from agent.agentcore import AgentCore, EstimationWorker
+from agent.agentcore.inputs import LoggedSurfacing, Telemetry, Tick
 from agent.core.config import AgentConfig
 from agent.shell.driver import ActionRunner
 
 
 class AgentBed:
-    """Feed messages with `on_message`, timers with `poll`; estimation runs inline, in order.
+    """Feed messages with `on_message`, timers with `poll` (the core's `Telemetry` and `Tick`);
+    estimation runs inline, in order.
     `clock()` is the driver's time in seconds (what live passes as the monotonic clock)."""
 
     def __init__(self, config: AgentConfig, *, send: Callable | None = None, intended=None, recorder=None,
@@ -25,13 +27,13 @@ class AgentBed:
         return int(self.clock() * 1e9)
 
     def on_message(self, msg, packet: bytes) -> None:
-        self.runner.run(self.core.handle(msg, packet, self.now_ns()))
+        self.runner.run(self.core.handle(Telemetry(msg, packet), self.now_ns()))
 
     def poll(self) -> None:
-        self.runner.run(self.core.poll(self.now_ns()))
+        self.runner.run(self.core.handle(Tick(), self.now_ns()))
 
     def surfaced(self, ev) -> None:
-        self.runner.run(self.core.handle_surfacing(ev, self.now_ns()))
+        self.runner.run(self.core.handle(LoggedSurfacing(ev), self.now_ns()))
 
     @property
     def estimator(self):
