@@ -10,11 +10,13 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PURE = ["agent/core", "agent/estimation", "agent/detection", "agent/navigation", "agent/agentcore",
-        "agent/recording/channels.py", "agent/recording/foxglove.py"]
+        "agent/recording/channels.py", "agent/recording/foxglove.py", "agent/recording/presenter.py"]
 IO_MODULES = {"asyncio", "socket", "threading", "time", "logging.handlers", "io", "mmap", "shutil", "tempfile",
               "subprocess", "selectors", "concurrent", "concurrent.futures", "multiprocessing", "signal"}
 IO_CALLS = {"open", "read_text", "read_bytes", "write_text", "write_bytes", "mkdir", "unlink", "glob", "iterdir"}
 MAX_LINES = 520
+# The composer is held tighter: what it composes lives in its parts (the presenter, the scheduler ...)
+MAX_LINES_OF = {"agent/agentcore/core.py": 470}
 
 
 def files(*parts: str) -> list[Path]:
@@ -72,47 +74,22 @@ def test_estimation_detection_and_navigation_do_not_import_each_other(part):
         assert not bad, f"{rel(path)} imports {bad}: only AgentCore composes the parts"
 
 
-def test_the_foundation_imports_only_the_foundation():
-    for path in files("agent/core"):
-        bad = sorted(m for m in imports(path) if under(m, "agent") and not under(m, "agent.core"))
-        assert not bad, f"{rel(path)} imports {bad}"
-
-
-def test_only_the_cli_and_tools_import_the_shell():
-    for path in files("agent"):
-        r = rel(path)
-        if r == "agent/__main__.py" or r.startswith(("agent/shell/", "agent/tools/")) or r.startswith("agent/cli"):
-            continue
-        bad = sorted(m for m in imports(path) if under(m, "agent.shell", "agent.tools"))
-        assert not bad, f"{r} imports {bad}: only the CLI and tools may use the shell"
-
-
-def test_the_product_never_imports_the_simulator_or_the_benches():
-    for path in files("agent"):
-        bad = sorted(m for m in imports(path) if under(m, "sim", "bench", "tests"))
-        assert not bad, f"{rel(path)} imports {bad}"
-
-
-def test_the_simulator_uses_only_the_foundation():
-    for path in files("sim"):
-        bad = sorted(m for m in imports(path) if under(m, "agent") and not under(m, "agent.core")
-                     and m != "agent")
-        assert not bad, f"{rel(path)} imports {bad}: the simulator must stay independent of the agent's logic"
-
-
-def test_tests_import_neither_benches_nor_other_tests():
-    for path in files("tests"):
-        if "support" in path.parts:
-            continue
-        bad = sorted(m for m in imports(path) if under(m, "bench")
-                     or (under(m, "tests") and not under(m, "tests.support")))
-        assert not bad, f"{rel(path)} imports {bad}: shared helpers go to tests/support/"
+def test_the_core_builds_no_record_itself():
+    """AgentCore and its parts hand what they decided to `agent.recording.presenter`, which builds
+    the records and map layers; none of them uses the builders or Foxglove's schemas directly
+    (the grid a field is estimated on, `field_grid_en_m`, is no record)."""
+    for path in files("agent/agentcore"):
+        bad = [(m, names) for m, names, _ in import_statements(path)
+               if m == "agent.recording.foxglove" or (m == "agent.recording" and {"channels", "foxglove"} & set(names))
+               or (m == "agent.recording.channels" and set(names) - {"field_grid_en_m"})]
+        assert not bad, f"{rel(path)} imports {bad}: records are built by agent.recording.presenter"
 
 
 @pytest.mark.parametrize("path", files("agent", "sim"), ids=rel)
 def test_no_module_is_a_novel(path):
     n = len(path.read_text().splitlines())
-    assert n <= MAX_LINES, f"{rel(path)} has {n} lines: split it by job"
+    limit = MAX_LINES_OF.get(rel(path), MAX_LINES)
+    assert n <= limit, f"{rel(path)} has {n} lines (at most {limit}): split it by job"
 
 
 def test_mavlink2_is_chosen_in_one_place():

@@ -3,6 +3,7 @@ error base naming the machine, the event and the state."""
 
 import pytest
 
+from agent.agentcore.core import TABLE as CORE, AgentCore, CoreError
 from agent.core.machine import ANY, ProtocolError, Table, Transition
 from agent.detection import SurfacingDetector
 from agent.detection.machine import TABLE as DETECTOR, DetectorError
@@ -15,7 +16,8 @@ from agent.navigation.plan_watch import PlanWatch
     (DETECTOR, SurfacingDetector, DetectorError),
     (CLIENT, MissionClient, MissionError),
     (SCHEDULER, MissionScheduler, SchedulerError),
-], ids=["detector", "mission client", "scheduler"])
+    (CORE, AgentCore, CoreError),
+], ids=["detector", "mission client", "scheduler", "agent core"])
 def test_every_row_is_run_by_a_method_of_its_machine(table, machine, error):
     assert issubclass(error, ProtocolError) and table.error is error
     assert all(isinstance(row, Transition) and callable(getattr(machine, row.action)) for row in table.rows)

@@ -3,7 +3,7 @@
 The core submits jobs (`UpdateJob` at a surfacing, `LearnJob` after it, `ReplanJob` when the
 operator's plan was adopted); a driver runs `EstimationWorker.run(job)` -- live on one worker
 thread, in replay inline -- strictly in order, and gives the result back to
-`AgentCore.on_result`. The worker owns the estimator: nothing else touches it.
+`AgentCore.handle` as `EstimationDone`. The worker owns the estimator: nothing else touches it.
 
 Never raises, never keeps a bad state: each job works on a copy of the estimate and commits it
 only when everything came out finite; otherwise the last good estimate stays and the result

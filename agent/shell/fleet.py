@@ -6,7 +6,7 @@ entry -- a folder of its driftnav recordings (MCAP, any number of sessions), a g
 file -- put there from shore by whatever carries it (rsync over a radio link, files mailed over
 Iridium). Every `fleet_poll_s` the agent looks again: an entry whose files changed (names,
 sizes, modification times) is read again, and its dives not handed in before go to the core
-(`AgentCore.handle_fleet_dive`, `agent.agentcore.fleet`), which takes them into the estimate.
+(`FleetDiveReceived` into `AgentCore.handle`, `agent.agentcore.fleet`), which takes them into the estimate.
 
 A driftnav recording's dives are its `/driftnav/cycle` records (the track, its frame's
 `driftnav.origin` metadata and `surface_unix_s`): read without decoding its MAVLink, and only
