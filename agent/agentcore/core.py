@@ -93,6 +93,7 @@ class AgentCore:
         self._clock = BootClock()
         self.detector = SurfacingDetector(DetectorConfig(**detector), clock=self._clock)
         self.phase = Phase.FROM_LOG if steering is False else Phase.LIVE
+        self._rows = ROWS[self.phase]
         self.steering = (not config.passive) if steering is None else bool(steering)
         self.scheduler: sched.MissionScheduler | None = None
         self._intended = intended
@@ -122,7 +123,15 @@ class AgentCore:
     def handle(self, event, t_ns: int) -> list:
         """Take one input (`agent.agentcore.inputs`) at the driver's time `t_ns`; the actions
         to carry out, in order. `CoreError` for an input the phase has no row for."""
-        return TABLE.fire(self, type(event), event, t_ns)
+        found = self._rows.get(type(event))    # TABLE's rows of the phase: every packet comes this way
+        if found is None:
+            raise CoreError(TABLE.machine, type(event), self.phase)
+        row, action = found
+        if not row.targets:
+            return action(self, event, t_ns)
+        out = TABLE.run(self, row, event, t_ns)    # a change of phase: entered and checked by the table
+        self._rows = ROWS[self.phase]
+        return out
 
     # ----------------------------------------------------------------- public state
     @property
@@ -251,7 +260,7 @@ class AgentCore:
 
     def _on_frame(self, ev: FrameGiven, t_ns: int) -> list:
         if self.frame is not None:
-            raise CoreError("agent core", FrameGiven, self.phase, f": the frame is already {self.frame}")
+            raise ValueError(f"AgentCore: FrameGiven, but the frame is already {self.frame}")
         self._frame = ev.frame
         return [AddMetadata(*presenter.origin(ev.frame))]
 
@@ -308,7 +317,8 @@ class AgentCore:
             out.append(AddMetadata(*presenter.autopilot(ident)))
         if self.scheduler is None and self.steering and kind == "HEARTBEAT":
             self._start_mission(msg.get_srcComponent())
-        out += self._schedule(sched.Heard(msg), now)
+        if self.scheduler is not None:
+            out += self._schedule(sched.Heard(msg), now)
         if kind == "MISSION_CURRENT":
             self.mission_current = int(msg.seq)
         elif self.recording and kind == "GPS_RAW_INT":
@@ -463,3 +473,6 @@ TABLE = Table("agent core", (
     Transition(Phase.FROM_LOG, GoLive, (Phase.LIVE,), "_on_go_live"),
     Transition(Phase.FROM_LOG, EndOfLog, (Phase.ENDED,), "_on_end_of_log"),
 ), state_attr="phase", error=CoreError)
+# TABLE looked up once: phase -> input type -> (row, action)
+ROWS = {phase: {row.event: (TABLE.row(phase, row.event), getattr(AgentCore, TABLE.row(phase, row.event).action))
+                for row in TABLE.rows if TABLE.row(phase, row.event)} for phase in Phase}
