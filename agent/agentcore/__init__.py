@@ -1,4 +1,4 @@
-"""The agent's pure core: `AgentCore` (messages and results in, actions out) and its parts."""
+"""The agent's pure core: `AgentCore` (typed inputs in, actions out) and its parts."""
 
 from agent.agentcore.actions import AddMetadata, Log, Record, RecordRaw, Rotate, Send, Submit, SummaryChanged
 from agent.agentcore.core import AgentCore

@@ -66,10 +66,12 @@ def cycle(index: int, up, frame, unix_offset_s: float | None, elapsed_ms: float 
             f"{pred_err:.0f} m (± {rec['predicted_drift_std_m']:.0f}); EM {up.result.em_iterations} it{models}")
     entries = [timing("update", index, elapsed_ms, update_ms=float(up.result.update_ms))]
     if frame is not None:
-        entries += [(channels.TOPIC_CYCLE, "driftnav.Cycle", rec),
-                    (channels.TOPIC_ESTIMATE, "driftnav.Estimate", channels.estimate_record(index, frame, c, mean, std)),
-                    field(frame, up.grid_en_m, up.grid_mean, up.grid_cov),
-                    (channels.TOPIC_TRACKS, foxglove.GEOJSON, foxglove.geojson(channels.tracks_geojson(frame, c, up.result)))]
+        entries.append((channels.TOPIC_CYCLE, "driftnav.Cycle", rec))
+        estimate = channels.estimate_record(index, frame, c, mean, std)
+        entries.append((channels.TOPIC_ESTIMATE, "driftnav.Estimate", estimate))
+        entries.append(field(frame, up.grid_en_m, up.grid_mean, up.grid_cov))
+        tracks = channels.tracks_geojson(frame, c, up.result)
+        entries.append((channels.TOPIC_TRACKS, foxglove.GEOJSON, foxglove.geojson(tracks)))
     return CycleShown(row, text, entries)
 
 
