@@ -3,14 +3,11 @@
 Theory of operation
 -------------------
 Every decision a test must pin down lives here or in the parts it composes; the drivers
-(`agent.shell.runtime` live, `agent.shell.resume`, `agent.shell.feed` for replay and the
-estimate behind `field` and `plot`) only move bytes and run the actions this returns
-(`agent.agentcore.actions`). One entry point, `handle(input, t_ns)`, takes every typed input
-(`agent.agentcore.inputs`: telemetry, an estimation result, a logged surfacing, recorded
-measurements, another vehicle's dive, a frame, a tick, the end of the log ...) at the driver's
-time `t_ns` (the core reads no clock). Which input the core takes in which `Phase` is the one
-table `TABLE` (`agent.core.machine`, as the detector, the mission client and the scheduler
-have theirs); an input without a row there raises `CoreError` naming the input and the phase.
+(`agent.shell.runtime` live, `agent.shell.resume`, `agent.shell.feed` for recordings) only move
+bytes and run the actions this returns (`agent.agentcore.actions`). One entry point,
+`handle(input, t_ns)`, takes every typed input (`agent.agentcore.inputs`) at the driver's time
+`t_ns` (the core reads no clock). Which input the core takes in which `Phase` is its one table
+`TABLE` (`agent.core.machine`); an input without a row raises `CoreError` naming input and phase.
 
 The road of one message (`Telemetry`): it is recorded raw (unless the driver keeps no
 recording, see `recording`); dropped if it is a duplicate or arrived late (`SequenceFilter`);
@@ -28,11 +25,9 @@ One owner per fact: the core owns the autopilot's identity (drivers read `identi
 `target_system`; a driver holding packets back hands them in as `AutopilotSeen`) and its clock
 offset (the `BootClock` from SYSTEM_TIME, handed to the detector, which only reads it).
 
-Phases: a core built with `steering=False` is fed from recordings (`FROM_LOG`: replay, resume's
-rebuild, the live core until it knows what to resume); resume then hands it `GoLive` (`LIVE`:
-steer unless passive), a replay `EndOfLog` (`ENDED`: only the results of jobs already submitted
-come after). Any other core is `LIVE` from the start; it steers (creates the scheduler and its
-mission client at the autopilot's HEARTBEAT) unless the config is passive.
+Phases: a core built with `steering=False` is fed from recordings (`FROM_LOG`) until `GoLive`
+(resume) or `EndOfLog` (replay); any other is `LIVE` from the start. A live core steers
+(creates the scheduler at the autopilot's HEARTBEAT) unless the config is passive.
 """
 
 from __future__ import annotations
@@ -215,7 +210,7 @@ class AgentCore:
             out.append(RecordRaw("in", raw if type(raw) is bytes else bytes(raw), publish_ns))
         try:
             if not self._seq.drop(msg, raw):
-                self._message(msg, t_ns / 1e9, publish_ns, out)
+                self._message(ev, t_ns / 1e9, publish_ns, out)
         except Exception as exc:  # one message the core cannot digest must never stop it
             self.failures += 1
             if self.failures & (self.failures - 1) == 0:   # 1st, 2nd, 4th ...: visible, never a flood
@@ -224,14 +219,11 @@ class AgentCore:
                                               f"so far); carrying on"))
         return out
 
-    def _on_autopilot_seen(self, ev: AutopilotSeen, t_ns: int) -> list:
-        return self._observe(ev.msg)
-
-    def _observe(self, msg) -> list:
-        """What `msg` tells of the autopilot's identity; a log line when it latches."""
+    def _on_autopilot_seen(self, ev: AutopilotSeen | Telemetry, t_ns: int) -> list:
+        """What the message tells of the autopilot's identity; a log line when it latches."""
         ident = self.identity
         was_known = ident.known
-        if not ident.observe(msg) or was_known:
+        if not ident.observe(ev.msg) or was_known:
             return []
         kind = mavlink.enums["MAV_TYPE"].get(ident.vehicle_type)
         return [Log(logging.INFO, f"autopilot is system {ident.system_id} "
@@ -273,8 +265,7 @@ class AgentCore:
         return []
 
     def _on_go_live(self, ev: GoLive, t_ns: int) -> list:
-        """Steer unless passive, and forget sequence counts (they moved on meanwhile) and the last
-        ground-station report's time (taken on the rebuild's clock)."""
+        """Steer unless passive; forget sequence counts and the last report's time (the rebuild's)."""
         self.steering = not self.config.passive
         self._seq.reset()
         self._gcs.reset()
@@ -298,16 +289,15 @@ class AgentCore:
         if isinstance(result, ReplanResult):
             if result.error:
                 return [Log(logging.ERROR, f"compensation of the adopted plan failed: {result.error}")]
-            if result.plan is not None:
-                return self._schedule(sched.PlanReady(result.plan, result.time_s, result.version), now)
-            return []
+            return [] if result.plan is None else \
+                self._schedule(sched.PlanReady(result.plan, result.time_s, result.version), now)
         raise TypeError(f"AgentCore: EstimationDone of an unknown result {type(result).__name__}")
 
     # ----------------------------------------------------------------- telemetry
-    def _message(self, msg, now: float, publish_ns: int | None, out: list) -> None:
+    def _message(self, ev: Telemetry, now: float, publish_ns: int | None, out: list) -> None:
         """One message past the sequence filter: its actions appended to `out`."""
-        ident = self.identity
-        out += self._observe(msg)
+        ident, msg = self.identity, ev.msg
+        out += self._on_autopilot_seen(ev, 0)
         target = self.target_system
         if target is None or msg.get_srcSystem() != target or msg.get_srcComponent() == COMPANION_COMPONENT:
             return  # only our autopilot steers the agent; never our own echoes
