@@ -74,6 +74,43 @@ def test_estimation_detection_and_navigation_do_not_import_each_other(part):
         assert not bad, f"{rel(path)} imports {bad}: only AgentCore composes the parts"
 
 
+def test_the_foundation_imports_only_the_foundation():
+    for path in files("agent/core"):
+        bad = sorted(m for m in imports(path) if under(m, "agent") and not under(m, "agent.core"))
+        assert not bad, f"{rel(path)} imports {bad}"
+
+
+def test_only_the_cli_and_tools_import_the_shell():
+    for path in files("agent"):
+        r = rel(path)
+        if r == "agent/__main__.py" or r.startswith(("agent/shell/", "agent/tools/")) or r.startswith("agent/cli"):
+            continue
+        bad = sorted(m for m in imports(path) if under(m, "agent.shell", "agent.tools"))
+        assert not bad, f"{r} imports {bad}: only the CLI and tools may use the shell"
+
+
+def test_the_product_never_imports_the_simulator_or_the_benches():
+    for path in files("agent"):
+        bad = sorted(m for m in imports(path) if under(m, "sim", "bench", "tests"))
+        assert not bad, f"{rel(path)} imports {bad}"
+
+
+def test_the_simulator_uses_only_the_foundation():
+    for path in files("sim"):
+        bad = sorted(m for m in imports(path) if under(m, "agent") and not under(m, "agent.core")
+                     and m != "agent")
+        assert not bad, f"{rel(path)} imports {bad}: the simulator must stay independent of the agent's logic"
+
+
+def test_tests_import_neither_benches_nor_other_tests():
+    for path in files("tests"):
+        if "support" in path.parts:
+            continue
+        bad = sorted(m for m in imports(path) if under(m, "bench")
+                     or (under(m, "tests") and not under(m, "tests.support")))
+        assert not bad, f"{rel(path)} imports {bad}: shared helpers go to tests/support/"
+
+
 def test_the_core_builds_no_record_itself():
     """AgentCore and its parts hand what they decided to `agent.recording.presenter`, which builds
     the records and map layers; none of them uses the builders or Foxglove's schemas directly
