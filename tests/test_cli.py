@@ -72,8 +72,9 @@ def test_a_refused_tcp_connection_names_the_url():
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]      # bound, never listening: a connection is refused
-        refused(run_cli("run", "--connect", f"tcp:127.0.0.1:{port}", timeout=180),
-                f"--connect tcp:127.0.0.1:{port}", "refused")
+        proc = run_cli("run", "--connect", f"tcp:127.0.0.1:{port}", timeout=180)
+        refused(proc, f"--connect tcp:127.0.0.1:{port}", "refused")
+        assert proc.stdout == ""           # pymavlink's own retry lines go to the log, not stdout
 
 
 def test_a_recorded_file_is_not_a_live_link(tmp_path):

@@ -42,9 +42,11 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import functools
 import hashlib
 import hmac
+import io
 import logging
 import math
 import os
@@ -127,6 +129,19 @@ def _describe_packet(buf: bytes) -> str:
     return f"{sysid}/{comp} {cls.msgname if cls else f'msg {msgid}'}"
 
 
+class _DebugLines(io.TextIOBase):
+    """A stdout whose every finished line becomes a debug log line (print writes in pieces)."""
+
+    def __init__(self, fmt: str):
+        self.fmt, self._pending = fmt, ""
+
+    def write(self, text: str) -> int:
+        *lines, self._pending = (self._pending + text).split("\n")
+        for line in filter(None, map(str.strip, lines)):
+            log.debug(self.fmt, line)
+        return len(text)
+
+
 class Link:
     """A pymavlink connection wired into the event loop.
 
@@ -187,9 +202,11 @@ class Link:
         if self.url.startswith(("serial:", "/dev/")):      # pymavlink takes the device and the baud apart
             ep = parse_connect(self.url)
             device, baud = ep.device, ep.baud
-        self.conn = mavutil.mavlink_connection(device, baud=baud, source_system=self.target_system or 1,
-                                               source_component=COMPANION_COMPONENT, autoreconnect=True,
-                                               dialect="ardupilotmega")
+        # pymavlink prints each refused TCP attempt ("... sleeping") to stdout: into the log instead
+        with contextlib.redirect_stdout(_DebugLines(f"{self.url}: %s (pymavlink)")):
+            self.conn = mavutil.mavlink_connection(device, baud=baud, source_system=self.target_system or 1,
+                                                   source_component=COMPANION_COMPONENT, autoreconnect=True,
+                                                   dialect="ardupilotmega")
         self.conn.mav.robust_parsing = True
         _grow_receive_buffer(getattr(self.conn, "port", None))
         if self.signing_key is not None:
