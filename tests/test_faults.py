@@ -468,9 +468,11 @@ def test_process_loss_duplicates_reordering_corruption_and_bad_fixes(tmp_path):
 def test_process_reboot_mid_dive_and_link_silent_for_an_hour(tmp_path):
     """The autopilot reboots mid-dive (boot time restarts); later the link is down for 6000 s of
     simulated time (3 s of wall time, longer than the agent's 2 s link watchdog: it reconnects).
-    The dive with the reboot and the one spanning the silence give no cycle; all others do."""
+    The dive with the reboot and the one spanning the silence give no cycle; all others do.
+    Which dives the faults fall on depends on the legs the agent's plans set (they land in wall
+    time): a faulted cycle and the next can cover all of the first five, so a sixth is flown."""
     reboot_s, silence_s, silence_len = 14000.0, 22000.0, 6000.0
-    out = _run(tmp_path, 5, ["--reboot-at", str(reboot_s), "--silence-at", str(silence_s),
+    out = _run(tmp_path, 6, ["--reboot-at", str(reboot_s), "--silence-at", str(silence_s),
                              "--silence-s", str(silence_len)], agent_top={"link_quiet_s": 2.0})
     doc, summary, text = out["truth_data"], out["summary_data"], out["agent_log_text"]
     assert doc["reboots_s"] and doc["silences_s"] == [[silence_s, silence_s + silence_len]]
