@@ -244,7 +244,10 @@ def test_unwritable_log_dir_and_full_disk_do_not_stop_the_agent(tmp_path):
     a = popen(agent_cmd(p1, "--passive", "--log-dir", blocker / "logs", "--summary-json", tmp_path / "a.json"), out["a"])
     b = popen(agent_cmd(p2, "--passive", "--log-dir", full, "--summary-json", tmp_path / "b.json"), out["b"],
               preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit)))
-    time.sleep(0.6)
+    # the simulator waits for a's heartbeat; b, only copied to, must be listening before it starts
+    deadline = time.monotonic() + 120.0
+    while not all("link open on" in out[k].read_text() for k in ("a", "b")) and time.monotonic() < deadline:
+        time.sleep(0.1)
     sim = popen(sim_cmd(p1, tmp_path / "truth.json", "--cycles", 2, "--out", f"udpout:127.0.0.1:{p2}"), out["sim"])
     try:
         sim_rc = sim.wait(120)
