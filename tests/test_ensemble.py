@@ -98,34 +98,61 @@ def test_the_mixture_has_the_moments_of_samples_drawn_from_it():
     mean, cov = mixture(w, means, covs)
     np.testing.assert_allclose(mean, draws.mean(axis=0), atol=1.5)
     np.testing.assert_allclose(cov, np.cov(draws.T), rtol=0.02, atol=30)
+    # centred elsewhere (another set of weights for the mean): the draws' second moment about that point
+    point, about = mixture(w, means, covs, mean_weights=[0.2, 0.5, 0.3])
+    np.testing.assert_allclose(point, [0.2, 0.5, 0.3] @ means)
+    dev = draws - point
+    np.testing.assert_allclose(about, dev.T @ dev / len(draws), rtol=0.02, atol=30)
 
 
 def test_each_forecast_is_the_mixture_of_the_members_calibrated_forecasts_with_the_weights_from_earlier_dives():
-    """Prequential: dive k's forecast and its score use dives 0..k-1 only; the members are exactly
-    the CurrentEstimators their options build; a member's density is the Student-t of its errors."""
+    """Prequential: dive k's forecast and its scores use dives 0..k-1 only; the members are exactly
+    the CurrentEstimators their options build; a member's density is the Student-t of its errors,
+    and the forecast's mean is weighted by each member's mean scored under the forecast's own
+    covariance (the same Student-t for every member, so only the means count)."""
     cycles = glider_dives(DoubleGyre(0.2, 60e3, 0.3, (5e3, -8e3)), 5)
     ens = Ensemble(members=("persistence", "static"), learn_every=0, forgetting=0.8, calibration_dof=4.0)
     alone = {m: CurrentEstimator(ens.member_config(m)) for m in ens.members}
-    log_w, z2_sum, n = np.log(ens.prior_), np.zeros(2), 0
+    log_w, log_f, z2_sum, n = np.log(ens.prior_), np.log(ens.prior_), np.zeros(2), 0
+
+    def normalised(log):
+        w = np.exp(log - log.max())
+        return w / w.sum()
+
     for k, cycle in enumerate(cycles):
-        w = np.exp(log_w - log_w.max())
-        w /= w.sum()
+        w, f = normalised(log_w), normalised(log_f)
         np.testing.assert_allclose(list(ens.weights_.values()), w, rtol=1e-9)
+        np.testing.assert_allclose(list(ens.forecast_weights_.values()), f, rtol=1e-9)
         scale = (4.0 + z2_sum) / (4.0 + 2 * n)
         res = ens.add_cycle(cycle)
         own = [alone[m].add_cycle(cycle) for m in ens.members]
         dof = 4.0 + 2 * n
-        mean, cov = mixture(w, [r.predicted_drift_en_m for r in own],
-                            [s * dof / (dof - 2) * r.predicted_drift_cov_m2 for s, r in zip(scale, own)])
+        means = np.array([r.predicted_drift_en_m for r in own])
+        mean = f @ means
+        cov = sum(wi * (s * dof / (dof - 2) * r.predicted_drift_cov_m2 + np.outer(m - mean, m - mean))
+                  for wi, s, r, m in zip(w, scale, own, means))
         np.testing.assert_allclose(res.predicted_drift_en_m, mean, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(res.predicted_drift_cov_m2, cov, rtol=1e-9)
         if k:   # the first dive had nothing to be forecast from: it is not scored
             lp = [multivariate_t(r.predicted_drift_en_m, s * r.predicted_drift_cov_m2, df=dof).logpdf(cycle.drift_en_m)
                   for s, r in zip(scale, own)]
             log_w = 0.8 * (log_w - log_w.max()) + lp
+            lf = [multivariate_t(m, cov, df=dof).logpdf(cycle.drift_en_m) for m in means]
+            log_f = 0.8 * (log_f - log_f.max()) + lf
             errors = [cycle.drift_en_m - r.predicted_drift_en_m for r in own]
             z2_sum += [e @ np.linalg.solve(r.predicted_drift_cov_m2, e) for e, r in zip(errors, own)]
             n += 1
+    # the field mixes the members with the density weights; a drift forecast's mean with the forecast weights
+    track_t = np.array([0.0, 3600.0, 7200.0]) + ens.latest_time_s_
+    track = np.array([[0.0, 0.0], [1e3, 0.0], [2e3, 0.0]])
+    each = [alone[m].predict_drift(track_t, track) for m in ens.members]
+    np.testing.assert_allclose(ens.predict_drift(track_t, track)[0],
+                               np.tensordot(list(ens.forecast_weights_.values()), [e[0] for e in each], axes=1),
+                               rtol=1e-9, atol=1e-9)
+    own_only = Ensemble(members=("persistence", "static"), learn_every=0, forecast_score="own")
+    for cycle in cycles:
+        own_only.add_cycle(cycle)
+    assert own_only.forecast_weights_ == own_only.weights_ == pytest.approx(ens.weights_, rel=1e-9)
 
 
 def test_the_weights_find_the_member_whose_world_it_is():

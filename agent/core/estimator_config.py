@@ -35,6 +35,10 @@ CONSTITUENTS = ("M2", "S2", "K1", "O1", "inertial")
 # Length scales scanned before optimising: log-spaced over the 10-250 km of ocean mesoscale fields.
 LENGTH_GRID_M = (15e3, 25e3, 40e3, 60e3, 100e3, 150e3, 250e3)
 COMBINE_RULES = ("bma", "stacking")
+# What weights the means of the ensemble's drift forecasts: each member's forecast mean scored
+# under the ensemble's own forecast covariance ("shared": the mean alone counts), or the member's
+# own calibrated density ("own": the weights of the field and of every covariance).
+FORECAST_SCORES = ("shared", "own")
 FORGETTING = 0.8         # dynamic model averaging: the weights remember about 1 / (1 - 0.8) = 5 dives
 CALIBRATION_DOF = 4.0    # strength of the calibration prior (inverse-gamma, mean scale 1), in chi-square dof
 PRIOR_DIVES = 2.0        # strength of the stacking prior, in dives
@@ -119,11 +123,14 @@ class EnsembleConfig:
 
     members : names from `MEMBERS`, at least one; combine : "bma" (dynamic model averaging with
     `forgetting` in (0, 1], 1 being plain Bayesian model averaging) or "stacking" (with a prior of
-    `prior_dives` dives); prior_weights : {name: weight} before any dive is scored (normalised;
+    `prior_dives` dives); forecast_score : what weights the drift forecasts' means: "shared" scores each
+    member's forecast mean under the ensemble's own forecast covariance, "own" uses the weights
+    of the field and the covariances (each member's own calibrated density); prior_weights : {name: weight} before any dive is scored (normalised;
     None: PRIOR_WEIGHTS); calibration_dof : each member's calibration prior, in chi-square dof."""
 
     members: tuple[str, ...] = option(DEFAULT_MEMBERS, Rule("list", choices=tuple(MEMBERS)))
     combine: str = option("bma", Rule("str", choices=COMBINE_RULES))
+    forecast_score: str = option("shared", Rule("str", choices=FORECAST_SCORES))
     prior_weights: dict | None = option(None, None)
     forgetting: float = option(FORGETTING, Rule("number", 0.0, 1.0, low_open=True))
     calibration_dof: float = option(CALIBRATION_DOF, Rule("number", 2.0, low_open=True))
@@ -140,6 +147,8 @@ class EnsembleConfig:
             raise ValueError(f"ensemble members repeat: {members}")
         if self.combine not in COMBINE_RULES:
             raise ValueError(f"unknown combine rule {self.combine!r}: expected one of {COMBINE_RULES}")
+        if self.forecast_score not in FORECAST_SCORES:
+            raise ValueError(f"unknown forecast_score {self.forecast_score!r}: expected one of {FORECAST_SCORES}")
         weights = self.weights
         if any(m not in weights for m in members) or not all(weights[m] > 0 for m in members):
             raise ValueError(f"prior_weights must give every member a positive weight, got {weights}")

@@ -107,12 +107,15 @@ def stacking_weights(log_densities: np.ndarray, prior: np.ndarray, prior_dives: 
     return w
 
 
-def mixture(weights, means, covs) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and covariance of a Gaussian mixture: means (K, ..., 2), covs (K, ..., 2, 2)."""
+def mixture(weights, means, covs, mean_weights=None) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and covariance of a Gaussian mixture: means (K, ..., 2), covs (K, ..., 2, 2).
+
+    With `mean_weights` the mean is sum_i mean_weights_i means_i instead, and the covariance the
+    mixture's second moment about it (its covariance plus the outer square of the shift)."""
     w = np.asarray(weights, dtype=np.float64)
     means = np.asarray(means, dtype=np.float64)
     covs = np.asarray(covs, dtype=np.float64)
-    mean = np.tensordot(w, means, axes=1)
+    mean = np.tensordot(w if mean_weights is None else np.asarray(mean_weights, dtype=np.float64), means, axes=1)
     dev = means - mean
     cov = np.tensordot(w, covs + dev[..., :, None] * dev[..., None, :], axes=1)
     return mean, cov
@@ -123,6 +126,7 @@ class _Fitted:
     members: tuple             # CurrentEstimator per member, in `Ensemble.members` order
     log_densities: np.ndarray  # (scored dives, K): each member's calibrated log predictive density
     z2: np.ndarray             # (scored dives, K): each member's squared standardised forecast error
+    mean_log_densities: np.ndarray = None   # (scored dives, K): each member's mean under the ensemble's forecast covariance
     results: tuple = ()
 
 
@@ -147,6 +151,7 @@ class Ensemble:
         e = self.config.ensemble
         self.members = tuple(e.members)
         self.combine = e.combine
+        self.forecast_score = e.forecast_score
         self.prior_weights = e.weights
         self.forgetting = float(e.forgetting)
         self.calibration_dof = float(e.calibration_dof)
@@ -168,7 +173,7 @@ class Ensemble:
         state = self.__dict__.get("_state")
         if state is None:
             empty = np.empty((0, len(self.members)))
-            state = _Fitted(tuple(CurrentEstimator(self.member_config(m)) for m in self.members), empty, empty)
+            state = _Fitted(tuple(CurrentEstimator(self.member_config(m)) for m in self.members), empty, empty, empty)
             self._state = state
         return state
 
@@ -189,21 +194,30 @@ class Ensemble:
             return dma_weights(log_densities, self.prior_, self.forgetting)
         return stacking_weights(log_densities, self.prior_, self.prior_dives)
 
-    def _now(self) -> tuple[np.ndarray, np.ndarray]:
-        """(weights, covariance scale per member) after every dive scored so far."""
+    def _now(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(weights, weights of the drift forecasts' means, covariance scale per member) after
+        every dive scored so far."""
         state = self._fitted()
         scale, dof = calibration(state.z2, self.calibration_dof)
-        return self._weights(state.log_densities), scale * dof / (dof - 2.0)
+        weights = self._weights(state.log_densities)
+        forecast = weights if self.forecast_score == "own" else self._weights(state.mean_log_densities)
+        return weights, forecast, scale * dof / (dof - 2.0)
 
     @property
     def weights_(self) -> dict[str, float]:
-        """Each member's weight now (from every dive scored so far)."""
+        """Each member's weight now (from its calibrated densities of every dive scored so far):
+        in the field and in every covariance."""
         return dict(zip(self.members, self._now()[0].tolist()))
+
+    @property
+    def forecast_weights_(self) -> dict[str, float]:
+        """Each member's weight now in the mean of a drift forecast (from its forecasts' means)."""
+        return dict(zip(self.members, self._now()[1].tolist()))
 
     @property
     def calibration_(self) -> dict[str, float]:
         """Each member's covariance scale now (> 1: it has been overconfident)."""
-        return dict(zip(self.members, self._now()[1].tolist()))
+        return dict(zip(self.members, self._now()[2].tolist()))
 
     @property
     def members_(self) -> dict[str, CurrentEstimator]:
@@ -248,8 +262,11 @@ class Ensemble:
 
     @property
     def hyperparameters_(self) -> dict[str, float]:
-        """The weights (`weight_<member>`), then the leading member's hyperparameters."""
-        return {f"weight_{m}": w for m, w in self.weights_.items()} | self.leader_.hyperparameters_
+        """The weights (`weight_<member>`), the forecast weights (`forecast_weight_<member>`), then
+        the leading member's hyperparameters."""
+        weights, forecast, _ = self._now()
+        return ({f"weight_{m}": float(w) for m, w in zip(self.members, weights)}
+                | {f"forecast_weight_{m}": float(w) for m, w in zip(self.members, forecast)} | self.leader_.hyperparameters_)
 
     # ----- updates -----
     def add_cycle(self, cycle: Cycle, learn: bool | None = None) -> CycleResult:
@@ -257,20 +274,24 @@ class Ensemble:
         calibrated forecasts with the weights before this dive; then the dive is scored.
         Atomic: on any exception the ensemble is unchanged."""
         state = self._fitted()
-        weights, cov_scale = self._now()
+        weights, forecast_weights, cov_scale = self._now()
         scale, dof = calibration(state.z2, self.calibration_dof)
         members = tuple(m.copy() for m in state.members)
         scored = members[0].n_cycles_ > 0   # the first dive had nothing to be forecast from
         results = [m.add_cycle(cycle, learn=learn) for m in members]
         mean, cov = mixture(weights, [r.predicted_drift_en_m for r in results],
-                            [c * r.predicted_drift_cov_m2 for c, r in zip(cov_scale, results)])
-        log_densities, z2 = state.log_densities, state.z2
+                            [c * r.predicted_drift_cov_m2 for c, r in zip(cov_scale, results)], forecast_weights)
+        log_densities, z2, mean_log_densities = state.log_densities, state.z2, state.mean_log_densities
         if scored:
-            dist = [mahalanobis2(cycle.drift_en_m, r.predicted_drift_en_m, r.predicted_drift_cov_m2) for r in results]
+            d = cycle.drift_en_m
+            dist = [mahalanobis2(d, r.predicted_drift_en_m, r.predicted_drift_cov_m2) for r in results]
             log_densities = np.vstack([log_densities, [student_log_density(d2 / c, ld + 2 * math.log(c), dof)
                                                        for (d2, ld), c in zip(dist, scale)]])
             z2 = np.vstack([z2, [d2 for d2, _ in dist]])
-        self._state = candidate = replace(state, members=members, log_densities=log_densities, z2=z2)
+            shared = [mahalanobis2(d, r.predicted_drift_en_m, cov) for r in results]
+            mean_log_densities = np.vstack([mean_log_densities, [student_log_density(d2, ld, dof) for d2, ld in shared]])
+        self._state = candidate = replace(state, members=members, log_densities=log_densities, z2=z2,
+                                          mean_log_densities=mean_log_densities)
         after = self._now()[0]
         lead = results[int(np.argmax(after))]
         result = replace(
@@ -309,9 +330,12 @@ class Ensemble:
         return self
 
     # ----- queries -----
-    def _mix(self, outputs) -> tuple[np.ndarray, np.ndarray]:
-        weights, cov_scale = self._now()
-        return mixture(weights, [o[0] for o in outputs], [c * o[1] for c, o in zip(cov_scale, outputs)])
+    def _mix(self, outputs, forecast: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """The members' (mean, cov) outputs mixed; `forecast`: a drift forecast, its mean weighted
+        by the forecast weights."""
+        weights, forecast_weights, cov_scale = self._now()
+        return mixture(weights, [o[0] for o in outputs], [c * o[1] for c, o in zip(cov_scale, outputs)],
+                       forecast_weights if forecast else None)
 
     def predict(self, points_en_m, time_s=None) -> tuple[np.ndarray, np.ndarray]:
         """Mixture mean (N, 2) and covariance (N, 2, 2) of the current at points, at `time_s`
@@ -324,7 +348,8 @@ class Ensemble:
 
     def predict_drift(self, track_time_s, track_en_m, vehicle: str = "") -> tuple[np.ndarray, np.ndarray]:
         """Mixture of the members' calibrated drift forecasts of a planned dive (of `vehicle`)."""
-        return self._mix([m.predict_drift(track_time_s, track_en_m, vehicle) for m in self._fitted().members])
+        return self._mix([m.predict_drift(track_time_s, track_en_m, vehicle) for m in self._fitted().members],
+                         forecast=True)
 
     def vehicle_errors(self, vehicle: str) -> dict[str, float]:
         """The leading member's learned speed scale and heading bias of a vehicle."""
