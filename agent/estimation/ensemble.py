@@ -18,8 +18,13 @@ prequential principle, Dawid 1984).
   (w^alpha): a member that has started to forecast well takes over within a few dives, which
   plain model averaging (alpha = 1) would not let it do after a poor start. Or stacking of
   predictive distributions (Yao, Vehtari, Simpson & Gelman 2018).
-- The forecast and the field are the mixture of the members' Gaussians: the weighted mean, and a
-  covariance that carries the members' disagreement.
+- Forecast weights: a density rewards the spread a member claims as much as where it centres.
+  The mean of a drift forecast is weighted instead by each member's mean scored under the
+  ensemble's own forecast covariance (the same Student-t for every member: only the means
+  differ), with the same averaging rule.
+- The field is the mixture of the members' Gaussians: the weighted mean, and a covariance that
+  carries the members' disagreement; a drift forecast is that mixture re-centred on the forecast
+  weights' mean.
 
 The maths is in docs/estimation.md ("Combining candidate priors"). The same habits as
 `CurrentEstimator`: the constructor stores, fitted state appears on first use, `copy()` is
@@ -271,7 +276,8 @@ class Ensemble:
     # ----- updates -----
     def add_cycle(self, cycle: Cycle, learn: bool | None = None) -> CycleResult:
         """Every member solves the dive; the result's forecast is the mixture of the members'
-        calibrated forecasts with the weights before this dive; then the dive is scored.
+        calibrated forecasts with the weights (and forecast weights) before this dive; then the
+        dive is scored, each member's density and its mean under that forecast's covariance.
         Atomic: on any exception the ensemble is unchanged."""
         state = self._fitted()
         weights, forecast_weights, cov_scale = self._now()
