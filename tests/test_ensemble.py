@@ -208,6 +208,8 @@ def test_make_estimator_builds_one_prior_or_the_ensemble_and_names_what_clashes(
         Ensemble(length_m=10e3)
     with pytest.raises(ValueError, match="unknown combine rule 'vote'"):
         Ensemble(combine="vote")
+    with pytest.raises(ValueError, match="unknown forecast_score 'median'"):
+        Ensemble(forecast_score="median")
     with pytest.raises(ValueError, match="forgetting must be in"):
         Ensemble(forgetting=1.5)
     assert set(MEMBERS) >= {"persistence", "static", "spacetime", "tidal", "tidal-persistence"}

@@ -58,6 +58,7 @@ def test_a_toml_table_becomes_the_config_the_estimator_is_built_from():
     {"time_model": "se", "constituents": ["M2", "K1", "inertial"], "latitude_deg": 43.0, "learn_every": 0},
     {"kernel": "helmholtz", "length_m": 20000.0, "fixed": ["length_m"], "learn_speed_scale": False},
     {"members": ["persistence", "static"], "combine": "stacking", "prior_dives": 3.0},
+    {"forecast_score": "own"},
 ])
 def test_the_flat_table_of_a_recording_reads_back_to_the_same_config(table):
     # the tables recordings have always stored (the options as given, lists from JSON)
@@ -67,7 +68,7 @@ def test_the_flat_table_of_a_recording_reads_back_to_the_same_config(table):
     assert (config.prior is None) == (not set(table) & {"time_model", "length_m"})
     for name, value in table.items():
         group = config.prior if name in ("time_model", "constituents", "length_m", "fixed") else \
-            config.ensemble if name in ("members", "combine", "prior_dives") else config
+            config.ensemble if name in ("members", "combine", "prior_dives", "forecast_score") else config
         assert getattr(group, name) == (tuple(value) if isinstance(value, list) else value)
 
 
