@@ -123,10 +123,11 @@ class EnsembleConfig:
 
     members : names from `MEMBERS`, at least one; combine : "bma" (dynamic model averaging with
     `forgetting` in (0, 1], 1 being plain Bayesian model averaging) or "stacking" (with a prior of
-    `prior_dives` dives); forecast_score : what weights the drift forecasts' means: "shared" scores each
-    member's forecast mean under the ensemble's own forecast covariance, "own" uses the weights
-    of the field and the covariances (each member's own calibrated density); prior_weights : {name: weight} before any dive is scored (normalised;
-    None: PRIOR_WEIGHTS); calibration_dof : each member's calibration prior, in chi-square dof."""
+    `prior_dives` dives); forecast_score : what weights the drift forecasts' means: "shared"
+    scores each member's forecast mean under the ensemble's own forecast covariance, "own" uses
+    the weights of the field and the covariances (each member's own calibrated density);
+    prior_weights : {name: weight} before any dive is scored (normalised; None: PRIOR_WEIGHTS);
+    calibration_dof : each member's calibration prior, in chi-square dof."""
 
     members: tuple[str, ...] = option(DEFAULT_MEMBERS, Rule("list", choices=tuple(MEMBERS)))
     combine: str = option("bma", Rule("str", choices=COMBINE_RULES))

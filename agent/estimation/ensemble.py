@@ -131,7 +131,7 @@ class _Fitted:
     members: tuple             # CurrentEstimator per member, in `Ensemble.members` order
     log_densities: np.ndarray  # (scored dives, K): each member's calibrated log predictive density
     z2: np.ndarray             # (scored dives, K): each member's squared standardised forecast error
-    mean_log_densities: np.ndarray = None   # (scored dives, K): each member's mean under the ensemble's forecast covariance
+    mean_log_densities: np.ndarray   # (scored dives, K): each member's mean under the ensemble's forecast's t
     results: tuple = ()
 
 
@@ -271,7 +271,8 @@ class Ensemble:
         the leading member's hyperparameters."""
         weights, forecast, _ = self._now()
         return ({f"weight_{m}": float(w) for m, w in zip(self.members, weights)}
-                | {f"forecast_weight_{m}": float(w) for m, w in zip(self.members, forecast)} | self.leader_.hyperparameters_)
+                | {f"forecast_weight_{m}": float(w) for m, w in zip(self.members, forecast)}
+                | self.leader_.hyperparameters_)
 
     # ----- updates -----
     def add_cycle(self, cycle: Cycle, learn: bool | None = None) -> CycleResult:
