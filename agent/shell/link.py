@@ -42,11 +42,9 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import contextlib
 import functools
 import hashlib
 import hmac
-import io
 import logging
 import math
 import os
@@ -58,11 +56,10 @@ from typing import Callable
 from pymavlink import mavutil
 
 from agent.core.mavlink import COMPANION_COMPONENT, mavlink, signing_key
+from agent.shell import udp
 from agent.shell.config import parse_connect
+from agent.shell.printed import stdout_to_log
 from agent.shell.shedding import BEHIND_S, URGENT, LinkStats, LoadShedder, StreamThrottle
-from agent.shell.udp import grow_receive_buffer as _grow_receive_buffer
-from agent.shell.udp import queued_bytes as _queued_bytes
-from agent.shell.udp import timestamped_udp_recv as _timestamped_udp_recv
 
 log = logging.getLogger("driftnav." + __name__.removeprefix("agent."))
 
@@ -129,19 +126,6 @@ def _describe_packet(buf: bytes) -> str:
     return f"{sysid}/{comp} {cls.msgname if cls else f'msg {msgid}'}"
 
 
-class _DebugLines(io.TextIOBase):
-    """A stdout whose every finished line becomes a debug log line (print writes in pieces)."""
-
-    def __init__(self, fmt: str):
-        self.fmt, self._pending = fmt, ""
-
-    def write(self, text: str) -> int:
-        *lines, self._pending = (self._pending + text).split("\n")
-        for line in filter(None, map(str.strip, lines)):
-            log.debug(self.fmt, line)
-        return len(text)
-
-
 class Link:
     """A pymavlink connection wired into the event loop.
 
@@ -202,13 +186,12 @@ class Link:
         if self.url.startswith(("serial:", "/dev/")):      # pymavlink takes the device and the baud apart
             ep = parse_connect(self.url)
             device, baud = ep.device, ep.baud
-        # pymavlink prints each refused TCP attempt ("... sleeping") to stdout: into the log instead
-        with contextlib.redirect_stdout(_DebugLines(f"{self.url}: %s (pymavlink)")):
+        with stdout_to_log(log, f"{self.url}: %s (pymavlink)"):      # it prints its TCP retries
             self.conn = mavutil.mavlink_connection(device, baud=baud, source_system=self.target_system or 1,
                                                    source_component=COMPANION_COMPONENT, autoreconnect=True,
                                                    dialect="ardupilotmega")
         self.conn.mav.robust_parsing = True
-        _grow_receive_buffer(getattr(self.conn, "port", None))
+        udp.grow_receive_buffer(getattr(self.conn, "port", None))
         if self.signing_key is not None:
             self.conn.setup_signing(self.signing_key, sign_outgoing=True,
                                     allow_unsigned_callback=lambda mav, msg_id: False)
@@ -216,7 +199,7 @@ class Link:
         self._udp = isinstance(self.conn, mavutil.mavudp)
         self._udp_server = self._udp and self.conn.udp_server
         if self._udp:
-            _timestamped_udp_recv(self.conn)
+            udp.timestamped_udp_recv(self.conn)
         if self._udp_server:
             self.peers = set()
         self._loop.add_reader(self.conn.fd, self._readable)
@@ -250,7 +233,7 @@ class Link:
         clean shutdown: True once nothing is left, False after `timeout_s` (wall)."""
         t_end = time.monotonic() + timeout_s
         while self.conn is not None and time.monotonic() < t_end:
-            if _queued_bytes(self.conn) == 0 and not self.conn.mav.buf_len() and not self._ahead:
+            if udp.queued_bytes(self.conn) == 0 and not self.conn.mav.buf_len() and not self._ahead:
                 return True
             self._readable()
             await asyncio.sleep(0)
@@ -260,7 +243,7 @@ class Link:
         lag = max(self._loop_lag_s, self._proc_lag_s)
         return LinkStats(self.received, self.delivered, self.shedder.shed, dict(self.shedder.shed_by_type),
                          self.rejected, self.batches, self._loop_lag_s, self._loop_lag_max_s, self._proc_lag_s,
-                         self._proc_lag_max_s, _queued_bytes(self.conn) if self.conn is not None else 0,
+                         self._proc_lag_max_s, udp.queued_bytes(self.conn) if self.conn is not None else 0,
                          self.shedder.level, lag > BEHIND_S, len(self._ahead))
 
     # ----- reading -----
@@ -405,7 +388,7 @@ class Link:
 
     def _quiet_for_s(self) -> float:
         """How long nothing arrived; 0 while packets wait unread (the agent is behind, not the link quiet)."""
-        if self.conn is not None and (_queued_bytes(self.conn) or self.conn.mav.buf_len()):
+        if self.conn is not None and (udp.queued_bytes(self.conn) or self.conn.mav.buf_len()):
             return 0.0
         return time.monotonic() - self.last_rx_s
 
@@ -458,7 +441,7 @@ class Link:
         newest = self._read_rx_ns if self._udp else self._newest_rx_ns
         if self.conn is None or newest is None:
             return 0.0
-        if _queued_bytes(self.conn) == 0 and not self.conn.mav.buf_len():
+        if udp.queued_bytes(self.conn) == 0 and not self.conn.mav.buf_len():
             return 0.0
         return max(0.0, (time.time_ns() - newest) / 1e9)
 
