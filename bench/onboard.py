@@ -70,7 +70,9 @@ async def run_agent(log_path: Path, out_dir: Path) -> dict:
     from agent.agentcore import AgentCore, EstimationWorker, LearnResult, UpdateResult
     from agent.core.config import AgentConfig
     from agent.recording.reader import open_recording
+    from agent.recording.records import Packet
     from agent.shell.driver import ActionRunner, timed_run
+    from agent.shell.feed import actions
     from agent.shell.runtime import ThreadSubmit
     from agent.shell.sinks import Fanout, close_recorder, open_recorder
     from agent.shell.web import StatusSink
@@ -131,12 +133,12 @@ async def run_agent(log_path: Path, out_dir: Path) -> dict:
             lags.append(1e3 * max(0.0, loop.time() - t - LAG_TICK_S))
 
     tick = asyncio.create_task(ticker())
-    n = 0
+    n = 0   # packets (a recording's items are other vehicles' dives too, where it took some in)
     t0, c0 = time.perf_counter(), time.process_time()
     batch = 0
-    for raw, msg in recording:      # as a live link hears them: on the host's clock
-        runner.run(core.handle(msg, raw.packet, time.monotonic_ns()))
-        n += 1
+    for item in recording:      # as a live link hears them: on the host's clock
+        runner.run(actions(core, item, time.monotonic_ns()))
+        n += type(item) is Packet
         batch += 1
         if batch >= BATCH:
             batch = 0
@@ -147,7 +149,8 @@ async def run_agent(log_path: Path, out_dir: Path) -> dict:
     await tick
     wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     close_recorder(recorder)
-    return {"messages": n, "cycles": len(core.cycles), "jobs": jobs, "rss_series": series, "lags_ms": lags,
+    return {"messages": n, "cycles": len(core.cycles), "fleet_dives": len(core.summary().get("fleet") or []),
+            "jobs": jobs, "rss_series": series, "lags_ms": lags,
             "wall_s": wall_s, "cpu_s": cpu_s, "callbacks": callbacks, "status_cycles": len(status.state()["cycles"])}
 
 

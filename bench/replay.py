@@ -39,6 +39,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from agent.recording.reader import open_recording
 from agent.recording.readers import DecodeStats
 from agent.recording.recorder import Recorder, versions
+from agent.recording.records import Packet
 from agent.shell.replay import replay
 from bench.report import utc_stamp, write_json
 from sim.autopilot import Autopilot, SimConfig
@@ -87,8 +88,9 @@ def pure_decode(path: Path) -> int:
 
 
 def our_decode(path: Path) -> int:
-    """Our reader and decoder alone (`open_recording`: what replay feeds the agent)."""
-    return sum(1 for _ in open_recording(path))
+    """Our reader and decoder alone (`open_recording`: what replay feeds the agent); the number
+    of packets among its items (a recording may also hold other vehicles' dives)."""
+    return sum(1 for item in open_recording(path) if type(item) is Packet)
 
 
 def timed(fn, *args, **kwargs):

@@ -65,15 +65,14 @@ def test_the_watch_hands_in_each_vehicles_dives_once_and_reads_an_entry_again_wh
     assert fifth[0].surface_unix_s > max(d.surface_unix_s for d in by_vehicle["sg541"])
 
 
-def test_a_fleet_members_estimate_takes_the_other_vehicles_dives_and_its_replay_reproduces_it(
-        fleet_folder, tmp_path):
-    """A vehicle running with the fleet's dives handed in before its own first surfacing: they
-    wait until it knows its frame and Unix time, go into its estimate each with its vehicle's
-    own unknowns, are recorded, and a replay of its recording rebuilds the same estimate."""
+@pytest.fixture(scope="module")
+def fleet_member(fleet_folder, tmp_path_factory):
+    """A vehicle's 3-cycle run with alpha's dives handed in before its first surfacing, recorded:
+    (its harness, alpha's dives, its MCAP, whether the dives waited for the frame)."""
     dives = [d for d in FleetWatch(fleet_folder).poll() if d.vehicle == "alpha"]
     config = AgentConfig(log_dir=None, learn_every=0, detector=THINNED)
     sim = sim_config(cycles=3)
-    mcap = tmp_path / "beta.mcap"
+    mcap = tmp_path_factory.mktemp("member") / "beta.mcap"
     box: list[Harness] = []
     rec = open_recorder(config, path=mcap,
                         clock_ns=lambda: int((sim.epoch_unix_s + (box[0].wall() if box else 0.0)) * 1e9))
@@ -82,10 +81,19 @@ def test_a_fleet_members_estimate_takes_the_other_vehicles_dives_and_its_replay_
         h = box[0]
         for d in dives:
             h.bed.runner.run(h.agent.handle_fleet_dive(d, 0))
-        assert h.agent.summary().get("fleet") is None     # no frame, no Unix time yet: they wait
+        waited = h.agent.summary().get("fleet") is None     # no frame, no Unix time yet: they wait
         h.run()
     finally:
         close_recorder(rec)
+    return h, dives, mcap, waited
+
+
+def test_a_fleet_members_estimate_takes_the_other_vehicles_dives_and_its_replay_reproduces_it(fleet_member):
+    """A vehicle running with the fleet's dives handed in before its own first surfacing: they
+    wait until it knows its frame and Unix time, go into its estimate each with its vehicle's
+    own unknowns, are recorded, and a replay of its recording rebuilds the same estimate."""
+    h, dives, mcap, waited = fleet_member
+    assert waited
     summary = h.agent.summary()
     rows = summary["fleet"]
     assert [r["vehicle"] for r in rows] == ["alpha"] * len(dives) and all(r["accepted"] for r in rows)
@@ -137,3 +145,16 @@ def test_run_refuses_a_fleet_that_is_no_folder(tmp_path, caplog):
             assert main(["run", "--connect", "udpin:127.0.0.1:14550", "--fleet", str(bad)]) == 2
         assert [r.getMessage() for r in caplog.records] == [f"--fleet {bad}: expected a folder of other vehicles' "
                                                              f"recordings"]
+
+
+def test_the_replay_and_onboard_benches_read_a_recording_with_fleet_dives(fleet_member, tmp_path):
+    """bench.replay's reader and bench.onboard's agent take the recording's items through
+    `open_recording`: its packets (as many as mcap's own reader finds) and alpha's dives."""
+    from bench.onboard import run_agent
+    from bench.replay import our_decode, pure_decode
+
+    h, dives, mcap, _ = fleet_member
+    assert our_decode(mcap) == pure_decode(mcap) > 0
+    res = asyncio.run(run_agent(mcap, tmp_path))
+    assert res["messages"] == pure_decode(mcap)
+    assert res["cycles"] == 3 and res["fleet_dives"] == len(dives)

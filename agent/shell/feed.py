@@ -30,6 +30,24 @@ def surfaced(item: Surfacing) -> Surfaced:
     return ev if item.speed_source is None else dataclasses.replace(ev, speed_source=item.speed_source)
 
 
+def actions(core: AgentCore, item, time_ns: int | None = None) -> list:
+    """The core's actions for one item of a recording at the item's time, or at `time_ns` (a
+    live link's host clock: bench.onboard); none for a sent packet."""
+    kind = type(item)
+    t_ns = item.time_ns if time_ns is None else time_ns
+    if kind is Packet:
+        return core.handle(item.msg, item.raw.packet, t_ns) if item.raw.direction == "in" else []
+    if kind is Surfacing:
+        return core.handle_surfacing(surfaced(item), t_ns, item.onboard_current_en_mps, dive=item.dive)
+    if kind is Frame:
+        return core.set_frame(item.frame)
+    if kind is Measurements:
+        return core.handle_measurements(item.time_s, item.en_m, item.current_en_mps, item.std_mps, t_ns)
+    if kind is FleetSurfacing:
+        return core.handle_fleet_dive(item.dive, t_ns)
+    raise TypeError(f"feed: {type(item).__name__} is no item of a recording")
+
+
 def feed(core: AgentCore, runner: ActionRunner, recording: Recording, *,
          on_packet: Callable[[Packet], object] | None = None, finish: bool = True) -> None:
     """Drive `core` with every item of `recording` (see the module docstring), its actions run by
@@ -37,22 +55,13 @@ def feed(core: AgentCore, runner: ActionRunner, recording: Recording, *,
     a true answer ends the feed at once. `finish`: end with the end of the log (replay)."""
     handle, run = core.handle, runner.run
     for item in recording:
-        kind = type(item)
-        if kind is Packet:
+        if type(item) is Packet:      # the hot path (every packet of a replay): `actions` inlined
             raw = item.raw
             if raw.direction == "in":
                 run(handle(item.msg, raw.packet, raw.log_time_ns))
             if on_packet is not None and on_packet(item):
                 return
-        elif kind is Surfacing:
-            run(core.handle_surfacing(surfaced(item), item.time_ns, item.onboard_current_en_mps, dive=item.dive))
-        elif kind is Frame:
-            run(core.set_frame(item.frame))
-        elif kind is Measurements:
-            run(core.handle_measurements(item.time_s, item.en_m, item.current_en_mps, item.std_mps, item.time_ns))
-        elif kind is FleetSurfacing:
-            run(core.handle_fleet_dive(item.dive, item.time_ns))
         else:
-            raise TypeError(f"feed: {type(item).__name__} is no item of a recording")
+            run(actions(core, item))
     if finish:
         run(core.finish(recording.clock_ns()))
