@@ -36,31 +36,55 @@ def grid_at(t, half_m=20e3, n=9):
     return np.column_stack([e.ravel(), nn.ravel(), np.full(e.size, t)])
 
 
-def test_the_kernel_splits_into_what_never_forgets_and_the_rest():
+def test_the_kernel_splits_into_what_the_basis_holds_and_the_rest():
     evolving = SpaceTime(Incompressible(30e3, 0.1), TimeSE(2 * DAY))
     tide = SpaceTime(Incompressible(300e3, 1e-4), Oscillation(12.42 * HOUR, 10 * DAY), label="M2")
     steady = Incompressible(30e3, 0.2, label="steady")
     long, short = split_kernel(Sum((Sum((steady, evolving)), tide)))
-    assert long == (steady,) and short == Sum((evolving, tide))
+    assert long == (steady, tide) and short == evolving
     assert split_kernel(steady) == ((steady,), None)
     assert split_kernel(evolving) == ((), evolving)
 
 
-def test_without_a_term_that_never_forgets_it_is_the_exact_gp():
-    """Space-time field, tides, a vehicle's linear unknowns: the same posterior as the exact GP,
-    only its factor kept by the rows within the horizon and the unknowns in information form."""
-    kernel = Sum((SpaceTime(Incompressible(25e3, 0.05), TimeSE(12 * HOUR)),
-                  SpaceTime(Incompressible(300e3, 1e-3, label="tide"), Oscillation(12.42 * HOUR, 2 * DAY), label="M2")))
-    rng = np.random.default_rng(3)
-    exact = FunctionalGP(kernel, DriftNoise(2e-3, 0.02, 0.01), linear_var=(0.09, 0.01))
-    scal = ScalableGP(kernel, DriftNoise(2e-3, 0.02, 0.01), linear_var=(0.09, 0.01))
-    times = np.sort(rng.uniform(0, 50 * DAY, 120))
+def add_random_dives(gps, rng, n=120, span_s=50 * DAY):
+    times = np.sort(rng.uniform(0, span_s, n))
     for t in times:
         nodes = np.column_stack([rng.uniform(-20e3, 20e3, (4, 2)), t + np.array([0.0, 1.0, 2.0, 3.0]) * HOUR])
         args = (nodes, rng.uniform(500, 3000, 4), rng.normal(0, 300, 2))
         kw = dict(fixed_var_m2=(50.0, 50.0), features=(1e4, 3e3, 0.0, 0.0), design=rng.normal(0, 3e3, (2, 2)))
-        exact.add(*args, **kw)
-        scal.add(*args, **kw)
+        for gp in gps:
+            gp.add(*args, **kw)
+    return times
+
+
+def test_an_oscillator_whose_amplitude_lasts_is_the_exact_gps_oscillation_with_an_endless_envelope():
+    """The basis's rotating oscillator (phi(x) (a cos wt + b sin wt)) beside a space-time field,
+    its amplitude's decorrelation time far beyond the record: the exact GP says the same."""
+    def kernel(tau_s):
+        return Sum((SpaceTime(Incompressible(25e3, 0.05), TimeSE(12 * HOUR)),
+                    SpaceTime(Incompressible(300e3, 2e-3), Oscillation(12.42 * HOUR, tau_s), label="M2")))
+    rng = np.random.default_rng(5)
+    noise = DriftNoise(2e-3, 0.02, 0.01)
+    exact = FunctionalGP(kernel(1e5 * DAY), noise, linear_var=(0.09, 0.01))
+    scal = ScalableGP(kernel(1e5 * DAY), noise, linear_var=(0.09, 0.01))
+    add_random_dives((exact, scal), rng)
+    assert scal.basis_size == 4 * 2 * 4          # a, b and their rates, 2 components, at 2 x 2 points
+    pts = grid_at(exact.latest_time_s, n=5)
+    (m1, c1), (m2, c2) = exact.predict(pts), scal.predict(pts)
+    np.testing.assert_allclose(m2, m1, rtol=1e-3, atol=1e-4 * np.abs(m1).max())
+    np.testing.assert_allclose(c2, c1, rtol=1e-3, atol=1e-4 * np.abs(c1).max())
+    for x, y in zip(exact.linear_posterior(), scal.linear_posterior()):
+        np.testing.assert_allclose(y, x, rtol=1e-3, atol=1e-4 * np.abs(x).max())
+
+
+def test_without_a_term_the_basis_holds_it_is_the_exact_gp():
+    """Space-time field, a vehicle's linear unknowns: the same posterior as the exact GP, only its
+    factor kept by the rows within the horizon and the unknowns in information form."""
+    kernel = SpaceTime(Incompressible(25e3, 0.05), TimeSE(12 * HOUR))
+    rng = np.random.default_rng(3)
+    exact = FunctionalGP(kernel, DriftNoise(2e-3, 0.02, 0.01), linear_var=(0.09, 0.01))
+    scal = ScalableGP(kernel, DriftNoise(2e-3, 0.02, 0.01), linear_var=(0.09, 0.01))
+    times = add_random_dives((exact, scal), rng)
     assert scal.basis_size == 0
     t_end = exact.latest_time_s
     for t in (t_end, t_end - 20 * DAY):   # now, and long ago (before the kept dense window)

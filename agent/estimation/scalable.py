@@ -37,17 +37,20 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import cho_solve, solve_triangular
+from scipy.linalg import cho_solve, lapack, solve_triangular
 
 from agent.estimation.gp import DRIFT, FunctionalGP, cholesky
-from agent.estimation.kernels import Kernel, SquaredExponential, Sum, as_matrix, with_time
+from agent.estimation.kernels import Kernel, SpaceTime, SquaredExponential, Sum, as_matrix, with_time
 from agent.estimation.noise import DriftNoise
 from agent.estimation.observations import MAX_POINTS, Observations
+from agent.estimation.time_factors import Oscillation
 
 GRID_SPACING = 0.5        # inducing points every this many length scales ...
 GRID_MARGIN = 1.5         # ... out to this many beyond the data
 GRID_GROWTH = 0.25        # a grid that must grow takes this share of the data's extent more on each side
 MAX_GRID_POINTS = 400     # per term (2 unknowns each); beyond, the spacing widens
+SMOOTH_OVER = 3.0         # a term whose length scale is this many times the data box's extent ...
+SMOOTH_GRID = 2           # ... has this many points a side, spanning the box
 GRID_JITTER = 1e-8        # relative, on K(Z, Z): the grid's Gram matrix is numerically singular
 
 
@@ -55,11 +58,19 @@ def _leaves(kernel: Kernel) -> list[Kernel]:
     return [t for k in kernel.terms for t in _leaves(k)] if isinstance(kernel, Sum) else [kernel]
 
 
+def oscillator(term: Kernel) -> bool:
+    """Whether a term is a spatial field times a quasi-periodic factor (a tidal constituent, the
+    inertial oscillation): the basis holds it as a rotating oscillator."""
+    return isinstance(term, SpaceTime) and isinstance(term.time, Oscillation) and \
+        isinstance(term.space, SquaredExponential)
+
+
 def split_kernel(kernel: Kernel) -> tuple[tuple[Kernel, ...], Kernel | None]:
-    """(the terms of the kernel's sum with an infinite horizon, the sum of the others or None)."""
+    """(the terms of the kernel's sum the basis holds: those with an infinite horizon and the
+    oscillators; the sum of the others or None)."""
     terms = _leaves(kernel)
-    long = tuple(t for t in terms if not math.isfinite(t.horizon_s))
-    short = tuple(t for t in terms if math.isfinite(t.horizon_s))
+    long = tuple(t for t in terms if not math.isfinite(t.horizon_s) or oscillator(t))
+    short = tuple(t for t in terms if t not in long)
     return long, (None if not short else short[0] if len(short) == 1 else Sum(short))
 
 
@@ -72,63 +83,117 @@ def _length_m(term: Kernel) -> float:
     return min(found)
 
 
+def _grid(term: Kernel, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(M, 3) inducing points (time 0) for a term around the box lo..hi: every GRID_SPACING
+    length scales out to GRID_MARGIN beyond it, or, for an oscillator (its length scale fixed,
+    a tide's hundreds of km) longer than SMOOTH_OVER times the box, SMOOTH_GRID points a side
+    spanning the box (over the box such a field is smooth: 2 x 2 points leave 3e-5 of its
+    variance out for a box an eighth of the scale, 3 x 3 points 1e-8)."""
+    length = _length_m(term)
+    if oscillator(term) and length > SMOOTH_OVER * float(np.max(hi - lo)):
+        a, b, counts = lo, hi, np.array([SMOOTH_GRID, SMOOTH_GRID])
+    else:
+        a, b = lo - GRID_MARGIN * length, hi + GRID_MARGIN * length
+        step = GRID_SPACING * length
+        counts = np.maximum(2, np.ceil((b - a) / step).astype(int) + 1)
+        while counts[0] * counts[1] > MAX_GRID_POINTS:
+            step *= 1.1
+            counts = np.maximum(2, np.ceil((b - a) / step).astype(int) + 1)
+    e, n = np.meshgrid(np.linspace(a[0], b[0], counts[0]), np.linspace(a[1], b[1], counts[1]))
+    return np.column_stack([e.ravel(), n.ravel(), np.zeros(e.size)])
+
+
 @dataclass(frozen=True)
 class Basis:
-    """The inducing grids of the terms that never forget, and the data box they were laid for."""
+    """The inducing grids of the terms the basis holds, and the data box they were laid for.
+
+    A term that never forgets is w(x) = phi(x) v; an oscillator `space * Oscillation(period, tau)`
+    is w(x, t) = phi(x) (a(t) cos wt + b(t) sin wt), phi its spatial field's loadings and each
+    amplitude of a and b a Matern-3/2 process of unit variance in time (its state: the value and
+    its rate, the rate loading no current), k(dt) = (1 + |dt| / tau) exp(-|dt| / tau): the
+    Gaussian envelope's curvature at 0, so what a few days of dives say is kept as long. Its
+    coefficients are [a; b; a'; b'], 8 per inducing point."""
 
     terms: tuple
-    grids: tuple        # (M_j, 3) points (time 0: these terms do not depend on it)
+    grids: tuple        # (M_j, 3) points (time 0: the spatial part does not depend on it)
     factors: tuple      # L_j, lower Cholesky factor of K_j(Z_j, Z_j) (with jitter)
     box: tuple          # (east0, north0, east1, north1) of the data the grids cover
 
     @property
     def size(self) -> int:
-        return sum(2 * len(z) for z in self.grids)
+        return sum(2 * len(z) * (4 if oscillator(t) else 1) for t, z in zip(self.terms, self.grids))
 
     @classmethod
     def around(cls, terms, lo: np.ndarray, hi: np.ndarray) -> "Basis":
         grids, factors = [], []
         for term in terms:
-            length = _length_m(term)
-            a, b = lo - GRID_MARGIN * length, hi + GRID_MARGIN * length
-            step = GRID_SPACING * length
-            counts = np.maximum(2, np.ceil((b - a) / step).astype(int) + 1)
-            while counts[0] * counts[1] > MAX_GRID_POINTS:
-                step *= 1.1
-                counts = np.maximum(2, np.ceil((b - a) / step).astype(int) + 1)
-            e, n = np.meshgrid(np.linspace(a[0], b[0], counts[0]), np.linspace(a[1], b[1], counts[1]))
-            z = np.column_stack([e.ravel(), n.ravel(), np.zeros(e.size)])
-            kzz = as_matrix(term.cov(z, z))
+            z = _grid(term, lo, hi)
+            kzz = as_matrix(_spatial(term).cov(z, z))
             kzz[np.diag_indices_from(kzz)] += GRID_JITTER * float(np.mean(np.diag(kzz)))
             grids.append(z)
             factors.append(cholesky(kzz))
         return cls(tuple(terms), tuple(grids), tuple(factors), (*lo, *hi))
 
+    @property
+    def rates(self) -> np.ndarray:
+        """(size,) 1 / tau of each oscillator amplitude's value coefficient (0 elsewhere: a term
+        that never forgets, the rates themselves)."""
+        out = []
+        for t, z in zip(self.terms, self.grids):
+            m = 2 * len(z)
+            out.append(np.concatenate([np.full(2 * m, 1.0 / t.time.tau_s), np.zeros(2 * m)])
+                       if oscillator(t) else np.zeros(m))
+        return np.concatenate(out)
+
     def covers(self, nodes: np.ndarray) -> bool:
         e0, n0, e1, n1 = self.box
         return bool(np.all((nodes[:, 0] >= e0) & (nodes[:, 0] <= e1) & (nodes[:, 1] >= n0) & (nodes[:, 1] <= n1)))
 
+    def _parts(self, points: np.ndarray, loadings):
+        """Per term, `loadings(term, spatial kernel, grid, factor)` (rows per point, point-major),
+        an oscillator's as [L cos wt, L sin wt] at the points' times."""
+        out = []
+        for t, z, f in zip(self.terms, self.grids, self.factors):
+            load = loadings(t, _spatial(t), z, f)
+            if oscillator(t):
+                wt = (2.0 * math.pi / t.time.period_s) * points[:, 2]
+                rows = load.shape[0] // len(points)
+                c, s = np.repeat(np.cos(wt), rows)[:, None], np.repeat(np.sin(wt), rows)[:, None]
+                load = np.hstack([load * c, load * s, np.zeros((load.shape[0], 2 * load.shape[1]))])
+            out.append(load)
+        return np.hstack(out)
+
     def phi(self, points: np.ndarray) -> np.ndarray:
         """(2N, size) loadings of w at points on the coefficients: K_j(x, Z_j) L_j^-T per term."""
-        return np.hstack([solve_triangular(f, as_matrix(t.cov(z, points)), lower=True).T
-                          for t, z, f in zip(self.terms, self.grids, self.factors)])
+        return self._parts(points, lambda t, k, z, f: solve_triangular(f, as_matrix(k.cov(z, points)), lower=True).T)
 
     def observe(self, nodes: np.ndarray, weights: np.ndarray) -> np.ndarray:
         """(2, size) loadings of one observation, sum_q w_q phi(node_q)."""
         return (weights[:, None, None] * self.phi(nodes).reshape(len(nodes), 2, -1)).sum(axis=0)
 
     def prior_gap(self, points: np.ndarray, phi: np.ndarray) -> np.ndarray:
-        """(2N, 2N) K_long(X, X) - phi phi^T: what the basis leaves out of the query's prior."""
-        exact = sum(as_matrix(t.cov(points, points)) for t in self.terms)
-        return exact - phi @ phi.T
+        """(2N, 2N) the terms' prior at X (an oscillator's: spatial times cos(w dt)) - phi phi^T:
+        what the basis leaves out of the query's prior."""
+        prior = np.zeros((2 * len(points), 2 * len(points)))
+        for t in self.terms:
+            k = as_matrix(_spatial(t).cov(points, points))
+            if oscillator(t):
+                dt = points[:, 2, None] - points[None, :, 2]
+                k *= np.kron(np.cos((2.0 * math.pi / t.time.period_s) * dt), np.ones((2, 2)))
+            prior += k
+        return prior - phi @ phi.T
 
     def stream(self, points: np.ndarray) -> np.ndarray:
         """(N, size) streamfunction loadings: cov(psi(x), w(Z_j)) L_j^-T per term."""
-        out = []
-        for t, z, f in zip(self.terms, self.grids, self.factors):
-            c = t.stream_cov(points, z).reshape(len(points), -1)   # (N, 2 M_j), point-major like as_matrix
-            out.append(solve_triangular(f, c.T, lower=True).T)
-        return np.hstack(out)
+        def load(t, k, z, f):
+            c = k.stream_cov(points, z).reshape(len(points), -1)   # (N, 2 M_j), point-major like as_matrix
+            return solve_triangular(f, c.T, lower=True).T
+        return self._parts(points, load)
+
+
+def _spatial(term: Kernel) -> Kernel:
+    """The spatial kernel of a term the basis holds."""
+    return term.space if oscillator(term) else term
 
 
 class ScalableGP(Observations):
@@ -164,7 +229,54 @@ class ScalableGP(Observations):
         self._lam = np.diag(np.concatenate([np.ones(p - self.n_linear), 1.0 / self.linear_var]))
         self._eta = np.zeros(p)
         self._tail = (0, np.empty((0, 0)), np.empty((0, p)))   # (t0, L[t0:, t0:], V[t0:]) of the factored rows
+        self._state_time_s = -math.inf                         # the time (Lambda, eta) are the state at
         self._solved()
+
+    def _advance(self, time_s: float) -> None:
+        """(Lambda, eta) carried to `time_s`, the Kalman filter's prediction step: each oscillator
+        amplitude's (value, rate / lambda), lambda = 1 / tau, moves by the Matern-3/2 transition
+        A = e^-x [[1 + x, x], [-x, 1 - x]], x = lambda dt, and gains Q = I - A A^T; through the
+        covariance (Cholesky inverses, P^3 for the few tens of unknowns the basis holds)."""
+        dt = time_s - self._state_time_s
+        rates = self._basis.rates if self._basis is not None else np.zeros(0)
+        v = np.flatnonzero(rates)
+        if math.isfinite(dt) and dt > 0 and len(v):
+            d = self._rate_index(v)
+            x = rates[v] * dt
+            e = np.exp(-x)
+            a = np.stack([[e * (1 + x), e * x], [-e * x, e * (1 - x)]])      # (2, 2, n)
+            c = cholesky(self._lam)
+            cov, info = lapack.dpotri(c, lower=1)
+            cov = np.tril(cov) + np.tril(cov, -1).T
+            mean = cho_solve((c, True), self._eta)
+            for m in (cov, cov.T):                       # rows, then columns: A cov A^T
+                top, bottom = m[v].copy(), m[d].copy()
+                m[v] = a[0, 0][:, None] * top + a[0, 1][:, None] * bottom
+                m[d] = a[1, 0][:, None] * top + a[1, 1][:, None] * bottom
+            mv, md = mean[v].copy(), mean[d].copy()
+            mean[v], mean[d] = a[0, 0] * mv + a[0, 1] * md, a[1, 0] * mv + a[1, 1] * md
+            q = np.eye(2)[:, :, None] - np.einsum("ikn,jkn->ijn", a, a)
+            cov[v, v] += q[0, 0]
+            cov[d, d] += q[1, 1]
+            cov[v, d] += q[0, 1]
+            cov[d, v] += q[1, 0]
+            c = cholesky(cov)
+            lam, info = lapack.dpotri(c, lower=1)
+            self._lam = np.tril(lam) + np.tril(lam, -1).T
+            self._eta = self._lam @ mean
+        self._state_time_s = max(self._state_time_s, time_s)
+
+    def _rate_index(self, v: np.ndarray) -> np.ndarray:
+        """The rate coefficient of each oscillator value coefficient `v` (2m on, in its term's block)."""
+        out = np.empty_like(v)
+        start = 0
+        for t, z in zip(self._basis.terms, self._basis.grids):
+            m = 2 * len(z)
+            size = 4 * m if oscillator(t) else m
+            inside = (v >= start) & (v < start + size)
+            out[inside] = v[inside] + 2 * m
+            start += size
+        return out
 
     @property
     def _p(self) -> int:
@@ -215,6 +327,7 @@ class ScalableGP(Observations):
 
     def _factor_next(self, i: int) -> None:
         """Extend the factor by stored observation i (i == the observations factorised so far)."""
+        self._advance(float(self._times[1][i]))
         nodes, weights = self._obs(i)
         one = np.zeros(1, dtype=np.intp)
         sl = slice(i, i + 1)
