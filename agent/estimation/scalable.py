@@ -1,14 +1,17 @@
 """The GP whose cost per observation does not grow: a basis for what never forgets, a horizon for the rest.
 
-The kernel is split into `K = K_long + K_short` (`split_kernel`): the terms with an infinite
-horizon (a static field, a steady part) and the terms that vanish beyond a finite one (a field
-times a coherence factor, the tidal and inertial terms).
+The kernel is split into `K = K_long + K_short` (`split_kernel`): the terms a basis holds (with
+an infinite horizon: a static field, a steady part; and the oscillators: the tidal and inertial
+terms) and the terms that vanish beyond a finite horizon (a field times a coherence factor).
 
 - `K_long` in a finite basis: inducing points Z_j on a grid per term (spacing half its length
   scale, 1.5 length scales beyond the data), f_j(x) = K_j(x, Z_j) L_j^-T v_j, v_j ~ N(0, I),
   L_j L_j^T = K_j(Z_j, Z_j) (the deterministic training conditional, DTC, whitened). Query points
   keep their exact prior variance (DTC, not the subset of regressors): far from the grid an
   estimate reverts to the prior, as the exact GP's does.
+- An oscillator `space * Oscillation(period, tau)` as phi(x) (a(t) cos wt + b(t) sin wt), each
+  amplitude a Matern-3/2 state (value, rate) with the Gaussian envelope's curvature, carried
+  between observations by the Kalman filter's prediction step (`_advance`; `Basis`).
 - The linear unknowns theta (each vehicle's speed-scale error and heading bias) with the basis
   coefficients form one vector of global Gaussian unknowns beta = [v; theta].
 - `K_short` exactly: with the noise, G = S K_short S^T + R, whose Cholesky factor L has a block
@@ -29,6 +32,7 @@ them times its 2-column design only. An update costs what the observations withi
 cost plus O(P^2 + P^3 / 3) for the basis, however many observations there are. With no term
 that never forgets this is the exact GP; with no finite-horizon term it is the DTC of the
 static field. Changing hyperparameters (or a grid that must grow) refactors: O(n).
+docs/estimation.md, "Cost that does not grow", has the derivation and the approximations.
 """
 
 from __future__ import annotations
@@ -118,6 +122,8 @@ class Basis:
     grids: tuple        # (M_j, 3) points (time 0: the spatial part does not depend on it)
     factors: tuple      # L_j, lower Cholesky factor of K_j(Z_j, Z_j) (with jitter)
     box: tuple          # (east0, north0, east1, north1) of the data the grids cover
+    shares: tuple = ()  # (j's reference term, sqrt(var_j / var_ref)): terms whose spatial kernels
+    #                     differ by their variance alone (the constituents) share one grid and factor
 
     @property
     def size(self) -> int:
@@ -125,14 +131,25 @@ class Basis:
 
     @classmethod
     def around(cls, terms, lo: np.ndarray, hi: np.ndarray) -> "Basis":
-        grids, factors = [], []
-        for term in terms:
+        grids, factors, shares, seen = [], [], [], {}
+        for j, term in enumerate(terms):
+            space = _spatial(term)
+            key = (type(space), space.length_m, _grid(term, lo, hi).tobytes()) \
+                if isinstance(space, SquaredExponential) else j
+            ref = seen.setdefault(key, j)
+            if ref != j:   # K_j = s^2 K_ref: its factor is s L_ref, its loadings s times the reference's
+                scale = math.sqrt(space.var_mps2 / _spatial(terms[ref]).var_mps2)
+                grids.append(grids[ref])
+                factors.append(scale * factors[ref])
+                shares.append((ref, scale))
+                continue
             z = _grid(term, lo, hi)
-            kzz = as_matrix(_spatial(term).cov(z, z))
+            kzz = as_matrix(space.cov(z, z))
             kzz[np.diag_indices_from(kzz)] += GRID_JITTER * float(np.mean(np.diag(kzz)))
             grids.append(z)
             factors.append(cholesky(kzz))
-        return cls(tuple(terms), tuple(grids), tuple(factors), (*lo, *hi))
+            shares.append((j, 1.0))
+        return cls(tuple(terms), tuple(grids), tuple(factors), (*lo, *hi), tuple(shares))
 
     @property
     def rates(self) -> np.ndarray:
@@ -150,11 +167,15 @@ class Basis:
         return bool(np.all((nodes[:, 0] >= e0) & (nodes[:, 0] <= e1) & (nodes[:, 1] >= n0) & (nodes[:, 1] <= n1)))
 
     def _parts(self, points: np.ndarray, loadings):
-        """Per term, `loadings(term, spatial kernel, grid, factor)` (rows per point, point-major),
-        an oscillator's as [L cos wt, L sin wt] at the points' times."""
-        out = []
-        for t, z, f in zip(self.terms, self.grids, self.factors):
-            load = loadings(t, _spatial(t), z, f)
+        """Per term, `loadings(term, spatial kernel, grid, factor)` (rows per point, point-major;
+        once for the terms that share a grid), an oscillator's as [L cos wt, L sin wt, 0, 0] at
+        the points' times."""
+        out, done = [], {}
+        for t, z, f, (ref, scale) in zip(self.terms, self.grids, self.factors, self.shares):
+            if ref not in done:
+                r = self.terms[ref]
+                done[ref] = loadings(r, _spatial(r), z, self.factors[ref])
+            load = done[ref] if scale == 1.0 else scale * done[ref]
             if oscillator(t):
                 wt = (2.0 * math.pi / t.time.period_s) * points[:, 2]
                 rows = load.shape[0] // len(points)
@@ -174,14 +195,17 @@ class Basis:
     def prior_gap(self, points: np.ndarray, phi: np.ndarray) -> np.ndarray:
         """(2N, 2N) the terms' prior at X (an oscillator's: spatial times cos(w dt)) - phi phi^T:
         what the basis leaves out of the query's prior."""
-        prior = np.zeros((2 * len(points), 2 * len(points)))
-        for t in self.terms:
-            k = as_matrix(_spatial(t).cov(points, points))
-            if oscillator(t):
-                dt = points[:, 2, None] - points[None, :, 2]
-                k *= np.kron(np.cos((2.0 * math.pi / t.time.period_s) * dt), np.ones((2, 2)))
-            prior += k
-        return prior - phi @ phi.T
+        n = len(points)
+        prior = np.zeros((n, 2, n, 2))
+        dt = points[:, 2, None] - points[None, :, 2]
+        groups: dict = {}   # per reference term: sum_j s_j^2 (1 or cos(w_j dt)) over the terms sharing it
+        for t, (ref, scale) in zip(self.terms, self.shares):
+            f = np.cos((2.0 * math.pi / t.time.period_s) * dt) if oscillator(t) else np.ones((n, n))
+            groups[ref] = groups.get(ref, 0.0) + scale * scale * f
+        for ref, f in groups.items():
+            k = _spatial(self.terms[ref]).cov(points, points).transpose(0, 2, 1, 3)   # (n, 2, n, 2)
+            prior += k * f[:, None, :, None]
+        return prior.reshape(2 * n, 2 * n) - phi @ phi.T
 
     def stream(self, points: np.ndarray) -> np.ndarray:
         """(N, size) streamfunction loadings: cov(psi(x), w(Z_j)) L_j^-T per term."""
