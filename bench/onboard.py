@@ -68,11 +68,12 @@ def cholesky_ms(n: int = CHOLESKY_N, repeats: int = CHOLESKY_REPEATS) -> float:
 
 async def run_agent(log_path: Path, out_dir: Path) -> dict:
     from agent.agentcore import AgentCore, EstimationWorker, LearnResult, UpdateResult
+    from agent.agentcore.inputs import Tick
     from agent.core.config import AgentConfig
     from agent.recording.reader import open_recording
     from agent.recording.records import Packet
     from agent.shell.driver import ActionRunner, timed_run
-    from agent.shell.feed import actions
+    from agent.shell.feed import core_input
     from agent.shell.runtime import ThreadSubmit
     from agent.shell.sinks import Fanout, close_recorder, open_recorder
     from agent.shell.web import StatusSink
@@ -137,12 +138,14 @@ async def run_agent(log_path: Path, out_dir: Path) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
     batch = 0
     for item in recording:      # as a live link hears them: on the host's clock
-        runner.run(actions(core, item, time.monotonic_ns()))
+        given = core_input(item)
+        if given is not None:
+            runner.run(core.handle(given, time.monotonic_ns()))
         n += type(item) is Packet
         batch += 1
         if batch >= BATCH:
             batch = 0
-            runner.run(core.poll(time.monotonic_ns()))
+            runner.run(core.handle(Tick(), time.monotonic_ns()))
             await asyncio.sleep(BUSY_GAP_S if threaded.pending else 0)
     await threaded.drain(timeout_s=600.0)
     stop.set()

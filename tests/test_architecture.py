@@ -10,11 +10,13 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PURE = ["agent/core", "agent/estimation", "agent/detection", "agent/navigation", "agent/agentcore",
-        "agent/recording/channels.py", "agent/recording/foxglove.py"]
+        "agent/recording/channels.py", "agent/recording/foxglove.py", "agent/recording/presenter.py"]
 IO_MODULES = {"asyncio", "socket", "threading", "time", "logging.handlers", "io", "mmap", "shutil", "tempfile",
               "subprocess", "selectors", "concurrent", "concurrent.futures", "multiprocessing", "signal"}
 IO_CALLS = {"open", "read_text", "read_bytes", "write_text", "write_bytes", "mkdir", "unlink", "glob", "iterdir"}
 MAX_LINES = 520
+# The composer is held tighter: what it composes lives in its parts (the presenter, the scheduler ...)
+MAX_LINES_OF = {"agent/agentcore/core.py": 470}
 
 
 def files(*parts: str) -> list[Path]:
@@ -109,10 +111,22 @@ def test_tests_import_neither_benches_nor_other_tests():
         assert not bad, f"{rel(path)} imports {bad}: shared helpers go to tests/support/"
 
 
+def test_the_core_builds_no_record_itself():
+    """AgentCore and its parts hand what they decided to `agent.recording.presenter`, which builds
+    the records and map layers; none of them uses the builders or Foxglove's schemas directly
+    (the grid a field is estimated on, `field_grid_en_m`, is no record)."""
+    for path in files("agent/agentcore"):
+        bad = [(m, names) for m, names, _ in import_statements(path)
+               if m == "agent.recording.foxglove" or (m == "agent.recording" and {"channels", "foxglove"} & set(names))
+               or (m == "agent.recording.channels" and set(names) - {"field_grid_en_m"})]
+        assert not bad, f"{rel(path)} imports {bad}: records are built by agent.recording.presenter"
+
+
 @pytest.mark.parametrize("path", files("agent", "sim"), ids=rel)
 def test_no_module_is_a_novel(path):
     n = len(path.read_text().splitlines())
-    assert n <= MAX_LINES, f"{rel(path)} has {n} lines: split it by job"
+    limit = MAX_LINES_OF.get(rel(path), MAX_LINES)
+    assert n <= limit, f"{rel(path)} has {n} lines (at most {limit}): split it by job"
 
 
 def test_mavlink2_is_chosen_in_one_place():
@@ -136,6 +150,8 @@ LAZY_IMPORTS = {
     "agent/recording/gliders/netcdf.py": ({"h5py", "scipy.io"}, "h5py: the netcdf4 extra; scipy.io: start-up"),
     "agent/recording/gliders/slocum.py": ({"dbdreader"}, "the slocum extra"),
     "agent/recording/gliders/units.py": ({"cftime"}, "start-up: only NetCDF times need it"),
+    "agent/shell/config.py": ({"agent.estimation"}, "start-up: only an [estimator] table needs the estimator "
+                              "(scipy) to check it; every command reads the configuration first"),
     "agent/shell/live_view.py": ({"foxglove"}, "the live extra"),
     "agent/shell/reprocess.py": ({"dask", "xarray"}, "the archive extra"),
     "agent/shell/web.py": ({"aiohttp"}, "the web extra"),
