@@ -181,7 +181,7 @@ def summarise(res: dict) -> dict:
     rel_end = float(np.median([j["cpu_ms"] for j in relearns[-END_WINDOW:]])) if relearns else float("nan")
     r = lambda x, d=2: round(float(x), d)  # noqa: E731
     out = {
-        "cycles": res["cycles"], "messages": res["messages"],
+        "cycles": res["cycles"], "messages": res["messages"], "fleet_dives": res["fleet_dives"],
         "rss_mb_max": r(res["rss_mb_max"]), "rss_mb_series": series,
         "rss_mb_after_warmup": r(warm), "rss_mb_end": r(rss[-1] if rss else 0.0),
         "rss_growth_after_warmup_mb": r((rss[-1] - warm) if rss else 0.0),

@@ -1,13 +1,19 @@
 """The live agent's fleet feed: other vehicles' recordings in a folder, their dives in this estimate."""
 
 import asyncio
+import json
 import logging
 import os
 import shutil
+import subprocess
+import sys
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agent.agentcore.inputs import FleetDiveReceived
 from agent.core.config import AgentConfig
@@ -149,13 +155,21 @@ def test_run_refuses_a_fleet_that_is_no_folder(tmp_path, caplog):
 
 
 def test_the_replay_and_onboard_benches_read_a_recording_with_fleet_dives(fleet_member, tmp_path):
-    """bench.replay's reader and bench.onboard's agent take the recording's items through
-    `open_recording`: its packets (as many as mcap's own reader finds) and alpha's dives."""
-    from bench.onboard import run_agent
-    from bench.replay import our_decode, pure_decode
-
+    """`python -m bench.replay` and `python -m bench.onboard` on a recording that holds other
+    vehicles' dives: every packet (as many as mcap's reader and pymavlink find) and, onboard,
+    alpha's dives into the agent's estimate."""
     h, dives, mcap, _ = fleet_member
-    assert our_decode(mcap) == pure_decode(mcap) > 0
-    res = asyncio.run(run_agent(mcap, tmp_path))
-    assert res["messages"] == pure_decode(mcap)
-    assert res["cycles"] == 3 and res["fleet_dives"] == len(dives)
+    mav = mavlink.MAVLink(None)
+    mav.robust_parsing = True
+    with open(mcap, "rb") as f:
+        packets = sum(len(mav.parse_buffer(m.data) or ()) for _, _, m in make_reader(f).iter_messages(topics=["/mavlink/in"]))
+    root = Path(__file__).resolve().parents[1]
+    benches = ["bench.replay"] + (["bench.onboard"] if shutil.which("taskset") else [])
+    for name in benches:
+        out = tmp_path / f"{name}.json"
+        subprocess.run([sys.executable, "-m", name, "--log", str(mcap), "--json", str(out)], check=True, cwd=root,
+                       timeout=600, capture_output=True)
+        res = json.loads(out.read_text())
+        assert res["messages"] == packets > 0 and res["cycles"] == 3, name
+        if name == "bench.onboard":
+            assert res["fleet_dives"] == len(dives)

@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 
 from agent.core.records import Cycle
+from agent.estimation.basis import split_kernel
 from agent.estimation.em import segment_cycle
 from agent.estimation.estimator import CurrentEstimator
 from agent.estimation.gp import FunctionalGP
 from agent.estimation.kernels import Incompressible, SpaceTime, Sum
 from agent.estimation.noise import DriftNoise
-from agent.estimation.scalable import ScalableGP, split_kernel
+from agent.estimation.scalable import ScalableGP
 from agent.estimation.time_factors import Oscillation, TimeSE
 from sim.flows import DoubleGyre
 from sim.unsteady import TidalEllipse, WithTide
