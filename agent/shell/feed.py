@@ -32,6 +32,23 @@ def surfaced(item: Surfacing) -> Surfaced:
     return ev if item.speed_source is None else dataclasses.replace(ev, speed_source=item.speed_source)
 
 
+def core_input(item):
+    """The core's input for one item of a recording (None for a sent packet: the core hears only
+    what it received)."""
+    kind = type(item)
+    if kind is Packet:
+        return Telemetry(item.msg, item.raw.packet) if item.raw.direction == "in" else None
+    if kind is Surfacing:
+        return LoggedSurfacing(surfaced(item), item.onboard_current_en_mps, item.dive)
+    if kind is Frame:
+        return FrameGiven(item.frame)
+    if kind is Measurements:
+        return RecordedMeasurements(item.time_s, item.en_m, item.current_en_mps, item.std_mps)
+    if kind is FleetSurfacing:
+        return FleetDiveReceived(item.dive)
+    raise TypeError(f"feed: {type(item).__name__} is no item of a recording")
+
+
 def feed(core: AgentCore, runner: ActionRunner, recording: Recording, *,
          on_packet: Callable[[Packet], object] | None = None, finish: bool = True) -> None:
     """Drive `core` with every item of `recording` (see the module docstring), its actions run by
@@ -39,22 +56,13 @@ def feed(core: AgentCore, runner: ActionRunner, recording: Recording, *,
     a true answer ends the feed at once. `finish`: end with the end of the log (replay)."""
     handle, run = core.handle, runner.run
     for item in recording:
-        kind = type(item)
-        if kind is Packet:
+        if type(item) is Packet:      # the hot path (every packet of a replay): `core_input` inlined
             raw = item.raw
             if raw.direction == "in":
                 run(handle(Telemetry(item.msg, raw.packet), raw.log_time_ns))
             if on_packet is not None and on_packet(item):
                 return
-        elif kind is Surfacing:
-            run(handle(LoggedSurfacing(surfaced(item), item.onboard_current_en_mps, item.dive), item.time_ns))
-        elif kind is Frame:
-            run(handle(FrameGiven(item.frame), recording.clock_ns()))
-        elif kind is Measurements:
-            run(handle(RecordedMeasurements(item.time_s, item.en_m, item.current_en_mps, item.std_mps), item.time_ns))
-        elif kind is FleetSurfacing:
-            run(handle(FleetDiveReceived(item.dive), item.time_ns))
-        else:
-            raise TypeError(f"feed: {type(item).__name__} is no item of a recording")
+        else:   # a frame has no time of its own: the recording's clock
+            run(handle(core_input(item), recording.clock_ns() if item.time_ns is None else item.time_ns))
     if finish:
         run(handle(EndOfLog(), recording.clock_ns()))
