@@ -14,15 +14,18 @@ $(PY):
 # Two install stamps: the demo needs only the package and matplotlib (its map); the tests need
 # every extra and the real peers. The test set is a superset, so it also stamps the demo's.
 $(DEMO_STAMP): $(PY) pyproject.toml
-	$(PY) -m pip install --quiet -e '.[plot]'
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[plot]'
 	touch $(DEMO_STAMP)
 
-# The tests' packages are byte-compiled once, on both cores (pip compiles one file at a time).
+# The tests' packages are byte-compiled once, on both cores (pip compiles one file at a time),
+# leaving out what no test imports: the packages' own test suites and pymavlink's other dialects
+# (a quarter and a fifth of the source; imported anyway, Python compiles them then).
+NEVER_IMPORTED := '/tests/|/pymavlink/dialects/v[12]0/(?!(ardupilotmega|common|minimal|standard|all)\.py)'
 $(STAMP): $(PY) pyproject.toml
-	$(PY) -m pip install --quiet --no-compile -e '.[test,plot,web,live]'
+	$(PY) -m pip install --quiet --disable-pip-version-check --no-compile -e '.[test,plot,web,live]'
 	# MAVProxy as a router only: its full dependency set pulls ~1.3 GB of GUI libraries.
-	$(PY) -m pip install --quiet --no-compile --no-deps mavproxy
-	$(PY) -m compileall -q -j 0 $(VENV)/lib > /dev/null
+	$(PY) -m pip install --quiet --disable-pip-version-check --no-compile --no-deps mavproxy
+	$(PY) -m compileall -q -j 0 -x $(NEVER_IMPORTED) $(VENV)/lib > /dev/null
 	touch $(STAMP) $(DEMO_STAMP)
 
 # Two workers, a test module to each at a time (its module fixtures made once). `make test` is
