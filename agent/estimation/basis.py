@@ -102,9 +102,8 @@ class Basis:
     def around(cls, terms, lo: np.ndarray, hi: np.ndarray) -> "Basis":
         grids, factors, shares, seen = [], [], [], {}
         for j, term in enumerate(terms):
-            space = _spatial(term)
-            key = (type(space), space.length_m, _grid(term, lo, hi).tobytes()) \
-                if isinstance(space, SquaredExponential) else j
+            space, z = _spatial(term), _grid(term, lo, hi)
+            key = (type(space), space.length_m, z.tobytes()) if isinstance(space, SquaredExponential) else j
             ref = seen.setdefault(key, j)
             if ref != j:   # K_j = s^2 K_ref: its factor is s L_ref, its loadings s times the reference's
                 scale = math.sqrt(space.var_mps2 / _spatial(terms[ref]).var_mps2)
@@ -112,7 +111,6 @@ class Basis:
                 factors.append(scale * factors[ref])
                 shares.append((ref, scale))
                 continue
-            z = _grid(term, lo, hi)
             kzz = as_matrix(space.cov(z, z))
             kzz[np.diag_indices_from(kzz)] += GRID_JITTER * float(np.mean(np.diag(kzz)))
             grids.append(z)
